@@ -1,0 +1,51 @@
+"""The contract with the firmware: frames and signals (DBC), behaviour and robot geometry (TOML).
+
+The shipped files are package data, found through :mod:`importlib.resources`; every loader
+also takes a user's file instead. Nothing else in ammr-hil hard-codes an ID, a scale factor, a
+rate, a timeout, a limit or a dimension: it reads them from here.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+from ammr.errors import ConfigError
+from ammr.firmware_spec.robot import RobotSpec, parse_robot
+
+__all__ = ["RobotSpec", "load_robot", "resource_text", "resource_path", "load_toml"]
+
+DEFAULT_ROBOT = "robot.toml"
+
+
+def resource_path(name: str):
+    """A Traversable for one of the shipped spec files (``ammr.dbc``, ``behaviour.toml``, ...)."""
+    return resources.files(__name__).joinpath(name)
+
+
+def resource_text(name: str) -> str:
+    return resource_path(name).read_text(encoding="utf-8")
+
+
+def load_toml(path: str | Path | None, default: str) -> tuple[dict, str]:
+    """Parse a TOML file (or the shipped ``default``); returns (data, source name for messages)."""
+    if path is None:
+        text, source = resource_text(default), f"<embedded {default}>"
+    else:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"cannot read {p}: {exc.strerror or exc}", field="path", value=str(p)) from None
+        source = str(p)
+    try:
+        return tomllib.loads(text), source
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}", field="path", value=source) from None
+
+
+def load_robot(path: str | Path | None = None) -> RobotSpec:
+    """The robot geometry from ``path``, or the embedded default (UR5 arm on a mecanum base)."""
+    data, source = load_toml(path, DEFAULT_ROBOT)
+    return parse_robot(data, source)

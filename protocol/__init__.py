@@ -1,0 +1,1 @@
+"""Pure codecs built from the spec: frames <-> typed messages, E2E alive counter + CRC-8."""

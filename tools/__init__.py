@@ -1,0 +1,1 @@
+"""The ``ammr`` command line: one module per subcommand."""
