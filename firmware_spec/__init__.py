@@ -14,7 +14,8 @@ from pathlib import Path
 from ammr.errors import ConfigError
 from ammr.firmware_spec.robot import RobotSpec, parse_robot
 
-__all__ = ["RobotSpec", "load_robot", "resource_text", "resource_path", "load_toml"]
+__all__ = ["RobotSpec", "Spec", "FrameSpec", "SignalSpec", "load_robot", "load_spec", "check_spec",
+           "default_spec", "resource_text", "resource_path", "load_toml"]
 
 DEFAULT_ROBOT = "robot.toml"
 
@@ -49,3 +50,17 @@ def load_robot(path: str | Path | None = None) -> RobotSpec:
     """The robot geometry from ``path``, or the embedded default (UR5 arm on a mecanum base)."""
     data, source = load_toml(path, DEFAULT_ROBOT)
     return parse_robot(data, source)
+
+
+_DEFAULT: "Spec | None" = None
+
+
+def default_spec() -> "Spec":
+    """The embedded spec, loaded and checked once per process (it is immutable)."""
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = load_spec()
+    return _DEFAULT
+
+
+from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec, check_spec, load_spec  # noqa: E402

@@ -1,0 +1,608 @@
+"""The whole firmware spec as one typed object: DBC frames joined with their behaviour.
+
+``load_spec()`` reads the DBC (through cantools), ``behaviour.toml`` and ``robot.toml`` — the
+shipped ones or a user's — and returns a :class:`Spec`. ``check_spec()`` lists every problem
+(``ammr spec --check`` prints them); ``load_spec(check=True)`` raises one :class:`SpecError`
+holding all of them.
+
+Frame ID layout (see the DBC's comment): ``class << 8 | node << 5 | index``. Lower IDs win
+arbitration, so the class gives urgency (0 e-stop, 1 control, 2 commands, 3 feedback, 4 status,
+6 heartbeat) and a node's frames are one mask away: ``can_id = node << 5, can_mask = 0x0E0``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from ammr.errors import ConfigError, SpecError
+from ammr.firmware_spec._fields import Table
+from ammr.firmware_spec.robot import RobotSpec, check_robot, parse_robot
+
+__all__ = [
+    "SignalSpec", "FrameSpec", "NodeSpec", "BusSpec", "E2ESpec", "Reaction", "WheelLimits", "BaseLimits",
+    "JointLimits", "EStopSpec", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
+    "frame_bits_nominal", "frame_bits_worst_case",
+]
+
+NODE_SHIFT = 5
+NODE_MASK = 0x0E0
+CLASS_SHIFT = 8
+CLASS_NAMES = {0: "emergency", 1: "control", 2: "command", 3: "feedback", 4: "status", 5: "reserved",
+               6: "heartbeat", 7: "diagnostic"}
+FRAME_ACTIONS = ("ramp_to_zero", "hold_position", "safe_state", "mark_stale")
+RESUMES = ("on_valid_command", "on_enable", "on_valid_frame", "on_fault_clear")
+
+
+def frame_bits_nominal(dlc: int) -> int:
+    """Bits on the wire of a classic standard (11-bit) data frame without stuffing, incl. 3-bit IFS."""
+    return 47 + 8 * dlc
+
+
+def frame_bits_worst_case(dlc: int) -> int:
+    """As :func:`frame_bits_nominal` plus the most stuff bits the 34 + 8*dlc stuffed bits can need."""
+    return frame_bits_nominal(dlc) + (34 + 8 * dlc - 1) // 4
+
+
+@dataclass(frozen=True, slots=True)
+class SignalSpec:
+    """One DBC signal. Little-endian (Intel), ``start`` is the LSB's bit position."""
+
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    unit: str
+    comment: str
+    choices: Mapping[int, str] | None
+
+    @property
+    def raw_min(self) -> int:
+        return -(1 << (self.length - 1)) if self.signed else 0
+
+    @property
+    def raw_max(self) -> int:
+        return (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1
+
+    @property
+    def is_integer(self) -> bool:
+        """A plain count or code on the wire: scale 1, offset 0."""
+        return self.scale == 1 and self.offset == 0
+
+
+@dataclass(frozen=True, slots=True)
+class FrameSpec:
+    """One frame: its DBC layout joined with its behaviour entry."""
+
+    name: str                 # DBC message name, e.g. "JointCommand_3"
+    frame_id: int
+    family: str               # the typed message it decodes to, e.g. "JointCommand"
+    index: int | None         # instance within the family (joint 1..6, node id), else None
+    index_field: str | None   # the message field that carries the index ("joint", "node")
+    sender: str               # node key ("host", "wheel", ...)
+    receivers: tuple[str, ...]
+    dlc: int
+    signals: tuple[SignalSpec, ...]
+    period_s: float           # 0.0 for event frames
+    jitter_s: float
+    timeout_s: float          # 0.0: no receive timeout
+    on_timeout: str
+    repeat: int               # transmissions per event
+    e2e_data_id: int | None
+    bus: tuple[str, ...]      # the bus(es) the frame travels on
+    comment: str
+
+    @property
+    def frame_class(self) -> int:
+        return self.frame_id >> CLASS_SHIFT
+
+    @property
+    def node_id(self) -> int:
+        return (self.frame_id & NODE_MASK) >> NODE_SHIFT
+
+    @property
+    def is_event(self) -> bool:
+        return self.period_s == 0.0
+
+    @property
+    def has_e2e(self) -> bool:
+        return self.e2e_data_id is not None
+
+    @property
+    def payload_signals(self) -> tuple[SignalSpec, ...]:
+        """The signals a typed message carries: all but the E2E ``crc`` and ``counter``."""
+        return tuple(s for s in self.signals if not (self.has_e2e and s.name in ("crc", "counter")))
+
+    def signal(self, name: str) -> SignalSpec:
+        for s in self.signals:
+            if s.name == name:
+                return s
+        raise KeyError(name)
+
+
+@dataclass(frozen=True, slots=True)
+class NodeSpec:
+    name: str
+    node_id: int
+    dbc_name: str
+    heartbeat: str
+    boot_time_s: float
+    status_frame: str | None
+    auto_enable: bool
+    buses: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class BusSpec:
+    name: str
+    bitrate: int
+    nodes: tuple[str, ...]
+    max_load: float
+
+
+@dataclass(frozen=True, slots=True)
+class E2ESpec:
+    crc: str
+    polynomial: int
+    init: int
+    xor_out: int
+    crc_byte: int
+    counter_modulus: int
+    max_delta_counter: int
+    sync_frames: int
+    required_for_senders: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Reaction:
+    name: str
+    by: str
+    action: str
+    fault: str
+    resume: str
+
+
+@dataclass(frozen=True, slots=True)
+class WheelLimits:
+    speed_max_rad_s: float
+    accel_max_rad_s2: float
+    stop_decel_rad_s2: float
+
+
+@dataclass(frozen=True, slots=True)
+class BaseLimits:
+    vx_max_m_s: float
+    vy_max_m_s: float
+    wz_max_rad_s: float
+    accel_max_m_s2: float
+    alpha_max_rad_s2: float
+    twist_timeout_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class JointLimits:
+    position_min_rad: tuple[float, ...]   # from robot.toml [arm]
+    position_max_rad: tuple[float, ...]
+    velocity_max_rad_s: tuple[float, ...]
+    acceleration_max_rad_s2: tuple[float, ...]
+    stream_max_step_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class EStopSpec:
+    latched: bool
+    frame: str
+    action: str
+    release_frame: str
+    release_requires_disabled: bool
+    after_release: str
+
+
+@dataclass(frozen=True)
+class Spec:
+    """The firmware contract. ``frames`` by DBC name, ``by_id`` by arbitration ID,
+    ``families`` maps a typed-message name to its frames in index order."""
+
+    db: Any  # cantools.database.can.Database
+    frames: Mapping[str, FrameSpec]
+    by_id: Mapping[int, FrameSpec]
+    families: Mapping[str, tuple[FrameSpec, ...]]
+    nodes: Mapping[str, NodeSpec]
+    buses: Mapping[str, BusSpec]
+    e2e: E2ESpec
+    reactions: Mapping[str, Reaction]
+    wheel_limits: WheelLimits
+    base_limits: BaseLimits
+    joint_limits: JointLimits
+    faults: Mapping[str, Mapping[str, int]]
+    estop: EStopSpec
+    robot: RobotSpec
+    sources: Mapping[str, str]
+    problems: tuple[str, ...] = field(default=())  # found while joining the files
+
+    def frame(self, name: str) -> FrameSpec:
+        try:
+            return self.frames[name]
+        except KeyError:
+            raise ConfigError(f"no frame named {name!r} in the spec", field="frame", value=name) from None
+
+    def family(self, name: str) -> tuple[FrameSpec, ...]:
+        try:
+            return self.families[name]
+        except KeyError:
+            raise ConfigError(f"no message family {name!r} in the spec", field="family", value=name) from None
+
+    def node_by_id(self, node_id: int) -> NodeSpec:
+        for n in self.nodes.values():
+            if n.node_id == node_id:
+                return n
+        raise ConfigError(f"no node with id {node_id}", field="node_id", value=node_id)
+
+    def fault_bit(self, node: str, name: str) -> int:
+        """The mask of fault ``name`` in ``node``'s status frame (``[faults.<node>]``)."""
+        try:
+            return 1 << self.faults[node][name]
+        except KeyError:
+            raise ConfigError(f"no fault {name!r} for {node!r} in [faults]", field=f"faults.{node}", value=name) from None
+
+    def watchdog_timeout_s(self, node: str) -> float:
+        """The command watchdog of ``node``: the timeout of the command frame whose reaction it runs."""
+        for f in self.frames.values():
+            r = self.reactions.get(f.on_timeout)
+            if r is not None and r.by == node and r.action in ("ramp_to_zero", "hold_position"):
+                return f.timeout_s
+        raise ConfigError(f"node {node!r} has no command watchdog in the spec", field="node", value=node)
+
+    def bus_frames(self, bus: str) -> list[FrameSpec]:
+        return [f for f in self.frames.values() if bus in f.bus]
+
+    def bus_load(self, bus: str) -> tuple[float, float]:
+        """(nominal, worst-case) fraction of ``bus`` used by the periodic frames at nominal rates."""
+        b = self.buses[bus]
+        nominal = worst = 0.0
+        for f in self.bus_frames(bus):
+            if f.period_s > 0:
+                nominal += frame_bits_nominal(f.dlc) / f.period_s
+                worst += frame_bits_worst_case(f.dlc) / f.period_s
+        return nominal / b.bitrate, worst / b.bitrate
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+
+
+def _load_dbc(path: str | Path | None):
+    import cantools  # the one DBC parser users have; imported here to keep `import ammr` light
+
+    from ammr.firmware_spec import resource_text
+
+    if path is None:
+        text, source = resource_text("ammr.dbc"), "<embedded ammr.dbc>"
+    else:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"cannot read {p}: {exc.strerror or exc}", field="dbc", value=str(p)) from None
+        source = str(p)
+    try:
+        # strict=False: overlaps and out-of-frame signals become problems we list, not one crash.
+        return cantools.database.load_string(text, database_format="dbc", strict=False), source
+    except Exception as exc:  # cantools raises several unrelated types for a bad file
+        raise ConfigError(f"{source}: not a valid DBC: {exc}", field="dbc", value=source) from None
+
+
+def _attr(msg, name: str, default: Any = None) -> Any:
+    attrs = msg.dbc.attributes if msg.dbc is not None else {}
+    return attrs[name].value if name in attrs else default
+
+
+def _signal(sig) -> SignalSpec:
+    choices = None
+    if sig.choices:
+        choices = MappingProxyType({int(k): str(v) for k, v in sig.choices.items()})
+    return SignalSpec(
+        name=sig.name, start=sig.start, length=sig.length, signed=sig.is_signed,
+        scale=float(sig.scale), offset=float(sig.offset),
+        minimum=float(sig.minimum) if sig.minimum is not None else math.nan,
+        maximum=float(sig.maximum) if sig.maximum is not None else math.nan,
+        unit=sig.unit or "", comment=sig.comment or "", choices=choices,
+    )
+
+
+def load_spec(dbc: str | Path | None = None, behaviour: str | Path | None = None,
+              robot: str | Path | None = None, *, check: bool = True) -> Spec:
+    """Load the spec (embedded defaults for any file not given).
+
+    With ``check=True`` (the default) every problem :func:`check_spec` finds is raised at once as
+    one :class:`SpecError`; with ``check=False`` the caller runs :func:`check_spec` itself.
+    """
+    from ammr.firmware_spec import load_toml
+
+    db, dbc_source = _load_dbc(dbc)
+    bdata, bsource = load_toml(behaviour, "behaviour.toml")
+    rdata, rsource = load_toml(robot, "robot.toml")
+    robot_spec = parse_robot(rdata, rsource)
+    spec = _join(db, dbc_source, bdata, bsource, robot_spec)
+    if check:
+        problems = check_spec(spec)
+        if problems:
+            raise SpecError(problems)
+    return spec
+
+
+def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> Spec:
+    problems: list[str] = []
+    top = Table(bdata, bsource)
+    schema = top.str("schema")
+    if schema != "ammr-behaviour/1":
+        raise top.error("schema", schema, "this version reads 'ammr-behaviour/1'")
+
+    # Buses and nodes.
+    buses: dict[str, BusSpec] = {}
+    btab = top.table("buses")
+    for name in btab.keys():
+        b = btab.table(name)
+        b.unknown_keys(["bitrate", "nodes", "max_load"])
+        buses[name] = BusSpec(name, b.int("bitrate", min=10_000, max=1_000_000), b.strs("nodes"),
+                              b.float("max_load", 0.6, min=0.0, max=1.0))
+    if not buses:
+        raise top.error("buses", {}, "at least one bus is needed")
+    nodes: dict[str, NodeSpec] = {}
+    ntab = top.table("nodes")
+    for name in ntab.keys():
+        n = ntab.table(name)
+        n.unknown_keys(["id", "dbc_name", "heartbeat", "boot_time_s", "status_frame", "auto_enable"])
+        on = tuple(b.name for b in buses.values() if name in b.nodes)
+        if not on:
+            problems.append(f"{bsource}: node {name!r} is on no bus ([buses.*].nodes)")
+        nodes[name] = NodeSpec(name, n.int("id", min=0, max=7), n.str("dbc_name"), n.str("heartbeat"),
+                               n.float("boot_time_s", 0.0, min=0.0), n.raw("status_frame", None),
+                               n.bool("auto_enable", False), on)
+    for b in buses.values():
+        for n in b.nodes:
+            if n not in nodes:
+                problems.append(f"{bsource}: buses.{b.name}.nodes names unknown node {n!r}")
+    dbc_to_node = {n.dbc_name: n.name for n in nodes.values()}
+    id_to_node = {n.node_id: n.name for n in nodes.values()}
+    if len(id_to_node) != len(nodes):
+        problems.append(f"{bsource}: two nodes share an id")
+
+    # E2E, reactions, limits, faults, e-stop.
+    e = top.table("e2e")
+    crc_name = e.str("crc", choices=["CRC-8/SAE-J1850"])
+    e2e = E2ESpec(crc_name, 0x1D, 0xFF, 0xFF, e.int("crc_byte", 0, min=0, max=0),
+                  e.int("counter_modulus", 16, min=16, max=16), e.int("max_delta_counter", 2, min=1, max=14),
+                  e.int("sync_frames", 1, min=0, max=15), e.strs("required_for_senders", ["host"]))
+    reactions: dict[str, Reaction] = {}
+    rtab = top.table("reactions")
+    for name in rtab.keys():
+        r = rtab.table(name)
+        r.unknown_keys(["by", "action", "fault", "resume"])
+        reactions[name] = Reaction(name, r.str("by"), r.str("action", choices=FRAME_ACTIONS), r.str("fault"),
+                                   r.str("resume", choices=RESUMES))
+    lim = top.table("limits")
+    w = lim.table("wheels")
+    wheel_limits = WheelLimits(w.float("speed_max_rad_s", positive=True), w.float("accel_max_rad_s2", positive=True),
+                               w.float("stop_decel_rad_s2", positive=True))
+    bl = lim.table("base")
+    base_limits = BaseLimits(bl.float("vx_max_m_s", positive=True), bl.float("vy_max_m_s", positive=True),
+                             bl.float("wz_max_rad_s", positive=True), bl.float("accel_max_m_s2", positive=True),
+                             bl.float("alpha_max_rad_s2", positive=True), bl.float("twist_timeout_s", positive=True))
+    jl = lim.table("joints")
+    nj = robot.arm.n_joints
+    vmax = jl.floats("velocity_max_rad_s", nj)
+    amax = jl.floats("acceleration_max_rad_s2", nj)
+    for i, (v, a) in enumerate(zip(vmax, amax)):
+        if v <= 0 or a <= 0:
+            problems.append(f"{bsource}: limits.joints joint {i + 1}: velocity and acceleration limits must be > 0")
+    joint_limits = JointLimits(robot.arm.position_min_rad, robot.arm.position_max_rad, vmax, amax,
+                               jl.float("stream_max_step_rad", positive=True))
+    faults: dict[str, Mapping[str, int]] = {}
+    ftab = top.table("faults")
+    for group in ftab.keys():
+        g = ftab.table(group)
+        bits = {name: g.int(name, min=0, max=15) for name in g.keys()}
+        if len(set(bits.values())) != len(bits):
+            problems.append(f"{bsource}: faults.{group} assigns one bit to two faults")
+        faults[group] = MappingProxyType(bits)
+    es = top.table("estop")
+    estop = EStopSpec(es.bool("latched"), es.str("frame"), es.str("action", choices=FRAME_ACTIONS),
+                      es.str("release_frame"), es.bool("release_requires_disabled", True),
+                      es.str("after_release", "pre_operational", choices=["pre_operational", "operational"]))
+
+    # Frames: DBC layout joined with [frames.<name or family>].
+    ftabs = top.table("frames")
+    used_entries: set[str] = set()
+    frames: dict[str, FrameSpec] = {}
+    for msg in db.messages:
+        family = _attr(msg, "AmmrFamily", "") or msg.name
+        index = _attr(msg, "AmmrIndex", None) if _attr(msg, "AmmrFamily", "") else None
+        index_field = (_attr(msg, "AmmrIndexField", "") or None) if index is not None else None
+        entry = msg.name if msg.name in ftabs else family
+        if entry not in ftabs:
+            problems.append(f"{bsource}: frame {msg.name} (0x{msg.frame_id:03X}) has no [frames.{family}] entry")
+            continue
+        used_entries.add(entry)
+        ft = ftabs.table(entry)
+        ft.unknown_keys(["sender", "period_s", "jitter_s", "timeout_s", "on_timeout", "repeat", "e2e_data_id"])
+        senders = msg.senders or []
+        dbc_sender = dbc_to_node.get(senders[0]) if senders else None
+        sender = ft.str("sender")
+        if sender == "each":
+            sender = dbc_sender or "?"
+        elif sender != dbc_sender:
+            problems.append(f"{msg.name}: sender {sender!r} in {bsource} but {senders} in the DBC")
+        receivers: set[str] = set()
+        for sig in msg.signals:
+            receivers.update(dbc_to_node.get(r, r) for r in (sig.receivers or []))
+        data_id = ft.raw("e2e_data_id", None)
+        if data_id is not None:
+            if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
+                raise ft.error("e2e_data_id", data_id, "must be an integer 0..0xFFFF")
+            if index is not None:
+                data_id += index - 1 if index_field == "joint" else index
+        if msg.is_extended_frame:
+            problems.append(f"{msg.name}: 0x{msg.frame_id:X} is an extended (29-bit) ID; the contract is CAN 2.0A")
+        node_id = (msg.frame_id & NODE_MASK) >> NODE_SHIFT
+        owner = id_to_node.get(node_id)
+        if owner is None:
+            problems.append(f"{msg.name}: 0x{msg.frame_id:03X} carries node bits {node_id}, which no node has")
+            on_bus: tuple[str, ...] = ()
+        elif owner == "host":
+            on_bus = tuple(buses)  # host broadcasts travel on every bus
+        else:
+            on_bus = nodes[owner].buses
+        frames[msg.name] = FrameSpec(
+            name=msg.name, frame_id=msg.frame_id, family=family, index=index, index_field=index_field,
+            sender=sender, receivers=tuple(sorted(receivers)), dlc=msg.length,
+            signals=tuple(_signal(s) for s in sorted(msg.signals, key=lambda s: s.start)),
+            period_s=ft.float("period_s", min=0.0), jitter_s=ft.float("jitter_s", 0.0, min=0.0),
+            timeout_s=ft.float("timeout_s", 0.0, min=0.0), on_timeout=ft.str("on_timeout", "none"),
+            repeat=ft.int("repeat", 1, min=1, max=10), e2e_data_id=data_id, bus=on_bus,
+            comment=msg.comment or "",
+        )
+    for entry in ftabs.keys():
+        if entry not in used_entries:
+            problems.append(f"{bsource}: [frames.{entry}] matches no frame in the DBC")
+
+    by_id: dict[int, FrameSpec] = {}
+    for f in frames.values():
+        if f.frame_id in by_id:
+            problems.append(f"duplicate frame ID 0x{f.frame_id:03X}: {by_id[f.frame_id].name} and {f.name}")
+        else:
+            by_id[f.frame_id] = f
+    fam: dict[str, list[FrameSpec]] = {}
+    for f in frames.values():
+        fam.setdefault(f.family, []).append(f)
+    families = {k: tuple(sorted(v, key=lambda f: (f.index or 0))) for k, v in fam.items()}
+
+    return Spec(
+        db=db, frames=MappingProxyType(frames), by_id=MappingProxyType(by_id),
+        families=MappingProxyType(families), nodes=MappingProxyType(nodes), buses=MappingProxyType(buses),
+        e2e=e2e, reactions=MappingProxyType(reactions), wheel_limits=wheel_limits, base_limits=base_limits,
+        joint_limits=joint_limits, faults=MappingProxyType(faults), estop=estop, robot=robot,
+        sources=MappingProxyType({"dbc": dbc_source, "behaviour": bsource, "robot": robot.source}),
+        problems=tuple(problems),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Checking
+
+
+def check_spec(spec: Spec) -> list[str]:
+    """Every problem in the spec, as one line each; an empty list means the spec is sound."""
+    problems = list(spec.problems)
+    problems += check_robot(spec.robot)
+    data_ids: dict[int, str] = {}
+
+    for f in spec.frames.values():
+        where = f"{f.name} (0x{f.frame_id:03X})"
+        if f.dlc != 8:
+            problems.append(f"{where}: DLC {f.dlc}; the contract uses 8-byte payloads")
+        # Signals: inside the payload, not overlapping, range representable.
+        used = 0
+        for s in f.signals:
+            if s.start < 0 or s.start + s.length > 8 * f.dlc:
+                problems.append(f"{where}: signal {s.name} (bits {s.start}..{s.start + s.length - 1}) lies outside the {f.dlc}-byte payload")
+                continue
+            bits = ((1 << s.length) - 1) << s.start
+            if used & bits:
+                problems.append(f"{where}: signal {s.name} overlaps another signal")
+            used |= bits
+            if math.isnan(s.minimum) or math.isnan(s.maximum) or s.minimum > s.maximum:
+                problems.append(f"{where}: signal {s.name} needs a range [min|max], has [{s.minimum}|{s.maximum}]")
+                continue
+            if s.scale == 0:
+                problems.append(f"{where}: signal {s.name} has scale 0")
+                continue
+            lo_raw, hi_raw = sorted(((s.minimum - s.offset) / s.scale, (s.maximum - s.offset) / s.scale))
+            if round(lo_raw) < s.raw_min or round(hi_raw) > s.raw_max:
+                problems.append(
+                    f"{where}: signal {s.name} range [{s.minimum}, {s.maximum}] {s.unit} needs raw values "
+                    f"{round(lo_raw)}..{round(hi_raw)}, but {s.length} {'signed' if s.signed else 'unsigned'} bits hold "
+                    f"{s.raw_min}..{s.raw_max}")
+        # Timing.
+        if f.period_s > 0:
+            if f.timeout_s and f.period_s >= f.timeout_s:
+                problems.append(f"{where}: period {f.period_s} s is not shorter than its timeout {f.timeout_s} s")
+            if f.jitter_s >= f.period_s:
+                problems.append(f"{where}: jitter {f.jitter_s} s is not smaller than the period {f.period_s} s")
+        if f.on_timeout != "none" and f.on_timeout not in spec.reactions:
+            problems.append(f"{where}: on_timeout names unknown reaction {f.on_timeout!r}")
+        if f.on_timeout != "none" and f.timeout_s == 0:
+            problems.append(f"{where}: on_timeout {f.on_timeout!r} without a timeout_s")
+        # E2E: every command frame, in the profile's layout.
+        is_command = f.sender in spec.e2e.required_for_senders
+        if is_command and not f.has_e2e:
+            problems.append(f"{where}: command frame sent by {f.sender!r} without E2E protection (e2e_data_id)")
+        if f.has_e2e:
+            names = {s.name: s for s in f.signals}
+            crc, ctr = names.get("crc"), names.get("counter")
+            if crc is None or (crc.start, crc.length) != (8 * spec.e2e.crc_byte, 8):
+                problems.append(f"{where}: E2E frame needs signal crc at bits {8 * spec.e2e.crc_byte}..{8 * spec.e2e.crc_byte + 7}")
+            if ctr is None or (ctr.start, ctr.length) != (8, 4):
+                problems.append(f"{where}: E2E frame needs signal counter at bits 8..11")
+            if f.e2e_data_id in data_ids:
+                problems.append(f"{where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
+            data_ids[f.e2e_data_id] = f.name
+        if f.index is not None and (not f.index_field or not f.index_field.isidentifier()):
+            problems.append(f"{where}: family member without a valid AmmrIndexField")
+
+    # Urgency follows priority: e-stop < control < commands < feedback < status < heartbeats.
+    order = ["emergency", "control", "command", "feedback", "status", "heartbeat", "diagnostic"]
+    for f in spec.frames.values():
+        cls = CLASS_NAMES.get(f.frame_class, "?")
+        if f.name == spec.estop.frame and f.frame_class != 0:
+            problems.append(f"{f.name}: the e-stop must have the highest-priority class 0, has class {f.frame_class}")
+        if f.sender in spec.e2e.required_for_senders and cls in ("feedback", "status"):
+            problems.append(f"{f.name}: a command in the {cls} class (0x{f.frame_id:03X}) would lose arbitration to feedback")
+        if f.sender not in spec.e2e.required_for_senders and cls in order[:3]:
+            problems.append(f"{f.name}: feedback from {f.sender!r} in the {cls} class (0x{f.frame_id:03X}) would outrank commands")
+        if f.family == "Heartbeat" and cls != "heartbeat":
+            problems.append(f"{f.name}: heartbeats belong in the heartbeat class, 0x{f.frame_id:03X} is {cls}")
+
+    # Nodes, reactions, e-stop, limits against signal ranges.
+    for n in spec.nodes.values():
+        if n.heartbeat not in spec.frames:
+            problems.append(f"node {n.name}: heartbeat frame {n.heartbeat!r} is not in the DBC")
+        if n.status_frame is not None and n.status_frame not in spec.frames:
+            problems.append(f"node {n.name}: status frame {n.status_frame!r} is not in the DBC")
+    for r in spec.reactions.values():
+        if r.fault != "none" and r.by in spec.faults and r.fault not in spec.faults[r.by]:
+            problems.append(f"reaction {r.name}: fault {r.fault!r} is not in [faults.{r.by}]")
+    for fname in (spec.estop.frame, spec.estop.release_frame):
+        if fname not in spec.frames:
+            problems.append(f"[estop] names frame {fname!r}, which is not in the DBC")
+    wc = spec.frames.get("WheelCommand")
+    if wc is not None:
+        for s in wc.payload_signals:
+            if spec.wheel_limits.speed_max_rad_s > s.maximum or -spec.wheel_limits.speed_max_rad_s < s.minimum:
+                problems.append(f"limits.wheels.speed_max_rad_s {spec.wheel_limits.speed_max_rad_s} is outside "
+                                f"WheelCommand.{s.name} [{s.minimum}, {s.maximum}]")
+    for jc in spec.families.get("JointCommand", ()):
+        pos = jc.signal("position_rad")
+        j = (jc.index or 1) - 1
+        if j < len(spec.joint_limits.position_max_rad):
+            lo, hi = spec.joint_limits.position_min_rad[j], spec.joint_limits.position_max_rad[j]
+            if lo < pos.minimum or hi > pos.maximum:
+                problems.append(f"{jc.name}: joint {j + 1} limits [{lo}, {hi}] rad exceed position_rad [{pos.minimum}, {pos.maximum}]")
+    n_joint_cmds = len(spec.families.get("JointCommand", ()))
+    if n_joint_cmds and n_joint_cmds != spec.robot.arm.n_joints:
+        problems.append(f"the DBC has {n_joint_cmds} JointCommand frames for an arm with {spec.robot.arm.n_joints} joints")
+
+    # Bus budget.
+    for b in spec.buses.values():
+        _, worst = spec.bus_load(b.name)
+        if worst > b.max_load:
+            problems.append(f"bus {b.name}: worst-case load {worst:.1%} at nominal rates exceeds its budget {b.max_load:.0%}")
+    return problems
