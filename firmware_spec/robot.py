@@ -10,7 +10,7 @@ import numpy as np
 from ammr.errors import ConfigError
 from ammr.firmware_spec._fields import Table
 
-__all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "DHRow", "ServoSpec", "ArmSpec",
+__all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "DHRow", "ServoSpec", "ArmSpec",
            "RobotSpec", "parse_robot"]
 
 WHEEL_NAMES = ("front_left", "front_right", "rear_right", "rear_left")
@@ -82,8 +82,18 @@ class EncoderSpec:
 class DriveSpec:
     time_constant_s: float
     max_accel_rad_s2: float
+    inertia_kg_m2: float
     torque_constant_nm_a: float
     rated_current_a: float
+    overcurrent_a: float
+    overcurrent_time_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class BatterySpec:
+    nominal_v: float
+    internal_resistance_ohm: float
+    undervoltage_v: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -125,6 +135,7 @@ class RobotSpec:
     base: MecanumGeometry
     encoder: EncoderSpec
     drive: DriveSpec
+    battery: BatterySpec
     arm: ArmSpec
     imu_xyz_m: tuple[float, float, float]
     dose_xyz_m: tuple[float, float, float]
@@ -160,7 +171,12 @@ def parse_robot(data: dict, source: str) -> RobotSpec:
     encoder = EncoderSpec(e.int("counts_per_motor_rev", min=1), e.float("gear_ratio", positive=True))
     d = b.table("drive")
     drive = DriveSpec(d.float("time_constant_s", positive=True), d.float("max_accel_rad_s2", positive=True),
-                      d.float("torque_constant_nm_a", positive=True), d.float("rated_current_a", positive=True))
+                      d.float("inertia_kg_m2", positive=True), d.float("torque_constant_nm_a", positive=True),
+                      d.float("rated_current_a", positive=True), d.float("overcurrent_a", positive=True),
+                      d.float("overcurrent_time_s", positive=True))
+    bt = b.table("battery")
+    battery = BatterySpec(bt.float("nominal_v", positive=True), bt.float("internal_resistance_ohm", min=0.0),
+                          bt.float("undervoltage_v", positive=True))
 
     a = top.table("arm")
     rows = []
@@ -187,7 +203,7 @@ def parse_robot(data: dict, source: str) -> RobotSpec:
 
     sensors = top.table("sensors")
     return RobotSpec(
-        name=top.str("name", "robot"), base=base, encoder=encoder, drive=drive, arm=arm,
+        name=top.str("name", "robot"), base=base, encoder=encoder, drive=drive, battery=battery, arm=arm,
         imu_xyz_m=sensors.table("imu").floats("xyz_m", 3),  # type: ignore[arg-type]
         dose_xyz_m=sensors.table("dose").floats("xyz_m", 3),  # type: ignore[arg-type]
         source=source,

@@ -1,0 +1,1 @@
+"""Emulated STM32 firmware: one sans-IO model per board."""

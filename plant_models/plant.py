@@ -1,0 +1,46 @@
+"""The emulated robot: the world's physics and one firmware model per board, assembled from the spec.
+
+``RobotPlant(spec)`` gives the boards as endpoints (``plant.nodes``) and the physics as
+``plant.advance(t_s)``; a runner drives both. The plant is pure: seeded, no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+from ammr.firmware_spec.spec import Spec
+from ammr.plant_models.firmware.arm import ArmBoard
+from ammr.plant_models.firmware.base import FirmwareNode
+from ammr.plant_models.firmware.sensor import SensorBoard
+from ammr.plant_models.firmware.wheel import WheelBoard
+from ammr.plant_models.physics.drive import DriveModel
+from ammr.plant_models.physics.world import World
+
+__all__ = ["RobotPlant"]
+
+
+class RobotPlant:
+    def __init__(self, spec: Spec | None = None, *, seed: int = 0, drive: DriveModel | None = None,
+                 dt_max_s: float = 0.001, t0_s: float = 0.0) -> None:
+        if spec is None:
+            from ammr.firmware_spec import default_spec
+
+            spec = default_spec()
+        self.spec = spec
+        modulus = 1 << spec.frame("WheelEncoders").payload_signals[0].length
+        self.world = World(spec.robot, counter_modulus=modulus, seed=seed, drive=drive, dt_max_s=dt_max_s, t0_s=t0_s)
+        self.wheel = WheelBoard(spec, self.world, t0_s=t0_s)
+        self.arm = ArmBoard(spec, self.world, t0_s=t0_s)
+        self.sensor = SensorBoard(spec, self.world, t0_s=t0_s)
+        self.nodes: list[FirmwareNode] = [self.wheel, self.arm, self.sensor]
+
+    def advance(self, t_s: float) -> None:
+        self.world.advance(t_s)
+
+    def node(self, name: str) -> FirmwareNode:
+        for n in self.nodes:
+            if n.name == name:
+                return n
+        raise KeyError(name)
+
+    def events(self):
+        """Every node's events, in time order."""
+        return sorted((e for n in self.nodes for e in n.events), key=lambda e: e.t_s)
