@@ -22,6 +22,7 @@ setup(
     package_dir=package_dir,
     package_data={
         "ammr.firmware_spec": ["*.dbc", "*.toml", "c/*.c", "c/*.h", "c/*.json", "scenarios/*.toml"],
+        "ammr.plant_models": ["fmu_src/*"],
     },
     include_package_data=True,
 )
