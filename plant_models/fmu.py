@@ -52,6 +52,7 @@ import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Sequence
+from xml.etree import ElementTree
 
 from ammr.errors import FmuError, InputError
 from ammr.firmware_spec.robot import DriveSpec, EncoderSpec
@@ -198,7 +199,7 @@ def build_wheel_fmu(out_dir: Path | str | None = None, *, force: bool = False) -
 # Using an FMU as the wheel drives
 
 
-def _read_description(path: Path) -> Any:
+def _read_description(path: Path) -> tuple[Any, set[str]]:
     """Open ``path`` as an FMU and return fmpy's ModelDescription, or raise naming the problem."""
     from fmpy import read_model_description
 
@@ -213,6 +214,17 @@ def _read_description(path: Path) -> Any:
     if "modelDescription.xml" not in names:
         raise FmuError(f"{path} is not an FMU: it has no modelDescription.xml at its root",
                        field="wheel_fmu", value=str(path))
+    # The version first: fmpy would validate against the schema of the version it finds and
+    # report a schema problem where the real one is the FMI version.
+    try:
+        with zipfile.ZipFile(path) as zf, zf.open("modelDescription.xml") as fh:
+            version = ElementTree.parse(fh).getroot().get("fmiVersion")
+    except ElementTree.ParseError as e:
+        raise FmuError(f"{path}: modelDescription.xml is not well-formed XML: {e}",
+                       field="wheel_fmu", value=str(path)) from e
+    if version != "2.0":
+        raise FmuError(f"{path} is an FMI {version} FMU; the wheel drive needs FMI 2.0",
+                       field="fmiVersion", value=version)
     try:
         return read_model_description(str(path), validate=True), names
     except Exception as e:  # fmpy raises bare Exception / ValidationError / lxml errors
@@ -224,9 +236,6 @@ def _check_description(path: Path, md: Any, names: set[str], n: int) -> dict[str
     """Check the FMI kind and the variable contract; return the variables by name."""
     import fmpy
 
-    if md.fmiVersion != "2.0":
-        raise FmuError(f"{path} is an FMI {md.fmiVersion} FMU; the wheel drive needs FMI 2.0",
-                       field="fmiVersion", value=md.fmiVersion)
     cs = md.coSimulation
     if cs is None:
         raise FmuError(
