@@ -2,20 +2,43 @@
 
 :class:`Codec` is one endpoint's view of the bus (the bridge, or one emulated board): it encodes
 messages into ``(arbitration_id, bytes)`` — filling the alive counter and CRC of protected frames
-from its own per-frame counters — and decodes frames into messages, checking DLC, CRC, alive
-counter (one :class:`~ammr.protocol.e2e.E2EChecker` per protected frame) and value ranges.
+from its own per-frame counters — and decodes frames into messages, checking DLC, CRC, enum
+values and alive counter (one :class:`~ammr.protocol.e2e.E2EChecker` per protected frame).
 
 Why compiled: the layout (bit positions, scale, offset, ranges, data IDs) comes from the DBC, and
-interpreting it per frame, as cantools does, costs several microseconds. At load time each frame
-becomes one small Python function with its constants inlined: ``struct`` for byte-aligned
-signals, shifts and masks for the rest, the linear-table CRC of :mod:`ammr.protocol.crc`. The
-generated source is kept (``Codec.source(name)``) so a reader can see exactly what runs.
+interpreting it per frame, as cantools does, costs microseconds. At load time each frame becomes
+two small Python functions with its constants inlined. What they do, and why it is fast:
+
+- one ``struct`` unpack/pack per frame: byte-aligned signals are struct fields, sub-byte
+  signals share a ``B`` field per byte; a frame with a signal across a byte boundary is one
+  64-bit integer, split with shifts and masks. ``struct`` also enforces the DLC (its error
+  becomes :class:`~ammr.errors.DlcError`), so there is no separate length check;
+- the E2E CRC is one XOR of table entries per struct field, indexed by the field's raw value
+  (:class:`~ammr.protocol.crc.FastE2ECrc`): no second pass over the bytes, and on encode the CRC
+  is known before the single ``pack``;
+- the alive-counter check inlines the checker's plainly-OK case
+  (:meth:`~ammr.protocol.e2e.E2EChecker.inline_source`); every other case calls the checker;
+- messages are frozen, slotted dataclasses, whose ``__init__`` pays ``object.__setattr__`` per
+  field. Decoders fill a plain slotted *builder* class with the same slots (fast slot stores),
+  then assign ``__class__``: the result is an ordinary instance of the message class, equal to
+  one built by its constructor. If the layouts ever stopped being compatible the compiler falls
+  back to the slot descriptors' ``__set__``;
+- encoders range-check with chained comparisons and treat exactly-typed values on the fast
+  path; anything unusual (a float for an int field, an int for an enum, a wrong type) takes a
+  slow path that accepts it or raises :class:`~ammr.errors.EncodeError` naming the signal,
+  value and range. Nothing is clamped.
+
+The generated source is kept (``Codec.source(name)``) so a reader can see exactly what runs.
 
 Pure: no I/O, no clock (``t_s`` is passed in), no imports of ``can``, threads or sockets.
 """
 
 from __future__ import annotations
 
+import enum
+import math
+import numbers
+import operator
 import struct
 from collections.abc import Iterable
 from types import ModuleType
@@ -26,12 +49,13 @@ from ammr.errors import (
     DecodeError,
     DlcError,
     EncodeError,
+    LocalProtocolError,
     SequenceError,
     SpecError,
     UnknownFrameError,
 )
 from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
-from ammr.protocol.crc import FastE2ECrc
+from ammr.protocol.crc import FastE2ECrc, e2e_crc
 from ammr.protocol.e2e import E2EChecker, E2EStatus
 from ammr.protocol.naming import enum_name
 
@@ -39,6 +63,7 @@ __all__ = ["Codec"]
 
 _STRUCT_CODES = {(8, False): "B", (8, True): "b", (16, False): "H", (16, True): "h",
                  (32, False): "I", (32, True): "i", (64, False): "Q", (64, True): "q"}
+_LIST_CHOICE_BITS = 12  # unsigned choice signals up to this width decode through a list, wider through a dict
 
 
 def _aligned(s: SignalSpec) -> bool:
@@ -49,8 +74,59 @@ def _in_one_byte(s: SignalSpec) -> bool:
     return s.start // 8 == (s.start + s.length - 1) // 8
 
 
-def _fmt_float(x: float) -> str:
+def _f(x: float) -> str:
     return repr(float(x))
+
+
+def _raw_bounds(s: SignalSpec) -> tuple[int, int]:
+    """The raw values the signal's physical range maps to (what the encoder can produce)."""
+    a = round((s.minimum - s.offset) / s.scale)
+    b = round((s.maximum - s.offset) / s.scale)
+    return min(a, b), max(a, b)
+
+
+def _needs_mask(s: SignalSpec) -> bool:
+    """Whether a raw value of ``s`` must be masked to its bits before it is shifted into place."""
+    lo, hi = _raw_bounds(s)
+    return s.signed or lo < 0 or hi > s.raw_max
+
+
+# Builder classes: plain slotted twins of the frozen message classes (see the module docstring).
+_BUILDERS: dict[type, type | None] = {}
+
+
+def _builder(cls: type) -> type | None:
+    if cls in _BUILDERS:
+        return _BUILDERS[cls]
+    builder = None
+    slots = cls.__dict__.get("__slots__")
+    fields = list(getattr(cls, "__dataclass_fields__", {}))
+    if isinstance(slots, tuple) and list(slots) == fields and cls.__bases__ == (object,):
+        candidate = type(f"_{cls.__name__}Builder", (), {"__slots__": slots, "__module__": __name__})
+        try:
+            o = candidate()
+            for name in fields:
+                setattr(o, name, 0)
+            o.__class__ = cls
+            if type(o) is cls and all(getattr(o, name) == 0 for name in fields):
+                builder = candidate
+        except (TypeError, AttributeError):
+            builder = None
+    _BUILDERS[cls] = builder
+    return builder
+
+
+class _Field:
+    """One struct field of a frame's payload: a signal, a byte shared by sub-byte signals, or padding."""
+
+    __slots__ = ("offset", "code", "name", "signal")
+
+    def __init__(self, offset: int, code: str, name: str, signal: SignalSpec | None) -> None:
+        self.offset, self.code, self.name, self.signal = offset, code, name, signal
+
+    @property
+    def size(self) -> int:
+        return struct.calcsize("<" + self.code)
 
 
 class _FrameCompiler:
@@ -60,163 +136,229 @@ class _FrameCompiler:
         self.f = frame
         self.modulus = modulus
         self.e2e = frame.has_e2e
-        sigs = list(frame.signals)
-        self.struct_sigs = [s for s in sigs if _aligned(s)]
-        self.byte_sigs = [s for s in sigs if not _aligned(s) and _in_one_byte(s)]
-        self.raw_sigs = [s for s in sigs if not _aligned(s) and not _in_one_byte(s)]
-        # Frames with signals across byte boundaries are packed as one 64-bit integer.
-        self.int_path = bool(self.raw_sigs)
-        fmt, names = "<", []
-        starts = {s.start // 8: s for s in self.struct_sigs}
-        temp_bytes = sorted({s.start // 8 for s in self.byte_sigs})
-        pos, pad = 0, 0
-        while pos < frame.dlc:
-            if pos in starts or pos in temp_bytes:
-                if pad:
-                    fmt += f"{pad}x"
-                    pad = 0
-                if pos in starts:
-                    s = starts[pos]
-                    fmt += _STRUCT_CODES[(s.length, s.signed)]
-                    names.append(f"r_{s.name}")
-                    pos += s.length // 8
-                else:
-                    fmt += "B"
-                    names.append(f"b{pos}")
-                    pos += 1
-            else:
-                pad += 1
-                pos += 1
-        if pad:
-            fmt += f"{pad}x"
-        self.fmt, self.names = fmt, names
-        self.payload = frame.payload_signals
         self.where = f"{frame.name} (0x{frame.frame_id:03X})"
-
-    # -- decode ---------------------------------------------------------------------------
-    def decode_source(self) -> str:
-        f = self.f
-        L = [f"def dec_{f.name}(data, t_s=None):",
-             f"    if len(data) != {f.dlc}:",
-             "        raise _dlc(data)"]
-        if self.int_path:
-            L.append("    raw = _from_bytes(data, 'little')")
-            for s in f.signals:
-                L.append(f"    r_{s.name} = {self._extract_raw(s)}")
-        else:
-            if self.names:
-                lhs = ", ".join(self.names) + ("," if len(self.names) == 1 else "")
-                L.append(f"    {lhs} = _unpack(data)")
-            for s in self.byte_sigs:
-                shift = s.start % 8
-                expr = f"(b{s.start // 8} >> {shift})" if shift else f"b{s.start // 8}"
-                if shift + s.length < 8:
-                    expr = f"({expr} & {(1 << s.length) - 1})"
-                if s.signed:
-                    half = 1 << (s.length - 1)
-                    expr = f"(({expr} ^ {half}) - {half})"
-                L.append(f"    r_{s.name} = {expr}")
+        sigs = list(frame.signals)
+        for s in sigs:
+            if s.start < 0 or s.start + s.length > 8 * frame.dlc or s.length < 1:
+                raise SpecError(f"{self.where}: signal {s.name} lies outside the {frame.dlc}-byte payload")
+            if s.scale == 0:
+                raise SpecError(f"{self.where}: signal {s.name} has scale 0")
         if self.e2e:
-            L += ["    w0, w1, w2, b7 = _crc_words(data)",
-                  "    if r_crc != (_K ^ _T12[w0] ^ _T34[w1] ^ _T56[w2] ^ _T7[b7]):",
-                  "        raise _crc_fail(data)",
-                  "    st = _check(r_counter, t_s)",
-                  "    if st is not _OK and st is not _LOST and st is not _INIT:",
-                  "        raise _seq_fail(st)"]
-        L.append("    o = _new(_cls)")
-        if f.index_field:
-            L.append(f"    _set_{f.index_field}(o, {f.index})")
-        for s in self.payload:
-            if s.choices:
-                L += [f"    if r_{s.name} not in _E_{s.name}:", f"        raise _bad_choice('{s.name}', r_{s.name})"]
-            L.append(f"    _set_{s.name}(o, {self._physical(s)})")
-        L.append("    return o")
-        return "\n".join(L) + "\n"
+            names = {s.name: s for s in sigs}
+            crc, ctr = names.get("crc"), names.get("counter")
+            if (frame.dlc != 8 or crc is None or (crc.start, crc.length, crc.signed) != (0, 8, False)
+                    or ctr is None or (ctr.start, ctr.length, ctr.signed) != (8, 4, False)):
+                raise SpecError(f"{self.where}: an E2E frame needs 8 bytes, crc in bits 0..7 and counter in bits "
+                                "8..11 (ammr spec --check lists the problems)")
+        self.payload = frame.payload_signals
+        self.byte_sigs = [s for s in sigs if not _aligned(s) and _in_one_byte(s)]
+        self.int_path = any(not _aligned(s) and not _in_one_byte(s) for s in sigs)
+        self.fields: list[_Field] = []
+        if self.int_path:
+            self.fmt = "<Q" if frame.dlc == 8 else None
+        else:
+            starts = {s.start // 8: s for s in sigs if _aligned(s)}
+            byte_pos = {s.start // 8 for s in self.byte_sigs}
+            fmt, pad, pos = "<", 0, 0
+            while pos < frame.dlc:
+                if pos in starts or pos in byte_pos or self.e2e:
+                    if pad:
+                        fmt += f"{pad}x"
+                        pad = 0
+                    if pos in starts:
+                        s = starts[pos]
+                        fld = _Field(pos, _STRUCT_CODES[(s.length, s.signed)], f"r_{s.name}", s)
+                    elif pos in byte_pos:  # a byte of sub-byte signals
+                        fld = _Field(pos, "B", f"b{pos}", None)
+                    else:  # E2E: the CRC covers unused bytes too; take them in pairs where possible
+                        pair = pos + 1 < frame.dlc and not ({pos + 1} & (set(starts) | byte_pos))
+                        fld = _Field(pos, "H" if pair else "B", f"p{pos}", None)
+                    self.fields.append(fld)
+                    fmt += fld.code
+                    pos += fld.size
+                else:
+                    pad += 1
+                    pos += 1
+            if pad:
+                fmt += f"{pad}x"
+            self.fmt = fmt
+        self.tables: dict[str, tuple[str, int]] = {}  # global name -> ("byte"|"pair", position)
 
-    def _extract_raw(self, s: SignalSpec) -> str:
+    # -- helpers --------------------------------------------------------------------------
+    def _table(self, kind: str, pos: int) -> str:
+        name = f"_{'B' if kind == 'byte' else 'P'}{pos}"
+        self.tables[name] = (kind, pos)
+        return name
+
+    def _crc_terms_struct(self) -> list[str]:
+        """XOR terms of the CRC contributions of every field after byte 0, by raw field value."""
+        terms = []
+        for fld in self.fields:
+            if fld.offset == 0:
+                continue
+            n, p = fld.name, fld.offset
+            if fld.size == 1:
+                terms.append(f"{self._table('byte', p)}[{n}]")
+            elif fld.size == 2:
+                terms.append(f"{self._table('pair', p)}[{n}]")
+            elif fld.size == 4:
+                terms.append(f"{self._table('pair', p)}[{n} & 0xFFFF] ^ {self._table('pair', p + 2)}[{n} >> 16]")
+            else:  # pragma: no cover - an 8-byte field cannot share an E2E frame with the CRC byte
+                raise SpecError(f"{self.where}: no E2E CRC for an {fld.size}-byte field")
+        return terms
+
+    def _crc_terms_raw(self) -> list[str]:
+        return [f"{self._table('pair', 1)}[(raw >> 8) & 0xFFFF]", f"{self._table('pair', 3)}[(raw >> 24) & 0xFFFF]",
+                f"{self._table('pair', 5)}[(raw >> 40) & 0xFFFF]", f"{self._table('byte', 7)}[raw >> 56]"]
+
+    @staticmethod
+    def _sign(expr: str, s: SignalSpec) -> str:
+        if not s.signed:
+            return expr
+        half = 1 << (s.length - 1)
+        return f"(({expr} ^ {half:#x}) - {half:#x})"
+
+    def _extract(self, s: SignalSpec) -> str:
+        """Expression of the raw value of ``s`` from the unpacked fields (or ``raw``)."""
         mask = (1 << s.length) - 1
-        expr = f"((raw >> {s.start}) & {mask:#x})" if s.start else f"(raw & {mask:#x})"
-        if s.signed:
-            half = 1 << (s.length - 1)
-            expr = f"(({expr} ^ {half:#x}) - {half:#x})"
-        return expr
+        if self.int_path:
+            shifted = f"(raw >> {s.start})" if s.start else "raw"
+            expr = shifted if s.start + s.length == 64 else f"({shifted} & {mask:#x})"
+            return self._sign(expr, s)
+        byte, shift = s.start // 8, s.start % 8
+        expr = f"(b{byte} >> {shift})" if shift else f"b{byte}"
+        if shift + s.length < 8:
+            expr = f"({expr} & {mask:#x})"
+        return self._sign(expr, s)
 
     def _physical(self, s: SignalSpec) -> str:
         if s.choices:
-            return f"_E_{s.name}[r_{s.name}]"
+            return f"e_{s.name}"
         if s.is_integer:
             return f"r_{s.name}"
-        expr = f"r_{s.name} * {_fmt_float(s.scale)}"
+        expr = f"r_{s.name} * {_f(s.scale)}"
         if s.offset:
-            expr += f" + {_fmt_float(s.offset)}"
+            expr += f" + {_f(s.offset)}"
         return expr
+
+    # -- decode ---------------------------------------------------------------------------
+    def decode_source(self, builder: bool, checker: E2EChecker | None) -> str:
+        f = self.f
+        L = [f"def dec_{f.name}(data, t_s=None):"]
+        if self.int_path and self.fmt is None:  # DLC != 8: no struct code for the whole payload
+            L += [f"    if len(data) != {f.dlc}:", "        raise _bad_data(data)",
+                  "    raw = _from_bytes(data, 'little')"]
+        else:
+            lhs = "raw," if self.int_path else ", ".join(fld.name for fld in self.fields) + ("," if len(self.fields) == 1 else "")
+            L += ["    try:", f"        {lhs} = _unpack(data)", "    except _UnpackErrors:", "        raise _bad_data(data) from None"]
+        if self.int_path:
+            for s in f.signals:
+                L.append(f"    r_{s.name} = {self._extract(s)}")
+        else:
+            for s in self.byte_sigs:
+                L.append(f"    r_{s.name} = {self._extract(s)}")
+        if self.e2e:
+            terms = self._crc_terms_raw() if self.int_path else self._crc_terms_struct()
+            L += [f"    if r_crc ^ _K ^ {' ^ '.join(terms)}:", "        raise _crc_fail(data)"]
+        for s in self.payload:
+            if s.choices:
+                if self._choice_list(s):
+                    L += [f"    e_{s.name} = _E_{s.name}[r_{s.name}]", f"    if e_{s.name} is None:"]
+                else:
+                    L += [f"    e_{s.name} = _E_{s.name}.get(r_{s.name})", f"    if e_{s.name} is None:"]
+                L.append(f"        raise _bad_choice('{s.name}', r_{s.name})")
+        if self.e2e:
+            assert checker is not None
+            L.append("    c = _chk")
+            L.append(checker.inline_source("c", "r_counter", "t_s", "raise _seq_fail(st, r_counter, prev)").rstrip("\n"))
+        values = ([(f.index_field, str(f.index))] if f.index_field else []) + \
+                 [(s.name, self._physical(s)) for s in self.payload]
+        if builder:
+            L.append("    o = _Builder()")
+            L += [f"    o.{name} = {expr}" for name, expr in values]
+            L.append("    o.__class__ = _cls")
+        else:
+            L.append("    o = _new(_cls)")
+            L += [f"    _set_{name}(o, {expr})" for name, expr in values]
+        L.append("    return o")
+        return "\n".join(L) + "\n"
+
+    @staticmethod
+    def _choice_list(s: SignalSpec) -> bool:
+        return not s.signed and s.length <= _LIST_CHOICE_BITS
 
     # -- encode ---------------------------------------------------------------------------
     def encode_source(self) -> str:
         f = self.f
         L = [f"def enc_{f.name}(m, counter=None):", "    try:"]
         for s in self.payload:
-            lo, hi = s.minimum, s.maximum
-            L.append(f"        v = m.{s.name}")
+            r = f"r_{s.name}"
             if s.choices:
-                L += [f"        if v not in _E_{s.name}:",
-                      f"            raise _bad_value('{s.name}', v)",
-                      f"        r_{s.name} = int(v)"]
+                L += [f"        {r} = m.{s.name}",
+                      f"        if {r}.__class__ is not _C_{s.name}:",
+                      f"            {r} = _slow('{s.name}', {r})"]
             elif s.is_integer:
-                L += [f"        if not ({int(lo)} <= v <= {int(hi)}) or v != int(v):",
-                      f"            raise _bad_value('{s.name}', v)",
-                      f"        r_{s.name} = int(v)"]
+                lo, hi = math.ceil(s.minimum), math.floor(s.maximum)
+                L += [f"        {r} = m.{s.name}",
+                      f"        if {r}.__class__ is not int or not {lo} <= {r} <= {hi}:",
+                      f"            {r} = _slow('{s.name}', {r})"]
             else:
-                L += [f"        if not ({_fmt_float(lo)} <= v <= {_fmt_float(hi)}):",
-                      f"            raise _bad_value('{s.name}', v)"]
-                num = f"v - {_fmt_float(s.offset)}" if s.offset else "v"
-                L.append(f"        r_{s.name} = _round(({num}) / {_fmt_float(s.scale)})")
-        L += ["    except (TypeError, ValueError, AttributeError) as exc:",
-              "        raise _type_error(m, exc) from None"]
+                num = f"v - {_f(s.offset)}" if s.offset else "v"
+                L += [f"        v = m.{s.name}",
+                      f"        if not {_f(s.minimum)} <= v <= {_f(s.maximum)}:",
+                      f"            raise _bad_value('{s.name}', v)",
+                      f"        {r} = _round({num} / {_f(s.scale)})"]
+        if not self.payload:
+            L.append("        pass")
+        L += ["    except _EncodeError:", "        raise",
+              "    except Exception as exc:", "        raise _diagnose(m, exc) from None"]
         if self.e2e:
             L += ["    if counter is None:",
-                  "        counter = _ctr[0]",
-                  f"        _ctr[0] = (counter + 1) % {self.modulus}",
-                  f"    elif counter.__class__ is not int or not 0 <= counter < {self.modulus}:",
-                  "        raise _bad_value('counter', counter)",
-                  "    r_counter = counter",
-                  "    r_crc = 0"]
-        else:
-            L += ["    if counter is not None:",
+                  "        r_counter = _ctr[0]",
+                  "        _ctr[0] = _NEXT[r_counter]",
+                  f"    elif counter.__class__ is int and 0 <= counter < {self.modulus}:",
+                  "        r_counter = counter",
+                  "    else:",
                   "        raise _bad_value('counter', counter)"]
+        else:
+            L += ["    if counter is not None:", "        raise _bad_value('counter', counter)"]
         if self.int_path:
             parts = []
-            for s in self.f.signals:
-                mask = (1 << s.length) - 1
-                term = f"(r_{s.name} & {mask:#x})"
+            for s in f.signals:
+                if s.name == "crc" and self.e2e:
+                    continue
+                term = f"({'r_' + s.name} & {(1 << s.length) - 1:#x})" if _needs_mask(s) else f"r_{s.name}"
                 parts.append(f"{term} << {s.start}" if s.start else term)
-            L.append("    raw = " + " | ".join(parts))
+            L.append("    raw = " + " | ".join(parts or ["0"]))
             if self.e2e:
-                L += ["    raw |= _K ^ _T12[(raw >> 8) & 0xFFFF] ^ _T34[(raw >> 24) & 0xFFFF] ^ _T56[(raw >> 40) & 0xFFFF] ^ _T7[raw >> 56]"]
-            L.append(f"    return {f.frame_id}, raw.to_bytes({f.dlc}, 'little')")
-        else:
-            args = []
-            for name in self.names:
-                if name.startswith("r_"):
-                    args.append(name)
-                else:
-                    byte = int(name[1:])
-                    terms = []
-                    for s in self.byte_sigs:
-                        if s.start // 8 == byte:
-                            shift = s.start % 8
-                            mask = (1 << s.length) - 1
-                            t = f"(r_{s.name} & {mask})"
-                            terms.append(f"{t} << {shift}" if shift else t)
-                    args.append(" | ".join(terms))
-            if self.e2e:
-                L += ["    buf = bytearray(8)",
-                      f"    _pack_into(buf, 0, {', '.join(args)})",
-                      "    w0, w1, w2, b7 = _crc_words(buf)",
-                      "    buf[0] = _K ^ _T12[w0] ^ _T34[w1] ^ _T56[w2] ^ _T7[b7]",
-                      f"    return {f.frame_id}, bytes(buf)"]
+                L.append(f"    raw |= _K ^ {' ^ '.join(self._crc_terms_raw())}")
+            if self.fmt is not None:
+                L.append(f"    return {f.frame_id}, _pack(raw)")
             else:
-                L.append(f"    return {f.frame_id}, _pack({', '.join(args)})")
+                L.append(f"    return {f.frame_id}, raw.to_bytes({f.dlc}, 'little')")
+            return "\n".join(L) + "\n"
+        for fld in self.fields:
+            if fld.name.startswith("b"):
+                terms = []
+                for s in self.byte_sigs:
+                    if s.start // 8 == fld.offset:
+                        shift = s.start % 8
+                        t = f"(r_{s.name} & {(1 << s.length) - 1:#x})" if _needs_mask(s) else f"r_{s.name}"
+                        terms.append(f"{t} << {shift}" if shift else t)
+                L.append(f"    {fld.name} = {' | '.join(terms)}")
+        args = []
+        for fld in self.fields:
+            if fld.name.startswith("p"):
+                args.append("0")
+            elif fld.name == "r_crc" and self.e2e:
+                args.append("r_crc")
+            else:
+                args.append(fld.name)
+        if self.e2e:
+            terms = [t for fld, t in zip([x for x in self.fields if x.offset], self._crc_terms_struct())
+                     if not fld.name.startswith("p")]
+            L.append(f"    r_crc = _K ^ {' ^ '.join(terms)}")
+        L.append(f"    return {f.frame_id}, _pack({', '.join(args)})")
         return "\n".join(L) + "\n"
 
 
@@ -224,12 +366,15 @@ class Codec:
     """Encoder/decoder of one endpoint, compiled from ``spec`` (default: the embedded spec).
 
     - ``encode(msg, *, counter=None) -> (arbitration_id, bytes)``: range-checked; protected
-      frames get this endpoint's next alive counter (or ``counter``, to emulate a faulty sender)
-      and their CRC. Raises :class:`~ammr.errors.EncodeError` naming the signal, value and range.
+      frames get this endpoint's next alive counter (or ``counter``, to emulate a faulty sender,
+      which leaves the endpoint's own counter alone) and their CRC. Raises
+      :class:`~ammr.errors.EncodeError` naming the signal, value and range.
     - ``decode(arbitration_id, data, t_s=None) -> message``: raises a
       :class:`~ammr.errors.RemoteProtocolError`: ``UnknownFrameError``, ``DlcError``,
-      ``CrcError``, ``SequenceError`` (repeated / out of sequence, after the checker counted it)
-      or ``DecodeError`` (a value outside its table).
+      ``CrcError``, ``DecodeError`` (a value outside its table), ``SequenceError`` (repeated /
+      out of sequence, after the checker counted it). A frame rejected for CRC or a value does
+      not touch the alive-counter sequence. Data that is not bytes-like raises
+      :class:`~ammr.errors.LocalProtocolError` (a bug on this side, not the peer's).
     - ``checkers``: frame name -> :class:`E2EChecker` with its counters.
     """
 
@@ -251,7 +396,6 @@ class Codec:
         self.tx_counters: dict[str, list[int]] = {}
         self._frame_of_cls: dict[type, list[FrameSpec]] = {}
         fast = FastE2ECrc.shared()
-        e2e = spec.e2e
         for frame in spec.frames.values():
             cls = getattr(messages, frame.family, None)
             if cls is None:
@@ -259,126 +403,214 @@ class Codec:
                                 "run `ammr spec --generate` after changing the DBC")
             expected = ([frame.index_field] if frame.index_field else []) + [s.name for s in frame.payload_signals]
             if list(getattr(cls, "__dataclass_fields__", {})) != expected:
-                raise SpecError(f"{frame.name}: {cls.__name__} has fields {list(cls.__dataclass_fields__)}, the DBC "
-                                f"has {expected}; run `ammr spec --generate`")
-            self._compile(frame, cls, messages, fast, e2e)
+                raise SpecError(f"{frame.name}: {cls.__name__} has fields {list(getattr(cls, '__dataclass_fields__', {}))}, "
+                                f"the DBC has {expected}; run `ammr spec --generate`")
+            self._compile(frame, cls, messages, fast)
+        for cls, (field, table) in self._enc_by_index.items():
+            self._enc[cls] = self._family_encoder(cls, field, table)
         self.frames_by_id = spec.by_id
 
-    def _compile(self, frame: FrameSpec, cls: type, messages: ModuleType, fast: FastE2ECrc, e2e) -> None:
+    # -- compilation ----------------------------------------------------------------------
+    def _compile(self, frame: FrameSpec, cls: type, messages: ModuleType, fast: FastE2ECrc) -> None:
+        e2e = self.spec.e2e
         comp = _FrameCompiler(frame, e2e.counter_modulus)
         where = comp.where
+        builder = _builder(cls)
         ns: dict[str, Any] = {
-            "_cls": cls, "_new": object.__new__, "_from_bytes": int.from_bytes, "_round": round,
-            "_unpack": struct.Struct(comp.fmt).unpack, "_pack": struct.Struct(comp.fmt).pack,
-            "_pack_into": struct.Struct(comp.fmt).pack_into,
+            "_cls": cls, "_Builder": builder, "_new": object.__new__, "_from_bytes": int.from_bytes,
+            "_round": round, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
         }
-        if frame.index_field:
-            ns[f"_set_{frame.index_field}"] = cls.__dict__[frame.index_field].__set__
+        if comp.fmt is not None:
+            st = struct.Struct(comp.fmt)
+            ns.update(_unpack=st.unpack, _pack=st.pack)
+        if builder is None:
+            if frame.index_field:
+                ns[f"_set_{frame.index_field}"] = cls.__dict__[frame.index_field].__set__
+            for s in frame.payload_signals:
+                ns[f"_set_{s.name}"] = cls.__dict__[s.name].__set__
+        enum_classes: dict[str, type] = {}
         for s in frame.payload_signals:
-            ns[f"_set_{s.name}"] = cls.__dict__[s.name].__set__
             if s.choices:
                 enum_cls = getattr(messages, enum_name(s))
-                ns[f"_E_{s.name}"] = {v: enum_cls(v) for v in s.choices}
+                enum_classes[s.name] = enum_cls
+                members = {v: enum_cls(v) for v in s.choices}
+                if comp._choice_list(s):
+                    ns[f"_E_{s.name}"] = tuple(members.get(v) for v in range(1 << s.length))
+                else:
+                    ns[f"_E_{s.name}"] = members
+                # The fast path takes a member of the field's enum class as valid: only if every member is.
+                ns[f"_C_{s.name}"] = enum_cls if {int(m) for m in enum_cls} <= set(s.choices) else _Never
+        signals = {s.name: s for s in frame.signals}
 
-        def dlc_error(data: Any) -> DlcError:
-            return DlcError(f"{where}: DLC {len(data)}, expected {frame.dlc}", frame_id=frame.frame_id,
-                            field="dlc", value=len(data))
+        def range_text(s: SignalSpec) -> str:
+            if s.choices:
+                return "one of " + ", ".join(f"{k} ({v})" for k, v in s.choices.items())
+            rng = f"[{s.minimum:g}, {s.maximum:g}]" + (f" {s.unit}" if s.unit else "")
+            return "an integer in " + rng if s.is_integer else rng
+
+        def bad_value(name: str, value: Any, why: str | None = None) -> EncodeError:
+            if name == "counter":
+                text = (f"{where}: counter = {value!r} is outside 0..{e2e.counter_modulus - 1}" if frame.has_e2e
+                        else f"{where}: counter = {value!r} given, but the frame has no E2E counter")
+                return EncodeError(text, frame_id=frame.frame_id, field="counter", value=value)
+            s = signals[name]
+            text = f"{where}: {name} = {value!r} is outside its range {range_text(s)}"
+            if why:
+                text = f"{where}: {name} = {value!r} {why}; its range is {range_text(s)}"
+            return EncodeError(text, frame_id=frame.frame_id, field=name, value=value)
+
+        def slow(name: str, value: Any) -> int:
+            """The slow path of an integer or enum field: accept what is exactly representable, else raise."""
+            s = signals[name]
+            if s.choices:
+                enum_cls = enum_classes[name]
+                if isinstance(value, enum.Enum) and not isinstance(value, enum_cls):
+                    raise bad_value(name, value, f"is a {type(value).__name__}, not a {enum_cls.__name__}")
+            iv = _as_int(value)
+            if iv is None:
+                raise bad_value(name, value, "is not an integer")
+            if s.choices:
+                if iv not in s.choices:
+                    raise bad_value(name, value)
+            elif not math.ceil(s.minimum) <= iv <= math.floor(s.maximum):
+                raise bad_value(name, value)
+            return iv
+
+        def diagnose(m: Any, exc: Exception) -> EncodeError:
+            """After an unexpected exception in the fast path: the precise error, naming the field."""
+            for s in frame.payload_signals:
+                try:
+                    v = getattr(m, s.name)
+                except AttributeError:
+                    return EncodeError(f"{where}: {type(m).__name__} has no field {s.name}", frame_id=frame.frame_id,
+                                       field=s.name, value=m)
+                if s.choices or s.is_integer:
+                    try:
+                        slow(s.name, v)
+                    except EncodeError as err:
+                        return err
+                    continue
+                if isinstance(v, bool) or not isinstance(v, numbers.Real):
+                    return bad_value(s.name, v, f"is a {type(v).__name__}, not a real number")
+                try:
+                    fv = float(v)
+                except (TypeError, ValueError, OverflowError):
+                    return bad_value(s.name, v, "is not a real number")
+                if not s.minimum <= fv <= s.maximum:
+                    return bad_value(s.name, v)
+            return EncodeError(f"{where}: cannot encode {m!r}: {type(exc).__name__}: {exc}", frame_id=frame.frame_id,
+                               field=None, value=m)
+
+        def bad_data(data: Any) -> DlcError | LocalProtocolError:
+            try:
+                n = len(data)
+                memoryview(data)
+            except TypeError:
+                return LocalProtocolError(f"{where}: data must be bytes-like, got {type(data).__name__}",
+                                          frame_id=frame.frame_id, field="data", value=data)
+            return DlcError(f"{where}: DLC {n}, expected {frame.dlc}", frame_id=frame.frame_id, field="dlc", value=n)
 
         def bad_choice(name: str, raw: int) -> DecodeError:
-            known = ", ".join(f"{k}={v}" for k, v in frame.signal(name).choices.items())  # type: ignore[union-attr]
+            known = ", ".join(f"{k}={v}" for k, v in signals[name].choices.items())  # type: ignore[union-attr]
             return DecodeError(f"{where}: {name} = {raw} is not a defined value ({known})", frame_id=frame.frame_id,
                                field=name, value=raw)
 
-        def bad_value(name: str, value: Any) -> EncodeError:
-            if name == "counter":
-                return EncodeError(f"{where}: counter = {value!r} is outside 0..{e2e.counter_modulus - 1}"
-                                   if frame.has_e2e else f"{where}: counter given, but the frame has no E2E counter",
-                                   frame_id=frame.frame_id, field="counter", value=value)
-            s = frame.signal(name)
-            if s.choices:
-                rng = "one of " + ", ".join(f"{k} ({v})" for k, v in s.choices.items())
-            else:
-                rng = f"[{s.minimum:g}, {s.maximum:g}]" + (f" {s.unit}" if s.unit else "")
-                if s.is_integer:
-                    rng = "an integer in " + rng
-            return EncodeError(f"{where}: {name} = {value!r} is outside its range {rng}", frame_id=frame.frame_id,
-                               field=name, value=value)
-
-        def type_error(m: Any, exc: Exception) -> EncodeError:
-            return EncodeError(f"{where}: cannot encode {m!r}: {exc}", frame_id=frame.frame_id, field=None, value=m)
-
-        ns.update(_dlc=dlc_error, _bad_choice=bad_choice, _bad_value=bad_value, _type_error=type_error)
+        ns.update(_bad_data=bad_data, _bad_choice=bad_choice, _bad_value=bad_value, _slow=slow, _diagnose=diagnose)
         if frame.has_e2e:
             checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=e2e.max_delta_counter,
                                  sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s)
             self.checkers[frame.name] = checker
             ctr = [0]
             self.tx_counters[frame.name] = ctr
+            data_id = frame.e2e_data_id
 
             def crc_fail(data: Any, checker: E2EChecker = checker) -> CrcError:
                 checker.crc_error()
-                return CrcError(f"{where}: CRC mismatch (byte 0 = 0x{data[0]:02X}, data ID 0x{frame.e2e_data_id:04X})",
-                                frame_id=frame.frame_id, field="crc", value=data[0], status=E2EStatus.CRC_ERROR)
+                want = e2e_crc(data_id, data)  # type: ignore[arg-type]
+                return CrcError(f"{where}: CRC mismatch: byte 0 = 0x{data[0]:02X}, expected 0x{want:02X} over data ID "
+                                f"0x{data_id:04X} and bytes 1..7 ({bytes(data).hex()})", frame_id=frame.frame_id,
+                                field="crc", value=data[0], status=E2EStatus.CRC_ERROR)
 
-            def seq_fail(status: E2EStatus, checker: E2EChecker = checker) -> SequenceError:
-                what = {E2EStatus.REPEATED: "repeated alive counter (stale or frozen sender)",
-                        E2EStatus.WRONG_SEQUENCE: f"alive counter jumped, {checker.last_lost} frames lost",
-                        E2EStatus.SYNC: "resynchronising after a sequence error"}.get(status, status.value)
-                return SequenceError(f"{where}: {what} (counter {checker.last_counter})", frame_id=frame.frame_id,
-                                     field="counter", value=checker.last_counter, status=status,
-                                     lost=checker.last_lost)
+            def seq_fail(status: E2EStatus, counter: int, prev: int | None, checker: E2EChecker = checker) -> SequenceError:
+                if status is E2EStatus.REPEATED:
+                    what = f"alive counter {counter} repeated (stale or frozen sender)"
+                elif status is E2EStatus.WRONG_SEQUENCE:
+                    what = f"alive counter jumped from {prev} to {counter}, {checker.last_lost} frames lost"
+                elif status is E2EStatus.SYNC:
+                    what = f"alive counter {counter} (after {prev}): resynchronising after a sequence error"
+                else:  # pragma: no cover - check() returns no other rejecting status
+                    what = f"alive counter {counter}: {status.value}"
+                return SequenceError(f"{where}: {what}", frame_id=frame.frame_id, field="counter", value=counter,
+                                     status=status, lost=checker.last_lost)
 
-            ns.update(_crc_words=struct.Struct("<xHHHB").unpack_from, _K=fast.K(frame.e2e_data_id),
-                      _T12=fast.T12, _T34=fast.T34, _T56=fast.T56, _T7=fast.T7, _check=checker.check,
-                      _crc_fail=crc_fail, _seq_fail=seq_fail, _ctr=ctr, _OK=E2EStatus.OK,
-                      _LOST=E2EStatus.OK_SOME_LOST, _INIT=E2EStatus.INITIAL)
-        src = comp.decode_source() + "\n" + comp.encode_source()
+            ns.update(checker.inline_namespace())
+            ns.update(_K=fast.K(data_id), _chk=checker, _crc_fail=crc_fail, _seq_fail=seq_fail, _ctr=ctr,
+                      _NEXT=checker._next)
+        else:
+            checker = None
+        src = comp.decode_source(builder is not None, checker) + "\n" + comp.encode_source()
+        for name, (kind, pos) in comp.tables.items():  # the CRC tables the generated code refers to
+            ns[name] = fast.byte(pos) if kind == "byte" else fast.pair(pos)
         self._sources[frame.name] = src
         exec(compile(src, f"<ammr codec {frame.name}>", "exec"), ns)
         self._dec[frame.frame_id] = ns[f"dec_{frame.name}"]
         enc = ns[f"enc_{frame.name}"]
         self._frame_of_cls.setdefault(cls, []).append(frame)
         if frame.index_field:
-            field, table = self._enc_by_index.setdefault(cls, (frame.index_field, {}))
+            _, table = self._enc_by_index.setdefault(cls, (frame.index_field, {}))
             table[frame.index] = enc  # type: ignore[index]
         else:
             self._enc[cls] = enc
 
+    @staticmethod
+    def _family_encoder(cls: type, field: str, table: dict[int, Any]):
+        known = ", ".join(map(str, sorted(table)))
+
+        def bad_index(m: Any) -> EncodeError:
+            index = getattr(m, field, None)
+            return EncodeError(f"{cls.__name__}: {field} = {index!r} has no frame (known: {known})",
+                               field=field, value=index)
+
+        src = (f"def enc_{cls.__name__}(m, counter=None):\n"
+               "    try:\n"
+               f"        enc = _by_index[m.{field}]\n"
+               "    except (KeyError, TypeError):\n"
+               "        raise _bad_index(m) from None\n"
+               "    return enc(m, counter)\n")
+        ns: dict[str, Any] = {"_by_index": dict(table), "_bad_index": bad_index}
+        exec(compile(src, f"<ammr codec {cls.__name__}>", "exec"), ns)
+        return ns[f"enc_{cls.__name__}"]
+
     # -- public API -----------------------------------------------------------------------
     def encode(self, msg: Any, *, counter: int | None = None) -> tuple[int, bytes]:
+        """``msg`` -> ``(arbitration_id, payload)``; see the class docstring."""
         try:
-            return self._enc[msg.__class__](msg, counter)
+            enc = self._enc[msg.__class__]
         except KeyError:
-            return self._encode_family(msg, counter)
-
-    def _encode_family(self, msg: Any, counter: int | None) -> tuple[int, bytes]:
-        entry = self._enc_by_index.get(msg.__class__)
-        if entry is None:
             raise EncodeError(f"cannot encode {type(msg).__name__}: not a message of this spec",
-                              field="message", value=msg)
-        field, table = entry
-        index = getattr(msg, field)
-        try:
-            enc = table[index]
-        except (KeyError, TypeError):
-            raise EncodeError(f"{type(msg).__name__}: {field} = {index!r} has no frame (known: "
-                              f"{', '.join(map(str, sorted(table)))})", field=field, value=index) from None
+                              field="message", value=msg) from None
         return enc(msg, counter)
 
     def decode(self, arbitration_id: int, data: bytes | bytearray, t_s: float | None = None) -> Any:
+        """``(arbitration_id, payload)`` received at ``t_s`` -> message; see the class docstring."""
         try:
             dec = self._dec[arbitration_id]
-        except KeyError:
-            raise UnknownFrameError(f"unknown frame ID 0x{arbitration_id:X} ({len(data)} bytes)",
-                                    frame_id=arbitration_id, field="arbitration_id", value=arbitration_id) from None
+        except (KeyError, TypeError):
+            raise _unknown(arbitration_id, data) from None
         return dec(data, t_s)
 
     def decoder(self, arbitration_id: int):
         """The compiled decode function ``(data, t_s=None) -> message`` of one frame (for hot loops)."""
-        return self._dec[arbitration_id]
+        try:
+            return self._dec[arbitration_id]
+        except (KeyError, TypeError):
+            raise _unknown(arbitration_id, None) from None
 
     def knows(self, arbitration_id: int) -> bool:
-        return arbitration_id in self._dec
+        try:
+            return arbitration_id in self._dec
+        except TypeError:
+            return False
 
     def frame_of(self, msg: Any) -> FrameSpec:
         """The frame ``msg`` encodes to."""
@@ -407,3 +639,35 @@ class Codec:
         for name in (names if names is not None else self.checkers):
             self.checkers[name].reset()
 
+
+def _as_int(value: Any) -> int | None:
+    """``value`` as an exact int, or None: ints (and bools, IntEnums, numpy ints), integral reals."""
+    try:
+        return operator.index(value)
+    except TypeError:
+        pass
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        try:
+            fv = float(value)
+        except (TypeError, ValueError, OverflowError):
+            return None
+        if math.isfinite(fv) and fv.is_integer() and fv == value:
+            return int(fv)
+    return None
+
+
+class _Never:
+    """A class no value has: makes an encoder's enum fast path always take the slow path."""
+
+
+def _unknown(arbitration_id: Any, data: Any) -> UnknownFrameError:
+    try:
+        ident = f"0x{arbitration_id:03X}"
+    except (TypeError, ValueError):
+        ident = repr(arbitration_id)
+    try:
+        size = f" ({len(data)} bytes)" if data is not None else ""
+    except TypeError:
+        size = ""
+    return UnknownFrameError(f"unknown frame ID {ident}{size}", frame_id=arbitration_id if isinstance(arbitration_id, int) else None,
+                             field="arbitration_id", value=arbitration_id)

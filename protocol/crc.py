@@ -1,12 +1,22 @@
 """CRC-8/SAE-J1850 (polynomial 0x1D, init 0xFF, xorout 0xFF, not reflected), as AUTOSAR E2E
-profiles 1/2 use it, and the fast form the codecs use for 8-byte E2E frames.
+profiles 1/2 use it, and the table form the compiled codecs use for 8-byte E2E frames.
 
 Check value: ``crc8_j1850(b"123456789") == 0x4B``.
 
-Why a second form: CRC is linear over GF(2), so for a fixed frame layout (16-bit data ID, then
-payload bytes 1..7) the CRC is ``K[data_id] ^ T12[b1|b2<<8] ^ T34[b3|b4<<8] ^ T56[b5|b6<<8] ^ T7[b7]``
-with tables built once. Four lookups instead of nine table steps; the codec's throughput
-targets need it. Both forms are tested against each other.
+The E2E CRC of a frame covers the 16-bit data ID (low byte, then high byte) and payload bytes
+1..7; byte 0 carries it. CRC is linear over GF(2) (with init and xorout folded into one
+constant), so for that fixed layout::
+
+    e2e_crc(data_id, payload) == K(data_id) ^ c1(payload[1]) ^ c2(payload[2]) ^ ... ^ c7(payload[7])
+
+where ``c_p(b)`` is the register contribution of byte value ``b`` at position ``p`` with every
+other byte zero and no init/xorout. :class:`FastE2ECrc` tabulates ``c_p`` per byte
+(``byte(p)``, 256 entries) and per little-endian byte pair (``pair(p)``: bytes ``p`` and
+``p+1``, 65536 entries), so the codec XORs one table entry per struct field of the frame, indexed
+by the field's raw value, instead of running nine table steps over re-extracted bytes. Because
+the tables are Python lists, a *signed* field's raw value indexes them directly: ``T[-1]`` is
+``T[len(T) - 1]``, the entry of the same bit pattern read unsigned. Both forms are tested against
+each other and against hand-computed values.
 """
 
 from __future__ import annotations
@@ -46,37 +56,29 @@ def crc8_j1850(data: bytes | bytearray | Iterable[int], init: int = INIT, xor_ou
 
 def e2e_crc(data_id: int, payload: bytes | bytearray) -> int:
     """The E2E CRC of an 8-byte frame: over the data ID (low, high byte) then bytes 1..7."""
-    return _run(_run(INIT, (data_id & 0xFF, data_id >> 8)), payload[1:8]) ^ XOR_OUT
+    return _run(_run(INIT, (data_id & 0xFF, (data_id >> 8) & 0xFF)), payload[1:8]) ^ XOR_OUT
 
 
 class FastE2ECrc:
-    """Table-driven E2E CRC for 8-byte frames; see the module docstring for why it is linear.
+    """Linear tables of the E2E CRC of 8-byte frames; see the module docstring.
 
-    ``K(data_id)`` is the constant part; ``T12``, ``T34``, ``T56`` (65536 entries) and ``T7`` (256)
-    are the contributions of the payload's 16-bit words and last byte.
+    ``K(data_id)`` is the constant part (init, data ID, seven zero bytes, xorout); ``byte(p)``
+    and ``pair(p)`` are the contributions of byte ``p`` (1..7) and of the little-endian word in
+    bytes ``p, p+1`` (1..6). Tables are built on first use and shared (immutable tuples).
     """
 
     _shared: "FastE2ECrc | None" = None
 
     def __init__(self) -> None:
-        # Contribution of byte value b at payload position p (1..7), register and other bytes 0.
-        per_byte = []
+        # Contribution of byte value b at payload position p (1..7): register 0, all else 0.
+        self._per_byte: dict[int, tuple[int, ...]] = {}
         for p in range(1, 8):
-            row = []
-            for b in range(256):
-                payload = [0] * 8
-                payload[p] = b
-                row.append(_run(0, payload[1:8]))
-            per_byte.append(row)
-        t1, t2, t3, t4, t5, t6, t7 = per_byte
-        self.T12 = [t1[w & 0xFF] ^ t2[w >> 8] for w in range(65536)]
-        self.T34 = [t3[w & 0xFF] ^ t4[w >> 8] for w in range(65536)]
-        self.T56 = [t5[w & 0xFF] ^ t6[w >> 8] for w in range(65536)]
-        self.T7 = list(t7)
+            self._per_byte[p] = tuple(_run(0, [b] + [0] * (7 - p)) for b in range(256))
+        self._pairs: dict[int, tuple[int, ...]] = {}
 
     @classmethod
     def shared(cls) -> "FastE2ECrc":
-        """One instance per process: the tables are immutable and take ~30 ms to build."""
+        """One instance per process: the tables are immutable."""
         if cls._shared is None:
             cls._shared = cls()
         return cls._shared
@@ -84,8 +86,24 @@ class FastE2ECrc:
     @staticmethod
     def K(data_id: int) -> int:
         """Register after the data ID and seven zero bytes, with the final XOR folded in."""
-        return _run(_run(INIT, (data_id & 0xFF, data_id >> 8)), bytes(7)) ^ XOR_OUT
+        return _run(_run(INIT, (data_id & 0xFF, (data_id >> 8) & 0xFF)), bytes(7)) ^ XOR_OUT
+
+    def byte(self, p: int) -> tuple[int, ...]:
+        """Contribution of payload byte ``p`` (1..7), indexed by its value (0..255, or -128..-1)."""
+        return self._per_byte[p]
+
+    def pair(self, p: int) -> tuple[int, ...]:
+        """Contribution of the little-endian word in bytes ``p`` and ``p + 1`` (``p`` in 1..6)."""
+        table = self._pairs.get(p)
+        if table is None:
+            if not 1 <= p <= 6:
+                raise ValueError(f"no byte pair at payload position {p} (1..6)")
+            lo, hi = self._per_byte[p], self._per_byte[p + 1]
+            table = tuple(lo[w & 0xFF] ^ hi[w >> 8] for w in range(65536))
+            self._pairs[p] = table
+        return table
 
     def crc(self, data_id: int, payload: bytes | bytearray) -> int:
-        return (self.K(data_id) ^ self.T12[payload[1] | payload[2] << 8] ^ self.T34[payload[3] | payload[4] << 8]
-                ^ self.T56[payload[5] | payload[6] << 8] ^ self.T7[payload[7]])
+        """The E2E CRC of ``payload`` from the tables (equal to :func:`e2e_crc`)."""
+        return (self.K(data_id) ^ self.pair(1)[payload[1] | payload[2] << 8] ^ self.pair(3)[payload[3] | payload[4] << 8]
+                ^ self.pair(5)[payload[5] | payload[6] << 8] ^ self.byte(7)[payload[7]])

@@ -49,48 +49,77 @@ _REP, _WRONG, _SYNC, _CRC, _NND = (E2EStatus.REPEATED, E2EStatus.WRONG_SEQUENCE,
                                    E2EStatus.CRC_ERROR, E2EStatus.NO_NEW_DATA)
 
 
+_NEG_INF = float("-inf")
+
+
 class E2EChecker:
     """Receiver-side check of one protected frame's alive counter (the CRC is checked by the codec).
 
     Counters (ints, never reset): ``accepted``, ``lost`` (frames inferred missing), ``repeated``,
-    ``wrong_sequence``, ``sync``, ``crc_errors``, ``timeouts``. ``status`` is the last result,
-    ``last_lost`` the frames lost before the last frame.
+    ``wrong_sequence``, ``sync``, ``crc_errors``, ``timeouts`` (NO_NEW_DATA periods seen by
+    :meth:`poll`, once per silence). ``status`` is the last result, ``last_lost`` the frames lost
+    before the last frame, ``last_counter`` the last counter taken into the sequence, ``last_t_s``
+    the time of the last accepted frame (``None`` if it came without a time: ``t_s=None`` skips
+    the timeout check). The C checker in ``firmware_spec/c/ammr_e2e.c`` mirrors these semantics
+    and is cross-checked against traces of this class.
+
+    Internally ``_expect`` is the one counter value that is plainly OK next (-1 when the next frame
+    needs the full state machine: first frame, resynchronising, after a timeout) and ``_t`` the
+    time of the last accepted frame (-inf when unknown). The codec's compiled decoders inline
+    that common case (:meth:`inline_source`) and call :meth:`check` for every other one; the
+    tests drive both forms with the same sequences and compare every counter.
     """
 
-    __slots__ = ("modulus", "max_delta", "sync_frames", "timeout_s", "last_counter", "last_t_s", "_sync_left",
+    __slots__ = ("modulus", "max_delta", "sync_frames", "timeout_s", "last_counter", "_t", "_sync_left",
                  "status", "last_lost", "accepted", "lost", "repeated", "wrong_sequence", "sync", "crc_errors",
-                 "timeouts", "_timed_out")
+                 "timeouts", "_timed_out", "_expect", "_next")
 
     def __init__(self, *, modulus: int = 16, max_delta: int = 2, sync_frames: int = 1, timeout_s: float = 0.0) -> None:
+        if modulus < 2 or not 1 <= max_delta < modulus or sync_frames < 0 or not timeout_s >= 0:
+            raise ValueError(f"E2EChecker(modulus={modulus}, max_delta={max_delta}, sync_frames={sync_frames}, "
+                             f"timeout_s={timeout_s}): needs modulus >= 2, 1 <= max_delta < modulus, "
+                             "sync_frames >= 0, timeout_s >= 0")
         self.modulus = modulus
         self.max_delta = max_delta
         self.sync_frames = sync_frames
         self.timeout_s = timeout_s
+        self._next = tuple((c + 1) % modulus for c in range(modulus))
         self.last_counter: int | None = None
-        self.last_t_s: float | None = None
+        self._t = _NEG_INF
         self._sync_left = 0
         self._timed_out = False
+        self._expect = -1
         self.status: E2EStatus | None = None
         self.last_lost = 0
         self.accepted = self.lost = self.repeated = self.wrong_sequence = 0
         self.sync = self.crc_errors = self.timeouts = 0
 
+    @property
+    def last_t_s(self) -> float | None:
+        """Time of the last accepted frame; None before the first, or if it came without a time."""
+        return None if self._t == _NEG_INF else self._t
+
     def reset(self) -> None:
         """Forget the sequence (e.g. the sender rebooted): the next frame is INITIAL."""
         self.last_counter = None
         self._sync_left = 0
+        self._expect = -1
 
     def crc_error(self) -> E2EStatus:
+        """Count a frame rejected for its CRC; the sequence state does not change."""
         self.crc_errors += 1
         self.status = _CRC
         return _CRC
+
+    def _expired(self, t_s: float | None) -> bool:
+        return (t_s is not None and bool(self.timeout_s) and self._t != _NEG_INF
+                and t_s - self._t > self.timeout_s)
 
     def check(self, counter: int, t_s: float | None = None) -> E2EStatus:
         """Judge a frame whose CRC was correct; returns its status and updates the state."""
         last = self.last_counter
         self.last_lost = 0
-        if last is None or (t_s is not None and self.timeout_s and self.last_t_s is not None
-                            and t_s - self.last_t_s > self.timeout_s):
+        if last is None or self._expired(t_s):
             status = _INIT
         else:
             delta = (counter - last) % self.modulus
@@ -103,6 +132,7 @@ class E2EChecker:
                 self.last_lost = delta - 1
                 self.last_counter = counter
                 self._sync_left = self.sync_frames
+                self._expect = -1 if (self._sync_left or self._timed_out) else self._next[counter]
                 self.status = _WRONG
                 return _WRONG
             if self._sync_left:
@@ -112,6 +142,7 @@ class E2EChecker:
                     self._sync_left = self.sync_frames
                 self.sync += 1
                 self.last_counter = counter
+                self._expect = -1 if (self._sync_left or self._timed_out) else self._next[counter]
                 self.status = _SYNC
                 return _SYNC
             if delta == 1:
@@ -121,18 +152,56 @@ class E2EChecker:
                 self.last_lost = delta - 1
                 self.lost += delta - 1
         self.last_counter = counter
-        self.last_t_s = t_s
+        self._expect = -1 if self._sync_left else self._next[counter]
+        self._t = _NEG_INF if t_s is None else t_s
         self._timed_out = False
         self.accepted += 1
         self.status = status
         return status
 
     def poll(self, t_s: float) -> E2EStatus | None:
-        """NO_NEW_DATA once per silence longer than ``timeout_s``; None while data is fresh."""
-        if self.timeout_s and self.last_t_s is not None and t_s - self.last_t_s > self.timeout_s:
+        """NO_NEW_DATA while nothing was accepted for longer than ``timeout_s``; None while fresh.
+
+        The silence is counted once (``timeouts``); a frame after it starts a new sequence (INITIAL).
+        """
+        if self._expired(t_s):
             if not self._timed_out:
                 self._timed_out = True
                 self.timeouts += 1
+            self._expect = -1
             self.status = _NND
             return _NND
         return None
+
+    # -- the compiled form ----------------------------------------------------------------
+    def inline_source(self, name: str, counter: str, t: str, reject: str, indent: str = "    ") -> str:
+        """Python source checking local ``counter`` received at ``t`` against the checker bound to ``name``.
+
+        The plainly-OK case (counter == ``_expect``, not timed out) updates the state in place
+        exactly as :meth:`check` would; any other case calls :meth:`check`, with the previous
+        counter in local ``prev`` and the status in ``st``, and runs the statement ``reject`` if
+        the frame is not accepted. The globals it needs are :meth:`inline_namespace`.
+        """
+        n = name
+        if self.timeout_s:
+            cond = f"{counter} == {n}._expect and ({t} is None or {t} - {n}._t <= {self.timeout_s!r})"
+        else:
+            cond = f"{counter} == {n}._expect"
+        lines = [f"if {cond}:",
+                 f"    {n}.last_counter = {counter}",
+                 f"    {n}._expect = _E2E_NEXT[{counter}]",
+                 f"    {n}.last_lost = 0",
+                 f"    {n}.accepted += 1",
+                 f"    {n}.status = _E2E_OK",
+                 f"    {n}._t = _E2E_NO_TIME if {t} is None else {t}",
+                 "else:",
+                 f"    prev = {n}.last_counter",
+                 f"    st = {n}.check({counter}, {t})",
+                 "    if st is not _E2E_OK and st is not _E2E_LOST and st is not _E2E_INIT:",
+                 f"        {reject}"]
+        return "".join(f"{indent}{line}\n" for line in lines)
+
+    def inline_namespace(self) -> dict[str, object]:
+        """The globals :meth:`inline_source` refers to."""
+        return {"_E2E_NEXT": self._next, "_E2E_NO_TIME": _NEG_INF, "_E2E_OK": _OK, "_E2E_LOST": _LOST,
+                "_E2E_INIT": _INIT}
