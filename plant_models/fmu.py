@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import logging
 import os
 import shlex
 import shutil
@@ -88,6 +89,9 @@ _CFLAGS = (
 )
 
 _FMI_OK_OR_WARNING = 1  # fmi2Status: 0 OK, 1 Warning, 2 Discard, 3 Error, 4 Fatal
+_LOG_LEVELS = (logging.DEBUG, logging.WARNING, logging.WARNING, logging.ERROR, logging.CRITICAL, logging.INFO)
+
+_log = logging.getLogger(__name__)
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,6 +307,7 @@ class FmuDrive:
         self._slaves: list[Any] = []
         self._unzip_dir: str | None = None
         self._closed = False
+        self._fmu_messages: dict[str, str] = {}  # instance name -> its last warning or error
 
         md, names = _read_description(self.path)
         by_name = _check_description(self.path, md, names, n)
@@ -351,6 +356,7 @@ class FmuDrive:
             raise FmuError(f"cannot extract {self.path}: {e}", field="wheel_fmu",
                            value=str(self.path)) from e
         ident = md.coSimulation.modelIdentifier
+        self._callbacks = self._make_callbacks()
         for k in range(self.n):
             try:
                 slave = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip_dir,
@@ -359,10 +365,10 @@ class FmuDrive:
                 raise FmuError(f"cannot load {self.path} ({ident}): {e}", field="wheel_fmu",
                                value=str(self.path)) from e
             try:
-                slave.instantiate()
+                slave.instantiate(callbacks=self._callbacks)
             except Exception as e:
                 slave.freeLibrary()
-                raise FmuError(f"{self.path}: fmi2Instantiate failed for wheel {k}: {e}",
+                raise FmuError(f"{self.path}: fmi2Instantiate failed for wheel {k}{self._fmu_says(k)}",
                                field="wheel_fmu", value=str(self.path)) from e
             self._slaves.append(slave)
         # The raw entry points (ctypes, argtypes set by fmpy), shared by all instances of the
@@ -374,6 +380,43 @@ class FmuDrive:
         self._get_real = dll.fmi2GetReal
         self._do_step = dll.fmi2DoStep
         self._components = [s.component for s in self._slaves]
+
+    def _make_callbacks(self) -> Any:
+        """fmpy's callbacks with our logger: FMU messages go to :mod:`logging` (not stdout, which
+        the CLI's status line owns), and the last warning or error of each instance is kept for
+        the FmuError that follows it."""
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                               fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(self._on_fmu_log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        try:  # fmpy's native proxy formats the printf-style message (as fmpy itself does)
+            from fmpy.logging import addLoggerProxy
+
+            addLoggerProxy(ctypes.byref(cb))
+        except Exception:  # no proxy for this platform: messages arrive unformatted
+            pass
+        return cb
+
+    def _on_fmu_log(self, env: Any, instance: bytes | None, status: int, category: bytes | None,
+                    message: bytes | None) -> None:
+        try:
+            name = (instance or b"?").decode("utf-8", "replace")
+            text = (message or b"").decode("utf-8", "replace")
+            level = _LOG_LEVELS[status] if 0 <= status < len(_LOG_LEVELS) else logging.ERROR
+            _log.log(level, "%s %s [%s]: %s", self.path.name, name,
+                     (category or b"").decode("utf-8", "replace"), text)
+            if status >= 1:
+                self._fmu_messages[name] = text
+        except Exception:  # never let an exception unwind into the FMU's C code
+            pass
+
+    def _fmu_says(self, k: int) -> str:
+        msg = self._fmu_messages.pop(f"wheel{k}", None)
+        return f"; the FMU says: {msg}" if msg else ""
 
     def _initialize(self) -> None:
         """setupExperiment(0) → parameters → enter/exit initialization → read initial outputs."""
@@ -387,7 +430,7 @@ class FmuDrive:
                 s.exitInitializationMode()
                 w, cur = s.getReal(list(self._vr_out))
             except Exception as e:
-                raise FmuError(f"{self.path}: initialising wheel {k} failed: {e}",
+                raise FmuError(f"{self.path}: initialising wheel {k} failed: {str(e).rstrip('.')}{self._fmu_says(k)}",
                                field="wheel_fmu", value=str(self.path)) from e
             self._w[k], self._i[k] = w, cur
 
@@ -400,7 +443,7 @@ class FmuDrive:
             try:
                 s.reset()
             except Exception as e:
-                raise FmuError(f"{self.path}: fmi2Reset failed for wheel {k}: {e}",
+                raise FmuError(f"{self.path}: fmi2Reset failed for wheel {k}: {e}{self._fmu_says(k)}",
                                field="wheel_fmu", value=str(self.path)) from e
         self._initialize()
 
@@ -419,7 +462,7 @@ class FmuDrive:
                     or get_real(c, vr_out, 2, out) > _FMI_OK_OR_WARNING):
                 raise FmuError(
                     f"{self.path}: wheel {k} failed at t = {t:.6f} s (dt = {dt_s} s, target "
-                    f"{target_rad_s[k]} rad/s, load {load_nm[k]} N*m); see the FMU's log",
+                    f"{target_rad_s[k]} rad/s, load {load_nm[k]} N*m){self._fmu_says(k)}",
                     field="wheel_fmu", value=str(self.path),
                 )
             w[k] = out[0]

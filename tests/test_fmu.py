@@ -320,10 +320,15 @@ def test_once_per_process_fmu_needs_n_1(fmu_path, robot, tmp_path):
         assert one.speed_rad_s[0] > 0.0
 
 
-def test_parameter_rejected_by_the_fmu(fmu_path, robot):
+def test_fmu_errors_carry_the_fmus_message_and_go_to_logging(fmu_path, robot, capsys, caplog):
     bad = dataclasses.replace(robot.drive, time_constant_s=0.0)
-    with pytest.raises(FmuError, match="initialising wheel 0 failed"):
+    with pytest.raises(FmuError, match=r"initialising wheel 0 failed.*the FMU says: .*time_constant_s > 0"):
         FmuDrive(fmu_path, bad, robot.encoder)
+    with FmuDrive(fmu_path, robot.drive, robot.encoder) as fmu:
+        with pytest.raises(FmuError, match=r"wheel 0 failed at t = 0\.0+ s .*communicationStepSize must be >= 0"):
+            fmu.step(-1e-3, [0.0] * 4, [0.0] * 4)
+    assert capsys.readouterr().out == ""  # not printed: stdout belongs to the CLI
+    assert any("time_constant_s > 0" in r.getMessage() and r.levelname == "ERROR" for r in caplog.records)
 
 
 def test_missing_compiler(tmp_path, monkeypatch):
