@@ -168,7 +168,7 @@ class WheelCommand:
 
 @dataclass(frozen=True, slots=True)
 class JointCommand:
-    """Joint 1 target, latched until ArmSync.
+    """Joint position target (one frame per joint), latched until ArmSync.
 
     DBC: JointCommand_1, JointCommand_2, JointCommand_3, JointCommand_4, JointCommand_5, JointCommand_6 (0x240, 0x241, 0x242, 0x243, 0x244, 0x245); host -> arm; every 8 ms; E2E protected.
 
@@ -236,7 +236,7 @@ class WheelEncoders:
 
 @dataclass(frozen=True, slots=True)
 class JointState:
-    """Joint 1 state.
+    """Measured joint state (one frame per joint).
 
     DBC: JointState_1, JointState_2, JointState_3, JointState_4, JointState_5, JointState_6 (0x340, 0x341, 0x342, 0x343, 0x344, 0x345); arm -> host; every 8 ms.
 
@@ -374,7 +374,7 @@ class DoseRate:
 
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
-    """host heartbeat.
+    """Node heartbeat (one frame per node): state, uptime, CAN error counters.
 
     DBC: Heartbeat_Host, Heartbeat_Wheel, Heartbeat_Arm, Heartbeat_Sensor (0x600, 0x620, 0x640, 0x660); host -> arm, sensor, wheel; every 100 ms; E2E protected.
 

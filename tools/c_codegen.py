@@ -801,18 +801,20 @@ static void e2e_selftest(void)
     expect(ammr_e2e_poll(&c, 520u) == AMMR_E2E_NONE, "fresh after the INITIAL frame");
     expect_status(&c, ammr_e2e_check(&c, 6u, 560u), AMMR_E2E_OK, 0u, "a frame exactly timeout_ms later");
     expect_status(&c, ammr_e2e_check(&c, 7u, 611u), AMMR_E2E_INITIAL, 0u, "a frame timeout_ms + 1 later");
-    expect(c.timeouts == 2u, "an unpolled silence is counted by the next frame, got %lu", (unsigned long)c.timeouts);
+    expect(c.timeouts == 1u, "only poll counts timeouts, got %lu", (unsigned long)c.timeouts);
     /* Rejected frames do not refresh the timeout. */
     expect_status(&c, ammr_e2e_check(&c, 7u, 640u), AMMR_E2E_REPEATED, 0u, "repeat");
     expect_status(&c, ammr_e2e_poll(&c, 662u), AMMR_E2E_NO_NEW_DATA, 0u, "repeats do not count as new data");
     /* reset: the next frame is INITIAL whatever its counter. */
     ammr_e2e_checker_reset(&c);
     expect_status(&c, ammr_e2e_check(&c, 7u, 670u), AMMR_E2E_INITIAL, 0u, "after reset, the same counter");
-    /* A timeout ends a resynchronisation: the frame after it is INITIAL, the next one OK. */
+    /* As in Python's E2EChecker: a timeout does not cancel a resynchronisation in progress; the
+     * frame after the silence is INITIAL (accepted), the next one still a SYNC frame. */
     expect_status(&c, ammr_e2e_check(&c, 12u, 680u), AMMR_E2E_WRONG_SEQUENCE, 4u, "+5 before a silence");
     expect_status(&c, ammr_e2e_check(&c, 13u, 800u), AMMR_E2E_INITIAL, 0u, "first frame after the silence");
-    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_OK, 0u, "no sync frame needed after INITIAL");
-    expect(c.timeouts == 4u && c.sync == 3u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
+    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_SYNC, 0u, "sync_left survives the timeout");
+    expect_status(&c, ammr_e2e_check(&c, 15u, 820u), AMMR_E2E_OK, 0u, "then OK");
+    expect(c.timeouts == 2u && c.sync == 4u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
            (unsigned long)c.sync);
     /* The millisecond tick wraps at 2^32. */
     ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);

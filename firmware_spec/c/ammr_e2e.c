@@ -199,16 +199,9 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
 {
     ammr_e2e_status_t status;
 
-    bool late = expired(checker, now_ms);
-
     checker->last_lost = 0u;
-    if (!checker->has_last || late || checker->timed_out) {
-        /* A new sequence. A silence nobody polled is counted here, once. */
-        if (late && !checker->timed_out) {
-            checker->timeouts++;
-        }
+    if (!checker->has_last || expired(checker, now_ms)) {
         status = AMMR_E2E_INITIAL;
-        checker->sync_left = 0u;
     } else {
         /* A modulus of 0 would divide by zero; it is a configuration error, treated as 16. */
         unsigned int modulus = (checker->modulus != 0u) ? checker->modulus : 16u;

@@ -14,8 +14,8 @@
  *   bytes 2..7  payload.
  *
  * Receiver statuses (ammr_e2e_check):
- *   INITIAL         accepted  first frame, after a reset, or first after a timeout (a silence
- *                             longer than timeout_ms; counted in timeouts once, by poll or here)
+ *   INITIAL         accepted  first frame, after a reset, or first after a timeout (more than
+ *                             timeout_ms after the last accepted frame)
  *   OK              accepted  counter advanced by 1
  *   OK_SOME_LOST    accepted  advanced by 2..max_delta (last_lost = delta - 1)
  *   REPEATED        rejected  same counter as the last accepted frame
@@ -123,7 +123,7 @@ typedef struct {
     uint32_t wrong_sequence;
     uint32_t sync;
     uint32_t crc_errors;
-    uint32_t timeouts;          /**< silences longer than timeout_ms (seen by poll or by the next frame) */
+    uint32_t timeouts;          /**< NO_NEW_DATA periods seen by ammr_e2e_poll, once per silence */
 } ammr_e2e_checker_t;
 
 /** Init with the spec's [e2e] settings (ammr_e2e_ids.h) and a receive timeout, e.g.
@@ -139,8 +139,8 @@ void ammr_e2e_checker_init_with(ammr_e2e_checker_t *checker, uint8_t modulus, ui
 void ammr_e2e_checker_reset(ammr_e2e_checker_t *checker);
 
 /** Judge the counter of a frame whose CRC was correct, received at now_ms. A frame more than
- *  timeout_ms after the last accepted one starts a new sequence (INITIAL, also ending a
- *  resynchronisation). */
+ *  timeout_ms after the last accepted one starts a new sequence (INITIAL). As in Python, a
+ *  resynchronisation in progress (sync_left) is not cancelled by that: see README.md. */
 ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, uint32_t now_ms);
 
 /** Count a frame whose CRC was wrong; returns AMMR_E2E_CRC_ERROR. Sequence state unchanged. */

@@ -1,0 +1,243 @@
+"""The C side (firmware_spec/c/) against the Python codec.
+
+- The committed ``golden_vectors.txt`` equals a fresh one written by the Python codec, so a
+  codec change without ``ammr spec --generate`` fails here (and in test_codegen).
+- The vectors agree with independent references: the plain CRC-8/SAE-J1850 of
+  ``ammr.protocol.crc`` and cantools' own Python decoder.
+- ``ammr.c`` (cantools) + ``ammr_e2e.c`` (hand-written) + ``golden_test.c`` compile with
+  ``gcc -std=c99 -Wall -Wextra -Werror`` (at -O0, -O2, and -O2 with the bitwise CRC) and the
+  program agrees with every vector and checker trace; a corrupted file makes it fail.
+Skipped only when gcc is absent (CI has gcc).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from ammr.firmware_spec import default_spec
+from ammr.protocol.crc import crc8_j1850, e2e_crc
+from ammr.tools.c_codegen import C_DIR, golden_vectors
+from ammr.tools.codegen import repo_root
+
+CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror"]
+SOURCES = ["ammr.c", "ammr_e2e.c", "golden_test.c"]
+VARIANTS = {"O0": [], "O2": ["-O2"], "O2-bitwise-crc": ["-O2", "-DAMMR_E2E_CRC_BITWISE"]}
+STATUSES = {"OK", "OK_SOME_LOST", "INITIAL", "REPEATED", "WRONG_SEQUENCE", "SYNC", "CRC_ERROR", "NO_NEW_DATA", "NONE"}
+
+
+def c_dir() -> Path:
+    return repo_root() / C_DIR
+
+
+def committed_vectors() -> str:
+    return (c_dir() / "golden_vectors.txt").read_text(encoding="utf-8")
+
+
+def parse_vectors(text: str) -> list[dict]:
+    out = []
+    for line in text.splitlines():
+        if not line.startswith("V "):
+            continue
+        t = line.split(" ")
+        n = int(t[7])
+        assert len(t) == 8 + 4 * n, line
+        out.append({
+            "frame_id": int(t[1], 16), "name": t[2], "kind": t[3], "data": bytes.fromhex(t[4]),
+            "data_id": None if t[5] == "-" else int(t[5], 16), "counter": None if t[6] == "-" else int(t[6]),
+            "signals": {t[8 + 4 * k]: (int(t[9 + 4 * k]), float.fromhex(t[10 + 4 * k]), float.fromhex(t[11 + 4 * k]))
+                        for k in range(n)},
+        })
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# The vectors themselves
+
+
+def test_committed_golden_vectors_equal_the_python_codec() -> None:
+    fresh = golden_vectors(default_spec())
+    committed = committed_vectors()
+    if fresh != committed:
+        diff = next((i, a, b) for i, (a, b) in enumerate(zip(committed.splitlines(), fresh.splitlines()))
+                    if a != b) if committed.splitlines()[:1] else None
+        pytest.fail("firmware_spec/c/golden_vectors.txt differs from what the Python codec writes now; run "
+                    f"`ammr spec --generate` (then the C test checks the C side against it). First difference "
+                    f"(line, committed, fresh): {diff}", pytrace=False)
+
+
+def test_golden_vectors_cover_every_frame_and_counter() -> None:
+    spec = default_spec()
+    vectors = parse_vectors(committed_vectors())
+    by_frame: dict[str, list[dict]] = {}
+    for v in vectors:
+        by_frame.setdefault(v["name"], []).append(v)
+    assert set(by_frame) == set(spec.frames)
+    for name, vs in by_frame.items():
+        f = spec.frames[name]
+        kinds = {v["kind"] for v in vs}
+        assert {"min", "max", "zero", "rand_phys", "rand_raw"} <= kinds, name
+        assert len(vs) >= 5, name
+        if f.has_e2e:
+            assert {v["counter"] for v in vs} == set(range(spec.e2e.counter_modulus)), name
+            assert all(v["data_id"] == f.e2e_data_id for v in vs), name
+        else:
+            assert all(v["data_id"] is None and v["counter"] is None for v in vs), name
+        assert [list(v["signals"]) for v in vs] == [[s.name for s in f.signals]] * len(vs), name
+        # min and max vectors reach the signal ranges' ends
+        for s in f.payload_signals:
+            lo = next(v for v in vs if v["kind"] == "min")["signals"][s.name][1]
+            hi = next(v for v in vs if v["kind"] == "max")["signals"][s.name][1]
+            if s.choices:
+                assert (lo, hi) == (min(s.choices), max(s.choices)), (name, s.name)
+            else:
+                assert math.isclose(lo, s.minimum, abs_tol=abs(s.scale)) and \
+                    math.isclose(hi, s.maximum, abs_tol=abs(s.scale)), (name, s.name, lo, hi)
+
+
+def test_golden_vectors_agree_with_reference_crc_and_cantools() -> None:
+    """Independent of the compiled codec: the reference CRC and cantools' Python decoder."""
+    spec = default_spec()
+    db = spec.db
+    for v in parse_vectors(committed_vectors()):
+        where = f"{v['name']} {v['kind']} {v['data'].hex()}"
+        if v["data_id"] is not None:
+            d = v["data_id"]
+            assert v["data"][0] == crc8_j1850(bytes([d & 0xFF, d >> 8]) + v["data"][1:8]) == e2e_crc(d, v["data"]), where
+            assert v["data"][1] & 0x0F == v["counter"], where
+        raw = db.decode_message(v["frame_id"], v["data"], decode_choices=False, scaling=False)
+        phys = db.decode_message(v["frame_id"], v["data"], decode_choices=False, scaling=True)
+        for name, (r, p, given) in v["signals"].items():
+            assert raw[name] == r, (where, name)
+            assert float(phys[name]) == p, (where, name, phys[name], p)
+            s = spec.frames[v["name"]].signal(name)
+            assert abs(p - given) <= abs(s.scale) / 2 * (1 + 1e-9), (where, name)
+
+
+def test_checker_traces_cover_every_status() -> None:
+    text = committed_vectors()
+    returned = {line.split(" ")[4] for line in text.splitlines() if line.startswith("E ")}
+    assert STATUSES <= returned, STATUSES - returned
+    assert re.search(r"^T spec 16 2 1 50 \d+$", text, re.M), "the first trace uses the spec's settings"
+
+
+# ---------------------------------------------------------------------------------------------
+# The C program
+
+
+@pytest.fixture(scope="module")
+def gcc() -> str:
+    path = shutil.which("gcc")
+    if path is None:
+        pytest.skip("gcc not found on PATH: the C cross-check of firmware_spec/c/ needs gcc (CI installs it)")
+    return path
+
+
+def build(gcc: str, out_dir: Path, extra: list[str], name: str = "golden_test") -> Path:
+    exe = out_dir / name
+    src = c_dir()
+    cmd = [gcc, *CFLAGS, *extra, "-I", str(src), *(str(src / s) for s in SOURCES), "-lm", "-o", str(exe)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, f"compile failed: {' '.join(cmd)}\n{proc.stdout}{proc.stderr}"
+    return exe
+
+
+@pytest.fixture(scope="module")
+def golden_test_exe(gcc: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return build(gcc, tmp_path_factory.mktemp("c-O0"), VARIANTS["O0"])
+
+
+def run(exe: Path, vectors: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(exe), str(vectors)], capture_output=True, text=True, timeout=60)
+
+
+def n_vectors(text: str) -> int:
+    return sum(1 for line in text.splitlines() if line.startswith("V "))
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_c_side_agrees_with_every_golden_vector(variant: str, gcc: str, golden_test_exe: Path,
+                                                tmp_path: Path) -> None:
+    exe = golden_test_exe if variant == "O0" else build(gcc, tmp_path, VARIANTS[variant])
+    proc = run(exe, c_dir() / "golden_vectors.txt")
+    assert proc.returncode == 0, f"golden_test ({variant}) failed:\n{proc.stdout}{proc.stderr}"
+    m = re.search(r"golden_test: OK: (\d+) frame vectors over (\d+) frames, (\d+) signals .*?"
+                  r"physical (\d+) bit-exact, (\d+) within 1 ulp.*?(\d+) E2E frames.*?(\d+) checker traces, (\d+) steps",
+                  proc.stdout)
+    assert m, proc.stdout
+    vectors, frames, signals, exact, ulp, e2e, traces, steps = map(int, m.groups())
+    spec = default_spec()
+    text = committed_vectors()
+    assert vectors == n_vectors(text) and frames == len(spec.frames)
+    assert exact + ulp == signals
+    assert ulp == 0, "C and Python decode are both raw * scale + offset in IEEE double: expected bit-identical"
+    assert e2e == sum(1 for v in parse_vectors(text) if v["data_id"] is not None)
+    assert steps == sum(1 for line in text.splitlines() if line.startswith("E "))
+
+
+def _mutate(text: str, prefix: str, field: int, new) -> str:
+    lines = text.splitlines(keepends=True)
+    for i, line in enumerate(lines):
+        if line.startswith(prefix):
+            t = line.rstrip("\n").split(" ")
+            t[field] = new(t[field]) if callable(new) else new
+            lines[i] = " ".join(t) + "\n"
+            return "".join(lines)
+    raise AssertionError(f"no line starts with {prefix!r}")
+
+
+@pytest.mark.parametrize("case, prefix, field, new, message", [
+    ("byte", "V 0x220 WheelCommand rand_raw", 4, lambda d: d[:10] + f"{int(d[10:12], 16) ^ 0x04:02X}" + d[12:],
+     "WheelCommand (0x220) [rand_raw]"),
+    ("crc", "V 0x000 EStop max", 4, lambda d: f"{int(d[:2], 16) ^ 1:02X}" + d[2:], "crc: unpacked raw"),
+    ("raw", "V 0x340 JointState_1 rand_phys", 9, lambda r: str(int(r) + 1), "position_rad: unpacked raw"),
+    ("physical 2 ulp", "V 0x340 JointState_1 rand_phys", 10,
+     lambda p: math.nextafter(math.nextafter(float.fromhex(p), math.inf), math.inf).hex(), "more than 1 ulp"),
+    ("input", "V 0x220 WheelCommand rand_phys", 19, lambda p: (float.fromhex(p) + 0.006).hex(), "the value the Python codec encoded"),
+    ("data id", "V 0x240 JointCommand_1 min", 5, "0x0B41", "in ammr_e2e_ids.h"),
+    ("trace status", "E check", 4, lambda s: "REPEATED" if s != "REPEATED" else "OK", "trace spec"),
+    ("trace counter", "E crc", 12, lambda s: str(int(s) + 1), "crc_errors"),
+    ("truncated", "END", 1, lambda s: str(int(s) + 1), "END says"),
+])
+def test_c_side_fails_on_a_mismatch(case: str, prefix: str, field: int, new, message: str, golden_test_exe: Path,
+                                    tmp_path: Path) -> None:
+    bad = tmp_path / "golden_vectors.txt"
+    bad.write_text(_mutate(committed_vectors(), prefix, field, new), encoding="utf-8")
+    proc = run(golden_test_exe, bad)
+    assert proc.returncode == 1, f"{case}: golden_test accepted a corrupted file:\n{proc.stdout}"
+    assert "golden_test: FAIL" in proc.stderr and message in proc.stderr, proc.stderr
+
+
+def test_c_side_accepts_1_ulp(golden_test_exe: Path, tmp_path: Path) -> None:
+    """The stated tolerance: a physical value 1 ulp away passes (and is counted as such)."""
+    bad = tmp_path / "golden_vectors.txt"
+    bad.write_text(_mutate(committed_vectors(), "V 0x340 JointState_1 rand_phys", 10,
+                           lambda p: math.nextafter(float.fromhex(p), math.inf).hex()), encoding="utf-8")
+    proc = run(golden_test_exe, bad)
+    assert proc.returncode == 0 and ", 1 within 1 ulp" in proc.stdout, proc.stdout + proc.stderr
+
+
+README_STUBS = """\
+#include <stdint.h>
+void can_send(uint32_t id, const uint8_t *data, uint8_t len);
+uint32_t HAL_GetTick(void);
+void set_wheel_targets(int16_t fl, int16_t fr, int16_t rr, int16_t rl);
+void ramp_to_zero(void);
+"""
+
+
+def test_readme_examples_compile(gcc: str, tmp_path: Path) -> None:
+    """The sender/receiver snippets in firmware_spec/c/README.md are real code."""
+    readme = (c_dir() / "README.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```c\n(.*?)```", readme, re.S)
+    assert len(blocks) >= 2
+    src = tmp_path / "readme_examples.c"
+    src.write_text(README_STUBS + "\n".join(blocks), encoding="utf-8")
+    cmd = [gcc, *CFLAGS, "-I", str(c_dir()), "-c", str(src), "-o", str(tmp_path / "readme_examples.o")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, f"README examples do not compile:\n{proc.stderr}"
