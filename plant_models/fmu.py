@@ -100,7 +100,12 @@ _log = logging.getLogger(__name__)
 
 def default_cache_dir() -> Path:
     """Where :func:`build_wheel_fmu` caches the FMU unless told otherwise."""
-    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    base = os.environ.get("XDG_CACHE_HOME")
+    if not base:
+        try:
+            base = str(Path.home() / ".cache")
+        except RuntimeError:  # no home directory (a bare CI container)
+            base = tempfile.gettempdir()
     return Path(base) / "ammr-hil" / "fmu"
 
 

@@ -25,6 +25,7 @@ import dataclasses
 import random
 import re
 import shutil
+import subprocess
 import zipfile
 from pathlib import Path
 from typing import Callable
@@ -115,6 +116,17 @@ def test_build_is_cached_by_content_and_ships_sources(fmu_path, tmp_path, monkey
     monkeypatch.setattr(fmu_mod, "FMU_SRC_DIR", src)
     other = build_wheel_fmu(fmu_path.parent)
     assert other != fmu_path and other.is_file()
+
+
+def test_the_c_is_warning_clean(tmp_path):
+    """-std=c99 -Wall -Wextra -Wpedantic -Werror, at -O0 and -O2 (some warnings need the optimiser)."""
+    inc = fmu_mod._fmi_include_dir()
+    for opt in ("-O0", "-O2"):
+        proc = subprocess.run(
+            ["gcc", "-std=c99", opt, "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-fPIC", "-c",
+             "-I", str(inc), str(fmu_mod.FMU_SRC_DIR / "ammr_wheel_drive.c"), "-o", str(tmp_path / "o.o")],
+            capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
 
 
 def test_default_cache_dir_follows_xdg(tmp_path, monkeypatch):
