@@ -11,7 +11,7 @@ from ammr.errors import ConfigError
 from ammr.firmware_spec._fields import Table
 
 __all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "DHRow", "ServoSpec", "ArmSpec",
-           "RobotSpec", "parse_robot"]
+           "ImuSpec", "DoseSensorSpec", "RobotSpec", "parse_robot"]
 
 WHEEL_NAMES = ("front_left", "front_right", "rear_right", "rear_left")
 
@@ -130,6 +130,31 @@ class ArmSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class ImuSpec:
+    """robot.toml [sensors.imu]: a 6-axis IMU mounted at ``xyz_m`` with its axes along base_link.
+
+    White-noise std per sample = noise density * sqrt(``bandwidth_hz``); the turn-on biases are
+    drawn per axis at every boot with the given std devs.
+    """
+
+    xyz_m: tuple[float, float, float]
+    gravity_m_s2: float
+    bandwidth_hz: float
+    gyro_noise_density_rad_s_rthz: float
+    gyro_bias_sigma_rad_s: float
+    accel_noise_density_m_s2_rthz: float
+    accel_bias_sigma_m_s2: float
+
+
+@dataclass(frozen=True, slots=True)
+class DoseSensorSpec:
+    """robot.toml [sensors.dose]: the dose-rate detector's effective centre and its sensitivity."""
+
+    xyz_m: tuple[float, float, float]
+    sensitivity_cps_per_usv_h: float
+
+
+@dataclass(frozen=True, slots=True)
 class RobotSpec:
     name: str
     base: MecanumGeometry
@@ -137,9 +162,17 @@ class RobotSpec:
     drive: DriveSpec
     battery: BatterySpec
     arm: ArmSpec
-    imu_xyz_m: tuple[float, float, float]
-    dose_xyz_m: tuple[float, float, float]
+    imu: ImuSpec
+    dose: DoseSensorSpec
     source: str
+
+    @property
+    def imu_xyz_m(self) -> tuple[float, float, float]:
+        return self.imu.xyz_m
+
+    @property
+    def dose_xyz_m(self) -> tuple[float, float, float]:
+        return self.dose.xyz_m
 
 
 def _pose(t: Table) -> Pose3:
@@ -204,10 +237,26 @@ def parse_robot(data: dict, source: str) -> RobotSpec:
     sensors = top.table("sensors")
     return RobotSpec(
         name=top.str("name", "robot"), base=base, encoder=encoder, drive=drive, battery=battery, arm=arm,
-        imu_xyz_m=sensors.table("imu").floats("xyz_m", 3),  # type: ignore[arg-type]
-        dose_xyz_m=sensors.table("dose").floats("xyz_m", 3),  # type: ignore[arg-type]
-        source=source,
+        imu=_imu(sensors.table("imu")), dose=_dose(sensors.table("dose")), source=source,
     )
+
+
+def _imu(t: Table) -> ImuSpec:
+    t.unknown_keys(["xyz_m", "gravity_m_s2", "bandwidth_hz", "gyro_noise_density_rad_s_rthz", "gyro_bias_sigma_rad_s",
+                    "accel_noise_density_m_s2_rthz", "accel_bias_sigma_m_s2"])
+    return ImuSpec(
+        xyz_m=t.floats("xyz_m", 3),  # type: ignore[arg-type]
+        gravity_m_s2=t.float("gravity_m_s2", positive=True), bandwidth_hz=t.float("bandwidth_hz", positive=True),
+        gyro_noise_density_rad_s_rthz=t.float("gyro_noise_density_rad_s_rthz", min=0.0),
+        gyro_bias_sigma_rad_s=t.float("gyro_bias_sigma_rad_s", min=0.0),
+        accel_noise_density_m_s2_rthz=t.float("accel_noise_density_m_s2_rthz", min=0.0),
+        accel_bias_sigma_m_s2=t.float("accel_bias_sigma_m_s2", min=0.0),
+    )
+
+
+def _dose(t: Table) -> DoseSensorSpec:
+    t.unknown_keys(["xyz_m", "sensitivity_cps_per_usv_h"])
+    return DoseSensorSpec(t.floats("xyz_m", 3), t.float("sensitivity_cps_per_usv_h", positive=True))  # type: ignore[arg-type]
 
 
 def check_robot(robot: RobotSpec) -> list[str]:

@@ -25,7 +25,7 @@ from ammr.firmware_spec.robot import RobotSpec, check_robot, parse_robot
 
 __all__ = [
     "SignalSpec", "FrameSpec", "NodeSpec", "BusSpec", "E2ESpec", "Reaction", "WheelLimits", "BaseLimits",
-    "JointLimits", "EStopSpec", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
+    "JointLimits", "EStopSpec", "DoseBehaviour", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
     "frame_bits_nominal", "frame_bits_worst_case",
 ]
 
@@ -206,6 +206,21 @@ class EStopSpec:
     after_release: str
 
 
+@dataclass(frozen=True, slots=True)
+class DoseBehaviour:
+    """behaviour.toml [sensors.dose]: the dose-rate firmware's status and autoranging.
+
+    The counting window is the DoseRate period. Ranges are low, medium, high (DoseRange): a
+    reading above ``range_up_usv_h[i]`` moves range ``i`` up to ``i + 1``, one below
+    ``range_down_usv_h[i]`` moves ``i + 1`` down to ``i`` (down < up: hysteresis).
+    """
+
+    warmup_s: float
+    range_up_usv_h: tuple[float, float]
+    range_down_usv_h: tuple[float, float]
+    overrange_usv_h: float
+
+
 @dataclass(frozen=True)
 class Spec:
     """The firmware contract. ``frames`` by DBC name, ``by_id`` by arbitration ID,
@@ -224,6 +239,7 @@ class Spec:
     joint_limits: JointLimits
     faults: Mapping[str, Mapping[str, int]]
     estop: EStopSpec
+    dose: DoseBehaviour
     robot: RobotSpec
     sources: Mapping[str, str]
     problems: tuple[str, ...] = field(default=())  # found while joining the files
@@ -419,6 +435,8 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
                       es.str("release_frame"), es.bool("release_requires_disabled", True),
                       es.str("after_release", "pre_operational", choices=["pre_operational", "operational"]))
 
+    dose = _dose_behaviour(top.table("sensors").table("dose"))
+
     # Frames: DBC layout joined with [frames.<name or family>].
     ftabs = top.table("frames")
     used_entries: set[str] = set()
@@ -489,10 +507,24 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         db=db, frames=MappingProxyType(frames), by_id=MappingProxyType(by_id),
         families=MappingProxyType(families), nodes=MappingProxyType(nodes), buses=MappingProxyType(buses),
         e2e=e2e, reactions=MappingProxyType(reactions), wheel_limits=wheel_limits, base_limits=base_limits,
-        joint_limits=joint_limits, faults=MappingProxyType(faults), estop=estop, robot=robot,
+        joint_limits=joint_limits, faults=MappingProxyType(faults), estop=estop, dose=dose, robot=robot,
         sources=MappingProxyType({"dbc": dbc_source, "behaviour": bsource, "robot": robot.source}),
         problems=tuple(problems),
     )
+
+
+def _dose_behaviour(t: Table) -> DoseBehaviour:
+    t.unknown_keys(["warmup_s", "range_up_usv_h", "range_down_usv_h", "overrange_usv_h"])
+    up = t.floats("range_up_usv_h", 2)
+    down = t.floats("range_down_usv_h", 2)
+    over = t.float("overrange_usv_h", positive=True)
+    if not 0 < up[0] < up[1] < over:
+        raise t.error("range_up_usv_h", list(up), f"must be increasing, > 0 and below overrange_usv_h = {over}")
+    for i in range(2):
+        if not 0 < down[i] < up[i] or (i and down[i] <= up[i - 1]):
+            raise t.error("range_down_usv_h", list(down), f"entry {i} must be > 0, below range_up_usv_h[{i}] = "
+                          f"{up[i]}" + (f" and above range_up_usv_h[{i - 1}] = {up[i - 1]}" if i else ""))
+    return DoseBehaviour(t.float("warmup_s", min=0.0), up, down, over)  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -596,6 +628,10 @@ def check_spec(spec: Spec) -> list[str]:
             lo, hi = spec.joint_limits.position_min_rad[j], spec.joint_limits.position_max_rad[j]
             if lo < pos.minimum or hi > pos.maximum:
                 problems.append(f"{jc.name}: joint {j + 1} limits [{lo}, {hi}] rad exceed position_rad [{pos.minimum}, {pos.maximum}]")
+    dr = spec.frames.get("DoseRate")
+    if dr is not None and spec.dose.overrange_usv_h > dr.signal("dose_rate_usv_h").maximum:
+        problems.append(f"sensors.dose.overrange_usv_h {spec.dose.overrange_usv_h} exceeds DoseRate.dose_rate_usv_h "
+                        f"maximum {dr.signal('dose_rate_usv_h').maximum}")
     n_joint_cmds = len(spec.families.get("JointCommand", ()))
     if n_joint_cmds and n_joint_cmds != spec.robot.arm.n_joints:
         problems.append(f"the DBC has {n_joint_cmds} JointCommand frames for an arm with {spec.robot.arm.n_joints} joints")
