@@ -21,7 +21,7 @@ setup(
     packages=packages,
     package_dir=package_dir,
     package_data={
-        "ammr.firmware_spec": ["*.dbc", "*.toml", "c/*.c", "c/*.h", "c/*.json", "scenarios/*.toml"],
+        "ammr.firmware_spec": ["*.dbc", "*.toml", "c/*.c", "c/*.h", "c/*.txt", "c/*.md"],
         "ammr.plant_models": ["fmu_src/*"],
     },
     include_package_data=True,
