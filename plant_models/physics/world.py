@@ -1,8 +1,8 @@
 """The robot's ground truth, advanced in simulated time: wheels, base pose, battery, and the
 components the boards add (arm joints ...).
 
-:class:`World` steps its components with substeps of at most ``dt_max_s`` between the times the
-runner asks for (``advance(t_s)``); nothing here reads a clock. The base's true pose is the
+:class:`World` steps its components on a fixed grid of ``dt_max_s`` up to the times the runner
+asks for (``advance(t_s)``); nothing here reads a clock. The base's true pose is the
 exact SE(2) integral of the body twist that the true wheel speeds imply (the least-squares fit of
 the mecanum kinematics, which is the rigid motion when the wheels agree), so it is the ground
 truth the HIL odometry tests compare against. Optional wheel slip makes the ground move less than
@@ -129,6 +129,8 @@ class World:
                              value=dt_max_s)
         self.robot = robot
         self.t_s = t0_s
+        self.t0_s = t0_s
+        self._k = 0
         self.dt_max_s = dt_max_s
         self.seed = seed
         self._seeds = np.random.SeedSequence(seed)
@@ -153,17 +155,20 @@ class World:
         return b.nominal_v - b.internal_resistance_ohm * sum(abs(i) for i in self.wheels.current_a)
 
     def advance(self, t_s: float) -> None:
-        """Integrate everything from the current time to ``t_s`` (no-op if ``t_s`` is not later)."""
-        remaining = t_s - self.t_s
-        if remaining <= 0:
-            return
-        n = max(1, math.ceil(remaining / self.dt_max_s - 1e-9))
-        dt = remaining / n
-        t = self.t_s
-        for k in range(n):
-            t = self.t_s + (k + 1) * dt if k < n - 1 else t_s
-            self._step(t, dt)
-        self.t_s = t_s
+        """Integrate on the fixed grid ``t0 + k * dt_max_s`` up to the last grid point <= ``t_s``.
+
+        Why a grid: the boards' control loops run at a fixed rate and latch their sensors on it,
+        so the emulation does the same; it also keeps the cost at one step per ``dt_max_s``
+        however densely frames arrive. ``t_s`` is the grid time the state belongs to.
+        """
+        dt = self.dt_max_s
+        k_end = math.floor((t_s - self.t0_s) / dt + 1e-9)
+        k = self._k
+        while k < k_end:
+            k += 1
+            self._step(self.t0_s + k * dt, dt)
+        self._k = k
+        self.t_s = self.t0_s + k * dt
 
     def _step(self, t_s: float, dt_s: float) -> None:
         w0 = list(self.wheels.speed_rad_s)

@@ -1,0 +1,704 @@
+"""BridgeCore: the robot-side bridge as a pure state machine (time + frames/commands in ->
+frames/state out). The same code runs on the robot (realtime runner on SocketCAN) and in the HIL
+suites (lockstep runner against the emulated plant).
+
+Commands in (the API below; every call takes the time ``t_s`` of the request on the runner's
+clock): body twist in ``base_link`` or ``odom``, joint targets, a Cartesian pose stream (IK +
+solution selection), enable/disable, e-stop and its release, fault clear.
+
+Frames out (``poll``), at the spec rates, E2E counters and CRCs filled by the codec: the host
+heartbeat; WheelCommand from the twist through the mecanum IK; JointCommand_1..6 plus ArmSync
+with one ``set_id`` per set; event frames (EStop repeated ``[frames.EStop] repeat`` times,
+ModeRequest, FaultClear) as soon as they are asked for.
+
+Safety, all numbers from the spec: an input timeout on the twist (``[limits.base]
+twist_timeout_s`` -> zero twist; a later fresh twist resumes — no NaN ever enters, so no NaN can
+lock the output); twist limits (the API refuses a twist beyond them) and acceleration ramps;
+wheel speeds scaled down together if one would exceed ``[limits.wheels] speed_max_rad_s``; joint
+targets rate-limited to the joint velocity/acceleration limits; an IK stream that would flip a
+branch or leave the workspace stops the arm stream (the arm holds the last good target) and says
+why; a node whose heartbeat is lost puts its subsystem in its safe state, and when it returns the
+bridge re-enables it (``[reactions.heartbeat_lost] resume = on_enable``); an e-stop from any source
+is latched until :meth:`clear_estop`.
+
+Bad input from the bus never stops the loop: unknown, malformed, stale or corrupt frames are
+counted (``state().rx``) and skipped. Bad input through the API raises one clear
+:class:`~ammr.errors.InputError` naming the field and value.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ammr.errors import (
+    CrcError,
+    DecodeError,
+    DlcError,
+    E2EError,
+    InputError,
+    KinematicsError,
+    ProtocolError,
+    UnknownFrameError,
+)
+from ammr.firmware_spec.spec import Spec
+from ammr.plant_models.kinematics.arm import ArmKinematics
+from ammr.plant_models.kinematics.mecanum import MecanumKinematics
+from ammr.plant_models.kinematics.odometry import WheelOdometry
+from ammr.plant_models.kinematics.planar import IntegrationMethod, Twist2D, twist_world_to_body
+from ammr.plant_models.kinematics.selection import IKStream, SelectionResult
+from ammr.protocol.codec import Codec
+from ammr.protocol.frame import Frame
+from ammr.protocol.messages import (
+    ArmStatus,
+    ArmSync,
+    DoseRate,
+    EStop,
+    EstopSource,
+    FaultClear,
+    Heartbeat,
+    ImuAccel,
+    ImuGyro,
+    JointCommand,
+    JointState,
+    ModeRequest,
+    NodeState,
+    RequestedMode,
+    TargetNode,
+    WheelCommand,
+    WheelEncoders,
+    WheelStatus,
+)
+
+from ammr.bridge.state import (
+    ArmStreamStatus,
+    BaseStatus,
+    BridgeEvent,
+    BridgeState,
+    DoseSample,
+    ImuSample,
+    JointStates,
+    NodeHealth,
+    RxCounters,
+    SafetyFlag,
+)
+
+__all__ = ["BridgeCore", "BridgeOptions", "TOPICS"]
+
+TOPICS = ("odometry", "joints", "imu", "dose", "node", "event")
+
+
+@dataclass(frozen=True, slots=True)
+class BridgeOptions:
+    """Choices that are the bridge's, not the firmware's (the spec has the firmware's)."""
+
+    odometry_method: IntegrationMethod = "exact"
+    ik_k1: float = 0.5                       # eqs 10-11: weight of the previous solution (k2 = 1 - k1)
+    auto_reenable: bool = True               # re-enable a node that returns after a loss
+    max_events: int = 10_000                 # the event log keeps the newest this many
+
+
+class _Node:
+    """Host-side bookkeeping for one board."""
+
+    __slots__ = ("name", "node_id", "state", "last_hb_s", "uptime_s", "heartbeats", "alive", "lost_count",
+                 "faults", "mode", "board_crc", "board_seq", "tx_err", "rx_err", "hb_frame", "last_reenable_s")
+
+    def __init__(self, name: str, node_id: int, hb_frame: str) -> None:
+        self.name, self.node_id, self.hb_frame = name, node_id, hb_frame
+        self.state: NodeState | None = None
+        self.last_hb_s = -math.inf
+        self.uptime_s = 0.0
+        self.heartbeats = 0
+        self.alive = False
+        self.lost_count = 0
+        self.faults = 0
+        self.mode: int | None = None
+        self.board_crc = self.board_seq = self.tx_err = self.rx_err = 0
+        self.last_reenable_s = -math.inf
+
+
+class BridgeCore:
+    """The bridge (an :class:`~ammr.protocol.frame.Endpoint` named "host")."""
+
+    name = "host"
+
+    def __init__(self, spec: Spec | None = None, *, options: BridgeOptions | None = None, t0_s: float = 0.0) -> None:
+        if spec is None:
+            from ammr.firmware_spec import default_spec
+
+            spec = default_spec()
+        self.spec = spec
+        self.options = options or BridgeOptions()
+        self.channels = spec.nodes["host"].buses
+        self.codec = Codec(spec)
+        robot = spec.robot
+        self.mecanum = MecanumKinematics(robot.base)
+        self.arm_kin = ArmKinematics.from_spec(robot.arm)
+        enc = spec.frame("WheelEncoders")
+        self.odometry = WheelOdometry(self.mecanum, counts_per_wheel_rev=robot.encoder.counts_per_wheel_rev,
+                                      counter_modulus=1 << enc.payload_signals[0].length,
+                                      method=self.options.odometry_method, nominal_period_s=enc.period_s,
+                                      max_wheel_speed_rad_s=2 * spec.wheel_limits.speed_max_rad_s)
+        self._bus = {name: spec.frame(name).bus[0] for name in spec.frames}
+        self._hb_timeout_s = spec.frame(spec.nodes["host"].heartbeat).timeout_s
+        self._periods = {
+            "heartbeat": spec.frame(spec.nodes["host"].heartbeat).period_s,
+            "wheel": spec.frame("WheelCommand").period_s,
+            "arm": spec.frame("ArmSync").period_s,
+        }
+        self._next = {k: t0_s for k in self._periods}
+        self.t0_s = t0_s
+        self.t_s = t0_s
+        self._outbox: list[tuple[Any, str | None]] = []   # event messages (msg, bus or None = all)
+        self._nodes = {n.name: _Node(n.name, n.node_id, n.heartbeat)
+                       for n in spec.nodes.values() if n.name != "host"}
+        self._node_by_id = {n.node_id: n for n in self._nodes.values()}
+        self._subs: dict[str, list[Callable[[Any], None]]] = {t: [] for t in TOPICS}
+        self.events: list[BridgeEvent] = []
+        self._rx = {"frames": 0, "unknown_id": 0, "bad_dlc": 0, "decode_errors": 0, "e2e_crc_errors": 0,
+                    "e2e_seq_errors": 0, "not_for_host": 0}
+        self.tx_frames = 0
+        self._host_rx = frozenset(f.frame_id for f in spec.frames.values() if "host" in f.receivers)
+        # Commands and safety state.
+        self.enabled = False
+        self.estop_latched = False
+        self._flags = SafetyFlag.DISABLED
+        self._twist_req = (0.0, 0.0, 0.0)          # body frame, validated
+        self._twist_req_t = -math.inf
+        self._twist_cmd = (0.0, 0.0, 0.0)
+        self._wheel_cmd = (0.0, 0.0, 0.0, 0.0)
+        self._arm_mode = "idle"
+        self._arm_reason = ""
+        self._q_target: tuple[float, ...] | None = None   # where the arm should go (API)
+        self._q_cmd: list[float] | None = None            # what was last commanded (rate limited)
+        self._v_cmd: list[float] = [0.0] * robot.arm.n_joints
+        self._ik: IKStream | None = None
+        self._set_id = 0
+        # Latest feedback.
+        self._joint_pos = [math.nan] * robot.arm.n_joints
+        self._joint_vel = [0.0] * robot.arm.n_joints
+        self._joint_cur = [0.0] * robot.arm.n_joints
+        self._joint_stat = [0] * robot.arm.n_joints
+        self._joint_seen = 0
+        self._joints: JointStates | None = None
+        self._gyro: tuple[float, float, float, int] | None = None
+        self._imu: ImuSample | None = None
+        self._dose: DoseSample | None = None
+        self._bus_voltage: float | None = None
+        self._enc_last_t = -math.inf
+        self._fault_names = {g: {b: n for n, b in bits.items()} for g, bits in spec.faults.items()}
+        # The velocity feed-forward is saturated to its signal's range (the DBC's, not a number here).
+        self._vff_max = spec.frame("JointCommand_1").signal("velocity_ff_rad_s").maximum
+
+    # =========================================================================================
+    # API: commands
+    def set_twist(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float, *, t_s: float, frame: str = "base_link") -> None:
+        """Request a twist (m/s, m/s, rad/s) of ``base_link``, its components along ``frame``
+        ("base_link" or "odom"). Refused (InputError) if not finite or beyond ``[limits.base]``."""
+        values = (vx_m_s, vy_m_s, wz_rad_s)
+        names = ("vx_m_s", "vy_m_s", "wz_rad_s")
+        for name, v in zip(names, values):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise InputError(f"twist {name} = {v!r}: must be a finite number", field=name, value=v)
+        if frame == "odom":
+            yaw = self.odometry.pose.yaw_rad
+            body = twist_world_to_body(Twist2D(*values), yaw)
+            values = (body.vx_m_s, body.vy_m_s, body.wz_rad_s)
+        elif frame != "base_link":
+            raise InputError(f"twist frame = {frame!r}: must be 'base_link' or 'odom'", field="frame", value=frame)
+        lim = self.spec.base_limits
+        for name, v, vmax in zip(names, values, (lim.vx_max_m_s, lim.vy_max_m_s, lim.wz_max_rad_s)):
+            if abs(v) > vmax + 1e-12:
+                raise InputError(f"twist {name} = {v!r} is beyond its limit +-{vmax} ([limits.base] in the spec)",
+                                 field=name, value=v)
+        self._twist_req = (float(values[0]), float(values[1]), float(values[2]))
+        self._twist_req_t = self._time(t_s)
+
+    def stop(self, *, t_s: float) -> None:
+        """Zero twist now (the ramp still applies)."""
+        self._twist_req = (0.0, 0.0, 0.0)
+        self._twist_req_t = self._time(t_s)
+
+    def set_joint_targets(self, q_rad: Sequence[float], *, t_s: float) -> None:
+        """Move the arm to ``q_rad`` (6 angles, rad, within robot.toml's limits). The command
+        stream approaches it within the joint velocity and acceleration limits."""
+        q = self._check_q(q_rad, "q_rad")
+        self._time(t_s)
+        self._q_target = q
+        self._arm_mode = "joints"
+        self._arm_reason = ""
+        self._ik = None
+        self._flags &= ~SafetyFlag.ARM_STREAM_STOPPED
+
+    def stream_pose(self, T_base_tool: Any, *, t_s: float) -> SelectionResult:
+        """One sample of a Cartesian stream: ``T_base_tool`` (4x4, in ``base_link``) -> IK,
+        solution selection, then the joint command. A branch flip, an unreachable pose or a step
+        beyond the joint limits stops the arm stream (the arm holds) and raises the reason;
+        :meth:`set_joint_targets` or :meth:`restart_pose_stream` starts again."""
+        t = self._time(t_s)
+        if self._arm_mode == "stopped":
+            raise KinematicsError(f"the arm stream is stopped ({self._arm_reason}); restart it first",
+                                  field="arm_stream", value=self._arm_reason)
+        if self._ik is None:
+            q0 = self._q_cmd if self._q_cmd is not None else self._measured_q()
+            if q0 is None:
+                raise InputError("no joint state from the arm yet: cannot start a pose stream", field="arm_stream",
+                                 value=None)
+            self._ik = IKStream(self.arm_kin, q0, k1=self.options.ik_k1,
+                                max_step_rad=self.spec.joint_limits.stream_max_step_rad, on_flip="raise")
+        try:
+            res = self._ik.update(T_base_tool)
+        except KinematicsError as exc:
+            self._stop_arm_stream(t, f"{type(exc).__name__}: {exc}")
+            raise
+        # The stream runs at the arm command rate: a step above vmax * period would be clamped
+        # by the firmware and leave the arm behind the stream, so it stops the stream instead.
+        period = self._periods["arm"]
+        vmax = self.spec.joint_limits.velocity_max_rad_s
+        ref = self._q_target if self._q_target is not None else self._ik.q_rad
+        for j, (a, b) in enumerate(zip(res.q_rad, ref)):
+            if abs(a - b) > vmax[j] * period * 1.5 and self._arm_mode == "pose":
+                self._stop_arm_stream(t, f"q{j + 1} would step {abs(a - b):.4f} rad in one period "
+                                         f"(limit {vmax[j] * period:.4f})")
+                raise KinematicsError(f"pose stream too fast: q{j + 1} steps {abs(a - b):.4f} rad in {period} s",
+                                      field="T_base_tool", value=j + 1)
+        self._q_target = tuple(res.q_rad)
+        self._arm_mode = "pose"
+        return res
+
+    def restart_pose_stream(self, *, t_s: float) -> None:
+        """Leave the stopped state; the next :meth:`stream_pose` starts from the commanded joints."""
+        self._time(t_s)
+        self._ik = None
+        self._arm_mode = "joints" if self._q_target is not None else "idle"
+        self._arm_reason = ""
+        self._flags &= ~SafetyFlag.ARM_STREAM_STOPPED
+
+    def enable(self, *, t_s: float) -> None:
+        """Enable every board (ModeRequest enable). Refused while the e-stop is latched."""
+        t = self._time(t_s)
+        if self.estop_latched:
+            raise InputError("enable refused: the e-stop is latched; clear_estop() first", field="estop", value=True)
+        self.enabled = True
+        self._flags &= ~SafetyFlag.DISABLED
+        self._twist_req, self._twist_req_t = (0.0, 0.0, 0.0), t
+        for n in self._nodes.values():
+            n.last_reenable_s = t  # give the boards one heartbeat timeout to follow this request
+        self._queue(ModeRequest(TargetNode.ALL, RequestedMode.ENABLE))
+        self._event(t, "enable")
+
+    def disable(self, *, t_s: float) -> None:
+        t = self._time(t_s)
+        self.enabled = False
+        self._flags |= SafetyFlag.DISABLED
+        self._twist_req = self._twist_cmd = (0.0, 0.0, 0.0)
+        self._queue(ModeRequest(TargetNode.ALL, RequestedMode.DISABLE))
+        self._event(t, "disable")
+
+    def estop(self, *, t_s: float, source: EstopSource = EstopSource.HOST_API, why: str = "") -> None:
+        """Emergency stop from any source: latched here and on every board."""
+        t = self._time(t_s)
+        if not self.estop_latched:
+            self._event(t, "estop", f"{EstopSource(source).name.lower()} {why}".strip())
+        self.estop_latched = True
+        self._flags |= SafetyFlag.ESTOP
+        self._twist_req = self._twist_cmd = (0.0, 0.0, 0.0)
+        # [frames.EStop] repeat: the event frame goes out this many times (new counter each time).
+        for _ in range(self.spec.frame("EStop").repeat):
+            self._queue(EStop(1, EstopSource(source)))
+
+    def clear_estop(self, *, t_s: float) -> None:
+        """Release the e-stop: disable first ([estop] release_requires_disabled), then FaultClear
+        with clear_estop. The boards come back pre-operational; :meth:`enable` again."""
+        t = self._time(t_s)
+        self.disable(t_s=t)
+        self._queue(FaultClear(TargetNode.ALL, 1, 0))
+        self.estop_latched = False
+        self._flags &= ~SafetyFlag.ESTOP
+        self._event(t, "estop_cleared")
+
+    def clear_faults(self, *, t_s: float, mask: int = 0xFFFF, node: TargetNode = TargetNode.ALL) -> None:
+        t = self._time(t_s)
+        if not (isinstance(mask, int) and 0 <= mask <= 0xFFFF):
+            raise InputError(f"fault mask = {mask!r}: must be an integer 0..0xFFFF", field="mask", value=mask)
+        self._queue(FaultClear(node, 0, mask))
+        self._event(t, "fault_clear", f"mask 0x{mask:04X}")
+
+    def subscribe(self, topic: str, callback: Callable[[Any], None]) -> None:
+        """Call ``callback(value)`` on every new value of ``topic`` (one of TOPICS), from the
+        thread that drives the core. Keep it short; the runtime offers a threaded fan-out."""
+        if topic not in self._subs:
+            raise InputError(f"topic = {topic!r}: must be one of {', '.join(TOPICS)}", field="topic", value=topic)
+        self._subs[topic].append(callback)
+
+    # =========================================================================================
+    # API: state
+    def state(self) -> BridgeState:
+        t = self.t_s
+        nodes = {}
+        for n in self._nodes.values():
+            chk = self.codec.checkers.get(n.hb_frame)
+            group = self._fault_names.get(n.name, {})
+            nodes[n.name] = NodeHealth(
+                n.name, n.node_id, n.state, n.alive, t - n.last_hb_s if n.heartbeats else math.inf, n.uptime_s,
+                n.heartbeats, chk.repeated if chk else 0, chk.wrong_sequence if chk else 0,
+                chk.crc_errors if chk else 0, n.tx_err, n.rx_err, n.faults,
+                tuple(group[b] for b in sorted(group) if n.faults & (1 << b)), n.mode, n.board_crc, n.board_seq,
+                n.lost_count)
+        return BridgeState(
+            t_s=t, enabled=self.enabled, flags=self._flags, odometry=self.odometry.state, joints=self._joints,
+            imu=self._imu, dose=self._dose, nodes=nodes,
+            base=BaseStatus(self._twist_req, self._twist_cmd, self._wheel_cmd),
+            arm=ArmStreamStatus(self._arm_mode, tuple(self._q_cmd) if self._q_cmd is not None else None,
+                                self._arm_reason),
+            rx=RxCounters(**self._rx), tx_frames=self.tx_frames, bus_voltage_v=self._bus_voltage)
+
+    @property
+    def flags(self) -> SafetyFlag:
+        return self._flags
+
+    # =========================================================================================
+    # Endpoint
+    def next_wakeup_s(self) -> float:
+        if self._outbox:
+            return -math.inf
+        t = self._next["heartbeat"]
+        w, a = self._next["wheel"], self._next["arm"]
+        if w < t:
+            t = w
+        if a < t:
+            t = a
+        for n in self._nodes.values():
+            if n.alive and n.last_hb_s + self._hb_timeout_s < t:
+                t = n.last_hb_s + self._hb_timeout_s + 1e-9
+        return t
+
+    def poll(self, t_s: float) -> list[Frame]:
+        self.t_s = t_s
+        out: list[Frame] = []
+        self._check_nodes(t_s)
+        for msg, bus in self._outbox:
+            out.extend(self._frames(msg, t_s, bus))
+        self._outbox.clear()
+        nx = self._next
+        if nx["heartbeat"] <= t_s:
+            up = t_s - self.t0_s
+            out.extend(self._frames(Heartbeat(0, NodeState.OPERATIONAL if self.enabled else NodeState.PRE_OPERATIONAL,
+                                              round(up % 4294967.296, 3), 0, 0), t_s, None))
+            nx["heartbeat"] = self._after(nx["heartbeat"], self._periods["heartbeat"], t_s)
+        if nx["wheel"] <= t_s:
+            dt = self._periods["wheel"]
+            nx["wheel"] = self._after(nx["wheel"], dt, t_s)
+            if self._base_active():
+                out.extend(self._frames(self._wheel_command(t_s, dt), t_s, self._bus["WheelCommand"]))
+            else:
+                self._twist_cmd, self._wheel_cmd = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0)
+        if nx["arm"] <= t_s:
+            dt = self._periods["arm"]
+            nx["arm"] = self._after(nx["arm"], dt, t_s)
+            if self._arm_active():
+                out.extend(self._arm_commands(t_s, dt))
+        self.tx_frames += len(out)
+        return out
+
+    def on_frame(self, frame: Frame) -> None:
+        rx = self._rx
+        rx["frames"] += 1
+        fid = frame.arbitration_id
+        t = frame.timestamp_s
+        if t > self.t_s:
+            self.t_s = t
+        if fid not in self._host_rx:
+            if self.codec.knows(fid):
+                rx["not_for_host"] += 1   # another node's traffic (e.g. our own commands echoed)
+            else:
+                rx["unknown_id"] += 1
+            return
+        try:
+            msg = self.codec.decode(fid, frame.data, t)
+        except CrcError:
+            rx["e2e_crc_errors"] += 1
+            return
+        except E2EError:
+            rx["e2e_seq_errors"] += 1
+            return
+        except DlcError:
+            rx["bad_dlc"] += 1
+            return
+        except (DecodeError, ProtocolError):
+            rx["decode_errors"] += 1
+            return
+        handler = self._handlers.get(msg.__class__)
+        if handler is not None:
+            handler(self, msg, t)
+
+    # =========================================================================================
+    # Feedback handlers
+    def _on_heartbeat(self, msg: Heartbeat, t: float) -> None:
+        n = self._node_by_id.get(msg.node)
+        if n is None:
+            return
+        rebooted = n.heartbeats and msg.uptime_s + 1e-3 < n.uptime_s
+        n.state, n.uptime_s, n.last_hb_s = msg.node_state, msg.uptime_s, t
+        n.tx_err, n.rx_err = msg.can_tx_errors, msg.can_rx_errors
+        n.heartbeats += 1
+        if not n.alive:
+            n.alive = True
+            self._flags &= ~self._lost_flag(n.name)
+            self._event(t, "node_alive", f"{n.name} {msg.node_state.name.lower()}")
+            self._emit("node", n.name)
+        if rebooted:
+            self._event(t, "node_rebooted", n.name)
+            if n.name == "wheel":
+                self.odometry.reset(self.odometry.pose)  # its counters restarted: keep the pose, new reference
+        if (self.options.auto_reenable and self.enabled and not self.estop_latched
+                and msg.node_state == NodeState.PRE_OPERATIONAL and t - n.last_reenable_s >= self._hb_timeout_s):
+            # [reactions.heartbeat_lost] resume = on_enable: a board that came back (or dropped to
+            # pre-operational after losing us) is enabled again; its commands restart from zero.
+            n.last_reenable_s = t
+            self._queue(ModeRequest(TargetNode(n.node_id), RequestedMode.ENABLE))
+            self._event(t, "reenable", n.name)
+
+    def _on_encoders(self, msg: WheelEncoders, t: float) -> None:
+        try:
+            st = self.odometry.update(t, (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl))
+        except InputError:
+            self._rx["decode_errors"] += 1
+            return
+        self._enc_last_t = t
+        self._emit("odometry", st)
+
+    def _on_joint_state(self, msg: JointState, t: float) -> None:
+        j = msg.joint - 1
+        self._joint_pos[j] = msg.position_rad
+        self._joint_vel[j] = msg.velocity_rad_s
+        self._joint_cur[j] = msg.current_a
+        self._joint_stat[j] = msg.joint_status
+        self._joint_seen |= 1 << j
+        if j == len(self._joint_pos) - 1:
+            complete = self._joint_seen == (1 << len(self._joint_pos)) - 1
+            self._joint_seen = 0
+            self._joints = JointStates(t, tuple(self._joint_pos), tuple(self._joint_vel), tuple(self._joint_cur),
+                                       tuple(self._joint_stat), complete)
+            self._emit("joints", self._joints)
+
+    def _on_gyro(self, msg: ImuGyro, t: float) -> None:
+        self._gyro = (msg.gyro_x_rad_s, msg.gyro_y_rad_s, msg.gyro_z_rad_s, msg.sample_counter)
+
+    def _on_accel(self, msg: ImuAccel, t: float) -> None:
+        g = self._gyro
+        if g is None or g[3] != msg.sample_counter:
+            return  # pair gyro and accel of the same sample only
+        self._imu = ImuSample(t, g[:3], (msg.accel_x_m_s2, msg.accel_y_m_s2, msg.accel_z_m_s2), msg.sample_counter)
+        self._emit("imu", self._imu)
+
+    def _on_dose(self, msg: DoseRate, t: float) -> None:
+        p = self.odometry.pose
+        self._dose = DoseSample(t, msg.dose_rate_usv_h, int(msg.dose_range), int(msg.dose_status),
+                                msg.integration_time_s, (p.x_m, p.y_m))
+        self._emit("dose", self._dose)
+
+    def _on_wheel_status(self, msg: WheelStatus, t: float) -> None:
+        n = self._nodes["wheel"]
+        n.faults, n.mode = msg.faults, int(msg.drive_mode)
+        n.board_crc, n.board_seq = msg.e2e_crc_errors, msg.e2e_seq_errors
+        self._bus_voltage = msg.bus_voltage_v
+
+    def _on_arm_status(self, msg: ArmStatus, t: float) -> None:
+        n = self._nodes["arm"]
+        n.faults, n.mode = msg.faults, int(msg.arm_mode)
+        n.board_crc, n.board_seq = msg.e2e_crc_errors, msg.e2e_seq_errors
+
+    _handlers: dict[type, Callable[["BridgeCore", Any, float], None]] = {
+        Heartbeat: _on_heartbeat, WheelEncoders: _on_encoders, JointState: _on_joint_state, ImuGyro: _on_gyro,
+        ImuAccel: _on_accel, DoseRate: _on_dose, WheelStatus: _on_wheel_status, ArmStatus: _on_arm_status,
+    }
+
+    # =========================================================================================
+    # Command generation
+    def _base_active(self) -> bool:
+        n = self._nodes.get("wheel")
+        return self.enabled and not self.estop_latched and n is not None and n.alive
+
+    def _arm_active(self) -> bool:
+        n = self._nodes.get("arm")
+        return self.enabled and not self.estop_latched and n is not None and n.alive
+
+    def _wheel_command(self, t: float, dt: float) -> WheelCommand:
+        lim = self.spec.base_limits
+        req = self._twist_req
+        flags = self._flags & ~(SafetyFlag.TWIST_TIMEOUT | SafetyFlag.TWIST_ACCEL_LIMITED | SafetyFlag.WHEEL_LIMITED)
+        if t - self._twist_req_t > lim.twist_timeout_s:
+            # Input-side timeout: zero twist; the stored request is replaced, so nothing stale
+            # (and never a NaN) is sent when commands resume.
+            if req != (0.0, 0.0, 0.0):
+                self._event(t, "twist_timeout", f"no twist for {t - self._twist_req_t:.3f} s")
+            req = self._twist_req = (0.0, 0.0, 0.0)
+            flags |= SafetyFlag.TWIST_TIMEOUT
+        # Acceleration ramp: linear (vector) and angular.
+        vx0, vy0, wz0 = self._twist_cmd
+        dvx, dvy, dwz = req[0] - vx0, req[1] - vy0, req[2] - wz0
+        dv = math.hypot(dvx, dvy)
+        dv_max = lim.accel_max_m_s2 * dt
+        if dv > dv_max:
+            dvx, dvy = dvx * dv_max / dv, dvy * dv_max / dv
+            flags |= SafetyFlag.TWIST_ACCEL_LIMITED
+        dw_max = lim.alpha_max_rad_s2 * dt
+        if abs(dwz) > dw_max:
+            dwz = math.copysign(dw_max, dwz)
+            flags |= SafetyFlag.TWIST_ACCEL_LIMITED
+        cmd = (vx0 + dvx, vy0 + dvy, wz0 + dwz)
+        w = self.mecanum.wheel_matrix @ np.array(cmd)
+        wmax = float(np.max(np.abs(w)))
+        limit = self.spec.wheel_limits.speed_max_rad_s
+        if wmax > limit:
+            # Scale the twist, not single wheels: the robot keeps its direction of travel.
+            k = limit / wmax
+            cmd = (cmd[0] * k, cmd[1] * k, cmd[2] * k)
+            w = w * k
+            flags |= SafetyFlag.WHEEL_LIMITED
+        self._flags = flags
+        self._twist_cmd = cmd
+        self._wheel_cmd = tuple(float(x) for x in w)  # type: ignore[assignment]
+        return WheelCommand(*self._wheel_cmd)
+
+    def _arm_commands(self, t: float, dt: float) -> list[Frame]:
+        if self._q_cmd is None:
+            q0 = self._measured_q()
+            if q0 is None:
+                return []  # nothing known yet: nothing to hold
+            self._q_cmd = list(q0)
+            self._v_cmd = [0.0] * len(q0)
+        target = self._q_target if self._q_target is not None else tuple(self._q_cmd)
+        jl = self.spec.joint_limits
+        limited = False
+        q, v = self._q_cmd, self._v_cmd
+        for j in range(len(q)):
+            q_new, v_new, lim = _limited_step(q[j], v[j], target[j], jl.velocity_max_rad_s[j],
+                                              jl.acceleration_max_rad_s2[j], dt)
+            q[j], v[j] = q_new, v_new
+            limited |= lim
+        if limited:
+            self._flags |= SafetyFlag.JOINT_LIMITED
+        else:
+            self._flags &= ~SafetyFlag.JOINT_LIMITED
+        self._set_id = (self._set_id + 1) % 16
+        out: list[Frame] = []
+        sid = self._set_id
+        cap = self._vff_max
+        for j in range(len(q)):
+            out.extend(self._frames(JointCommand(j + 1, sid, q[j], max(-cap, min(cap, v[j]))), t,
+                                    self._bus[f"JointCommand_{j + 1}"]))
+        out.extend(self._frames(ArmSync(sid, (1 << len(q)) - 1), t, self._bus["ArmSync"]))
+        return out
+
+    # =========================================================================================
+    # Node monitoring
+    def _check_nodes(self, t: float) -> None:
+        for n in self._nodes.values():
+            if n.alive and t - n.last_hb_s > self._hb_timeout_s:
+                n.alive = False
+                n.lost_count += 1
+                self._flags |= self._lost_flag(n.name)
+                self._event(t, "node_lost", f"{n.name}: no valid heartbeat for {t - n.last_hb_s:.3f} s")
+                if n.name == "arm":
+                    self._ik = None
+                    self._q_cmd = None   # re-synchronise to the measured joints when it returns
+                if n.name == "wheel":
+                    self._twist_req = self._twist_cmd = (0.0, 0.0, 0.0)
+                self._emit("node", n.name)
+
+    @staticmethod
+    def _lost_flag(name: str) -> SafetyFlag:
+        return {"wheel": SafetyFlag.WHEEL_NODE_LOST, "arm": SafetyFlag.ARM_NODE_LOST,
+                "sensor": SafetyFlag.SENSOR_NODE_LOST}.get(name, SafetyFlag.NONE)
+
+    # =========================================================================================
+    # helpers
+    def _frames(self, msg: Any, t: float, bus: str | None) -> list[Frame]:
+        arb, data = self.codec.encode(msg)
+        if bus is None:
+            return [Frame(arb, data, t, ch) for ch in self.channels]
+        return [Frame(arb, data, t, bus)]
+
+    def _queue(self, msg: Any) -> None:
+        frame = self.codec.frame_of(msg)
+        node_bus = frame.bus[0] if len(frame.bus) == 1 else None
+        self._outbox.append((msg, node_bus))
+
+    def _stop_arm_stream(self, t: float, why: str) -> None:
+        self._arm_mode = "stopped"
+        self._arm_reason = why
+        self._q_target = tuple(self._q_cmd) if self._q_cmd is not None else self._q_target
+        self._flags |= SafetyFlag.ARM_STREAM_STOPPED
+        self._event(t, "arm_stream_stopped", why)
+
+    def _measured_q(self) -> tuple[float, ...] | None:
+        if self._joints is None or any(math.isnan(x) for x in self._joints.position_rad):
+            return None
+        return self._joints.position_rad
+
+    def _check_q(self, q_rad: Sequence[float], field: str) -> tuple[float, ...]:
+        n = self.spec.robot.arm.n_joints
+        try:
+            q = tuple(float(x) for x in q_rad)
+        except (TypeError, ValueError):
+            raise InputError(f"{field} = {q_rad!r}: must be {n} numbers (rad)", field=field, value=q_rad) from None
+        if len(q) != n:
+            raise InputError(f"{field} has {len(q)} values: must be {n}", field=field, value=q)
+        jl = self.spec.joint_limits
+        for j, x in enumerate(q):
+            if not math.isfinite(x):
+                raise InputError(f"{field}[{j}] (q{j + 1}) = {x!r}: must be finite", field=f"{field}[{j}]", value=x)
+            if not jl.position_min_rad[j] <= x <= jl.position_max_rad[j]:
+                raise InputError(f"{field}[{j}] (q{j + 1}) = {x!r} is outside the joint limits "
+                                 f"[{jl.position_min_rad[j]}, {jl.position_max_rad[j]}] rad", field=f"{field}[{j}]",
+                                 value=x)
+        return q
+
+    def _time(self, t_s: float) -> float:
+        if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s):
+            raise InputError(f"t_s = {t_s!r}: must be a finite time in seconds", field="t_s", value=t_s)
+        return float(t_s)
+
+    def _event(self, t: float, kind: str, detail: str = "") -> None:
+        ev = BridgeEvent(t, kind, detail)
+        self.events.append(ev)
+        if len(self.events) > self.options.max_events:
+            del self.events[: len(self.events) - self.options.max_events]
+        self._emit("event", ev)
+
+    def _emit(self, topic: str, value: Any) -> None:
+        for cb in self._subs[topic]:
+            cb(value)
+
+    @staticmethod
+    def _after(due: float, period: float, t: float) -> float:
+        k = max(1, math.floor((t - due) / period) + 1)
+        return due + k * period
+
+
+def _limited_step(q: float, v: float, target: float, vmax: float, amax: float, dt: float) -> tuple[float, float, bool]:
+    """One command-period step toward ``target`` with |v| <= vmax and |dv/dt| <= amax, braking in
+    time to stop at the target (no overshoot). Returns (q, v, limited)."""
+    err = target - q
+    # The speed from which we can still stop within |err|: v^2 = 2 a |err|, one step of margin.
+    v_stop = math.sqrt(2.0 * amax * abs(err)) if err else 0.0
+    v_want = math.copysign(min(vmax, v_stop, abs(err) / dt), err) if err else 0.0
+    dv = v_want - v
+    dv_max = amax * dt
+    limited = abs(dv) > dv_max + 1e-12 or abs(v_want) >= vmax - 1e-12
+    if dv > dv_max:
+        dv = dv_max
+    elif dv < -dv_max:
+        dv = -dv_max
+    v_new = v + dv
+    q_new = q + v_new * dt
+    if (target - q_new) * err < 0:   # would cross the target: land on it
+        q_new, v_new = target, 0.0
+    return q_new, v_new, limited and abs(err) > 1e-9
