@@ -487,11 +487,42 @@ class ArmKinematics:
             out[i + 1] = T
         return out
 
-    def fk_batch(self, q_rad) -> np.ndarray:
+    def fk_batch(self, q_rad, *, chunk: int = 8192) -> np.ndarray:
         """Vectorised FK: (N, n) joint angles -> (N, 4, 4) ``T_base_tool``."""
         q = check_matrix_stack(q_rad, (self.n_joints,), "q_rad")
-        cols = self._fk_flange_cols_batch(q)
-        return self._compose_batch(cols)
+        N = q.shape[0]
+        out = np.empty((N, 4, 4))
+        for s in range(0, N, max(int(chunk), 1)):
+            e = min(N, s + chunk)
+            cols = self._tool_cols(self._fk_flange_cols_batch(q[s:e]))
+            out[s:e, :3] = np.stack(cols, axis=0).reshape(4, 3, e - s).transpose(2, 1, 0)
+        out[:, 3] = (0.0, 0.0, 0.0, 1.0)
+        return out
+
+    def _tool_cols(self, cols: list) -> list:
+        """12 columns (x, y, z, p; arrays) of ``T_arm_base_flange`` -> of ``T_base_tool``."""
+        x, y, z, p = cols[0:3], cols[3:6], cols[6:9], cols[9:12]
+        G = self.T_flange_tool
+        if not np.array_equal(G, np.eye(4)):      # T @ G, column by column
+            R = (x, y, z)
+            new = []
+            for j in range(4):
+                col = []
+                for k in range(3):
+                    acc = p[k] if j == 3 else 0.0
+                    for i in range(3):
+                        if G[i, j] != 0.0:
+                            acc = acc + R[i][k] * G[i, j]
+                    col.append(acc)
+                new.append(col)
+            x, y, z, p = new
+        M = self.T_base_arm_base
+        Rm, pm = M[:3, :3], M[:3, 3]
+        if not np.array_equal(Rm, np.eye(3)):     # M @ T
+            x, y, z, p = ([sum(Rm[k, i] * c[i] for i in range(3) if Rm[k, i] != 0.0) + 0.0 * c[0] for k in range(3)]
+                          for c in (x, y, z, p))
+        p = [p[k] + pm[k] if pm[k] != 0.0 else p[k] for k in range(3)]
+        return [*x, *y, *z, *p]
 
     def _fk_flange_cols_batch(self, q: np.ndarray, frames: list | None = None) -> list[np.ndarray]:
         N = q.shape[0]
@@ -512,18 +543,6 @@ class ArmKinematics:
         if frames is not None:
             frames.append((z, p))
         return x + y + z + p
-
-    def _compose_batch(self, cols: list[np.ndarray]) -> np.ndarray:
-        N = cols[0].shape[0]
-        T = np.empty((N, 4, 4))
-        for k in range(3):
-            T[:, k, 0], T[:, k, 1], T[:, k, 2], T[:, k, 3] = cols[k], cols[3 + k], cols[6 + k], cols[9 + k]
-        T[:, 3] = (0.0, 0.0, 0.0, 1.0)
-        if not np.array_equal(self.T_flange_tool, np.eye(4)):
-            T = T @ self.T_flange_tool
-        if not np.array_equal(self.T_base_arm_base, np.eye(4)):
-            T = self.T_base_arm_base @ T
-        return T
 
     # ------------------------------------------------------------------------------ Jacobian --
     def jacobian(self, q_rad) -> np.ndarray:
@@ -672,7 +691,7 @@ class ArmKinematics:
         ``((q1, ..., q6), branch, flags, residual)``."""
         (e1, e4, e5, e45, d1, D, absD, d5, d6, a2, a3, a2a3sq, inv2a2a3, rmax, rmin, off, zero_off,
          tol_m, tol_w, vtol) = self._ikc
-        sqrt, atan2, cos, sin, rem = math.sqrt, math.atan2, math.cos, math.sin, math.remainder
+        sqrt, atan2, cos, sin, rem, copysign = math.sqrt, math.atan2, math.cos, math.sin, math.remainder, math.copysign
         pi, two_pi = math.pi, _TWO_PI
         out: list = []
         excess = math.inf
@@ -743,8 +762,8 @@ class ArmKinematics:
             if v > eb:
                 eb = v
             if flip:
-                f6 = th6 - pi if th6 > 0.0 else th6 + pi
-                f234 = th234 - pi if th234 > 0.0 else th234 + pi
+                f6 = th6 - copysign(pi, th6)
+                f234 = th234 - copysign(pi, th234)
                 wrists: tuple = ((b1, th5, th6, th234, P - Bx, pz1 - By),
                                  (b1 + 2, -th5, f6, f234, P + Bx, pz1 + By))
             else:
@@ -832,11 +851,16 @@ class ArmKinematics:
         return sols
 
     # ----------------------------------------------------------------------------- batched IK --
-    def ik_batch(self, T_base_tool, *, q_ref_rad=None, chunk: int = 8192) -> IKBatch:
+    def ik_batch(self, T_base_tool, *, q_ref_rad=None, verify: bool = True, chunk: int = 4096) -> IKBatch:
         """Vectorised IK of (N, 4, 4) poses -> :class:`IKBatch` with (N, 8, 6) solutions and a
         validity mask; slot j is branch j (merged branches at singularities: only slot b = 0).
         Same maths, tolerances, verification and singular conventions as :meth:`ik`.
-        ``q_ref_rad``: (6,) or (N, 6). Does not check orthonormality (finiteness is checked)."""
+        ``q_ref_rad``: (6,) or (N, 6). Does not check orthonormality (finiteness is checked).
+
+        ``verify=False`` skips the per-solution part of the FK verification (the planar 2-link
+        residual, which needs cos/sin of every q2 - at about 16 ns per element numpy's float64
+        sin/cos are the most expensive step here); the branch-level residual and all reach and
+        singularity tests are still applied. ``residual`` then holds the branch-level part only."""
         self._require_ik()
         T = check_matrix_stack(T_base_tool, (4, 4), "T_base_tool")
         N = T.shape[0]
@@ -849,27 +873,29 @@ class ArmKinematics:
             if ref.shape != (N, 6) or not np.isfinite(ref).all():
                 raise InputError(f"q_ref_rad has shape {ref.shape}: must be finite, (6,) or ({N}, 6)",
                                  field="q_ref_rad", value=None)
+        shift = (0.0, 0.0, 0.0)
         if not (self._g_identity and self._m_rot_identity):
             T = self._Minv @ T @ self._Ginv
         else:
-            T = T.copy()
-            T[:, :3, 3] -= self._m_shift
-        q = np.full((N, 8, 6), np.nan)
-        valid = np.zeros((N, 8), dtype=bool)
-        flags = np.zeros((N, 8), dtype=np.uint8)
-        resid = np.full((N, 8), np.nan)
-        excess = np.zeros(N)
+            shift = self._m_shift
+        q = np.empty((N, 8, 6))
+        valid = np.empty((N, 8), dtype=bool)
+        flags = np.empty((N, 8), dtype=np.uint8)
+        resid = np.empty((N, 8))
+        excess = np.empty(N)
         chunk = max(int(chunk), 1)
         with np.errstate(all="ignore"):
             for s in range(0, N, chunk):
                 e = min(N, s + chunk)
-                self._solve_batch(T[s:e], ref[s:e], q[s:e], valid[s:e], flags[s:e], resid[s:e], excess[s:e])
+                self._solve_batch(T[s:e], ref[s:e], q[s:e], valid[s:e], flags[s:e], resid[s:e], excess[s:e], verify,
+                                  shift)
         for a in (q, valid, flags, resid, excess):
             a.setflags(write=False)
         return IKBatch(q, valid, flags, resid, excess)
 
     def _solve_batch(self, T: np.ndarray, ref: np.ndarray, q_out: np.ndarray, valid_out: np.ndarray,
-                     flags_out: np.ndarray, resid_out: np.ndarray, excess_out: np.ndarray) -> None:
+                     flags_out: np.ndarray, resid_out: np.ndarray, excess_out: np.ndarray, verify: bool,
+                     shift: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         """Vectorised :meth:`_solve` over n poses. Branch-major layout: arrays are (n,) per pose,
         (2, n) per q1 root, (2, 2, n) per (q1, q5) and (2, 2, 2, n) = (b1, b5, b3, n) per solution;
         the wrist flip gives the b5 = 1 half from the b5 = 0 half by sign changes."""
@@ -880,9 +906,9 @@ class ArmKinematics:
         xx, yx, zx, px, xy, yy, zy, py, xz, yz, zz, pz = C
         sg = np.array([[1.0], [-1.0]])                          # (2, 1): + / - root
         # 1. q1
-        p5x = px - d6 * zx
-        p5y = py - d6 * zy
-        p5z = pz - d6 * zz
+        p5x = px - (d6 * zx + shift[0])
+        p5y = py - (d6 * zy + shift[1])
+        p5z = pz - (d6 * zz + shift[2])
         R2 = p5x * p5x + p5y * p5y
         R = np.sqrt(R2)
         sh = R - absD
@@ -950,8 +976,8 @@ class ArmKinematics:
         qy = pz1 - sg * By[:, None]
         pi = math.pi
         th5w = np.stack([th5, -th5], axis=1)
-        th6w = np.stack([th6, th6 - np.where(th6 > 0.0, pi, -pi)], axis=1)
-        th234w = np.stack([th234, th234 - np.where(th234 > 0.0, pi, -pi)], axis=1)
+        th6w = np.stack([th6, th6 - np.copysign(pi, th6)], axis=1)
+        th234w = np.stack([th234, th234 - np.copysign(pi, th234)], axis=1)
         ok5 = np.stack([ok1, ok1 & w_two], axis=1)
         # 4. planar part
         r2 = qx * qx + qy * qy
@@ -964,32 +990,42 @@ class ArmKinematics:
         s3 = np.sqrt(np.maximum((1.0 - c3) * (1.0 + c3), 0.0))
         phi = np.arctan2(qy, qx)
         f3 = np.broadcast_to(f5[:, None], (2, 2, n))
-        if not e_two.all():
-            c3 = np.where(e_two, c3, np.where(c3 > 0.0, 1.0, -1.0))
-            s3 = np.where(e_two, s3, 0.0)
-            f3 = f3 | np.where(e_two, 0, _ELBOW).astype(np.uint8)
+        snap = reach_ok & ~e_two                 # on the elbow singularity (within tol_m)
+        if snap.any():
+            c3 = np.where(snap, np.where(c3 > 0.0, 1.0, -1.0), c3)
+            s3 = np.where(snap, 0.0, s3)
+            f3 = f3 | np.where(snap, _ELBOW, 0).astype(np.uint8)
         th3 = np.arctan2(s3, c3)
-        beta = np.arctan2(a3 * s3, a2 + a3 * c3)
-        # (2, 2, 2, n): b1, b5, b3
-        th3e = np.stack([th3, -th3], axis=2)
-        th2e = np.stack([phi - beta, phi + beta], axis=2)
+        # q2 = atan2(s2, c2) with (c2, s2) = e^{i phi} e^{-i beta}, phi = atan2(qy, qx),
+        # beta = atan2(+-a3 s3, a2 + a3 c3): a unit pair, so cos q2 = c2 and sin q2 = s2 to an ulp
+        bx = a2 + a3 * c3
+        by = a3 * s3
+        inv = 1.0 / (r * np.sqrt(bx * bx + by * by))
+        qxi, qyi = qx * inv, qy * inv
+        byE = by[:, :, None] * sg                                # (2, 2, 2, n): b1, b5, b3
+        c2 = (qxi * bx)[:, :, None] + qyi[:, :, None] * byE
+        s2 = (qyi * bx)[:, :, None] - qxi[:, :, None] * byE
         folded = r <= tol_m
-        if folded.any():
-            th2e = np.where(folded[:, :, None], ref[:, 1] + off[1], th2e)
+        if folded.any():  # folded onto joint 2 (|a2| = |a3|): q2 is arbitrary, from the reference
+            t2 = ref[:, 1] + off[1]
+            c2 = np.where(folded[:, :, None], np.cos(t2), c2)
+            s2 = np.where(folded[:, :, None], np.sin(t2), s2)
             f3 = f3 | np.where(folded, _REF, 0).astype(np.uint8)
+        th2e = np.arctan2(s2, c2)
+        th3e = np.stack([th3, -th3], axis=2)
         th4e = th234w[:, :, None] - (th2e + th3e)
-        # FK of the planar part: cos/sin of the returned q2; q3 enters through (c3, +-s3), whose
-        # atan2 is the returned q3 (so cos q3 = c3 to an ulp), by the angle-sum formulas
-        c2, s2 = np.cos(th2e), np.sin(th2e)
-        c3e = c3[:, :, None]
-        s3e = s3[:, :, None] * sg
-        err = np.abs(a2 * c2 + a3 * (c2 * c3e - s2 * s3e) - qx[:, :, None]) + \
-            np.abs(a2 * s2 + a3 * (s2 * c3e + c2 * s3e) - qy[:, :, None])
-        err = np.maximum(err, eb[:, None, None])
-        ok = (ok5 & reach_ok)[:, :, None] & np.stack([np.ones_like(e_two), e_two], axis=2) & (err <= vtol)
-        ok8 = ok.reshape(8, n)
-        # 5. output (n, 8, 6)
-        shape = (2, 2, 2, n)
+        ok = (ok5 & reach_ok)[:, :, None] & np.stack([np.ones_like(e_two), e_two], axis=2)
+        if verify:
+            # FK of the planar part with (cos, sin) of the returned q2 and q3 (angle-sum formulas)
+            c3e = c3[:, :, None]
+            s3e = s3[:, :, None] * sg
+            err = np.abs(a2 * c2 + a3 * (c2 * c3e - s2 * s3e) - qx[:, :, None]) + \
+                np.abs(a2 * s2 + a3 * (s2 * c3e + c2 * s3e) - qy[:, :, None])
+            err = np.maximum(err, eb[:, None, None])
+            ok &= err <= vtol
+        else:
+            err = np.broadcast_to(eb[:, None, None], (2, 2, 2, n))
+        # 5. the angles, wrapped, as (6, 8, n)
         Q = np.empty((6, 2, 2, 2, n))
         Q[0] = th1[:, None, None]
         Q[1] = th2e
@@ -1001,14 +1037,14 @@ class ArmKinematics:
             Q -= np.asarray(off).reshape(6, 1, 1, 1, 1)
             Q -= _TWO_PI * np.round(Q / _TWO_PI)
         else:
-            for j in (1, 3):
-                Q[j] -= _TWO_PI * np.round(Q[j] / _TWO_PI)
+            Q[3] -= _TWO_PI * np.round(Q[3] / _TWO_PI)
+        ok8 = ok.reshape(8, n)
         Q = Q.reshape(6, 8, n)
         if not ok8.all():
-            Q[:, ~ok8] = np.nan
+            Q += np.where(ok8, 0.0, np.nan)
         q_out[:] = Q.transpose(2, 1, 0)
         valid_out[:] = ok8.T
-        flags_out[:] = np.where(ok, np.broadcast_to(f3[:, :, None], shape), 0).reshape(8, n).T
+        flags_out[:] = np.where(ok, f3[:, :, None], 0).reshape(8, n).T
         resid_out[:] = np.where(ok8, err.reshape(8, n), np.nan).T
         miss = np.where(ok5, np.maximum(np.maximum(far, near), 0.0), np.inf).reshape(4, n).min(axis=0)
         excess_out[:] = np.where(ok8.any(axis=0), 0.0, np.where(sh_ok, miss, -sh))
