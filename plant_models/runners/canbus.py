@@ -1,0 +1,390 @@
+"""Opening python-can buses from configuration, and a python-can-remote server on loopback.
+
+This is the only place that turns user configuration into :class:`can.BusABC` objects, so the
+plant, the bridge and the tools honour python-can's conventions the same way:
+
+- :func:`resolve_bus_config` follows :func:`can.util.load_config`: explicit values first, then
+  ``can.rc``, the ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE`` / ``CAN_CONFIG``
+  environment, then python-can's config file (``~/can.conf``, ``/etc/can.conf``, ``~/.can``,
+  ``~/.canrc``, or the file given), section ``context`` (default ``[default]``). An unknown
+  interface is a :class:`~ammr.errors.ConfigError` naming it and listing the available ones.
+- :func:`open_bus` opens the resolved configuration (and no other source: the config is already
+  resolved); any failure is a :class:`~ammr.errors.TransportError` carrying the cause.
+- :func:`bus_factory` gives a zero-argument callable for the realtime runner, which calls it
+  again to reopen a bus that failed.
+- :func:`serve_remote` starts a python-can-remote server on a ``virtual`` bus, bound to
+  loopback unless ``allow_public`` is set; several processes then share one bus with
+  ``can.Bus(interface="remote", channel=server.url)``. Processes in the server's own process
+  can join the virtual channel directly (``server.virtual_config``).
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import itertools
+import logging
+import os
+import socket
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from ammr.errors import ConfigError, TransportError
+
+__all__ = [
+    "BusConfig",
+    "available_interfaces",
+    "resolve_bus_config",
+    "open_bus",
+    "bus_factory",
+    "close_bus",
+    "is_loopback_host",
+    "RemoteServerHandle",
+    "serve_remote",
+]
+
+log = logging.getLogger(__name__)
+
+
+def available_interfaces() -> list[str]:
+    """The interface names python-can knows in this environment (built-in and plug-ins)."""
+    from can.interfaces import VALID_INTERFACES
+
+    return sorted(VALID_INTERFACES)
+
+
+@dataclass(frozen=True, slots=True)
+class BusConfig:
+    """A resolved python-can bus configuration: ``interface``, ``channel``, ``bitrate`` and any
+    further keyword arguments for the interface (``options``)."""
+
+    interface: str
+    channel: Any = None
+    bitrate: int | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``can.Bus(ignore_config=True, **kwargs)``."""
+        kw: dict[str, Any] = dict(self.options)
+        kw["interface"] = self.interface
+        if self.channel is not None:
+            kw["channel"] = self.channel
+        if self.bitrate is not None:
+            kw["bitrate"] = self.bitrate
+        return kw
+
+    def describe(self) -> str:
+        """``interface:channel`` (and the bitrate), for messages and the live status."""
+        text = f"{self.interface}:{self.channel}" if self.channel is not None else self.interface
+        if self.bitrate:
+            text += f" @ {self.bitrate // 1000} kbit/s" if self.bitrate % 1000 == 0 else f" @ {self.bitrate} bit/s"
+        return text
+
+    def with_channel(self, channel: Any) -> "BusConfig":
+        return BusConfig(self.interface, channel, self.bitrate, self.options)
+
+
+def resolve_bus_config(interface: str | None = None, channel: Any = None, bitrate: int | None = None, *,
+                       config_file: str | os.PathLike[str] | None = None, context: str | None = None,
+                       **options: Any) -> BusConfig:
+    """Resolve a bus configuration the way ``can.Bus()`` does (see the module docstring).
+
+    Values given here win; ``None`` means "not given" (so the environment or the config file
+    may supply it). Raises :class:`~ammr.errors.ConfigError` for an unknown interface (listing
+    the available ones), a missing config file, or no interface from any source.
+    """
+    given: dict[str, Any] = {k: v for k, v in options.items() if v is not None}
+    if interface is not None:
+        given["interface"] = interface
+    if channel is not None:
+        given["channel"] = channel
+    if bitrate is not None:
+        if isinstance(bitrate, bool) or not isinstance(bitrate, int) or bitrate <= 0:
+            raise ConfigError(f"bitrate {bitrate!r} must be a positive integer (bit/s)", field="bitrate",
+                              value=bitrate)
+        given["bitrate"] = bitrate
+    if config_file is not None and not os.path.isfile(os.path.expanduser(os.fspath(config_file))):
+        raise ConfigError(f"python-can config file {os.fspath(config_file)} does not exist", field="config_file",
+                          value=os.fspath(config_file))
+    try:
+        cfg = dict(can.util.load_config(path=config_file, config=given, context=context))
+    except can.CanInterfaceNotImplementedError:
+        bad = _raw_interface(given, config_file, context)
+        raise ConfigError(f"unknown CAN interface {bad!r}; available: {', '.join(available_interfaces())}",
+                          field="interface", value=bad) from None
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(f"invalid python-can configuration: {exc}", field="can_config", value=given) from None
+    iface = cfg.pop("interface", None)
+    if not iface:
+        raise ConfigError("no CAN interface given (an --interface option, CAN_INTERFACE or a python-can config file); "
+                          f"available: {', '.join(available_interfaces())}", field="interface", value=None)
+    ch = cfg.pop("channel", None)
+    br = cfg.pop("bitrate", None)
+    return BusConfig(str(iface), ch, int(br) if br is not None else None, cfg)
+
+
+def _raw_interface(given: Mapping[str, Any], config_file: Any, context: str | None) -> Any:
+    # Which interface name was unknown: the given one, else the one from the environment or file.
+    if "interface" in given:
+        return given["interface"]
+    env = os.environ.get("CAN_INTERFACE")
+    if env:
+        return env
+    try:
+        cfg = can.util.load_file_config(config_file, context)
+        return cfg.get("interface") or cfg.get("bustype")
+    except Exception:  # pragma: no cover - only for the message
+        return None
+
+
+def open_bus(config: BusConfig) -> can.BusABC:
+    """Open ``config`` (already resolved: no other configuration source is read).
+
+    Raises :class:`~ammr.errors.TransportError` with the cause when the bus does not open
+    (no such device, server not reachable, driver missing, ...).
+    """
+    try:
+        return can.Bus(ignore_config=True, **config.kwargs())
+    except Exception as exc:
+        raise TransportError(f"cannot open CAN bus {config.describe()}: {type(exc).__name__}: {exc}",
+                             field="channel", value=config.channel) from exc
+
+
+def bus_factory(config: BusConfig) -> Callable[[], can.BusABC]:
+    """A callable that opens ``config`` anew each time (the realtime runner reopens with it)."""
+
+    def open_() -> can.BusABC:
+        return open_bus(config)
+
+    open_.config = config  # type: ignore[attr-defined]
+    open_.__qualname__ = f"bus_factory({config.describe()})"
+    return open_
+
+
+def close_bus(bus: can.BusABC, timeout_s: float = 2.0) -> bool:
+    """Shut ``bus`` down without letting a broken transport hang or raise.
+
+    python-can-remote's ``shutdown`` waits for the server's close handshake and can raise when
+    the connection is already gone; this runs ``shutdown`` in a helper thread, logs a failure
+    and gives up after ``timeout_s``. Returns True if it finished cleanly.
+    """
+    outcome: list[BaseException | None] = []
+
+    def run() -> None:
+        try:
+            bus.shutdown()
+            outcome.append(None)
+        except BaseException as exc:  # noqa: BLE001 - a failing close is logged, never raised
+            outcome.append(exc)
+
+    t = threading.Thread(target=run, name="ammr-bus-close", daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if t.is_alive():
+        log.warning("closing CAN bus %s did not finish within %.1f s", _bus_name(bus), timeout_s)
+        return False
+    if outcome and outcome[0] is not None:
+        log.debug("closing CAN bus %s: %r", _bus_name(bus), outcome[0])
+        # It is as closed as it will get: keep BusABC.__del__ from trying (and failing) again.
+        try:
+            bus._is_shutdown = True  # noqa: SLF001
+        except AttributeError:  # pragma: no cover
+            pass
+        return False
+    return True
+
+
+def _bus_name(bus: can.BusABC) -> str:
+    return f"{type(bus).__name__}({getattr(bus, 'channel_info', '?')})"
+
+
+# -- python-can-remote server -------------------------------------------------------------------
+
+def is_loopback_host(host: str) -> bool:
+    """True for ``localhost``, ``127.0.0.0/8`` and ``::1``."""
+    if host.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+_server_ids = itertools.count(1)
+
+
+class RemoteServerHandle:
+    """A running python-can-remote server (see :func:`serve_remote`).
+
+    ``host``, ``port`` (the bound port, also when 0 was asked), ``url`` (the ``channel`` for
+    ``interface="remote"`` clients), ``virtual_channel`` (the in-process virtual channel the
+    server bridges; ``virtual_config`` opens it directly), ``clients`` (connected now).
+    ``close()`` disconnects every client, stops the server and joins its threads; idempotent.
+    """
+
+    def __init__(self, server: Any, thread: threading.Thread, virtual_channel: str) -> None:
+        self._server = server
+        self._thread = thread
+        self.virtual_channel = virtual_channel
+        host, port = server.server_address[:2]
+        self.host: str = host
+        self.port: int = int(port)
+        url_host = f"[{host}]" if ":" in host else host
+        self.url = f"ws://{url_host}:{self.port}/"
+        self._closed = False
+
+    @property
+    def virtual_config(self) -> BusConfig:
+        """The configuration of a bus on the server's virtual channel (same process only)."""
+        return BusConfig("virtual", self.virtual_channel)
+
+    @property
+    def clients(self) -> int:
+        return len(self._server.clients)
+
+    def close(self, timeout_s: float = 3.0) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        srv = self._server
+        srv.shutdown()                       # serve_forever returns (polls every 50 ms)
+        self._thread.join(timeout_s)
+        srv.close_connections()
+        for t in list(srv.handler_threads):
+            t.join(timeout_s)
+        for proto in list(srv.protocols):   # a handler that died mid-way leaves its bus open
+            bus = getattr(proto, "bus", None)
+            if bus is not None:
+                try:
+                    bus.shutdown()
+                except Exception:  # noqa: BLE001
+                    pass
+        srv.server_close()
+        log.info("python-can-remote server on %s closed", self.url)
+
+    def __enter__(self) -> "RemoteServerHandle":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"RemoteServerHandle({self.url!r}, virtual_channel={self.virtual_channel!r})"
+
+
+def _server_class():
+    from can_remote.server import RemoteServer
+
+    class _Server(RemoteServer):
+        """RemoteServer that remembers its connections so :meth:`close` can end them."""
+
+        daemon_threads = True
+        block_on_close = False
+        allow_reuse_address = True
+
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            self.handler_threads: list[threading.Thread] = []
+            self.requests: list[socket.socket] = []
+            self.protocols: list[Any] = []
+            self._track = threading.Lock()
+            self._closing = False
+            super().__init__(*args, **kwargs)
+            server = self
+
+            class _Clients(list):
+                def append(self, proto: Any) -> None:  # RemoteServer appends each connection's protocol
+                    with server._track:
+                        server.protocols.append(proto)
+                        closing = server._closing
+                    super().append(proto)
+                    if closing:
+                        _end_protocol(proto)
+
+            self.clients = _Clients()
+
+        def process_request(self, request: socket.socket, client_address: Any) -> None:
+            t = threading.Thread(target=self.process_request_thread, args=(request, client_address),
+                                 name=f"ammr-remote-client-{client_address[1] if len(client_address) > 1 else ''}",
+                                 daemon=True)
+            with self._track:
+                self.handler_threads = [h for h in self.handler_threads if h.is_alive()]
+                self.handler_threads.append(t)
+                self.requests.append(request)
+            t.start()
+
+        def shutdown_request(self, request: socket.socket) -> None:
+            with self._track:
+                if request in self.requests:
+                    self.requests.remove(request)
+            super().shutdown_request(request)
+
+        def handle_error(self, request: Any, client_address: Any) -> None:
+            log.debug("python-can-remote client %s ended with an error", client_address, exc_info=True)
+
+        def close_connections(self) -> None:
+            with self._track:
+                self._closing = True
+                protos, reqs = list(self.protocols), list(self.requests)
+            for p in protos:
+                _end_protocol(p)
+            for r in reqs:
+                try:
+                    r.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+    return _Server
+
+
+def _end_protocol(proto: Any) -> None:
+    # Stop a server-side connection: no more sends to the client (its send thread would write to
+    # a dead socket and die before shutting its bus down), then the socket is shut so the
+    # receive side sees EOF and the handler returns.
+    proto.running = False
+    ws = proto._ws
+    with ws._send_lock:
+        ws.closed = True
+    try:
+        ws.socket.shutdown(socket.SHUT_RDWR)
+    except OSError:
+        pass
+
+
+def serve_remote(host: str = "127.0.0.1", port: int = 0, *, channel: str | None = None,
+                 allow_public: bool = False, **bus_options: Any) -> RemoteServerHandle:
+    """Start a python-can-remote server on a ``virtual`` bus and return its handle.
+
+    ``host`` must be a loopback address unless ``allow_public`` is set (the remote protocol has
+    no authentication: anyone who reaches the port can send on the bus). ``port=0`` picks a free
+    port (``handle.port``). ``channel`` is the virtual channel bridged (default: a unique name);
+    ``bus_options`` go to each client's virtual bus on the server. Each client gets its own
+    server-side virtual bus, so clients receive each other's frames but not their own.
+    Raises :class:`~ammr.errors.ConfigError` for a public host without ``allow_public`` or a bad
+    port, :class:`~ammr.errors.TransportError` when the address cannot be bound.
+    """
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ConfigError(f"port {port!r} must be an integer 0..65535", field="port", value=port)
+    if not is_loopback_host(host) and not allow_public:
+        raise ConfigError(f"refusing to serve the CAN bus on non-loopback address {host!r}: python-can-remote has "
+                          "no authentication, anyone who reaches the port can drive the robot (allow it explicitly, "
+                          "e.g. --serve-public)", field="serve", value=host)
+    vchannel = channel or f"ammr-remote-{os.getpid()}-{next(_server_ids)}"
+    try:
+        server_cls = _server_class()
+    except ImportError as exc:
+        raise TransportError(f"python-can-remote is not installed: {exc}", field="serve", value=host) from exc
+    server_cls.address_family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    try:
+        server = server_cls(host.strip("[]"), port, channel=vchannel, interface="virtual", **bus_options)
+    except OSError as exc:
+        raise TransportError(f"cannot serve the CAN bus on {host}:{port}: {exc.strerror or exc}", field="serve",
+                             value=f"{host}:{port}") from exc
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05},
+                              name=f"ammr-remote-server-{server.server_address[1]}", daemon=True)
+    thread.start()
+    handle = RemoteServerHandle(server, thread, vchannel)
+    log.info("python-can-remote server on %s (virtual channel %r)", handle.url, vchannel)
+    return handle

@@ -1,0 +1,686 @@
+"""The realtime runner: sans-IO endpoints on real python-can buses with a monotonic clock.
+
+Same :class:`~ammr.protocol.frame.Endpoint` contract as the lockstep runner; the differences are
+the clock (``clock()`` relative to the runner's start, seconds) and the transport (one
+:class:`can.BusABC` per spec bus name: ``virtual``, ``remote``, ``socketcan``, ``slcan``, ...).
+
+Threading model
+---------------
+- **One loop thread** owns every endpoint and the physics: ``advance``, ``on_frame``, ``poll``
+  and ``next_wakeup_s`` are only ever called from it, so endpoints need no locks. Code on other
+  threads reaches them through :meth:`RealtimeRunner.call` (runs a function on the loop thread
+  and returns its result).
+- **One reader thread per bus** blocks in ``bus.recv``, stamps each frame with the runner's
+  clock and the bus name, and puts it on a :class:`queue.SimpleQueue`. The loop waits on that
+  queue until the earliest endpoint wakeup, so a frame is handled as soon as it arrives and a
+  timer fires on time. Frames are delivered in arrival order; a frame's ``timestamp_s`` is its
+  receive time, raised to the time of the previous endpoint call when the loop saw it late (the
+  contract: never earlier than the previous call). Before a frame is handled the physics is
+  advanced to its time; before the due endpoints are polled, to the poll time.
+- **Sending** happens on the loop thread: each polled frame goes to the bus named by
+  ``frame.channel`` as a standard 11-bit data frame (``can.Message(is_extended_id=False)``).
+
+Peers inside one runner: one bus instance per channel, internal delivery
+-----------------------------------------------------------------------------
+A frame polled from one endpoint is handed directly (``on_frame``, timestamp = send time) to
+every *other* endpoint of this runner on the same channel, and sent once on the bus for the
+peers outside. The sender never gets its own frame back: the runner does not deliver to it, and
+a bus echo (``is_rx`` False, as python-can's virtual and socketcan buses mark it when
+``receive_own_messages`` is on) is dropped and counted as ignored. Why not one bus instance per
+endpoint: a serial adapter (slcan) opens once, and N websocket connections to a remote server
+would cost N reader threads for nothing. Internal delivery also happens while the bus is down:
+the emulated boards share a local segment; only the outside link is lost.
+
+Bus errors
+----------
+An exception from ``recv`` (``can.CanError``, ``OSError``, a closed websocket, an adapter
+unplugged), or ``tx_error_limit`` consecutive failed sends, takes the bus down: it is counted in
+:attr:`RealtimeRunner.stats` and the reader thread reopens it with exponential backoff
+(``backoff_s = (initial, max)``) through its **factory**. ``buses`` maps each channel to an
+opened bus or a zero-argument factory (:func:`~ammr.plant_models.runners.canbus.bus_factory`);
+for an opened bus, ``reopen(channel) -> bus`` is the factory, and without one the same bus is
+retried after the backoff. Frames sent while a bus is down are dropped and counted. The loop
+never stops for a bus error or a bad frame (extended, remote, FD and error frames are counted
+and skipped); an exception raised by an *endpoint* is a bug: the runner stops and re-raises it.
+
+Wake precision
+--------------
+The loop waits with ``SimpleQueue.get(timeout)`` until ``spin_s`` before the wakeup, then polls
+the queue in a busy loop until the wakeup itself. Measured on this 2-core VM, idle, 2 ms period
+(``bench``-style: see the README section on the realtime runner): with ``spin_s = 0`` median
+~0.1 ms late, p99 ~0.6 ms; with ``spin_s = 0.0003`` (the default) median < 0.01 ms, p99
+~0.1-0.3 ms, for the price of up to 0.3 ms of CPU per wakeup. Under load from other Python
+threads the GIL dominates: a thread that wants the GIL back waits up to the interpreter's switch
+interval (5 ms by default), so ``switch_interval_s`` (e.g. 0.0005) sets
+:func:`sys.setswitchinterval` for the process while the runner runs (restored on stop).
+:attr:`RealtimeRunner.stats` reports the lateness of scheduled wakeups (median, p99, max).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import can
+
+from ammr.errors import InputError, TransportError
+from ammr.plant_models.runners.canbus import close_bus
+from ammr.protocol.frame import Endpoint, Frame
+
+__all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusSource"]
+
+log = logging.getLogger(__name__)
+
+BusSource = can.BusABC | Callable[[], can.BusABC]
+T = TypeVar("T")
+
+_STOP = object()
+
+
+class _Job:
+    __slots__ = ("fn", "future")
+
+    def __init__(self, fn: Callable[[], Any], future: Future) -> None:
+        self.fn = fn
+        self.future = future
+
+
+@dataclass(frozen=True, slots=True)
+class BusStats:
+    """Counters of one bus (a snapshot). ``state``: "open", "down" (failed, being reopened) or
+    "closed" (not started or stopped)."""
+
+    channel: str
+    state: str
+    rx_frames: int       # data frames received from the bus and delivered
+    tx_frames: int       # frames sent on the bus
+    rx_errors: int       # exceptions from recv
+    tx_errors: int       # exceptions from send
+    tx_dropped: int      # frames not sent because the bus was down
+    error_frames: int    # CAN error frames received
+    rx_ignored: int      # extended, remote or FD frames and own echoes: skipped
+    reopens: int         # successful reopens after a failure
+    open_errors: int     # failed reopen attempts
+    last_error: str      # the latest error, "" if none
+    info: str            # the bus's channel_info
+
+
+@dataclass(frozen=True, slots=True)
+class RunnerStats:
+    """A snapshot of :class:`RealtimeRunner` counters. Wake lateness is over the last
+    ``wake_samples`` scheduled wakeups (seconds; NaN before the first)."""
+
+    t_s: float
+    running: bool
+    iterations: int
+    internal_frames: int     # frames handed between endpoints of this runner
+    unknown_channel: int     # frames an endpoint sent on a channel the runner does not have
+    buses: Mapping[str, BusStats]
+    wake_samples: int
+    wake_late_p50_s: float
+    wake_late_p99_s: float
+    wake_late_max_s: float
+
+    @property
+    def rx_frames(self) -> int:
+        return sum(b.rx_frames for b in self.buses.values())
+
+    @property
+    def tx_frames(self) -> int:
+        return sum(b.tx_frames for b in self.buses.values())
+
+    @property
+    def bus_errors(self) -> int:
+        return sum(b.rx_errors + b.tx_errors + b.open_errors for b in self.buses.values())
+
+
+class _Port:
+    """One bus: the current python-can bus object, its factory, counters and reader thread."""
+
+    def __init__(self, name: str, bus: can.BusABC | None, factory: Callable[[], can.BusABC] | None) -> None:
+        self.name = name
+        self.bus = bus
+        self.factory = factory
+        self.lock = threading.Lock()    # held while sending and while swapping self.bus
+        self.endpoints: list[Endpoint] = []
+        self.thread: threading.Thread | None = None
+        self.state = "closed"
+        self.reopen_requested = False
+        self.tx_fail_run = 0
+        self.warned = False
+        self.info = ""
+        self.rx_frames = self.tx_frames = self.rx_errors = self.tx_errors = 0
+        self.tx_dropped = self.error_frames = self.rx_ignored = self.reopens = self.open_errors = 0
+        self.last_error = ""
+
+    def snapshot(self) -> BusStats:
+        return BusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
+                        self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
+                        self.last_error, self.info)
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc)
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+class RealtimeRunner:
+    """Drive ``endpoints`` on python-can ``buses`` in real time.
+
+    ``buses`` maps a channel name (the spec's bus name, the ``frame.channel`` of the frames) to
+    an opened :class:`can.BusABC` or a zero-argument factory returning one; the runner owns them
+    and shuts them down on stop. ``advance(t_s)`` is the physics (called before frames at
+    ``t_s`` are handled). ``clock`` is a monotonic clock in seconds; endpoint time is
+    ``clock() - clock_at_start``.
+
+    Tuning: ``spin_s`` (busy-wait before a wakeup, see the module docstring), ``switch_interval_s``
+    (``sys.setswitchinterval`` while running, None: unchanged), ``recv_timeout_s`` (reader
+    poll, bounds the stop latency), ``backoff_s`` (reopen backoff, initial and max),
+    ``tx_error_limit`` (consecutive send failures that take a bus down), ``send_timeout_s``
+    (passed to ``bus.send``), ``wake_window`` (wakeups kept for the lateness statistics).
+
+    Use: ``run(duration_s)`` blocks in the calling thread; ``start()`` runs in a background thread
+    until ``stop()``; ``with RealtimeRunner(...) as r:`` is ``start()``/``stop()``. A runner runs
+    once.
+    """
+
+    def __init__(self, endpoints: Iterable[Endpoint], buses: Mapping[str, BusSource], *,
+                 advance: Callable[[float], None] | None = None, clock: Callable[[], float] = time.monotonic,
+                 reopen: Callable[[str], can.BusABC] | None = None, spin_s: float = 0.0003,
+                 switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,
+                 backoff_s: tuple[float, float] = (0.1, 5.0), tx_error_limit: int = 10,
+                 send_timeout_s: float | None = 0.005, wake_window: int = 20_000, name: str = "realtime") -> None:
+        if not buses:
+            raise InputError("the realtime runner needs at least one bus", field="buses", value={})
+        for key, val in (("spin_s", spin_s), ("recv_timeout_s", recv_timeout_s)):
+            if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
+                raise InputError(f"{key} = {val!r} must be a finite number of seconds >= 0", field=key, value=val)
+        if recv_timeout_s <= 0:
+            raise InputError(f"recv_timeout_s = {recv_timeout_s!r} must be > 0", field="recv_timeout_s",
+                             value=recv_timeout_s)
+        if switch_interval_s is not None and not (math.isfinite(switch_interval_s) and switch_interval_s > 0):
+            raise InputError(f"switch_interval_s = {switch_interval_s!r} must be > 0 seconds",
+                             field="switch_interval_s", value=switch_interval_s)
+        b0, b1 = backoff_s
+        if not (0 < b0 <= b1 and math.isfinite(b1)):
+            raise InputError(f"backoff_s = {backoff_s!r} must be (initial, max) with 0 < initial <= max",
+                             field="backoff_s", value=backoff_s)
+        self.name = name
+        self._clock = clock
+        self._advance = advance
+        self.spin_s = float(spin_s)
+        self.switch_interval_s = switch_interval_s
+        self.recv_timeout_s = float(recv_timeout_s)
+        self.backoff_s = (float(b0), float(b1))
+        self.tx_error_limit = max(1, int(tx_error_limit))
+        self.send_timeout_s = send_timeout_s
+        self.max_wait_s = 0.1       # the loop re-checks the stop flag at least this often
+        self._started = False
+
+        self._ports: dict[str, _Port] = {}
+        for ch, src in buses.items():
+            ch = str(ch)
+            if isinstance(src, can.BusABC):
+                factory = (lambda ch=ch: reopen(ch)) if reopen is not None else None
+                self._ports[ch] = _Port(ch, src, factory)
+            elif callable(src):
+                self._ports[ch] = _Port(ch, None, src)
+            else:
+                raise InputError(f"bus {ch!r}: {src!r} is neither a can.BusABC nor a factory returning one",
+                                 field="buses", value=ch)
+        self.endpoints: list[Endpoint] = []
+        self._by_name: dict[str, Endpoint] = {}
+        for ep in endpoints:
+            self.add(ep)
+
+        self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self._stopping = False
+        self._stop_event = threading.Event()   # wakes reader threads out of their backoff waits
+        self._finished = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop_ident: int | None = None
+        self._t0 = 0.0
+        self._t_last = 0.0
+        self._saved_switch: float | None = None
+        self.iterations = 0
+        self.internal_frames = 0
+        self.unknown_channel = 0
+        self._unknown_warned: set[str] = set()
+        self._wake_late: deque[float] = deque(maxlen=max(1, int(wake_window)))
+        self.error: BaseException | None = None
+        """The exception that stopped the loop (an endpoint or ``advance`` raised), else None."""
+
+    # -- set-up ---------------------------------------------------------------------------------
+    def add(self, ep: Endpoint) -> None:
+        """Attach an endpoint (before :meth:`start`)."""
+        if self._started:
+            raise InputError(f"cannot add endpoint {ep.name!r} to a running runner", field="endpoint", value=ep.name)
+        if ep.name in self._by_name:
+            raise InputError(f"endpoint {ep.name!r} is already on the runner", field="endpoint", value=ep.name)
+        for ch in ep.channels:
+            if ch not in self._ports:
+                raise InputError(f"endpoint {ep.name!r} wants bus {ch!r}, the runner has {', '.join(self._ports)}",
+                                 field="channels", value=ch)
+        for ch in ep.channels:
+            self._ports[ch].endpoints.append(ep)
+        self.endpoints.append(ep)
+        self._by_name[ep.name] = ep
+
+    def endpoint(self, name: str) -> Endpoint:
+        return self._by_name[name]
+
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return tuple(self._ports)
+
+    def bus(self, channel: str) -> can.BusABC | None:
+        """The python-can bus currently open for ``channel`` (None while it is down)."""
+        return self._ports[channel].bus
+
+    # -- clock and statistics ---------------------------------------------------------------------
+    @property
+    def t_s(self) -> float:
+        """The runner's time now (0 before start)."""
+        return self._clock() - self._t0 if self._started else 0.0
+
+    @property
+    def running(self) -> bool:
+        return self._started and not self._finished.is_set()
+
+    def wake_errors_s(self) -> list[float]:
+        """Lateness of the recent scheduled wakeups (poll time - wakeup time), seconds."""
+        for _ in range(3):
+            try:
+                return list(self._wake_late)
+            except RuntimeError:  # pragma: no cover - mutated while copying
+                continue
+        return []
+
+    @property
+    def stats(self) -> RunnerStats:
+        late = sorted(self.wake_errors_s())
+        n = len(late)
+        if n:
+            p50, p99, mx = late[n // 2], late[min(n - 1, math.ceil(0.99 * n) - 1)], late[-1]
+        else:
+            p50 = p99 = mx = math.nan
+        return RunnerStats(self.t_s, self.running, self.iterations, self.internal_frames, self.unknown_channel,
+                           {name: p.snapshot() for name, p in self._ports.items()}, n, p50, p99, mx)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def start(self, duration_s: float | None = None) -> "RealtimeRunner":
+        """Open the buses and run in a background thread (until :meth:`stop`, or ``duration_s``)."""
+        t_end = self._check_duration(duration_s)
+        self._prepare()
+        self._thread = threading.Thread(target=self._main, args=(t_end,), name=f"ammr-{self.name}-loop", daemon=True)
+        self._thread.start()
+        return self
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Open the buses and run in the calling thread until :meth:`stop` (from another thread or a
+        signal handler) or for ``duration_s``; then shut everything down. Re-raises an
+        endpoint's exception."""
+        t_end = self._check_duration(duration_s)
+        self._loop_ident = threading.get_ident()  # a signal handler's stop() must not wait for itself
+        self._prepare()
+        self._main(t_end)
+        if self.error is not None:
+            raise self.error
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop the runner: safe from any thread and from a signal handler; idempotent.
+
+        From another thread it waits (up to ``timeout_s``) until the loop and the reader threads
+        have ended and the buses are shut down. From the loop thread itself (a signal handler
+        while :meth:`run` is blocking, or a function given to :meth:`call`) it only asks: the
+        loop ends at its next iteration and :meth:`run` then cleans up.
+        """
+        self._stopping = True
+        self._q.put(_STOP)   # SimpleQueue.put is reentrant: fine in a signal handler
+        if not self._started:
+            self._started = True
+            self._cleanup()
+            self._finished.set()
+            return
+        if self._loop_ident == threading.get_ident():
+            return
+        self._finished.wait(timeout_s)
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until the loop has ended (``duration_s`` elapsed or :meth:`stop`); True if it has."""
+        return self._finished.wait(timeout_s)
+
+    def __enter__(self) -> "RealtimeRunner":
+        return self.start()
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self.stop()
+        if exc_type is None and self.error is not None:
+            raise self.error
+
+    def call(self, fn: Callable[[], T], timeout_s: float | None = 2.0) -> T:
+        """Run ``fn()`` on the loop thread (where the endpoints may be touched) and return its
+        result (or raise its exception). From the loop thread itself, ``fn`` runs at once."""
+        if self._loop_ident == threading.get_ident():
+            return fn()
+        if not self.running:
+            raise InputError("the runner is not running", field="runner", value=self.name)
+        fut: Future = Future()
+        self._q.put(_Job(fn, fut))
+        return fut.result(timeout_s)
+
+    @staticmethod
+    def _check_duration(duration_s: float | None) -> float | None:
+        if duration_s is None:
+            return None
+        if not (isinstance(duration_s, (int, float)) and duration_s >= 0 and not math.isnan(duration_s)):
+            raise InputError(f"duration_s = {duration_s!r} must be a number of seconds >= 0", field="duration_s",
+                             value=duration_s)
+        return float(duration_s)
+
+    def _prepare(self) -> None:
+        if self._started:
+            raise InputError("a RealtimeRunner runs once; make a new one", field="runner", value=self.name)
+        self._started = True
+        opened: list[_Port] = []
+        try:
+            for port in self._ports.values():
+                if port.bus is None:
+                    try:
+                        port.bus = port.factory()  # type: ignore[misc]
+                    except TransportError:
+                        raise
+                    except Exception as exc:
+                        raise TransportError(f"cannot open CAN bus {port.name!r}: {_describe(exc)}",
+                                             field="channel", value=port.name) from exc
+                port.state = "open"
+                port.info = str(getattr(port.bus, "channel_info", ""))
+                opened.append(port)
+        except BaseException:
+            self._cleanup()
+            self._finished.set()
+            raise
+        if self.switch_interval_s is not None:
+            self._saved_switch = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval_s)
+        self._t0 = self._clock()
+        for port in self._ports.values():
+            port.thread = threading.Thread(target=self._reader, args=(port,), name=f"ammr-{self.name}-rx-{port.name}",
+                                           daemon=True)
+            port.thread.start()
+
+    def _main(self, t_end: float | None) -> None:
+        self._loop_ident = threading.get_ident()
+        try:
+            self._loop(t_end)
+        except BaseException as exc:  # noqa: BLE001 - an endpoint bug stops the runner, re-raised by run()
+            self.error = exc
+            if not isinstance(exc, (KeyboardInterrupt, SystemExit)):
+                log.error("%s runner stopped: an endpoint raised %s", self.name, _describe(exc), exc_info=exc)
+        finally:
+            self._stopping = True
+            self._cleanup()
+            self._finished.set()
+
+    def _cleanup(self) -> None:
+        self._stopping = True
+        self._stop_event.set()
+        me = threading.current_thread()
+        for port in self._ports.values():
+            t = port.thread
+            if t is not None and t is not me:
+                t.join(self.recv_timeout_s + 3.0)
+                if t.is_alive():  # pragma: no cover - a recv that ignores its timeout
+                    log.warning("reader thread of bus %s did not stop", port.name)
+        for port in self._ports.values():
+            with port.lock:
+                bus, port.bus = port.bus, None
+                port.state = "closed"
+            if bus is not None:
+                close_bus(bus)
+        if self._saved_switch is not None:
+            sys.setswitchinterval(self._saved_switch)
+            self._saved_switch = None
+        # Jobs nobody will run: fail them so their callers do not wait for the timeout.
+        while True:
+            try:
+                item = self._q.get_nowait()
+            except queue.Empty:
+                break
+            if isinstance(item, _Job) and not item.future.done():
+                item.future.set_exception(InputError("the runner stopped", field="runner", value=self.name))
+
+    # -- the loop thread -----------------------------------------------------------------------
+    def _loop(self, t_end: float | None) -> None:
+        clock, t0, q = self._clock, self._t0, self._q
+        endpoints = self.endpoints
+        ports = self._ports
+        advance = self._advance
+        late = self._wake_late
+        t_adv = -math.inf
+        items: list[Any] = []
+        while not self._stopping:
+            w = math.inf
+            for ep in endpoints:
+                wk = ep.next_wakeup_s()
+                if wk < w:
+                    w = wk
+            target = w if t_end is None or w <= t_end else t_end
+            now = clock() - t0
+            scheduled = target > now
+            if scheduled:
+                item = self._wait(target, now)
+                if item is not None:
+                    items.append(item)
+            while not q.empty():
+                items.append(q.get_nowait())
+            t = clock() - t0
+            if t < self._t_last:
+                t = self._t_last
+            if scheduled and w <= t and w == target:
+                late.append(t - w)
+            self.iterations += 1
+
+            if items:
+                for it in items:
+                    if it.__class__ is Frame:
+                        ts = it.timestamp_s
+                        if ts < self._t_last:
+                            ts = self._t_last
+                            it = it._replace(timestamp_s=ts)
+                        if advance is not None and ts > t_adv:
+                            advance(ts)
+                            t_adv = ts
+                        self._t_last = ts
+                        port = ports.get(it.channel)
+                        if port is not None:
+                            for ep in port.endpoints:
+                                ep.on_frame(it)
+                    elif it is _STOP:
+                        self._stopping = True
+                    elif isinstance(it, _Job):
+                        if it.future.set_running_or_notify_cancel():
+                            try:
+                                it.future.set_result(it.fn())
+                            except BaseException as exc:  # noqa: BLE001 - handed to the caller
+                                it.future.set_exception(exc)
+                items.clear()
+                if self._stopping:
+                    break
+
+            if w <= t:
+                if advance is not None and t > t_adv:
+                    advance(t)
+                    t_adv = t
+                self._t_last = t
+                out: list[tuple[Endpoint, list[Frame]]] = []
+                for ep in endpoints:
+                    if ep.next_wakeup_s() <= t:
+                        frames = ep.poll(t)
+                        if frames:
+                            out.append((ep, frames))
+                for ep, frames in out:
+                    for fr in frames:
+                        self._send(ep, fr, t)
+            if t_end is not None and t >= t_end:
+                break
+
+    def _wait(self, deadline: float, now: float) -> Any:
+        """Wait until ``deadline`` (runner time) or the first queued item; returns it or None."""
+        q, clock, t0, spin = self._q, self._clock, self._t0, self.spin_s
+        while True:
+            remaining = deadline - now
+            if remaining <= 0:
+                return None
+            if remaining > spin:
+                try:
+                    return q.get(timeout=min(remaining - spin, self.max_wait_s))
+                except queue.Empty:
+                    if self._stopping:
+                        return None
+            else:
+                while clock() - t0 < deadline:
+                    if not q.empty():
+                        return q.get_nowait()
+                return None
+            now = clock() - t0
+
+    def _send(self, sender: Endpoint, fr: Frame, t: float) -> None:
+        port = self._ports.get(fr.channel)
+        if port is None:
+            self.unknown_channel += 1
+            if fr.channel not in self._unknown_warned:
+                self._unknown_warned.add(fr.channel)
+                log.error("%s sent 0x%03X on bus %r; the runner has %s (frames dropped)", sender.name,
+                          fr.arbitration_id, fr.channel, ", ".join(self._ports))
+            return
+        peers = port.endpoints
+        if len(peers) > 1:
+            local = fr if fr.timestamp_s == t else fr._replace(timestamp_s=t)
+            for ep in peers:
+                if ep is not sender:
+                    ep.on_frame(local)
+                    self.internal_frames += 1
+        msg = can.Message(arbitration_id=fr.arbitration_id, data=fr.data, is_extended_id=False)
+        with port.lock:
+            bus = port.bus
+            if bus is None:
+                port.tx_dropped += 1
+                return
+            try:
+                bus.send(msg, timeout=self.send_timeout_s)
+            except Exception as exc:  # noqa: BLE001 - counted and reported, the loop carries on
+                port.tx_errors += 1
+                port.tx_fail_run += 1
+                port.last_error = f"send: {_describe(exc)}"
+                if port.tx_fail_run == 1:
+                    log.warning("bus %s: send failed: %s", port.name, _describe(exc))
+                if port.tx_fail_run >= self.tx_error_limit and port.factory is not None and not port.reopen_requested:
+                    port.reopen_requested = True
+                    log.warning("bus %s: %d sends failed in a row, reopening", port.name, port.tx_fail_run)
+            else:
+                port.tx_frames += 1
+                port.tx_fail_run = 0
+
+    # -- reader threads --------------------------------------------------------------------------
+    def _reader(self, port: _Port) -> None:
+        clock, t0, put = self._clock, self._t0, self._q.put
+        name = port.name
+        b_init, b_max = self.backoff_s
+        backoff = b_init
+        up_since = clock()
+        timeout = self.recv_timeout_s
+        while not self._stopping:
+            bus = port.bus
+            if bus is None or port.reopen_requested:
+                if bus is not None:
+                    self._take_down(port)
+                    if self._stop_event.wait(backoff):
+                        break
+                    backoff = min(2 * backoff, b_max)
+                if self._reopen(port):
+                    up_since = clock()
+                elif self._stop_event.wait(backoff):
+                    break
+                else:
+                    backoff = min(2 * backoff, b_max)
+                continue
+            try:
+                msg = bus.recv(timeout)
+            except Exception as exc:  # noqa: BLE001 - any transport failure: counted, reopened
+                if self._stopping:
+                    break
+                port.rx_errors += 1
+                port.last_error = f"recv: {_describe(exc)}"
+                if clock() - up_since > b_max:
+                    backoff = b_init  # it had been working for a while: start the backoff afresh
+                if port.state == "open" or not port.warned:
+                    port.warned = True
+                    log.warning("bus %s: receive failed (%s); %s in %.2f s", name, _describe(exc),
+                                "reopening" if port.factory else "retrying", backoff)
+                if port.factory is not None:
+                    self._take_down(port)
+                else:
+                    port.state = "down"
+                if self._stop_event.wait(backoff):
+                    break
+                backoff = min(2 * backoff, b_max)
+                continue
+            if msg is None:
+                continue
+            t = clock() - t0
+            if port.state != "open":
+                port.state = "open"  # a retried bus (no factory) works again
+            if msg.is_error_frame:
+                port.error_frames += 1
+                continue
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd or not msg.is_rx:
+                port.rx_ignored += 1
+                continue
+            port.rx_frames += 1
+            put(Frame(msg.arbitration_id, bytes(msg.data), t, name))
+
+    def _take_down(self, port: _Port) -> None:
+        with port.lock:
+            bus, port.bus = port.bus, None
+            port.state = "down"
+            port.reopen_requested = False
+        if bus is not None:
+            close_bus(bus)
+
+    def _reopen(self, port: _Port) -> bool:
+        if port.factory is None:  # pragma: no cover - a given bus without reopen is never taken down
+            return False
+        try:
+            bus = port.factory()
+        except Exception as exc:  # noqa: BLE001 - counted, retried with backoff
+            port.open_errors += 1
+            port.last_error = f"open: {_describe(exc)}"
+            if not port.warned:
+                port.warned = True
+                log.warning("bus %s: reopen failed: %s", port.name, _describe(exc))
+            else:
+                log.debug("bus %s: reopen failed: %s", port.name, _describe(exc))
+            return False
+        if self._stopping:
+            close_bus(bus)
+            return False
+        with port.lock:
+            port.bus = bus
+            port.state = "open"
+            port.reopen_requested = False
+            port.tx_fail_run = 0
+            port.reopens += 1
+            port.info = str(getattr(bus, "channel_info", ""))
+        port.warned = False
+        log.info("bus %s reopened (%s)", port.name, port.info)
+        return True
