@@ -19,8 +19,17 @@ from typing import Any
 __all__ = ["best_of", "machine", "Traffic", "bus_traffic", "random_value", "print_table"]
 
 
+_clock = time.perf_counter
+
+
+def use_cpu_time(on: bool = True) -> None:
+    """Time with this process's CPU time instead of the wall clock (ignores time descheduled)."""
+    global _clock
+    _clock = time.process_time if on else time.perf_counter
+
+
 def best_of(fn: Callable[[], Any], repeats: int = 15, min_time_s: float = 0.0) -> float:
-    """Fastest wall time of ``fn()`` over ``repeats`` runs (GC off while timing)."""
+    """Fastest time of ``fn()`` over ``repeats`` runs (GC off while timing)."""
     best = math.inf
     was = gc.isenabled()
     gc.disable()
@@ -28,9 +37,9 @@ def best_of(fn: Callable[[], Any], repeats: int = 15, min_time_s: float = 0.0) -
         t_end = time.perf_counter() + min_time_s
         n = 0
         while n < repeats or time.perf_counter() < t_end:
-            t0 = time.perf_counter()
+            t0 = _clock()
             fn()
-            dt = time.perf_counter() - t0
+            dt = _clock() - t0
             best = min(best, dt)
             n += 1
     finally:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _util import best_of, bus_traffic, machine, print_table  # noqa: E402
+from _util import best_of, bus_traffic, machine, print_table, use_cpu_time  # noqa: E402
 
 TARGETS = {"decode": (1.5e6, 3.0), "encode": (1.0e6, 6.0)}
 
@@ -37,7 +37,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=16.0, help="seconds of bus traffic in the stream (default 16)")
     ap.add_argument("--repeats", type=int, default=15, help="passes per measurement; the best is kept (default 15)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                    help="wall: perf_counter (default); cpu: this process's CPU time (ignores time descheduled)")
     args = ap.parse_args(argv)
+    use_cpu_time(args.clock == "cpu")
 
     from ammr.protocol.codec import Codec
 
@@ -86,17 +89,18 @@ def main(argv: list[str] | None = None) -> int:
         for i, s in ct_jobs:
             encode(i, s, strict=True)
 
+    # Rounds interleave the measurements, so a busy spell of the machine hits all of them; each
+    # figure is the best pass over all rounds. cantools passes are 3-10x longer: fewer per round.
     r = args.repeats
-    slow = max(3, r // 3)  # cantools passes are ~10x longer; fewer of them suffice
-    t_loop = best_of(loop_only, r)
-    t_dec = best_of(ours_decode, r)
-    t_ct_dec = best_of(ct_decode, slow)
-    t_enc = best_of(ours_encode, r)
-    t_ct_enc = best_of(ct_encode, slow)
-    t_dec2 = best_of(ours_decoder, r)
-    # Second round of ours after cantools, in case the machine got busier in between.
-    t_dec = min(t_dec, best_of(ours_decode, r))
-    t_enc = min(t_enc, best_of(ours_encode, r))
+    rounds = 3
+    per_round, slow = max(1, r // rounds), max(1, r // (2 * rounds))
+    jobs = {"loop": (loop_only, per_round), "dec": (ours_decode, per_round), "dec2": (ours_decoder, per_round),
+            "ct_dec": (ct_decode, slow), "enc": (ours_encode, per_round), "ct_enc": (ct_encode, slow)}
+    best = {k: float("inf") for k in jobs}
+    for _ in range(rounds):
+        for k, (fn, n_rep) in jobs.items():
+            best[k] = min(best[k], best_of(fn, n_rep))
+    t_loop, t_dec, t_dec2, t_ct_dec, t_enc, t_ct_enc = (best[k] for k in ("loop", "dec", "dec2", "ct_dec", "enc", "ct_enc"))
     # The stream replays continuously: no E2E rejection may have happened during timing.
     bad = {name: (c.repeated, c.wrong_sequence, c.sync, c.crc_errors) for name, c in rx.checkers.items()
            if c.repeated or c.wrong_sequence or c.sync or c.crc_errors}
@@ -113,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     n_e2e = sum(1 for i, _, _ in frames if tx.spec.by_id[i].has_e2e)
     print(f"protocol codec benchmark, {datetime.date.today().isoformat()}, {machine()}")
     print(f"stream: {n} frames = {args.seconds:g} s of bus traffic at nominal rates ({traffic.rate_hz:.0f} frames/s), "
-          f"{len(tx.spec.by_id)} IDs, {n_e2e / n:.0%} E2E-protected; best of {r} passes "
-          f"({slow} for cantools)")
+          f"{len(tx.spec.by_id)} IDs, {n_e2e / n:.0%} E2E-protected")
+    print(f"timing: {args.clock} clock, best of {rounds * per_round} passes ({rounds * slow} for cantools) "
+          f"in {rounds} interleaved rounds")
     print()
     rows = [("measurement", "ns/frame", "frames/s", "vs cantools", "target")]
     rows.append(("decode  Codec.decode (typed, E2E checked)", f"{t_dec / n * 1e9:.0f}", f"{fps(t_dec) / 1e6:.2f} M",

@@ -117,12 +117,17 @@ def _builder(cls: type) -> type | None:
 
 
 class _Field:
-    """One struct field of a frame's payload: a signal, a byte shared by sub-byte signals, or padding."""
+    """One struct field of a frame's payload.
 
-    __slots__ = ("offset", "code", "name", "signal")
+    ``role``: ``sig`` (a byte-aligned signal), ``lo``/``hi`` (the two 16-bit halves of a 32-bit
+    signal of an E2E frame, so the CRC tables take them without shifts), ``byte`` (a byte shared
+    by sub-byte signals) or ``pad`` (an unused byte or pair an E2E CRC still covers).
+    """
 
-    def __init__(self, offset: int, code: str, name: str, signal: SignalSpec | None) -> None:
-        self.offset, self.code, self.name, self.signal = offset, code, name, signal
+    __slots__ = ("offset", "code", "name", "signal", "role")
+
+    def __init__(self, offset: int, code: str, name: str, signal: SignalSpec | None, role: str) -> None:
+        self.offset, self.code, self.name, self.signal, self.role = offset, code, name, signal, role
 
     @property
     def size(self) -> int:
@@ -130,7 +135,11 @@ class _Field:
 
 
 class _FrameCompiler:
-    """Writes the decode and encode functions of one frame as Python source."""
+    """Writes the decode and encode functions of one frame as Python source.
+
+    The generated code favours what CPython 3.11 runs fastest: tuple lookups and int ``+``/``*``
+    (specialised bytecodes) over shifts and masks (generic ones), one struct call per frame.
+    """
 
     def __init__(self, frame: FrameSpec, modulus: int) -> None:
         self.f = frame
@@ -154,35 +163,44 @@ class _FrameCompiler:
         self.byte_sigs = [s for s in sigs if not _aligned(s) and _in_one_byte(s)]
         self.int_path = any(not _aligned(s) and not _in_one_byte(s) for s in sigs)
         self.fields: list[_Field] = []
+        self.tables: dict[str, tuple[str, int]] = {}   # CRC table global -> ("byte"|"pair", position)
+        self.extract_tables: dict[str, tuple[int, ...]] = {}  # sub-byte signal global -> raw by byte value
         if self.int_path:
             self.fmt = "<Q" if frame.dlc == 8 else None
-        else:
-            starts = {s.start // 8: s for s in sigs if _aligned(s)}
-            byte_pos = {s.start // 8 for s in self.byte_sigs}
-            fmt, pad, pos = "<", 0, 0
-            while pos < frame.dlc:
-                if pos in starts or pos in byte_pos or self.e2e:
-                    if pad:
-                        fmt += f"{pad}x"
-                        pad = 0
-                    if pos in starts:
-                        s = starts[pos]
-                        fld = _Field(pos, _STRUCT_CODES[(s.length, s.signed)], f"r_{s.name}", s)
-                    elif pos in byte_pos:  # a byte of sub-byte signals
-                        fld = _Field(pos, "B", f"b{pos}", None)
-                    else:  # E2E: the CRC covers unused bytes too; take them in pairs where possible
-                        pair = pos + 1 < frame.dlc and not ({pos + 1} & (set(starts) | byte_pos))
-                        fld = _Field(pos, "H" if pair else "B", f"p{pos}", None)
+            return
+        starts = {s.start // 8: s for s in sigs if _aligned(s)}
+        byte_pos = {s.start // 8 for s in self.byte_sigs}
+        used = set(starts) | byte_pos
+        for p, s in starts.items():
+            used.update(range(p, p + s.length // 8))
+        fmt, pad, pos = "<", 0, 0
+        while pos < frame.dlc:
+            if pos in starts or pos in byte_pos or self.e2e:
+                if pad:
+                    fmt += f"{pad}x"
+                    pad = 0
+                if pos in starts:
+                    s = starts[pos]
+                    if self.e2e and s.length == 32:
+                        new = [_Field(pos, "H", f"l_{s.name}", s, "lo"),
+                               _Field(pos + 2, "h" if s.signed else "H", f"h_{s.name}", s, "hi")]
+                    else:
+                        new = [_Field(pos, _STRUCT_CODES[(s.length, s.signed)], f"r_{s.name}", s, "sig")]
+                elif pos in byte_pos:
+                    new = [_Field(pos, "B", f"b{pos}", None, "byte")]
+                else:  # E2E: the CRC covers unused bytes too; take them in pairs where possible
+                    pair = pos + 1 < frame.dlc and pos + 1 not in used
+                    new = [_Field(pos, "H" if pair else "B", f"p{pos}", None, "pad")]
+                for fld in new:
                     self.fields.append(fld)
                     fmt += fld.code
                     pos += fld.size
-                else:
-                    pad += 1
-                    pos += 1
-            if pad:
-                fmt += f"{pad}x"
-            self.fmt = fmt
-        self.tables: dict[str, tuple[str, int]] = {}  # global name -> ("byte"|"pair", position)
+            else:
+                pad += 1
+                pos += 1
+        if pad:
+            fmt += f"{pad}x"
+        self.fmt = fmt
 
     # -- helpers --------------------------------------------------------------------------
     def _table(self, kind: str, pos: int) -> str:
@@ -190,26 +208,26 @@ class _FrameCompiler:
         self.tables[name] = (kind, pos)
         return name
 
-    def _crc_terms_struct(self) -> list[str]:
-        """XOR terms of the CRC contributions of every field after byte 0, by raw field value."""
+    def _crc_expr_struct(self, with_pads: bool) -> str:
+        """The E2E CRC of the unpacked (or about to be packed) fields; ``_B1K`` has K folded in."""
         terms = []
         for fld in self.fields:
-            if fld.offset == 0:
+            if fld.offset == 0 or (fld.role == "pad" and not with_pads):
                 continue
             n, p = fld.name, fld.offset
-            if fld.size == 1:
+            if p == 1:
+                terms.append(f"_B1K[{n}]")  # byte 1 always holds the counter: a byte field
+            elif fld.size == 1:
                 terms.append(f"{self._table('byte', p)}[{n}]")
             elif fld.size == 2:
                 terms.append(f"{self._table('pair', p)}[{n}]")
-            elif fld.size == 4:
-                terms.append(f"{self._table('pair', p)}[{n} & 0xFFFF] ^ {self._table('pair', p + 2)}[{n} >> 16]")
-            else:  # pragma: no cover - an 8-byte field cannot share an E2E frame with the CRC byte
+            else:  # pragma: no cover - 32-bit signals are split, 64-bit ones cannot share a frame with the CRC
                 raise SpecError(f"{self.where}: no E2E CRC for an {fld.size}-byte field")
-        return terms
+        return " ^ ".join(terms)
 
-    def _crc_terms_raw(self) -> list[str]:
-        return [f"{self._table('pair', 1)}[(raw >> 8) & 0xFFFF]", f"{self._table('pair', 3)}[(raw >> 24) & 0xFFFF]",
-                f"{self._table('pair', 5)}[(raw >> 40) & 0xFFFF]", f"{self._table('byte', 7)}[raw >> 56]"]
+    def _crc_expr_raw(self) -> str:
+        return (f"_K ^ {self._table('pair', 1)}[(raw >> 8) & 0xFFFF] ^ {self._table('pair', 3)}[(raw >> 24) & 0xFFFF]"
+                f" ^ {self._table('pair', 5)}[(raw >> 40) & 0xFFFF] ^ {self._table('byte', 7)}[raw >> 56]")
 
     @staticmethod
     def _sign(expr: str, s: SignalSpec) -> str:
@@ -219,17 +237,22 @@ class _FrameCompiler:
         return f"(({expr} ^ {half:#x}) - {half:#x})"
 
     def _extract(self, s: SignalSpec) -> str:
-        """Expression of the raw value of ``s`` from the unpacked fields (or ``raw``)."""
+        """Expression of the raw value of a signal that is not a struct field of its own."""
         mask = (1 << s.length) - 1
         if self.int_path:
             shifted = f"(raw >> {s.start})" if s.start else "raw"
             expr = shifted if s.start + s.length == 64 else f"({shifted} & {mask:#x})"
             return self._sign(expr, s)
         byte, shift = s.start // 8, s.start % 8
-        expr = f"(b{byte} >> {shift})" if shift else f"b{byte}"
-        if shift + s.length < 8:
-            expr = f"({expr} & {mask:#x})"
-        return self._sign(expr, s)
+        half = 1 << (s.length - 1)
+
+        def raw(b: int) -> int:
+            r = (b >> shift) & mask
+            return r - (r & half) * 2 if s.signed else r
+
+        name = f"_X_{s.name}"
+        self.extract_tables[name] = tuple(raw(b) for b in range(256))
+        return f"{name}[b{byte}]"
 
     def _physical(self, s: SignalSpec) -> str:
         if s.choices:
@@ -241,6 +264,10 @@ class _FrameCompiler:
             expr += f" + {_f(s.offset)}"
         return expr
 
+    @staticmethod
+    def _choice_list(s: SignalSpec) -> bool:
+        return not s.signed and s.length <= _LIST_CHOICE_BITS
+
     # -- decode ---------------------------------------------------------------------------
     def decode_source(self, builder: bool, checker: E2EChecker | None) -> str:
         f = self.f
@@ -249,24 +276,29 @@ class _FrameCompiler:
             L += [f"    if len(data) != {f.dlc}:", "        raise _bad_data(data)",
                   "    raw = _from_bytes(data, 'little')"]
         else:
-            lhs = "raw," if self.int_path else ", ".join(fld.name for fld in self.fields) + ("," if len(self.fields) == 1 else "")
-            L += ["    try:", f"        {lhs} = _unpack(data)", "    except _UnpackErrors:", "        raise _bad_data(data) from None"]
+            names = ["raw"] if self.int_path else [fld.name for fld in self.fields]
+            lhs = ", ".join(names) + ("," if len(names) == 1 else "")
+            L += ["    try:", f"        {lhs} = _unpack(data)", "    except _UnpackErrors:",
+                  "        raise _bad_data(data) from None"]
         if self.int_path:
             for s in f.signals:
                 L.append(f"    r_{s.name} = {self._extract(s)}")
-        else:
-            for s in self.byte_sigs:
-                L.append(f"    r_{s.name} = {self._extract(s)}")
         if self.e2e:
-            terms = self._crc_terms_raw() if self.int_path else self._crc_terms_struct()
-            L += [f"    if r_crc ^ _K ^ {' ^ '.join(terms)}:", "        raise _crc_fail(data)"]
+            crc = self._crc_expr_raw() if self.int_path else self._crc_expr_struct(with_pads=True)
+            L += [f"    if r_crc != {crc}:", "        raise _crc_fail(data)"]
+        if not self.int_path:
+            for s in self.byte_sigs:
+                if s.name != "crc":
+                    L.append(f"    r_{s.name} = {self._extract(s)}")
+            for fld in self.fields:
+                if fld.role == "hi":
+                    s = fld.signal
+                    L.append(f"    r_{s.name} = h_{s.name} * 65536 + l_{s.name}")  # type: ignore[union-attr]
         for s in self.payload:
             if s.choices:
-                if self._choice_list(s):
-                    L += [f"    e_{s.name} = _E_{s.name}[r_{s.name}]", f"    if e_{s.name} is None:"]
-                else:
-                    L += [f"    e_{s.name} = _E_{s.name}.get(r_{s.name})", f"    if e_{s.name} is None:"]
-                L.append(f"        raise _bad_choice('{s.name}', r_{s.name})")
+                lookup = f"_E_{s.name}[r_{s.name}]" if self._choice_list(s) else f"_E_{s.name}.get(r_{s.name})"
+                L += [f"    e_{s.name} = {lookup}", f"    if e_{s.name} is None:",
+                      f"        raise _bad_choice('{s.name}', r_{s.name})"]
         if self.e2e:
             assert checker is not None
             L.append("    c = _chk")
@@ -282,10 +314,6 @@ class _FrameCompiler:
             L += [f"    _set_{name}(o, {expr})" for name, expr in values]
         L.append("    return o")
         return "\n".join(L) + "\n"
-
-    @staticmethod
-    def _choice_list(s: SignalSpec) -> bool:
-        return not s.signed and s.length <= _LIST_CHOICE_BITS
 
     # -- encode ---------------------------------------------------------------------------
     def encode_source(self) -> str:
@@ -327,37 +355,35 @@ class _FrameCompiler:
             for s in f.signals:
                 if s.name == "crc" and self.e2e:
                     continue
-                term = f"({'r_' + s.name} & {(1 << s.length) - 1:#x})" if _needs_mask(s) else f"r_{s.name}"
+                term = f"(r_{s.name} & {(1 << s.length) - 1:#x})" if _needs_mask(s) else f"r_{s.name}"
                 parts.append(f"{term} << {s.start}" if s.start else term)
             L.append("    raw = " + " | ".join(parts or ["0"]))
             if self.e2e:
-                L.append(f"    raw |= _K ^ {' ^ '.join(self._crc_terms_raw())}")
+                L.append(f"    raw |= {self._crc_expr_raw()}")
             if self.fmt is not None:
                 L.append(f"    return {f.frame_id}, _pack(raw)")
             else:
                 L.append(f"    return {f.frame_id}, raw.to_bytes({f.dlc}, 'little')")
             return "\n".join(L) + "\n"
         for fld in self.fields:
-            if fld.name.startswith("b"):
-                terms = []
-                for s in self.byte_sigs:
-                    if s.start // 8 == fld.offset:
-                        shift = s.start % 8
+            if fld.role == "byte":
+                subs = [s for s in self.byte_sigs if s.start // 8 == fld.offset]
+                if any(_needs_mask(s) for s in subs):
+                    terms = []
+                    for s in subs:
                         t = f"(r_{s.name} & {(1 << s.length) - 1:#x})" if _needs_mask(s) else f"r_{s.name}"
-                        terms.append(f"{t} << {shift}" if shift else t)
-                L.append(f"    {fld.name} = {' | '.join(terms)}")
-        args = []
-        for fld in self.fields:
-            if fld.name.startswith("p"):
-                args.append("0")
-            elif fld.name == "r_crc" and self.e2e:
-                args.append("r_crc")
-            else:
-                args.append(fld.name)
+                        terms.append(f"{t} << {s.start % 8}" if s.start % 8 else t)
+                    L.append(f"    {fld.name} = {' | '.join(terms)}")
+                else:  # in-range unsigned values do not overlap: + and * are exact (and faster)
+                    terms = [f"r_{s.name} * {1 << (s.start % 8)}" if s.start % 8 else f"r_{s.name}" for s in subs]
+                    L.append(f"    {fld.name} = {' + '.join(terms)}")
+            elif fld.role == "hi":
+                n = fld.signal.name  # type: ignore[union-attr]
+                L.append(f"    l_{n} = r_{n} & 0xFFFF")
+                L.append(f"    h_{n} = r_{n} >> 16")
         if self.e2e:
-            terms = [t for fld, t in zip([x for x in self.fields if x.offset], self._crc_terms_struct())
-                     if not fld.name.startswith("p")]
-            L.append(f"    r_crc = _K ^ {' ^ '.join(terms)}")
+            L.append(f"    r_crc = {self._crc_expr_struct(with_pads=False)}")
+        args = ["0" if fld.role == "pad" else fld.name for fld in self.fields]
         L.append(f"    return {f.frame_id}, _pack({', '.join(args)})")
         return "\n".join(L) + "\n"
 
@@ -551,6 +577,9 @@ class Codec:
         src = comp.decode_source(builder is not None, checker) + "\n" + comp.encode_source()
         for name, (kind, pos) in comp.tables.items():  # the CRC tables the generated code refers to
             ns[name] = fast.byte(pos) if kind == "byte" else fast.pair(pos)
+        ns.update(comp.extract_tables)
+        if frame.has_e2e:
+            ns["_B1K"] = tuple(ns["_K"] ^ v for v in fast.byte(1))
         self._sources[frame.name] = src
         exec(compile(src, f"<ammr codec {frame.name}>", "exec"), ns)
         self._dec[frame.frame_id] = ns[f"dec_{frame.name}"]
