@@ -1,0 +1,87 @@
+"""pytest plugin of the HIL suites: picks the target the suites run against.
+
+``--hil-target`` (or ``AMMR_HIL_TARGET``):
+
+- ``lockstep`` (default): the emulated plant on simulated buses, simulated clock. CI runs this.
+- ``virtual``: the emulated plant in-process on python-can's ``virtual`` interface, real time.
+- ``INTERFACE:CHANNEL`` (e.g. ``socketcan:can0``, ``remote:ws://127.0.0.1:54701/``): the
+  bridge alone on that python-can bus, against real boards on the bench (or a plant in another
+  process). Suites that need ground truth or fault injection skip there, saying why.
+
+Markers: ``truth`` (needs the plant's ground truth), ``faults`` (needs fault injection),
+``lockstep_only`` (relies on simulated time).
+
+Loaded through the ``pytest11`` entry point, so ``pytest --pyargs ammr.hil_tests`` works from an
+installed package on the bench.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from ammr.hil_tests.rig import LockstepRig, Rig
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("ammr-hil")
+    group.addoption("--hil-target", default=os.environ.get("AMMR_HIL_TARGET", "lockstep"),
+                    help="lockstep (default), virtual, or INTERFACE:CHANNEL of a python-can bus with real boards")
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    for line in ("truth: needs the emulated plant's ground truth",
+                 "faults: needs fault injection (emulated plant)",
+                 "lockstep_only: relies on the simulated clock"):
+        config.addinivalue_line("markers", line)
+
+
+def make_rig(target: str, **kwargs) -> Rig:
+    if target == "lockstep":
+        return LockstepRig(**kwargs)
+    from ammr.hil_tests.realtime_rig import RealtimeRig
+
+    if target == "virtual":
+        return RealtimeRig.with_plant(**kwargs)
+    interface, sep, channel = target.partition(":")
+    if not sep or not interface or not channel:
+        raise pytest.UsageError(f"--hil-target {target!r}: use lockstep, virtual or INTERFACE:CHANNEL")
+    return RealtimeRig.on_bus(interface, channel, **kwargs)
+
+
+@pytest.fixture
+def hil_target(request: pytest.FixtureRequest) -> str:
+    return request.config.getoption("--hil-target")
+
+
+@pytest.fixture
+def rig_factory(request: pytest.FixtureRequest, hil_target: str):
+    """``rig_factory(**kwargs)`` -> a started-to-boot Rig for the chosen target (closed after the test)."""
+    made: list[Rig] = []
+
+    def factory(**kwargs) -> Rig:
+        node = request.node
+        if node.get_closest_marker("lockstep_only") and hil_target != "lockstep":
+            pytest.skip(f"relies on the simulated clock; target is {hil_target}")
+        r = make_rig(hil_target, **kwargs)
+        if node.get_closest_marker("truth") and not r.has_truth:
+            r.close()
+            pytest.skip(f"needs the plant's ground truth; target {hil_target} has real boards")
+        if node.get_closest_marker("faults") and not r.has_faults:
+            r.close()
+            pytest.skip(f"needs fault injection; target {hil_target} has none")
+        made.append(r)
+        return r
+
+    yield factory
+    for r in made:
+        r.close()
+
+
+@pytest.fixture
+def rig(rig_factory) -> Rig:
+    """A rig for the chosen target, boards booted and enabled."""
+    r = rig_factory()
+    r.start()
+    return r
