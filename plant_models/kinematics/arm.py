@@ -701,8 +701,9 @@ class ArmKinematics:
         R2 = p5x * p5x + p5y * p5y
         R = sqrt(R2)
         sh = R - absD
-        if sh < -tol_m:
-            return out, -sh, 0
+        # out of reach at the shoulder: the wrist centre is inside the cylinder R < |D|. The rest
+        # is still evaluated (at the nearest q1, on the cylinder) to tell how far out of reach.
+        es = -sh if sh < -tol_m else 0.0
         eD = e1 * D
         if sh > tol_m:
             k = sqrt(sh * (R + absD))
@@ -772,13 +773,13 @@ class ArmKinematics:
                 # 4. the planar 2-link part: q3, q2, then q4
                 r2 = qx * qx + qy * qy
                 r = sqrt(r2)
-                if r > rmax + tol_m:
-                    if r - rmax < excess:
-                        excess = r - rmax
-                    continue
-                if r < rmin - tol_m:
-                    if rmin - r < excess:
-                        excess = rmin - r
+                if r > rmax + tol_m or r < rmin - tol_m or es:
+                    # how far out of reach: the planar miss (in the arm plane) and the shoulder
+                    # miss (along z1, normal to it) are orthogonal
+                    ep = r - rmax if r > rmax + tol_m else (rmin - r if r < rmin - tol_m else 0.0)
+                    v = sqrt(ep * ep + es * es)
+                    if v < excess:
+                        excess = v
                     continue
                 c3 = (r2 - a2a3sq) * inv2a2a3
                 phi = atan2(qy, qx)
@@ -815,7 +816,8 @@ class ArmKinematics:
         if rejected and not math.isfinite(excess):
             raise KinematicsError(f"all {rejected} IK candidates failed FK verification (verify_tol = "
                                   f"{self.verify_tol:g}); the pose is numerically degenerate", field="T_base_tool")
-        raise UnreachableError(f"the pose is out of the arm's reach by {excess:.6g} m", distance_m=excess,
+        raise UnreachableError(f"T_base_tool is out of the arm's reach by {excess:.6g} m (the target position "
+                               "would have to move that far, orientation fixed)", distance_m=excess,
                                field="T_base_tool")
 
     def ik(self, T_base_tool, *, q_ref_rad=None, check: bool = True) -> IKResult:
@@ -825,10 +827,14 @@ class ArmKinematics:
         from here (default zeros) and the solution is flagged. ``check``: validate that the
         rotation is orthonormal (finiteness is always checked).
 
-        Raises :class:`UnreachableError` (with ``distance_m``) if no solution exists; the
-        distance is, over the solution branches, the smallest amount by which the wrist centre
-        (shoulder condition) or the frame-4 origin (the planar 2-link reach) misses its
-        reachable set, i.e. how far the target position is out of reach for its orientation.
+        Raises :class:`UnreachableError` if no solution exists. Its ``distance_m`` is how far
+        the target *position* is out of reach for its orientation: over the solution branches,
+        the smallest ``hypot(e_shoulder, e_planar)``, where ``e_shoulder`` is how far the wrist
+        centre is inside the shoulder cylinder ``R < |D|`` (a miss along z1) and ``e_planar`` how
+        far frame 4's origin is outside the 2-link annulus ``||a2|-|a3|| <= r <= |a2|+|a3|`` (a
+        miss in the arm plane, evaluated at the nearest q1). The two are orthogonal, so this is
+        the length of the translation that fixes both for that branch; it is exact when one
+        of them is zero and a close estimate otherwise.
         """
         self._require_ik()
         F = self._flange_pose(T_base_tool, check)
@@ -921,6 +927,7 @@ class ArmKinematics:
         s1 = ay * kk + ax * eD
         sh_two = sh > tol_m
         sh_ok = sh >= -tol_m
+        es = np.maximum(-sh, 0.0) * ~sh_ok     # shoulder miss (m), evaluated at the nearest q1
         f1 = np.zeros(n, dtype=np.uint8)
         ok1 = np.empty((2, n), dtype=bool)
         ok1[0] = sh_ok
@@ -1046,6 +1053,9 @@ class ArmKinematics:
         valid_out[:] = ok8.T
         flags_out[:] = np.where(ok, f3[:, :, None], 0).reshape(8, n).T
         resid_out[:] = np.where(ok8, err.reshape(8, n), np.nan).T
-        miss = np.where(ok5, np.maximum(np.maximum(far, near), 0.0), np.inf).reshape(4, n).min(axis=0)
-        excess_out[:] = np.where(ok8.any(axis=0), 0.0, np.where(sh_ok, miss, -sh))
+        ev1 = np.stack([np.ones(n, dtype=bool), sh_two])               # evaluated q1 roots
+        ev5 = np.stack([ev1, ev1 & w_two], axis=1)
+        ep = np.maximum(np.maximum(far, near), 0.0)
+        miss = np.where(ev5, np.sqrt(ep * ep + es * es), np.inf).reshape(4, n).min(axis=0)
+        excess_out[:] = np.where(ok8.any(axis=0), 0.0, miss)
 
