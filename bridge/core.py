@@ -540,6 +540,16 @@ class BridgeCore:
                 self._event(t, "twist_timeout", f"no twist for {t - self._twist_req_t:.3f} s")
             req = self._twist_req = (0.0, 0.0, 0.0)
             flags |= SafetyFlag.TWIST_TIMEOUT
+        # Wheel limit first, on the request: scale the whole twist (not single wheels) so the
+        # robot keeps its direction of travel. The feasible twists form a convex set, so the
+        # ramp below (a step toward a feasible target from a feasible command) stays feasible.
+        limit = self.spec.wheel_limits.speed_max_rad_s
+        w_req = self.mecanum.wheel_matrix @ np.array(req)
+        wmax = float(np.max(np.abs(w_req)))
+        if wmax > limit:
+            k = limit / wmax
+            req = (req[0] * k, req[1] * k, req[2] * k)
+            flags |= SafetyFlag.WHEEL_LIMITED
         # Acceleration ramp: linear (vector) and angular.
         vx0, vy0, wz0 = self._twist_cmd
         dvx, dvy, dwz = req[0] - vx0, req[1] - vy0, req[2] - wz0
@@ -554,14 +564,8 @@ class BridgeCore:
             flags |= SafetyFlag.TWIST_ACCEL_LIMITED
         cmd = (vx0 + dvx, vy0 + dvy, wz0 + dwz)
         w = self.mecanum.wheel_matrix @ np.array(cmd)
-        wmax = float(np.max(np.abs(w)))
-        limit = self.spec.wheel_limits.speed_max_rad_s
-        if wmax > limit:
-            # Scale the twist, not single wheels: the robot keeps its direction of travel.
-            k = limit / wmax
-            cmd = (cmd[0] * k, cmd[1] * k, cmd[2] * k)
-            w = w * k
-            flags |= SafetyFlag.WHEEL_LIMITED
+        if float(np.max(np.abs(w))) > limit:  # rounding at the boundary only
+            w = np.clip(w, -limit, limit)
         self._flags = flags
         self._twist_cmd = cmd
         self._wheel_cmd = tuple(float(x) for x in w)  # type: ignore[assignment]

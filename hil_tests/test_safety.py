@@ -1,0 +1,104 @@
+"""Safety end to end: input timeout, e-stop latch, bad input, node loss and E2E rejects.
+Every deadline is the spec's (behaviour.toml); the margins are one period of the frame that
+carries the reaction."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from ammr.bridge.state import SafetyFlag
+from ammr.errors import InputError
+from ammr.protocol.messages import DriveMode, NodeState, WheelFault
+
+
+def wheel_speeds(msg):
+    return (msg.speed_fl_rad_s, msg.speed_fr_rad_s, msg.speed_rr_rad_s, msg.speed_rl_rad_s)
+
+
+def test_twist_timeout_zeroes_the_command_and_a_fresh_twist_resumes(rig):
+    spec = rig.spec
+    rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.0)
+    t_set = rig.t_s
+    t_zero, _ = rig.expect("WheelCommand", where=lambda m: max(map(abs, wheel_speeds(m))) == 0.0
+                           and rig.t_s > t_set + 0.1, timeout_s=2.0)
+    timeout = spec.base_limits.twist_timeout_s
+    # After the timeout the ramp brings the twist to zero at [limits.base] accel_max_m_s2.
+    ramp = 0.5 / spec.base_limits.accel_max_m_s2
+    period = spec.frame("WheelCommand").period_s
+    assert timeout <= t_zero - t_set <= timeout + ramp + 2 * period
+    assert rig.bridge.flags & SafetyFlag.TWIST_TIMEOUT
+    rig.command(rig.bridge.set_twist, 0.2, 0.0, 0.0)
+    rig.expect("WheelCommand", where=lambda m: m.speed_fl_rad_s > 0.1, timeout_s=1.0)
+    assert not rig.bridge.flags & SafetyFlag.TWIST_TIMEOUT
+
+
+def test_bad_api_input_is_refused_with_the_field_and_value(rig):
+    lim = rig.spec.base_limits
+    with pytest.raises(InputError, match="vx_m_s = nan"):
+        rig.command(rig.bridge.set_twist, math.nan, 0.0, 0.0)
+    with pytest.raises(InputError, match=r"wz_rad_s = .* beyond its limit"):
+        rig.command(rig.bridge.set_twist, 0.0, 0.0, lim.wz_max_rad_s * 2)
+    with pytest.raises(InputError, match=r"q3\) = 9\.0 is outside the joint limits"):
+        rig.command(rig.bridge.set_joint_targets, [0, 0, 9.0, 0, 0, 0])
+    with pytest.raises(InputError, match="frame"):
+        rig.command(rig.bridge.set_twist, 0.1, 0.0, 0.0, frame="map")
+    # Nothing bad got in: the bridge keeps commanding a finite twist.
+    rig.run_for(0.1)
+    assert all(math.isfinite(x) for x in rig.bridge.state().base.twist_commanded)
+
+
+@pytest.mark.truth
+def test_estop_is_latched_until_cleared_and_the_robot_stops(rig):
+    spec = rig.spec
+    drive_s = 0.0
+    while drive_s < 1.0:
+        rig.command(rig.bridge.set_twist, 0.8, 0.0, 0.0)
+        rig.run_for(0.05)
+        drive_s += 0.05
+    rig.command(rig.bridge.estop)
+    t_stop = rig.t_s
+    w0 = max(map(abs, rig.world.wheels.speed_rad_s))
+    # The boards ramp their setpoints to zero at [limits.wheels] stop_decel_rad_s2; the drive
+    # loop follows with its time constant tau (robot.toml [base.drive]): allow 8 tau for the tail.
+    ramp = w0 / spec.wheel_limits.stop_decel_rad_s2
+    budget = ramp + 8 * spec.robot.drive.time_constant_s + 0.02
+    rig.wait_for(lambda: max(map(abs, rig.world.wheels.speed_rad_s)) < 1e-2, budget, "wheels stopped")
+    assert rig.t_s - t_stop >= ramp - 0.02  # and not abruptly: the ramp is respected
+    t, status = rig.expect("WheelStatus", where=lambda m: m.drive_mode == DriveMode.ESTOP, timeout_s=0.3)
+    assert status.faults & WheelFault.ESTOP
+    # Latched: twists are ignored, enable is refused, no wheel commands go out.
+    n_cmd = len(rig.frames_of("WheelCommand"))
+    rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.0)
+    with pytest.raises(InputError, match="e-stop is latched"):
+        rig.command(rig.bridge.enable)
+    rig.run_for(0.5)
+    assert len(rig.frames_of("WheelCommand")) == n_cmd
+    assert max(map(abs, rig.world.wheels.speed_rad_s)) < 1e-3
+    # Release: disable, FaultClear(clear_estop), then a new enable.
+    rig.command(rig.bridge.clear_estop)
+    rig.expect("WheelStatus", where=lambda m: m.drive_mode == DriveMode.DISABLED and not m.faults & WheelFault.ESTOP,
+               timeout_s=0.5)
+    rig.command(rig.bridge.enable)
+    rig.wait_for(lambda: rig.bridge.state().nodes["wheel"].state == NodeState.OPERATIONAL, 0.5, "wheel operational")
+    for _ in range(10):
+        rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.0)
+        rig.run_for(0.05)
+    assert rig.world.base.vx_m_s > 0.1
+
+
+def test_wheel_limit_scales_the_twist_and_keeps_its_direction(rig):
+    lim = rig.spec.base_limits
+    # Full vx, vy and wz at once need more than [limits.wheels] speed_max_rad_s on some wheel.
+    for _ in range(60):
+        rig.command(rig.bridge.set_twist, lim.vx_max_m_s, lim.vy_max_m_s, lim.wz_max_rad_s)
+        rig.run_for(0.05)
+    st = rig.bridge.state()
+    assert st.flags & SafetyFlag.WHEEL_LIMITED
+    w = st.base.wheel_commanded_rad_s
+    assert max(map(abs, w)) == pytest.approx(rig.spec.wheel_limits.speed_max_rad_s, rel=1e-6)
+    vx, vy, wz = st.base.twist_commanded
+    assert vx / lim.vx_max_m_s == pytest.approx(vy / lim.vy_max_m_s) == pytest.approx(wz / lim.wz_max_rad_s)
+    # The board never had to clamp: what the bridge sends is within the firmware's limit.
+    assert not rig.bridge.state().nodes["wheel"].faults & WheelFault.SPEED_CLAMPED
