@@ -6,12 +6,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ammr.firmware_spec.spec import Spec
 from ammr.plant_models.firmware.arm import ArmBoard
 from ammr.plant_models.firmware.base import FirmwareNode
 from ammr.plant_models.firmware.sensor import SensorBoard
 from ammr.plant_models.firmware.wheel import WheelBoard
 from ammr.plant_models.physics.drive import DriveModel
+from ammr.plant_models.physics.radiation import RadiationField
 from ammr.plant_models.physics.world import World
 
 __all__ = ["RobotPlant"]
@@ -19,7 +22,7 @@ __all__ = ["RobotPlant"]
 
 class RobotPlant:
     def __init__(self, spec: Spec | None = None, *, seed: int = 0, drive: DriveModel | None = None,
-                 dt_max_s: float = 0.001, t0_s: float = 0.0) -> None:
+                 dt_max_s: float = 0.001, t0_s: float = 0.0, field: RadiationField | str | Path | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
@@ -29,7 +32,7 @@ class RobotPlant:
         self.world = World(spec.robot, counter_modulus=modulus, seed=seed, drive=drive, dt_max_s=dt_max_s, t0_s=t0_s)
         self.wheel = WheelBoard(spec, self.world, t0_s=t0_s)
         self.arm = ArmBoard(spec, self.world, t0_s=t0_s)
-        self.sensor = SensorBoard(spec, self.world, t0_s=t0_s)
+        self.sensor = SensorBoard(spec, self.world, field=field, t0_s=t0_s)  # field: radiation field (None: default)
         self.nodes: list[FirmwareNode] = [self.wheel, self.arm, self.sensor]
 
     def advance(self, t_s: float) -> None:
