@@ -56,7 +56,7 @@ from ammr.errors import (
 )
 from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
 from ammr.protocol.crc import FastE2ECrc, e2e_crc
-from ammr.protocol.e2e import E2EChecker, E2EStatus
+from ammr.protocol.e2e import ACCEPTED, E2EChecker, E2EStatus
 from ammr.protocol.naming import enum_name
 
 __all__ = ["Codec"]
@@ -83,6 +83,11 @@ def _raw_bounds(s: SignalSpec) -> tuple[int, int]:
     a = round((s.minimum - s.offset) / s.scale)
     b = round((s.maximum - s.offset) / s.scale)
     return min(a, b), max(a, b)
+
+
+def _table_scaled(s: SignalSpec) -> bool:
+    """An aligned 8-bit scaled signal: a tuple lookup is cheaper than the int * float multiply."""
+    return s.length == 8 and s.start % 8 == 0 and not s.choices and not s.is_integer
 
 
 def _needs_mask(s: SignalSpec) -> bool:
@@ -124,10 +129,12 @@ class _Field:
     by sub-byte signals) or ``pad`` (an unused byte or pair an E2E CRC still covers).
     """
 
-    __slots__ = ("offset", "code", "name", "signal", "role")
+    __slots__ = ("offset", "code", "dcode", "name", "signal", "role")
 
-    def __init__(self, offset: int, code: str, name: str, signal: SignalSpec | None, role: str) -> None:
+    def __init__(self, offset: int, code: str, name: str, signal: SignalSpec | None, role: str,
+                 dcode: str | None = None) -> None:
         self.offset, self.code, self.name, self.signal, self.role = offset, code, name, signal, role
+        self.dcode = dcode or code  # the struct code decoding reads it with (``code`` is for encoding)
 
     @property
     def size(self) -> int:
@@ -165,25 +172,31 @@ class _FrameCompiler:
         self.fields: list[_Field] = []
         self.tables: dict[str, tuple[str, int]] = {}   # CRC table global -> ("byte"|"pair", position)
         self.extract_tables: dict[str, tuple[int, ...]] = {}  # sub-byte signal global -> raw by byte value
+        self.scale_tables: dict[str, tuple[float, ...]] = {}  # 8-bit scaled signal global -> physical by byte
         if self.int_path:
-            self.fmt = "<Q" if frame.dlc == 8 else None
+            self.fmt = self.dec_fmt = "<Q" if frame.dlc == 8 else None
             return
         starts = {s.start // 8: s for s in sigs if _aligned(s)}
         byte_pos = {s.start // 8 for s in self.byte_sigs}
         used = set(starts) | byte_pos
         for p, s in starts.items():
             used.update(range(p, p + s.length // 8))
-        fmt, pad, pos = "<", 0, 0
+        fmt, dfmt, pad, pos = "<", "<", 0, 0
         while pos < frame.dlc:
             if pos in starts or pos in byte_pos or self.e2e:
                 if pad:
                     fmt += f"{pad}x"
+                    dfmt += f"{pad}x"
                     pad = 0
                 if pos in starts:
                     s = starts[pos]
                     if self.e2e and s.length == 32:
                         new = [_Field(pos, "H", f"l_{s.name}", s, "lo"),
                                _Field(pos + 2, "h" if s.signed else "H", f"h_{s.name}", s, "hi")]
+                    elif _table_scaled(s):  # decoded through a table of its 256 values, by unsigned byte
+                        new = [_Field(pos, _STRUCT_CODES[(8, s.signed)], f"r_{s.name}", s, "sig", dcode="B")]
+                        self.scale_tables[f"_S_{s.name}"] = tuple(
+                            (u - 256 if s.signed and u > 127 else u) * s.scale + s.offset for u in range(256))
                     else:
                         new = [_Field(pos, _STRUCT_CODES[(s.length, s.signed)], f"r_{s.name}", s, "sig")]
                 elif pos in byte_pos:
@@ -194,13 +207,15 @@ class _FrameCompiler:
                 for fld in new:
                     self.fields.append(fld)
                     fmt += fld.code
+                    dfmt += fld.dcode
                     pos += fld.size
             else:
                 pad += 1
                 pos += 1
         if pad:
             fmt += f"{pad}x"
-        self.fmt = fmt
+            dfmt += f"{pad}x"
+        self.fmt, self.dec_fmt = fmt, dfmt
 
     # -- helpers --------------------------------------------------------------------------
     def _table(self, kind: str, pos: int) -> str:
@@ -254,12 +269,16 @@ class _FrameCompiler:
         self.extract_tables[name] = tuple(raw(b) for b in range(256))
         return f"{name}[b{byte}]"
 
-    def _physical(self, s: SignalSpec) -> str:
+    def _physical(self, s: SignalSpec, raw: str | None = None) -> str:
+        """The physical value of payload signal ``s`` from its raw value (local ``r_<name>`` or ``raw``)."""
         if s.choices:
             return f"e_{s.name}"
+        raw = raw or f"r_{s.name}"
+        if f"_S_{s.name}" in self.scale_tables:
+            return f"_S_{s.name}[{raw}]"
         if s.is_integer:
-            return f"r_{s.name}"
-        expr = f"r_{s.name} * {_f(s.scale)}"
+            return raw
+        expr = f"{raw} * {_f(s.scale)}"
         if s.offset:
             expr += f" + {_f(s.offset)}"
         return expr
@@ -286,14 +305,16 @@ class _FrameCompiler:
         if self.e2e:
             crc = self._crc_expr_raw() if self.int_path else self._crc_expr_struct(with_pads=True)
             L += [f"    if r_crc != {crc}:", "        raise _crc_fail(data)"]
+        inline: dict[str, str] = {}  # raw values used once: computed where the field is set
         if not self.int_path:
-            for s in self.byte_sigs:
-                if s.name != "crc":
-                    L.append(f"    r_{s.name} = {self._extract(s)}")
-            for fld in self.fields:
-                if fld.role == "hi":
-                    s = fld.signal
-                    L.append(f"    r_{s.name} = h_{s.name} * 65536 + l_{s.name}")  # type: ignore[union-attr]
+            derived = [(s, self._extract(s)) for s in self.byte_sigs]
+            derived += [(fld.signal, f"(h_{fld.signal.name} * 65536 + l_{fld.signal.name})")  # type: ignore[union-attr]
+                        for fld in self.fields if fld.role == "hi"]
+            for s, expr in derived:
+                if s.choices or s.name == "counter":
+                    L.append(f"    r_{s.name} = {expr}")
+                else:
+                    inline[s.name] = expr
         for s in self.payload:
             if s.choices:
                 lookup = f"_E_{s.name}[r_{s.name}]" if self._choice_list(s) else f"_E_{s.name}.get(r_{s.name})"
@@ -302,9 +323,9 @@ class _FrameCompiler:
         if self.e2e:
             assert checker is not None
             L.append("    c = _chk")
-            L.append(checker.inline_source("c", "r_counter", "t_s", "raise _seq_fail(st, r_counter, prev)").rstrip("\n"))
+            L.append(checker.inline_source("c", "r_counter", "t_s", "_e2e_slow(r_counter, t_s)").rstrip("\n"))
         values = ([(f.index_field, str(f.index))] if f.index_field else []) + \
-                 [(s.name, self._physical(s)) for s in self.payload]
+                 [(s.name, self._physical(s, inline.get(s.name))) for s in self.payload]
         if builder:
             L.append("    o = _Builder()")
             L += [f"    o.{name} = {expr}" for name, expr in values]
@@ -435,6 +456,13 @@ class Codec:
         for cls, (field, table) in self._enc_by_index.items():
             self._enc[cls] = self._family_encoder(cls, field, table)
         self.frames_by_id = spec.by_id
+        # The hot entry points as plain functions on the instance: no bound-method call, no
+        # attribute lookups (the methods below document them and behave the same).
+        ns: dict[str, Any] = {"_dec": self._dec, "_enc": self._enc, "_unknown": _unknown, "_not_ours": _not_ours}
+        exec(compile(_DISPATCH_SOURCE, "<ammr codec dispatch>", "exec"), ns)
+        self.decode = ns["decode"]  # type: ignore[method-assign]
+        self.encode = ns["encode"]  # type: ignore[method-assign]
+        self.decode.__doc__, self.encode.__doc__ = Codec.decode.__doc__, Codec.encode.__doc__
 
     # -- compilation ----------------------------------------------------------------------
     def _compile(self, frame: FrameSpec, cls: type, messages: ModuleType, fast: FastE2ECrc) -> None:
@@ -447,8 +475,7 @@ class Codec:
             "_round": round, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
         }
         if comp.fmt is not None:
-            st = struct.Struct(comp.fmt)
-            ns.update(_unpack=st.unpack, _pack=st.pack)
+            ns.update(_unpack=struct.Struct(comp.dec_fmt).unpack, _pack=struct.Struct(comp.fmt).pack)
         if builder is None:
             if frame.index_field:
                 ns[f"_set_{frame.index_field}"] = cls.__dict__[frame.index_field].__set__
@@ -569,7 +596,14 @@ class Codec:
                 return SequenceError(f"{where}: {what}", frame_id=frame.frame_id, field="counter", value=counter,
                                      status=status, lost=checker.last_lost)
 
+            def e2e_slow(counter: int, t_s: float | None, checker: E2EChecker = checker) -> None:
+                prev = checker.last_counter
+                st = checker.check(counter, t_s)
+                if st not in ACCEPTED:
+                    raise seq_fail(st, counter, prev)
+
             ns.update(checker.inline_namespace())
+            ns["_e2e_slow"] = e2e_slow
             ns.update(_K=fast.K(data_id), _chk=checker, _crc_fail=crc_fail, _seq_fail=seq_fail, _ctr=ctr,
                       _NEXT=checker._next)
         else:
@@ -578,6 +612,7 @@ class Codec:
         for name, (kind, pos) in comp.tables.items():  # the CRC tables the generated code refers to
             ns[name] = fast.byte(pos) if kind == "byte" else fast.pair(pos)
         ns.update(comp.extract_tables)
+        ns.update(comp.scale_tables)
         if frame.has_e2e:
             ns["_B1K"] = tuple(ns["_K"] ^ v for v in fast.byte(1))
         self._sources[frame.name] = src
@@ -616,8 +651,7 @@ class Codec:
         try:
             enc = self._enc[msg.__class__]
         except KeyError:
-            raise EncodeError(f"cannot encode {type(msg).__name__}: not a message of this spec",
-                              field="message", value=msg) from None
+            raise _not_ours(msg) from None
         return enc(msg, counter)
 
     def decode(self, arbitration_id: int, data: bytes | bytearray, t_s: float | None = None) -> Any:
@@ -683,6 +717,27 @@ def _as_int(value: Any) -> int | None:
         if math.isfinite(fv) and fv.is_integer() and fv == value:
             return int(fv)
     return None
+
+
+_DISPATCH_SOURCE = """\
+def decode(arbitration_id, data, t_s=None):
+    try:
+        dec = _dec[arbitration_id]
+    except (KeyError, TypeError):
+        raise _unknown(arbitration_id, data) from None
+    return dec(data, t_s)
+
+def encode(msg, *, counter=None):
+    try:
+        enc = _enc[msg.__class__]
+    except KeyError:
+        raise _not_ours(msg) from None
+    return enc(msg, counter)
+"""
+
+
+def _not_ours(msg: Any) -> EncodeError:
+    return EncodeError(f"cannot encode {type(msg).__name__}: not a message of this spec", field="message", value=msg)
 
 
 class _Never:

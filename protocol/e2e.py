@@ -63,11 +63,13 @@ class E2EChecker:
     the timeout check). The C checker in ``firmware_spec/c/ammr_e2e.c`` mirrors these semantics
     and is cross-checked against traces of this class.
 
-    Internally ``_expect`` is the one counter value that is plainly OK next (-1 when the next frame
-    needs the full state machine: first frame, resynchronising, after a timeout) and ``_t`` the
-    time of the last accepted frame (-inf when unknown). The codec's compiled decoders inline
-    that common case (:meth:`inline_source`) and call :meth:`check` for every other one; the
-    tests drive both forms with the same sequences and compare every counter.
+    Internally ``_t`` is the time of the last accepted frame (-inf when unknown) and ``_expect``
+    the one counter value whose frame is plainly OK next *and* changes nothing but the sequence
+    position: it is set only while ``status`` is OK, ``last_lost`` 0 and no resynchronisation or
+    timeout is pending, and is -1 otherwise (first frame, after any other status). The codec's
+    compiled decoders inline that common case (:meth:`inline_source`: four stores) and call
+    :meth:`check` for every other one; the tests drive both forms with the same sequences and
+    compare every attribute.
     """
 
     __slots__ = ("modulus", "max_delta", "sync_frames", "timeout_s", "last_counter", "_t", "_sync_left",
@@ -109,6 +111,7 @@ class E2EChecker:
         """Count a frame rejected for its CRC; the sequence state does not change."""
         self.crc_errors += 1
         self.status = _CRC
+        self._expect = -1  # the next frame must set status again: not the inline case
         return _CRC
 
     def _expired(self, t_s: float | None) -> bool:
@@ -126,13 +129,14 @@ class E2EChecker:
             if delta == 0:
                 self.repeated += 1
                 self.status = _REP
+                self._expect = -1
                 return _REP
             if delta > self.max_delta:
                 self.wrong_sequence += 1
                 self.last_lost = delta - 1
                 self.last_counter = counter
                 self._sync_left = self.sync_frames
-                self._expect = -1 if (self._sync_left or self._timed_out) else self._next[counter]
+                self._expect = -1
                 self.status = _WRONG
                 return _WRONG
             if self._sync_left:
@@ -142,7 +146,7 @@ class E2EChecker:
                     self._sync_left = self.sync_frames
                 self.sync += 1
                 self.last_counter = counter
-                self._expect = -1 if (self._sync_left or self._timed_out) else self._next[counter]
+                self._expect = -1
                 self.status = _SYNC
                 return _SYNC
             if delta == 1:
@@ -152,7 +156,7 @@ class E2EChecker:
                 self.last_lost = delta - 1
                 self.lost += delta - 1
         self.last_counter = counter
-        self._expect = -1 if self._sync_left else self._next[counter]
+        self._expect = self._next[counter] if status is _OK and not self._sync_left else -1
         self._t = _NEG_INF if t_s is None else t_s
         self._timed_out = False
         self.accepted += 1
@@ -174,34 +178,25 @@ class E2EChecker:
         return None
 
     # -- the compiled form ----------------------------------------------------------------
-    def inline_source(self, name: str, counter: str, t: str, reject: str, indent: str = "    ") -> str:
+    def inline_source(self, name: str, counter: str, t: str, slow: str, indent: str = "    ") -> str:
         """Python source checking local ``counter`` received at ``t`` against the checker bound to ``name``.
 
-        The plainly-OK case (counter == ``_expect``, not timed out) updates the state in place
-        exactly as :meth:`check` would; any other case calls :meth:`check`, with the previous
-        counter in local ``prev`` and the status in ``st``, and runs the statement ``reject`` if
-        the frame is not accepted. The globals it needs are :meth:`inline_namespace`.
+        The plainly-OK case (``counter == _expect``, not timed out) updates the state in place
+        exactly as :meth:`check` would; every other case runs the expression ``slow`` (which calls
+        :meth:`check` and raises if the frame is not accepted). The globals it needs are
+        :meth:`inline_namespace`.
         """
-        n = name
+        n, c = name, counter
+        ok = [f"    {n}.last_counter = {c}", f"    {n}._expect = _E2E_NEXT[{c}]", f"    {n}.accepted += 1"]
+        lines = [f"if {c} != {n}._expect:", f"    {slow}"]
         if self.timeout_s:
-            cond = f"{counter} == {n}._expect and ({t} is None or {t} - {n}._t <= {self.timeout_s!r})"
+            lines += [f"elif {t} is None:", *ok, f"    {n}._t = _E2E_NO_TIME",
+                      f"elif {t} - {n}._t <= {self.timeout_s!r}:", *ok, f"    {n}._t = {t}",
+                      "else:", f"    {slow}"]
         else:
-            cond = f"{counter} == {n}._expect"
-        lines = [f"if {cond}:",
-                 f"    {n}.last_counter = {counter}",
-                 f"    {n}._expect = _E2E_NEXT[{counter}]",
-                 f"    {n}.last_lost = 0",
-                 f"    {n}.accepted += 1",
-                 f"    {n}.status = _E2E_OK",
-                 f"    {n}._t = _E2E_NO_TIME if {t} is None else {t}",
-                 "else:",
-                 f"    prev = {n}.last_counter",
-                 f"    st = {n}.check({counter}, {t})",
-                 "    if st is not _E2E_OK and st is not _E2E_LOST and st is not _E2E_INIT:",
-                 f"        {reject}"]
+            lines += ["else:", *ok, f"    {n}._t = _E2E_NO_TIME if {t} is None else {t}"]
         return "".join(f"{indent}{line}\n" for line in lines)
 
     def inline_namespace(self) -> dict[str, object]:
         """The globals :meth:`inline_source` refers to."""
-        return {"_E2E_NEXT": self._next, "_E2E_NO_TIME": _NEG_INF, "_E2E_OK": _OK, "_E2E_LOST": _LOST,
-                "_E2E_INIT": _INIT}
+        return {"_E2E_NEXT": self._next, "_E2E_NO_TIME": _NEG_INF}
