@@ -54,6 +54,7 @@ class WheelSet:
         self.angle_rad = [0.0] * 4
         self.encoder_noise_counts = 0.0   # std dev of the count jitter (0 = ideal quantiser)
         self.stuck: list[bool] = [False] * 4
+        self._prev = (0.0, 0.0, 0.0, 0.0)   # speeds at the start of the last step
         self._stuck_counts: list[int] = [0] * 4
 
     @property
@@ -70,12 +71,17 @@ class WheelSet:
         for i in range(4):
             d = tgt[i] - sp[i]
             sp[i] = tgt[i] if -lim <= d <= lim else sp[i] + (lim if d > 0 else -lim)
-        w_before = list(self.drive.speed_rad_s)
+        w = self.drive.speed_rad_s
+        w0, w1, w2, w3 = w
         self.drive.step(dt_s, sp, self.load_nm)
-        w_after = self.drive.speed_rad_s
+        w = self.drive.speed_rad_s
         ang = self.angle_rad
-        for i in range(4):
-            ang[i] += 0.5 * (w_before[i] + w_after[i]) * dt_s  # trapezoid: exact for a linear ramp
+        h = 0.5 * dt_s  # trapezoid: exact for a linear ramp within the step
+        ang[0] += (w0 + w[0]) * h
+        ang[1] += (w1 + w[1]) * h
+        ang[2] += (w2 + w[2]) * h
+        ang[3] += (w3 + w[3]) * h
+        self._prev = (w0, w1, w2, w3)
 
     def counts(self) -> list[int]:
         """The raw, wrapping encoder counters as the board latches them now."""
@@ -171,16 +177,19 @@ class World:
         self.t_s = self.t0_s + k * dt
 
     def _step(self, t_s: float, dt_s: float) -> None:
-        w0 = list(self.wheels.speed_rad_s)
-        self.wheels.step(t_s, dt_s)
-        w1 = self.wheels.speed_rad_s
-        slip = self.slip
+        wheels = self.wheels
+        wheels.step(t_s, dt_s)
+        w0, w1 = wheels._prev, wheels.speed_rad_s
+        s0, s1, s2, s3 = self.slip
         # Ground speed of each wheel, averaged over the step (the speeds ramp linearly within it).
-        g = [0.5 * (w0[i] + w1[i]) * (1.0 - slip[i]) for i in range(4)]
-        f = self._fit
-        vx = f[0][0] * g[0] + f[0][1] * g[1] + f[0][2] * g[2] + f[0][3] * g[3]
-        vy = f[1][0] * g[0] + f[1][1] * g[1] + f[1][2] * g[2] + f[1][3] * g[3]
-        wz = f[2][0] * g[0] + f[2][1] * g[1] + f[2][2] * g[2] + f[2][3] * g[3]
+        g0 = 0.5 * (w0[0] + w1[0]) * (1.0 - s0)
+        g1 = 0.5 * (w0[1] + w1[1]) * (1.0 - s1)
+        g2 = 0.5 * (w0[2] + w1[2]) * (1.0 - s2)
+        g3 = 0.5 * (w0[3] + w1[3]) * (1.0 - s3)
+        f0, f1, f2 = self._fit
+        vx = f0[0] * g0 + f0[1] * g1 + f0[2] * g2 + f0[3] * g3
+        vy = f1[0] * g0 + f1[1] * g1 + f1[2] * g2 + f1[3] * g3
+        wz = f2[0] * g0 + f2[1] * g1 + f2[2] * g2 + f2[3] * g3
         b = self.base
         # Exact SE(2) step of the constant body twist over dt (see kinematics.planar).
         dth = wz * dt_s
