@@ -113,6 +113,10 @@ def resolve_bus_config(interface: str | None = None, channel: Any = None, bitrat
         cfg = dict(can.util.load_config(path=config_file, config=given, context=context))
     except can.CanInterfaceNotImplementedError:
         bad = _raw_interface(given, config_file, context)
+        if not bad:
+            raise ConfigError("no CAN interface given (an --interface option, CAN_INTERFACE or a python-can config "
+                              f"file); available: {', '.join(available_interfaces())}", field="interface",
+                              value=None) from None
         raise ConfigError(f"unknown CAN interface {bad!r}; available: {', '.join(available_interfaces())}",
                           field="interface", value=bad) from None
     except (ValueError, TypeError) as exc:

@@ -31,6 +31,16 @@ endpoint: a serial adapter (slcan) opens once, and N websocket connections to a 
 would cost N reader threads for nothing. Internal delivery also happens while the bus is down:
 the emulated boards share a local segment; only the outside link is lost.
 
+Frame filters (fault injection)
+-------------------------------
+``filters`` are :class:`~ammr.plant_models.runners.lockstep.FrameFilter` objects (the fault
+injector of :mod:`ammr.plant_models.faults`), run on the loop thread as that module's runner
+contract says: the frames an endpoint polls pass ``process(t, endpoint.name, frames)`` before
+they are delivered and sent; a frame read from a bus passes ``process(t, sender_of(id), [frame])``
+(``sender_of`` maps an ID to its spec sender; "" without it) before the endpoints get it;
+``release(t)`` runs every iteration and its held frames go out (sender is one of our endpoints)
+or in (any other sender); the loop wakes no later than ``next_wakeup_s()``.
+
 Bus errors
 ----------
 An exception from ``recv`` (``can.CanError``, ``OSError``, a closed websocket, an adapter
@@ -74,6 +84,7 @@ import can
 
 from ammr.errors import InputError, TransportError
 from ammr.plant_models.runners.canbus import close_bus
+from ammr.plant_models.runners.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
 __all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusSource"]
@@ -198,7 +209,8 @@ class RealtimeRunner:
                  reopen: Callable[[str], can.BusABC] | None = None, spin_s: float = 0.0003,
                  switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,
                  backoff_s: tuple[float, float] = (0.1, 5.0), tx_error_limit: int = 10,
-                 send_timeout_s: float | None = 0.005, wake_window: int = 20_000, name: str = "realtime") -> None:
+                 send_timeout_s: float | None = 0.005, wake_window: int = 20_000, name: str = "realtime",
+                 filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
         for key, val in (("spin_s", spin_s), ("recv_timeout_s", recv_timeout_s)):
@@ -241,6 +253,9 @@ class RealtimeRunner:
         self._by_name: dict[str, Endpoint] = {}
         for ep in endpoints:
             self.add(ep)
+        self.filters: list[FrameFilter] = list(filters)
+        """Frame filters (fault injection); the list may be appended to before :meth:`start`."""
+        self.sender_of = sender_of
 
         self._q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self._stopping = False
@@ -285,6 +300,11 @@ class RealtimeRunner:
     def bus(self, channel: str) -> can.BusABC | None:
         """The python-can bus currently open for ``channel`` (None while it is down)."""
         return self._ports[channel].bus
+
+    @property
+    def buses(self) -> dict[str, can.BusABC | None]:
+        """Channel -> the python-can bus currently open (None while down)."""
+        return {name: p.bus for name, p in self._ports.items()}
 
     # -- clock and statistics ---------------------------------------------------------------------
     @property
@@ -466,12 +486,19 @@ class RealtimeRunner:
         ports = self._ports
         advance = self._advance
         late = self._wake_late
+        filters = self.filters
+        sender_of = self.sender_of
+        by_name = self._by_name
         t_adv = -math.inf
         items: list[Any] = []
         while not self._stopping:
             w = math.inf
             for ep in endpoints:
                 wk = ep.next_wakeup_s()
+                if wk < w:
+                    w = wk
+            for flt in filters:
+                wk = flt.next_wakeup_s()
                 if wk < w:
                     w = wk
             target = w if t_end is None or w <= t_end else t_end
@@ -501,10 +528,18 @@ class RealtimeRunner:
                             advance(ts)
                             t_adv = ts
                         self._t_last = ts
-                        port = ports.get(it.channel)
-                        if port is not None:
-                            for ep in port.endpoints:
-                                ep.on_frame(it)
+                        if filters:
+                            sender = sender_of(it.arbitration_id) if sender_of is not None else ""
+                            frames = [it]
+                            for flt in filters:
+                                frames = flt.process(ts, sender, frames)
+                            for fr in frames:
+                                self._deliver(fr)
+                        else:
+                            port = ports.get(it.channel)
+                            if port is not None:
+                                for ep in port.endpoints:
+                                    ep.on_frame(it)
                     elif it is _STOP:
                         self._stopping = True
                     elif isinstance(it, _Job):
@@ -517,6 +552,18 @@ class RealtimeRunner:
                 if self._stopping:
                     break
 
+            if filters:
+                if advance is not None and t > t_adv:
+                    advance(t)
+                    t_adv = t
+                self._t_last = t
+                for flt in filters:
+                    for sender, fr in flt.release(t):
+                        src = by_name.get(sender)
+                        if src is not None:      # a held frame of ours: now onto the bus
+                            self._send(src, fr, t)
+                        else:                    # a held frame from outside: now to our endpoints
+                            self._deliver(fr._replace(timestamp_s=t))
             if w <= t:
                 if advance is not None and t > t_adv:
                     advance(t)
@@ -529,6 +576,8 @@ class RealtimeRunner:
                         if frames:
                             out.append((ep, frames))
                 for ep, frames in out:
+                    for flt in filters:
+                        frames = flt.process(t, ep.name, frames)
                     for fr in frames:
                         self._send(ep, fr, t)
             if t_end is not None and t >= t_end:
@@ -553,6 +602,12 @@ class RealtimeRunner:
                         return q.get_nowait()
                 return None
             now = clock() - t0
+
+    def _deliver(self, fr: Frame) -> None:
+        port = self._ports.get(fr.channel)
+        if port is not None:
+            for ep in port.endpoints:
+                ep.on_frame(fr)
 
     def _send(self, sender: Endpoint, fr: Frame, t: float) -> None:
         port = self._ports.get(fr.channel)
