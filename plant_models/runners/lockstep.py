@@ -57,6 +57,9 @@ class LockstepRunner:
         self.filters: list[FrameFilter] = list(filters)
         self.taps: list[Tap] = []
         self.iterations = 0
+        self._wake: list[float] = []
+        self._index: dict[str, int] = {}
+        self._bus_list = list(self.buses.values())
         for ep in endpoints:
             self.add(ep)
 
@@ -70,17 +73,19 @@ class LockstepRunner:
             self.buses[ch].attach(ep.name)
         self.endpoints.append(ep)
         self._by_name[ep.name] = ep
+        self._index[ep.name] = len(self.endpoints) - 1
+        self._wake = []
 
     def endpoint(self, name: str) -> Endpoint:
         return self._by_name[name]
 
+    def refresh(self) -> None:
+        """Re-read every endpoint's wakeup (after API calls made between steps)."""
+        self._wake = [ep.next_wakeup_s() for ep in self.endpoints]
+
     def _next_time(self) -> float:
-        t = math.inf
-        for ep in self.endpoints:
-            w = ep.next_wakeup_s()
-            if w < t:
-                t = w
-        for bus in self.buses.values():
+        t = min(self._wake) if self._wake else math.inf
+        for bus in self._bus_list:
             w = bus.next_event_s()
             if w < t:
                 t = w
@@ -100,8 +105,15 @@ class LockstepRunner:
                                  field="channel", value=fr.channel)
             bus.submit(sender, (fr,), t)
 
-    def step(self, t_end_s: float = math.inf) -> bool:
-        """One iteration; False (and no change) if the next event is after ``t_end_s``."""
+    def step(self, t_end_s: float = math.inf, *, refresh: bool = True) -> bool:
+        """One iteration; False (and no change) if the next event is after ``t_end_s``.
+
+        Endpoints' wakeups are cached between iterations and re-read only for the endpoints an
+        iteration touched (a frame delivered, a poll); ``refresh`` re-reads all of them first
+        (needed after calls into an endpoint from outside the runner).
+        """
+        if refresh or len(self._wake) != len(self.endpoints):
+            self.refresh()
         t = self._next_time()
         if t > t_end_s:
             return False
@@ -111,31 +123,44 @@ class LockstepRunner:
         self.iterations += 1
         if self._advance is not None:
             self._advance(t)
-        by_name = self._by_name
-        for bus in self.buses.values():
+        wake, eps, index = self._wake, self.endpoints, self._index
+        touched: set[int] = set()
+        for bus in self._bus_list:
             for sender, frame in bus.deliver_due(t):
                 for tap in self.taps:
                     tap(sender, frame)
                 for port in bus.receivers(sender, t):
-                    by_name[port].on_frame(frame)
-        for flt in self.filters:
-            for sender, frame in flt.release(t):
-                bus = self.buses[frame.channel]
-                bus.submit(sender, (frame,), t)
-        for ep in self.endpoints:
-            if ep.next_wakeup_s() <= t:
+                    i = index[port]
+                    eps[i].on_frame(frame)
+                    touched.add(i)
+        if self.filters:
+            fired = False
+            for flt in self.filters:
+                for sender, frame in flt.release(t):
+                    self.buses[frame.channel].submit(sender, (frame,), t)
+                    fired = True
+                if flt.next_wakeup_s() <= t:
+                    fired = True
+            if fired:  # a fault may have changed any endpoint's timers
+                touched.update(range(len(eps)))
+        for i in touched:
+            wake[i] = eps[i].next_wakeup_s()
+        for i, ep in enumerate(eps):
+            if wake[i] <= t:
                 frames = ep.poll(t)
                 if frames:
                     self._submit(t, ep.name, frames)
-        for bus in self.buses.values():
+                wake[i] = ep.next_wakeup_s()
+        for bus in self._bus_list:
             bus.start(t)
         return True
 
     def run_until(self, t_end_s: float) -> None:
         """Run every event up to and including ``t_end_s``; then the clock reads ``t_end_s``."""
         step = self.step
-        while step(t_end_s):
-            pass
+        if step(t_end_s, refresh=True):
+            while step(t_end_s, refresh=False):
+                pass
         if self._advance is not None:
             self._advance(t_end_s)
         self.t_s = max(self.t_s, t_end_s)
