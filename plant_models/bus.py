@@ -211,7 +211,7 @@ class SimBus:
             return
         for f in frames:
             self._seq += 1
-            heapq.heappush(q, (f.arbitration_id, self._seq, f._replace(timestamp_s=t_s)))
+            heapq.heappush(q, (f.arbitration_id, self._seq, Frame(f.arbitration_id, f.data, t_s, f.channel)))
             self._pending += 1
 
     def next_event_s(self) -> float:
@@ -267,7 +267,7 @@ class SimBus:
         lm = self.stats.per_id_latency_max_s
         if latency > lm.get(frame.arbitration_id, 0.0):
             lm[frame.arbitration_id] = latency
-        return [(sender, frame._replace(timestamp_s=end, channel=self.name))]
+        return [(sender, Frame(frame.arbitration_id, frame.data, end, self.name))]
 
     def receivers(self, sender: str, t_s: float) -> list[str]:
         out = []

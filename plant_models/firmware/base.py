@@ -102,6 +102,7 @@ class FirmwareNode:
         # Fault-injection hooks (see plant_models.faults): read by this class only.
         self.silenced = False
         self.frozen_counter: int | None = None
+        self._wake: float | None = None
         self._heartbeat_frame = spec.frame(self.node.heartbeat)
         self._host_heartbeat = spec.frame(spec.nodes["host"].heartbeat)
         self._accepts = frozenset(f.frame_id for f in spec.frames.values() if name in f.receivers)
@@ -110,6 +111,7 @@ class FirmwareNode:
 
     # -- lifecycle ----------------------------------------------------------------------------
     def _boot(self, t_s: float) -> None:
+        self._wake = None
         self.state = S.BOOT
         self.boot_t_s = t_s
         self.faults = 0
@@ -132,6 +134,7 @@ class FirmwareNode:
     def add_task(self, task: PeriodicTask, t_s: float) -> PeriodicTask:
         task.restart(t_s)
         self._tasks.append(task)
+        self._wake = None
         return task
 
     def add_periodic_frame(self, frame: FrameSpec | str, build: Callable[[float], list[Any] | Any], t_s: float,
@@ -148,13 +151,25 @@ class FirmwareNode:
 
     # -- Endpoint API ------------------------------------------------------------------------
     def next_wakeup_s(self) -> float:
-        due = math.inf
-        for task in self._tasks:
-            if task.enabled and task.due_s < due:
-                due = task.due_s
-        return min(due, self.next_timer_s())
+        # Cached: it only changes when the node runs (poll, an accepted frame, a reset); the
+        # runner asks after every frame on the bus, most of which this board filters out.
+        w = self._wake
+        if w is None:
+            due = math.inf
+            for task in self._tasks:
+                if task.enabled:
+                    d = task.phase_s + task.k * task.period_s
+                    if d < due:
+                        due = d
+            w = self._wake = min(due, self.next_timer_s())
+        return w
+
+    def invalidate_wakeup(self) -> None:
+        """Forget the cached wakeup (call after changing the node's timers from outside)."""
+        self._wake = None
 
     def poll(self, t_s: float) -> list[Frame]:
+        self._wake = None
         self.on_time(t_s)
         out: list[Frame] = []
         for task in self._tasks:
@@ -173,6 +188,7 @@ class FirmwareNode:
         if fid not in self._accepts:  # the acceptance filter: not for this board
             return
         t = frame.timestamp_s
+        self._wake = None
         self.on_time(t)
         self.rx.frames += 1
         try:
