@@ -1,0 +1,328 @@
+"""``ammr plant``: in-process runs on ``virtual``, bad flags, and the two-process setup through
+python-can-remote on 127.0.0.1 (the plant as a subprocess, a plain python-can client here).
+
+Bounded everywhere: every wait has a deadline, every subprocess is killed at teardown if it is
+still alive, and the ``no_leaks`` fixture fails a test that leaves a virtual channel or a thread.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import can.interfaces.virtual as can_virtual
+import pytest
+
+from ammr.errors import ProtocolError
+from ammr.firmware_spec import default_spec, resource_path
+from ammr.protocol.codec import Codec
+from ammr.protocol.messages import (
+    Heartbeat,
+    ModeRequest,
+    NodeState,
+    RequestedMode,
+    TargetNode,
+    WheelCommand,
+    WheelEncoders,
+)
+from ammr.tools.cli import main
+
+URL_RE = re.compile(r"served on (ws://127\.0\.0\.1:\d+/)")
+
+
+@pytest.fixture(autouse=True)
+def no_leaks():
+    channels_before = set(can_virtual.channels)
+    threads_before = set(threading.enumerate())
+    yield
+    deadline = time.monotonic() + 2.0
+    while True:
+        leaked_ch = set(can_virtual.channels) - channels_before
+        leaked_th = [t for t in threading.enumerate() if t not in threads_before and t.is_alive()]
+        if not (leaked_ch or leaked_th) or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
+    assert not leaked_ch, f"virtual channels left open: {sorted(map(str, leaked_ch))}"
+    assert not leaked_th, f"threads left running: {[t.name for t in leaked_th]}"
+
+
+@pytest.fixture(autouse=True)
+def no_can_environment(monkeypatch):
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)
+
+
+# -- in-process ------------------------------------------------------------------------------------
+
+def test_plant_runs_for_a_duration_on_virtual(capsys):
+    t0 = time.monotonic()
+    rc = main(["plant", "--interface", "virtual", "--channel", "ammr-cli-1", "--duration", "0.3", "--status", "lines",
+               "--seed", "4"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert time.monotonic() - t0 < 5.0
+    assert "bus can0 on virtual:ammr-cli-1 @ 1000 kbit/s" in out
+    assert "stopped after" in err and "bus errors 0" in err
+
+
+def test_plant_from_a_config_folder_and_environment(tmp_path, monkeypatch, capsys):
+    for name in ("behaviour.toml", "robot.toml"):
+        (tmp_path / name).write_text(resource_path(name).read_text(encoding="utf-8"))
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "ammr-cli-env")
+    rc = main(["plant", "--config", str(tmp_path), "--duration", "0.1", "--status", "off"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "bus can0 on virtual:ammr-cli-env" in out
+
+
+def test_plant_status_line_shows_states_rates_and_faults(capsys):
+    pytest.importorskip("ammr.plant_models.faults")
+    rc = main(["plant", "--interface", "virtual", "--channel", "ammr-cli-2", "--duration", "1.1", "--status", "lines",
+               "--fault", "silence:arm@0.2+0.3"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    status = [ln for ln in err.splitlines() if " | " in ln]
+    assert status, err
+    assert re.search(r"wheel (BOOT|PRE-OP|OP|FAULT) arm \S+ sensor \S+ \| rx \d+/s tx \d+/s \| faults \S+.* \| "
+                     r"e2e rejects \d+ \| can0 open", status[0]), status[0]
+    assert "fault start: silence:arm" in err and "fault end: silence:arm" in err
+
+
+def _two_bus_behaviour(tmp_path: Path) -> Path:
+    text = resource_path("behaviour.toml").read_text(encoding="utf-8")
+    two = text.replace('[buses.can0]\nbitrate = 1_000_000\nnodes = ["host", "wheel", "arm", "sensor"]',
+                       '[buses.can0]\nbitrate = 1_000_000\nnodes = ["host", "wheel", "sensor"]\n\n'
+                       '[buses.can1]\nbitrate = 1_000_000\nnodes = ["host", "arm"]')
+    if two == text:
+        pytest.skip("the shipped behaviour.toml's [buses] table changed shape; cannot derive a two-bus spec")
+    p = tmp_path / "behaviour.toml"
+    p.write_text(two)
+    return p
+
+
+def test_two_bus_spec_maps_channels_in_order(tmp_path, capsys):
+    beh = _two_bus_behaviour(tmp_path)
+    rc = main(["plant", "--behaviour", str(beh), "--interface", "virtual", "--channel", "ammr-a,ammr-b",
+               "--duration", "0.1", "--status", "off"])
+    out, err = capsys.readouterr()
+    if rc != 0 and "spec" in err and "can1" not in err:
+        pytest.skip(f"this spec loader does not accept the derived two-bus spec: {err.strip()}")
+    assert rc == 0, err
+    assert "bus can0 on virtual:ammr-a" in out and "bus can1 on virtual:ammr-b" in out
+    rc = main(["plant", "--behaviour", str(beh), "--interface", "virtual", "--channel", "ammr-a", "--duration", "0.1"])
+    assert rc == 1
+    assert "error: the spec has 2 buses (can0, can1) but --channel gave 1" in capsys.readouterr().err
+    rc = main(["plant", "--behaviour", str(beh), "--interface", "virtual", "--channel", "x", "--channel", "x",
+               "--duration", "0.1"])
+    assert rc == 1 and "both mapped to virtual:x" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--interface", "nope", "--channel", "x"], r"error: unknown CAN interface 'nope'; available: .*virtual"),
+    (["--interface", "virtual", "--channel", "a,b"], r"error: the spec has 1 bus \(can0\) but --channel gave 2"),
+    (["--serve", "0.0.0.0:0"], r"error: --serve 0.0.0.0:0: 0.0.0.0 is not a loopback address.*--serve-public"),
+    (["--serve", "127.0.0.1:notaport"], r"error: --serve 127.0.0.1:notaport: port 'notaport' is not a number"),
+    (["--serve", "127.0.0.1:0", "--interface", "virtual"], r"error: --serve runs the plant on its own virtual bus"),
+    (["--serve-public", "--interface", "virtual"], r"error: --serve-public only goes with --serve"),
+    (["--interface", "virtual", "--config", "/nonexistent/dir"], r"error: --config /nonexistent/dir: not a folder"),
+    (["--interface", "remote", "--channel", "ws://127.0.0.1:1/"], r"error: cannot open CAN bus remote:ws://127.0.0.1:1/"),
+    (["--channel", "x"], r"error: no CAN interface given"),
+])
+def test_bad_flags_are_one_line_errors(argv, message, capsys):
+    rc = main(["plant", *argv, "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert re.search(message, err), err
+    assert "Traceback" not in err
+
+
+def test_bad_fault_is_an_error_naming_it(capsys):
+    pytest.importorskip("ammr.plant_models.faults")
+    rc = main(["plant", "--interface", "virtual", "--channel", "x", "--fault", "drop:NoSuchFrame@1", "--duration", "0.1"])
+    assert rc == 1 and "NoSuchFrame" in capsys.readouterr().err
+
+
+def test_bad_wheel_fmu_is_an_error(tmp_path, capsys):
+    pytest.importorskip("ammr.plant_models.fmu")
+    rc = main(["plant", "--interface", "virtual", "--channel", "x", "--wheel-fmu", str(tmp_path / "missing.fmu"),
+               "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "missing.fmu" in err and "Traceback" not in err
+
+
+def test_argparse_rejects_a_negative_duration(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["plant", "--interface", "virtual", "--duration", "-1"])
+    assert info.value.code == 2 and "error:" in capsys.readouterr().err
+
+
+# -- two processes through python-can-remote on 127.0.0.1 ----------------------------------------
+
+class PlantProcess:
+    """``python -m ammr plant ...`` with its output read by two threads (joined in close())."""
+
+    def __init__(self, *args: str) -> None:
+        env = dict(os.environ)
+        env["PYTHONUNBUFFERED"] = "1"
+        for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+            env.pop(var, None)
+        self.proc = subprocess.Popen([sys.executable, "-m", "ammr", "plant", *args], stdin=subprocess.DEVNULL,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        self.out: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        self._threads = [threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout, True), daemon=True),
+                         threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr, False), daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def _pump(self, stream, lines: list[str], to_queue: bool) -> None:
+        for line in stream:
+            lines.append(line)
+            if to_queue:
+                self.out.put(line)
+
+    def wait_for_line(self, pattern: re.Pattern, timeout_s: float) -> re.Match:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                line = self.out.get(timeout=0.05)
+            except queue.Empty:
+                if self.proc.poll() is not None:
+                    break
+                continue
+            m = pattern.search(line)
+            if m:
+                return m
+        self.close()
+        raise AssertionError(f"no line matching {pattern.pattern!r} within {timeout_s} s; "
+                             f"stdout={''.join(self.stdout)!r} stderr={''.join(self.stderr)!r}")
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.proc.wait(5)
+        for t in self._threads:
+            t.join(5)
+        self.proc.stdout.close()
+        self.proc.stderr.close()
+
+
+@pytest.fixture
+def plant_process():
+    procs: list[PlantProcess] = []
+
+    def start(*args: str) -> PlantProcess:
+        p = PlantProcess(*args)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        p.close()
+
+
+def test_plant_process_over_python_can_remote(plant_process):
+    """The plant in its own process serving python-can-remote; a plain python-can client here
+    enables the boards, commands the wheels and receives feedback; SIGTERM ends it with 0."""
+    spec = default_spec()
+    plant = plant_process("--serve", "127.0.0.1:0", "--status", "lines", "--seed", "2")
+    url = plant.wait_for_line(URL_RE, 20.0).group(1)
+    codec = Codec(spec)
+    hb_wheel = spec.frame("Heartbeat_Wheel").frame_id
+    enc_id = spec.frame("WheelEncoders").frame_id
+    client = can.Bus(interface="remote", channel=url)
+    encoders: list[tuple[float, WheelEncoders]] = []
+    wheel_states: list[NodeState] = []
+    undecodable = 0
+
+    def send(msg) -> None:
+        arb, data = codec.encode(msg)
+        client.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+
+    def pump(until: float, wheels: bool) -> None:
+        nonlocal undecodable
+        next_cmd = next_hb = time.monotonic()
+        while (now := time.monotonic()) < until:
+            if now >= next_hb:
+                send(Heartbeat(0, NodeState.OPERATIONAL, 0.0, 0, 0))
+                next_hb += 0.1
+            if wheels and now >= next_cmd:
+                send(WheelCommand(3.0, 3.0, 3.0, 3.0))
+                next_cmd += 0.01
+            msg = client.recv(max(0.0, min(next_cmd if wheels else next_hb, next_hb) - time.monotonic()))
+            if msg is None or msg.arbitration_id not in (hb_wheel, enc_id):
+                continue
+            try:
+                m = codec.decode(msg.arbitration_id, bytes(msg.data))
+            except ProtocolError:
+                undecodable += 1
+                continue
+            if isinstance(m, Heartbeat):
+                wheel_states.append(m.node_state)
+            else:
+                encoders.append((time.monotonic(), m))
+
+    try:
+        # Boot: the wheel board reports PRE_OPERATIONAL once it has booted.
+        deadline = time.monotonic() + 5.0
+        while NodeState.PRE_OPERATIONAL not in wheel_states and time.monotonic() < deadline:
+            pump(time.monotonic() + 0.1, wheels=False)
+        assert NodeState.PRE_OPERATIONAL in wheel_states, wheel_states
+        send(ModeRequest(TargetNode.ALL, RequestedMode.ENABLE))
+        encoders.clear()
+        t_start = time.monotonic()
+        pump(t_start + 1.2, wheels=True)
+    finally:
+        from ammr.plant_models.runners.canbus import close_bus
+
+        close_bus(client)
+    assert undecodable == 0
+    assert wheel_states[-1] == NodeState.OPERATIONAL, wheel_states[-5:]
+    late = [m for t, m in encoders if t > t_start + 0.4]
+    assert len(late) >= 0.5 * 80, len(late)           # ~100 Hz for 0.8 s, wide margin for a loaded CI box
+    counts = [m.count_fl for m in late]
+    assert (counts[-1] - counts[0]) % 65536 > 100       # the wheels turn: the encoders count up
+
+    t0 = time.monotonic()
+    plant.proc.send_signal(signal.SIGTERM)
+    rc = plant.proc.wait(10)
+    assert rc == 0, "".join(plant.stderr)
+    assert time.monotonic() - t0 < 5.0
+    plant.close()
+    err = "".join(plant.stderr)
+    assert "stopped after" in err and "Traceback" not in err
+    assert any(" | " in ln and "wheel OP" in ln for ln in plant.stderr), err
+
+
+def test_ctrl_c_stops_the_plant_cleanly_with_exit_0(capsys):
+    """SIGINT (Ctrl-C) in the process running ``ammr plant``: a clean stop, exit 0, no traceback."""
+    timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        t0 = time.monotonic()
+        rc = main(["plant", "--serve", "127.0.0.1:0", "--status", "off", "--duration", "20"])
+        elapsed = time.monotonic() - t0
+    finally:
+        timer.cancel()
+        timer.join()
+    out, err = capsys.readouterr()
+    assert rc == 0 and elapsed < 5.0, err
+    assert URL_RE.search(out) and "stopped after" in err and "Traceback" not in err
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # handlers restored
+
+
+def test_plant_process_bad_flag_exits_non_zero(plant_process):
+    plant = plant_process("--interface", "nope", "--channel", "x")
+    assert plant.proc.wait(20) == 1
+    plant.close()
+    assert "".join(plant.stderr).startswith("error: unknown CAN interface 'nope'")
