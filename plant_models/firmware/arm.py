@@ -1,15 +1,572 @@
-"""The arm board (placeholder until the arm emulation lands): heartbeat and node state only."""
+"""The arm board: latched joint targets applied together on ArmSync, the per-joint trajectory
+interpolator, the command watchdog, joint limits, following-error supervision and feedback.
+
+Behaviour, each from the spec (``B`` = behaviour.toml, ``R`` = robot.toml, ``D`` = ammr.dbc):
+
+- **Latch and sync** (D JointCommand_1..6, ArmSync). ``JointCommand_j`` (E2E checked by the base
+  class) latches a pending target ``(position, velocity_ff, set_id)`` for joint ``j``.
+  ``ArmSync(set_id, joint_mask)`` applies the pending targets of every joint in the mask together
+  iff each of them has a pending target with that ``set_id``; otherwise the whole sync is
+  rejected: ``ArmStatus.sync_rejects`` +1, fault ``sync_torn`` (B [faults.arm]), and the targets
+  in effect stay as they were -- never a torn mix. An empty mask is rejected too (an empty set is
+  an incomplete one, and it must not feed the watchdog). Every sync, applied or rejected,
+  consumes *all* pending targets, so a stale target can never complete a later set with a
+  recycled ``set_id``. ``sync_torn`` clears with the next applied sync; ``applied_set_id`` is the
+  set in effect (255 until the first). Joints outside the mask keep their targets.
+- **Only while OPERATIONAL** and no e-stop latched (B [estop]); otherwise JointCommand/ArmSync are
+  refused (``refuse``: counted in ``rx.ignored_requests``).
+- **Limits, clamped and flagged** (R [arm] position_min/max_rad, B [limits.joints]). The rule for
+  the status bits (evaluated per joint at every applied sync, for the joints in the set):
+
+  * ``position_clamped``: a target outside the position limits is clamped to them. The bit (and
+    the joint's JointState ``clamped`` bit) is set by a sync that clamped a position and cleared
+    by the next sync that did not.
+  * ``velocity_clamped``: the velocity feed-forward beyond ``velocity_max_rad_s`` is clamped, or
+    the new target needs more than that velocity to be reached within one command period:
+    ``|p_k - p_k-1| / h_k > v_max`` (``h_k`` = the sync interval, at least B [frames.ArmSync]
+    ``period_s`` and at most period + ``jitter_s``).
+  * ``acceleration_clamped``: the target sequence needs more than ``acceleration_max_rad_s2``:
+    ``|s_k - s_k-1| > a_max (h_k + h_k-1) / 2`` with ``s_k = (p_k - p_k-1) / h_k`` (the second
+    divided difference; every sampled trajectory within the limits passes it exactly, so a
+    host streaming a feasible trajectory never sees the bit). Both tests allow the position
+    resolution of the JointCommand signal. After a hold the history restarts from the
+    reference (``p_k-1 = r``, ``s_k-1 = v_r``).
+  * ``velocity_clamped`` / ``acceleration_clamped`` are statuses: once a sync hits a limit the
+    bit stays while the interpolator is still absorbing that command (its reference has not
+    caught up with the goal: ``|g - r| <= a_max T^2`` and ``|g' - v_r| <= a_max T``), and clears
+    at the first check (JointState rate) where it has caught up and the latest sync hit nothing.
+    The joint's ``clamped`` bit is the OR of its three conditions. A hold (watchdog, e-stop,
+    disable, fault) clears all three: no target is in effect any more.
+- **Interpolator** (:class:`JointInterpolator`, stepped with the physics): moves each joint's
+  reference ``r`` toward its goal ``g(t) = p + v_ff (t - t_sync)`` (extrapolated with the
+  feed-forward for at most one sync period plus its jitter, B [frames.ArmSync], then still;
+  clamped to the position limits) as a time-optimal tracker: ``|v_r| <= v_max``,
+  ``|a_r| <= a_max``, and it decelerates on the discrete stopping curve so that it lands
+  exactly on a still goal without overshoot. While the goal moves it also keeps the stopping
+  distance inside the position limits.
+- **Watchdog** (B [frames.ArmSync] timeout_s, [reactions.arm_watchdog]): no applied sync for the
+  timeout -> hold_position (each joint decelerates at its ``acceleration_max_rad_s2`` to a stop
+  and holds there), fault ``command_timeout``, arm_mode HOLDING; the next applied sync clears the
+  fault and resumes (resume = on_valid_command). A fresh enable starts the watchdog clock.
+- **E-stop, host heartbeat loss, disable, FAULT** (B [estop], [reactions.heartbeat_lost]): hold
+  the same way; arm_mode ESTOP (e-stop latched) or DISABLED (not OPERATIONAL). Until the first
+  applied sync after an enable the arm holds (arm_mode HOLDING).
+- **Following error** (R [arm.servo] following_error_max_rad), checked at the JointState rate:
+  ``|r - q| > following_error_max_rad`` sets fault ``following_error`` (JointState bit
+  ``following_error``); if the joint's measured speed is below the JointState velocity
+  resolution at the same time (it does not move while its error grows) also ``joint_stalled``
+  (bit ``stalled``). Both are fatal (:meth:`fatal_mask`): the node goes to FAULT, every joint
+  holds, and the reference of a joint with a following error is set to its measured position
+  (so it does not jump when the obstruction goes). FaultClear clears them once no joint's error
+  is beyond the limit; then a new enable is needed.
+- **Feedback** (B [frames.JointState], [frames.ArmStatus]): JointState_1..6 every 8 ms (measured
+  position = true angle, quantised by the signal's 1e-6 rad resolution; velocity; current;
+  joint_status bits B [faults.joint]: clamped, following_error, stalled, in_motion), ArmStatus
+  every 100 ms (counters wrap at 256), heartbeat from the base class. The board's frames are
+  staggered against the host's sync (as real timers are not aligned).
+"""
 
 from __future__ import annotations
 
-from ammr.firmware_spec.spec import Spec
-from ammr.plant_models.firmware.base import FirmwareNode
-from ammr.plant_models.physics.world import World
+import math
+from collections.abc import Sequence
 
-__all__ = ["ArmBoard"]
+from ammr.firmware_spec.spec import Spec
+from ammr.plant_models.firmware.base import FirmwareNode, NodeState
+from ammr.plant_models.physics.joints import ArmJoints
+from ammr.plant_models.physics.world import World
+from ammr.protocol.messages import ArmMode, ArmStatus, ArmSync, JointCommand, JointState
+
+__all__ = ["ArmBoard", "JointInterpolator"]
+
+S = NodeState
+
+# Board temperature: ambient plus a rise with the motor losses (I^2): a coarse figure for the
+# status frame, not a thermal model (the same form as the wheel board's).
+_AMBIENT_C = 25.0
+_RISE_C_PER_A2 = 0.05
+
+
+def _sat(x: float, lo: float, hi: float) -> float:
+    return lo if x < lo else hi if x > hi else x
+
+
+class JointInterpolator:
+    """The arm board's per-joint reference generator (firmware), a World component stepped just
+    before :class:`~ammr.plant_models.physics.joints.ArmJoints`.
+
+    It writes the reference into the joints' ``q_ref`` / ``v_ref`` lists: over each step the
+    reference moves on a straight line with slope ``v_ref`` ending at ``q_ref`` (semi-implicit:
+    the velocity is updated first, then the position with the new velocity), which is the
+    contract the servo model integrates exactly.
+
+    Tracking (per joint): goal ``g``, goal velocity ``vg`` (see :meth:`goal_at`); in the goal's
+    frame the error is ``e = g - r`` and the relative speed wanted is the discrete stopping curve
+    ``u(d) = a dt (sqrt(1/4 + 2 d / (a dt^2)) - 1/2)`` (the largest speed from which braking at
+    ``a`` in steps of ``dt`` stops exactly after distance ``d``), at most ``d / dt`` (land in one
+    step); the reference velocity moves toward ``vg + sign(e) u`` by at most ``a dt`` and is
+    limited to ``+-v_max``. Holding: the velocity goes to zero at ``a`` and the reference stays.
+    """
+
+    def __init__(self, spec: Spec, joints: ArmJoints) -> None:
+        jl = spec.joint_limits
+        n = joints.n
+        self.n = n
+        self.vmax = list(jl.velocity_max_rad_s)         # behaviour.toml [limits.joints]
+        self.amax = list(jl.acceleration_max_rad_s2)    # behaviour.toml [limits.joints]
+        self.lo = list(jl.position_min_rad)             # robot.toml [arm] position_min_rad
+        self.hi = list(jl.position_max_rad)             # robot.toml [arm] position_max_rad
+        sync = spec.frame("ArmSync")
+        # The goal is extrapolated with the feed-forward until the next sync is due at the latest.
+        self.horizon_s = sync.period_s + sync.jitter_s  # behaviour.toml [frames.ArmSync]
+        self.r = joints.q_ref                           # shared with the servos (mutated in place)
+        self.v = joints.v_ref
+        self.goal_q = [0.0] * n
+        self.goal_v = [0.0] * n
+        self.goal_t = [0.0] * n
+        self.tracking = [False] * n
+        self.idle = [True] * n
+        self.locked = [False] * n   # on a moving goal (fast path)
+        self._dt = -1.0
+        self._c: list[tuple[float, ...]] = []
+
+    def reset(self, q: Sequence[float]) -> None:
+        """Hold still at ``q`` (boot: the firmware starts from its encoders)."""
+        for j in range(self.n):
+            self.reset_joint(j, q[j])
+
+    def reset_joint(self, j: int, q: float) -> None:
+        self.r[j] = q
+        self.v[j] = 0.0
+        self.tracking[j] = False
+        self.idle[j] = True
+        self.locked[j] = False
+
+    def hold(self) -> None:
+        """Every joint decelerates at its acceleration limit and holds where it stops."""
+        for j in range(self.n):
+            self.tracking[j] = False
+            self.locked[j] = False
+            self.idle[j] = self.v[j] == 0.0
+
+    def set_goal(self, j: int, q: float, v: float, t_s: float) -> None:
+        self.goal_q[j], self.goal_v[j], self.goal_t[j] = q, v, t_s
+        self.tracking[j] = True
+        self.idle[j] = False
+        self.locked[j] = False
+
+    def goal_at(self, j: int, t_s: float) -> tuple[float, float]:
+        """Goal position and velocity of joint ``j`` at ``t_s`` (tracking joints)."""
+        tau = t_s - self.goal_t[j]
+        vg = self.goal_v[j]
+        if tau >= self.horizon_s:
+            tau, vg = self.horizon_s, 0.0
+        elif tau < 0.0:
+            tau = 0.0
+        g = self.goal_q[j] + self.goal_v[j] * tau
+        if g > self.hi[j]:
+            return self.hi[j], 0.0
+        if g < self.lo[j]:
+            return self.lo[j], 0.0
+        return g, vg
+
+    def caught_up(self, j: int, t_s: float, period_s: float) -> bool:
+        """The reference is on the goal trajectory, within what one command period of sampling
+        of a feasible trajectory leaves (``a_max T^2`` and ``a_max T``)."""
+        if not self.tracking[j]:
+            return True
+        g, vg = self.goal_at(j, t_s)
+        a = self.amax[j]
+        return abs(g - self.r[j]) <= a * period_s * period_s and abs(vg - self.v[j]) <= a * period_s
+
+    def _constants(self, dt_s: float) -> None:
+        self._dt = dt_s
+        self._c = [(a * dt_s, a * dt_s * dt_s, 2.0 / (a * dt_s * dt_s), vm, lo, hi)
+                   for a, vm, lo, hi in zip(self.amax, self.vmax, self.lo, self.hi)]
+        self._brake = [(0.5 / a, 0.5 * dt_s) for a in self.amax]
+
+    def step(self, t_s: float, dt_s: float) -> None:
+        if dt_s != self._dt:
+            self._constants(dt_s)
+        idle, r, v, tracking, locked = self.idle, self.r, self.v, self.tracking, self.locked
+        gq, gv, gt, hz, consts = self.goal_q, self.goal_v, self.goal_t, self.horizon_s, self._c
+        t0 = t_s - dt_s
+        sqrt = math.sqrt
+        for j in range(self.n):
+            if idle[j]:
+                continue
+            if locked[j]:
+                # On a goal moving at constant velocity: stay on it while the goal extrapolates
+                # and the braking distance stays inside the position limits (else the full path).
+                tau = t_s - gt[j]
+                if tau < hz:
+                    rj = gq[j] + gv[j] * tau
+                    vj = v[j]
+                    inv2a, half_dt = self._brake[j]
+                    room = consts[j][5] - rj if vj > 0.0 else rj - consts[j][4]
+                    if room > vj * vj * inv2a + (vj if vj > 0.0 else -vj) * half_dt:
+                        r[j] = rj
+                        continue
+                locked[j] = False
+            a_dt, a_dt2, k2, vm, lo, hi = consts[j]
+            vj = v[j]
+            if not tracking[j]:
+                # hold_position: brake at the acceleration limit, then stay.
+                if vj > a_dt:
+                    vj -= a_dt
+                elif vj < -a_dt:
+                    vj += a_dt
+                else:
+                    vj = 0.0
+                    idle[j] = True
+                r[j] += vj * dt_s
+                v[j] = vj
+                continue
+            rj = r[j]
+            # The goal at the start of the step (as goal_at, inlined).
+            tau = t0 - gt[j]
+            vg = gv[j]
+            if tau >= hz:
+                g = gq[j] + vg * hz
+                vg = 0.0
+            elif tau > 0.0:
+                g = gq[j] + vg * tau
+            else:
+                g = gq[j]
+            if g > hi:
+                g, vg = hi, 0.0
+            elif g < lo:
+                g, vg = lo, 0.0
+            e = g - rj
+            # Wanted velocity: on the goal in this step if the stopping curve allows it
+            # (u(d) >= d/dt  <=>  d <= a dt^2), else the stopping curve.
+            if -a_dt2 <= e <= a_dt2:
+                vd = vg + e / dt_s
+                land = True
+            else:
+                u = a_dt * (sqrt(0.25 + (e if e > 0.0 else -e) * k2) - 0.5)
+                vd = vg + u if e > 0.0 else vg - u
+                land = False
+            if vd > vm:
+                vd, land = vm, False
+            elif vd < -vm:
+                vd, land = -vm, False
+            if vg != 0.0:
+                # A moving goal stops dead at a position limit: keep the braking distance inside.
+                if vd > 0.0:
+                    cap = a_dt * (sqrt(0.25 + (hi - rj if hi > rj else 0.0) * k2) - 0.5)
+                    if vd > cap:
+                        vd, land = cap, False
+                elif vd < 0.0:
+                    cap = a_dt * (sqrt(0.25 + (rj - lo if rj > lo else 0.0) * k2) - 0.5)
+                    if -vd > cap:
+                        vd, land = -cap, False
+            dv = vd - vj
+            if dv > a_dt:
+                vj += a_dt
+                rj += vj * dt_s
+            elif dv < -a_dt:
+                vj -= a_dt
+                rj += vj * dt_s
+            elif land:
+                vj = vd
+                rj = g + vg * dt_s  # exactly on the goal (no rounding drift)
+                if vg == 0.0:
+                    if e == 0.0:
+                        idle[j] = True
+                elif vj == vg:
+                    locked[j] = True
+            else:
+                vj = vd
+                rj += vj * dt_s
+            r[j] = rj
+            v[j] = vj
 
 
 class ArmBoard(FirmwareNode):
-    def __init__(self, spec: Spec, world: World, *, t0_s: float = 0.0) -> None:
+    """The emulated arm board. ``joints`` (the servo physics, with ``stalled`` for fault injection
+    and the true angles ``q``) and ``interpolator`` are World components added here."""
+
+    def __init__(self, spec: Spec, world: World, *, t0_s: float = 0.0, q0_rad: Sequence[float] | None = None) -> None:
         self.world = world
+        arm = spec.robot.arm
+        self.n = arm.n_joints
+        js = spec.frame("JointState_1")
+        self._sig_q = js.signal("position_rad")
+        self._sig_v = js.signal("velocity_rad_s")
+        self._sig_i = js.signal("current_a")
+        self._v_res = self._sig_v.scale                              # D JointState velocity resolution
+        self._q_res = spec.frame("JointCommand_1").signal("position_rad").scale  # D JointCommand resolution
+        self.joints = ArmJoints(arm, q0_rad=q0_rad, velocity_resolution_rad_s=self._v_res)
+        self.interpolator = JointInterpolator(spec, self.joints)
+        # The board's control loop runs on the world's fixed physics grid (the spec has no control
+        # rate): the reference first, then the servos follow it.
+        world.add(self.interpolator)
+        world.add(self.joints)
+        self.limits = spec.joint_limits
+        sync = spec.frame("ArmSync")
+        self.period_s = sync.period_s                                # B [frames.ArmSync] period_s
+        self.jitter_s = sync.jitter_s                                # B [frames.ArmSync] jitter_s
+        self.watchdog_s = sync.timeout_s                             # B [frames.ArmSync] timeout_s
+        self.following_error_max_rad = arm.servo.following_error_max_rad  # R [arm.servo]
+        self._full_mask = (1 << self.n) - 1
+        fb = spec.faults["joint"]                                    # B [faults.joint]
+        self._jb_clamped = 1 << fb["clamped"]
+        self._jb_ferr = 1 << fb["following_error"]
+        self._jb_stalled = 1 << fb["stalled"]
+        self._jb_motion = 1 << fb["in_motion"]
         super().__init__(spec, "arm", t0_s=t0_s)
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def on_boot(self, t_s: float) -> None:
+        n = self.n
+        self.last_sync_s = t_s
+        self.watchdog_tripped = False
+        self.holding = True            # no target in effect (until the first applied sync)
+        self.applied_set_id = 255      # D ArmStatus applied_set_id: 255 before the first
+        self.sync_rejects = 0
+        self._pend_set = [-1] * n
+        self._pend_q = [0.0] * n
+        self._pend_v = [0.0] * n
+        self._pos_clamped = [False] * n
+        self._vel_flag = [False] * n   # velocity_clamped status per joint (see the module docstring)
+        self._acc_flag = [False] * n
+        self._vel_hit = [False] * n    # the latest sync of the joint hit the limit
+        self._acc_hit = [False] * n
+        self._ferr = [False] * n       # latched until the fault is cleared
+        self._stall = [False] * n
+        self._hist_ok = [False] * n    # target history valid (else restart from the reference)
+        self._hist_p = [0.0] * n
+        self._hist_s = [0.0] * n
+        self._hist_h = [self.period_s] * n
+        self._hist_t = [t_s] * n
+        self.interpolator.reset(self.joints.q)   # the firmware starts from its encoders, holding
+        # Stagger the board's frames after the host's sync (JointState) and apart from each other.
+        self.add_periodic_frame(self.spec.frame("JointState_1"), self._joint_states, t_s, 0.0015)
+        self.add_periodic_frame("ArmStatus", self._status_msg, t_s, 0.0041)
+
+    # -- commands -------------------------------------------------------------------------------
+    def handle(self, msg, t_s: float) -> None:
+        cls = msg.__class__
+        if cls is JointCommand:
+            self._latch(msg, t_s)
+        elif cls is ArmSync:
+            self._sync(msg, t_s)
+        else:
+            super().handle(msg, t_s)
+
+    def _accepting(self, what: str, t_s: float) -> bool:
+        if self.state is not S.OPERATIONAL or self.estop_latched:
+            self.refuse(t_s, f"{what} ignored in state {self.state.name.lower()}"
+                        + (" (e-stop latched)" if self.estop_latched else ""))
+            return False
+        return True
+
+    def _latch(self, msg: JointCommand, t_s: float) -> None:
+        if not self._accepting("JointCommand", t_s):
+            return
+        j = msg.joint - 1
+        if 0 <= j < self.n:
+            self._pend_set[j] = msg.set_id
+            self._pend_q[j] = msg.position_rad
+            self._pend_v[j] = msg.velocity_ff_rad_s
+
+    def _sync(self, msg: ArmSync, t_s: float) -> None:
+        if not self._accepting("ArmSync", t_s):
+            return
+        mask = msg.joint_mask & self._full_mask
+        sid = msg.set_id
+        pend = self._pend_set
+        members = [j for j in range(self.n) if mask >> j & 1]
+        missing = [j + 1 for j in members if pend[j] != sid]
+        if not members or missing:
+            self._consume()
+            self.sync_rejects += 1
+            self.log(t_s, "sync_rejected", f"set {sid}: " + (f"joints {missing} have no target of this set"
+                                                              if members else "empty joint mask"))
+            self.set_fault("sync_torn", t_s)
+            return
+        self._apply(members, t_s)
+        self._consume()
+        self.applied_set_id = sid
+        self.clear_fault("sync_torn", t_s)
+        self.last_sync_s = t_s
+        self.holding = False
+        if self.watchdog_tripped:
+            # B [reactions.arm_watchdog] resume = on_valid_command
+            self.watchdog_tripped = False
+            self.clear_fault("command_timeout", t_s)
+            self.log(t_s, "watchdog_resume")
+
+    def _consume(self) -> None:
+        pend = self._pend_set
+        for j in range(self.n):
+            pend[j] = -1
+
+    def _apply(self, members: list[int], t_s: float) -> None:
+        lim = self.limits
+        ip = self.interpolator
+        T, J = self.period_s, self.jitter_s
+        qres = self._q_res
+        for j in members:
+            p, vff = self._pend_q[j], self._pend_v[j]
+            pc = _sat(p, lim.position_min_rad[j], lim.position_max_rad[j])   # R [arm] position limits
+            vmax, amax = lim.velocity_max_rad_s[j], lim.acceleration_max_rad_s2[j]  # B [limits.joints]
+            vc = _sat(vff, -vmax, vmax)
+            self._pos_clamped[j] = pc != p
+            # Feasibility of the target sequence within one command period (module docstring).
+            if self._hist_ok[j]:
+                h = _sat(t_s - self._hist_t[j], T, T + J)
+            else:
+                self._hist_p[j], self._hist_s[j], self._hist_h[j] = ip.r[j], ip.v[j], T
+                h = T
+            s = (pc - self._hist_p[j]) / h
+            v_hit = vc != vff or abs(s) > vmax + qres / h
+            a_hit = abs(s - self._hist_s[j]) > amax * 0.5 * (h + self._hist_h[j]) + 2.0 * qres / h
+            self._hist_ok[j] = True
+            self._hist_p[j], self._hist_s[j], self._hist_h[j], self._hist_t[j] = pc, s, h, t_s
+            self._vel_hit[j], self._acc_hit[j] = v_hit, a_hit
+            self._vel_flag[j] = v_hit or (self._vel_flag[j] and not ip.caught_up(j, t_s, T))
+            self._acc_flag[j] = a_hit or (self._acc_flag[j] and not ip.caught_up(j, t_s, T))
+            ip.set_goal(j, pc, vc, t_s)
+        self._update_limit_faults(t_s)
+
+    def _update_limit_faults(self, t_s: float) -> None:
+        for name, flags in (("position_clamped", self._pos_clamped), ("velocity_clamped", self._vel_flag),
+                            ("acceleration_clamped", self._acc_flag)):
+            if any(flags):
+                self.set_fault(name, t_s)
+            else:
+                self.clear_fault(name, t_s)
+
+    def _hold(self, t_s: float) -> None:
+        self.interpolator.hold()
+        self.holding = True
+        self._consume()
+        for j in range(self.n):
+            self._hist_ok[j] = False
+            self._pos_clamped[j] = self._vel_flag[j] = self._acc_flag[j] = False
+        self._update_limit_faults(t_s)
+
+    def on_state_change(self, old, new, t_s: float) -> None:
+        if new is not S.OPERATIONAL:
+            self._hold(t_s)
+        if new is S.FAULT:
+            # A joint that cannot follow is held where it is, so it does not jump when freed.
+            for j in range(self.n):
+                if self._ferr[j]:
+                    self.interpolator.reset_joint(j, self.joints.q[j])
+        if new is S.OPERATIONAL and old is not S.OPERATIONAL:
+            # A fresh enable starts the watchdog clock: the host has one timeout to send a set.
+            self._hold(t_s)
+            self.last_sync_s = t_s
+            self.watchdog_tripped = False
+            self.clear_fault("command_timeout", t_s)
+            self.clear_fault("host_lost", t_s)
+
+    def on_estop(self, t_s: float) -> None:
+        self._hold(t_s)
+
+    def on_host_lost(self, t_s: float) -> None:
+        self._hold(t_s)
+
+    # -- time -----------------------------------------------------------------------------------
+    def on_time(self, t_s: float) -> None:
+        super().on_time(t_s)
+        if (self.state is S.OPERATIONAL and not self.watchdog_tripped and not self.estop_latched
+                and t_s - self.last_sync_s > self.watchdog_s):
+            # B [frames.ArmSync] timeout_s -> [reactions.arm_watchdog] hold_position.
+            self.watchdog_tripped = True
+            self.log(t_s, "watchdog", f"no valid ArmSync for {t_s - self.last_sync_s:.3f} s")
+            self.set_fault("command_timeout", t_s)
+            self._hold(t_s)
+
+    def next_timer_s(self) -> float:
+        t = super().next_timer_s()
+        if self.state is S.OPERATIONAL and not self.watchdog_tripped and not self.estop_latched:
+            t = min(t, self.last_sync_s + self.watchdog_s + 1e-9)
+        return t
+
+    def fatal_mask(self) -> int:
+        return self.fault_mask("following_error") | self.fault_mask("joint_stalled")
+
+    def active_fault_mask(self, t_s: float) -> int:
+        q, r, lim = self.joints.q, self.joints.q_ref, self.following_error_max_rad
+        if any(abs(r[j] - q[j]) > lim for j in range(self.n)):
+            return self.fault_mask("following_error") | self.fault_mask("joint_stalled")
+        return 0
+
+    def clear_fault_bits(self, mask: int, t_s: float) -> None:
+        super().clear_fault_bits(mask, t_s)
+        if mask & self.fault_mask("following_error"):
+            self._ferr = [False] * self.n
+        if mask & self.fault_mask("joint_stalled"):
+            self._stall = [False] * self.n
+
+    # -- supervision (at the JointState rate) ---------------------------------------------------
+    def _supervise(self, t_s: float) -> None:
+        jt = self.joints
+        q, qd, r = jt.q, jt.qd, jt.q_ref
+        lim = self.following_error_max_rad
+        if self.state is not S.BOOT:
+            for j in range(self.n):
+                e = r[j] - q[j]
+                if e > lim or e < -lim:
+                    if not self._ferr[j]:
+                        self._ferr[j] = True
+                        self.log(t_s, "following_error", f"joint {j + 1}: {e:+.4f} rad")
+                    if abs(qd[j]) < self._v_res:
+                        self._stall[j] = True
+            if any(self._stall):
+                self.set_fault("joint_stalled", t_s)
+            if any(self._ferr):
+                self.set_fault("following_error", t_s)
+        if any(self._vel_flag) or any(self._acc_flag):
+            ip = self.interpolator
+            changed = False
+            for j in range(self.n):
+                if (self._vel_flag[j] or self._acc_flag[j]) and ip.caught_up(j, t_s, self.period_s):
+                    if self._vel_flag[j] and not self._vel_hit[j]:
+                        self._vel_flag[j] = False
+                        changed = True
+                    if self._acc_flag[j] and not self._acc_hit[j]:
+                        self._acc_flag[j] = False
+                        changed = True
+            if changed:
+                self._update_limit_faults(t_s)
+
+    # -- feedback -------------------------------------------------------------------------------
+    def arm_mode(self) -> ArmMode:
+        if self.estop_latched:
+            return ArmMode.ESTOP
+        if self.state is not S.OPERATIONAL:
+            return ArmMode.DISABLED
+        return ArmMode.HOLDING if self.holding else ArmMode.POSITION
+
+    def joint_status(self, j: int) -> int:
+        st = 0
+        if self._pos_clamped[j] or self._vel_flag[j] or self._acc_flag[j]:
+            st |= self._jb_clamped
+        if self._ferr[j]:
+            st |= self._jb_ferr
+        if self._stall[j]:
+            st |= self._jb_stalled
+        if self.joints.v_ref[j] != 0.0 or abs(self.joints.qd[j]) >= self._v_res:
+            st |= self._jb_motion
+        return st
+
+    def _joint_states(self, t_s: float) -> list[JointState]:
+        self._supervise(t_s)
+        jt = self.joints
+        sq, sv, si = self._sig_q, self._sig_v, self._sig_i
+        return [JointState(j + 1, _sat(jt.q[j], sq.minimum, sq.maximum), _sat(jt.qd[j], sv.minimum, sv.maximum),
+                           _sat(jt.current_a(j), si.minimum, si.maximum), self.joint_status(j))
+                for j in range(self.n)]
+
+    def temperature_c(self) -> float:
+        return _AMBIENT_C + _RISE_C_PER_A2 * sum(self.joints.current_a(j) ** 2 for j in range(self.n))
+
+    def _status_msg(self, t_s: float) -> ArmStatus:
+        return ArmStatus(self.arm_mode(), self.faults, self.applied_set_id, self.sync_rejects % 256,
+                         self.rx.e2e_crc_errors % 256, self.rx.e2e_seq_errors % 256,
+                         int(round(_sat(self.temperature_c(), -128, 127))))
