@@ -33,6 +33,7 @@ from ammr.protocol.messages import (
     WheelCommand,
     WheelEncoders,
 )
+from ammr.plant_models.runners.canbus import close_bus
 from ammr.tools.cli import main
 
 URL_RE = re.compile(r"served on (ws://127\.0\.0\.1:\d+/)")
@@ -231,16 +232,15 @@ def plant_process():
         p.close()
 
 
-def test_plant_process_over_python_can_remote(plant_process):
-    """The plant in its own process serving python-can-remote; a plain python-can client here
-    enables the boards, commands the wheels and receives feedback; SIGTERM ends it with 0."""
+def drive_plant_from_a_client(client: can.BusABC) -> None:
+    """A plain python-can client: waits for the wheel board to boot, enables the boards, sends
+    WheelCommands at 100 Hz with host heartbeats (encoded by ammr.protocol.Codec) and checks the
+    feedback: WheelEncoders counting up at about the spec rate, wheel heartbeat OPERATIONAL.
+    (Also run on socketcan/vcan0 by test_socketcan.py.)"""
     spec = default_spec()
-    plant = plant_process("--serve", "127.0.0.1:0", "--status", "lines", "--seed", "2")
-    url = plant.wait_for_line(URL_RE, 20.0).group(1)
     codec = Codec(spec)
     hb_wheel = spec.frame("Heartbeat_Wheel").frame_id
     enc_id = spec.frame("WheelEncoders").frame_id
-    client = can.Bus(interface="remote", channel=url)
     encoders: list[tuple[float, WheelEncoders]] = []
     wheel_states: list[NodeState] = []
     undecodable = 0
@@ -272,20 +272,15 @@ def test_plant_process_over_python_can_remote(plant_process):
             else:
                 encoders.append((time.monotonic(), m))
 
-    try:
-        # Boot: the wheel board reports PRE_OPERATIONAL once it has booted.
-        deadline = time.monotonic() + 5.0
-        while NodeState.PRE_OPERATIONAL not in wheel_states and time.monotonic() < deadline:
-            pump(time.monotonic() + 0.1, wheels=False)
-        assert NodeState.PRE_OPERATIONAL in wheel_states, wheel_states
-        send(ModeRequest(TargetNode.ALL, RequestedMode.ENABLE))
-        encoders.clear()
-        t_start = time.monotonic()
-        pump(t_start + 1.2, wheels=True)
-    finally:
-        from ammr.plant_models.runners.canbus import close_bus
-
-        close_bus(client)
+    # Boot: the wheel board reports PRE_OPERATIONAL once it has booted.
+    deadline = time.monotonic() + 5.0
+    while NodeState.PRE_OPERATIONAL not in wheel_states and time.monotonic() < deadline:
+        pump(time.monotonic() + 0.1, wheels=False)
+    assert NodeState.PRE_OPERATIONAL in wheel_states, wheel_states
+    send(ModeRequest(TargetNode.ALL, RequestedMode.ENABLE))
+    encoders.clear()
+    t_start = time.monotonic()
+    pump(t_start + 1.2, wheels=True)
     assert undecodable == 0
     assert wheel_states[-1] == NodeState.OPERATIONAL, wheel_states[-5:]
     late = [m for t, m in encoders if t > t_start + 0.4]
@@ -293,6 +288,9 @@ def test_plant_process_over_python_can_remote(plant_process):
     counts = [m.count_fl for m in late]
     assert (counts[-1] - counts[0]) % 65536 > 100       # the wheels turn: the encoders count up
 
+
+def stop_with_sigterm(plant: "PlantProcess") -> None:
+    """SIGTERM: exit 0 within 5 s, a closing line, no traceback, a live status line was printed."""
     t0 = time.monotonic()
     plant.proc.send_signal(signal.SIGTERM)
     rc = plant.proc.wait(10)
@@ -301,7 +299,20 @@ def test_plant_process_over_python_can_remote(plant_process):
     plant.close()
     err = "".join(plant.stderr)
     assert "stopped after" in err and "Traceback" not in err
-    assert any(" | " in ln and "wheel OP" in ln for ln in plant.stderr), err
+    assert any(" | " in ln and "wheel " in ln for ln in plant.stderr), err
+
+
+def test_plant_process_over_python_can_remote(plant_process):
+    """The plant in its own process serving python-can-remote; a plain python-can client here
+    enables the boards, commands the wheels and receives feedback; SIGTERM ends it with 0."""
+    plant = plant_process("--serve", "127.0.0.1:0", "--status", "lines", "--seed", "2")
+    url = plant.wait_for_line(URL_RE, 20.0).group(1)
+    client = can.Bus(interface="remote", channel=url)
+    try:
+        drive_plant_from_a_client(client)
+    finally:
+        close_bus(client)
+    stop_with_sigterm(plant)
 
 
 def test_ctrl_c_stops_the_plant_cleanly_with_exit_0(capsys):

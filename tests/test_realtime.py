@@ -142,15 +142,15 @@ def _count(log, cls, t0: float, t1: float) -> list[tuple[float, object]]:
     return [(t, m) for t, m in log if isinstance(m, cls) and t0 <= t < t1]
 
 
-def test_plant_and_host_on_two_runners_over_virtual():
-    """The plant on one runner, the scripted host on another, one virtual channel between them:
-    enable, command the wheels, and the feedback arrives at about the spec rate, counting up."""
+def check_plant_and_host(plant_bus, host_bus) -> None:
+    """The plant on one runner, the scripted host on another, joined by the buses the two
+    factories open: enable, command the wheels, and the feedback arrives at about the spec
+    rate, counting up. (Also run on socketcan/vcan0 by test_socketcan.py.)"""
     spec = default_spec()
-    ch = unique_channel("b2b")
     plant = RobotPlant(spec, seed=1)
     host = ScriptedHost(spec, wheels=lambda t: (2.0, 2.0, 2.0, 2.0), keep_log=True)
-    prun = RealtimeRunner(plant.nodes, {"can0": virtual_factory(ch)}, advance=plant.advance, name="plant")
-    hrun = RealtimeRunner([host], {"can0": virtual_factory(ch)}, name="host")
+    prun = RealtimeRunner(plant.nodes, {"can0": plant_bus}, advance=plant.advance, name="plant")
+    hrun = RealtimeRunner([host], {"can0": host_bus}, name="host")
     boot = max(n.boot_time_s for n in spec.nodes.values())
     with prun, hrun:
         assert wait_for(lambda: hrun.t_s > boot + 0.1, 5.0)
@@ -174,6 +174,11 @@ def test_plant_and_host_on_two_runners_over_virtual():
     assert hbs and hbs[-1].node_state == NodeState.OPERATIONAL
     assert prun.stats.buses["can0"].tx_frames > 0 and prun.stats.buses["can0"].rx_frames > 0
     assert prun.stats.bus_errors == 0 and hrun.stats.bus_errors == 0
+
+
+def test_plant_and_host_on_two_runners_over_virtual():
+    ch = unique_channel("b2b")
+    check_plant_and_host(virtual_factory(ch), virtual_factory(ch))
 
 
 def test_plant_and_host_in_one_runner_with_an_observer():
