@@ -1,0 +1,140 @@
+"""Cartesian command streams end to end: poses -> IK and solution selection in the bridge ->
+JointCommand sets with ArmSync -> the arm board's servos; the plant's true joint angles say how
+well the tool followed."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ammr.bridge.state import SafetyFlag
+from ammr.errors import BranchFlipError, KinematicsError, UnreachableError
+
+Q_HOME = (0.0, -1.2, 1.2, -1.57, -1.57, 0.0)
+
+
+def settle_at(rig, q, timeout_s=6.0):
+    rig.command(rig.bridge.set_joint_targets, q)
+    rig.wait_for(lambda: rig.bridge.state().joints is not None
+                 and max(abs(a - b) for a, b in zip(rig.bridge.state().joints.position_rad, q)) < 1e-3,
+                 timeout_s, "arm at the start configuration")
+    rig.run_for(0.2)
+
+
+def circle(T0, radius_m, period_s, t):
+    T = T0.copy()
+    a = 2 * math.pi * t / period_s
+    T[1, 3] += radius_m * math.sin(a)
+    T[2, 3] += radius_m * (1 - math.cos(a))
+    return T
+
+
+def stream(rig, poses_at, duration_s):
+    """Send one pose per arm command period, as a motion planner would."""
+    period = rig.spec.frame("ArmSync").period_s
+    t0 = rig.t_s
+    results = []
+    while rig.t_s - t0 < duration_s:
+        results.append(rig.command(rig.bridge.stream_pose, poses_at(rig.t_s - t0)))
+        rig.run_for(period)
+    return results
+
+
+def true_tool_pose(rig):
+    return rig.bridge.arm_kin.fk(rig.plant.arm.joints.q)
+
+
+@pytest.mark.truth
+def test_a_cartesian_circle_is_followed_by_the_real_joints(rig):
+    settle_at(rig, Q_HOME)
+    T0 = rig.bridge.arm_kin.fk(Q_HOME)
+    errors = []
+    period = rig.spec.frame("ArmSync").period_s
+    t0 = rig.t_s
+    while rig.t_s - t0 < 4.0:
+        t = rig.t_s - t0
+        rig.command(rig.bridge.stream_pose, circle(T0, 0.10, 4.0, t))
+        rig.run_for(period)
+        if t > 0.5:  # after the start transient: tool position error against the pose just sent
+            err = np.linalg.norm(true_tool_pose(rig)[:3, 3] - circle(T0, 0.10, 4.0, rig.t_s - t0)[:3, 3])
+            errors.append(err)
+    # The tool moves at 0.157 m/s; the servos lag by about 1/bandwidth (robot.toml [arm.servo])
+    # plus one command period, i.e. ~ v * (1/40 + 0.008) = 5 mm.
+    servo = rig.spec.robot.arm.servo
+    budget = 0.157 * (1 / servo.bandwidth_rad_s + 2 * period) + 1e-3
+    assert max(errors) < budget, f"max tool error {max(errors) * 1e3:.2f} mm, budget {budget * 1e3:.2f} mm"
+    assert not rig.bridge.flags & SafetyFlag.ARM_STREAM_STOPPED
+
+
+def test_the_joint_command_stream_never_jumps(rig):
+    settle_at(rig, Q_HOME)
+    T0 = rig.bridge.arm_kin.fk(Q_HOME)
+    t_start = rig.t_s
+    stream(rig, lambda t: circle(T0, 0.10, 2.0, t), 2.0)
+    jl = rig.spec.joint_limits
+    period = rig.spec.frame("ArmSync").period_s
+    for j in range(1, 7):
+        cmds = [m for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_start)]
+        steps = [abs(b.position_rad - a.position_rad) for a, b in zip(cmds, cmds[1:])]
+        assert max(steps) <= jl.velocity_max_rad_s[j - 1] * period + 1e-6, f"q{j} stepped {max(steps)} rad"
+
+
+def test_every_command_set_is_complete_and_synchronised(rig):
+    settle_at(rig, Q_HOME)
+    t_start = rig.t_s
+    rig.run_for(0.5)
+    syncs = rig.messages_of("ArmSync", since_s=t_start)
+    cmds = rig.messages_of("JointCommand", since_s=t_start)
+    by_set: dict[int, set[int]] = {}
+    for _, m in cmds:
+        by_set.setdefault(m.set_id, set()).add(m.joint)
+    for _, s in syncs:
+        assert s.joint_mask == 0b111111
+        assert by_set.get(s.set_id) == {1, 2, 3, 4, 5, 6}
+    # and the board applied them: its status reports the last set
+    _, status = rig.expect("ArmStatus", timeout_s=0.2)
+    assert status.sync_rejects == 0
+
+
+def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
+    settle_at(rig, Q_HOME)
+    T0 = rig.bridge.arm_kin.fk(Q_HOME)
+    stream(rig, lambda t: circle(T0, 0.05, 2.0, t), 0.3)
+    q_before = rig.bridge.state().arm.q_commanded_rad
+    flipped = T0.copy()
+    flipped[:3, :3] = T0[:3, :3] @ np.diag([-1.0, -1.0, 1.0])   # the same point, tool turned half a turn
+    t_flip = rig.t_s
+    with pytest.raises(BranchFlipError):
+        rig.command(rig.bridge.stream_pose, flipped)
+    st = rig.bridge.state()
+    assert st.arm.mode == "stopped" and "BranchFlipError" in st.arm.reason
+    assert st.flags & SafetyFlag.ARM_STREAM_STOPPED
+    with pytest.raises(KinematicsError, match="stopped"):
+        rig.command(rig.bridge.stream_pose, T0)
+    rig.run_for(0.5)
+    # The arm holds: after the refusal the commands only brake to a stop from where the stream
+    # was (within the joint's stopping distance v^2 / 2a), never move toward the flipped pose.
+    jl = rig.spec.joint_limits
+    period = rig.spec.frame("ArmSync").period_s
+    for j in range(1, 7):
+        before = [m.position_rad for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 3 * period)
+                  if _ < t_flip]
+        cmds = [m.position_rad for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip)]
+        v = abs(before[-1] - before[-2]) / period          # how fast the stream was moving this joint
+        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + v * period + 1e-6
+        assert max(abs(q - q_before[j - 1]) for q in cmds) <= brake, f"q{j} moved after the refusal"
+        assert cmds[-1] == cmds[-2], f"q{j} has not come to rest"
+    rig.command(rig.bridge.restart_pose_stream)
+    rig.command(rig.bridge.stream_pose, circle(T0, 0.05, 2.0, 0.3))
+
+
+def test_an_unreachable_pose_stops_the_stream_saying_how_far(rig):
+    settle_at(rig, Q_HOME)
+    far = rig.bridge.arm_kin.fk(Q_HOME)
+    far[:3, 3] = [2.5, 0.0, 0.8]
+    with pytest.raises(UnreachableError) as info:
+        rig.command(rig.bridge.stream_pose, far)
+    assert info.value.distance_m > 1.0
+    assert rig.bridge.state().arm.mode == "stopped"
