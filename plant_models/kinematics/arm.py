@@ -364,7 +364,7 @@ class ArmKinematics:
     """
 
     def __init__(self, dh, *, mount=None, tool=None, position_min_rad=None, position_max_rad=None,
-                 tol_m: float = 1e-9, tol_rad: float = 1e-9, verify_tol: float = 1e-8,
+                 tol_m: float = 1e-12, tol_rad: float = 1e-12, verify_tol: float = 1e-8,
                  orthonormal_tol: float = 1e-6, analytic_ik: bool = True) -> None:
         self.dh = DHParams.from_rows(dh)
         n = self.dh.n
@@ -592,6 +592,8 @@ class ArmKinematics:
         """Yoshikawa's measure ``sqrt(det(J J^T))`` (= ``|det J|`` for 6 joints); 0 at a
         singularity. Independent of the base frame and of the tool offset for a 6-joint arm."""
         J = self.jacobian(q_rad)
+        if J.shape[0] == J.shape[1]:
+            return float(abs(np.linalg.det(J)))   # same value, without squaring the roundoff
         return float(math.sqrt(max(np.linalg.det(J @ J.T), 0.0)))
 
     def singularity_margins(self, q_rad) -> dict[str, float]:
