@@ -160,6 +160,14 @@ def test_bad_wheel_fmu_is_an_error(tmp_path, capsys):
     assert rc == 1 and "missing.fmu" in err and "Traceback" not in err
 
 
+def test_field_file_is_read_and_a_bad_one_is_an_error(tmp_path, capsys):
+    pytest.importorskip("ammr.plant_models.physics.radiation")
+    rc = main(["plant", "--interface", "virtual", "--channel", "x", "--field", str(tmp_path / "nofield.toml"),
+               "--duration", "0.1"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "nofield.toml" in err and "Traceback" not in err
+
+
 def test_argparse_rejects_a_negative_duration(capsys):
     with pytest.raises(SystemExit) as info:
         main(["plant", "--interface", "virtual", "--duration", "-1"])

@@ -382,6 +382,9 @@ def test_run_duration_stop_from_thread_and_context_manager():
         assert run3.call(lambda: threading.current_thread().name).endswith("-loop")
     assert not run3.running
     run3.stop()   # idempotent
+    assert run3.t_s == run3.t_s   # frozen once stopped
+    with pytest.raises(InputError, match="not running"):
+        run3.call(lambda: None)
 
 
 @pytest.mark.skipif(not hasattr(signal, "setitimer"), reason="needs signal.setitimer")

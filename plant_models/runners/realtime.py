@@ -263,8 +263,9 @@ class RealtimeRunner:
         self._finished = threading.Event()
         self._thread: threading.Thread | None = None
         self._loop_ident: int | None = None
-        self._t0 = 0.0
+        self._t0: float | None = None   # clock() at start
         self._t_last = 0.0
+        self._t_stop: float | None = None
         self._saved_switch: float | None = None
         self.iterations = 0
         self.internal_frames = 0
@@ -309,8 +310,10 @@ class RealtimeRunner:
     # -- clock and statistics ---------------------------------------------------------------------
     @property
     def t_s(self) -> float:
-        """The runner's time now (0 before start)."""
-        return self._clock() - self._t0 if self._started else 0.0
+        """The runner's time now (0 before start; frozen at the stop time once stopped)."""
+        if self._t_stop is not None:
+            return self._t_stop
+        return self._clock() - self._t0 if self._t0 is not None else 0.0
 
     @property
     def running(self) -> bool:
@@ -396,7 +399,17 @@ class RealtimeRunner:
             raise InputError("the runner is not running", field="runner", value=self.name)
         fut: Future = Future()
         self._q.put(_Job(fn, fut))
-        return fut.result(timeout_s)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            step = 0.05 if deadline is None else max(0.0, min(0.05, deadline - time.monotonic()))
+            try:
+                return fut.result(step)
+            except TimeoutError:
+                if self._finished.is_set() and fut.cancel():   # stopped before it ran
+                    raise InputError("the runner stopped", field="runner", value=self.name) from None
+                if deadline is not None and time.monotonic() >= deadline:
+                    fut.cancel()
+                    raise
 
     @staticmethod
     def _check_duration(duration_s: float | None) -> float | None:
@@ -454,6 +467,8 @@ class RealtimeRunner:
     def _cleanup(self) -> None:
         self._stopping = True
         self._stop_event.set()
+        if self._t_stop is None:
+            self._t_stop = self._clock() - self._t0 if self._t0 is not None else 0.0
         me = threading.current_thread()
         for port in self._ports.values():
             t = port.thread
