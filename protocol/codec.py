@@ -459,7 +459,7 @@ class Codec:
         # The hot entry points as plain functions on the instance: no bound-method call, no
         # attribute lookups (the methods below document them and behave the same).
         ns: dict[str, Any] = {"_dec": self._dec, "_enc": self._enc, "_unknown": _unknown, "_not_ours": _not_ours}
-        exec(compile(_DISPATCH_SOURCE, "<ammr codec dispatch>", "exec"), ns)
+        exec(_compiled(_DISPATCH_SOURCE, "<ammr codec dispatch>"), ns)
         self.decode = ns["decode"]  # type: ignore[method-assign]
         self.encode = ns["encode"]  # type: ignore[method-assign]
         self.decode.__doc__, self.encode.__doc__ = Codec.decode.__doc__, Codec.encode.__doc__
@@ -616,7 +616,7 @@ class Codec:
         if frame.has_e2e:
             ns["_B1K"] = tuple(ns["_K"] ^ v for v in fast.byte(1))
         self._sources[frame.name] = src
-        exec(compile(src, f"<ammr codec {frame.name}>", "exec"), ns)
+        exec(_compiled(src, f"<ammr codec {frame.name}>"), ns)
         self._dec[frame.frame_id] = ns[f"dec_{frame.name}"]
         enc = ns[f"enc_{frame.name}"]
         self._frame_of_cls.setdefault(cls, []).append(frame)
@@ -642,7 +642,7 @@ class Codec:
                "        raise _bad_index(m) from None\n"
                "    return enc(m, counter)\n")
         ns: dict[str, Any] = {"_by_index": dict(table), "_bad_index": bad_index}
-        exec(compile(src, f"<ammr codec {cls.__name__}>", "exec"), ns)
+        exec(_compiled(src, f"<ammr codec {cls.__name__}>"), ns)
         return ns[f"enc_{cls.__name__}"]
 
     # -- public API -----------------------------------------------------------------------
@@ -734,6 +734,18 @@ def encode(msg, *, counter=None):
         raise _not_ours(msg) from None
     return enc(msg, counter)
 """
+
+
+_CODE: dict[tuple[str, str], Any] = {}
+
+
+def _compiled(src: str, filename: str):
+    """Code objects are immutable: compile each generated source once per process (every
+    emulated board and every reset builds a Codec; compiling is most of that cost)."""
+    code = _CODE.get((src, filename))
+    if code is None:
+        code = _CODE[(src, filename)] = compile(src, filename, "exec")
+    return code
 
 
 def _not_ours(msg: Any) -> EncodeError:
