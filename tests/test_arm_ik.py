@@ -432,16 +432,11 @@ def test_cross_check_against_ur_analytic_ik():
     offset = np.array([0.0, math.pi, 0.0, 0.0, 0.0, 0.0])
     Rz_pi = np.diag([-1.0, -1.0, 1.0, 1.0])
     rng = np.random.default_rng(31337)
-    mismatches = 0
-    Qgen = rng.uniform(-math.pi, math.pi, (400, 6))
-    for q in Qgen:
+    for q in rng.uniform(-math.pi, math.pi, (400, 6)):
         np.testing.assert_allclose(BARE.fk(q), ua.ur5.forward_kinematics(*(q + offset)) @ Rz_pi, atol=1e-12)
         T = BARE.fk(q)
         theirs = np.array(ua.ur5.inverse_kinematics(np.ascontiguousarray(T @ Rz_pi))).reshape(-1, 6) - offset
-        ours = BARE.ik(T).q_rad
-        assert all(distance_mod_2pi(ours, t).min() < 1e-7 for t in theirs)   # every one of theirs is ours
-        mismatches += not same_solution_sets(ours, theirs, 1e-7)
-    assert mismatches <= 0.02 * len(Qgen), f"{mismatches} poses where ur-analytic-ik found fewer solutions"
+        assert same_solution_sets(BARE.ik(T).q_rad, theirs, 1e-9)
 
 
 def test_cross_check_against_ik_geo():

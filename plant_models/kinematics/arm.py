@@ -35,9 +35,10 @@ constant ``Tx(a6) Rx(alpha6)`` removed):
    ``D = 0`` and ``R = 0`` q1 is arbitrary: it is taken from the reference.
 2. ``z1`` seen from the flange is ``e4 (s5 c6, -s5 s6, -e5 c5)``, so with ``w = F^T z1``:
    ``c5 = -e4 e5 w_z``, ``|s5| = |w_xy|``, ``theta5 = atan2(+-|s5|, c5)`` and
-   ``theta6 = atan2(-e4 w_y / s5, e4 w_x / s5)``. **Wrist singularity** at ``s5 = 0``: joints 4 and
-   6 are parallel and only ``theta4 +- theta6`` is determined. Convention: q6 is taken from the
-   reference (default 0; the stream passes its prediction) and q4 takes the rest.
+   ``theta6 = atan2(-e4 w_y / s5, e4 w_x / s5)``. **Wrist singularity** at ``s5 = 0``: joint 6 is
+   parallel to joints 2-4 and the pose leaves a one-parameter family (only the total rotation
+   ``theta234 -+ theta6`` about the common direction is fixed). Convention: q6 is taken from the
+   reference (default 0; the stream passes its prediction) and q2-q4 follow from step 3.
 3. ``T14 = A1^-1 F (A5 Rz(theta6) Tz(d6))^-1 = A2 A3 A4`` is planar:
    ``theta234 = atan2(T14[1,0], T14[0,0])``, ``(px, py) = T14[0:2, 3]``,
    ``c3 = (px^2 + py^2 - a2^2 - a3^2) / (2 a2 a3)``, ``theta3 = +-acos(c3)``,
@@ -87,7 +88,7 @@ class IKFlag(enum.IntFlag):
     passed FK verification; they say *where* it is and which angles were a convention."""
 
     NONE = 0
-    #: sin q5 ~ 0 (joints 4 and 6 parallel): q6 was taken from the reference, q4 took the rest.
+    #: sin q5 ~ 0 (joint 6 parallel to joints 2-4): q6 was taken from the reference, q2-q4 follow.
     WRIST_SINGULAR = 1
     #: The arm is fully stretched or folded (sin q3 ~ 0): the two elbow branches merged.
     ELBOW_SINGULAR = 2

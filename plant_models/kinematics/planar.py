@@ -128,7 +128,8 @@ def _v_coeffs(w: float) -> tuple[float, float]:
     if abs(w) < _SERIES_RAD:
         w2 = w * w
         return 1.0 - w2 / 6.0 + w2 * w2 / 120.0, w * (0.5 - w2 / 24.0 + w2 * w2 / 720.0)
-    return math.sin(w) / w, (1.0 - math.cos(w)) / w
+    h = math.sin(0.5 * w)
+    return math.sin(w) / w, 2.0 * h * h / w   # 1 - cos w = 2 sin^2(w/2): no cancellation
 
 
 def se2_exp(dx_m: float, dy_m: float, dyaw_rad: float) -> Pose2D:
