@@ -25,7 +25,7 @@ from ammr.firmware_spec.robot import RobotSpec, check_robot, parse_robot
 
 __all__ = [
     "SignalSpec", "FrameSpec", "NodeSpec", "BusSpec", "E2ESpec", "Reaction", "WheelLimits", "BaseLimits",
-    "JointLimits", "EStopSpec", "DoseBehaviour", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
+    "JointLimits", "EStopSpec", "DoseBehaviour", "GroundLinkSpec", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
     "frame_bits_nominal", "frame_bits_worst_case",
 ]
 
@@ -221,6 +221,26 @@ class DoseBehaviour:
     overrange_usv_h: float
 
 
+@dataclass(frozen=True, slots=True)
+class GroundLinkSpec:
+    """behaviour.toml [ground_link]: the MAVLink ground-station link (bridge/mavlink_link.py).
+
+    ``sysid``/``compid`` are the robot's own MAVLink IDs; commands are accepted from system
+    ``gcs_sysid`` only; no HEARTBEAT from it for ``gcs_timeout_s`` stops the base (GCS_LOST).
+    Telemetry rates in Hz; 0 switches a stream off (the heartbeat cannot be switched off).
+    """
+
+    sysid: int
+    compid: int
+    gcs_sysid: int
+    gcs_timeout_s: float
+    heartbeat_hz: float
+    sys_status_hz: float
+    odometry_hz: float
+    local_position_hz: float
+    dose_hz: float
+
+
 @dataclass(frozen=True)
 class Spec:
     """The firmware contract. ``frames`` by DBC name, ``by_id`` by arbitration ID,
@@ -240,6 +260,7 @@ class Spec:
     faults: Mapping[str, Mapping[str, int]]
     estop: EStopSpec
     dose: DoseBehaviour
+    ground_link: GroundLinkSpec
     robot: RobotSpec
     sources: Mapping[str, str]
     problems: tuple[str, ...] = field(default=())  # found while joining the files
@@ -436,6 +457,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
                       es.str("after_release", "pre_operational", choices=["pre_operational", "operational"]))
 
     dose = _dose_behaviour(top.table("sensors").table("dose"))
+    ground_link = _ground_link(top.table("ground_link"))
 
     # Frames: DBC layout joined with [frames.<name or family>].
     ftabs = top.table("frames")
@@ -507,7 +529,8 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         db=db, frames=MappingProxyType(frames), by_id=MappingProxyType(by_id),
         families=MappingProxyType(families), nodes=MappingProxyType(nodes), buses=MappingProxyType(buses),
         e2e=e2e, reactions=MappingProxyType(reactions), wheel_limits=wheel_limits, base_limits=base_limits,
-        joint_limits=joint_limits, faults=MappingProxyType(faults), estop=estop, dose=dose, robot=robot,
+        joint_limits=joint_limits, faults=MappingProxyType(faults), estop=estop, dose=dose,
+        ground_link=ground_link, robot=robot,
         sources=MappingProxyType({"dbc": dbc_source, "behaviour": bsource, "robot": robot.source}),
         problems=tuple(problems),
     )
@@ -525,6 +548,18 @@ def _dose_behaviour(t: Table) -> DoseBehaviour:
             raise t.error("range_down_usv_h", list(down), f"entry {i} must be > 0, below range_up_usv_h[{i}] = "
                           f"{up[i]}" + (f" and above range_up_usv_h[{i - 1}] = {up[i - 1]}" if i else ""))
     return DoseBehaviour(t.float("warmup_s", min=0.0), up, down, over)  # type: ignore[arg-type]
+
+
+def _ground_link(t: Table) -> GroundLinkSpec:
+    rates = ("heartbeat_hz", "sys_status_hz", "odometry_hz", "local_position_hz", "dose_hz")
+    t.unknown_keys(["sysid", "compid", "gcs_sysid", "gcs_timeout_s", *rates])
+    sysid, gcs = t.int("sysid", min=1, max=255), t.int("gcs_sysid", min=1, max=255)
+    if gcs == sysid:
+        raise t.error("gcs_sysid", gcs, f"must differ from the robot's own sysid = {sysid}")
+    hz = {name: t.float(name, min=0.0, max=1000.0) for name in rates}
+    if hz["heartbeat_hz"] <= 0:
+        raise t.error("heartbeat_hz", hz["heartbeat_hz"], "must be > 0 (the heartbeat cannot be switched off)")
+    return GroundLinkSpec(sysid, t.int("compid", min=1, max=255), gcs, t.float("gcs_timeout_s", positive=True), **hz)
 
 
 # ---------------------------------------------------------------------------------------------
