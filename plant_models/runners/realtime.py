@@ -563,9 +563,15 @@ class RealtimeRunner:
                                 it.future.set_result(it.fn())
                             except BaseException as exc:  # noqa: BLE001 - handed to the caller
                                 it.future.set_exception(exc)
+                        # The job may have called endpoints with runner.t_s: nothing after it is earlier.
+                        tj = clock() - t0
+                        if tj > self._t_last:
+                            self._t_last = tj
                 items.clear()
                 if self._stopping:
                     break
+                if self._t_last > t:
+                    t = self._t_last
 
             if filters:
                 if advance is not None and t > t_adv:
