@@ -329,6 +329,26 @@ class BridgeCore:
         self._queue(FaultClear(node, 0, mask))
         self._event(t, "fault_clear", f"mask 0x{mask:04X}")
 
+    #: Flags owned by drivers outside the core (set_external_flag); today the MAVLink link's.
+    EXTERNAL_FLAGS = SafetyFlag.GCS_LOST
+
+    def set_external_flag(self, flag: SafetyFlag, on: bool, *, t_s: float, why: str = "") -> None:
+        """Set or clear a flag a driver owns (``EXTERNAL_FLAGS``: GCS_LOST, by the MAVLink link).
+        Only reported here (state().flags, an event on each change: ``gcs_lost`` /
+        ``gcs_lost_cleared``); the driver takes its own action (the link stops the base)."""
+        if not isinstance(flag, SafetyFlag) or not flag or flag & ~self.EXTERNAL_FLAGS:
+            raise InputError(f"flag = {flag!r}: only {self.EXTERNAL_FLAGS!r} can be set from outside the core",
+                             field="flag", value=flag)
+        t = self._time(t_s)
+        was = bool(self._flags & flag)
+        if on:
+            self._flags |= flag
+        else:
+            self._flags &= ~flag
+        if was != bool(on):
+            name = (flag.name or str(int(flag))).lower()
+            self._event(t, name if on else f"{name}_cleared", why)
+
     def subscribe(self, topic: str, callback: Callable[[Any], None]) -> None:
         """Call ``callback(value)`` on every new value of ``topic`` (one of TOPICS), from the
         thread that drives the core. Keep it short; the runtime offers a threaded fan-out."""
