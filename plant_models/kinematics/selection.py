@@ -35,9 +35,11 @@ import numpy as np
 
 from ammr.errors import BranchFlipError, ConfigError, InputError, KinematicsError
 from ammr.plant_models.kinematics._checks import check_vector
-from ammr.plant_models.kinematics.arm import ArmKinematics, IKFlag, nearest_representation
+from ammr.plant_models.kinematics.arm import ArmKinematics, IKFlag
 
 __all__ = ["SelectFlag", "SelectionResult", "IKStream", "select_solution"]
+
+_TWO_PI = 2.0 * math.pi
 
 
 class SelectFlag(enum.IntFlag):
@@ -80,23 +82,52 @@ class SelectionResult:
         return np.array(self.q_rad)
 
 
+def _nearest_joint(q: float, target: float, lo: float, hi: float) -> float | None:
+    """The ``q + 2 pi k`` in [lo, hi] nearest ``target`` (None if there is none)."""
+    c = q + _TWO_PI * round((target - q) / _TWO_PI)
+    if c > hi:
+        c -= _TWO_PI * math.ceil((c - hi) / _TWO_PI - 1e-12)
+    if c < lo:
+        c += _TWO_PI * math.ceil((lo - c) / _TWO_PI - 1e-12)
+    return c if lo - 1e-12 <= c <= hi + 1e-12 else None
+
+
+def _select(candidates, q1, qp, lo, hi, k1: float, k2: float, w) -> tuple[int, tuple[float, ...] | None, float, int]:
+    """Scalar core of :func:`select_solution` (at most 8 x 6 numbers: plain floats beat numpy).
+    Returns (index, representation, cost, number of candidates with an in-limit representation)."""
+    best_i, best_rep, best_cost, n_ok = -1, None, math.inf, 0
+    n = len(q1)
+    for i, cand in enumerate(candidates):
+        rep = []
+        cost = 0.0
+        for j in range(n):
+            c = _nearest_joint(cand[j], k1 * q1[j] + k2 * qp[j], lo[j], hi[j])
+            if c is None:
+                break
+            a, b = c - q1[j], c - qp[j]
+            cost += w[j] * (k1 * a * a + k2 * b * b)
+            rep.append(c)
+        else:
+            n_ok += 1
+            if cost < best_cost:
+                best_i, best_rep, best_cost = i, tuple(rep), cost
+    return best_i, best_rep, best_cost, n_ok
+
+
 def select_solution(candidates_rad, q_prev_rad, q_pred_rad, q_min_rad, q_max_rad, *, k1: float = 0.5,
                     k2: float = 0.5, weights=None) -> tuple[int, np.ndarray, float]:
     """The pure selection rule: candidates (M, n) in any representation -> (index of the best,
     its in-limit representation (n,), its cost W). Index -1 (and NaN, inf) if no candidate has a
-    representation inside the limits."""
-    Q = np.asarray(candidates_rad, dtype=float).reshape(-1, len(q_prev_rad))
-    q1 = np.asarray(q_prev_rad, dtype=float)
-    qp = np.asarray(q_pred_rad, dtype=float)
-    w = np.ones_like(q1) if weights is None else np.asarray(weights, dtype=float)
-    if len(Q) == 0:
-        return -1, np.full_like(q1, np.nan), math.inf
-    rep = nearest_representation(Q, k1 * q1 + k2 * qp, q_min_rad, q_max_rad)
-    cost = ((k1 * (rep - q1) ** 2 + k2 * (rep - qp) ** 2) * w).sum(axis=1)
-    if np.isnan(cost).all():
-        return -1, np.full_like(q1, np.nan), math.inf
-    i = int(np.nanargmin(cost))
-    return i, rep[i], float(cost[i])
+    representation inside the limits. Ties go to the lower index."""
+    q1 = np.asarray(q_prev_rad, dtype=float).tolist()
+    Q = np.asarray(candidates_rad, dtype=float).reshape(-1, len(q1)).tolist()
+    w = [1.0] * len(q1) if weights is None else np.asarray(weights, dtype=float).tolist()
+    i, rep, cost, _ = _select(Q, q1, np.asarray(q_pred_rad, dtype=float).tolist(),
+                              np.asarray(q_min_rad, dtype=float).tolist(), np.asarray(q_max_rad, dtype=float).tolist(),
+                              k1, k2, w)
+    if i < 0:
+        return -1, np.full(len(q1), np.nan), math.inf
+    return i, np.array(rep), cost
 
 
 class IKStream:
@@ -137,6 +168,9 @@ class IKStream:
             if (self.weights < 0).any() or not (self.weights > 0).any():
                 raise ConfigError(f"weights = {self.weights.tolist()}: must be >= 0, not all 0", field="weights",
                                   value=self.weights.tolist())
+        self._lo = arm.q_min_rad.tolist()
+        self._hi = arm.q_max_rad.tolist()
+        self._w = self.weights.tolist()
         self._hist: list[tuple[float | None, np.ndarray]] = []
         self._branch: int | None = None
         self._timed = False
@@ -205,37 +239,34 @@ class IKStream:
         q_pred = self._predict(t)
         target = self.k1 * q1 + self.k2 * q_pred
         res = self.arm.ik(T_base_tool, q_ref_rad=target)
-        Q = res.q_rad
-        i, q, cost = select_solution(Q, q1, q_pred, self.arm.q_min_rad, self.arm.q_max_rad, k1=self.k1, k2=self.k2,
-                                     weights=self.weights)
+        i, rep, cost, n_cand = _select([e[0] for e in res.entries], q1.tolist(), q_pred.tolist(), self._lo, self._hi,
+                                       self.k1, self.k2, self._w)
         if i < 0:
-            raise KinematicsError(f"none of the {len(Q)} IK solutions has a representation within the joint limits",
+            raise KinematicsError(f"none of the {len(res)} IK solutions has a representation within the joint limits",
                                   field="T_base_tool")
         flags = SelectFlag.NONE
-        reps = nearest_representation(Q, target, self.arm.q_min_rad, self.arm.q_max_rad)
-        n_cand = int((~np.isnan(reps).any(axis=1)).sum())
-        if n_cand < len(Q):
+        if n_cand < len(res):
             flags |= SelectFlag.LIMITS_EXCLUDED
         if len(self._hist) < 2:
             flags |= SelectFlag.NO_VELOCITY
-        sol = res.solutions[i]
+        sol = res[i]
         if self._branch is not None and sol.branch != self._branch:
             flags |= SelectFlag.BRANCH_CHANGED
-        dq = np.abs(q - q1)
-        j = int(np.argmax(dq))
-        step = float(dq[j])
+        dq = [abs(a - b) for a, b in zip(rep, q1.tolist())]
+        step = max(dq)
+        j = dq.index(step)
         accepted = step <= self.max_step_rad
         if not accepted:
             flags |= SelectFlag.STEP_LIMIT
             if self.on_flip == "raise":
                 raise BranchFlipError(
                     f"the best IK candidate (branch {sol.branch}) moves q{j + 1} by {step:.4g} rad "
-                    f"> max_step_rad = {self.max_step_rad:g} (from {q1[j]:.6g} to {q[j]:.6g} rad); not commanded",
+                    f"> max_step_rad = {self.max_step_rad:g} (from {q1[j]:.6g} to {rep[j]:.6g} rad); not commanded",
                     joint=j + 1, step_rad=step, field="T_base_tool")
-        result = SelectionResult(tuple(q.tolist()), accepted, sol.branch, cost, step, j + 1, tuple(q_pred.tolist()),
+        result = SelectionResult(rep, accepted, sol.branch, cost, step, j + 1, tuple(q_pred.tolist()),
                                  sol.flags, flags, n_cand, t)
         if accepted:
-            self._hist = [self._hist[-1], (t, q.copy())]
+            self._hist = [self._hist[-1], (t, np.array(rep))]
             self._branch = sol.branch
         return result
 
