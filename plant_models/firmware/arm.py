@@ -9,10 +9,13 @@ Behaviour, each from the spec (``B`` = behaviour.toml, ``R`` = robot.toml, ``D``
   iff each of them has a pending target with that ``set_id``; otherwise the whole sync is
   rejected: ``ArmStatus.sync_rejects`` +1, fault ``sync_torn`` (B [faults.arm]), and the targets
   in effect stay as they were -- never a torn mix. An empty mask is rejected too (an empty set is
-  an incomplete one, and it must not feed the watchdog). Every sync, applied or rejected,
-  consumes *all* pending targets, so a stale target can never complete a later set with a
-  recycled ``set_id``. ``sync_torn`` clears with the next applied sync; ``applied_set_id`` is the
-  set in effect (255 until the first). Joints outside the mask keep their targets.
+  an incomplete one, and it must not feed the watchdog). A sync, applied or rejected, consumes
+  the pending targets of its ``set_id``; pending targets of other sets stay (CAN arbitration
+  delivers two queued sets as all their JointCommands, then both syncs). A pending target
+  expires after B [frames.JointCommand] ``timeout_s``, so a stale one can never complete a later
+  set with a recycled ``set_id``; a hold discards them all. ``sync_torn`` clears with the next
+  applied sync; ``applied_set_id`` is the set in effect (255 until the first). Joints outside
+  the mask keep their targets.
 - **Only while OPERATIONAL** and no e-stop latched (B [estop]); otherwise JointCommand/ArmSync are
   refused (``refuse``: counted in ``rx.ignored_requests``).
 - **Limits, clamped and flagged** (R [arm] position_min/max_rad, B [limits.joints]). The rule for
@@ -23,14 +26,14 @@ Behaviour, each from the spec (``B`` = behaviour.toml, ``R`` = robot.toml, ``D``
     by the next sync that did not.
   * ``velocity_clamped``: the velocity feed-forward beyond ``velocity_max_rad_s`` is clamped, or
     the new target needs more than that velocity to be reached within one command period:
-    ``|p_k - p_k-1| / h_k > v_max`` (``h_k`` = the sync interval, at least B [frames.ArmSync]
-    ``period_s`` and at most period + ``jitter_s``).
+    ``|s_k| > v_max`` with ``s_k = (p_k - p_k-1) / T``, ``T`` = B [frames.ArmSync] period_s (the
+    targets are samples of the host's trajectory on the nominal command period; the arrival
+    jitter of the syncs is the bus's, not the trajectory's).
   * ``acceleration_clamped``: the target sequence needs more than ``acceleration_max_rad_s2``:
-    ``|s_k - s_k-1| > a_max (h_k + h_k-1) / 2`` with ``s_k = (p_k - p_k-1) / h_k`` (the second
-    divided difference; every sampled trajectory within the limits passes it exactly, so a
-    host streaming a feasible trajectory never sees the bit). Both tests allow the position
-    resolution of the JointCommand signal. After a hold the history restarts from the
-    reference (``p_k-1 = r``, ``s_k-1 = v_r``).
+    ``|s_k - s_k-1| > a_max T`` (the second difference; every trajectory within the limits,
+    sampled every ``T``, passes it exactly, so a host streaming a feasible trajectory never sees
+    the bit). Both tests allow the position resolution of the JointCommand signal. After a hold
+    the history restarts from the reference (``p_k-1 = r``, ``s_k-1 = v_r``).
   * ``velocity_clamped`` / ``acceleration_clamped`` are statuses: once a sync hits a limit the
     bit stays while the interpolator is still absorbing that command (its reference has not
     caught up with the goal: ``|g - r| <= a_max T^2`` and ``|g' - v_r| <= a_max T``), and clears
@@ -101,11 +104,16 @@ class JointInterpolator:
     contract the servo model integrates exactly.
 
     Tracking (per joint): goal ``g``, goal velocity ``vg`` (see :meth:`goal_at`); in the goal's
-    frame the error is ``e = g - r`` and the relative speed wanted is the discrete stopping curve
-    ``u(d) = a dt (sqrt(1/4 + 2 d / (a dt^2)) - 1/2)`` (the largest speed from which braking at
-    ``a`` in steps of ``dt`` stops exactly after distance ``d``), at most ``d / dt`` (land in one
-    step); the reference velocity moves toward ``vg + sign(e) u`` by at most ``a dt`` and is
-    limited to ``+-v_max``. Holding: the velocity goes to zero at ``a`` and the reference stays.
+    frame the error is ``e = g - r`` and the relative speed wanted is the exact discrete stopping
+    curve: braking from ``v1`` in steps of ``a dt`` covers ``dt ((n+1) v1 - a dt n (n+1) / 2)``
+    (``n + 1`` steps, the last one <= ``a dt``), so the largest ``v1`` that stops exactly after
+    distance ``d`` is ``u(d) = d / ((n+1) dt) + a dt n / 2`` with
+    ``n = floor(sqrt(1/4 + 2 d / (a dt^2)) - 1/2)`` (piecewise linear between the braking grid
+    points ``a dt^2 n (n+1) / 2``, below the continuous ``sqrt(2 a d)``; ``n = 0`` lands in one
+    step). The reference velocity moves toward ``vg + sign(e) u`` by at most ``a dt`` and is
+    limited to ``+-v_max``; a reference on the curve follows it down by exactly ``a dt`` per step
+    and lands on a still goal exactly. Holding: the velocity goes to zero at ``a`` and the
+    reference stays.
     """
 
     def __init__(self, spec: Spec, joints: ArmJoints) -> None:
@@ -240,11 +248,13 @@ class JointInterpolator:
             e = g - rj
             # Wanted velocity: on the goal in this step if the stopping curve allows it
             # (u(d) >= d/dt  <=>  d <= a dt^2), else the stopping curve.
-            if -a_dt2 <= e <= a_dt2:
+            if -a_dt2 < e < a_dt2:
                 vd = vg + e / dt_s
                 land = True
             else:
-                u = a_dt * (sqrt(0.25 + (e if e > 0.0 else -e) * k2) - 0.5)
+                d = e if e > 0.0 else -e
+                n = (sqrt(0.25 + d * k2) - 0.5) // 1.0
+                u = d / ((n + 1.0) * dt_s) + a_dt * n * 0.5
                 vd = vg + u if e > 0.0 else vg - u
                 land = False
             if vd > vm:
@@ -254,11 +264,15 @@ class JointInterpolator:
             if vg != 0.0:
                 # A moving goal stops dead at a position limit: keep the braking distance inside.
                 if vd > 0.0:
-                    cap = a_dt * (sqrt(0.25 + (hi - rj if hi > rj else 0.0) * k2) - 0.5)
+                    d = hi - rj if hi > rj else 0.0
+                    n = (sqrt(0.25 + d * k2) - 0.5) // 1.0
+                    cap = d / ((n + 1.0) * dt_s) + a_dt * n * 0.5
                     if vd > cap:
                         vd, land = cap, False
                 elif vd < 0.0:
-                    cap = a_dt * (sqrt(0.25 + (rj - lo if rj > lo else 0.0) * k2) - 0.5)
+                    d = rj - lo if rj > lo else 0.0
+                    n = (sqrt(0.25 + d * k2) - 0.5) // 1.0
+                    cap = d / ((n + 1.0) * dt_s) + a_dt * n * 0.5
                     if -vd > cap:
                         vd, land = -cap, False
             dv = vd - vj
@@ -306,8 +320,8 @@ class ArmBoard(FirmwareNode):
         self.limits = spec.joint_limits
         sync = spec.frame("ArmSync")
         self.period_s = sync.period_s                                # B [frames.ArmSync] period_s
-        self.jitter_s = sync.jitter_s                                # B [frames.ArmSync] jitter_s
         self.watchdog_s = sync.timeout_s                             # B [frames.ArmSync] timeout_s
+        self.pending_life_s = spec.frame("JointCommand_1").timeout_s  # B [frames.JointCommand] timeout_s
         self.following_error_max_rad = arm.servo.following_error_max_rad  # R [arm.servo]
         self._full_mask = (1 << self.n) - 1
         fb = spec.faults["joint"]                                    # B [faults.joint]
@@ -326,6 +340,7 @@ class ArmBoard(FirmwareNode):
         self.applied_set_id = 255      # D ArmStatus applied_set_id: 255 before the first
         self.sync_rejects = 0
         self._pend_set = [-1] * n
+        self._pend_t = [0.0] * n
         self._pend_q = [0.0] * n
         self._pend_v = [0.0] * n
         self._pos_clamped = [False] * n
@@ -338,8 +353,6 @@ class ArmBoard(FirmwareNode):
         self._hist_ok = [False] * n    # target history valid (else restart from the reference)
         self._hist_p = [0.0] * n
         self._hist_s = [0.0] * n
-        self._hist_h = [self.period_s] * n
-        self._hist_t = [t_s] * n
         self.interpolator.reset(self.joints.q)   # the firmware starts from its encoders, holding
         # Stagger the board's frames after the host's sync (JointState) and apart from each other.
         self.add_periodic_frame(self.spec.frame("JointState_1"), self._joint_states, t_s, 0.0015)
@@ -368,6 +381,7 @@ class ArmBoard(FirmwareNode):
         j = msg.joint - 1
         if 0 <= j < self.n:
             self._pend_set[j] = msg.set_id
+            self._pend_t[j] = t_s
             self._pend_q[j] = msg.position_rad
             self._pend_v[j] = msg.velocity_ff_rad_s
 
@@ -376,18 +390,18 @@ class ArmBoard(FirmwareNode):
             return
         mask = msg.joint_mask & self._full_mask
         sid = msg.set_id
-        pend = self._pend_set
+        pend, t_old = self._pend_set, t_s - self.pending_life_s
         members = [j for j in range(self.n) if mask >> j & 1]
-        missing = [j + 1 for j in members if pend[j] != sid]
+        missing = [j + 1 for j in members if pend[j] != sid or self._pend_t[j] < t_old]
         if not members or missing:
-            self._consume()
+            self._consume(sid)
             self.sync_rejects += 1
             self.log(t_s, "sync_rejected", f"set {sid}: " + (f"joints {missing} have no target of this set"
                                                               if members else "empty joint mask"))
             self.set_fault("sync_torn", t_s)
             return
         self._apply(members, t_s)
-        self._consume()
+        self._consume(sid)
         self.applied_set_id = sid
         self.clear_fault("sync_torn", t_s)
         self.last_sync_s = t_s
@@ -398,15 +412,17 @@ class ArmBoard(FirmwareNode):
             self.clear_fault("command_timeout", t_s)
             self.log(t_s, "watchdog_resume")
 
-    def _consume(self) -> None:
+    def _consume(self, set_id: int | None = None) -> None:
+        """Forget the pending targets of ``set_id`` (all of them if None)."""
         pend = self._pend_set
         for j in range(self.n):
-            pend[j] = -1
+            if set_id is None or pend[j] == set_id:
+                pend[j] = -1
 
     def _apply(self, members: list[int], t_s: float) -> None:
         lim = self.limits
         ip = self.interpolator
-        T, J = self.period_s, self.jitter_s
+        T = self.period_s
         qres = self._q_res
         for j in members:
             p, vff = self._pend_q[j], self._pend_v[j]
@@ -415,16 +431,13 @@ class ArmBoard(FirmwareNode):
             vc = _sat(vff, -vmax, vmax)
             self._pos_clamped[j] = pc != p
             # Feasibility of the target sequence within one command period (module docstring).
-            if self._hist_ok[j]:
-                h = _sat(t_s - self._hist_t[j], T, T + J)
-            else:
-                self._hist_p[j], self._hist_s[j], self._hist_h[j] = ip.r[j], ip.v[j], T
-                h = T
-            s = (pc - self._hist_p[j]) / h
-            v_hit = vc != vff or abs(s) > vmax + qres / h
-            a_hit = abs(s - self._hist_s[j]) > amax * 0.5 * (h + self._hist_h[j]) + 2.0 * qres / h
+            if not self._hist_ok[j]:
+                self._hist_p[j], self._hist_s[j] = ip.r[j], ip.v[j]
+            s = (pc - self._hist_p[j]) / T
+            v_hit = vc != vff or abs(s) > vmax + qres / T
+            a_hit = abs(s - self._hist_s[j]) > amax * T + 2.0 * qres / T
             self._hist_ok[j] = True
-            self._hist_p[j], self._hist_s[j], self._hist_h[j], self._hist_t[j] = pc, s, h, t_s
+            self._hist_p[j], self._hist_s[j] = pc, s
             self._vel_hit[j], self._acc_hit[j] = v_hit, a_hit
             self._vel_flag[j] = v_hit or (self._vel_flag[j] and not ip.caught_up(j, t_s, T))
             self._acc_flag[j] = a_hit or (self._acc_flag[j] and not ip.caught_up(j, t_s, T))
