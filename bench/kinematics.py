@@ -164,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
         import ik_geo
         F = bare.fk_frames(np.zeros(6))
         o = [F[i][:3, 3] for i in range(7)]
-        robot_geo = ik_geo.Robot.three_parallel_two_intersecting([F[i][:3, 2].tolist() for i in range(6)],
-                                                                  [o[0].tolist()] + [(o[i] - o[i - 1]).tolist() for i in range(1, 7)])
+        axes = [F[i][:3, 2].tolist() for i in range(6)]
+        offsets = [o[0].tolist()] + [(o[i] - o[i - 1]).tolist() for i in range(1, 7)]
+        robot_geo = ik_geo.Robot.three_parallel_two_intersecting(axes, offsets)
         R0t = F[6][:3, :3].T
         geo_args = [((p[:3, :3] @ R0t).T.tolist(), p[:3, 3].tolist()) for p in poses_bare]
         baselines["ik-geo (Rust)"] = best_of(cycle(lambda a: robot_geo.get_ik(*a), geo_args), n_single, reps)

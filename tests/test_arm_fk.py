@@ -38,7 +38,8 @@ def trans(x: float, y: float, z: float) -> np.ndarray:
 def eq7_as_printed(t: float, d: float, a: float, al: float) -> np.ndarray:
     """The paper's eq. 7 exactly as printed, with element (1,3) = sin(t) cos(alpha)."""
     ct, st_, ca, sa = math.cos(t), math.sin(t), math.cos(al), math.sin(al)
-    return np.array([[ct, -st_ * ca, st_ * ca, a * ct], [st_, ct * ca, -ct * sa, a * st_], [0, sa, ca, d], [0, 0, 0, 1]])
+    return np.array([[ct, -st_ * ca, st_ * ca, a * ct], [st_, ct * ca, -ct * sa, a * st_], [0, sa, ca, d],
+                     [0, 0, 0, 1]])
 
 
 def eq9(q, d1, d2_d3_d4, d5, d6, a2, a3) -> np.ndarray:
@@ -159,10 +160,13 @@ def test_eq9_symbolically():
     D = d2 - d3 + d4
     paper = [
         [-c6 * (s1 * s5 - c1 * c234 * c5) - c1 * s234 * s6, s6 * (s1 * s5 - c1 * c234 * c5) - c1 * s234 * c6,
-         s1 * c5 + c1 * s5 * c234, d6 * (c1 * c234 * s5 + s1 * c5) + D * s1 + a2 * c1 * c2 - d5 * c1 * s234 + a3 * c1 * c23],
+         s1 * c5 + c1 * s5 * c234,
+         d6 * (c1 * c234 * s5 + s1 * c5) + D * s1 + a2 * c1 * c2 - d5 * c1 * s234 + a3 * c1 * c23],
         [c6 * (c1 * s5 + s1 * c234 * c5) - s1 * s234 * s6, -s6 * (c1 * s5 + s1 * c234 * c5) - s1 * s234 * c6,
-         -c1 * c5 + s1 * s5 * c234, d6 * (s1 * c234 * s5 - c1 * c5) - D * c1 + a2 * s1 * c2 - d5 * s1 * s234 + a3 * s1 * c23],
-        [c234 * s6 + s234 * c5 * c6, c234 * c6 - s234 * c5 * s6, s234 * s5, d1 + a2 * s2 + a3 * s23 + d5 * c234 + d6 * s5 * s234],
+         -c1 * c5 + s1 * s5 * c234,
+         d6 * (s1 * c234 * s5 - c1 * c5) - D * c1 + a2 * s1 * c2 - d5 * s1 * s234 + a3 * s1 * c23],
+        [c234 * s6 + s234 * c5 * c6, c234 * c6 - s234 * c5 * s6, s234 * s5,
+         d1 + a2 * s2 + a3 * s23 + d5 * c234 + d6 * s5 * s234],
     ]
     for i in range(3):
         for j in range(4):
@@ -213,7 +217,8 @@ def numeric_jacobian(arm: ArmKinematics, q: np.ndarray, h: float = 1e-6) -> np.n
 @pytest.mark.parametrize("with_tool", [False, True])
 def test_jacobian_against_finite_differences(arm, with_tool):
     if with_tool:
-        arm = arm.with_tool(Pose3((0.02, -0.03, 0.2), (0.4, 0.1, -0.3))).with_mount(Pose3((0.1, 0, 0.4), (0.2, 0.1, 0.7)))
+        arm = arm.with_tool(Pose3((0.02, -0.03, 0.2), (0.4, 0.1, -0.3)))
+        arm = arm.with_mount(Pose3((0.1, 0, 0.4), (0.2, 0.1, 0.7)))
     rng = np.random.default_rng(RNG_SEED + 5)
     for q in rng.uniform(-np.pi, np.pi, (40, 6)):
         np.testing.assert_allclose(arm.jacobian(q), numeric_jacobian(arm, q), atol=2e-9)

@@ -370,7 +370,7 @@ def test_nearest_representation():
     q = np.array([3.0, -3.0, 0.1, 0.0, 1.0, -1.0])
     target = np.array([-3.2, 3.4, 6.3, -6.0, -5.3, 5.3])
     np.testing.assert_allclose(nearest_representation(q, target, lo, hi),
-                               [3.0 - TWO_PI, -3.0 + TWO_PI, 0.1, -TWO_PI, 1.0 - TWO_PI, -1.0 + TWO_PI])   # 0.1 + 2pi > 2pi
+                               [3.0 - TWO_PI, -3.0 + TWO_PI, 0.1, -TWO_PI, 1.0 - TWO_PI, -1.0 + TWO_PI])  # 6.38 > 2pi
     # the nearest one may be outside the limits: then the nearest inside
     assert nearest_representation([-0.2] * 6, [9.0] * 6, lo, hi)[0] == pytest.approx(-0.2 + TWO_PI)
     assert nearest_representation([0.2] * 6, [9.0] * 6, lo, hi)[0] == pytest.approx(0.2)   # 0.2 + 2 pi > 2 pi

@@ -192,11 +192,13 @@ def test_bad_samples_raise_and_change_nothing():
             odo.update(t, counts)
         assert e.value.field == field
         assert odo.state == good
-    assert odo.update(1.02, np.array([600, 600, 600, 600], dtype=np.uint16)).pose.x_m == pytest.approx(2 * good.pose.x_m)
+    later = odo.update(1.02, np.array([600, 600, 600, 600], dtype=np.uint16))   # numpy integers are fine
+    assert later.pose.x_m == pytest.approx(2 * good.pose.x_m)
 
 
 def test_configuration_is_checked():
-    for kw, field in (({"counter_modulus": 2.0 ** 16}, "counter_modulus"), ({"counter_modulus": True}, "counter_modulus"),
+    for kw, field in (({"counter_modulus": 2.0 ** 16}, "counter_modulus"),
+                      ({"counter_modulus": True}, "counter_modulus"),
                       ({"counter_modulus": 2}, "counter_modulus"), ({"method": "rk4"}, "method"),
                       ({"counts_per_wheel_rev": 0}, "counts_per_wheel_rev"), ({"gap_factor": 1.0}, "gap_factor"),
                       ({"nominal_period_s": -0.01}, "nominal_period_s")):

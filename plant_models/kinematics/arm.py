@@ -66,7 +66,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ammr.errors import ConfigError, InputError, KinematicsError, UnreachableError
-from ammr.plant_models.kinematics._checks import as_transform, check_matrix_stack, check_transform, check_vector
+from ammr.plant_models.kinematics._checks import as_transform, check_matrix_stack, check_vector
 
 __all__ = ["IKFlag", "IKSolution", "IKResult", "IKBatch", "DHParams", "ArmKinematics", "dh_matrix",
            "representations", "nearest_representation", "wrap_to_pi"]
@@ -327,8 +327,9 @@ def _ur_structure(dh: DHParams) -> _URStructure:
     e1, e4, e5 = sign90(0), sign90(3), sign90(4)
     for i in (1, 2):
         if abs(math.remainder(dh.alpha_rad[i], _TWO_PI)) > 1e-12:
-            raise ConfigError(f"arm.dh[{i}].alpha = {math.degrees(dh.alpha_rad[i]):.9g} deg: the analytic IK needs 0 "
-                              f"(joints 2-4 parallel)", field=f"arm.dh[{i}].alpha_deg", value=math.degrees(dh.alpha_rad[i]))
+            deg = math.degrees(dh.alpha_rad[i])
+            raise ConfigError(f"arm.dh[{i}].alpha = {deg:.9g} deg: the analytic IK needs 0 (joints 2-4 parallel)",
+                              field=f"arm.dh[{i}].alpha_deg", value=deg)
     for i in (0, 3, 4):
         if dh.a_m[i] != 0.0:
             raise ConfigError(f"arm.dh[{i}].a_m = {dh.a_m[i]!r}: the analytic IK needs 0 for joint {i + 1}",
@@ -392,8 +393,8 @@ class ArmKinematics:
         self.tol_m, self.tol_rad, self.verify_tol, self.orthonormal_tol = (float(tol_m), float(tol_rad),
                                                                           float(verify_tol), float(orthonormal_tol))
         # per-joint constants for FK: (offset, d, a, cos alpha, sin alpha)
-        self._fk_rows = tuple((self.dh.theta_offset_rad[i], self.dh.d_m[i], self.dh.a_m[i]) + _trig(self.dh.alpha_rad[i])
-                              for i in range(n))
+        dh = self.dh
+        self._fk_rows = tuple((dh.theta_offset_rad[i], dh.d_m[i], dh.a_m[i]) + _trig(dh.alpha_rad[i]) for i in range(n))
         self._analytic_ik = bool(analytic_ik)
         self._ur: _URStructure | None = _ur_structure(self.dh) if analytic_ik else None
         self._setup_ik()
@@ -659,7 +660,8 @@ class ArmKinematics:
             try:
                 rows = [list(map(float, r)) for r in T]
             except (TypeError, ValueError):
-                raise InputError("T_base_tool must be a 4x4 array of numbers", field="T_base_tool", value=repr(T)) from None
+                raise InputError("T_base_tool must be a 4x4 array of numbers", field="T_base_tool",
+                                 value=repr(T)) from None
             if len(rows) != 4 or any(len(r) != 4 for r in rows):
                 raise InputError("T_base_tool must be 4x4", field="T_base_tool", value=rows)
         (xx, yx, zx, px), (xy, yy, zy, py), (xz, yz, zz, pz), last = rows
@@ -667,7 +669,8 @@ class ArmKinematics:
             raise InputError(f"T_base_tool is not finite: {rows}", field="T_base_tool", value=rows)
         if check:
             if last != [0.0, 0.0, 0.0, 1.0]:
-                raise InputError(f"T_base_tool bottom row is {last}: must be [0, 0, 0, 1]", field="T_base_tool", value=rows)
+                raise InputError(f"T_base_tool bottom row is {last}: must be [0, 0, 0, 1]", field="T_base_tool",
+                                 value=rows)
             err = max(abs(xx * xx + xy * xy + xz * xz - 1.0), abs(yx * yx + yy * yy + yz * yz - 1.0),
                       abs(zx * zx + zy * zy + zz * zz - 1.0), abs(xx * yx + xy * yy + xz * yz),
                       abs(xx * zx + xy * zy + xz * zz), abs(yx * zx + yy * zy + yz * zz),
@@ -998,7 +1001,6 @@ class ArmKinematics:
         e_two = (far < -tol_m) & (near < -tol_m)
         c3 = (r2 - a2a3sq) * inv2a2a3
         s3 = np.sqrt(np.maximum((1.0 - c3) * (1.0 + c3), 0.0))
-        phi = np.arctan2(qy, qx)
         f3 = np.broadcast_to(f5[:, None], (2, 2, n))
         snap = reach_ok & ~e_two                 # on the elbow singularity (within tol_m)
         if snap.any():

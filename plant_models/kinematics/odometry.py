@@ -96,7 +96,7 @@ class WheelOdometry:
     """
 
     def __init__(self, kinematics: MecanumKinematics, *, counts_per_wheel_rev: float, counter_modulus: int,
-                 method: IntegrationMethod = "exact", initial_pose: Pose2D = Pose2D(),
+                 method: IntegrationMethod = "exact", initial_pose: Pose2D | None = None,
                  nominal_period_s: float | None = None, gap_factor: float = 1.5,
                  max_wheel_speed_rad_s: float | None = None) -> None:
         if not isinstance(kinematics, MecanumKinematics):
@@ -116,6 +116,8 @@ class WheelOdometry:
             raise ConfigError(f"gap_factor = {gap_factor!r}: must be > 1", field="gap_factor", value=gap_factor)
         if max_wheel_speed_rad_s is not None:
             max_wheel_speed_rad_s = _positive(max_wheel_speed_rad_s, "max_wheel_speed_rad_s")
+        if initial_pose is None:
+            initial_pose = Pose2D()
         if not isinstance(initial_pose, Pose2D):
             raise ConfigError(f"initial_pose = {initial_pose!r}: must be a Pose2D", field="initial_pose",
                               value=repr(initial_pose))
