@@ -373,6 +373,10 @@ class ArmKinematics:
         self.n_joints = n
         self.T_base_arm_base = as_transform(mount, "mount")
         self.T_flange_tool = as_transform(tool, "tool")
+        self.T_base_arm_base.setflags(write=False)
+        self.T_flange_tool.setflags(write=False)
+        self._tool_identity = bool(np.array_equal(self.T_flange_tool, np.eye(4)))
+        self._mount_rot_identity = bool(np.array_equal(self.T_base_arm_base[:3, :3], np.eye(3)))
         lo = [-_TWO_PI] * n if position_min_rad is None else list(position_min_rad)
         hi = [_TWO_PI] * n if position_max_rad is None else list(position_max_rad)
         if len(lo) != n or len(hi) != n:
@@ -473,7 +477,13 @@ class ArmKinematics:
 
     def fk(self, q_rad) -> np.ndarray:
         """``T_base_tool`` for joint angles ``q_rad`` (shape (n,)), shape (4, 4)."""
-        return self.T_base_arm_base @ self.fk_flange(q_rad) @ self.T_flange_tool
+        T = self.fk_flange(q_rad)
+        if not self._tool_identity:
+            T = T @ self.T_flange_tool
+        if self._mount_rot_identity:
+            T[:3, 3] += self.T_base_arm_base[:3, 3]
+            return T
+        return self.T_base_arm_base @ T
 
     def fk_frames(self, q_rad) -> np.ndarray:
         """``T_base_i`` of every DH frame i = 0..n (frame 0 = arm base), shape (n + 1, 4, 4)."""
