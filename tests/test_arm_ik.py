@@ -125,10 +125,14 @@ def test_round_trip_on_random_geometries():
         arm = ArmKinematics(random_ur_family_table(rng), mount=Pose3((0.1, 0.2, 0.3), (0.1, 0.2, 0.3)),
                             tool=Pose3((0.0, 0.01, 0.1), (0.0, 0.3, 0.0)))
         Qgen = rng.uniform(-math.pi, math.pi, (120, 6))
-        for q, T in zip(Qgen, arm.fk_batch(Qgen)):
+        Ts = arm.fk_batch(Qgen)
+        batch = arm.ik_batch(Ts)
+        for i, (q, T) in enumerate(zip(Qgen, Ts)):
             res = arm.ik(T)
             assert fk_errors(arm, res.q_rad, T).max() < 1e-9
             assert distance_mod_2pi(res.q_rad, q).min() < 1e-8
+            assert list(np.flatnonzero(batch.valid[i])) == list(res.branches)
+            assert distance_mod_2pi(batch.q_rad[i, list(res.branches)], res.q_rad).max() < 1e-9
 
 
 def test_universal_robots_own_dh_table():
@@ -411,7 +415,7 @@ def test_verification_rejects_and_says_so():
         strict.ik(T)
     assert not isinstance(e.value, UnreachableError)
     b = strict.ik_batch(T)
-    assert not b.valid.any()
+    assert not b.valid.any() and b.excess_m[0] == 0.0      # rejected, not out of reach
 
 
 # ----------------------------------------------------------------------------- cross-checks --

@@ -183,7 +183,9 @@ class IKBatch:
     ``q_rad`` (N, 8, 6): solutions; slots that are not ``valid`` hold NaN (never read them).
     ``valid`` (N, 8) bool. ``flags`` (N, 8) uint8 (:class:`IKFlag` bits). ``residual`` (N, 8) FK
     verification residual (NaN where invalid). ``excess_m`` (N,): 0 where the pose has a
-    solution, else how far out of reach it is (m, as :class:`UnreachableError` reports it).
+    solution, else how far out of reach it is (m, as :class:`UnreachableError` reports it); a
+    pose with ``excess_m == 0`` and no valid slot had every candidate rejected by verification
+    (the scalar :meth:`ArmKinematics.ik` raises :class:`KinematicsError` there).
     """
 
     q_rad: np.ndarray
