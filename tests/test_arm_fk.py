@@ -295,3 +295,19 @@ def test_tables_the_analytic_ik_cannot_handle_raise_config_error():
         fk_only.ik(np.eye(4))
     with pytest.raises(ConfigError, match="finite"):
         ArmKinematics([(0.0, float("nan"), 0.0, 0.0)] * 6)
+
+
+def test_singularity_margins_use_the_wrist_centre():
+    """With a6 != 0 and a tool the wrist centre is still DH frame 5's origin."""
+    h = math.pi / 2
+    arm = ArmKinematics([(0.1, 0.1, 0, -h), (0.2, 0.05, -0.4, 0), (0, 0.02, 0.35, 0), (0.3, 0.07, 0, h),
+                         (0, 0.09, 0, -h), (0.4, 0.08, 0.03, 0.5)], tool=Pose3((0.0, 0.0, 0.2), (0.0, 0.0, 0.0)),
+                        mount=Pose3((0.3, 0.0, 0.0), (0.0, 0.0, 0.7)))
+    rng = np.random.default_rng(RNG_SEED + 8)
+    D = 0.05 + 0.02 + 0.07
+    for q in rng.uniform(-np.pi, np.pi, (20, 6)):
+        o5 = arm.with_mount(None).fk_frames(q)[5][:3, 3]
+        m = arm.singularity_margins(q)
+        assert m["shoulder_m"] == pytest.approx(abs(math.hypot(o5[0], o5[1]) - D), abs=1e-14)
+        assert m["wrist"] == pytest.approx(abs(math.sin(q[4])), abs=1e-15)
+        assert m["elbow"] == pytest.approx(abs(math.sin(q[2])), abs=1e-15)

@@ -618,8 +618,9 @@ class ArmKinematics:
         ur = self._require_ik()
         q = self._check_q(q_rad)
         o = self.dh.theta_offset_rad
-        c = self._fk_flange_cols(q)
-        p5x, p5y = c[9] - ur.d6 * c[6], c[10] - ur.d6 * c[7]
+        frames: list = []
+        self._fk_flange_cols(q, frames)
+        p5x, p5y = frames[5][3], frames[5][4]      # origin of DH frame 5: the wrist centre
         return {"wrist": abs(math.sin(q[4] + o[4])), "elbow": abs(math.sin(q[2] + o[2])),
                 "shoulder_m": abs(math.hypot(p5x, p5y) - abs(ur.D))}
 
