@@ -55,6 +55,7 @@ def test_odom_frame_twist_moves_the_robot_along_odom_axes(rig):
     assert dx > 0.5 and abs(dy) < 0.02 * dx, (dx, dy)
 
 
+@pytest.mark.lockstep_only  # needs a twist held exactly constant between samples
 def test_exact_integration_beats_midpoint_and_euler_on_the_same_encoder_stream(rig):
     """The suite's comparison of the three integrators: same recorded encoder frames, replayed
     at the full rate and with 9 of 10 samples dropped."""
