@@ -74,7 +74,9 @@ the key file format.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import math
+import struct
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -344,6 +346,7 @@ class GroundLink:
             mav.signing.link_id = cfg.signing_link_id
             mav.signing.sign_outgoing = True
             mav.signing.allow_unsigned_callback = lambda _mav, _msg_id: False
+            mav.check_signature = self._check_signature   # see there: verify before trusting the timestamp
             self._signing_t0 = int(max(0.0, unix_time_s - SIGNING_EPOCH_UNIX_S) * 100_000)
             mav.signing.timestamp = self._signing_t0
         self._c = {f.name: 0 for f in fields(LinkCounters)}
@@ -605,6 +608,32 @@ class GroundLink:
     def _reject_setpoint(self, t: float, key: str, text: str) -> None:
         self._c["setpoints_rejected"] += 1
         self._report(t, key, M.MAV_SEVERITY_WARNING, text)
+
+    def _check_signature(self, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+        """pymavlink's check with one fix: the stream's timestamp is only advanced by a packet
+        whose signature is valid. pymavlink (2.4.x) stores the timestamp first and then compares
+        the signature, so one forged packet with a timestamp far ahead would make every genuine
+        packet of that (link id, system, component) stream look replayed: a denial of service
+        by anyone on the radio, without the key. Same rules otherwise: a known stream needs a
+        newer timestamp; a new one may be at most 60 s behind our clock."""
+        sg = self.mav.signing
+        link_id = msgbuf[-13]
+        tlow, thigh = struct.unpack("<IH", bytes(msgbuf[-12:-6]))
+        timestamp = tlow + (thigh << 32)
+        digest = hashlib.sha256(bytes(sg.secret_key) + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        key = (link_id, src_system, src_component)
+        last = sg.stream_timestamps.get(key)
+        if last is not None:
+            if timestamp <= last:
+                return False
+        elif timestamp + 6_000_000 < sg.timestamp:
+            return False
+        sg.stream_timestamps[key] = timestamp
+        if timestamp > sg.timestamp:
+            sg.timestamp = timestamp
+        return True
 
     # -----------------------------------------------------------------------------------------
     # Failsafe and reports
