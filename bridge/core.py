@@ -161,7 +161,7 @@ class BridgeCore:
         self._subs: dict[str, list[Callable[[Any], None]]] = {t: [] for t in TOPICS}
         self.events: list[BridgeEvent] = []
         self._rx = {"frames": 0, "unknown_id": 0, "bad_dlc": 0, "decode_errors": 0, "e2e_crc_errors": 0,
-                    "e2e_seq_errors": 0, "not_for_host": 0}
+                    "e2e_seq_errors": 0, "not_for_host": 0, "odometry_skipped": 0}
         self.tx_frames = 0
         self._host_rx = frozenset(f.frame_id for f in spec.frames.values() if "host" in f.receivers)
         # Commands and safety state.
@@ -191,6 +191,7 @@ class BridgeCore:
         self._dose: DoseSample | None = None
         self._bus_voltage: float | None = None
         self._enc_last_t = -math.inf
+        self._enc_min_dt_s = 0.25 * spec.frame("WheelEncoders").period_s
         self._fault_names = {g: {b: n for n, b in bits.items()} for g, bits in spec.faults.items()}
         # The velocity feed-forward is saturated to its signal's range (the DBC's, not a number here).
         self._vff_max = spec.frame("JointCommand_1").signal("velocity_ff_rad_s").maximum
@@ -485,6 +486,12 @@ class BridgeCore:
             self._event(t, "reenable", n.name)
 
     def _on_encoders(self, msg: WheelEncoders, t: float) -> None:
+        if t - self._enc_last_t < self._enc_min_dt_s:
+            # Two samples stamped (almost) together: a real-time loop that saw them late. The
+            # position integration loses nothing by skipping one (the next delta covers it);
+            # integrating it would report an absurd twist over a ~0 s step.
+            self._rx["odometry_skipped"] += 1
+            return
         try:
             st = self.odometry.update(t, (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl))
         except InputError:

@@ -137,6 +137,16 @@ class RealtimeRig(Rig):
         if duration_s > 0:
             time.sleep(duration_s)
 
+    def true_joint_positions(self) -> list[float]:
+        if self.plant is None:
+            raise AttributeError("no ground truth: the rig runs against real boards")
+        joints = self.plant.arm.joints
+        return self._plant_runner.call(lambda: list(joints.q))
+
+    def wake_lateness_p99_s(self) -> float | None:
+        late = self.runner.stats.wake_late_p99_s
+        return None if late != late else late  # NaN before the first wakeup
+
     def command(self, fn, *args: Any, **kwargs: Any) -> Any:
         core, runner = self._core, self.runner
         return runner.call(lambda: fn(*args, t_s=runner.t_s, **kwargs))

@@ -137,6 +137,24 @@ class Rig:
         self.wait_for(seen, timeout_s, f"a {name} frame" + (" matching the condition" if where else ""))
         return found[0]
 
+    # -- figures --------------------------------------------------------------------------------
+    def true_joint_positions(self) -> list[float]:
+        """The plant's true joint angles (rad); only on targets with ground truth."""
+        raise AttributeError("no ground truth on this target")
+
+    def bus_load(self, since_s: float = 0.0) -> float:
+        """Fraction of the bus busy since ``since_s``, from the frames seen (exact stuffing)."""
+        from ammr.plant_models.bus import frame_bits
+
+        seen = [s for s in self.frames if s.t_s >= since_s]
+        span = self.t_s - since_s
+        bits = sum(frame_bits(s.arbitration_id, s.frame.data) for s in seen)
+        return bits / self.spec.buses["can0"].bitrate / span if span > 0 else 0.0
+
+    def wake_lateness_p99_s(self) -> float | None:
+        """p99 lateness of the bridge loop's scheduled wakeups (real time only)."""
+        return None
+
     def close(self) -> None:
         pass
 
@@ -182,6 +200,14 @@ class LockstepRig(Rig):
 
     def run_for(self, duration_s: float) -> None:
         self.runner.run_for(duration_s)
+
+    def true_joint_positions(self) -> list[float]:
+        return list(self.plant.arm.joints.q)
+
+    def bus_load(self, since_s: float = 0.0) -> float:
+        if since_s > 0:
+            return super().bus_load(since_s)
+        return self.runner.buses["can0"].stats.load(self.t_s)
 
     def inject(self, *faults: Any) -> Any:
         """Schedule faults (``Fault`` objects or CLI strings) on this rig; returns the injector."""

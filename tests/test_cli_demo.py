@@ -1,0 +1,28 @@
+"""`ammr demo` runs its whole program; in lockstep it is deterministic and fast enough for CI."""
+
+from __future__ import annotations
+
+import math
+
+from ammr.tools.cli import main
+from ammr.tools.demo_cmd import format_summary, run_demo
+
+
+def test_demo_in_lockstep_drives_the_square_and_the_arm_circle():
+    res = run_demo(lockstep=True, seed=0)
+    assert 4.5 < res.path_m < 5.5                      # four 1 m sides plus a 0.5 m strafe out and back
+    assert res.odom_error_m < 1e-3
+    assert res.odom_yaw_error_rad < math.radians(0.05)
+    assert res.arm_samples > 400 and res.arm_error_max_m < 0.01
+    assert res.rx_rejects["e2e_crc_errors"] == 0 and res.rx_rejects["decode_errors"] == 0
+    assert all(s == "operational" for s in res.node_states.values())
+    nominal, worst = __import__("ammr.firmware_spec", fromlist=["default_spec"]).default_spec().bus_load("can0")
+    assert 0.5 * nominal < res.bus_load < worst
+    text = format_summary(res)
+    assert "odometry vs ground truth" in text and "Cartesian circle" in text
+
+
+def test_demo_command_exit_code_and_summary(capsys):
+    assert main(["demo", "--lockstep", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("ammr demo")
