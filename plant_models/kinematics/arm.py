@@ -890,7 +890,7 @@ class ArmKinematics:
         T = check_matrix_stack(T_base_tool, (4, 4), "T_base_tool")
         N = T.shape[0]
         if q_ref_rad is None:
-            ref = np.zeros((N, 6))
+            ref = np.broadcast_to(np.zeros(6), (N, 6))
         else:
             ref = np.asarray(q_ref_rad, dtype=float)
             if ref.shape == (6,):
@@ -1071,9 +1071,13 @@ class ArmKinematics:
         valid_out[:] = ok8.T
         flags_out[:] = np.where(ok, f3[:, :, None], 0).reshape(8, n).T
         resid_out[:] = np.where(ok8, err.reshape(8, n), np.nan).T
-        ev1 = np.stack([np.ones(n, dtype=bool), sh_two])               # evaluated q1 roots
-        ev5 = np.stack([ev1, ev1 & w_two], axis=1)
-        ep = np.maximum(np.maximum(far, near), 0.0)
-        miss = np.where(ev5, np.sqrt(ep * ep + es * es), np.inf).reshape(4, n).min(axis=0)
-        excess_out[:] = np.where(ok8.any(axis=0), 0.0, miss)
+        excess_out[:] = 0.0
+        none = ~ok8.any(axis=0)
+        if none.any():   # how far out of reach, over the evaluated branches
+            ev1 = np.stack([np.ones(n, dtype=bool), sh_two])
+            ev5 = np.stack([ev1, ev1 & w_two], axis=1)[..., none]
+            ep = np.maximum(np.maximum(far[..., none], near[..., none]), 0.0)
+            e2 = es[none]
+            miss = np.where(ev5, np.sqrt(ep * ep + e2 * e2), np.inf).reshape(4, -1).min(axis=0)
+            excess_out[none] = miss
 
