@@ -104,6 +104,7 @@ class Transport(Protocol):
 
     description: str
     errors: int
+    datagrams: bool          # True: each recv() item is one datagram of whole packets (UDP)
 
     def recv(self, t_s: float) -> list[bytes]: ...
 
@@ -116,6 +117,8 @@ class Transport(Protocol):
 
 class UdpTransport:
     """A UDP socket, ``udpin`` (bound, answers its peers) or ``udpout`` (sends to one address)."""
+
+    datagrams = True
 
     def __init__(self, address: LinkAddress, *, max_peers: int = 4) -> None:
         self.address = address
@@ -191,6 +194,8 @@ class UdpTransport:
 
 class SerialTransport:
     """A serial port (telemetry radio) through pyserial; reopened with backoff after a failure."""
+
+    datagrams = False
 
     def __init__(self, address: LinkAddress, *, backoff_s: tuple[float, float] = (0.5, 5.0),
                  serial_factory: Callable[..., Any] | None = None) -> None:
@@ -329,9 +334,10 @@ class MavlinkPump:
     def step(self, t_s: float) -> float:
         """Read everything that has arrived, hand it to the link, send what the link has due.
         Returns the link's next wakeup."""
+        datagram = getattr(self.transport, "datagrams", False)
         for data in self.transport.recv(t_s):
             self.rx_chunks += 1
-            self.link.receive(t_s, data)
+            self.link.receive(t_s, data, datagram=datagram)
         if self.link.next_wakeup_s() <= t_s:
             for pkt in self.link.poll(t_s):
                 if self.transport.send(t_s, pkt):

@@ -372,9 +372,11 @@ class GroundLink:
 
     # -----------------------------------------------------------------------------------------
     # Sans-IO interface
-    def receive(self, t_s: float, data: bytes) -> None:
-        """Bytes from the transport at ``t_s`` (any split: a datagram, a serial read). Never
-        raises for bad bytes: they are counted."""
+    def receive(self, t_s: float, data: bytes, *, datagram: bool = False) -> None:
+        """Bytes from the transport at ``t_s``: a serial read (any split), or with ``datagram``
+        one UDP datagram, which holds whole packets: a partial packet left at its end is
+        garbage (counted and dropped) rather than the start of the next datagram. Never raises
+        for bad bytes: they are counted."""
         t = self._advance_time(t_s)
         self._c["rx_bytes"] += len(data)
         self._check_gcs(t)
@@ -386,13 +388,21 @@ class GroundLink:
                 msg = mav.parse_char(chunk)
             except Exception:  # noqa: BLE001 - pymavlink raises several types for hostile bytes
                 self._c["parse_errors"] += 1
-                mav.buf, mav.buf_index = bytearray(), 0
-                mav.expected_length = M.HEADER_LEN_V1 + 2
+                self._reset_parser()
                 break
             chunk = b""
             if msg is None:
                 break
             self._on_message(t, msg, mav.signing.badsig_count - bad0, mav.signing.reject_count - rej0)
+        if datagram and mav.buf_len() > 0:
+            self._c["parse_errors"] += 1
+            self._reset_parser()
+
+    def _reset_parser(self) -> None:
+        mav = self.mav
+        mav.buf, mav.buf_index = bytearray(), 0
+        mav.expected_length = M.HEADER_LEN_V1 + 2
+        mav.have_prefix_error = False
 
     def poll(self, t_s: float) -> list[bytes]:
         """The packets to send at ``t_s``: replies, STATUSTEXTs, telemetry that is due."""

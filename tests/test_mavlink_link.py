@@ -143,6 +143,14 @@ def robot(spec):
     return r
 
 
+@pytest.fixture
+def bare(spec):
+    """The core alone (no boards): enough for the command paths."""
+    r = Robot(spec, plant=False)
+    r.at(0.5)
+    return r
+
+
 def connect(robot, gcs, t=None):
     t = robot.t + 0.01 if t is None else t
     return gcs.decode(robot.at(t, gcs.heartbeat()))
@@ -415,95 +423,95 @@ def test_long_statustext_is_chunked_and_the_queue_is_bounded(spec):
 # Commands
 
 
-def test_arm_disarm_with_acks_and_reasons(spec, robot):
+def test_arm_disarm_with_acks_and_reasons(spec, bare):
     gcs = Gcs()
     ARM = M.MAV_CMD_COMPONENT_ARM_DISARM
     # Before the ground station's heartbeat: the link cannot be watched, arming is denied.
-    msgs = gcs.decode(robot.at(0.55, gcs.command(ARM, 1)))
+    msgs = gcs.decode(bare.at(0.55, gcs.command(ARM, 1)))
     (ack,) = acks(msgs, ARM)
     assert ack.result == M.MAV_RESULT_DENIED and (ack.target_system, ack.target_component) == (GCS_SYS, GCS_COMP)
-    assert any("no GCS heartbeat" in t for t in texts(msgs)) and not robot.core.enabled
-    connect(robot, gcs)
-    (ack,) = acks(gcs.decode(robot.at(0.6, gcs.command(ARM, 1))))
-    assert ack.result == M.MAV_RESULT_ACCEPTED and robot.core.enabled
-    (ack,) = acks(gcs.decode(robot.at(0.7, gcs.command(ARM, 0))))
-    assert ack.result == M.MAV_RESULT_ACCEPTED and not robot.core.enabled
-    robot.at(0.8, gcs.command(ARM, 1))
-    (ack,) = acks(gcs.decode(robot.at(0.9, gcs.command(ARM, 0, 21196))))     # force disarm
-    assert ack.result == M.MAV_RESULT_ACCEPTED and not robot.core.enabled
-    (ack,) = acks(gcs.decode(robot.at(1.0, gcs.command(ARM, 0.5))))
+    assert any("no GCS heartbeat" in t for t in texts(msgs)) and not bare.core.enabled
+    connect(bare, gcs)
+    (ack,) = acks(gcs.decode(bare.at(0.6, gcs.command(ARM, 1))))
+    assert ack.result == M.MAV_RESULT_ACCEPTED and bare.core.enabled
+    (ack,) = acks(gcs.decode(bare.at(0.7, gcs.command(ARM, 0))))
+    assert ack.result == M.MAV_RESULT_ACCEPTED and not bare.core.enabled
+    bare.at(0.8, gcs.command(ARM, 1))
+    (ack,) = acks(gcs.decode(bare.at(0.9, gcs.command(ARM, 0, 21196))))     # force disarm
+    assert ack.result == M.MAV_RESULT_ACCEPTED and not bare.core.enabled
+    (ack,) = acks(gcs.decode(bare.at(1.0, gcs.command(ARM, 0.5))))
     assert ack.result == M.MAV_RESULT_DENIED
     # COMMAND_INT takes the same path.
     cmd_int = gcs.pack(gcs.enc.command_int_encode(1, 1, 0, ARM, 0, 0, 1, 0, 0, 0, 0, 0, 0))
-    (ack,) = acks(gcs.decode(robot.at(1.1, cmd_int)))
-    assert ack.result == M.MAV_RESULT_ACCEPTED and robot.core.enabled
-    c = robot.link.counters()
+    (ack,) = acks(gcs.decode(bare.at(1.1, cmd_int)))
+    assert ack.result == M.MAV_RESULT_ACCEPTED and bare.core.enabled
+    c = bare.link.counters()
     assert (c.commands_accepted, c.commands_denied) == (5, 2)
 
 
-def test_flight_termination_is_the_estop_and_enable_is_denied_while_latched(spec, robot):
+def test_flight_termination_is_the_estop_and_enable_is_denied_while_latched(spec, bare):
     gcs = Gcs()
     ARM, TERM = M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_FLIGHTTERMINATION
-    connect(robot, gcs)
-    robot.at(0.6, gcs.command(ARM, 1))
-    (ack,) = acks(gcs.decode(robot.at(0.7, gcs.command(TERM, 1))))
-    assert ack.result == M.MAV_RESULT_ACCEPTED and robot.core.estop_latched
-    assert robot.core.flags & SafetyFlag.ESTOP
-    assert any(e.kind == "estop" and "ground_station" in e.detail for e in robot.core.events)
-    msgs = gcs.decode(robot.at(0.8, gcs.command(ARM, 1)))
+    connect(bare, gcs)
+    bare.at(0.6, gcs.command(ARM, 1))
+    (ack,) = acks(gcs.decode(bare.at(0.7, gcs.command(TERM, 1))))
+    assert ack.result == M.MAV_RESULT_ACCEPTED and bare.core.estop_latched
+    assert bare.core.flags & SafetyFlag.ESTOP
+    assert any(e.kind == "estop" and "ground_station" in e.detail for e in bare.core.events)
+    msgs = gcs.decode(bare.at(0.8, gcs.command(ARM, 1)))
     (ack,) = acks(msgs)
     assert ack.result == M.MAV_RESULT_DENIED
     joined = "".join(texts(msgs))
     assert "e-stop is latched" in joined
-    (ack,) = acks(gcs.decode(robot.at(0.9, gcs.command(TERM, 0))))           # release
-    assert ack.result == M.MAV_RESULT_ACCEPTED and not robot.core.estop_latched and not robot.core.enabled
-    (ack,) = acks(gcs.decode(robot.at(1.0, gcs.command(ARM, 1))))
-    assert ack.result == M.MAV_RESULT_ACCEPTED and robot.core.enabled
+    (ack,) = acks(gcs.decode(bare.at(0.9, gcs.command(TERM, 0))))           # release
+    assert ack.result == M.MAV_RESULT_ACCEPTED and not bare.core.estop_latched and not bare.core.enabled
+    (ack,) = acks(gcs.decode(bare.at(1.0, gcs.command(ARM, 1))))
+    assert ack.result == M.MAV_RESULT_ACCEPTED and bare.core.enabled
 
 
-def test_unknown_commands_are_unsupported_and_other_targets_ignored(spec, robot):
+def test_unknown_commands_are_unsupported_and_other_targets_ignored(spec, bare):
     gcs = Gcs()
-    connect(robot, gcs)
-    (ack,) = acks(gcs.decode(robot.at(0.6, gcs.command(M.MAV_CMD_NAV_TAKEOFF, 0))))
+    connect(bare, gcs)
+    (ack,) = acks(gcs.decode(bare.at(0.6, gcs.command(M.MAV_CMD_NAV_TAKEOFF, 0))))
     assert ack.result == M.MAV_RESULT_UNSUPPORTED and ack.command == M.MAV_CMD_NAV_TAKEOFF
-    assert not acks(gcs.decode(robot.at(0.7, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(2, 1)))))
-    assert not acks(gcs.decode(robot.at(0.8, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(1, 154)))))
-    (ack,) = acks(gcs.decode(robot.at(0.9, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(1, 0)))))
+    assert not acks(gcs.decode(bare.at(0.7, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(2, 1)))))
+    assert not acks(gcs.decode(bare.at(0.8, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(1, 154)))))
+    (ack,) = acks(gcs.decode(bare.at(0.9, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, target=(1, 0)))))
     assert ack.result == M.MAV_RESULT_ACCEPTED
-    c = robot.link.counters()
+    c = bare.link.counters()
     assert c.commands_unsupported == 1 and c.not_for_us == 2
 
 
-def test_manual_control_scaled_onto_the_base_limits(spec, robot):
+def test_manual_control_scaled_onto_the_base_limits(spec, bare):
     lim = spec.base_limits
     gcs = Gcs()
-    connect(robot, gcs)
-    req = lambda: robot.core.state().base.twist_requested   # noqa: E731
-    robot.at(0.6, gcs.manual(1000))
+    connect(bare, gcs)
+    req = lambda: bare.core.state().base.twist_requested   # noqa: E731
+    bare.at(0.6, gcs.manual(1000))
     assert req() == (lim.vx_max_m_s, 0.0, 0.0)
-    robot.at(0.61, gcs.manual(-500, 500, 0, 250))           # back, right, clockwise
+    bare.at(0.61, gcs.manual(-500, 500, 0, 250))           # back, right, clockwise
     assert req() == pytest.approx((-0.5 * lim.vx_max_m_s, -0.5 * lim.vy_max_m_s, -0.25 * lim.wz_max_rad_s))
-    robot.at(0.62, gcs.manual(32767, -1000, 32767, 32767))  # INT16_MAX: axis invalid -> 0; z never used
+    bare.at(0.62, gcs.manual(32767, -1000, 32767, 32767))  # INT16_MAX: axis invalid -> 0; z never used
     assert req() == (0.0, lim.vy_max_m_s, 0.0)
     before = req()
-    msgs = gcs.decode(robot.at(0.63, gcs.manual(1500)))
+    msgs = gcs.decode(bare.at(0.63, gcs.manual(1500)))
     assert req() == before and any("outside [-1000, 1000]" in t for t in texts(msgs))
-    robot.at(0.64, gcs.manual(300, target=9))                # for another vehicle
+    bare.at(0.64, gcs.manual(300, target=9))                # for another vehicle
     assert req() == before
-    c = robot.link.counters()
+    c = bare.link.counters()
     assert (c.setpoints_accepted, c.setpoints_rejected, c.not_for_us) == (3, 1, 1)
     assert manual_control_to_twist(0, 0, 1000, 1.0, 1.0, 2.0) == (0.0, 0.0, -2.0)
 
 
-def test_velocity_setpoints_in_body_frames(spec, robot):
+def test_velocity_setpoints_in_body_frames(spec, bare):
     gcs = Gcs()
-    connect(robot, gcs)
-    req = lambda: robot.core.state().base.twist_requested   # noqa: E731
+    connect(bare, gcs)
+    req = lambda: bare.core.state().base.twist_requested   # noqa: E731
     for frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_FRD, M.MAV_FRAME_BODY_OFFSET_NED):
-        robot.at(robot.t + 0.01, gcs.velocity(frame, 0.5, 0.2, 0.3))
+        bare.at(bare.t + 0.01, gcs.velocity(frame, 0.5, 0.2, 0.3))
         # FRD -> FLU: vy (right) -> -vy (left), yaw rate about down -> minus the rate about up.
         assert req() == pytest.approx((0.5, -0.2, -0.3)), frame
-    robot.at(robot.t + 0.01, gcs.velocity(M.MAV_FRAME_BODY_NED, 0.5, 0.2, 0.3,
+    bare.at(bare.t + 0.01, gcs.velocity(M.MAV_FRAME_BODY_NED, 0.5, 0.2, 0.3,
                                           mask=VEL_MASK | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
                                           | M.POSITION_TARGET_TYPEMASK_VY_IGNORE))
     assert req() == pytest.approx((0.5, 0.0, 0.0))
@@ -525,7 +533,7 @@ def test_velocity_setpoint_in_local_ned_is_an_odom_twist(spec, robot):
 
 
 def test_other_setpoints_are_refused_and_counted(spec):
-    robot = Robot(spec, report_interval_s=0.0)     # a STATUSTEXT for every refusal here
+    robot = Robot(spec, plant=False, report_interval_s=0.0)     # a STATUSTEXT for every refusal here
     robot.at(0.5)
     gcs = Gcs()
     connect(robot, gcs)
@@ -612,14 +620,14 @@ def test_failsafe_timeout_is_configurable_and_the_link_wakes_for_it(spec):
     assert ev.t_s == pytest.approx(0.4, abs=1e-6)
 
 
-def test_foreign_system_ids_are_ignored_and_counted(spec, robot):
+def test_foreign_system_ids_are_ignored_and_counted(spec, bare):
     intruder = Gcs(sysid=42)
-    msgs = intruder.decode(robot.at(0.6, intruder.heartbeat(), intruder.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1),
+    msgs = intruder.decode(bare.at(0.6, intruder.heartbeat(), intruder.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1),
                                     intruder.manual(1000)))
-    assert not acks(msgs) and not robot.core.enabled and not robot.link.gcs_seen
-    assert robot.link.counters().foreign_sysid == 3
+    assert not acks(msgs) and not bare.core.enabled and not bare.link.gcs_seen
+    assert bare.link.counters().foreign_sysid == 3
     # The allowed system ID is configurable.
-    r2 = Robot(spec, gcs_sysid=42)
+    r2 = Robot(spec, plant=False, gcs_sysid=42)
     r2.at(0.5)
     connect(r2, intruder)
     (ack,) = acks(intruder.decode(r2.at(0.6, intruder.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1))))
@@ -710,3 +718,15 @@ def test_garbage_split_and_unknown_packets_never_raise(spec):
         r.link.poll(0.4 + k * 1e-4)
     r.link.receive(0.5, b"\x00" * 400 + gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0))
     assert not r.core.enabled        # still parsing after all that
+
+
+def test_a_datagram_is_parsed_on_its_own(spec):
+    """A UDP datagram holds whole packets: one that claims 255 payload bytes and ends early is
+    dropped at its end instead of swallowing the next datagram."""
+    r = Robot(spec, plant=False)
+    gcs = Gcs()
+    r.link.receive(0.1, gcs.heartbeat(), datagram=True)
+    before = r.link.counters().parse_errors
+    r.link.receive(0.2, b"\xfd\xff\x00\x00\x00" + bytes(30), datagram=True)
+    r.link.receive(0.2, gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1), datagram=True)
+    assert r.core.enabled and r.link.counters().parse_errors == before + 1
