@@ -168,21 +168,24 @@ class SimBus:
         self.bitrate = bitrate
         self.bit_time_s = 1.0 / bitrate
         self._ports: list[str] = []
-        self._queues: dict[str, list[tuple[int, int, Frame]]] = {}
+        # One heap of everything pending: (id, seq, port, frame). Arbitration picks the lowest
+        # ID over all controllers, and a controller serves its own queue by priority too, so a
+        # single priority queue is exactly the set of contenders (seq keeps equal IDs in order).
+        self._heap: list[tuple[int, int, str, Frame]] = []
         self._bus_off_until: dict[str, float] = {}
         self._seq = 0
         self._busy_until = -math.inf
         self._in_flight: tuple[str, Frame, float] | None = None  # (sender, frame, end time)
-        self._pending = 0
+        self._receivers: dict[str, tuple[str, ...]] = {}          # sender -> ports (none bus-off)
         self.stats = BusStats()
 
     # ports
     def attach(self, port: str) -> None:
-        if port in self._queues:
+        if port in self.stats.per_port:
             raise InputError(f"port {port!r} is already attached to bus {self.name}", field="port", value=port)
         self._ports.append(port)
-        self._queues[port] = []
         self.stats.per_port[port] = PortStats()
+        self._receivers.clear()
 
     @property
     def ports(self) -> tuple[str, ...]:
@@ -192,60 +195,58 @@ class SimBus:
         """The port's controller is bus-off until ``until_s``: it sends and receives nothing; its
         queue is flushed (a controller that goes bus-off aborts its pending transmissions)."""
         self._bus_off_until[port] = until_s
-        q = self._queues[port]
-        self.stats.per_port[port].dropped_bus_off += len(q)
-        self._pending -= len(q)
-        q.clear()
+        kept = [e for e in self._heap if e[2] != port]
+        self.stats.per_port[port].dropped_bus_off += len(self._heap) - len(kept)
+        heapq.heapify(kept)
+        self._heap = kept
+        self._receivers.clear()
 
     def is_bus_off(self, port: str, t_s: float) -> bool:
         until = self._bus_off_until.get(port)
-        return until is not None and t_s < until
+        if until is None:
+            return False
+        if t_s < until:
+            return True
+        del self._bus_off_until[port]   # recovered
+        self._receivers.clear()
+        return False
 
     # traffic
     def submit(self, port: str, frames: Iterable[Frame], t_s: float) -> None:
         """Queue frames for transmission from ``port`` at time ``t_s``."""
-        q = self._queues[port]
-        if self.is_bus_off(port, t_s):
-            n = len(frames) if isinstance(frames, list) else sum(1 for _ in frames)
+        if self._bus_off_until and self.is_bus_off(port, t_s):
+            n = len(frames) if isinstance(frames, (list, tuple)) else sum(1 for _ in frames)
             self.stats.per_port[port].dropped_bus_off += n
             return
+        heap = self._heap
         for f in frames:
             self._seq += 1
-            heapq.heappush(q, (f.arbitration_id, self._seq, Frame(f.arbitration_id, f.data, t_s, f.channel)))
-            self._pending += 1
+            heapq.heappush(heap, (f.arbitration_id, self._seq, port, Frame(f.arbitration_id, f.data, t_s, f.channel)))
 
     def next_event_s(self) -> float:
         """When the bus next needs the runner: the end of the frame on the wire, else inf
         (pending frames start when :meth:`start` is called at the current time)."""
-        if self._in_flight is not None:
-            return self._in_flight[2]
-        return math.inf
+        fl = self._in_flight
+        return fl[2] if fl is not None else math.inf
 
     def has_pending(self) -> bool:
-        return self._pending > 0
+        return bool(self._heap)
 
     def start(self, t_s: float) -> None:
         """If the bus is idle at ``t_s`` and frames are pending, arbitrate and start the winner."""
-        if self._in_flight is not None or self._pending == 0 or t_s < self._busy_until:
+        if self._in_flight is not None or not self._heap or t_s < self._busy_until:
             return
-        best_port, best = None, None
-        for port in self._ports:
-            q = self._queues[port]
-            if q and (best is None or q[0] < best):
-                best, best_port = q[0], port
-        assert best_port is not None and best is not None
-        heapq.heappop(self._queues[best_port])
-        self._pending -= 1
-        frame = best[2]
+        _, _, port, frame = heapq.heappop(self._heap)
         bits = frame_bits(frame.arbitration_id, frame.data)
-        end = t_s + bits * self.bit_time_s
-        self._in_flight = (best_port, frame, end)
+        dur = bits * self.bit_time_s
+        end = t_s + dur
+        self._in_flight = (port, frame, end)
         self._busy_until = end
         st = self.stats
         st.frames += 1
         st.bits += bits
         st.stuff_bits += bits - (47 + 8 * len(frame.data))
-        st.busy_s += bits * self.bit_time_s
+        st.busy_s += dur
 
     def deliver_due(self, t_s: float) -> list[tuple[str, Frame]]:
         """Complete the frame on the wire if it ends at or before ``t_s``.
@@ -269,10 +270,16 @@ class SimBus:
             lm[frame.arbitration_id] = latency
         return [(sender, Frame(frame.arbitration_id, frame.data, end, self.name))]
 
-    def receivers(self, sender: str, t_s: float) -> list[str]:
-        out = []
-        for p in self._ports:
-            if p != sender and not self.is_bus_off(p, t_s):
-                out.append(p)
-                self.stats.per_port[p].received += 1
+    def receivers(self, sender: str, t_s: float) -> tuple[str, ...]:
+        """The ports that receive a frame from ``sender`` at ``t_s`` (all others not bus-off)."""
+        if self._bus_off_until:
+            for p in list(self._bus_off_until):
+                self.is_bus_off(p, t_s)   # expire recovered ports
+        out = self._receivers.get(sender)
+        if out is None:
+            out = self._receivers[sender] = tuple(p for p in self._ports
+                                                  if p != sender and p not in self._bus_off_until)
+        per = self.stats.per_port
+        for p in out:
+            per[p].received += 1
         return out
