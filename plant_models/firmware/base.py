@@ -317,7 +317,9 @@ class FirmwareNode:
     # -- time -------------------------------------------------------------------------------
     def on_time(self, t_s: float) -> None:
         """Advance the node's own timers (boot, host-heartbeat monitor, watchdogs) to ``t_s``."""
-        if self.state == S.BOOT and t_s - self.boot_t_s >= self.node.boot_time_s:
+        # Compare with the same sum next_timer_s() wakes at: t - boot >= boot_time can be False at
+        # t == boot + boot_time in floating point, and the runner would poll that time forever.
+        if self.state == S.BOOT and t_s >= self.boot_t_s + self.node.boot_time_s:
             # behaviour.toml [nodes.<name>] boot_time_s, auto_enable.
             self.transition("booted", self.boot_t_s + self.node.boot_time_s)
             if self.node.auto_enable:
