@@ -157,13 +157,69 @@ class LockstepRunner:
 
     def run_until(self, t_end_s: float) -> None:
         """Run every event up to and including ``t_end_s``; then the clock reads ``t_end_s``."""
-        step = self.step
-        if step(t_end_s, refresh=True):
-            while step(t_end_s, refresh=False):
-                pass
+        if len(self._bus_list) == 1 and not self.filters:
+            self._run_one_bus(t_end_s)
+        else:
+            step = self.step
+            if step(t_end_s, refresh=True):
+                while step(t_end_s, refresh=False):
+                    pass
         if self._advance is not None:
             self._advance(t_end_s)
         self.t_s = max(self.t_s, t_end_s)
+
+    def _run_one_bus(self, t_end_s: float) -> None:
+        """:meth:`step` in a loop for the common case (one bus, no filters), with every lookup
+        hoisted out of it: the runner's own overhead is most of a frame's cost otherwise."""
+        self.refresh()
+        bus = self._bus_list[0]
+        name = bus.name
+        wake, index, taps, advance = self._wake, self._index, self.taps, self._advance
+        eps = self.endpoints
+        n = len(eps)
+        polls = [ep.poll for ep in eps]
+        wakes = [ep.next_wakeup_s for ep in eps]
+        on_frames = [ep.on_frame for ep in eps]
+        names = [ep.name for ep in eps]
+        deliver, receivers, start = bus.deliver_due, bus.receivers, bus.start
+        next_event, submit = bus.next_event_s, bus.submit
+        t_now = self.t_s
+        iterations = 0
+        try:
+            while True:
+                t = min(wake)
+                te = next_event()
+                if te < t:
+                    t = te
+                if t > t_end_s:
+                    break
+                if t < t_now:
+                    t = t_now
+                t_now = t
+                iterations += 1
+                if advance is not None:
+                    advance(t)
+                for sender, frame in deliver(t):
+                    for tap in taps:
+                        tap(sender, frame)
+                    for port in receivers(sender, t):
+                        i = index[port]
+                        on_frames[i](frame)
+                        wake[i] = wakes[i]()
+                for i in range(n):
+                    if wake[i] <= t:
+                        frames = polls[i](t)
+                        if frames:
+                            for fr in frames:
+                                if fr.channel != name:
+                                    raise InputError(f"{names[i]} sent 0x{fr.arbitration_id:03X} on unknown bus "
+                                                     f"{fr.channel!r}", field="channel", value=fr.channel)
+                            submit(names[i], frames, t)
+                        wake[i] = wakes[i]()
+                start(t)
+        finally:
+            self.t_s = t_now
+            self.iterations += iterations
 
     def run_for(self, duration_s: float) -> None:
         self.run_until(self.t_s + duration_s)
