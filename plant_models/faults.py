@@ -486,6 +486,7 @@ class FaultInjector:
         self._runner: Any = None
         self._t = -math.inf
         self._held: list[tuple[float, int, str, Frame]] = []
+        self._order: dict[tuple[str, int], float] = {}  # (sender, ID) -> last release of a delayed frame
         self._seq = 0
         self._refs: dict[tuple[str, Any], int] = {}
         self._hot: list[_Armed] = []        # active faults with a frame function
@@ -617,7 +618,7 @@ class FaultInjector:
 
     def process(self, t_s: float, sender: str, frames: list[Frame]) -> list[Frame]:
         self._update(t_s)
-        if not (self._hot or self._counting or self._watching):
+        if not (self._hot or self._counting or self._watching or self._order):
             return frames
         out: list[Frame] = []
         for fr in frames:
@@ -636,7 +637,9 @@ class FaultInjector:
                 items = new
                 a.affected += 1
                 if a.fault.frames is not None and a.affected >= a.fault.frames:
-                    self._end(a, t_s, f"after {a.affected} frames")
+                    self._end(a, t_s, "after " + _plural(a.affected, "frame"))
+            if self._order and items:
+                items = self._keep_order(t_s, sender, items)
             out += items
             if self._counting:
                 for a in list(self._counting):
@@ -645,7 +648,7 @@ class FaultInjector:
                         a.seen += 1
                         if a.seen >= a.fault.after_frames:
                             a.t_start = t_s
-                            self._start(a, t_s, f"after {a.seen} frames of {a.fault.count or a.fault.target}")
+                            self._start(a, t_s, f"{_plural(a.seen, 'frame')} of {a.fault.count or a.fault.target} seen")
         return out
 
     # -- clearing -------------------------------------------------------------------------------
@@ -707,8 +710,8 @@ class FaultInjector:
             return
         a.state = _DONE
         detail = self._unapply(a, t_s)
-        if a.frame_fn is not None and a.fault.kind != "reset":
-            detail = "; ".join(x for x in (detail, f"{a.affected} frames affected") if x)
+        if a.frame_fn is not None and not (a.fault.frames is not None and a.affected >= a.fault.frames):
+            detail = "; ".join(x for x in (detail, f"{_plural(a.affected, 'frame')} affected") if x)
         self._log(t_s, a, "end", "; ".join(x for x in (why, detail) if x))
         self._reindex()
 
@@ -811,7 +814,7 @@ class FaultInjector:
         elif f.kind == "delay":
             extra = f", by {f.delay_s:g} s"
         elif f.kind == "corrupt":
-            extra = f", byte {'last' if f.byte is None else f.byte} ^= 0x{f.mask or 1:02X}"
+            extra = f", {'last byte' if f.byte is None else f'byte {f.byte}'} ^= 0x{f.mask or 1:02X}"
         elif f.kind == "duplicate":
             extra = f", {f.copies or 1} extra cop{'y' if (f.copies or 1) == 1 else 'ies'}"
         if f.probability is not None and f.probability < 1:
@@ -828,7 +831,11 @@ class FaultInjector:
             d = f.delay_s
 
             def delay(t_s: float, sender: str, fr: Frame) -> list[Frame]:
-                self._hold(t_s + d, sender, fr)
+                due = t_s + d
+                key = (sender, fr.arbitration_id)
+                if self._order.get(key, -math.inf) < due:
+                    self._order[key] = due
+                self._hold(due, sender, fr)
                 return []
 
             return delay
@@ -871,6 +878,22 @@ class FaultInjector:
             return freeze
         raise AssertionError(k)  # pragma: no cover
 
+    def _keep_order(self, t_s: float, sender: str, items: list[Frame]) -> list[Frame]:
+        """A frame must not overtake delayed frames of its ID from its sender (CAN keeps one
+        sender's frames of one ID in order): it waits behind them."""
+        out = []
+        for fr in items:
+            key = (sender, fr.arbitration_id)
+            due = self._order.get(key)
+            if due is None:
+                out.append(fr)
+            elif due <= t_s:
+                del self._order[key]
+                out.append(fr)
+            else:
+                self._hold(due, sender, fr)
+        return out
+
     def _hold(self, due: float, sender: str, fr: Frame) -> None:
         self._seq += 1
         heapq.heappush(self._held, (due, self._seq, sender, fr))
@@ -882,6 +905,10 @@ class FaultInjector:
         c = fs.signal("counter")
         raw = int.from_bytes(fr.data, "little")
         a.last_counter[fr.arbitration_id] = (raw >> c.start) & ((1 << c.length) - 1)
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" if n == 1 else f"{n} {word}s"
 
 
 def _drop_all(t_s: float, sender: str, fr: Frame) -> list[Frame]:
