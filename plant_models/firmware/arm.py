@@ -39,7 +39,9 @@ Behaviour, each from the spec (``B`` = behaviour.toml, ``R`` = robot.toml, ``D``
     caught up with the goal: ``|g - r| <= a_max T^2`` and ``|g' - v_r| <= a_max T``), and clears
     at the first check (JointState rate) where it has caught up and the latest sync hit nothing.
     The joint's ``clamped`` bit is the OR of its three conditions. A hold (watchdog, e-stop,
-    disable, fault) clears all three: no target is in effect any more.
+    disable, fault) clears all three: no target is in effect any more. (A host that streams
+    positions without feed-forward asks for a stop at every target, so its reference trails the
+    stream and a latched status clears only when the stream comes to rest.)
 - **Interpolator** (:class:`JointInterpolator`, stepped with the physics): moves each joint's
   reference ``r`` toward its goal ``g(t) = p + v_ff (t - t_sync)`` (extrapolated with the
   feed-forward for at most one sync period plus its jitter, B [frames.ArmSync], then still;
@@ -62,11 +64,16 @@ Behaviour, each from the spec (``B`` = behaviour.toml, ``R`` = robot.toml, ``D``
   holds, and the reference of a joint with a following error is set to its measured position
   (so it does not jump when the obstruction goes). FaultClear clears them once no joint's error
   is beyond the limit; then a new enable is needed.
-- **Feedback** (B [frames.JointState], [frames.ArmStatus]): JointState_1..6 every 8 ms (measured
-  position = true angle, quantised by the signal's 1e-6 rad resolution; velocity; current;
-  joint_status bits B [faults.joint]: clamped, following_error, stalled, in_motion), ArmStatus
-  every 100 ms (counters wrap at 256), heartbeat from the base class. The board's frames are
-  staggered against the host's sync (as real timers are not aligned).
+- **Feedback** (B [frames.JointState], [frames.ArmStatus] period_s): JointState_1..6 (measured
+  position = true angle, quantised to the signal's resolution by the codec; velocity; current;
+  joint_status bits B [faults.joint]: clamped, following_error, stalled, in_motion = the
+  reference moves or the measured speed is at least the velocity resolution), ArmStatus
+  (counters wrap at 256, the 8-bit signals), heartbeat from the base class. The board's frames
+  are staggered against the host's sync (as real timers are not aligned). Values are the last
+  physics tick's (the board's control loop samples on the world's grid).
+- **Events** (``events``): state changes and faults (base class), ``sync_rejected`` (the first
+  of a run of rejected syncs, with the missing joints; all are counted), ``watchdog``,
+  ``watchdog_resume``, ``following_error``.
 """
 
 from __future__ import annotations
@@ -324,6 +331,17 @@ class ArmBoard(FirmwareNode):
         self.pending_life_s = spec.frame("JointCommand_1").timeout_s  # B [frames.JointCommand] timeout_s
         self.following_error_max_rad = arm.servo.following_error_max_rad  # R [arm.servo]
         self._full_mask = (1 << self.n) - 1
+        T, qres = self.period_s, self._q_res
+        lim = spec.joint_limits
+        # Per joint: position limits (R [arm]), velocity/acceleration limits (B [limits.joints])
+        # and the tolerances of the sequence tests (module docstring).
+        self._jlim = [(lim.position_min_rad[j], lim.position_max_rad[j], lim.velocity_max_rad_s[j],
+                       lim.velocity_max_rad_s[j] + qres / T, lim.acceleration_max_rad_s2[j] * T + 2.0 * qres / T)
+                      for j in range(self.n)]
+        fa = lambda name: spec.fault_bit("arm", name)  # noqa: E731  B [faults.arm]
+        self._m_pos, self._m_vel, self._m_acc = fa("position_clamped"), fa("velocity_clamped"), fa("acceleration_clamped")
+        self._m_torn, self._m_timeout = fa("sync_torn"), fa("command_timeout")
+        self._m_ferr, self._m_stall = fa("following_error"), fa("joint_stalled")
         fb = spec.faults["joint"]                                    # B [faults.joint]
         self._jb_clamped = 1 << fb["clamped"]
         self._jb_ferr = 1 << fb["following_error"]
@@ -339,6 +357,7 @@ class ArmBoard(FirmwareNode):
         self.holding = True            # no target in effect (until the first applied sync)
         self.applied_set_id = 255      # D ArmStatus applied_set_id: 255 before the first
         self.sync_rejects = 0
+        self._rejecting = False
         self._pend_set = [-1] * n
         self._pend_t = [0.0] * n
         self._pend_q = [0.0] * n
@@ -396,14 +415,18 @@ class ArmBoard(FirmwareNode):
         if not members or missing:
             self._consume(sid)
             self.sync_rejects += 1
-            self.log(t_s, "sync_rejected", f"set {sid}: " + (f"joints {missing} have no target of this set"
-                                                              if members else "empty joint mask"))
+            if not self._rejecting:  # a run of rejected syncs is logged once, counted always
+                self._rejecting = True
+                self.log(t_s, "sync_rejected", f"set {sid}: " + (f"joints {missing} have no target of this set"
+                                                                  if members else "empty joint mask"))
             self.set_fault("sync_torn", t_s)
             return
         self._apply(members, t_s)
         self._consume(sid)
         self.applied_set_id = sid
-        self.clear_fault("sync_torn", t_s)
+        self._rejecting = False
+        if self.faults & self._m_torn:
+            self.clear_fault_bits(self._m_torn, t_s)
         self.last_sync_s = t_s
         self.holding = False
         if self.watchdog_tripped:
@@ -420,37 +443,46 @@ class ArmBoard(FirmwareNode):
                 pend[j] = -1
 
     def _apply(self, members: list[int], t_s: float) -> None:
-        lim = self.limits
         ip = self.interpolator
         T = self.period_s
-        qres = self._q_res
+        hist_ok, hist_p, hist_s = self._hist_ok, self._hist_p, self._hist_s
+        vel_flag, acc_flag = self._vel_flag, self._acc_flag
         for j in members:
             p, vff = self._pend_q[j], self._pend_v[j]
-            pc = _sat(p, lim.position_min_rad[j], lim.position_max_rad[j])   # R [arm] position limits
-            vmax, amax = lim.velocity_max_rad_s[j], lim.acceleration_max_rad_s2[j]  # B [limits.joints]
-            vc = _sat(vff, -vmax, vmax)
+            lo, hi, vmax, v_tol, a_tol = self._jlim[j]
+            pc = lo if p < lo else hi if p > hi else p          # R [arm] position limits
+            vc = -vmax if vff < -vmax else vmax if vff > vmax else vff  # B [limits.joints]
             self._pos_clamped[j] = pc != p
             # Feasibility of the target sequence within one command period (module docstring).
-            if not self._hist_ok[j]:
-                self._hist_p[j], self._hist_s[j] = ip.r[j], ip.v[j]
-            s = (pc - self._hist_p[j]) / T
-            v_hit = vc != vff or abs(s) > vmax + qres / T
-            a_hit = abs(s - self._hist_s[j]) > amax * T + 2.0 * qres / T
-            self._hist_ok[j] = True
-            self._hist_p[j], self._hist_s[j] = pc, s
+            if not hist_ok[j]:
+                hist_p[j], hist_s[j] = ip.r[j], ip.v[j]
+                hist_ok[j] = True
+            s = (pc - hist_p[j]) / T
+            ds = s - hist_s[j]
+            v_hit = vc != vff or s > v_tol or s < -v_tol
+            a_hit = ds > a_tol or ds < -a_tol
+            hist_p[j], hist_s[j] = pc, s
             self._vel_hit[j], self._acc_hit[j] = v_hit, a_hit
-            self._vel_flag[j] = v_hit or (self._vel_flag[j] and not ip.caught_up(j, t_s, T))
-            self._acc_flag[j] = a_hit or (self._acc_flag[j] and not ip.caught_up(j, t_s, T))
+            vel_flag[j] = v_hit or (vel_flag[j] and not ip.caught_up(j, t_s, T))
+            acc_flag[j] = a_hit or (acc_flag[j] and not ip.caught_up(j, t_s, T))
             ip.set_goal(j, pc, vc, t_s)
         self._update_limit_faults(t_s)
 
     def _update_limit_faults(self, t_s: float) -> None:
-        for name, flags in (("position_clamped", self._pos_clamped), ("velocity_clamped", self._vel_flag),
-                            ("acceleration_clamped", self._acc_flag)):
-            if any(flags):
+        for mask, flags in ((self._m_pos, self._pos_clamped), (self._m_vel, self._vel_flag),
+                            (self._m_acc, self._acc_flag)):
+            on = True in flags
+            if on != bool(self.faults & mask):
+                if on:
+                    self.set_fault_bits(mask, t_s)
+                else:
+                    self.clear_fault_bits(mask, t_s)
+
+    def set_fault_bits(self, mask: int, t_s: float) -> None:
+        """``set_fault`` by mask (one bit of [faults.arm])."""
+        for name, bit in self.spec.faults["arm"].items():
+            if mask == 1 << bit:
                 self.set_fault(name, t_s)
-            else:
-                self.clear_fault(name, t_s)
 
     def _hold(self, t_s: float) -> None:
         self.interpolator.hold()
@@ -501,19 +533,21 @@ class ArmBoard(FirmwareNode):
         return t
 
     def fatal_mask(self) -> int:
-        return self.fault_mask("following_error") | self.fault_mask("joint_stalled")
+        # A joint that cannot follow its reference (following_error) or does not move at all
+        # (joint_stalled) is a hardware problem: the node goes to FAULT and the arm holds.
+        return self._m_ferr | self._m_stall
 
     def active_fault_mask(self, t_s: float) -> int:
         q, r, lim = self.joints.q, self.joints.q_ref, self.following_error_max_rad
         if any(abs(r[j] - q[j]) > lim for j in range(self.n)):
-            return self.fault_mask("following_error") | self.fault_mask("joint_stalled")
+            return self._m_ferr | self._m_stall
         return 0
 
     def clear_fault_bits(self, mask: int, t_s: float) -> None:
         super().clear_fault_bits(mask, t_s)
-        if mask & self.fault_mask("following_error"):
+        if mask & self._m_ferr:
             self._ferr = [False] * self.n
-        if mask & self.fault_mask("joint_stalled"):
+        if mask & self._m_stall:
             self._stall = [False] * self.n
 
     # -- supervision (at the JointState rate) ---------------------------------------------------
@@ -528,13 +562,13 @@ class ArmBoard(FirmwareNode):
                     if not self._ferr[j]:
                         self._ferr[j] = True
                         self.log(t_s, "following_error", f"joint {j + 1}: {e:+.4f} rad")
-                    if abs(qd[j]) < self._v_res:
+                    if -self._v_res < qd[j] < self._v_res:
                         self._stall[j] = True
-            if any(self._stall):
+            if True in self._stall:
                 self.set_fault("joint_stalled", t_s)
-            if any(self._ferr):
+            if True in self._ferr:
                 self.set_fault("following_error", t_s)
-        if any(self._vel_flag) or any(self._acc_flag):
+        if True in self._vel_flag or True in self._acc_flag:
             ip = self.interpolator
             changed = False
             for j in range(self.n):
@@ -571,10 +605,17 @@ class ArmBoard(FirmwareNode):
     def _joint_states(self, t_s: float) -> list[JointState]:
         self._supervise(t_s)
         jt = self.joints
-        sq, sv, si = self._sig_q, self._sig_v, self._sig_i
-        return [JointState(j + 1, _sat(jt.q[j], sq.minimum, sq.maximum), _sat(jt.qd[j], sv.minimum, sv.maximum),
-                           _sat(jt.current_a(j), si.minimum, si.maximum), self.joint_status(j))
-                for j in range(self.n)]
+        q, qd = jt.q, jt.qd
+        q_lo, q_hi = self._sig_q.minimum, self._sig_q.maximum     # D JointState signal ranges
+        v_lo, v_hi = self._sig_v.minimum, self._sig_v.maximum
+        i_lo, i_hi = self._sig_i.minimum, self._sig_i.maximum
+        out = []
+        for j in range(self.n):
+            x, v, i = q[j], qd[j], jt.current_a(j)
+            out.append(JointState(j + 1, q_lo if x < q_lo else q_hi if x > q_hi else x,
+                                  v_lo if v < v_lo else v_hi if v > v_hi else v,
+                                  i_lo if i < i_lo else i_hi if i > i_hi else i, self.joint_status(j)))
+        return out
 
     def temperature_c(self) -> float:
         return _AMBIENT_C + _RISE_C_PER_A2 * sum(self.joints.current_a(j) ** 2 for j in range(self.n))

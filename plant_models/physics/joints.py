@@ -20,8 +20,8 @@ same amount -- the realistic following error of a servo with velocity feed-forwa
 
 Integration is exact: within a world step the reference is the straight line that ends at
 ``q_ref`` with slope ``v_ref`` (the interpolator guarantees it), so ``a_ref = 0`` inside the step
-and ``(e, e')`` evolve by the matrix exponential ``Phi(dt)`` of the homogeneous system. The step
-size may vary (the world steps to every bus event); ``Phi`` is cached for the last ``dt``.
+and ``(e, e')`` evolve by the matrix exponential ``Phi(dt)`` of the homogeneous system (any step
+size; ``Phi`` is cached for the last one -- the world steps on a fixed grid).
 
 Current (a simple, gravity-free torque model; documented, not identified on a robot)::
 
