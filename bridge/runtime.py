@@ -1,0 +1,821 @@
+"""Bridge: the robot-side program -- a :class:`~ammr.bridge.core.BridgeCore` on a
+:class:`~ammr.plant_models.runners.realtime.RealtimeRunner` over the spec's CAN bus(es).
+
+Use::
+
+    from ammr.bridge.runtime import Bridge
+
+    with Bridge.from_config(interface="socketcan", channel="can0") as bridge:
+        bridge.enable()
+        bridge.subscribe("odometry", lambda od: print(od.pose))
+        bridge.set_twist(0.2, 0.0, 0.0)          # refresh it faster than twist_timeout_s
+        ...
+    # leaving the block: zero twist until a zero WheelCommand is on the bus, arm hold, disable, stop
+
+Threading model
+---------------
+- **The loop thread** (the runner's) owns the core: frames in, periodic frames out, timers.
+  Nothing else touches the core while the bridge runs.
+- **The API** (``set_twist``, ``stop_base``, ``set_joint_targets``, ``stream_pose``,
+  ``restart_pose_stream``, ``enable``, ``disable``, ``estop``, ``clear_estop``,
+  ``clear_faults``) is thread-safe: each call is marshalled onto the loop thread
+  (:meth:`RealtimeRunner.call`), ``t_s`` is the runner's clock read there, and the core's error
+  (an :class:`~ammr.errors.InputError` naming the field and value, a
+  :class:`~ammr.errors.KinematicsError`) is re-raised in the caller's thread. The core's
+  ``stop(t_s)`` (zero twist) is :meth:`Bridge.stop_base` here; :meth:`Bridge.stop` ends the
+  bridge.
+- **State**: :meth:`state` returns an immutable :class:`~ammr.bridge.state.BridgeState` built
+  on the loop thread -- never torn. It is built on demand and cached for ``state_max_age_s``
+  (default 5 ms; an API call invalidates it, so a caller reads its own writes): readers that
+  poll at 10-50 Hz (MAVLink telemetry, a status line, ROS) cost the loop one 60 us build per
+  read, and nothing when nobody reads, instead of a build after each of the ~235 polls per
+  second. :meth:`status` adds the transport (per-bus state and error counters, reconnects),
+  wake lateness and the fan-out counters.
+- **Subscriptions** (:meth:`subscribe`): the core's callbacks only put ``(topic, value)`` on a
+  queue; one fan-out thread calls the subscribers. A slow or failing callback delays other
+  callbacks, never the loop (the queue is bounded: beyond ``fanout_max`` values waiting, new
+  ones are dropped and counted). Values are immutable. The fan-out thread also watches the
+  buses: a bus going down or coming back is an ``event`` (``bus_down`` / ``bus_up``).
+- **Ground link** (:meth:`add_ground_link`): the MAVLink pump waits for datagrams in a thread
+  of its own; each step (parse, commands, telemetry) runs on the loop thread through ``call``.
+- **GIL**: while the bridge runs, ``sys.setswitchinterval(switch_interval_s)`` (default 0.2 ms;
+  CPython's default is 5 ms) so a busy Python thread gives the GIL back to the loop within a
+  fraction of a WheelCommand period; the runner spins for ``spin_s`` before each wakeup.
+  ``rt_priority`` puts the loop thread in ``SCHED_FIFO`` (Linux, needs CAP_SYS_NICE or an
+  rtprio limit). ``bench/bridge.py`` measures what each buys.
+
+Transports and failures: any python-can bus (:mod:`ammr.bridge.transports`: socketcan,
+virtual, remote, slcan through pyserial, ...). A bus that fails (``recv``/``send`` raising, an
+adapter unplugged) is counted and reopened by the runner with exponential backoff
+(``backoff_s``); :meth:`status` reports it, the loop carries on, and the boards' heartbeats
+resume when the bus is back (the core re-enables boards that dropped to pre-operational).
+
+Shutdown (:meth:`stop`, the context manager, SIGINT/SIGTERM in :meth:`run`): motion commands are
+refused from then on; the twist request goes to zero and the arm target to where the arm is
+commanded now (hold); the bridge waits (bounded by the ramp time at the spec's acceleration
+limits, at most ``stop_timeout_s``) until a WheelCommand with all wheel speeds zero has gone out,
+then sends ModeRequest disable and waits for it to go out, and only then stops the runner.
+:class:`ShutdownReport` says what happened.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from ammr.errors import AmmrError, ConfigError, InputError
+from ammr.firmware_spec.spec import Spec
+from ammr.plant_models.runners.canbus import BusConfig
+from ammr.plant_models.runners.realtime import BusStats, RealtimeRunner
+from ammr.protocol.frame import Frame
+from ammr.protocol.messages import EstopSource, TargetNode
+
+from ammr.bridge.core import TOPICS as CORE_TOPICS
+from ammr.bridge.core import BridgeCore, BridgeOptions
+from ammr.bridge.state import BridgeEvent, BridgeState, SafetyFlag
+from ammr.bridge.transports import transport_factory
+
+__all__ = ["Bridge", "BridgeStatus", "ShutdownReport", "Subscription", "TOPICS", "DEFAULT_SWITCH_INTERVAL_S",
+           "DEFAULT_SPIN_S"]
+
+log = logging.getLogger(__name__)
+
+TOPICS = CORE_TOPICS
+DEFAULT_SWITCH_INTERVAL_S = 0.0002
+DEFAULT_SPIN_S = 0.0005
+
+_STOP = object()
+_MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_pose_stream", "enable", "clear_estop"})
+
+
+# =============================================================================================
+# Snapshots
+
+@dataclass(frozen=True, slots=True)
+class BridgeStatus:
+    """What the bridge and its transport are doing (a snapshot, see :meth:`Bridge.status`)."""
+
+    t_s: float
+    running: bool
+    state: BridgeState
+    buses: Mapping[str, BusStats]
+    rx_frames: int                      # frames received from the buses
+    tx_frames: int                      # frames sent on the buses
+    bus_errors: int                     # recv + send + reopen failures, all buses
+    reconnects: int                     # successful reopens, all buses
+    wake_late_p50_s: float
+    wake_late_p99_s: float
+    wake_late_max_s: float
+    last_wheel_command_rad_s: tuple[float, ...] | None   # the last WheelCommand polled (as sent)
+    callbacks: int                      # subscriber callbacks run
+    callback_errors: int                # ... that raised (logged)
+    fanout_dropped: int                 # values not delivered: the fan-out queue was full
+    switch_interval_s: float | None
+    rt_priority: str                    # "off", "SCHED_FIFO <n>" or why it could not be set
+    ground_link: Any = None             # LinkCounters of the MAVLink link, if any
+    error: str = ""                     # why the runner stopped, if it stopped on its own
+
+    @property
+    def buses_open(self) -> bool:
+        return all(b.state == "open" for b in self.buses.values())
+
+
+@dataclass(frozen=True, slots=True)
+class ShutdownReport:
+    """How :meth:`Bridge.stop` went."""
+
+    zero_wheel_command_sent: bool        # a WheelCommand with every speed 0 went out (or the base was inactive)
+    base_was_active: bool
+    zero_at_s: float | None              # runner time of that WheelCommand
+    disable_sent: bool                   # ModeRequest disable went out
+    arm_held: bool                       # the arm target was set to its commanded position
+    duration_s: float                    # from the stop request to the runner stopped
+    detail: str = ""
+
+
+class Subscription:
+    """A registered callback; :meth:`cancel` (or ``with``) removes it."""
+
+    def __init__(self, bridge: "Bridge", topic: str, callback: Callable[[Any], None]) -> None:
+        self.bridge, self.topic, self.callback = bridge, topic, callback
+
+    def cancel(self) -> None:
+        self.bridge._unsubscribe(self.topic, self.callback)
+
+    def __enter__(self) -> "Subscription":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cancel()
+
+
+# =============================================================================================
+# The core as the runner's endpoint (plus what the shutdown needs to see)
+
+def _payload_values(frame_spec: Any, data: bytes) -> tuple[float, ...]:
+    """Physical values of a frame's payload signals (E2E fields excluded), from the spec."""
+    raw = int.from_bytes(data, "little")
+    out = []
+    for s in frame_spec.payload_signals:
+        v = (raw >> s.start) & ((1 << s.length) - 1)
+        if s.signed and v >> (s.length - 1):
+            v -= 1 << s.length
+        out.append(v * s.scale + s.offset)
+    return tuple(out)
+
+
+class _CorePort:
+    """The endpoint the runner drives: the core's own ``on_frame``/``next_wakeup_s`` (bound
+    methods, no wrapper cost on the hot path) and a ``poll`` that notes the frames the
+    shutdown waits for (WheelCommand, ModeRequest)."""
+
+    __slots__ = ("core", "name", "channels", "on_frame", "next_wakeup_s", "_wheel_id", "_mode_id", "polls",
+                 "wheel_frames", "last_wheel", "mode_frames", "closing")
+
+    def __init__(self, core: BridgeCore) -> None:
+        self.core = core
+        self.name = core.name
+        self.channels = core.channels
+        self.on_frame = core.on_frame
+        self.next_wakeup_s = core.next_wakeup_s
+        self._wheel_id = core.spec.frame("WheelCommand").frame_id
+        self._mode_id = core.spec.frame("ModeRequest").frame_id
+        self.polls = 0
+        self.wheel_frames = 0
+        self.last_wheel: tuple[float, bytes] | None = None
+        self.mode_frames = 0
+        self.closing = False
+
+    def poll(self, t_s: float) -> list[Frame]:
+        out = self.core.poll(t_s)
+        self.polls += 1
+        wid = self._wheel_id
+        for fr in out:
+            fid = fr.arbitration_id
+            if fid == wid:
+                self.wheel_frames += 1
+                self.last_wheel = (t_s, fr.data)
+            elif fid == self._mode_id:
+                self.mode_frames += 1
+        return out
+
+
+# =============================================================================================
+# The fan-out
+
+class _FanOut:
+    """Calls subscribers from its own thread; also watches the buses for down/up changes."""
+
+    def __init__(self, bridge: "Bridge", max_queued: int) -> None:
+        self.bridge = bridge
+        self.q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.max_queued = max_queued
+        self.subs: dict[str, tuple[Callable[[Any], None], ...]] = {}
+        self.dropped = 0
+        self.callbacks = 0
+        self.errors = 0
+        self.thread: threading.Thread | None = None
+        self._bus_seen: dict[str, Any] = {}
+
+    def hook(self, topic: str) -> Callable[[Any], None]:
+        q, subs = self.q, self.subs
+
+        def put(value: Any) -> None:      # on the loop thread: cheap, never blocks
+            if subs.get(topic):
+                if q.qsize() >= self.max_queued:
+                    self.dropped += 1
+                else:
+                    q.put((topic, value))
+        return put
+
+    def start(self, name: str) -> None:
+        self.thread = threading.Thread(target=self._run, name=f"ammr-{name}-fanout", daemon=True)
+        self.thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        if self.thread is not None:
+            self.q.put(_STOP)
+            self.thread.join(timeout_s)
+            if self.thread.is_alive():   # pragma: no cover - a callback that never returns
+                log.warning("a subscriber callback did not return within %.1f s; its thread is left behind", timeout_s)
+
+    def _deliver(self, topic: str, value: Any) -> None:
+        for cb in self.subs.get(topic, ()):
+            self.callbacks += 1
+            try:
+                cb(value)
+            except Exception:  # noqa: BLE001 - a subscriber's bug is logged, counted, never fatal
+                self.errors += 1
+                if self.errors <= 10 or self.errors % 1000 == 0:
+                    log.exception("subscriber %r of %s raised (%d errors so far)", cb, topic, self.errors)
+
+    def _run(self) -> None:
+        q = self.q
+        while True:
+            try:
+                item = q.get(timeout=0.1)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                self._watch_buses()
+                return
+            if item is not None:
+                self._deliver(*item)
+            self._watch_buses()
+
+    def _watch_buses(self) -> None:
+        b = self.bridge
+        runner = b.runner
+        try:
+            current = runner.buses
+        except Exception:  # noqa: BLE001 - pragma: no cover
+            return
+        seen = self._bus_seen
+        for ch, bus in current.items():
+            before = seen.get(ch, "unset")
+            if before == "unset":
+                seen[ch] = bus
+                continue
+            if bus is before:
+                continue
+            seen[ch] = bus
+            if not runner.running:
+                continue
+            st = runner.stats.buses.get(ch)
+            if bus is None:
+                ev = BridgeEvent(runner.t_s, "bus_down", f"{ch}: {st.last_error if st else ''}".rstrip(": "))
+            else:
+                ev = BridgeEvent(runner.t_s, "bus_up", f"{ch}: {st.info if st else ''} (reopen "
+                                                       f"{st.reopens if st else '?'})")
+            b._bus_events.append(ev)
+            log.warning("bridge %s: %s", ev.kind.replace("_", " "), ev.detail) if bus is None else \
+                log.info("bridge %s: %s", ev.kind.replace("_", " "), ev.detail)
+            self._deliver("event", ev)
+
+
+# =============================================================================================
+# The bridge
+
+BusSource = BusConfig | can.BusABC | Callable[[], can.BusABC]
+
+
+class Bridge:
+    """The bridge core on real buses, in real time (see the module docstring).
+
+    ``buses``: the host's spec bus name -> a :class:`BusConfig` (opened and reopened through
+    :func:`~ammr.bridge.transports.transport_factory`), an opened :class:`can.BusABC` or a
+    zero-argument factory; for a one-bus spec a single source is enough. ``None``: python-can's
+    configuration (``CAN_INTERFACE``/``CAN_CHANNEL``, its config file) for a one-bus spec.
+    :meth:`from_config` resolves interface/channel/bitrate the way ``can.Bus()`` does.
+
+    Tuning (defaults measured by ``bench/bridge.py``): ``switch_interval_s``, ``spin_s``,
+    ``rt_priority`` (see the module docstring); ``backoff_s`` (reopen backoff, initial and max);
+    ``state_max_age_s``; ``fanout_max``; ``stop_timeout_s`` (upper bound of the controlled stop);
+    ``call_timeout_s`` (an API call that has not run by then raises).
+
+    A bridge runs once: :meth:`start` ... :meth:`stop`, or ``with Bridge(...) as b:``, or
+    :meth:`run` (blocks; SIGINT/SIGTERM stop it cleanly).
+    """
+
+    def __init__(self, buses: Mapping[str, BusSource] | BusSource | None = None, *, spec: Spec | None = None,
+                 options: BridgeOptions | None = None,
+                 switch_interval_s: float | None = DEFAULT_SWITCH_INTERVAL_S, spin_s: float = DEFAULT_SPIN_S,
+                 rt_priority: int | None = None, backoff_s: tuple[float, float] = (0.1, 2.0),
+                 recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
+                 stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",
+                 filters: Sequence[Any] = ()) -> None:
+        if spec is None:
+            from ammr.firmware_spec import default_spec
+
+            spec = default_spec()
+        self.spec = spec
+        for key, val in (("state_max_age_s", state_max_age_s), ("stop_timeout_s", stop_timeout_s),
+                         ("call_timeout_s", call_timeout_s)):
+            if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) or val < 0:
+                raise InputError(f"{key} = {val!r}: must be a finite number of seconds >= 0", field=key, value=val)
+        if isinstance(fanout_max, bool) or not isinstance(fanout_max, int) or fanout_max < 1:
+            raise InputError(f"fanout_max = {fanout_max!r}: must be an integer >= 1", field="fanout_max",
+                             value=fanout_max)
+        if rt_priority is not None and (isinstance(rt_priority, bool) or not isinstance(rt_priority, int)
+                                        or not 1 <= rt_priority <= 99):
+            raise InputError(f"rt_priority = {rt_priority!r}: must be a SCHED_FIFO priority 1..99 (or None)",
+                             field="rt_priority", value=rt_priority)
+        self.core = BridgeCore(spec, options=options, t0_s=0.0)
+        self._port = _CorePort(self.core)
+        self.bus_configs: dict[str, BusConfig] = {}
+        sources = self._sources(buses)
+        sender_of = {f.frame_id: f.sender for f in spec.frames.values()}
+        self.runner = RealtimeRunner([self._port], sources, switch_interval_s=switch_interval_s, spin_s=spin_s,
+                                     backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
+                                     sender_of=lambda i: sender_of.get(i, ""))
+        self.name = name
+        self.switch_interval_s = switch_interval_s
+        self.rt_priority = rt_priority
+        self._rt_status = "off"
+        self.state_max_age_s = float(state_max_age_s)
+        self.stop_timeout_s = float(stop_timeout_s)
+        self.call_timeout_s = float(call_timeout_s)
+        self._fanout = _FanOut(self, fanout_max)
+        self._sub_lock = threading.Lock()
+        self._hooked: set[str] = set()
+        self._snap: tuple[float, BridgeState] | None = None
+        self._dirty = True
+        self._bus_events: list[BridgeEvent] = []
+        self._lifecycle = threading.Lock()
+        self._started = False
+        self._stopped = False
+        self._report: ShutdownReport | None = None
+        self._stop_requested = threading.Event()
+        self._ground: Any = None            # (link, pump, transport)
+        self._ground_stop = threading.Event()
+        self._ground_thread: threading.Thread | None = None
+
+    # -- construction -----------------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, interface: str | None = None, channel: str | Sequence[str] | None = None,
+                    bitrate: int | None = None, *, spec: Spec | None = None, config_file: Any = None,
+                    context: str | None = None, bus_options: Mapping[str, Any] | None = None,
+                    **kwargs: Any) -> "Bridge":
+        """Resolve the host's buses like ``can.Bus()`` (given values, then ``CAN_INTERFACE`` /
+        ``CAN_CHANNEL`` / ``CAN_BITRATE``, then python-can's config file; the bitrate defaults to
+        the spec's) and build the bridge. ``channel``: one per host bus ("can0" or "can0,can1").
+        ``bus_options`` go to the interface (e.g. ``{"sleep_after_open": 0}`` for slcan).
+        Raises :class:`~ammr.errors.ConfigError` naming a bad or unknown interface."""
+        from ammr.bridge.transports import resolve_host_buses
+
+        if spec is None:
+            from ammr.firmware_spec import default_spec
+
+            spec = default_spec()
+        cfgs = resolve_host_buses(spec, interface, channel, bitrate, config_file=config_file, context=context,
+                                  **dict(bus_options or {}))
+        return cls(cfgs, spec=spec, **kwargs)
+
+    def _sources(self, buses: Any) -> dict[str, Any]:
+        names = list(self.core.channels)
+        if buses is None:
+            from ammr.bridge.transports import resolve_host_buses
+
+            buses = resolve_host_buses(self.spec)
+        if isinstance(buses, Mapping):
+            extra = set(map(str, buses)) - set(names)
+            missing = [n for n in names if n not in buses]
+            if extra or missing:
+                raise ConfigError(f"buses {sorted(buses)!r}: the host is on {', '.join(names)} "
+                                  + (f"(missing {', '.join(missing)})" if missing else f"(unknown {', '.join(sorted(extra))})"),
+                                  field="buses", value=sorted(map(str, buses)))
+            items = {n: buses[n] for n in names}
+        else:
+            if len(names) != 1:
+                raise ConfigError(f"the host is on {len(names)} buses ({', '.join(names)}): give a mapping bus -> "
+                                  "source", field="buses", value=buses)
+            items = {names[0]: buses}
+        out: dict[str, Any] = {}
+        for n, src in items.items():
+            if isinstance(src, BusConfig):
+                self.bus_configs[n] = src
+                out[n] = transport_factory(src)
+            elif isinstance(src, can.BusABC) or callable(src):
+                cfg = getattr(src, "config", None)
+                if isinstance(cfg, BusConfig):
+                    self.bus_configs[n] = cfg
+                out[n] = src
+            else:
+                raise ConfigError(f"bus {n}: {src!r} is neither a BusConfig, a can.BusABC nor a factory", field="buses",
+                                  value=n)
+        return out
+
+    def add_ground_link(self, address: str, *, key_file: Any = None, config: Any = None) -> Any:
+        """Attach the MAVLink ground-station link (``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
+        ``serial:DEVICE[:BAUD]``; :mod:`ammr.bridge.mavlink_io`), before :meth:`start`. The
+        transport opens now (a bad address or a port in use is an error here). Returns the
+        :class:`~ammr.bridge.mavlink_link.GroundLink`."""
+        if self._started:
+            raise InputError("add_ground_link: the bridge is already running", field="mavlink", value=address)
+        if self._ground is not None:
+            raise InputError("add_ground_link: a ground link is already attached", field="mavlink", value=address)
+        from ammr.bridge.mavlink_io import MavlinkPump, load_signing_key, open_transport
+        from ammr.bridge.mavlink_link import GroundLink, GroundLinkConfig
+
+        cfg = config if config is not None else GroundLinkConfig.from_spec(self.spec)
+        if key_file is not None:
+            from dataclasses import replace
+
+            cfg = replace(cfg, signing_key=load_signing_key(key_file))
+        transport = open_transport(address)
+        try:
+            link = GroundLink(self.core, cfg, t0_s=0.0,
+                              unix_time_s=time.time() if cfg.signing_key is not None else None)
+        except BaseException:
+            transport.close()
+            raise
+        self._ground = (link, MavlinkPump(link, transport), transport)
+        return link
+
+    @property
+    def ground_link(self) -> Any:
+        return self._ground[0] if self._ground is not None else None
+
+    @property
+    def ground_transport(self) -> Any:
+        return self._ground[2] if self._ground is not None else None
+
+    # -- lifecycle ----------------------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self.runner.running
+
+    @property
+    def t_s(self) -> float:
+        """The bridge's clock (the runner's: seconds since start)."""
+        return self.runner.t_s
+
+    def start(self) -> "Bridge":
+        """Open the buses and run (background threads). Raises
+        :class:`~ammr.errors.TransportError` if a bus does not open."""
+        with self._lifecycle:
+            if self._started:
+                raise InputError("a Bridge runs once; make a new one", field="bridge", value=self.name)
+            self._started = True
+            self._fanout.start(self.name)
+            try:
+                self.runner.start()
+            except BaseException:
+                self._fanout.stop()
+                self._close_ground()
+                self._stopped = True
+                raise
+            if self.rt_priority is not None:
+                self._rt_status = self.runner.call(self._set_rt_priority)
+            if self._ground is not None:
+                self._ground_thread = threading.Thread(target=self._ground_loop, name=f"ammr-{self.name}-mavlink",
+                                                       daemon=True)
+                self._ground_thread.start()
+        return self
+
+    def _set_rt_priority(self) -> str:
+        prio = self.rt_priority
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))   # this (the loop) thread only
+        except (AttributeError, OSError) as exc:
+            why = getattr(exc, "strerror", None) or str(exc)
+            log.warning("bridge: cannot put the loop thread in SCHED_FIFO %d (%s); running at normal priority",
+                        prio, why)
+            return f"not set: {why}"
+        return f"SCHED_FIFO {prio}"
+
+    def _ground_loop(self) -> None:
+        link, pump, transport = self._ground
+        runner = self.runner
+
+        def call(fn: Callable[[], float]) -> float:
+            try:
+                return runner.call(fn, timeout_s=self.call_timeout_s)
+            except InputError:
+                if not runner.running:
+                    self._ground_stop.set()
+                    return math.inf
+                raise
+
+        try:
+            pump.run(lambda: runner.t_s, self._ground_stop, call=call)
+        except Exception:  # noqa: BLE001 - the link is not worth the robot: logged, the bridge carries on
+            log.exception("bridge: the MAVLink pump stopped")
+
+    def _close_ground(self) -> None:
+        self._ground_stop.set()
+        if self._ground_thread is not None:
+            self._ground_thread.join(2.0)
+        if self._ground is not None:
+            try:
+                self._ground[2].close()
+            except Exception:  # noqa: BLE001
+                pass
+
+    def __enter__(self) -> "Bridge":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to stop (safe from a signal handler)."""
+        self._stop_requested.set()
+
+    def run(self, duration_s: float | None = None, *, handle_signals: bool = True,
+            on_tick: Callable[["Bridge"], None] | None = None, tick_s: float = 0.5) -> ShutdownReport:
+        """Start (if not started) and block until ``duration_s``, SIGINT/SIGTERM (when
+        ``handle_signals`` and called from the main thread), :meth:`request_stop` or the runner
+        stopping by itself; then the clean :meth:`stop`. ``on_tick(bridge)`` every ``tick_s``."""
+        if duration_s is not None and not (isinstance(duration_s, (int, float)) and duration_s >= 0):
+            raise InputError(f"duration_s = {duration_s!r}: must be a number of seconds >= 0", field="duration_s",
+                             value=duration_s)
+        old: dict[int, Any] = {}
+        if handle_signals and threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, lambda signum, frame: self._stop_requested.set())
+        try:
+            if not self._started:
+                self.start()
+            t_end = None if duration_s is None else time.monotonic() + duration_s
+            while self.runner.running:
+                step = tick_s if t_end is None else min(tick_s, t_end - time.monotonic())
+                if step <= 0 or self._stop_requested.wait(step):
+                    break
+                if on_tick is not None:
+                    on_tick(self)
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+        return self.stop()
+
+    def stop(self, timeout_s: float | None = None) -> ShutdownReport:
+        """The clean shutdown (module docstring): zero twist and arm hold, a zero WheelCommand on
+        the bus, disable, then the runner stops. Idempotent; returns the :class:`ShutdownReport`."""
+        with self._lifecycle:
+            if self._report is not None:
+                return self._report
+            t_start = time.monotonic()
+            budget = self.stop_timeout_s if timeout_s is None else float(timeout_s)
+            report = ShutdownReport(False, False, None, False, False, 0.0, "not running")
+            if self.runner.running:
+                try:
+                    report = self._controlled_stop(t_start + budget)
+                except AmmrError as exc:   # the runner died meanwhile: nothing more can be sent
+                    report = ShutdownReport(False, False, None, False, False, 0.0, f"controlled stop failed: {exc}")
+            self._close_ground()
+            self.runner.stop()
+            self._fanout.stop()
+            self._stopped = True
+            self._report = ShutdownReport(report.zero_wheel_command_sent, report.base_was_active, report.zero_at_s,
+                                          report.disable_sent, report.arm_held, time.monotonic() - t_start,
+                                          report.detail)
+            if self._started:
+                log.info("bridge stopped: %s", self._report)
+            return self._report
+
+    def _controlled_stop(self, deadline: float) -> ShutdownReport:
+        core, port, runner = self.core, self._port, self.runner
+        spec = self.spec
+        call = runner.call
+
+        def begin() -> tuple[float, bool, bool, float]:
+            port.closing = True
+            t = runner.t_s
+            st = core.state()
+            wheel = st.nodes.get("wheel")
+            base_active = (st.enabled and not st.flags & SafetyFlag.ESTOP and wheel is not None and wheel.alive)
+            core.stop(t_s=t)
+            held = False
+            q = st.arm.q_commanded_rad if st.arm is not None else None
+            if q is not None and st.arm.mode in ("joints", "pose"):
+                try:
+                    core.set_joint_targets(q, t_s=t)
+                    held = True
+                except AmmrError as exc:  # pragma: no cover - q_cmd is within limits by construction
+                    log.warning("bridge: arm hold refused: %s", exc)
+            # Time for the ramp to take the commanded twist to zero at the spec's limits.
+            lim = spec.base_limits
+            vx, vy, wz = st.base.twist_commanded if st.base is not None else (0.0, 0.0, 0.0)
+            ramp = max(math.hypot(vx, vy) / lim.accel_max_m_s2, abs(wz) / lim.alpha_max_rad_s2)
+            self._dirty = True
+            return t, base_active, held, ramp
+
+        t0, base_active, held, ramp = call(begin, timeout_s=self.call_timeout_s)
+        period = spec.frame("WheelCommand").period_s
+        wheel_spec = spec.frame("WheelCommand")
+        zero_at = None
+        detail = ""
+        wait_until = min(deadline, time.monotonic() + ramp + 5 * period + 0.25)
+        if base_active:
+            while True:
+                last = port.last_wheel          # (t, data): one tuple, swapped whole on the loop thread
+                if last is not None and last[0] > t0 and all(abs(v) < 1e-9 for v in _payload_values(wheel_spec,
+                                                                                                     last[1])):
+                    zero_at = last[0]
+                    break
+                if not runner.running:
+                    detail = "runner stopped before a zero WheelCommand went out"
+                    break
+                if time.monotonic() >= wait_until:
+                    # Still ramping (or the wheel node went away): disabling makes the boards ramp
+                    # to zero themselves ([reactions] safe state), which is the next step anyway.
+                    st = call(core.state, timeout_s=self.call_timeout_s)
+                    wheel = st.nodes.get("wheel")
+                    active = st.enabled and not st.flags & SafetyFlag.ESTOP and wheel is not None and wheel.alive
+                    detail = ("no zero WheelCommand within the stop timeout; disabling" if active
+                              else "the base became inactive while stopping (no WheelCommand sent)")
+                    break
+                time.sleep(min(0.005, period / 2))
+        zero_ok = zero_at is not None or not base_active
+        n_mode = port.mode_frames
+
+        def disable() -> int:
+            core.disable(t_s=runner.t_s)
+            self._dirty = True
+            return port.mode_frames
+
+        n_mode = call(disable, timeout_s=self.call_timeout_s)
+        disable_sent = False
+        t_dis = time.monotonic() + 0.5
+        while time.monotonic() < t_dis and runner.running:
+            if port.mode_frames > n_mode:
+                disable_sent = True
+                break
+            time.sleep(0.002)
+        if not zero_ok and not detail:
+            detail = "no zero WheelCommand"
+        return ShutdownReport(zero_ok, base_active, zero_at, disable_sent, held, 0.0, detail)
+
+    # -- the API (thread-safe) -----------------------------------------------------------------------
+    def _command(self, name: str, fn: Callable[[float], Any]) -> Any:
+        runner = self.runner
+        if not runner.running:
+            why = "stopped" if self._started else "not started (start() it first)"
+            raise InputError(f"{name}: the bridge is {why}", field="bridge", value=self.name)
+        port = self._port
+
+        def job() -> Any:
+            if port.closing and name in _MOTION:
+                raise InputError(f"{name}: refused, the bridge is shutting down", field="bridge", value=self.name)
+            self._dirty = True
+            return fn(runner.t_s)
+
+        return runner.call(job, timeout_s=self.call_timeout_s)
+
+    def set_twist(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float, *, frame: str = "base_link") -> None:
+        """Twist request (m/s, m/s, rad/s) in ``base_link`` or ``odom``; see
+        :meth:`BridgeCore.set_twist`. Refresh it faster than ``[limits.base] twist_timeout_s``."""
+        self._command("set_twist", lambda t: self.core.set_twist(vx_m_s, vy_m_s, wz_rad_s, t_s=t, frame=frame))
+
+    def stop_base(self) -> None:
+        """Zero twist now (the core's ``stop``; the acceleration ramp still applies)."""
+        self._command("stop_base", lambda t: self.core.stop(t_s=t))
+
+    def set_joint_targets(self, q_rad: Sequence[float]) -> None:
+        q = tuple(q_rad) if not isinstance(q_rad, tuple) else q_rad
+        self._command("set_joint_targets", lambda t: self.core.set_joint_targets(q, t_s=t))
+
+    def stream_pose(self, T_base_tool: Any) -> Any:
+        """One Cartesian stream sample (4x4 ``T_base_tool``); returns the IK SelectionResult."""
+        import numpy as np
+
+        T = np.array(T_base_tool, dtype=float, copy=True)   # the caller may reuse its array
+        return self._command("stream_pose", lambda t: self.core.stream_pose(T, t_s=t))
+
+    def restart_pose_stream(self) -> None:
+        self._command("restart_pose_stream", lambda t: self.core.restart_pose_stream(t_s=t))
+
+    def enable(self) -> None:
+        self._command("enable", lambda t: self.core.enable(t_s=t))
+
+    def disable(self) -> None:
+        self._command("disable", lambda t: self.core.disable(t_s=t))
+
+    def estop(self, *, source: EstopSource = EstopSource.HOST_API, why: str = "") -> None:
+        """Emergency stop, latched (EStop frames go out at once, before this returns)."""
+        self._command("estop", lambda t: self.core.estop(t_s=t, source=source, why=why))
+
+    def clear_estop(self) -> None:
+        self._command("clear_estop", lambda t: self.core.clear_estop(t_s=t))
+
+    def clear_faults(self, *, mask: int = 0xFFFF, node: TargetNode = TargetNode.ALL) -> None:
+        self._command("clear_faults", lambda t: self.core.clear_faults(t_s=t, mask=mask, node=node))
+
+    def call(self, fn: Callable[[BridgeCore, float], Any]) -> Any:
+        """Run ``fn(core, t_s)`` on the loop thread (for drivers that need the core itself)."""
+        return self._command("call", lambda t: fn(self.core, t))
+
+    # -- state ----------------------------------------------------------------------------------------
+    def _build(self) -> BridgeState:
+        st = self.core.state()
+        self._snap = (time.monotonic(), st)
+        self._dirty = False
+        return st
+
+    def state(self, max_age_s: float | None = None) -> BridgeState:
+        """An immutable snapshot, at most ``max_age_s`` old (default ``state_max_age_s``; 0: fresh)."""
+        age = self.state_max_age_s if max_age_s is None else max_age_s
+        snap = self._snap
+        if snap is not None and not self._dirty and time.monotonic() - snap[0] <= age and self.runner.running:
+            return snap[1]
+        if self.runner.running:
+            try:
+                return self.runner.call(self._build, timeout_s=self.call_timeout_s)
+            except InputError:
+                if self.runner.running:
+                    raise
+        return self.core.state()   # not running: no loop thread touches the core
+
+    def status(self) -> BridgeStatus:
+        """State plus transport, timing and fan-out figures."""
+        runner = self.runner
+        st = self.state()
+        rs = runner.stats
+        last = self._port.last_wheel
+        wheel = _payload_values(self.spec.frame("WheelCommand"), last[1]) if last is not None else None
+        link = self._ground[0] if self._ground is not None else None
+        counters = None
+        if link is not None:
+            try:
+                counters = runner.call(link.counters, timeout_s=self.call_timeout_s) if runner.running \
+                    else link.counters()
+            except InputError:
+                counters = link.counters()
+        err = runner.error
+        return BridgeStatus(
+            t_s=rs.t_s, running=rs.running, state=st, buses=rs.buses, rx_frames=rs.rx_frames, tx_frames=rs.tx_frames,
+            bus_errors=rs.bus_errors, reconnects=sum(b.reopens for b in rs.buses.values()),
+            wake_late_p50_s=rs.wake_late_p50_s, wake_late_p99_s=rs.wake_late_p99_s, wake_late_max_s=rs.wake_late_max_s,
+            last_wheel_command_rad_s=wheel, callbacks=self._fanout.callbacks, callback_errors=self._fanout.errors,
+            fanout_dropped=self._fanout.dropped, switch_interval_s=self.switch_interval_s,
+            rt_priority=self._rt_status, ground_link=counters,
+            error=f"{type(err).__name__}: {err}" if err is not None else "")
+
+    @property
+    def bus_events(self) -> list[BridgeEvent]:
+        """Bus down/up events seen so far (also delivered to ``event`` subscribers)."""
+        return list(self._bus_events)
+
+    # -- subscriptions --------------------------------------------------------------------------------
+    def subscribe(self, topic: str, callback: Callable[[Any], None]) -> Subscription:
+        """Call ``callback(value)`` from the fan-out thread on every new value of ``topic``
+        (``odometry``, ``joints``, ``imu``, ``dose``, ``node``, ``event``). Returns a
+        :class:`Subscription` (``cancel()``). Works before and while the bridge runs."""
+        if topic not in TOPICS:
+            raise InputError(f"topic = {topic!r}: must be one of {', '.join(TOPICS)}", field="topic", value=topic)
+        if not callable(callback):
+            raise InputError(f"callback {callback!r} is not callable", field="callback", value=callback)
+        with self._sub_lock:
+            fo = self._fanout
+            fo.subs[topic] = fo.subs.get(topic, ()) + (callback,)
+            hook = topic not in self._hooked
+            self._hooked.add(topic)
+        if hook:
+            put = fo.hook(topic)
+            if self.runner.running:
+                self.runner.call(lambda: self.core.subscribe(topic, put), timeout_s=self.call_timeout_s)
+            elif not self._started:
+                self.core.subscribe(topic, put)
+        return Subscription(self, topic, callback)
+
+    def _unsubscribe(self, topic: str, callback: Callable[[Any], None]) -> None:
+        with self._sub_lock:
+            cbs = list(self._fanout.subs.get(topic, ()))
+            if callback in cbs:
+                cbs.remove(callback)
+            self._fanout.subs[topic] = tuple(cbs)
+
+    def __repr__(self) -> str:
+        buses = ", ".join(f"{n}={c.describe()}" for n, c in self.bus_configs.items()) or ", ".join(self.core.channels)
+        return f"Bridge({buses}, running={self.running})"
