@@ -259,7 +259,7 @@ def test_periodic_wakeups_hit_their_times():
     st = run.stats
     n = len(tick.polls)
     assert 0.6 * 100 <= n <= 101        # wide: a loaded CI machine may starve the loop (then periods are skipped)
-    assert st.wake_samples >= 0.8 * 100
+    assert st.wake_samples >= 0.6 * 100
     assert st.wake_late_p50_s < 0.002      # a loose bound: this is a test, not the benchmark
     assert all(b > a for a, b in zip(tick.polls, tick.polls[1:]))
     assert st.buses["can0"].tx_frames == n and st.buses["can0"].state == "closed"

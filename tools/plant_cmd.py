@@ -341,7 +341,7 @@ def run_plant(args: argparse.Namespace) -> int:
             print(f"ammr plant: running {len(plant.nodes)} boards ({', '.join(n.name for n in plant.nodes)})"
                   + (f" for {args.duration:g} s" if args.duration is not None else "; Ctrl-C or SIGTERM stops")
                   + (f", {len(schedule)} fault(s) scheduled" if schedule is not None else ""), flush=True)
-            _status_loop(args, runner, plant, injector, events, stop_flag)
+            mode = _status_loop(args, runner, plant, injector, events, stop_flag)
         finally:
             runner.stop()
             for sig, h in old_handlers.items():
@@ -349,6 +349,15 @@ def run_plant(args: argparse.Namespace) -> int:
         if runner.error is not None:
             raise runner.error
         st = runner.stats
+        while mode != "off":   # fault events of the last moments
+            try:
+                _print_event(events.get_nowait())
+            except queue.Empty:
+                break
+        if mode == "lines":  # the final state, for logs (the loop has ended: the nodes are ours to read)
+            whole = max(st.t_s, 1e-6)
+            print(format_status(plant_snapshot(plant, injector), st, (st.rx_frames / whole, st.tx_frames / whole)),
+                  file=sys.stderr, flush=True)
         print(f"ammr plant: stopped after {st.t_s:.1f} s: rx {st.rx_frames} tx {st.tx_frames} frames, "
               f"bus errors {st.bus_errors}", file=sys.stderr, flush=True)
         return 0
@@ -361,7 +370,13 @@ def run_plant(args: argparse.Namespace) -> int:
             fmu.close()
 
 
-def _status_loop(args, runner, plant, injector, events, stop_flag) -> None:
+def _print_event(ev) -> None:
+    detail = f" ({ev.detail})" if ev.detail else ""
+    sys.stderr.write(f"{ev.t_s:7.2f} s fault {ev.phase}: {ev.kind}:{ev.target}{detail}\n")
+    sys.stderr.flush()
+
+
+def _status_loop(args, runner, plant, injector, events, stop_flag) -> str:
     """Until a signal, the end of --duration or the runner stopping: print fault events and the
     live status line on stderr."""
     import queue
@@ -375,7 +390,7 @@ def _status_loop(args, runner, plant, injector, events, stop_flag) -> None:
     last_t = time.monotonic()
     st0 = runner.stats
     last_rx, last_tx = st0.rx_frames, st0.tx_frames
-    next_status = last_t + (interval if mode == "tty" else 1.0)
+    next_status = last_t + 0.5
     width = 0
     while not stop_flag[0] and not runner.wait(0.05):
         while True:
@@ -387,9 +402,7 @@ def _status_loop(args, runner, plant, injector, events, stop_flag) -> None:
                 if width:
                     err.write("\r" + " " * width + "\r")
                     width = 0
-                detail = f" ({ev.detail})" if ev.detail else ""
-                err.write(f"{ev.t_s:7.2f} s fault {ev.phase}: {ev.kind}:{ev.target}{detail}\n")
-                err.flush()
+                _print_event(ev)
         now = time.monotonic()
         if mode == "off" or now < next_status:
             continue
@@ -413,3 +426,4 @@ def _status_loop(args, runner, plant, injector, events, stop_flag) -> None:
     if width:
         err.write("\n")
         err.flush()
+    return mode

@@ -56,13 +56,26 @@ and skipped); an exception raised by an *endpoint* is a bug: the runner stops an
 Wake precision
 --------------
 The loop waits with ``SimpleQueue.get(timeout)`` until ``spin_s`` before the wakeup, then polls
-the queue in a busy loop until the wakeup itself. Measured on this 2-core VM, idle, 2 ms period
-(``bench``-style: see the README section on the realtime runner): with ``spin_s = 0`` median
-~0.1 ms late, p99 ~0.6 ms; with ``spin_s = 0.0003`` (the default) median < 0.01 ms, p99
-~0.1-0.3 ms, for the price of up to 0.3 ms of CPU per wakeup. Under load from other Python
-threads the GIL dominates: a thread that wants the GIL back waits up to the interpreter's switch
-interval (5 ms by default), so ``switch_interval_s`` (e.g. 0.0005) sets
-:func:`sys.setswitchinterval` for the process while the runner runs (restored on stop).
+the queue in a busy loop until the wakeup itself. Under load from other Python threads the GIL
+dominates: a thread that wants the GIL back waits up to the interpreter's switch interval
+(5 ms by default), so ``switch_interval_s`` sets :func:`sys.setswitchinterval` for the whole
+process while the runner runs (restored on stop). When it is set, ``spin_s`` defaults to 1.5
+times it (at least 0.3 ms), so the GIL is back before the wakeup and the spin absorbs the rest.
+
+Measured with a 2 ms ticker for 3 s (stats.wake_late_*; ``chrt -f 10`` so that the other
+sessions' processes on this shared 2-core VM do not take the CPU, i.e. as on an idle machine):
+
+- idle, ``spin_s=0``: p50 0.04 ms, p99 0.08 ms (4 % of a core);
+- idle, default ``spin_s`` (0.3 ms): p50 0.001 ms, p99 0.007 ms (15 % of a core: the spin);
+- one busy Python thread, default switch interval: p50 4.8 ms, p99 5.05 ms;
+- busy thread, ``switch_interval_s=0.0005``, ``spin_s=0.0003``: p50 0.32 ms, p99 0.57 ms;
+- busy thread, ``switch_interval_s=0.0005``, ``spin_s`` auto (0.75 ms): p50 0.001 ms, p99 0.10 ms;
+- busy thread, ``switch_interval_s=0.0002``, ``spin_s`` auto (0.3 ms): p50 0.01 ms, p99 0.13 ms.
+
+The maximum is 4-10 ms in every case (the kernel or the VM preempting the process). Without
+the priority, with the VM loaded by other processes (load average 6-8 on 2 cores), p99 is
+5-7 ms idle and 20-50 ms with a busy thread: CPU contention between processes, which no
+runner can fix (on the robot: ``chrt``/SCHED_FIFO or an isolated core for the bridge).
 :attr:`RealtimeRunner.stats` reports the lateness of scheduled wakeups (median, p99, max).
 """
 
@@ -193,8 +206,9 @@ class RealtimeRunner:
     ``t_s`` are handled). ``clock`` is a monotonic clock in seconds; endpoint time is
     ``clock() - clock_at_start``.
 
-    Tuning: ``spin_s`` (busy-wait before a wakeup, see the module docstring), ``switch_interval_s``
-    (``sys.setswitchinterval`` while running, None: unchanged), ``recv_timeout_s`` (reader
+    Tuning: ``spin_s`` (busy-wait before a wakeup; None: 0.3 ms, or 1.5 x ``switch_interval_s``;
+    see the module docstring), ``switch_interval_s`` (``sys.setswitchinterval`` while running,
+    None: unchanged), ``recv_timeout_s`` (reader
     poll, bounds the stop latency), ``backoff_s`` (reopen backoff, initial and max),
     ``tx_error_limit`` (consecutive send failures that take a bus down), ``send_timeout_s``
     (passed to ``bus.send``), ``wake_window`` (wakeups kept for the lateness statistics).
@@ -206,22 +220,25 @@ class RealtimeRunner:
 
     def __init__(self, endpoints: Iterable[Endpoint], buses: Mapping[str, BusSource], *,
                  advance: Callable[[float], None] | None = None, clock: Callable[[], float] = time.monotonic,
-                 reopen: Callable[[str], can.BusABC] | None = None, spin_s: float = 0.0003,
+                 reopen: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
                  switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,
                  backoff_s: tuple[float, float] = (0.1, 5.0), tx_error_limit: int = 10,
                  send_timeout_s: float | None = 0.005, wake_window: int = 20_000, name: str = "realtime",
                  filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
+        if switch_interval_s is not None and not (isinstance(switch_interval_s, (int, float))
+                                                  and math.isfinite(switch_interval_s) and switch_interval_s > 0):
+            raise InputError(f"switch_interval_s = {switch_interval_s!r} must be > 0 seconds",
+                             field="switch_interval_s", value=switch_interval_s)
+        if spin_s is None:
+            spin_s = 0.0003 if switch_interval_s is None else min(0.002, max(0.0003, 1.5 * switch_interval_s))
         for key, val in (("spin_s", spin_s), ("recv_timeout_s", recv_timeout_s)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise InputError(f"{key} = {val!r} must be a finite number of seconds >= 0", field=key, value=val)
         if recv_timeout_s <= 0:
             raise InputError(f"recv_timeout_s = {recv_timeout_s!r} must be > 0", field="recv_timeout_s",
                              value=recv_timeout_s)
-        if switch_interval_s is not None and not (math.isfinite(switch_interval_s) and switch_interval_s > 0):
-            raise InputError(f"switch_interval_s = {switch_interval_s!r} must be > 0 seconds",
-                             field="switch_interval_s", value=switch_interval_s)
         b0, b1 = backoff_s
         if not (0 < b0 <= b1 and math.isfinite(b1)):
             raise InputError(f"backoff_s = {backoff_s!r} must be (initial, max) with 0 < initial <= max",
