@@ -38,8 +38,19 @@ from ammr.protocol.frame import Frame
 
 from ammr.bridge.mavlink_link import GroundLink, GroundLinkConfig, signing_key_from_bytes
 
-__all__ = ["LinkAddress", "parse_link_address", "Transport", "UdpTransport", "SerialTransport", "open_transport",
-           "load_signing_key", "MavlinkPump", "PumpCounters", "GroundLinkEndpoint", "open_ground_link"]
+__all__ = [
+    "GroundLinkEndpoint",
+    "LinkAddress",
+    "MavlinkPump",
+    "PumpCounters",
+    "SerialTransport",
+    "Transport",
+    "UdpTransport",
+    "load_signing_key",
+    "open_ground_link",
+    "open_transport",
+    "parse_link_address",
+]
 
 log = logging.getLogger(__name__)
 

@@ -90,9 +90,20 @@ from ammr.protocol.messages import EstopSource
 from ammr.bridge.state import BridgeEvent, BridgeState, SafetyFlag
 
 __all__ = [
-    "GroundLink", "GroundLinkConfig", "LinkCounters", "SENSOR_BITS", "SIGNING_EPOCH_UNIX_S",
-    "signing_key_from_bytes", "passphrase_to_key", "flu_to_frd", "frd_to_flu", "yaw_to_quaternion_wxyz",
-    "manual_control_to_twist", "VELOCITY_SETPOINT_FRAMES", "BENIGN_FAULTS", "EVENT_TEXT",
+    "BENIGN_FAULTS",
+    "EVENT_TEXT",
+    "SENSOR_BITS",
+    "SIGNING_EPOCH_UNIX_S",
+    "VELOCITY_SETPOINT_FRAMES",
+    "GroundLink",
+    "GroundLinkConfig",
+    "LinkCounters",
+    "flu_to_frd",
+    "frd_to_flu",
+    "manual_control_to_twist",
+    "passphrase_to_key",
+    "signing_key_from_bytes",
+    "yaw_to_quaternion_wxyz",
 ]
 
 M = mavlink2
@@ -271,7 +282,7 @@ class GroundLinkConfig:
                               field="statustext_queue", value=self.statustext_queue)
 
     @classmethod
-    def from_spec(cls, spec: Any, **overrides: Any) -> "GroundLinkConfig":
+    def from_spec(cls, spec: Any, **overrides: Any) -> GroundLinkConfig:
         """``spec.ground_link`` (behaviour.toml ``[ground_link]``) with ``overrides`` on top."""
         gl = spec.ground_link
         base = {f.name: getattr(gl, f.name) for f in fields(gl)}
@@ -311,7 +322,7 @@ class LinkCounters:
 
 
 class _Stream:
-    __slots__ = ("period", "due")
+    __slots__ = ("due", "period")
 
     def __init__(self, hz: float, t0: float) -> None:
         self.period = 1.0 / hz if hz > 0 else math.inf
@@ -410,8 +421,7 @@ class GroundLink:
         self._check_gcs(t)
         if self._signing_t0 is not None:
             now = self._signing_t0 + int((t - self.t0_s) * 100_000)
-            if now > self.mav.signing.timestamp:
-                self.mav.signing.timestamp = now
+            self.mav.signing.timestamp = max(self.mav.signing.timestamp, now)
         st = self._streams
         state: BridgeState | None = None
         if st["fault_check"].due <= t:
@@ -589,7 +599,7 @@ class GroundLink:
         ack = self.mav.command_ack_encode(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self._out.append(self._pack(ack))
 
-    _handlers: dict[str, Callable[["GroundLink", float, Any], None]] = {
+    _handlers: dict[str, Callable[[GroundLink, float, Any], None]] = {
         "HEARTBEAT": _on_heartbeat,
         "MANUAL_CONTROL": _on_manual_control,
         "SET_POSITION_TARGET_LOCAL_NED": _on_set_position_target,
@@ -641,8 +651,7 @@ class GroundLink:
         elif timestamp + 6_000_000 < sg.timestamp:
             return False
         sg.stream_timestamps[key] = timestamp
-        if timestamp > sg.timestamp:
-            sg.timestamp = timestamp
+        sg.timestamp = max(sg.timestamp, timestamp)
         return True
 
     # -----------------------------------------------------------------------------------------

@@ -27,7 +27,6 @@ from ammr.bridge.mavlink_link import (
 )
 from ammr.bridge.state import BridgeState, NodeHealth, SafetyFlag
 from ammr.errors import ConfigError, InputError
-from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import DoseRange, DoseRate, DoseStatus, EstopSource, NodeState
 
@@ -486,7 +485,7 @@ def test_manual_control_scaled_onto_the_base_limits(spec, bare):
     lim = spec.base_limits
     gcs = Gcs()
     connect(bare, gcs)
-    req = lambda: bare.core.state().base.twist_requested   # noqa: E731
+    req = lambda: bare.core.state().base.twist_requested
     bare.at(0.6, gcs.manual(1000))
     assert req() == (lim.vx_max_m_s, 0.0, 0.0)
     bare.at(0.61, gcs.manual(-500, 500, 0, 250))           # back, right, clockwise
@@ -506,7 +505,7 @@ def test_manual_control_scaled_onto_the_base_limits(spec, bare):
 def test_velocity_setpoints_in_body_frames(spec, bare):
     gcs = Gcs()
     connect(bare, gcs)
-    req = lambda: bare.core.state().base.twist_requested   # noqa: E731
+    req = lambda: bare.core.state().base.twist_requested
     for frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_FRD, M.MAV_FRAME_BODY_OFFSET_NED):
         bare.at(bare.t + 0.01, gcs.velocity(frame, 0.5, 0.2, 0.3))
         # FRD -> FLU: vy (right) -> -vy (left), yaw rate about down -> minus the rate about up.
@@ -521,7 +520,7 @@ def test_velocity_setpoint_in_local_ned_is_an_odom_twist(spec, robot):
     gcs = Gcs()
     connect(robot, gcs)
     robot.core.enable(t_s=robot.t)
-    hb = lambda t: [gcs.heartbeat()] if abs(t * 10 - round(t * 10)) < 1e-6 and round(t * 10) % 5 == 0 else []  # noqa
+    hb = lambda t: [gcs.heartbeat()] if abs(t * 10 - round(t * 10)) < 1e-6 and round(t * 10) % 5 == 0 else []
     robot.run(2.5, every=lambda t: (robot.core.set_twist(0.0, 0.0, 1.0, t_s=t), hb(t))[1])   # turn left
     robot.at(robot.t + 0.001, gcs.velocity(M.MAV_FRAME_LOCAL_NED, 0.4, 0.3, 0.0))
     yaw = robot.core.odometry.pose.yaw_rad          # the heading the core rotated with
@@ -674,9 +673,9 @@ def test_signing_accepts_signed_rejects_unsigned_and_bad_signatures(spec):
 def test_key_file_format_raw_or_passphrase():
     raw = bytes(range(32))
     assert signing_key_from_bytes(raw) == raw
-    expected = hashlib.sha256("correct horse".encode("utf-8")).digest()      # MAVProxy's "signing setup"
+    expected = hashlib.sha256(b"correct horse").digest()      # MAVProxy's "signing setup"
     assert signing_key_from_bytes(b"correct horse\n") == expected == passphrase_to_key("correct horse")
-    assert signing_key_from_bytes("  correct horse  \r\n".encode()) == expected
+    assert signing_key_from_bytes(b"  correct horse  \r\n") == expected
     with pytest.raises(ConfigError, match="empty"):
         signing_key_from_bytes(b"\n\n")
     with pytest.raises(ConfigError, match="not UTF-8"):
