@@ -58,9 +58,8 @@ class RealtimeRig(Rig):
         super().__init__(spec, options=options)
         from ammr.plant_models.runners.realtime import RealtimeRunner
 
-        self._core = self.bridge
         channel = self.spec.nodes["host"].buses[0]
-        self.runner = RealtimeRunner([self._core], {channel: bus_factory}, switch_interval_s=0.0005,
+        self.runner = RealtimeRunner([self.core], {channel: bus_factory}, switch_interval_s=0.0005,
                                      name="hil-bridge")
         self.plant = plant
         self._plant_runner = None
@@ -69,7 +68,7 @@ class RealtimeRig(Rig):
         self._sniffer = sniffer_bus
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self.bridge = LoopProxy(self._core, self.runner)  # type: ignore[assignment]
+        self.bridge = LoopProxy(self.core, self.runner)  # type: ignore[assignment]
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -148,7 +147,7 @@ class RealtimeRig(Rig):
         return None if late != late else late  # NaN before the first wakeup
 
     def command(self, fn, *args: Any, **kwargs: Any) -> Any:
-        core, runner = self._core, self.runner
+        core, runner = self.core, self.runner
         return runner.call(lambda: fn(*args, t_s=runner.t_s, **kwargs))
 
     def close(self) -> None:
@@ -156,7 +155,7 @@ class RealtimeRig(Rig):
         for th in self._threads:
             th.join(timeout=2.0)
         try:
-            self.runner.call(lambda: self._core.disable(t_s=self.runner.t_s))
+            self.runner.call(lambda: self.core.disable(t_s=self.runner.t_s))
             time.sleep(0.05)
         except Exception:
             pass

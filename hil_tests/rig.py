@@ -55,6 +55,9 @@ class Rig:
     def __init__(self, spec: Spec | None = None, *, options: BridgeOptions | None = None) -> None:
         self.spec = spec or default_spec()
         self.bridge = BridgeCore(self.spec, options=options, t0_s=0.0)
+        #: The BridgeCore itself. ``bridge`` is the same object in lockstep and a thread-safe proxy
+        #: in real time; ``core`` is for code that already runs on the bridge's loop (endpoints).
+        self.core = self.bridge
         self.frames: list[SeenFrame] = []
         self._decoder = Codec(self.spec)   # a passive listener's codec (E2E not enforced for it)
 

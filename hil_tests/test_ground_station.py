@@ -37,7 +37,7 @@ class Ground:
         self.port = self.transport.local_address[1]
         runner = rig.runner
         self.lockstep = hasattr(runner, "run_until")
-        core = getattr(rig, "_core", rig.bridge)   # the core itself (a realtime rig proxies it)
+        core = rig.core   # the core itself (a realtime rig proxies rig.bridge)
         self.core = core
         self._stop = threading.Event()
         self._thread = None
