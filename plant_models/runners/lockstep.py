@@ -136,6 +136,10 @@ class LockstepRunner:
         if self.filters:
             fired = False
             for flt in self.filters:
+                # Due now (before release): a scheduled fault starts or ends in release(t) and
+                # may change any endpoint's timers (a reset, a silenced node).
+                if flt.next_wakeup_s() <= t:
+                    fired = True
                 for sender, frame in flt.release(t):
                     self.buses[frame.channel].submit(sender, (frame,), t)
                     fired = True
