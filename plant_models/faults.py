@@ -430,7 +430,7 @@ class _Armed:
     """Run-time state of one fault in an injector."""
 
     __slots__ = ("fault", "index", "state", "t_start", "t_end", "ids", "count_ids", "seen", "affected", "rng",
-                 "node", "local", "slot", "frame_fn", "value", "last_counter", "frozen", "emulated", "sender")
+                 "node", "local", "slot", "frame_fn", "value", "last_counter", "frozen", "emulated", "sender", "why")
 
     def __init__(self, fault: Fault, index: int) -> None:
         self.fault = fault
@@ -452,6 +452,7 @@ class _Armed:
         self.frozen: dict[int, int] = {}              # freeze_counter: the value per ID while active
         self.emulated = False
         self.sender: str | None = fault.sender        # frames from this endpoint only (None: any)
+        self.why = ""                                 # why it starts (a frame count reached)
 
     def matches(self, sender: str, frame: Frame) -> bool:
         ids = self.ids
@@ -485,6 +486,7 @@ class FaultInjector:
         self._sim_buses: dict[str, Any] = {}
         self._runner: Any = None
         self._t = -math.inf
+        self._t_release = -math.inf
         self._held: list[tuple[float, int, str, Frame]] = []
         self._order: dict[tuple[str, int], float] = {}  # (sender, ID) -> last release of a delayed frame
         self._seq = 0
@@ -528,8 +530,6 @@ class FaultInjector:
             ids = _frames_of(spec, f.target)
             a.ids = None if ids is None else frozenset(ids)
             a.frame_fn = self._frame_function(a)
-            if k == "freeze_counter":
-                self._watching.append(a)
             return
         if k == "stick_encoder":
             self._need_plant(f, "world")
@@ -557,10 +557,8 @@ class FaultInjector:
                 hb = spec.frame(spec.nodes[node].heartbeat)
                 a.ids = frozenset((hb.frame_id,))
                 a.frame_fn = self._frame_function(a)
-                self._watching.append(a)
         elif k == "freeze_counter":
             a.ids = frozenset((spec.frame(spec.nodes[node].heartbeat).frame_id,))  # watched, not rewritten
-            self._watching.append(a)
 
     def _need_plant(self, f: Fault, what: str) -> None:
         if self.plant is None or not hasattr(self.plant, what):
@@ -606,6 +604,8 @@ class FaultInjector:
         return t
 
     def release(self, t_s: float) -> list[tuple[str, Frame]]:
+        if t_s > self._t_release:
+            self._t_release = t_s
         self._update(t_s)
         held = self._held
         if not held or held[0][0] > t_s:
@@ -617,7 +617,10 @@ class FaultInjector:
         return out
 
     def process(self, t_s: float, sender: str, frames: list[Frame]) -> list[Frame]:
-        self._update(t_s)
+        if t_s > self._t_release:
+            # A runner that calls process before release at this time (realtime: frames read from
+            # the bus): apply what is due first. The lockstep runner always releases first.
+            self._update(t_s)
         if not (self._hot or self._counting or self._watching or self._order):
             return frames
         out: list[Frame] = []
@@ -648,7 +651,14 @@ class FaultInjector:
                         a.seen += 1
                         if a.seen >= a.fault.after_frames:
                             a.t_start = t_s
-                            self._start(a, t_s, f"{_plural(a.seen, 'frame')} of {a.fault.count or a.fault.target} seen")
+                            a.why = f"{_plural(a.seen, 'frame')} of {a.fault.count or a.fault.target} seen"
+                            if a.frame_fn is not None:
+                                self._start(a, t_s, a.why)  # from the next frame on
+                            else:
+                                # A node or physics fault starts in release() at this same time:
+                                # next_wakeup_s() is now t_s, so the runner comes back for it and
+                                # re-reads the endpoints' timers.
+                                self._reindex()
         return out
 
     # -- clearing -------------------------------------------------------------------------------
@@ -689,7 +699,7 @@ class FaultInjector:
                 if best_is_end:
                     self._end(best, t_s, "after %g s" % best.fault.duration_s)
                 else:
-                    self._start(best, t_s, "")
+                    self._start(best, t_s, best.why)
         finally:
             self._busy = False
 
@@ -717,7 +727,8 @@ class FaultInjector:
 
     def _reindex(self) -> None:
         self._hot = [a for a in self._armed if a.state == _ACTIVE and a.frame_fn is not None]
-        self._counting = [a for a in self._armed if a.state == _PENDING and a.fault.after_frames is not None]
+        self._counting = [a for a in self._armed
+                          if a.state == _PENDING and a.fault.after_frames is not None and a.t_start is None]
         self._watching = [a for a in self._armed if a.fault.kind == "freeze_counter" and a.state == _PENDING
                           and a.ids is not None and a.value is None]
 

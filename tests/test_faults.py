@@ -309,6 +309,28 @@ def test_reset_by_frame_count_starts_after_the_nth_frame():
     assert r.inj.events[0].detail.endswith("50 frames of WheelCommand seen")
 
 
+@pytest.mark.parametrize("text", ["reset:wheel@1.00037", "reset:wheel@1.00518", "reset:wheel@1.01221",
+                                  "reset:wheel@WheelCommand#57", "reset:wheel@WheelCommand#91"])
+def test_a_node_fault_acts_at_its_exact_time(text):
+    # The board reboots at the fault's start and sends its first heartbeat right then, not at
+    # the next time the runner happened to poll it (the runner re-reads the endpoints' timers
+    # when the injector is due; a start by frame count is applied by the time hook at that time).
+    r = rig(text)
+    wheel, log = r.plant.wheel, []
+    poll = wheel.poll
+
+    def logged(t):
+        out = poll(t)
+        log.extend((t, f.arbitration_id) for f in out)
+        return out
+
+    wheel.poll = logged
+    r.runner.run_until(1.2)
+    start, end = r.inj.window(0)
+    assert start == end and start > ENABLE_AT
+    assert [t for t, i in log if i == HB_WHEEL_ID and t >= start][0] == start
+
+
 def test_bus_off_nothing_from_the_node_and_it_comes_back():
     # 150 ms from 1.02 s: the board misses one host heartbeat (1.1 s); the next is OK_SOME_LOST.
     # (Missing two would make the next one WRONG_SEQUENCE and the board would lose the host.)
