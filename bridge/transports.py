@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import glob
 import logging
+import os
 import re
 import select
 import time
@@ -95,14 +96,23 @@ def _coerce(options: Mapping[str, Any]) -> dict[str, Any]:
 class SlcanBus(slcanBus):
     """python-can's slcan bus reading the serial port in chunks (see the module docstring).
 
-    ``malformed_lines`` counts lines that were neither a response nor a parsable frame.
+    Writes go into the tty buffer without blocking; ``write_timeout_s`` (default 20 ms) is how
+    long a full buffer may stay full before a send fails. ``shutdown`` closes the port even when
+    the adapter is gone. ``malformed_lines`` counts lines that were neither a response nor a
+    parsable frame.
     """
 
-    def __init__(self, channel: str, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, channel: str, *args: Any, write_timeout_s: float = 0.02, **kwargs: Any) -> None:
         self._lines: deque[bytes] = deque()
         self.malformed_lines = 0
+        try:
+            self.write_timeout_s = float(write_timeout_s)
+        except (TypeError, ValueError):
+            raise ConfigError(f"slcan option write_timeout_s = {write_timeout_s!r}: must be a number of seconds",
+                              field="write_timeout_s", value=write_timeout_s) from None
         channel = resolve_serial_channel(channel) if channel else channel
         super().__init__(channel, *args, **_coerce(kwargs))
+        self.channel_info = f"slcan on {channel}"
 
     def _read(self, timeout: float | None) -> str | None:  # noqa: C901 - one loop, kept together
         # One line (a response "\r"/"\a" or a frame "t...\r"), like python-can's _read, but
@@ -145,6 +155,56 @@ class SlcanBus(slcanBus):
                     return None
         except (OSError, ValueError, TypeError) as exc:   # pyserial's SerialException is an OSError
             raise can.CanOperationError(f"Could not read from serial device: {exc}") from exc
+
+    def _write(self, string: str) -> None:
+        # python-can writes through pyserial with the send timeout (5 ms from the runner) and then
+        # tcdrain()s. pyserial raises a write timeout when the write call itself took longer than
+        # that -- also when every byte went out (a thread descheduled for 5 ms on a loaded machine),
+        # and tcdrain blocks the loop until a UART has shifted the bytes out. Here: a non-blocking
+        # write into the tty buffer; only a buffer that stays full for write_timeout_s (the
+        # adapter stopped reading) is an error.
+        data = string.encode("ascii") + self.LINE_TERMINATOR
+        port = self.serialPortOrig
+        try:
+            fd = port.fileno()
+        except Exception:  # noqa: BLE001 - not a file descriptor: python-can's way
+            super()._write(string)
+            return
+        view = memoryview(data)
+        deadline = None
+        try:
+            while view:
+                try:
+                    n = os.write(fd, view)
+                except BlockingIOError:
+                    n = 0
+                view = view[n:]
+                if view:
+                    now = time.monotonic()
+                    if deadline is None:
+                        deadline = now + self.write_timeout_s
+                    elif now >= deadline:
+                        raise can.CanOperationError(f"serial write timed out after {self.write_timeout_s} s: the "
+                                                    f"adapter is not reading ({len(data) - len(view)} of {len(data)} "
+                                                    "bytes written)")
+                    select.select([], [fd], [], deadline - now)
+        except OSError as exc:
+            raise can.CanOperationError(f"Could not write to serial device: {exc}") from exc
+
+    def shutdown(self) -> None:
+        # python-can's shutdown writes "C" first and never closes the port if that fails (an
+        # unplugged adapter): the file descriptor would leak on every reopen.
+        try:
+            can.BusABC.shutdown(self)
+            try:
+                self.close()
+            except can.CanError as exc:
+                log.debug("slcan close on %s: %s", self.channel_info, exc)
+        finally:
+            try:
+                self.serialPortOrig.close()
+            except Exception as exc:  # noqa: BLE001 - closing a dead port
+                log.debug("closing serial port %s: %s", self.channel_info, exc)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:
