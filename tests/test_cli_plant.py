@@ -89,7 +89,7 @@ def test_plant_status_line_shows_states_rates_and_faults(capsys):
     pytest.importorskip("ammr.plant_models.faults")
     rc = main(["plant", "--interface", "virtual", "--channel", "ammr-cli-2", "--duration", "1.1", "--status", "lines",
                "--fault", "silence:arm@0.2+0.3"])
-    out, err = capsys.readouterr()
+    err = capsys.readouterr().err
     assert rc == 0, err
     status = [ln for ln in err.splitlines() if " | " in ln]
     assert status, err

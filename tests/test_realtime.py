@@ -34,7 +34,6 @@ from ammr.plant_models.runners.canbus import (
 )
 from ammr.plant_models.runners.realtime import RealtimeRunner
 from ammr.plant_models.scripted_host import ScriptedHost
-from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import Heartbeat, NodeState, WheelEncoders
 
@@ -590,7 +589,9 @@ def test_serve_remote_closes_with_clients_still_connected():
     t0 = time.monotonic()
     srv.close()
     assert time.monotonic() - t0 < 3.0
-    with pytest.raises(Exception):
+    from can_remote.websocket import WebsocketClosed
+
+    with pytest.raises((WebsocketClosed, OSError, can.CanError)):   # the connection is gone
         for _ in range(20):
             client.recv(0.1)
     close_bus(client, timeout_s=1.0)

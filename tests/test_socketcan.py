@@ -9,6 +9,7 @@ Set up vcan0 (root)::
 
 from __future__ import annotations
 
+import re
 import socket
 
 import pytest
@@ -65,9 +66,9 @@ def test_plant_and_host_on_vcan0():
     check_plant_and_host(bus_factory(VCAN), bus_factory(VCAN))
 
 
-def test_plant_process_on_vcan0(plant_process):  # noqa: F811 - the fixture imported above
+def test_plant_process_on_vcan0(plant_process):  # the fixture imported from test_cli_plant
     plant = plant_process("--interface", "socketcan", "--channel", "vcan0", "--status", "lines")
-    plant.wait_for_line(__import__("re").compile(r"bus can0 on socketcan:vcan0"), 20.0)
+    plant.wait_for_line(re.compile(r"bus can0 on socketcan:vcan0"), 20.0)
     client = open_bus(VCAN)
     try:
         drive_plant_from_a_client(client)

@@ -173,7 +173,7 @@ def bus_configs(args: argparse.Namespace, spec) -> dict:
         raise ConfigError(f"the spec has {listing} but --channel gave {len(chans)} ({', '.join(chans)}): give one "
                           "channel per spec bus, in that order (e.g. --channel can0,can1)", field="channel",
                           value=chans)
-    opts = dict(config_file=args.can_config, context=args.can_context)
+    opts = {"config_file": args.can_config, "context": args.can_context}
     if chans:
         cfgs = {name: resolve_bus_config(args.interface, ch, args.bitrate, **opts) for name, ch in zip(names, chans)}
     else:
@@ -325,7 +325,7 @@ def run_plant(args: argparse.Namespace) -> int:
 
         stop_flag = [False]
 
-        def on_signal(signum, frame):  # noqa: ARG001 - signal handler signature
+        def on_signal(signum, frame):  # the signal handler's signature
             stop_flag[0] = True
 
         old_handlers = {}

@@ -194,7 +194,7 @@ def close_bus(bus: can.BusABC, timeout_s: float = 2.0) -> bool:
         log.debug("closing CAN bus %s: %r", _bus_name(bus), outcome[0])
         # It is as closed as it will get: keep BusABC.__del__ from trying (and failing) again.
         try:
-            bus._is_shutdown = True  # noqa: SLF001
+            bus._is_shutdown = True
         except AttributeError:  # pragma: no cover
             pass
         return False
