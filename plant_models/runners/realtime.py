@@ -26,7 +26,9 @@ A frame polled from one endpoint is handed directly (``on_frame``, timestamp = s
 every *other* endpoint of this runner on the same channel, and sent once on the bus for the
 peers outside. The sender never gets its own frame back: the runner does not deliver to it, and
 a bus echo (``is_rx`` False, as python-can's virtual and socketcan buses mark it when
-``receive_own_messages`` is on) is dropped and counted as ignored. Why not one bus instance per
+``receive_own_messages`` is on) is dropped and counted as ignored. (python-can-remote does not
+carry ``is_rx``: leave ``receive_own_messages`` off for a ``remote`` bus, as by default, or
+the runner cannot tell the echo from a peer's frame.) Why not one bus instance per
 endpoint: a serial adapter (slcan) opens once, and N websocket connections to a remote server
 would cost N reader threads for nothing. Internal delivery also happens while the bus is down:
 the emulated boards share a local segment; only the outside link is lost.
