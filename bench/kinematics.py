@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import gc
 import math
+import os
 import platform
 import sys
 import time
@@ -128,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"ammr kinematics benchmark - {platform.python_implementation()} {platform.python_version()}, "
           f"numpy {np.__version__}, {platform.machine()}; {'wall' if args.wall else 'CPU'} time, best of {reps}")
+    if hasattr(os, "getloadavg"):
+        print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (figures are noisier above ~1)")
     t = Table()
 
     # ------------------------------------------------------------------ single pose, all IK --
