@@ -225,6 +225,7 @@ class _FanOut:
         self.callbacks = 0
         self.errors = 0
         self.thread: threading.Thread | None = None
+        self.stopping = False
         self._bus_seen: dict[str, Any] = {}
 
     def hook(self, topic: str) -> Callable[[Any], None]:
@@ -244,6 +245,7 @@ class _FanOut:
 
     def stop(self, timeout_s: float = 2.0) -> None:
         if self.thread is not None:
+            self.stopping = True      # from now on only events are still delivered (the final ones)
             self.q.put(_STOP)
             self.thread.join(timeout_s)
             if self.thread.is_alive():   # pragma: no cover - a callback that never returns
@@ -270,6 +272,9 @@ class _FanOut:
                 self._watch_buses()
                 return
             if item is not None:
+                if self.stopping and item[0] not in ("event", "node"):
+                    self.dropped += 1     # a backlog of samples is stale at shutdown
+                    continue
                 self._deliver(*item)
             self._watch_buses()
 
