@@ -35,18 +35,35 @@ Frame matching (``drop``, ``delay``, ``duplicate``, ``corrupt``, ``freeze_counte
 the target is a DBC frame name (``JointCommand_3``), a family (``JointCommand``: all six, or
 ``Heartbeat``: every node's), an arbitration ID (``0x220`` or ``544``) or ``*`` (every frame);
 ``sender`` restricts it to frames from one node. Frame faults see the frames an endpoint *sends*
-(on the way to the bus), so a fault on a host command is seen by every receiver alike.
+(on the way to the bus), so a fault on a host command is seen by every receiver alike. Details:
+
+- ``corrupt`` models an error CAN's own CRC-15 did not catch (or a fault between the E2E layer
+  and the controller): the payload changes after the sender's E2E CRC-8, so a protected frame is
+  rejected by the receiver's E2E check (CRC_ERROR, counted); an unprotected one (feedback) is
+  decoded with the wrong value, as it would be.
+- ``delay`` keeps order: a frame sent after the window ends waits behind the frames of its ID
+  and sender still held (CAN never reorders one sender's frames of one ID).
+- ``freeze_counter`` on a node: the board's heartbeat keeps its counter (its E2E counter does not
+  advance meanwhile, so after the end the next counter is the frozen one + 1). On a frame: the
+  counter is rewritten and the CRC recomputed, but the sender's own counter goes on, so the
+  first frame after the end is a jump (WRONG_SEQUENCE if more than ``max_delta_counter - 1``
+  frames were frozen). Receivers' checkers with a timeout take a stale counter as a new
+  sequence (INITIAL) once nothing was accepted for the frame's timeout.
+- ``silence`` on a plant node uses its ``silenced`` hook (it runs, but sends nothing); on another
+  node (the host) every frame it sends is dropped.
 
 How it runs in a runner (``attach``): the injector is a
 :class:`~ammr.plant_models.runners.lockstep.FrameFilter`. ``process(t_s, sender, frames)``
 transforms the frames an endpoint sends; ``release(t_s)`` returns held (delayed) frames that are
 due *and* is the injector's time hook: every scheduled start and end at or before ``t_s`` is
-applied there (and at the top of ``process``); ``next_wakeup_s()`` returns the earliest of the
-next scheduled start/end and the next held frame, so the lockstep runner wakes exactly then. The
-lockstep runner calls ``release`` before it polls the endpoints, so a fault that starts at ``t``
-affects everything the endpoints do at ``t`` (the interval is ``[start, end)``); frames already on
-the wire finish. Starts by frame count happen inside ``process``, right after the N-th counted
-frame passed (it is not affected; the next one is).
+applied there; ``next_wakeup_s()`` returns the earliest of the next scheduled start/end and the
+next held frame, so the runner wakes exactly then. The lockstep runner calls ``release`` before
+it polls the endpoints (and re-reads their wakeups when a filter is due), so a fault that starts
+at ``t`` affects everything the endpoints do at ``t`` (the interval is ``[start, end)``); frames
+already on the wire finish. A start by frame count is decided inside ``process``, right after
+the N-th counted frame passed (it is not affected; the next one is): a frame fault acts from
+the next frame on, a node or physics fault is applied by the time hook at that same time.
+Logged times are the runner's times at which a start or end was applied.
 
 The realtime runner (python-can) must, with its own clock ``t``:
 
@@ -57,10 +74,13 @@ The realtime runner (python-can) must, with its own clock ``t``:
    it to the nodes, so host commands can be dropped/delayed/duplicated/corrupted on the way in;
 3. on every loop iteration call ``inj.release(t)``: a returned ``(sender, frame)`` whose sender is
    a local node goes to the bus, any other goes to the nodes;
-4. wake up no later than ``inj.next_wakeup_s()``.
+4. wake up no later than ``inj.next_wakeup_s()``;
+5. call :meth:`FaultInjector.clear` and :meth:`FaultInjector.add` only on its loop thread.
 
-There, ``bus_off`` has no simulated controller to switch off, so it is emulated: the node's
-frames are dropped and the node ignores what it receives; its real controller stays on the bus.
+``process`` applies the transitions that are due itself if it is called at a time ``release``
+has not seen yet (frames read from the bus before ``release`` runs). There, ``bus_off`` has no
+simulated controller to switch off, so it is emulated: the node's frames are dropped and the
+node ignores what it receives; its real controller stays on the bus.
 
 Pure and deterministic: no clock, no I/O; a probabilistic fault draws from its own
 ``random.Random(seed)`` (default seed 0), so the same run gives the same frames.
@@ -79,7 +99,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ammr.errors import AmmrError, ConfigError, InputError
+from ammr.errors import ConfigError, InputError
 from ammr.firmware_spec.spec import FrameSpec, Spec
 from ammr.protocol.crc import e2e_crc
 from ammr.protocol.frame import Frame
@@ -509,11 +529,15 @@ class FaultInjector:
         return self
 
     def add(self, fault: Fault) -> Fault:
-        """Arm one more fault (also while running: a start time in the past starts it at once)."""
+        """Arm one more fault (also while running: a start time in the past starts it now, for its
+        whole duration)."""
         if not isinstance(fault, Fault):
             raise InputError(f"not a Fault: {fault!r}", field="fault", value=fault)
         check_fault(fault, self.spec)
         a = _Armed(fault, len(self._armed))
+        now = self._runner.t_s if self._runner is not None else self._t
+        if a.t_start is not None and a.t_start < now:
+            a.t_start = now  # armed late: it starts now, for its whole duration
         self._resolve(a)
         self._armed.append(a)
         self._reindex()
@@ -706,9 +730,12 @@ class FaultInjector:
     def _start(self, a: _Armed, t_s: float, why: str) -> None:
         f = a.fault
         a.state = _ACTIVE
+        # The window is [scheduled start, + duration): a runner that comes late (realtime) does
+        # not stretch it; a start by frame count is scheduled at that frame.
+        scheduled = a.t_start if a.t_start is not None else t_s
         a.t_start = t_s
         if f.duration_s is not None:
-            a.t_end = t_s + f.duration_s
+            a.t_end = scheduled + f.duration_s
         detail = self._apply(a, t_s)
         self._log(t_s, a, "start", "; ".join(x for x in (detail, why) if x))
         if f.kind == "reset":
@@ -1226,6 +1253,3 @@ def dump_scenario(schedule: FaultSchedule | Iterable[Fault], *, name: str | None
                 lines.append(f"{fl.name} = {_toml_value(v)}")
     return "\n".join(lines) + "\n"
 
-
-# AmmrError is re-exported for callers that catch the parse errors of this module.
-_ = AmmrError

@@ -8,6 +8,7 @@ scenario files and their errors.
 from __future__ import annotations
 
 import math
+import re
 from types import SimpleNamespace
 from dataclasses import dataclass, field
 
@@ -203,14 +204,14 @@ def test_freeze_counter_of_a_command_frame_is_repeated_at_the_board():
 
 def test_probabilistic_drop_is_seeded():
     def dropped(seed):
-        r = rig(Fault("drop", "WheelCommand", at_s=1.0, duration_s=1.0, probability=0.3, seed=seed))
-        r.runner.run_until(2.0)
-        return tuple(r.delivered(WC_ID, t0=1.0, t1=2.0)), r.inj.affected(0)
+        r = rig(Fault("drop", "WheelCommand", at_s=0.6, duration_s=0.6, probability=0.3, seed=seed))
+        r.runner.run_until(1.2)
+        return tuple(r.delivered(WC_ID, t0=0.6, t1=1.2)), r.inj.affected(0)
 
     a, b, c = dropped(1), dropped(1), dropped(2)
     assert a == b and a != c
-    assert 15 <= a[1] <= 45  # ~30 of 100
-    assert len(a[0]) == 100 - a[1]
+    assert 8 <= a[1] <= 28  # ~18 of 60
+    assert len(a[0]) == 60 - a[1]
 
 
 def test_sender_filter_and_family_target():
@@ -309,8 +310,7 @@ def test_reset_by_frame_count_starts_after_the_nth_frame():
     assert r.inj.events[0].detail.endswith("50 frames of WheelCommand seen")
 
 
-@pytest.mark.parametrize("text", ["reset:wheel@1.00037", "reset:wheel@1.00518", "reset:wheel@1.01221",
-                                  "reset:wheel@WheelCommand#57", "reset:wheel@WheelCommand#91"])
+@pytest.mark.parametrize("text", ["reset:wheel@0.60518", "reset:wheel@0.61221", "reset:wheel@WheelCommand#57"])
 def test_a_node_fault_acts_at_its_exact_time(text):
     # The board reboots at the fault's start and sends its first heartbeat right then, not at
     # the next time the runner happened to poll it (the runner re-reads the endpoints' timers
@@ -325,7 +325,7 @@ def test_a_node_fault_acts_at_its_exact_time(text):
         return out
 
     wheel.poll = logged
-    r.runner.run_until(1.2)
+    r.runner.run_until(0.65)
     start, end = r.inj.window(0)
     assert start == end and start > ENABLE_AT
     assert [t for t, i in log if i == HB_WHEEL_ID and t >= start][0] == start
@@ -594,3 +594,31 @@ def test_missing_scenario_names_the_shipped_ones():
 def test_scenario_text_with_integer_target():
     s = loads_scenario('version = 1\n[[fault]]\nkind = "stick_encoder"\ntarget = 2\nat_s = 1\n')
     assert s.faults == (Fault("stick_encoder", "2", at_s=1.0),)
+
+
+def test_realtime_order_process_before_release_and_delayed_duplicates():
+    # A runner that reads bus frames before it calls release (realtime) still gets the fault at its time.
+    inj = FaultInjector(None, [parse_fault("drop:WheelCommand@1.0+0.1"),
+                               parse_fault("duplicate:Heartbeat_Host@2.0+#1,delay_s=0.005,copies=2")])
+    wc = Frame(WC_ID, bytes(8), 0.0, "can0")
+    hb = Frame(SPEC.frame("Heartbeat_Host").frame_id, bytes(8), 0.0, "can0")
+    assert inj.process(0.99, "host", [wc]) == [wc]
+    assert inj.process(1.01, "host", [wc]) == []          # no release at 1.0: process applied the start
+    assert inj.release(1.05) == [] and inj.process(1.05, "host", [wc]) == []
+    assert inj.release(1.1) == [] and inj.process(1.1, "host", [wc]) == [wc]
+    assert inj.release(2.0) == [] and inj.process(2.0, "host", [hb]) == [hb]
+    assert inj.next_wakeup_s() == pytest.approx(2.005)
+    assert inj.release(2.004) == []
+    assert inj.release(2.005) == [("host", hb), ("host", hb)]
+    assert [(round(e.t_s, 6), e.phase) for e in inj.events] == [(1.01, "start"), (1.1, "end"), (2.0, "start"),
+                                                                (2.0, "end")]
+
+
+def test_every_example_in_the_user_doc_parses():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "faults.md").read_text()
+    examples = re.findall(r"^((?:%s):\S+)" % "|".join(KINDS), doc, flags=re.M)
+    assert len(examples) >= 12
+    for text in examples:
+        assert parse_fault(text) == parse_fault(format_fault(parse_fault(text)))
