@@ -101,7 +101,13 @@ class Rig:
 
     # -- observing ------------------------------------------------------------------------------
     def decode(self, seen: SeenFrame) -> Any:
-        return self._decoder.decode(seen.arbitration_id, seen.frame.data)
+        """Decode a seen frame as a passive listener: values and CRC checked, no E2E sequence
+        (a listener that replays frames out of order must not see them as repeated)."""
+        dec = self._decoder
+        frame = self.spec.by_id.get(seen.arbitration_id)
+        if frame is not None and frame.has_e2e:
+            dec.reset_e2e([frame.name])
+        return dec.decode(seen.arbitration_id, seen.frame.data)
 
     def frames_of(self, name: str, since_s: float = -math.inf) -> list[SeenFrame]:
         """Frames of one DBC frame name or message family (e.g. "JointCommand") since ``since_s``."""
@@ -112,11 +118,7 @@ class Rig:
 
     def messages_of(self, name: str, since_s: float = -math.inf) -> list[tuple[float, Any]]:
         """Decoded ``(t_s, message)`` of :meth:`frames_of` (a passive decode: no E2E state)."""
-        out = []
-        for s in self.frames_of(name, since_s):
-            codec = Codec(self.spec)  # fresh E2E state: a listener judges values, not sequences
-            out.append((s.t_s, codec.decode(s.arbitration_id, s.frame.data)))
-        return out
+        return [(s.t_s, self.decode(s)) for s in self.frames_of(name, since_s)]
 
     def expect(self, name: str, where: Callable[[Any], bool] | None = None, timeout_s: float = 1.0) -> tuple[float, Any]:
         """Wait for the next frame ``name`` (frame or family) whose decoded message satisfies
@@ -131,7 +133,7 @@ class Rig:
                 s = self.frames[start]
                 start += 1
                 if s.arbitration_id in ids:
-                    msg = Codec(self.spec).decode(s.arbitration_id, s.frame.data)
+                    msg = self.decode(s)
                     if where is None or where(msg):
                         found.append((s.t_s, msg))
                         return True

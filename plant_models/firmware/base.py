@@ -92,7 +92,6 @@ class FirmwareNode:
         self.name = name
         self.node = spec.nodes[name]
         self.channels = self.node.buses
-        self.codec = Codec(spec)
         self.rx = RxCounters()
         self.events: list[NodeEvent] = []
         self.faults = 0
