@@ -250,10 +250,13 @@ class BridgeCore:
             if q0 is None:
                 raise InputError("no joint state from the arm yet: cannot start a pose stream", field="arm_stream",
                                  value=None)
+            # A timed stream: the prediction is a velocity times the actual step (paper eq. 10,
+            # corrected), so an irregular pose stream is predicted right too.
             self._ik = IKStream(self.arm_kin, q0, k1=self.options.ik_k1,
-                                max_step_rad=self.spec.joint_limits.stream_max_step_rad, on_flip="raise")
+                                max_step_rad=self.spec.joint_limits.stream_max_step_rad, on_flip="raise",
+                                time_s=t - self._periods["arm"])
         try:
-            res = self._ik.update(T_base_tool)
+            res = self._ik.update(T_base_tool, time_s=t)
         except KinematicsError as exc:
             self._stop_arm_stream(t, f"{type(exc).__name__}: {exc}")
             raise
