@@ -64,6 +64,10 @@ def test_a_cartesian_circle_is_followed_by_the_real_joints(rig):
     # plus one command period, i.e. ~ v * (1/40 + 0.008) = 5 mm.
     servo = rig.spec.robot.arm.servo
     budget = 0.157 * (1 / servo.bandwidth_rad_s + 2 * period) + 1e-3
+    if not rig.deterministic:
+        # In real time the stream itself is sent from a sleeping test thread: its own timing
+        # jitter (a period or two on a loaded machine) adds to the lag.
+        budget += 0.157 * 2 * period
     assert max(errors) < budget, f"max tool error {max(errors) * 1e3:.2f} mm, budget {budget * 1e3:.2f} mm"
     assert not rig.bridge.flags & SafetyFlag.ARM_STREAM_STOPPED
 
