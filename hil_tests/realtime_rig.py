@@ -68,6 +68,7 @@ class RealtimeRig(Rig):
         self._sniffer = sniffer_bus
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        self._seen_callbacks: list[Any] = []
         self.bridge = LoopProxy(self.core, self.runner)  # type: ignore[assignment]
 
     # -- construction ---------------------------------------------------------------------------
@@ -119,7 +120,10 @@ class RealtimeRig(Rig):
             if msg is None or msg.is_extended_id or msg.is_error_frame:
                 continue
             t = self.runner.t_s
-            self.frames.append(SeenFrame(t, "?", Frame(msg.arbitration_id, bytes(msg.data), t, "can0")))
+            seen = SeenFrame(t, "?", Frame(msg.arbitration_id, bytes(msg.data), t, "can0"))
+            self.frames.append(seen)
+            for cb in self._seen_callbacks:
+                cb(seen)
 
     # -- Rig ------------------------------------------------------------------------------------
     @property
@@ -141,6 +145,10 @@ class RealtimeRig(Rig):
             raise AttributeError("no ground truth: the rig runs against real boards")
         joints = self.plant.arm.joints
         return self._plant_runner.call(lambda: list(joints.q))
+
+    def on_frame_seen(self, callback) -> None:
+        """See :meth:`Rig.on_frame_seen`; here on the sniffer thread (no sniffer: no frames)."""
+        self._seen_callbacks.append(callback)
 
     def wake_lateness_p99_s(self) -> float | None:
         late = self.runner.stats.wake_late_p99_s

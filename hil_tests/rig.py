@@ -100,6 +100,12 @@ class Rig:
                           timeout_s, "boards operational")
 
     # -- observing ------------------------------------------------------------------------------
+    def on_frame_seen(self, callback: Callable[[SeenFrame], None]) -> None:
+        """Call ``callback(seen)`` for every frame seen on the bus from now on (what
+        :attr:`frames` collects), on the thread that sees it: the runner's in lockstep, the
+        sniffer's in real time. Keep it short (e.g. a log recorder's ``record_frame``)."""
+        raise NotImplementedError(f"{type(self).__name__} does not report the frames it sees")
+
     def decode(self, seen: SeenFrame) -> Any:
         """Decode a seen frame as a passive listener: values and CRC checked, no E2E sequence
         (a listener that replays frames out of order must not see them as repeated)."""
@@ -205,6 +211,9 @@ class LockstepRig(Rig):
 
     def run_for(self, duration_s: float) -> None:
         self.runner.run_for(duration_s)
+
+    def on_frame_seen(self, callback: Callable[[SeenFrame], None]) -> None:
+        self.runner.taps.append(lambda sender, frame: callback(SeenFrame(frame.timestamp_s, sender, frame)))
 
     def true_joint_positions(self) -> list[float]:
         return list(self.plant.arm.joints.q)

@@ -1,0 +1,548 @@
+"""Field-session logging: an MCAP file with ROS 2 message schemas (``ros2msg`` + CDR), so
+Foxglove, ``ros2 bag`` and any MCAP reader open it without ROS and without this project.
+
+Every raw CAN frame is logged (``/can/<bus>/rx`` and ``/can/<bus>/tx``, ``can_msgs/msg/Frame``)
+beside the topics the bridge decodes from them:
+
+=================  ======================================  ==========================================
+topic              type                                    from
+=================  ======================================  ==========================================
+/odom              nav_msgs/msg/Odometry                   every odometry sample (odom -> base_link)
+/tf                tf2_msgs/msg/TFMessage                  the same pose, as a transform
+/joint_states      sensor_msgs/msg/JointState              every complete set of JointState frames
+/imu               sensor_msgs/msg/Imu                     every paired gyro + accel sample
+/dose_rate         ammr_msgs/msg/DoseRate                  every DoseRate reading (+ odometry position)
+/diagnostics       diagnostic_msgs/msg/DiagnosticArray     bridge + node health, ~1 Hz and on changes
+/events            rcl_interfaces/msg/Log                  every bridge event (enable, estop, node_lost…)
+=================  ======================================  ==========================================
+
+:class:`McapRecorder` is a sink, not a runtime: no thread, no clock (one ``time.time_ns()`` at
+construction when ``t0_unix_ns`` is not given). Whoever drives the bridge feeds it —
+:meth:`~McapRecorder.attach` subscribes to a :class:`~ammr.bridge.core.BridgeCore`'s topics (the
+callbacks run on the thread that drives the core), :meth:`~McapRecorder.record_frame` takes the
+frames a tap or sniffer sees. Writes are serialised by a lock, so a sniffer thread and the
+bridge loop may feed the same recorder.
+
+Lifecycle, as in mcap's own writer: construction starts the file and registers every schema and
+channel (so an unused topic still shows with 0 messages); ``record_*`` add messages;
+:meth:`~McapRecorder.finish` writes the summary and closes a file the recorder opened.
+
+Times: the runner's clock ``t_s`` maps to ``log_time = publish_time = header.stamp =
+t0_unix_ns + round(t_s * 1e9)`` integer nanoseconds. The metadata record ``ammr.recording``
+keeps ``t0_unix_ns`` (and the spec, the joint names), so a reader recovers ``t_s``.
+
+Names and conventions (REP-103/105): ``odom`` -> ``base_link``; the twist of ``/odom`` is the
+body twist, in ``base_link``; the yaw is a quaternion about z. ``/imu`` is in ``base_link`` (the
+sensor board's axes are base_link's, robot.toml ``[sensors.imu]``), without orientation
+(``orientation_covariance[0] = -1``, as sensor_msgs/Imu says). ``/joint_states`` names the joints
+as Universal Robots' ROS packages do (``shoulder_pan_joint`` … ``wrist_3_joint``) when the arm
+is a 6-joint UR model in robot.toml, else ``joint_1`` … ``joint_n`` (``joint_names=`` overrides);
+``effort`` carries the joint motor current in A (the boards report no torque). All covariances
+are zero (unknown).
+
+The CDR encoders are written out here (a struct pack per frame) rather than interpreted from the
+schema per message: the CAN topics carry ~2000 frames/s and run on the bridge loop's thread.
+``tests/test_recorder.py`` checks every one against mcap_ros2's reference decoder and encoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import os
+import struct
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from ammr import __version__
+from ammr.errors import InputError
+from ammr.firmware_spec.spec import Spec
+from ammr.protocol.frame import Frame
+
+from ammr.bridge.ros2_schemas import SCHEMAS
+from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, JointStates, NodeHealth, SafetyFlag
+
+__all__ = ["McapRecorder", "TOPICS", "UR_JOINT_NAMES", "can_topic", "joint_names_for", "METADATA_NAME",
+           "EVENT_LOGGER"]
+
+#: Decoded topics and their types.
+TOPICS: dict[str, str] = {
+    "/odom": "nav_msgs/msg/Odometry",
+    "/tf": "tf2_msgs/msg/TFMessage",
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/imu": "sensor_msgs/msg/Imu",
+    "/dose_rate": "ammr_msgs/msg/DoseRate",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+    "/events": "rcl_interfaces/msg/Log",
+}
+CAN_TYPE = "can_msgs/msg/Frame"
+METADATA_NAME = "ammr.recording"
+EVENT_LOGGER = "ammr_bridge"          # rcl_interfaces/Log.name of the bridge events
+UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
+                  "wrist_3_joint")
+
+# rcl_interfaces/Log levels and diagnostic_msgs/DiagnosticStatus levels.
+_INFO, _WARN, _ERROR = 20, 30, 40
+_OK, _DWARN, _DERROR, _STALE = 0, 1, 2, 3
+_EVENT_LEVEL = {"estop": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "arm_stream_stopped": _WARN,
+                "twist_timeout": _WARN, "gcs_lost": _WARN}
+
+
+def can_topic(channel: str, direction: str) -> str:
+    """``/can/<channel>/rx`` or ``/can/<channel>/tx``."""
+    return f"/can/{channel}/{direction}"
+
+
+def joint_names_for(spec: Spec) -> tuple[str, ...]:
+    """UR joint names for a 6-joint UR arm (robot.toml ``[arm] model = "UR…"``), else
+    ``joint_1`` … ``joint_n``."""
+    arm = spec.robot.arm
+    n = arm.n_joints
+    if n == 6 and str(getattr(arm, "model", "")).upper().startswith("UR"):
+        return UR_JOINT_NAMES
+    return tuple(f"joint_{i + 1}" for i in range(n))
+
+
+# =============================================================================================
+# CDR (little endian, plain CDR as ROS 2 uses it): primitives aligned to their size, counted
+# from the end of the 4-byte encapsulation header.
+_ENCAP = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+_STAMP = struct.Struct("<iI")
+_ZEROS = bytes(64)
+
+
+class _Cdr:
+    __slots__ = ("b",)
+
+    def __init__(self) -> None:
+        self.b = bytearray(_ENCAP)
+
+    def align(self, n: int) -> None:
+        pad = -(len(self.b) - 4) % n
+        if pad:
+            self.b += _ZEROS[:pad]
+
+    def u8(self, v: int) -> None:
+        self.b.append(v)
+
+    def u32(self, v: int) -> None:
+        self.align(4)
+        self.b += _U32.pack(v)
+
+    def string(self, s: str) -> None:
+        data = s.encode()
+        self.u32(len(data) + 1)
+        self.b += data
+        self.b.append(0)
+
+    def header(self, ns: int, frame_id: str) -> None:
+        self.stamp(ns)
+        self.string(frame_id)
+
+    def stamp(self, ns: int) -> None:
+        self.align(4)
+        self.b += _STAMP.pack(*divmod(ns, 1_000_000_000))
+
+    def f64(self, *values: float) -> None:
+        """Consecutive float64 fields (or a fixed-size float64 array)."""
+        self.align(8)
+        self.b += struct.pack(f"<{len(values)}d", *values)
+
+    def f64_seq(self, values: Sequence[float]) -> None:
+        self.u32(len(values))
+        if values:
+            self.f64(*values)
+
+    def string_seq(self, values: Sequence[str]) -> None:
+        self.u32(len(values))
+        for s in values:
+            self.string(s)
+
+    def bytes(self) -> bytes:
+        return bytes(self.b)
+
+
+_COV36 = (0.0,) * 36
+_IMU_COV = ((-1.0,) + (0.0,) * 8, (0.0,) * 9, (0.0,) * 9)
+
+
+def _can_struct(channel: str) -> struct.Struct:
+    """can_msgs/Frame with header.frame_id = channel: one pack per frame."""
+    n = len(channel.encode()) + 1
+    pad = -(12 + n) % 4
+    return struct.Struct(f"<4siII{n}s{pad}xI???B8s")
+
+
+# =============================================================================================
+class McapRecorder:
+    """Record a bridge session into an MCAP file (see the module docstring).
+
+    ``path_or_stream``: a file name (created/overwritten, closed by :meth:`finish`) or a binary
+    stream opened for writing (left open). ``spec``: the firmware spec the session runs
+    (buses, frame senders, joint count; the embedded default if None). ``t0_unix_ns``: the UNIX
+    time in ns of ``t_s = 0`` on the runner's clock (default: now). ``diagnostics_period_s``:
+    the ``/diagnostics`` rate when attached. ``compression``: "zstd", "lz4" or "none".
+    """
+
+    def __init__(self, path_or_stream: str | os.PathLike | IO[bytes], spec: Spec | None = None, *,
+                 t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
+                 diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
+                 metadata: dict[str, str] | None = None) -> None:
+        if spec is None:
+            from ammr.firmware_spec import default_spec
+
+            spec = default_spec()
+        self.spec = spec
+        if t0_unix_ns is None:
+            t0_unix_ns = time.time_ns()
+        if isinstance(t0_unix_ns, bool) or not isinstance(t0_unix_ns, int) or t0_unix_ns < 0:
+            raise InputError(f"t0_unix_ns = {t0_unix_ns!r}: must be a non-negative integer (ns since 1970)",
+                             field="t0_unix_ns", value=t0_unix_ns)
+        self.t0_unix_ns = t0_unix_ns
+        if not (isinstance(diagnostics_period_s, (int, float)) and diagnostics_period_s > 0):
+            raise InputError(f"diagnostics_period_s = {diagnostics_period_s!r}: must be > 0",
+                             field="diagnostics_period_s", value=diagnostics_period_s)
+        self.diagnostics_period_s = float(diagnostics_period_s)
+        n = spec.robot.arm.n_joints
+        names = tuple(joint_names) if joint_names is not None else joint_names_for(spec)
+        if len(names) != n or not all(isinstance(s, str) and s for s in names):
+            raise InputError(f"joint_names = {joint_names!r}: must be {n} non-empty names", field="joint_names",
+                             value=joint_names)
+        self.joint_names = names
+        try:
+            comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        except KeyError:
+            raise InputError(f"compression = {compression!r}: must be 'zstd', 'lz4' or 'none'", field="compression",
+                             value=compression) from None
+
+        self.path: Path | None = None
+        if isinstance(path_or_stream, (str, os.PathLike)):
+            self.path = Path(path_or_stream)
+            try:
+                self._stream: IO[bytes] = open(self.path, "wb")
+            except OSError as exc:
+                raise InputError(f"cannot write the log {str(self.path)!r}: {exc.strerror}", field="path",
+                                 value=str(self.path)) from None
+            self._owns = True
+        else:
+            if not hasattr(path_or_stream, "write"):
+                raise InputError(f"path_or_stream = {path_or_stream!r}: must be a path or a binary stream",
+                                 field="path_or_stream", value=path_or_stream)
+            self._stream = path_or_stream
+            self._owns = False
+        self._lock = threading.Lock()
+        self._host_tx = frozenset(f.frame_id for f in spec.frames.values() if f.sender == "host")
+        self.counts: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._can: dict[tuple[str, str], tuple[int, Any, str, bytes, int]] = {}
+        self._can_seq = 0
+        self._next_diag_s = -math.inf
+        self._core: Any = None
+        self.finished = False
+        #: The first exception a subscribed callback hit (the recording stops; the bridge runs on).
+        self.error: BaseException | None = None
+
+        # -- start, register ----------------------------------------------------------------
+        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
+        self._writer.start(profile="ros2", library=f"ammr-hil {__version__} (ammr.bridge.recorder)")
+        self._schema_ids = {name: self._writer.register_schema(name, "ros2msg", text.encode())
+                            for name, text in SCHEMAS.items()}
+        for bus in spec.buses:
+            for direction in ("rx", "tx"):
+                self._can_channel(bus, direction)
+        for topic, datatype in TOPICS.items():
+            self._register(topic, datatype)
+        info = {
+            "t0_unix_ns": str(t0_unix_ns),
+            "recorder": f"ammr-hil {__version__}",
+            "robot": spec.robot.name,
+            "arm_model": str(getattr(spec.robot.arm, "model", "")),
+            "joint_names": ",".join(names),
+            "buses": ",".join(spec.buses),
+            "spec_sources": ";".join(f"{k}={v}" for k, v in spec.sources.items()),
+            "time": "log_time = header.stamp = t0_unix_ns + round(t_s * 1e9); t_s on the bridge runner's clock",
+        }
+        info.update(metadata or {})
+        self._writer.add_metadata(METADATA_NAME, info)
+
+    # -- channels -------------------------------------------------------------------------------
+    def _register(self, topic: str, datatype: str, metadata: dict[str, str] | None = None) -> int:
+        cid = self._writer.register_channel(topic, "cdr", self._schema_ids[datatype], metadata or {})
+        self._channels[topic] = cid
+        self.counts[topic] = 0
+        self._seq[topic] = 0
+        return cid
+
+    def _can_channel(self, channel: str, direction: str) -> tuple[int, Any, str, bytes, int]:
+        key = (channel, direction)
+        entry = self._can.get(key)
+        if entry is None:
+            topic = can_topic(channel, direction)
+            bus = self.spec.buses.get(channel)
+            meta = {"bus": channel, "direction": direction, "seen_from": "host"}
+            if bus is not None:
+                meta["bitrate"] = str(bus.bitrate)
+            cid = self._register(topic, CAN_TYPE, meta)
+            name = channel.encode()
+            entry = self._can[key] = (cid, _can_struct(channel).pack, topic, name, len(name) + 1)
+        return entry
+
+    # -- time -----------------------------------------------------------------------------------
+    def ns(self, t_s: float) -> int:
+        """UNIX ns of the runner time ``t_s``."""
+        if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s):
+            raise InputError(f"t_s = {t_s!r}: must be a finite time in seconds", field="t_s", value=t_s)
+        ns = self.t0_unix_ns + round(t_s * 1e9)
+        if ns < 0:
+            raise InputError(f"t_s = {t_s!r} is before 1970 with t0_unix_ns = {self.t0_unix_ns}", field="t_s",
+                             value=t_s)
+        return ns
+
+    def _write(self, topic: str, ns: int, data: bytes) -> None:
+        with self._lock:
+            if self.finished:
+                raise InputError(f"the recorder is finished: cannot add to {topic}", field="topic", value=topic)
+            seq = self._seq[topic] = (self._seq[topic] + 1) & 0xFFFFFFFF
+            self._writer.add_message(self._channels[topic], ns, data, ns, seq)
+            self.counts[topic] += 1
+
+    # -- add: raw frames ------------------------------------------------------------------------
+    def record_frame(self, t_s: float, frame: Frame, direction: str | None = None) -> None:
+        """One raw CAN frame seen at ``t_s`` on ``frame.channel``. ``direction``: "rx" (to the
+        bridge), "tx" (sent by it) or None: "tx" if the spec's sender of the ID is the host.
+
+        CAN topics share one sequence counter (MCAP ``sequence``), so frames of several buses
+        seen at the same nanosecond keep their order."""
+        if direction is None:
+            direction = "tx" if frame.arbitration_id in self._host_tx else "rx"
+        elif direction not in ("rx", "tx"):
+            raise InputError(f"direction = {direction!r}: must be 'rx' or 'tx'", field="direction", value=direction)
+        ns = self.ns(t_s)
+        fid = frame.arbitration_id
+        data = frame.data
+        with self._lock:
+            if self.finished:
+                raise InputError("the recorder is finished: cannot add a frame", field="frame", value=frame)
+            cid, pack, topic, name, n = (self._can.get((frame.channel, direction))
+                                         or self._can_channel(frame.channel, direction))
+            sec, nsec = divmod(ns, 1_000_000_000)
+            payload = pack(_ENCAP, sec, nsec, n, name, fid, False, fid > 0x7FF, False, len(data), bytes(data))
+            self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
+            self._writer.add_message(cid, ns, payload, ns, seq)
+            self.counts[topic] += 1
+
+    # -- add: decoded topics --------------------------------------------------------------------
+    def record_odometry(self, odom: Any) -> None:
+        """An :class:`~ammr.plant_models.kinematics.odometry.OdometryState`: ``/odom`` and ``/tf``."""
+        ns = self.ns(odom.time_s)
+        p, tw = odom.pose, odom.twist
+        qz, qw = math.sin(0.5 * p.yaw_rad), math.cos(0.5 * p.yaw_rad)
+        parent, child = odom.frame_id, odom.child_frame_id
+        c = _Cdr()
+        c.header(ns, parent)
+        c.string(child)
+        c.f64(p.x_m, p.y_m, 0.0, 0.0, 0.0, qz, qw, *_COV36, tw.vx_m_s, tw.vy_m_s, 0.0, 0.0, 0.0, tw.wz_rad_s, *_COV36)
+        self._write("/odom", ns, c.bytes())
+        c = _Cdr()
+        c.u32(1)
+        c.header(ns, parent)
+        c.string(child)
+        c.f64(p.x_m, p.y_m, 0.0, 0.0, 0.0, qz, qw)
+        self._write("/tf", ns, c.bytes())
+
+    def record_joints(self, js: JointStates) -> None:
+        ns = self.ns(js.t_s)
+        c = _Cdr()
+        c.header(ns, "")
+        c.string_seq(self.joint_names)
+        c.f64_seq(js.position_rad)
+        c.f64_seq(js.velocity_rad_s)
+        c.f64_seq(js.current_a)
+        self._write("/joint_states", ns, c.bytes())
+
+    def record_imu(self, imu: ImuSample) -> None:
+        ns = self.ns(imu.t_s)
+        c = _Cdr()
+        c.header(ns, "base_link")
+        c.f64(0.0, 0.0, 0.0, 0.0, *_IMU_COV[0], *imu.gyro_rad_s, *_IMU_COV[1], *imu.accel_m_s2, *_IMU_COV[2])
+        self._write("/imu", ns, c.bytes())
+
+    def record_dose(self, dose: DoseSample) -> None:
+        ns = self.ns(dose.t_s)
+        c = _Cdr()
+        c.header(ns, "odom")
+        c.f64(dose.dose_rate_usv_h)
+        c.u8(int(dose.dose_range))
+        c.u8(int(dose.dose_status))
+        c.f64(dose.integration_time_s, dose.position_odom_m[0], dose.position_odom_m[1], 0.0)
+        self._write("/dose_rate", ns, c.bytes())
+
+    def record_event(self, ev: BridgeEvent) -> None:
+        """A bridge event as an rcl_interfaces/Log: ``name`` "ammr_bridge", ``msg``
+        "kind" or "kind: detail"."""
+        ns = self.ns(ev.t_s)
+        c = _Cdr()
+        c.stamp(ns)
+        c.u8(_EVENT_LEVEL.get(ev.kind, _INFO))
+        c.string(EVENT_LOGGER)
+        c.string(f"{ev.kind}: {ev.detail}" if ev.detail else ev.kind)
+        c.string("")
+        c.string("")
+        c.u32(0)
+        self._write("/events", ns, c.bytes())
+
+    def record_diagnostics(self, state: BridgeState) -> None:
+        """``/diagnostics`` from a bridge snapshot: one status for the bridge, one per board."""
+        ns = self.ns(state.t_s)
+        statuses = [_bridge_status(state)] + [_node_status(h) for h in state.nodes.values()]
+        c = _Cdr()
+        c.header(ns, "")
+        c.u32(len(statuses))
+        for level, name, message, hw, values in statuses:
+            c.u8(level)
+            c.string(name)
+            c.string(message)
+            c.string(hw)
+            c.u32(len(values))
+            for k, v in values:
+                c.string(k)
+                c.string(v)
+        self._write("/diagnostics", ns, c.bytes())
+
+    # -- the bridge -----------------------------------------------------------------------------
+    def attach(self, core: Any) -> "McapRecorder":
+        """Subscribe to ``core``'s topics (a :class:`~ammr.bridge.core.BridgeCore`, not a
+        thread proxy: the callbacks call ``core.state()`` for ``/diagnostics``, on the thread that
+        drives the core). Diagnostics go out at the first callback, then every
+        ``diagnostics_period_s`` of bridge time and whenever a node is found or lost. A callback
+        that fails (e.g. the disk is full) stops the recording and keeps the exception in
+        :attr:`error`; the bridge is never disturbed. Also records the bridge options in the
+        metadata record ``ammr.bridge``."""
+        if self._core is not None:
+            raise InputError("the recorder is already attached to a bridge", field="core", value=core)
+        self._core = core
+        opts = getattr(core, "options", None)
+        if opts is not None:
+            with self._lock:
+                self._writer.add_metadata("ammr.bridge", {
+                    "odometry_method": str(opts.odometry_method), "ik_k1": repr(opts.ik_k1),
+                    "auto_reenable": str(opts.auto_reenable), "t0_s": repr(getattr(core, "t0_s", 0.0))})
+
+        def guard(fn, tick: bool = True):
+            def cb(value: Any) -> None:
+                if self.finished or self.error is not None:
+                    return
+                try:
+                    fn(value)
+                    if tick and core.t_s >= self._next_diag_s:
+                        self._diagnostics_now()
+                except Exception as exc:  # noqa: BLE001 - a failing log must not stop the bridge
+                    self.error = exc
+            return cb
+
+        core.subscribe("odometry", guard(self.record_odometry))
+        core.subscribe("joints", guard(self.record_joints))
+        core.subscribe("imu", guard(self.record_imu))
+        core.subscribe("dose", guard(self.record_dose))
+        core.subscribe("event", guard(self.record_event))
+        core.subscribe("node", guard(lambda _name: self._diagnostics_now(), tick=False))
+        return self
+
+    def _diagnostics_now(self) -> None:
+        st = self._core.state()
+        self.record_diagnostics(st)
+        self._next_diag_s = st.t_s + self.diagnostics_period_s
+
+    # -- finish ---------------------------------------------------------------------------------
+    def finish(self) -> None:
+        """Write the summary (indexes, statistics) and close the file if the recorder opened it.
+        Idempotent; later ``record_*`` calls raise, subscribed callbacks do nothing."""
+        with self._lock:
+            if self.finished:
+                return
+            self.finished = True
+            try:
+                self._writer.finish()
+            finally:
+                if self._owns:
+                    self._stream.close()
+                elif isinstance(self._stream, io.BufferedWriter):
+                    self._stream.flush()
+
+    def __enter__(self) -> "McapRecorder":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.finish()
+
+    def __repr__(self) -> str:
+        where = str(self.path) if self.path is not None else "<stream>"
+        return f"McapRecorder({where!r}, {sum(self.counts.values())} messages{', finished' if self.finished else ''})"
+
+
+# =============================================================================================
+# /diagnostics content
+def _fmt(x: float) -> str:
+    return "inf" if x == math.inf else f"{x:.6g}"
+
+
+def _node_status(h: NodeHealth) -> tuple[int, str, str, str, list[tuple[str, str]]]:
+    state = h.state.name.lower() if h.state is not None else "unknown"
+    if h.heartbeats == 0:
+        level, msg = _STALE, "no heartbeat yet"
+    elif not h.alive:
+        level, msg = _DERROR, f"heartbeat lost ({_fmt(h.heartbeat_age_s)} s)"
+    elif h.state is not None and h.state.name == "FAULT":
+        level, msg = _DERROR, "fault" + (f": {', '.join(h.fault_names)}" if h.fault_names else "")
+    elif h.faults:
+        level, msg = _DWARN, "faults: " + (", ".join(h.fault_names) or f"0x{h.faults:04X}")
+    elif h.state is not None and h.state.name != "OPERATIONAL":
+        level, msg = _DWARN, state
+    else:
+        level, msg = _OK, state
+    values = [("state", state), ("alive", str(h.alive).lower()), ("heartbeat_age_s", _fmt(h.heartbeat_age_s)),
+              ("uptime_s", _fmt(h.uptime_s)), ("heartbeats", str(h.heartbeats)), ("lost_count", str(h.lost_count)),
+              ("faults", f"0x{h.faults:04X}"), ("fault_names", ",".join(h.fault_names)),
+              ("mode", "" if h.mode is None else str(h.mode)),
+              ("e2e_repeated", str(h.e2e_repeated)), ("e2e_wrong_sequence", str(h.e2e_wrong_sequence)),
+              ("e2e_crc_errors", str(h.e2e_crc_errors)),
+              ("board_e2e_crc_errors", str(h.board_e2e_crc_errors)),
+              ("board_e2e_seq_errors", str(h.board_e2e_seq_errors)),
+              ("can_tx_errors", str(h.can_tx_errors)), ("can_rx_errors", str(h.can_rx_errors))]
+    return level, f"ammr/{h.name}", msg, f"{h.name} (node {h.node_id})", values
+
+
+_BRIDGE_WARN = (SafetyFlag.WHEEL_NODE_LOST | SafetyFlag.ARM_NODE_LOST | SafetyFlag.SENSOR_NODE_LOST
+                | SafetyFlag.ARM_STREAM_STOPPED | SafetyFlag.GCS_LOST)
+
+
+def _bridge_status(st: BridgeState) -> tuple[int, str, str, str, list[tuple[str, str]]]:
+    flags = st.flags
+    names = [f.name.lower() for f in SafetyFlag if f and f in flags]
+    if flags & SafetyFlag.ESTOP:
+        level = _DERROR
+    elif flags & _BRIDGE_WARN:
+        level = _DWARN
+    else:
+        level = _OK
+    shown = [n for n in names if n != "disabled"]
+    msg = ("enabled" if st.enabled else "disabled") + (f"; {', '.join(shown)}" if shown else "")
+    rx = st.rx
+    values = [("enabled", str(st.enabled).lower()), ("flags", ",".join(names)), ("flags_raw", str(int(flags))),
+              ("tx_frames", str(st.tx_frames))]
+    values += [(f"rx_{f.name}", str(getattr(rx, f.name))) for f in dataclasses.fields(rx)]
+    if st.bus_voltage_v is not None:
+        values.append(("bus_voltage_v", _fmt(st.bus_voltage_v)))
+    if st.base is not None:
+        values.append(("twist_commanded", ",".join(_fmt(v) for v in st.base.twist_commanded)))
+    if st.arm is not None:
+        values.append(("arm_stream", st.arm.mode + (f" ({st.arm.reason})" if st.arm.reason else "")))
+    return level, "ammr/bridge", msg, "host", values
