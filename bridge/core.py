@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from ammr.clock import Ticker
 from ammr.errors import (
     CrcError,
     DecodeError,
@@ -151,7 +152,7 @@ class BridgeCore:
             "wheel": spec.frame("WheelCommand").period_s,
             "arm": spec.frame("ArmSync").period_s,
         }
-        self._next = {k: t0_s for k in self._periods}
+        self._ticks = {k: Ticker(p, t0_s) for k, p in self._periods.items()}
         self.t0_s = t0_s
         self.t_s = t0_s
         self._outbox: list[tuple[Any, str | None]] = []   # event messages (msg, bus or None = all)
@@ -391,8 +392,9 @@ class BridgeCore:
     def next_wakeup_s(self) -> float:
         if self._outbox:
             return -math.inf
-        t = self._next["heartbeat"]
-        w, a = self._next["wheel"], self._next["arm"]
+        tk = self._ticks
+        t = tk["heartbeat"].due_s
+        w, a = tk["wheel"].due_s, tk["arm"].due_s
         if w < t:
             t = w
         if a < t:
@@ -409,22 +411,22 @@ class BridgeCore:
         for msg, bus in self._outbox:
             out.extend(self._frames(msg, t_s, bus))
         self._outbox.clear()
-        nx = self._next
-        if nx["heartbeat"] <= t_s:
+        tk = self._ticks
+        if tk["heartbeat"].due_s <= t_s:
             up = t_s - self.t0_s
             out.extend(self._frames(Heartbeat(0, NodeState.OPERATIONAL if self.enabled else NodeState.PRE_OPERATIONAL,
                                               round(up % 4294967.296, 3), 0, 0), t_s, None))
-            nx["heartbeat"] = self._after(nx["heartbeat"], self._periods["heartbeat"], t_s)
-        if nx["wheel"] <= t_s:
+            tk["heartbeat"].fire(t_s)
+        if tk["wheel"].due_s <= t_s:
             dt = self._periods["wheel"]
-            nx["wheel"] = self._after(nx["wheel"], dt, t_s)
+            tk["wheel"].fire(t_s)
             if self._base_active():
                 out.extend(self._frames(self._wheel_command(t_s, dt), t_s, self._bus["WheelCommand"]))
             else:
                 self._twist_cmd, self._wheel_cmd = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0)
-        if nx["arm"] <= t_s:
+        if tk["arm"].due_s <= t_s:
             dt = self._periods["arm"]
-            nx["arm"] = self._after(nx["arm"], dt, t_s)
+            tk["arm"].fire(t_s)
             if self._arm_active():
                 out.extend(self._arm_commands(t_s, dt))
         self.tx_frames += len(out)
@@ -710,11 +712,6 @@ class BridgeCore:
     def _emit(self, topic: str, value: Any) -> None:
         for cb in self._subs[topic]:
             cb(value)
-
-    @staticmethod
-    def _after(due: float, period: float, t: float) -> float:
-        k = max(1, math.floor((t - due) / period) + 1)
-        return due + k * period
 
 
 def _limited_step(q: float, v: float, target: float, vmax: float, amax: float, dt: float) -> tuple[float, float, bool]:

@@ -9,6 +9,7 @@ import math
 from collections.abc import Callable
 from typing import Any
 
+from ammr.clock import Ticker
 from ammr.errors import ProtocolError
 from ammr.firmware_spec.spec import Spec
 from ammr.protocol.codec import Codec
@@ -60,7 +61,8 @@ class ScriptedHost:
         self._hb_period = spec.frame("Heartbeat_Host").period_s
         self._wheel_period = spec.frame("WheelCommand").period_s
         self._arm_period = spec.frame("ArmSync").period_s
-        self._next = {"hb": t0_s, "wheel": t0_s, "arm": t0_s}
+        self._ticks = {"hb": Ticker(self._hb_period, t0_s), "wheel": Ticker(self._wheel_period, t0_s),
+                       "arm": Ticker(self._arm_period, t0_s)}
         self._set_id = 0
         self.t0_s = t0_s
 
@@ -94,27 +96,28 @@ class ScriptedHost:
         if self._outbox:
             return -math.inf
         t = math.inf
+        tk = self._ticks
         if self.heartbeat:
-            t = self._next["hb"]
+            t = tk["hb"].due_s
         if self.wheels is not None:
-            t = min(t, self._next["wheel"])
+            t = min(t, tk["wheel"].due_s)
         if self.joints is not None:
-            t = min(t, self._next["arm"])
+            t = min(t, tk["arm"].due_s)
         return t
 
     def poll(self, t_s: float) -> list[Frame]:
         out = [f._replace(timestamp_s=t_s) for f in self._outbox]
         self._outbox.clear()
-        nx = self._next
-        if self.heartbeat and nx["hb"] <= t_s:
+        tk = self._ticks
+        if self.heartbeat and tk["hb"].due_s <= t_s:
             arb, data = self.codec.encode(Heartbeat(0, NodeState.OPERATIONAL, round(t_s - self.t0_s, 3), 0, 0))
             out += [Frame(arb, data, t_s, ch) for ch in self.channels]
-            nx["hb"] = self._after(nx["hb"], self._hb_period, t_s)
-        if self.wheels is not None and nx["wheel"] <= t_s:
+            tk["hb"].fire(t_s)
+        if self.wheels is not None and tk["wheel"].due_s <= t_s:
             arb, data = self.codec.encode(WheelCommand(*self.wheels(t_s)))
             out.append(Frame(arb, data, t_s, self._bus_of(arb)))
-            nx["wheel"] = self._after(nx["wheel"], self._wheel_period, t_s)
-        if self.joints is not None and nx["arm"] <= t_s:
+            tk["wheel"].fire(t_s)
+        if self.joints is not None and tk["arm"].due_s <= t_s:
             q = self.joints(t_s)
             self._set_id = (self._set_id + 1) % 16
             for j, qj in enumerate(q, start=1):
@@ -122,7 +125,7 @@ class ScriptedHost:
                 out.append(Frame(arb, data, t_s, self._bus_of(arb)))
             arb, data = self.codec.encode(ArmSync(self._set_id, (1 << len(q)) - 1))
             out.append(Frame(arb, data, t_s, self._bus_of(arb)))
-            nx["arm"] = self._after(nx["arm"], self._arm_period, t_s)
+            tk["arm"].fire(t_s)
         return out
 
     def on_frame(self, frame: Frame) -> None:
@@ -137,8 +140,3 @@ class ScriptedHost:
 
     def _bus_of(self, arb: int) -> str:
         return self.spec.by_id[arb].bus[0]
-
-    @staticmethod
-    def _after(due: float, period: float, t: float) -> float:
-        k = max(1, math.floor((t - due) / period) + 1)
-        return due + k * period

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+from ammr.clock import next_tick
 from ammr.errors import CrcError, E2EError, ProtocolError
 from ammr.firmware_spec.spec import FrameSpec, Spec
 from ammr.protocol.codec import Codec
@@ -177,7 +178,7 @@ class FirmwareNode:
             if task.due_s <= t_s:
                 frames = task.run(t_s)
                 # Catch up without bursts: the next due time is the first one after t_s.
-                task.k = max(task.k + 1, math.floor((t_s - task.phase_s) / task.period_s) + 1)
+                task.k = next_tick(task.k, task.phase_s, task.period_s, t_s)
                 if not self.silenced:
                     out.extend(frames)
         return out
