@@ -632,6 +632,9 @@ class FaultInjector:
             self._t_release = t_s
         self._update(t_s)
         held = self._held
+        if self._order and (not held or held[0][0] > t_s):
+            # Forget the order constraints that have expired (nothing of theirs is held any more).
+            self._order = {k: due for k, due in self._order.items() if due > t_s}
         if not held or held[0][0] > t_s:
             return []
         out = []
