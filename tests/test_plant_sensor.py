@@ -25,7 +25,6 @@ from ammr.plant_models.physics.radiation import (
     load_field,
     parse_field,
 )
-from ammr.plant_models.physics.world import World
 from ammr.plant_models.plant import RobotPlant
 from ammr.plant_models.runners.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
@@ -73,7 +72,7 @@ class Rig:
             wheels = None
             if twist is not None:
                 w = [float(x) for x in self.plant.world.kinematics.inverse(twist)]
-                wheels = lambda t: tuple(w)  # noqa: E731
+                wheels = lambda t: tuple(w)
             self.host = ScriptedHost(spec, wheels=wheels, keep_log=True)
             eps.insert(0, self.host)
         self.runner = LockstepRunner(spec, eps, advance=self.plant.advance)
@@ -420,7 +419,7 @@ def test_default_field_loads_and_shows_a_rise_on_the_demo_leg():
     f = load_field()
     assert f.sources and f.background_usv_h > 0
     start = f.dose_rate_usv_h(*SPEC.robot.dose.xyz_m)
-    along = max(f.dose_rate_usv_h(x / 10, 0.0, SPEC.robot.dose.xyz_m[2]) for x in range(0, 30))
+    along = max(f.dose_rate_usv_h(x / 10, 0.0, SPEC.robot.dose.xyz_m[2]) for x in range(30))
     assert along > 5 * start
 
 
