@@ -339,6 +339,20 @@ class McapRecorder:
             self._writer.add_message(cid, ns, payload, ns, seq)
             self.counts[topic] += 1
 
+    def tap(self, sender: str, frame: Frame) -> None:
+        """A runner tap (``LockstepRunner.taps``: ``tap(sender, frame)``): the frame at its own
+        timestamp, "tx" if ``sender`` is the host, "rx" for another node, by the spec if the
+        sender is unknown ("?", a sniffer). Like the subscribed callbacks it never raises: a
+        failure stops the recording and is kept in :attr:`error`; after :meth:`finish` it does
+        nothing."""
+        if self.finished or self.error is not None:
+            return
+        try:
+            self.record_frame(frame.timestamp_s, frame,
+                              None if sender == "?" else ("tx" if sender == "host" else "rx"))
+        except Exception as exc:  # noqa: BLE001 - a failing log must not stop the runner
+            self.error = exc
+
     # -- add: decoded topics --------------------------------------------------------------------
     def record_odometry(self, odom: Any) -> None:
         """An :class:`~ammr.plant_models.kinematics.odometry.OdometryState`: ``/odom`` and ``/tf``."""
@@ -421,8 +435,8 @@ class McapRecorder:
     def attach(self, core: Any) -> "McapRecorder":
         """Subscribe to ``core``'s topics (a :class:`~ammr.bridge.core.BridgeCore`, not a
         thread proxy: the callbacks call ``core.state()`` for ``/diagnostics``, on the thread that
-        drives the core). Diagnostics go out at the first callback, then every
-        ``diagnostics_period_s`` of bridge time and whenever a node is found or lost. A callback
+        drives the core). Diagnostics go out at the first sample (odometry, joints, IMU, dose),
+        then every ``diagnostics_period_s`` of bridge time, and whenever a node is found or lost. A callback
         that fails (e.g. the disk is full) stops the recording and keeps the exception in
         :attr:`error`; the bridge is never disturbed. Also records the bridge options in the
         metadata record ``ammr.bridge``."""
@@ -452,7 +466,7 @@ class McapRecorder:
         core.subscribe("joints", guard(self.record_joints))
         core.subscribe("imu", guard(self.record_imu))
         core.subscribe("dose", guard(self.record_dose))
-        core.subscribe("event", guard(self.record_event))
+        core.subscribe("event", guard(self.record_event, tick=False))   # node events also emit "node"
         core.subscribe("node", guard(lambda _name: self._diagnostics_now(), tick=False))
         return self
 

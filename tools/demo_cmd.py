@@ -26,6 +26,9 @@ def add_subparser(sub) -> None:
                         "over python-can's virtual bus")
     p.add_argument("--seed", type=int, default=0, help="plant seed (noise, dose counting)")
     p.add_argument("--quiet", action="store_true", help="only the summary")
+    p.add_argument("--record", metavar="FILE.mcap",
+                   help="record the session (raw CAN frames + decoded ROS 2 topics) into an MCAP log; "
+                        "read it with `ammr log` or Foxglove")
     p.set_defaults(func=run)
 
 
@@ -59,10 +62,13 @@ class DemoResult:
     flags: str = ""
     phases: list = field(default_factory=list)
     mode: str = ""
+    record_path: str = ""                         # --record: the MCAP log
+    record_counts: dict = field(default_factory=dict)
 
 
 def run(args: argparse.Namespace) -> int:
-    res = run_demo(lockstep=args.lockstep, seed=args.seed, progress=None if args.quiet else _progress)
+    res = run_demo(lockstep=args.lockstep, seed=args.seed, progress=None if args.quiet else _progress,
+                   record=args.record)
     print(format_summary(res))
     return 0 if res.odom_error_m < 0.05 and res.arm_samples > 0 else 1
 
@@ -71,7 +77,7 @@ def _progress(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None) -> DemoResult:
+def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: str | None = None) -> DemoResult:
     from ammr.hil_tests.rig import LockstepRig
 
     if lockstep:
@@ -80,11 +86,26 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None) -> DemoRes
         from ammr.hil_tests.realtime_rig import RealtimeRig
 
         rig = RealtimeRig.with_plant(seed=seed)
+    rec = None
     try:
-        return _program(rig, "lockstep (simulated bus and clock)" if lockstep else
-                        "real time over python-can virtual", progress)
+        if record is not None:
+            from ammr.bridge.recorder import McapRecorder
+
+            # t0: the wall time of the bridge runner's t_s = 0.
+            rec = McapRecorder(record, rig.spec, t0_unix_ns=time.time_ns() - round(rig.t_s * 1e9))
+            rec.attach(rig.core)
+            rig.on_frame_seen(lambda seen: rec.tap(seen.sender, seen.frame))
+        res = _program(rig, "lockstep (simulated bus and clock)" if lockstep else
+                       "real time over python-can virtual", progress)
     finally:
         rig.close()
+        if rec is not None:
+            rec.finish()
+    if rec is not None:
+        if rec.error is not None:
+            raise rec.error
+        res.record_path, res.record_counts = str(rec.path), dict(rec.counts)
+    return res
 
 
 def _program(rig, mode: str, progress) -> DemoResult:
@@ -198,4 +219,8 @@ def format_summary(r: DemoResult) -> str:
     if r.wake_late_p99_ms is not None:
         lines.append(f"  bridge loop wake lateness p99: {r.wake_late_p99_ms:.3f} ms")
     lines.append("  boards: " + ", ".join(f"{n} {s}" for n, s in r.node_states.items()) + f"; bridge flags: {r.flags}")
+    if r.record_path:
+        frames = sum(v for k, v in r.record_counts.items() if k.startswith("/can/"))
+        lines.append(f"  log: {r.record_path} ({sum(r.record_counts.values())} messages, {frames} of them raw CAN "
+                     f"frames): `ammr log info {r.record_path}`, or open it in Foxglove")
     return "\n".join(lines)

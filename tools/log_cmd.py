@@ -1,0 +1,658 @@
+"""``ammr log``: read a field-session log (an MCAP file written by
+:class:`~ammr.bridge.recorder.McapRecorder`, or any ros2msg MCAP file).
+
+- ``ammr log info FILE``: topics, message counts and rates, schemas, time span, metadata (like
+  ``mcap info``).
+- ``ammr log decode FILE [--topic T] [--limit N]``: one line per message; CAN frames decoded with
+  the spec's codec into typed messages (E2E judged per topic, as a listener on the bus would),
+  the other topics printed as JSON dicts.
+- ``ammr log replay FILE``: the offline re-run of a session: the recorded raw rx frames go into a
+  fresh :class:`~ammr.bridge.core.BridgeCore` at their recorded times; its odometry is compared
+  with the recorded ``/odom``.
+- ``ammr log plot FILE [--out PNG|CSV]``: the odometry path and the dose rate along it
+  (matplotlib, the ``[plot]`` extra; without it, a CSV).
+
+A log that did not finish (the robot lost power) has no summary: every command then reads it
+linearly as far as it goes and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from ammr.errors import InputError
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+PLOT_EXTRA = "pip install 'ammr-hil[plot]'"
+
+
+def add_subparser(sub) -> None:
+    from ammr.tools.spec_cmd import add_spec_arguments
+
+    p = sub.add_parser("log", help="read a field-session log (MCAP): info, decode, replay, plot",
+                       description="Read an MCAP log recorded by the bridge (ammr demo --record, the bridge "
+                                   "runtime): summary, decoded messages, an offline re-run, a plot.")
+    lsub = p.add_subparsers(dest="log_command", metavar="ACTION")
+    lsub.required = True
+
+    q = lsub.add_parser("info", help="topics, counts, schemas, time span (like mcap info)")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.set_defaults(func=run_info)
+
+    q = lsub.add_parser("decode", help="one line per message: CAN frames decoded with the spec, topics as dicts")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--topic", metavar="T", action="append",
+                   help="only this topic (repeatable; default: all)")
+    q.add_argument("--limit", metavar="N", type=_nonneg_int, help="print at most N messages")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_decode)
+
+    q = lsub.add_parser("replay", help="re-run the bridge on the recorded rx frames; compare with /odom",
+                        description="Feed the recorded raw rx CAN frames into a fresh BridgeCore at their recorded "
+                                    "times (simulated clock) and compare its odometry with the recorded /odom. "
+                                    "Exit 1 if they differ by more than the tolerance.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--odometry", action="store_true", help="print every replayed odometry sample")
+    q.add_argument("--tolerance", metavar="M", type=float, default=1e-9,
+                   help="largest position difference (m) still a match (default 1e-9)")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_replay)
+
+    q = lsub.add_parser("plot", help="odometry path and dose rate along it (PNG with matplotlib, else CSV)")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--out", metavar="PATH",
+                   help="output file: .png/.svg/.pdf (needs matplotlib: the [plot] extra) or .csv "
+                        "(default: FILE with .png, or .csv without matplotlib)")
+    q.set_defaults(func=run_plot)
+
+
+def _pipe_safe(fn):
+    """``ammr log decode FILE | head``: a closed pipe ends the command quietly."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(args: argparse.Namespace) -> int:
+        try:
+            return fn(args)
+        except BrokenPipeError:
+            import os
+
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())   # no second error when Python flushes stdout at exit
+            return 0
+    return run
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"{text} must be >= 0")
+    return n
+
+
+# =============================================================================================
+# Reading
+@dataclass
+class TopicInfo:
+    topic: str
+    schema: str
+    encoding: str
+    count: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+
+
+class LogFile:
+    """An MCAP log opened for reading (see the module docstring). Use as a context manager."""
+
+    def __init__(self, path: str | Path) -> None:
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        self.path = Path(path)
+        if not self.path.exists():
+            raise InputError(f"{self.path}: no such file", field="FILE", value=str(self.path))
+        if self.path.is_dir():
+            raise InputError(f"{self.path}: is a directory, not an MCAP file", field="FILE", value=str(self.path))
+        self._f = open(self.path, "rb")
+        try:
+            magic = self._f.read(len(MCAP_MAGIC))
+            if magic != MCAP_MAGIC:
+                raise InputError(f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)",
+                                 field="FILE", value=str(self.path))
+            self._f.seek(0)
+            self._factory = DecoderFactory
+            self.reader = make_reader(self._f, decoder_factories=[DecoderFactory()])
+            try:
+                self.header = self.reader.get_header()
+            except Exception as exc:  # noqa: BLE001 - mcap raises several kinds on a bad header
+                raise InputError(f"{self.path}: not a readable MCAP file ({exc})", field="FILE",
+                                 value=str(self.path)) from None
+            try:
+                self.summary = self.reader.get_summary()
+                self.finished = True
+            except Exception:  # noqa: BLE001 - no footer: the recording did not finish
+                self.summary = None
+                self.finished = False
+            self.truncated_at: int | None = None
+            self.metadata = self._read_metadata()
+        except BaseException:
+            self._f.close()
+            raise
+        rec = self.metadata.get("ammr.recording", {})
+        try:
+            self.t0_ns: int | None = int(rec["t0_unix_ns"])
+        except (KeyError, ValueError):
+            self.t0_ns = None
+
+    def close(self) -> None:
+        self._f.close()
+
+    def __enter__(self) -> "LogFile":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- records ----------------------------------------------------------------------------
+    def _linear(self, decode: bool, topics: list[str] | None) -> Iterator[tuple[Any, Any, Any, Any]]:
+        """Records in file order, up to where an unfinished file ends."""
+        from mcap.reader import NonSeekingReader
+        from mcap_ros2.decoder import DecoderFactory
+
+        self._f.seek(0)
+        r = NonSeekingReader(self._f, decoder_factories=[DecoderFactory()] if decode else ())
+        it = (r.iter_decoded_messages(topics, log_time_order=False) if decode
+              else r.iter_messages(topics, log_time_order=False))
+        try:
+            for item in it:
+                if decode:
+                    yield item.schema, item.channel, item.message, item.decoded_message
+                else:
+                    yield item[0], item[1], item[2], None
+        except Exception:  # noqa: BLE001 - the unfinished end of the file
+            self.truncated_at = self._f.tell()
+
+    def _read_metadata(self) -> dict[str, dict[str, str]]:
+        out: dict[str, dict[str, str]] = {}
+        if self.summary is not None:
+            for m in self.reader.iter_metadata():
+                out[m.name] = dict(m.metadata)
+            return out
+        from mcap.records import Metadata
+        from mcap.stream_reader import StreamReader
+
+        self._f.seek(0)
+        try:
+            for rec in StreamReader(self._f).records:
+                if isinstance(rec, Metadata):
+                    out[rec.name] = dict(rec.metadata)
+        except Exception:  # noqa: BLE001 - the unfinished end of the file
+            pass
+        return out
+
+    def messages(self, topics: list[str] | None = None, *, decode: bool = True) -> Iterator[tuple[Any, Any, Any, Any]]:
+        """``(schema, channel, message, decoded or None)`` in log-time order (file order for an
+        unfinished file)."""
+        if self.summary is None:
+            yield from self._linear(decode, topics)
+            return
+        if decode:
+            for item in self.reader.iter_decoded_messages(topics, log_time_order=True):
+                yield item.schema, item.channel, item.message, item.decoded_message
+        else:
+            for schema, channel, message in self.reader.iter_messages(topics, log_time_order=True):
+                yield schema, channel, message, None
+
+    def topics(self) -> dict[str, TopicInfo]:
+        """Every channel with its schema and message count (and first/last log time)."""
+        out: dict[str, TopicInfo] = {}
+        if self.summary is not None:
+            stats = self.summary.statistics
+            counts = stats.channel_message_counts if stats is not None else {}
+            for cid, ch in sorted(self.summary.channels.items()):
+                sch = self.summary.schemas.get(ch.schema_id)
+                out[ch.topic] = TopicInfo(ch.topic, sch.name if sch else "", sch.encoding if sch else "",
+                                          counts.get(cid, 0))
+            if stats is None:
+                for _, ch, msg, _ in self.messages(decode=False):
+                    out[ch.topic].count += 1
+            return out
+        for sch, ch, msg, _ in self.messages(decode=False):
+            ti = out.get(ch.topic)
+            if ti is None:
+                ti = out[ch.topic] = TopicInfo(ch.topic, sch.name if sch else "", sch.encoding if sch else "")
+            ti.count += 1
+            ti.first_ns = msg.log_time if ti.first_ns is None else min(ti.first_ns, msg.log_time)
+            ti.last_ns = msg.log_time if ti.last_ns is None else max(ti.last_ns, msg.log_time)
+        return out
+
+    def check_topics(self, wanted: list[str] | None) -> list[str] | None:
+        if not wanted:
+            return None
+        have = self.topics()
+        for t in wanted:
+            if t not in have:
+                raise InputError(f"topic {t!r} is not in {self.path} (topics: {', '.join(have) or 'none'})",
+                                 field="topic", value=t)
+        return wanted
+
+    def t_s(self, ns: int) -> float:
+        """Runner time of a log time (``t0_unix_ns`` from the metadata; else the first message)."""
+        if self.t0_ns is None:
+            self.t0_ns = self._first_ns()
+        return (ns - self.t0_ns) / 1e9
+
+    def _first_ns(self) -> int:
+        if self.summary is not None and self.summary.statistics is not None:
+            return self.summary.statistics.message_start_time
+        for _, _, msg, _ in self.messages(decode=False):
+            return msg.log_time
+        return 0
+
+    def warn_truncated(self) -> None:
+        if not self.finished:
+            where = f" (readable up to byte {self.truncated_at})" if self.truncated_at else ""
+            print(f"warning: {self.path} did not finish (no summary): read linearly{where}", file=sys.stderr)
+
+
+def to_dict(obj: Any) -> Any:
+    """A decoded ROS 2 message (mcap_ros2's generated classes) -> plain dicts and lists."""
+    slots = getattr(type(obj), "__slots__", None)
+    if slots and not isinstance(obj, (str, bytes)):
+        return {k: to_dict(getattr(obj, k)) for k in slots}
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return list(bytes(obj))
+    if isinstance(obj, (list, tuple)):
+        return [to_dict(x) for x in obj]
+    return obj
+
+
+def _is_can(topic: str, schema_name: str) -> bool:
+    return schema_name in ("can_msgs/msg/Frame", "can_msgs/Frame")
+
+
+def _direction(topic: str) -> str:
+    return topic.rsplit("/", 1)[-1]
+
+
+def _load_spec(args: argparse.Namespace):
+    if getattr(args, "dbc", None) or getattr(args, "behaviour", None) or getattr(args, "robot", None):
+        from ammr.firmware_spec import load_spec
+
+        return load_spec(args.dbc, args.behaviour, args.robot)
+    from ammr.firmware_spec import default_spec
+
+    return default_spec()
+
+
+# =============================================================================================
+# info
+def _iso(ns: int) -> str:
+    dt = datetime.datetime.fromtimestamp(ns // 1_000_000_000, tz=datetime.timezone.utc)
+    return dt.strftime("%Y-%m-%dT%H:%M:%S") + f".{ns % 1_000_000_000:09d}Z"
+
+
+def format_info(log: LogFile) -> str:
+    topics = log.topics()
+    size = log.path.stat().st_size
+    lines = [f"file:        {log.path} ({_size(size)})",
+             f"library:     {log.header.library}",
+             f"profile:     {log.header.profile or '(none)'}"]
+    if not log.finished:
+        lines.append("status:      unfinished (no summary section: the recording did not finish)")
+    total = sum(t.count for t in topics.values())
+    stats = log.summary.statistics if log.summary is not None else None
+    if stats is not None and total:
+        start, end = stats.message_start_time, stats.message_end_time
+    else:
+        firsts = [t.first_ns for t in topics.values() if t.first_ns is not None]
+        lasts = [t.last_ns for t in topics.values() if t.last_ns is not None]
+        start, end = (min(firsts), max(lasts)) if firsts else (0, 0)
+    dur = (end - start) / 1e9
+    lines.append(f"messages:    {total}")
+    if total:
+        lines += [f"duration:    {dur:.6f} s",
+                  f"start:       {_iso(start)} (t = {log.t_s(start):.6f} s)",
+                  f"end:         {_iso(end)} (t = {log.t_s(end):.6f} s)"]
+    if log.summary is not None and log.summary.chunk_indexes:
+        comp: dict[str, int] = {}
+        for ci in log.summary.chunk_indexes:
+            comp[ci.compression or "none"] = comp.get(ci.compression or "none", 0) + 1
+        lines.append("compression: " + ", ".join(f"{k}: {v} chunk{'s' if v != 1 else ''}" for k, v in comp.items()))
+    width = max((len(t) for t in topics), default=5)
+    lines.append(f"channels:    {len(topics)}")
+    for t in topics.values():
+        rate = f"{t.count / dur:9.2f} Hz" if dur > 0 else " " * 12
+        lines.append(f"  {t.topic:<{width}}  {t.count:8d} msgs {rate}  : {t.schema} [{t.encoding}]")
+    schemas = sorted({(t.schema, t.encoding) for t in topics.values()})
+    lines.append(f"schemas:     {len(schemas)}")
+    for name, enc in schemas:
+        lines.append(f"  {name} [{enc}]")
+    if log.metadata:
+        lines.append(f"metadata:    {len(log.metadata)}")
+        for name, data in log.metadata.items():
+            lines.append(f"  {name}:")
+            for k, v in data.items():
+                lines.append(f"    {k}: {v}")
+    return "\n".join(lines)
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024  # type: ignore[assignment]
+    return f"{n} B"
+
+
+@_pipe_safe
+def run_info(args: argparse.Namespace) -> int:
+    with LogFile(args.file) as log:
+        print(format_info(log))
+        log.warn_truncated()
+    return 0
+
+
+# =============================================================================================
+# decode
+def _format_message(msg: Any) -> str:
+    parts = []
+    for f in fields(msg):
+        v = getattr(msg, f.name)
+        if hasattr(v, "name") and hasattr(v, "value"):   # enum
+            v = v.name
+        elif isinstance(v, float):
+            v = repr(v)
+        parts.append(f"{f.name}={v}")
+    return f"{type(msg).__name__}(" + ", ".join(parts) + ")"
+
+
+class CanDecoder:
+    """Decodes one topic's frames as a listener on the bus: E2E sequences judged in order; a
+    frame rejected for its sequence is still shown (decoded without the sequence check)."""
+
+    def __init__(self, spec) -> None:
+        from ammr.protocol.codec import Codec
+
+        self.spec = spec
+        self.codec = Codec(spec)
+        self.passive = Codec(spec)
+
+    def line(self, fid: int, data: bytes, t_s: float) -> str:
+        from ammr.errors import AmmrError, SequenceError
+
+        fs = self.spec.by_id.get(fid)
+        name = fs.name if fs is not None else "?"
+        head = f"0x{fid:03X} {name:<16}"
+        try:
+            return f"{head} {_format_message(self.codec.decode(fid, data, t_s))}"
+        except SequenceError as exc:
+            self.passive.reset_e2e([name])
+            try:
+                msg = self.passive.decode(fid, data, t_s)
+            except AmmrError:
+                return f"{head} [{len(data)}] {data.hex(' ')}  rejected: {type(exc).__name__}: {exc}"
+            return f"{head} {_format_message(msg)}  rejected: {type(exc).__name__}: {exc}"
+        except AmmrError as exc:
+            return f"{head} [{len(data)}] {data.hex(' ')}  rejected: {type(exc).__name__}: {exc}"
+
+
+def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None) -> Iterator[str]:
+    decoders: dict[str, CanDecoder] = {}
+    for schema, channel, message, decoded in log.messages(topics):
+        t = log.t_s(message.log_time)
+        topic = channel.topic
+        if schema is not None and _is_can(topic, schema.name) and decoded is not None:
+            dec = decoders.get(topic)
+            if dec is None:
+                dec = decoders[topic] = CanDecoder(spec)
+            data = bytes(decoded.data)[: decoded.dlc]
+            yield f"{t:12.6f}  {topic}  {dec.line(decoded.id, data, t)}"
+        elif decoded is not None:
+            yield f"{t:12.6f}  {topic}  {json.dumps(to_dict(decoded), separators=(', ', ': '))}"
+        else:
+            yield f"{t:12.6f}  {topic}  ({len(message.data)} bytes, schema {schema.name if schema else 'none'}: " \
+                  "not decodable)"
+
+
+@_pipe_safe
+def run_decode(args: argparse.Namespace) -> int:
+    spec = _load_spec(args)
+    with LogFile(args.file) as log:
+        topics = log.check_topics(args.topic)
+        n = 0
+        out = sys.stdout
+        if args.limit != 0:
+            for line in iter_decoded_lines(log, spec, topics):
+                out.write(line + "\n")
+                n += 1
+                if args.limit is not None and n >= args.limit:
+                    break
+        log.warn_truncated()
+    return 0
+
+
+# =============================================================================================
+# replay
+@dataclass
+class ReplayResult:
+    frames: int = 0                       # rx frames fed to the bridge
+    odometry: list = field(default_factory=list)   # (t_s, x, y, yaw, vx, vy, wz) replayed
+    recorded: int = 0                     # /odom messages in the log
+    compared: int = 0                     # replayed samples with a recorded /odom at the same stamp
+    max_position_error_m: float = 0.0
+    max_yaw_error_rad: float = 0.0
+    unmatched: int = 0                    # replayed samples without a recorded one (or the reverse)
+    rx: dict = field(default_factory=dict)
+    events: list = field(default_factory=list)
+    joints: int = 0
+    imu: int = 0
+    dose: int = 0
+    method: str = "exact"
+
+    @property
+    def final_pose(self) -> tuple[float, float, float] | None:
+        return self.odometry[-1][1:4] if self.odometry else None
+
+
+def replay(log: LogFile, spec=None) -> ReplayResult:
+    """Feed the recorded rx frames of ``log`` into a fresh BridgeCore (its options from the
+    ``ammr.bridge`` metadata) at their recorded times, and compare its odometry with ``/odom``."""
+    from ammr.bridge.core import BridgeCore, BridgeOptions
+    from ammr.protocol.frame import Frame
+
+    if spec is None:
+        from ammr.firmware_spec import default_spec
+
+        spec = default_spec()
+    meta = log.metadata.get("ammr.bridge", {})
+    method = meta.get("odometry_method", "exact")
+    try:
+        t0_s = float(meta.get("t0_s", "0.0"))
+    except ValueError:
+        t0_s = 0.0
+    core = BridgeCore(spec, options=BridgeOptions(odometry_method=method), t0_s=t0_s)  # type: ignore[arg-type]
+    res = ReplayResult(method=method)
+    core.subscribe("odometry", lambda st: res.odometry.append(
+        (st.time_s, st.pose.x_m, st.pose.y_m, st.pose.yaw_rad, st.twist.vx_m_s, st.twist.vy_m_s, st.twist.wz_rad_s)))
+    core.subscribe("event", res.events.append)
+    counts = {"joints": 0, "imu": 0, "dose": 0}
+    for topic in counts:
+        core.subscribe(topic, lambda _v, k=topic: counts.__setitem__(k, counts[k] + 1))
+
+    topics = log.topics()
+    rx_topics = [t for t, ti in topics.items() if _is_can(t, ti.schema) and _direction(t) == "rx"]
+    if not rx_topics:
+        raise InputError(f"{log.path}: no raw CAN rx topic (/can/<bus>/rx) to replay (topics: "
+                         f"{', '.join(topics) or 'none'})", field="FILE", value=str(log.path))
+    for _, channel, message, decoded in log.messages(rx_topics):
+        bus = decoded.header.frame_id or channel.metadata.get("bus", "can0")
+        core.on_frame(Frame(decoded.id, bytes(decoded.data)[: decoded.dlc], log.t_s(message.log_time), bus))
+        res.frames += 1
+    res.joints, res.imu, res.dose = counts["joints"], counts["imu"], counts["dose"]
+    rx = core.state().rx
+    res.rx = {f.name: getattr(rx, f.name) for f in fields(rx)}
+
+    if "/odom" in topics:
+        recorded: dict[int, tuple[float, float, float]] = {}
+        for _, _, message, d in log.messages(["/odom"]):
+            p = d.pose.pose
+            q = p.orientation
+            recorded[message.log_time] = (p.position.x, p.position.y,
+                                          2.0 * math.atan2(q.z, q.w) if (q.z or q.w) else 0.0)
+        res.recorded = len(recorded)
+        t0 = log.t0_ns if log.t0_ns is not None else 0
+        for t, x, y, yaw, *_ in res.odometry:
+            key = t0 + round(t * 1e9)
+            rec = recorded.get(key)
+            if rec is None:
+                res.unmatched += 1
+                continue
+            res.compared += 1
+            res.max_position_error_m = max(res.max_position_error_m, math.hypot(x - rec[0], y - rec[1]))
+            dyaw = math.remainder(yaw - rec[2], 2 * math.pi)
+            res.max_yaw_error_rad = max(res.max_yaw_error_rad, abs(dyaw))
+        res.unmatched += res.recorded - res.compared
+    return res
+
+
+def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
+    lines = [f"ammr log replay — {log.path}",
+             f"  fed {res.frames} rx frames to a fresh bridge (odometry method {res.method})",
+             f"  bridge output: {len(res.odometry)} odometry samples, {res.joints} joint states, {res.imu} IMU "
+             f"samples, {res.dose} dose readings, {len(res.events)} events"]
+    rejects = {k: v for k, v in res.rx.items() if k not in ("frames",) and v}
+    lines.append("  rejects: " + (", ".join(f"{k} {v}" for k, v in rejects.items()) or "none"))
+    if res.final_pose is not None:
+        x, y, yaw = res.final_pose
+        lines.append(f"  final pose: x {x:.6f} m, y {y:.6f} m, yaw {yaw:.6f} rad ({math.degrees(yaw):.3f} deg)")
+    if res.recorded:
+        ok = res.max_position_error_m <= tolerance and res.unmatched == 0
+        lines.append(f"  vs recorded /odom: {res.compared} of {res.recorded} samples compared, max position "
+                     f"difference {res.max_position_error_m:.3e} m, max yaw difference {res.max_yaw_error_rad:.3e} "
+                     f"rad, {res.unmatched} unmatched -> {'MATCH' if ok else 'DIFFERENT'} (tolerance {tolerance:g} m)")
+    else:
+        lines.append("  no recorded /odom to compare with")
+    return "\n".join(lines)
+
+
+def replay_matches(res: ReplayResult, tolerance: float) -> bool:
+    return not res.recorded or (res.max_position_error_m <= tolerance and res.unmatched == 0)
+
+
+@_pipe_safe
+def run_replay(args: argparse.Namespace) -> int:
+    spec = _load_spec(args)
+    with LogFile(args.file) as log:
+        res = replay(log, spec)
+        if args.odometry:
+            for t, x, y, yaw, vx, vy, wz in res.odometry:
+                print(f"{t:12.6f}  x {x:+.6f}  y {y:+.6f}  yaw {yaw:+.6f}  vx {vx:+.4f}  vy {vy:+.4f}  wz {wz:+.4f}")
+        print(format_replay(log, res, args.tolerance))
+        log.warn_truncated()
+    return 0 if replay_matches(res, args.tolerance) else 1
+
+
+# =============================================================================================
+# plot
+def path_and_dose(log: LogFile) -> tuple[list[tuple[float, float, float, float]], list[tuple]]:
+    """``[(t_s, x, y, yaw)]`` from /odom and ``[(t_s, x, y, dose_usv_h, range, status)]`` from
+    /dose_rate."""
+    path: list[tuple[float, float, float, float]] = []
+    dose: list[tuple] = []
+    have = log.topics()
+    wanted = [t for t in ("/odom", "/dose_rate") if t in have]
+    if not wanted:
+        raise InputError(f"{log.path}: neither /odom nor /dose_rate to plot (topics: {', '.join(have) or 'none'})",
+                         field="FILE", value=str(log.path))
+    for _, channel, message, d in log.messages(wanted):
+        t = log.t_s(message.log_time)
+        if channel.topic == "/odom":
+            p = d.pose.pose
+            path.append((t, p.position.x, p.position.y, 2.0 * math.atan2(p.orientation.z, p.orientation.w)))
+        else:
+            dose.append((t, d.position.x, d.position.y, d.dose_rate_usv_h, d.range, d.status))
+    return path, dose
+
+
+def write_csv(out: Path, path: list, dose: list, source: Path) -> None:
+    import csv
+
+    with open(out, "w", newline="") as f:
+        f.write(f"# ammr log plot: {source}\n")
+        w = csv.writer(f)
+        w.writerow(["kind", "t_s", "x_m", "y_m", "yaw_rad", "dose_rate_usv_h", "dose_range", "dose_status"])
+        for t, x, y, yaw in path:
+            w.writerow(["odom", repr(t), repr(x), repr(y), repr(yaw), "", "", ""])
+        for t, x, y, rate, rng, status in dose:
+            w.writerow(["dose", repr(t), repr(x), repr(y), "", repr(rate), rng, status])
+
+
+def write_png(out: Path, path: list, dose: list, source: Path) -> None:
+    from matplotlib.figure import Figure   # no pyplot: no GUI backend, no global state
+
+    fig = Figure(figsize=(12, 5.5), layout="constrained")
+    ax, ax2 = fig.subplots(1, 2, width_ratios=[1.2, 1])
+    if path:
+        ax.plot([p[1] for p in path], [p[2] for p in path], color="0.35", lw=1.2, label="odometry (odom)")
+        ax.plot([path[0][1]], [path[0][2]], "o", color="green", label="start")
+        ax.plot([path[-1][1]], [path[-1][2]], "s", color="black", label="end")
+    if dose:
+        sc = ax.scatter([d[1] for d in dose], [d[2] for d in dose], c=[d[3] for d in dose], cmap="inferno",
+                        s=36, zorder=3, label="dose rate")
+        fig.colorbar(sc, ax=ax, label="dose rate (µSv/h)")
+        ax2.plot([d[0] for d in dose], [d[3] for d in dose], ".-", color="tab:red")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    ax.set_title("path and dose rate along it")
+    ax2.set_xlabel("t (s)")
+    ax2.set_ylabel("dose rate (µSv/h)")
+    ax2.grid(True, alpha=0.3)
+    ax2.set_title("dose rate")
+    fig.suptitle(str(source.name))
+    fig.savefig(out, dpi=110)
+
+
+def _have_matplotlib() -> bool:
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_plot(args: argparse.Namespace) -> int:
+    src = Path(args.file)
+    with LogFile(src) as log:
+        path, dose = path_and_dose(log)
+        log.warn_truncated()
+    out = Path(args.out) if args.out else None
+    if out is not None and out.suffix.lower() == ".csv":
+        write_csv(out, path, dose, src)
+    elif _have_matplotlib():
+        out = out or src.with_suffix(".png")
+        write_png(out, path, dose, src)
+    elif out is not None:
+        raise InputError(f"writing {out} needs matplotlib, which is not installed: {PLOT_EXTRA} "
+                         f"(or --out {out.with_suffix('.csv')} for a CSV)", field="out", value=str(out))
+    else:
+        out = src.with_suffix(".csv")
+        print(f"note: matplotlib is not installed ({PLOT_EXTRA} for a PNG): writing a CSV", file=sys.stderr)
+        write_csv(out, path, dose, src)
+    print(f"wrote {out} ({len(path)} odometry samples, {len(dose)} dose readings)")
+    return 0
