@@ -1,0 +1,339 @@
+"""McapRecorder: a recorded lockstep session read back the way Foxglove and ros2 bag read it
+(mcap's reader + mcap_ros2's ros2msg/CDR decoder), the embedded schemas, the hand-written CDR
+encoders against mcap_ros2's reference encoder, and the recorder's API contract."""
+
+from __future__ import annotations
+
+import io
+import math
+from collections import Counter
+
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from ammr.bridge.recorder import TOPICS, UR_JOINT_NAMES, McapRecorder, joint_names_for
+from ammr.bridge.ros2_schemas import DEFINITIONS, RECORDED_TYPES, SCHEMAS, SEPARATOR, dependencies, full_text
+from ammr.errors import InputError
+from ammr.protocol.frame import Frame
+from support_recording import T0_NS, record_session
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    return record_session(tmp_path_factory.mktemp("rec") / "session.mcap")
+
+
+@pytest.fixture(scope="module")
+def decoded(session):
+    """topic -> [(log_time, publish_time, sequence, decoded message, raw bytes)] in file order."""
+    out: dict[str, list] = {}
+    with open(session.path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for item in reader.iter_decoded_messages(log_time_order=False):
+            m = item.message
+            out.setdefault(item.channel.topic, []).append(
+                (m.log_time, m.publish_time, m.sequence, item.decoded_message, m.data))
+    return out
+
+
+def ns(t_s: float) -> int:
+    return T0_NS + round(t_s * 1e9)
+
+
+def stamp_ns(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+# -- the file --------------------------------------------------------------------------------
+def test_file_is_a_ros2_profile_mcap_with_ros2msg_schemas_and_cdr_channels(session):
+    with open(session.path, "rb") as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics.message_count == sum(session.counts.values())
+        topics = {ch.topic: summary.schemas[ch.schema_id] for ch in summary.channels.values()}
+        assert set(topics) == set(TOPICS) | {"/can/can0/rx", "/can/can0/tx"}
+        for ch in summary.channels.values():
+            assert ch.message_encoding == "cdr"
+        for topic, sch in topics.items():
+            assert sch.encoding == "ros2msg"
+            assert sch.data.decode() == SCHEMAS[sch.name]
+            assert sch.name == TOPICS.get(topic, "can_msgs/msg/Frame")
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert meta["ammr.recording"]["t0_unix_ns"] == str(T0_NS)
+        assert meta["ammr.recording"]["joint_names"] == ",".join(UR_JOINT_NAMES)
+        assert meta["ammr.bridge"]["odometry_method"] == "exact"
+
+
+def test_every_topic_has_messages_and_all_decode(session, decoded):
+    for topic in list(TOPICS) + ["/can/can0/rx", "/can/can0/tx"]:
+        assert decoded.get(topic), f"{topic}: no messages"
+        assert len(decoded[topic]) == session.counts[topic]
+
+
+def test_timestamps_are_integer_ns_monotonic_per_topic_and_equal_to_the_header_stamps(session, decoded):
+    for topic, msgs in decoded.items():
+        times = [m[0] for m in msgs]
+        assert all(isinstance(t, int) for t in times)
+        assert times == sorted(times), topic
+        assert all(lt == pt for lt, pt, *_ in msgs), topic
+        seqs = [m[2] for m in msgs]
+        assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), topic
+        for lt, _, _, d, _ in msgs:
+            stamped = d.transforms[0].header if topic == "/tf" else d if topic == "/events" else d.header
+            assert stamp_ns(stamped) == lt, topic
+    can = [m[0] for m in decoded["/can/can0/rx"]]
+    assert len(set(can)) == len(can)   # one bus: no two frames end at the same instant
+
+
+# -- raw frames ------------------------------------------------------------------------------
+def test_every_frame_on_the_bus_is_logged_once_with_its_direction_id_data_and_time(session, decoded):
+    rx = [(s.t_s, s.frame.arbitration_id, s.frame.data) for s in session.frames if s.sender != "host"]
+    tx = [(s.t_s, s.frame.arbitration_id, s.frame.data) for s in session.frames if s.sender == "host"]
+    assert len(rx) + len(tx) == len(session.frames) and rx and tx
+
+    def logged(topic):
+        out = []
+        for lt, _, _, d, _ in decoded[topic]:
+            assert d.header.frame_id == "can0"
+            assert not (d.is_rtr or d.is_extended or d.is_error)
+            out.append((lt, d.id, bytes(d.data)[: d.dlc]))
+        return out
+
+    assert logged("/can/can0/rx") == [(ns(t), i, data) for t, i, data in rx]
+    assert logged("/can/can0/tx") == [(ns(t), i, data) for t, i, data in tx]
+    # The spec says which node sends each ID: the directions agree with it.
+    spec = __import__("ammr.firmware_spec", fromlist=["default_spec"]).default_spec()
+    assert {spec.by_id[i].sender for _, i, _ in tx} == {"host"}
+    assert "host" not in {spec.by_id[i].sender for _, i, _ in rx}
+
+
+def test_frames_of_several_buses_share_one_sequence_and_data_is_padded_to_8(tmp_path):
+    buf = io.BytesIO()
+    rec = McapRecorder(buf, t0_unix_ns=0)
+    rec.record_frame(1.0, Frame(0x321, b"\x01\x02", 1.0, "can0"))
+    rec.record_frame(1.0, Frame(0x123, bytes(8), 1.0, "can1"), "tx")   # a bus the spec does not have
+    rec.record_frame(1.0, Frame(0x18FF0001, b"", 1.0, "can0"))         # extended ID, empty payload
+    rec.finish()
+    buf.seek(0)
+    reader = make_reader(buf, decoder_factories=[DecoderFactory()])
+    got = [(i.channel.topic, i.message.sequence, i.decoded_message.dlc, bytes(i.decoded_message.data),
+            i.decoded_message.is_extended) for i in reader.iter_decoded_messages(log_time_order=False)]
+    assert got == [("/can/can0/rx", 1, 2, b"\x01\x02" + bytes(6), False), ("/can/can1/tx", 2, 8, bytes(8), False),
+                   ("/can/can0/rx", 3, 0, bytes(8), True)]
+
+
+# -- decoded topics --------------------------------------------------------------------------
+def test_odometry_round_trips_exactly_as_odom_and_tf(session, decoded):
+    odom, tf = decoded["/odom"], decoded["/tf"]
+    assert len(odom) == len(tf) == len(session.odometry) > 100
+    for st, (lt, _, _, d, _), (lt2, _, _, t, _) in zip(session.odometry, odom, tf):
+        assert lt == lt2 == ns(st.time_s)
+        assert (d.header.frame_id, d.child_frame_id) == ("odom", "base_link")
+        p, q = d.pose.pose.position, d.pose.pose.orientation
+        assert (p.x, p.y, p.z) == (st.pose.x_m, st.pose.y_m, 0.0)
+        assert (q.x, q.y) == (0.0, 0.0) and math.isclose(q.z ** 2 + q.w ** 2, 1.0, rel_tol=1e-15)
+        assert abs(math.remainder(2 * math.atan2(q.z, q.w) - st.pose.yaw_rad, 2 * math.pi)) < 1e-15
+        tw = d.twist.twist
+        assert (tw.linear.x, tw.linear.y, tw.angular.z) == (st.twist.vx_m_s, st.twist.vy_m_s, st.twist.wz_rad_s)
+        assert d.pose.covariance == [0.0] * 36
+        (tr,) = t.transforms
+        assert (tr.header.frame_id, tr.child_frame_id) == ("odom", "base_link")
+        assert (tr.transform.translation.x, tr.transform.translation.y) == (p.x, p.y)
+        assert (tr.transform.rotation.z, tr.transform.rotation.w) == (q.z, q.w)
+    last = odom[-1][3].pose.pose.position
+    assert math.hypot(last.x, last.y) > 0.3   # it did drive
+
+
+def test_joint_states_imu_and_dose_carry_the_bridge_samples(session, decoded):
+    assert [(m[0], tuple(m[3].position), tuple(m[3].velocity), tuple(m[3].effort)) for m in decoded["/joint_states"]] \
+        == [(ns(j.t_s), j.position_rad, j.velocity_rad_s, j.current_a) for j in session.joints]
+    assert all(m[3].name == list(UR_JOINT_NAMES) for m in decoded["/joint_states"])
+    imu = decoded["/imu"]
+    assert len(imu) == len(session.imu) > 50
+    for (lt, _, _, d, _), s in zip(imu, session.imu):
+        assert lt == ns(s.t_s) and d.header.frame_id == "base_link"
+        assert (d.angular_velocity.x, d.angular_velocity.y, d.angular_velocity.z) == s.gyro_rad_s
+        assert (d.linear_acceleration.x, d.linear_acceleration.y, d.linear_acceleration.z) == s.accel_m_s2
+        assert d.orientation_covariance[0] == -1.0   # no orientation estimate (sensor_msgs/Imu)
+    dose = decoded["/dose_rate"]
+    assert len(dose) == len(session.dose) >= 3
+    for (lt, _, _, d, _), s in zip(dose, session.dose):
+        assert lt == ns(s.t_s) and d.header.frame_id == "odom"
+        assert (d.dose_rate_usv_h, d.range, d.status, d.integration_time_s) == \
+            (s.dose_rate_usv_h, s.dose_range, s.dose_status, s.integration_time_s)
+        assert (d.position.x, d.position.y, d.position.z) == (*s.position_odom_m, 0.0)
+
+
+def test_events_are_logs_of_the_bridge_events(session, decoded):
+    got = [(m[0], m[3].name, m[3].msg, m[3].level) for m in decoded["/events"]]
+    want = [(ns(e.t_s), "ammr_bridge", f"{e.kind}: {e.detail}" if e.detail else e.kind) for e in session.events]
+    assert [g[:3] for g in got] == want
+    assert {"enable", "node_alive"} <= {e.kind for e in session.events}
+    assert all(g[3] in (20, 30, 40) for g in got)
+
+
+def test_diagnostics_about_1_hz_with_every_node_and_the_bridge(session, decoded):
+    diag = decoded["/diagnostics"]
+    times = [m[0] / 1e9 for m in diag]
+    # ~1 Hz plus one per node found/lost (3 boards come up at boot)
+    assert session.t_end_s - 1 <= len(diag) <= session.t_end_s + 1 + 3 + 1
+    assert max(b - a for a, b in zip(times, times[1:])) <= 1.0 + 0.02
+    last = diag[-1][3]
+    names = [s.name for s in last.status]
+    assert names == ["ammr/bridge", "ammr/wheel", "ammr/arm", "ammr/sensor"]
+    assert all(s.level == 0 for s in last.status), [(s.name, s.level, s.message) for s in last.status]
+    wheel = {kv.key: kv.value for kv in last.status[1].values}
+    assert wheel["state"] == "operational" and wheel["alive"] == "true" and wheel["e2e_crc_errors"] == "0"
+    assert 5 < int(wheel["heartbeats"]) <= session.state.nodes["wheel"].heartbeats
+    first = diag[0][3]
+    assert any(s.level == 3 for s in first.status)   # boards not heard yet: STALE
+
+
+# -- the encoders against mcap_ros2's reference encoder ------------------------------------------
+def _to_dict(obj):
+    slots = getattr(type(obj), "__slots__", None)
+    if slots and not isinstance(obj, (str, bytes)):
+        return {k: _to_dict(getattr(obj, k)) for k in slots}
+    if isinstance(obj, list):
+        return [_to_dict(x) for x in obj]
+    return obj
+
+
+def test_hand_written_cdr_is_byte_identical_to_mcap_ros2s_encoder(decoded):
+    from mcap_ros2.writer import Writer
+
+    picks = {topic: msgs[len(msgs) // 2] for topic, msgs in decoded.items()}
+    buf = io.BytesIO()
+    w = Writer(buf)
+    schemas = {name: w.register_msgdef(name, text) for name, text in SCHEMAS.items()}
+    for topic, (lt, _, _, d, _) in picks.items():
+        w.write_message(topic, schemas[TOPICS.get(topic, "can_msgs/msg/Frame")], _to_dict(d), log_time=lt)
+    w.finish()
+    buf.seek(0)
+    ref = {ch.topic: m.data for _, ch, m in make_reader(buf).iter_messages(log_time_order=False)}
+    for topic, (_, _, _, _, raw) in picks.items():
+        assert ref[topic] == raw, topic
+
+
+# -- the schemas -----------------------------------------------------------------------------
+def test_schema_texts_are_complete_ros2msg_concatenations():
+    for name in RECORDED_TYPES:
+        text = SCHEMAS[name]
+        blocks = text.split(SEPARATOR + "\n")
+        assert not blocks[0].startswith("MSG:")
+        dep_names = [b.splitlines()[0].removeprefix("MSG: ") for b in blocks[1:]]
+        assert all(b.startswith("MSG: ") for b in blocks[1:])
+        assert len(dep_names) == len(set(dep_names))
+
+        def closure(t, seen):
+            for d in dependencies(t):
+                if d not in seen:
+                    seen.add(d)
+                    closure(d, seen)
+            return seen
+
+        want = {f"{d.split('/')[0]}/{d.split('/')[2]}" for d in closure(name, set())}
+        assert set(dep_names) == want, name
+    assert "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec" in SCHEMAS["nav_msgs/msg/Odometry"]
+    with pytest.raises(KeyError, match="no ROS 2 definition"):
+        full_text("std_msgs/msg/Nope")
+
+
+def test_every_definition_parses_and_dose_rate_constants_match_the_dbc_value_tables():
+    from mcap_ros2._dynamic import generate_dynamic
+
+    for name in DEFINITIONS:
+        assert name in generate_dynamic(name, full_text(name))
+    from ammr.protocol.messages import DoseRange, DoseStatus
+
+    text = DEFINITIONS["ammr_msgs/msg/DoseRate"]
+    consts = dict(line.split()[1].split("=") for line in text.splitlines() if line.startswith("uint8 ") and "=" in line)
+    want = {f"RANGE_{e.name}": str(e.value) for e in DoseRange} | {f"STATUS_{e.name}": str(e.value) for e in DoseStatus}
+    assert consts == want
+
+
+def test_joint_names_ur_for_a_ur_arm_else_numbered(spec):
+    assert joint_names_for(spec) == UR_JOINT_NAMES
+    arm = spec.robot.arm
+    import dataclasses
+
+    other = dataclasses.replace(spec, robot=dataclasses.replace(spec.robot, arm=dataclasses.replace(arm, model="custom")))
+    assert joint_names_for(other) == tuple(f"joint_{i}" for i in range(1, 7))
+
+
+# -- the API contract ------------------------------------------------------------------------
+def test_bad_arguments_raise_input_errors_naming_them(tmp_path):
+    for kwargs, field in ((dict(t0_unix_ns=-1), "t0_unix_ns"), (dict(t0_unix_ns=1.5), "t0_unix_ns"),
+                          (dict(compression="gzip"), "compression"), (dict(joint_names=["a"]), "joint_names"),
+                          (dict(diagnostics_period_s=0), "diagnostics_period_s")):
+        with pytest.raises(InputError) as ei:
+            McapRecorder(io.BytesIO(), **kwargs)
+        assert ei.value.field == field
+    with pytest.raises(InputError, match="cannot write the log"):
+        McapRecorder(tmp_path / "no" / "such" / "dir.mcap")
+    rec = McapRecorder(io.BytesIO(), t0_unix_ns=0)
+    with pytest.raises(InputError, match="direction"):
+        rec.record_frame(0.0, Frame(0x100, b""), "sideways")
+    with pytest.raises(InputError, match="t_s"):
+        rec.record_frame(math.nan, Frame(0x100, b""))
+    with pytest.raises(InputError, match="before 1970"):
+        rec.record_frame(-1.0, Frame(0x100, b""))
+
+
+def test_finish_is_idempotent_closes_its_own_file_only_and_later_adds_raise_or_are_ignored(tmp_path):
+    buf = io.BytesIO()
+    rec = McapRecorder(buf, t0_unix_ns=0)
+    rec.finish()
+    rec.finish()
+    assert not buf.closed and buf.getvalue().endswith(b"\x89MCAP0\r\n")
+    with pytest.raises(InputError, match="finished"):
+        rec.record_frame(0.0, Frame(0x100, b""))
+    rec.tap("wheel", Frame(0x100, b""))   # a tap never raises
+    assert rec.error is None
+    with McapRecorder(tmp_path / "x.mcap", t0_unix_ns=0) as rec2:
+        pass
+    assert rec2.finished and rec2._stream.closed
+
+
+def test_a_failing_disk_stops_the_recording_not_the_bridge():
+    from ammr.hil_tests.rig import LockstepRig
+
+    class FailingStream(io.BytesIO):
+        def write(self, b):
+            if self.tell() > 4096:
+                raise OSError(28, "No space left on device")
+            return super().write(b)
+
+    rig = LockstepRig()
+    rec = McapRecorder(FailingStream(), rig.spec, t0_unix_ns=0, chunk_size=1024)
+    rec.attach(rig.core)
+    rig.on_frame_seen(lambda s: rec.tap(s.sender, s.frame))
+    rig.start()                           # would raise if the recorder's failure escaped
+    rig.run_for(0.5)
+    assert isinstance(rec.error, OSError)
+    assert rig.core.state().nodes["wheel"].alive
+    with pytest.raises(InputError, match="already attached"):
+        rec.attach(rig.core)
+
+
+def test_the_realtime_rig_reports_sniffed_frames_to_the_recorder(tmp_path):
+    from ammr.hil_tests.realtime_rig import RealtimeRig
+
+    rig = RealtimeRig.with_plant()
+    try:
+        rec = McapRecorder(tmp_path / "rt.mcap", rig.spec)
+        rec.attach(rig.core)
+        rig.on_frame_seen(lambda s: rec.tap(s.sender, s.frame))
+        rig.run_for(0.4)
+    finally:
+        rig.close()
+    rec.finish()
+    assert rec.error is None
+    # The sniffer cannot tell who sent a frame: the spec decides (the host's heartbeat is tx).
+    assert rec.counts["/can/can0/tx"] > 0 and rec.counts["/can/can0/rx"] > 0
+    with open(tmp_path / "rt.mcap", "rb") as f:
+        ids = Counter(i.decoded_message.id for i in make_reader(f, decoder_factories=[DecoderFactory()])
+                      .iter_decoded_messages(topics=["/can/can0/tx"]))
+    assert rig.spec.frame("Heartbeat_Host").frame_id in ids
