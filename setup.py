@@ -22,7 +22,7 @@ setup(
     package_dir=package_dir,
     package_data={
         "ammr.firmware_spec": ["*.dbc", "*.toml", "c/*.c", "c/*.h", "c/*.txt", "c/*.md"],
-        "ammr.plant_models": ["fmu_src/*", "data/*.toml"],
+        "ammr.plant_models": ["fmu_src/*", "data/*.toml", "data/scenarios/*.toml"],
     },
     include_package_data=True,
 )

@@ -10,7 +10,7 @@ import numpy as np
 from ammr.errors import ConfigError
 from ammr.firmware_spec._fields import Table
 
-__all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "DHRow", "ServoSpec", "ArmSpec",
+__all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "ThermalSpec", "DHRow", "ServoSpec", "ArmSpec",
            "ImuSpec", "DoseSensorSpec", "RobotSpec", "parse_robot"]
 
 WHEEL_NAMES = ("front_left", "front_right", "rear_right", "rear_left")
@@ -112,6 +112,14 @@ class ServoSpec:
     bandwidth_rad_s: float
     following_error_max_rad: float
     torque_per_current_nm_a: tuple[float, ...]
+    inertia_kg_m2: tuple[float, ...]
+    friction_nm: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ThermalSpec:
+    ambient_c: float
+    rise_c_per_a2: float
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,6 +172,7 @@ class RobotSpec:
     arm: ArmSpec
     imu: ImuSpec
     dose: DoseSensorSpec
+    thermal: ThermalSpec
     source: str
 
     @property
@@ -230,14 +239,19 @@ def parse_robot(data: dict, source: str) -> RobotSpec:
             raise a.error("position_min_rad", list(qmin), f"joint {j + 1}: min {lo} must be < max {hi}")
     s = a.table("servo")
     servo = ServoSpec(s.float("bandwidth_rad_s", positive=True), s.float("following_error_max_rad", positive=True),
-                      s.floats("torque_per_current_nm_a", n))
+                      s.floats("torque_per_current_nm_a", n), s.floats("inertia_kg_m2", n), s.floats("friction_nm", n))
+    for key, values in (("inertia_kg_m2", servo.inertia_kg_m2), ("friction_nm", servo.friction_nm)):
+        if min(values) < 0:
+            raise s.error(key, list(values), "must be >= 0 for every joint")
+    th = top.table("thermal")
+    thermal = ThermalSpec(th.float("ambient_c", min=-60.0, max=100.0), th.float("rise_c_per_a2", min=0.0))
     arm = ArmSpec(model=a.str("model", "custom"), dh=tuple(rows), position_min_rad=qmin, position_max_rad=qmax,
                   mount=_pose(a.table("mount", {})), tool=_pose(a.table("tool", {})), servo=servo)
 
     sensors = top.table("sensors")
     return RobotSpec(
         name=top.str("name", "robot"), base=base, encoder=encoder, drive=drive, battery=battery, arm=arm,
-        imu=_imu(sensors.table("imu")), dose=_dose(sensors.table("dose")), source=source,
+        imu=_imu(sensors.table("imu")), dose=_dose(sensors.table("dose")), thermal=thermal, source=source,
     )
 
 

@@ -91,10 +91,6 @@ __all__ = ["ArmBoard", "JointInterpolator"]
 
 S = NodeState
 
-# Board temperature: ambient plus a rise with the motor losses (I^2): a coarse figure for the
-# status frame, not a thermal model (the same form as the wheel board's).
-_AMBIENT_C = 25.0
-_RISE_C_PER_A2 = 0.05
 
 
 def _sat(x: float, lo: float, hi: float) -> float:
@@ -618,7 +614,8 @@ class ArmBoard(FirmwareNode):
         return out
 
     def temperature_c(self) -> float:
-        return _AMBIENT_C + _RISE_C_PER_A2 * sum(self.joints.current_a(j) ** 2 for j in range(self.n))
+        th = self.spec.robot.thermal   # robot.toml [thermal]: ambient plus a rise with I^2
+        return th.ambient_c + th.rise_c_per_a2 * sum(self.joints.current_a(j) ** 2 for j in range(self.n))
 
     def _status_msg(self, t_s: float) -> ArmStatus:
         return ArmStatus(self.arm_mode(), self.faults, self.applied_set_id, self.sync_rejects % 256,

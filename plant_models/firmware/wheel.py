@@ -179,6 +179,5 @@ class WheelBoard(FirmwareNode):
                            self.rx.e2e_crc_errors % 256, self.rx.e2e_seq_errors % 256)
 
     def temperature_c(self) -> float:
-        # Board temperature: ambient plus a rise proportional to the drive losses (I^2); a coarse
-        # figure for the status frame, not a thermal model.
-        return 25.0 + 0.05 * sum(c * c for c in self.world.wheels.current_a)
+        th = self.spec.robot.thermal   # robot.toml [thermal]: ambient plus a rise with I^2
+        return th.ambient_c + th.rise_c_per_a2 * sum(c * c for c in self.world.wheels.current_a)

@@ -31,8 +31,7 @@ Current (a simple, gravity-free torque model; documented, not identified on a ro
 ``qdd_cmd`` is the servo's commanded acceleration (equal to the actual one for a free joint; for a
 stalled joint it is the torque the drive pushes with, growing with the error). ``v_res`` is the
 velocity resolution the board measures with (the JointState signal's scale). ``J`` and ``F`` are
-not in the spec: the defaults below are UR5-like figures (link plus reflected rotor inertia with
-the arm stretched; harmonic-drive friction) and can be passed in.
+robot.toml ``[arm.servo] inertia_kg_m2`` / ``friction_nm`` (UR5-like figures) and can be passed in.
 
 Stall (fault injection): ``stalled[j] = True`` freezes joint ``j`` (``q`` constant, ``qd = 0``);
 the board sees its following error grow. ``stalled`` is one list for the component's life.
@@ -49,11 +48,7 @@ from collections.abc import Sequence
 from ammr.errors import InputError
 from ammr.firmware_spec.robot import ArmSpec
 
-__all__ = ["ArmJoints", "DEFAULT_INERTIA_KG_M2", "DEFAULT_FRICTION_NM"]
-
-# Model parameters the spec does not hold (see the module docstring): UR5-like.
-DEFAULT_INERTIA_KG_M2 = (4.0, 4.0, 1.5, 0.3, 0.3, 0.2)
-DEFAULT_FRICTION_NM = (8.0, 8.0, 6.0, 2.0, 2.0, 2.0)
+__all__ = ["ArmJoints"]
 # A joint whose error and velocity are below these is at rest and is snapped onto its reference
 # (numerical settling, 1000x below the 1e-6 rad resolution of the feedback).
 _SETTLED_RAD = 1e-9
@@ -85,8 +80,9 @@ class ArmJoints:
         if len(self.torque_per_current_nm_a) != n or min(self.torque_per_current_nm_a) <= 0:
             raise InputError(f"[arm.servo] torque_per_current_nm_a needs {n} positive values",
                              field="torque_per_current_nm_a", value=self.torque_per_current_nm_a)
-        self.inertia_kg_m2 = _floats("inertia_kg_m2", inertia_kg_m2, DEFAULT_INERTIA_KG_M2[:n], n)
-        self.friction_nm = _floats("friction_nm", friction_nm, DEFAULT_FRICTION_NM[:n], n)
+        # robot.toml [arm.servo] inertia_kg_m2, friction_nm (overridable here for experiments)
+        self.inertia_kg_m2 = _floats("inertia_kg_m2", inertia_kg_m2, arm.servo.inertia_kg_m2, n)
+        self.friction_nm = _floats("friction_nm", friction_nm, arm.servo.friction_nm, n)
         if not (velocity_resolution_rad_s > 0):
             raise InputError("velocity_resolution_rad_s must be > 0", field="velocity_resolution_rad_s",
                              value=velocity_resolution_rad_s)
