@@ -42,7 +42,10 @@ Threading model
   CPython's default is 5 ms) so a busy Python thread gives the GIL back to the loop within a
   fraction of a WheelCommand period; the runner spins for ``spin_s`` before each wakeup.
   ``rt_priority`` puts the loop thread in ``SCHED_FIFO`` (Linux, needs CAP_SYS_NICE or an
-  rtprio limit). ``bench/bridge.py`` measures what each buys.
+  rtprio limit). ``gc_freeze`` (default on): at start, ``gc.freeze()`` moves the objects that
+  exist then (spec, codecs, modules) out of the cyclic collector's reach; a full collection of
+  that heap holds the GIL ~10-20 ms, which every thread, the loop included, would wait out.
+  ``bench/bridge.py`` measures what each buys.
 
 Transports and failures: any python-can bus (:mod:`ammr.bridge.transports`: socketcan,
 virtual, remote, slcan through pyserial, ...). A bus that fails (``recv``/``send`` raising, an
@@ -60,6 +63,7 @@ then sends ModeRequest disable and waits for it to go out, and only then stops t
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import os
@@ -324,7 +328,7 @@ class Bridge:
     :meth:`from_config` resolves interface/channel/bitrate the way ``can.Bus()`` does.
 
     Tuning (defaults measured by ``bench/bridge.py``): ``switch_interval_s``, ``spin_s``,
-    ``rt_priority`` (see the module docstring); ``backoff_s`` (reopen backoff, initial and max);
+    ``rt_priority``, ``gc_freeze`` (see the module docstring); ``backoff_s`` (reopen backoff, initial and max);
     ``state_max_age_s``; ``fanout_max``; ``stop_timeout_s`` (upper bound of the controlled stop);
     ``call_timeout_s`` (an API call that has not run by then raises).
 
@@ -338,7 +342,7 @@ class Bridge:
                  rt_priority: int | None = None, backoff_s: tuple[float, float] = (0.1, 2.0),
                  recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
                  stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",
-                 filters: Sequence[Any] = ()) -> None:
+                 filters: Sequence[Any] = (), gc_freeze: bool = True) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
@@ -364,6 +368,7 @@ class Bridge:
                                      backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
                                      sender_of=lambda i: sender_of.get(i, ""))
         self.name = name
+        self.gc_freeze = bool(gc_freeze)
         self.switch_interval_s = switch_interval_s
         self.rt_priority = rt_priority
         self._rt_status = "off"
@@ -379,6 +384,7 @@ class Bridge:
         self._lifecycle = threading.Lock()
         self._started = False
         self._stopped = False
+        self._froze = False
         self._report: ShutdownReport | None = None
         self._stop_requested = threading.Event()
         self._ground: Any = None            # (link, pump, transport)
@@ -492,6 +498,14 @@ class Bridge:
             if self._started:
                 raise InputError("a Bridge runs once; make a new one", field="bridge", value=self.name)
             self._started = True
+            if self.gc_freeze:
+                # Everything allocated so far (spec, codecs, kinematics, modules) is long-lived:
+                # move it out of the collector's reach, so a full collection -- which holds the
+                # GIL for its whole duration, ~10-20 ms with this heap -- scans only what came after.
+                # (gc.unfreeze() at stop hands it back.)
+                gc.collect()
+                gc.freeze()
+                self._froze = True
             self._fanout.start(self.name)
             try:
                 self.runner.start()
@@ -499,6 +513,9 @@ class Bridge:
                 self._fanout.stop()
                 self._close_ground()
                 self._stopped = True
+                if self._froze:
+                    gc.unfreeze()
+                    self._froze = False
                 raise
             if self.rt_priority is not None:
                 self._rt_status = self.runner.call(self._set_rt_priority)
@@ -602,6 +619,9 @@ class Bridge:
             self.runner.stop()
             self._fanout.stop()
             self._stopped = True
+            if self._froze:
+                gc.unfreeze()
+                self._froze = False
             self._report = ShutdownReport(report.zero_wheel_command_sent, report.base_was_active, report.zero_at_s,
                                           report.disable_sent, report.arm_held, time.monotonic() - t_start,
                                           report.detail)
