@@ -56,7 +56,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Self
 
 from mcap.writer import CompressionType, Writer
 
@@ -68,8 +68,15 @@ from ammr.protocol.frame import Frame
 from ammr.bridge.ros2_schemas import SCHEMAS
 from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, JointStates, NodeHealth, SafetyFlag
 
-__all__ = ["McapRecorder", "TOPICS", "UR_JOINT_NAMES", "can_topic", "joint_names_for", "METADATA_NAME",
-           "EVENT_LOGGER"]
+__all__ = [
+    "EVENT_LOGGER",
+    "METADATA_NAME",
+    "TOPICS",
+    "UR_JOINT_NAMES",
+    "McapRecorder",
+    "can_topic",
+    "joint_names_for",
+]
 
 #: Decoded topics and their types.
 TOPICS: dict[str, str] = {
@@ -226,7 +233,7 @@ class McapRecorder:
         if isinstance(path_or_stream, (str, os.PathLike)):
             self.path = Path(path_or_stream)
             try:
-                self._stream: IO[bytes] = open(self.path, "wb")
+                self._stream: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 - closed by finish()
             except OSError as exc:
                 raise InputError(f"cannot write the log {str(self.path)!r}: {exc.strerror}", field="path",
                                  value=str(self.path)) from None
@@ -432,7 +439,7 @@ class McapRecorder:
         self._write("/diagnostics", ns, c.bytes())
 
     # -- the bridge -----------------------------------------------------------------------------
-    def attach(self, core: Any) -> "McapRecorder":
+    def attach(self, core: Any) -> McapRecorder:
         """Subscribe to ``core``'s topics (a :class:`~ammr.bridge.core.BridgeCore`, not a
         thread proxy: the callbacks call ``core.state()`` for ``/diagnostics``, on the thread that
         drives the core). Diagnostics go out at the first sample (odometry, joints, IMU, dose),
@@ -491,7 +498,7 @@ class McapRecorder:
                 elif isinstance(self._stream, io.BufferedWriter):
                     self._stream.flush()
 
-    def __enter__(self) -> "McapRecorder":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

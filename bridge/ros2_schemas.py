@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import re
 
-__all__ = ["DEFINITIONS", "SCHEMAS", "RECORDED_TYPES", "SEPARATOR", "full_text", "dependencies"]
+__all__ = ["DEFINITIONS", "RECORDED_TYPES", "SCHEMAS", "SEPARATOR", "dependencies", "full_text"]
 
 SEPARATOR = "=" * 80
 

@@ -5,6 +5,7 @@ encoders against mcap_ros2's reference encoder, and the recorder's API contract.
 from __future__ import annotations
 
 import io
+import itertools
 import math
 from collections import Counter
 
@@ -179,7 +180,7 @@ def test_diagnostics_about_1_hz_with_every_node_and_the_bridge(session, decoded)
     times = [m[0] / 1e9 for m in diag]
     # ~1 Hz plus one per node found/lost (3 boards come up at boot)
     assert session.t_end_s - 1 <= len(diag) <= session.t_end_s + 1 + 3 + 1
-    assert max(b - a for a, b in zip(times, times[1:])) <= 1.0 + 0.02
+    assert max(b - a for a, b in itertools.pairwise(times)) <= 1.0 + 0.02
     last = diag[-1][3]
     names = [s.name for s in last.status]
     assert names == ["ammr/bridge", "ammr/wheel", "ammr/arm", "ammr/sensor"]
@@ -265,9 +266,9 @@ def test_joint_names_ur_for_a_ur_arm_else_numbered(spec):
 
 # -- the API contract ------------------------------------------------------------------------
 def test_bad_arguments_raise_input_errors_naming_them(tmp_path):
-    for kwargs, field in ((dict(t0_unix_ns=-1), "t0_unix_ns"), (dict(t0_unix_ns=1.5), "t0_unix_ns"),
-                          (dict(compression="gzip"), "compression"), (dict(joint_names=["a"]), "joint_names"),
-                          (dict(diagnostics_period_s=0), "diagnostics_period_s")):
+    for kwargs, field in (({"t0_unix_ns": -1}, "t0_unix_ns"), ({"t0_unix_ns": 1.5}, "t0_unix_ns"),
+                          ({"compression": "gzip"}, "compression"), ({"joint_names": ["a"]}, "joint_names"),
+                          ({"diagnostics_period_s": 0}, "diagnostics_period_s")):
         with pytest.raises(InputError) as ei:
             McapRecorder(io.BytesIO(), **kwargs)
         assert ei.value.field == field

@@ -26,7 +26,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 from ammr.errors import InputError
 
@@ -125,7 +125,7 @@ class LogFile:
             raise InputError(f"{self.path}: no such file", field="FILE", value=str(self.path))
         if self.path.is_dir():
             raise InputError(f"{self.path}: is a directory, not an MCAP file", field="FILE", value=str(self.path))
-        self._f = open(self.path, "rb")
+        self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close() / __exit__
         try:
             magic = self._f.read(len(MCAP_MAGIC))
             if magic != MCAP_MAGIC:
@@ -159,7 +159,7 @@ class LogFile:
     def close(self) -> None:
         self._f.close()
 
-    def __enter__(self) -> "LogFile":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -198,7 +198,7 @@ class LogFile:
             for rec in StreamReader(self._f).records:
                 if isinstance(rec, Metadata):
                     out[rec.name] = dict(rec.metadata)
-        except Exception:  # noqa: BLE001 - the unfinished end of the file
+        except Exception:  # noqa: BLE001, S110 - the unfinished end of the file: keep what was read
             pass
         return out
 
@@ -300,7 +300,7 @@ def _load_spec(args: argparse.Namespace):
 # =============================================================================================
 # info
 def _iso(ns: int) -> str:
-    dt = datetime.datetime.fromtimestamp(ns // 1_000_000_000, tz=datetime.timezone.utc)
+    dt = datetime.datetime.fromtimestamp(ns // 1_000_000_000, tz=datetime.UTC)
     return dt.strftime("%Y-%m-%dT%H:%M:%S") + f".{ns % 1_000_000_000:09d}Z"
 
 
@@ -455,6 +455,7 @@ class ReplayResult:
     max_position_error_m: float = 0.0
     max_yaw_error_rad: float = 0.0
     unmatched: int = 0                    # replayed samples without a recorded one (or the reverse)
+    outside: int = 0                      # replayed samples before the first / after the last recorded one
     rx: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
     joints: int = 0
@@ -514,11 +515,16 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
                                           2.0 * math.atan2(q.z, q.w) if (q.z or q.w) else 0.0)
         res.recorded = len(recorded)
         t0 = log.t0_ns if log.t0_ns is not None else 0
+        lo, hi = (min(recorded), max(recorded)) if recorded else (0, -1)
         for t, x, y, yaw, *_ in res.odometry:
             key = t0 + round(t * 1e9)
             rec = recorded.get(key)
             if rec is None:
-                res.unmatched += 1
+                # An unfinished log can end between a frame and the /odom it produced.
+                if key < lo or key > hi:
+                    res.outside += 1
+                else:
+                    res.unmatched += 1
                 continue
             res.compared += 1
             res.max_position_error_m = max(res.max_position_error_m, math.hypot(x - rec[0], y - rec[1]))
@@ -531,8 +537,8 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
 def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
     lines = [f"ammr log replay — {log.path}",
              f"  fed {res.frames} rx frames to a fresh bridge (odometry method {res.method})",
-             f"  bridge output: {len(res.odometry)} odometry samples, {res.joints} joint states, {res.imu} IMU "
-             f"samples, {res.dose} dose readings, {len(res.events)} events"]
+             (f"  bridge output: {len(res.odometry)} odometry samples, {res.joints} joint states, {res.imu} IMU "
+              f"samples, {res.dose} dose readings, {len(res.events)} events")]
     rejects = {k: v for k, v in res.rx.items() if k not in ("frames",) and v}
     lines.append("  rejects: " + (", ".join(f"{k} {v}" for k, v in rejects.items()) or "none"))
     if res.final_pose is not None:
@@ -543,6 +549,8 @@ def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
         lines.append(f"  vs recorded /odom: {res.compared} of {res.recorded} samples compared, max position "
                      f"difference {res.max_position_error_m:.3e} m, max yaw difference {res.max_yaw_error_rad:.3e} "
                      f"rad, {res.unmatched} unmatched -> {'MATCH' if ok else 'DIFFERENT'} (tolerance {tolerance:g} m)")
+        if res.outside:
+            lines.append(f"  ({res.outside} replayed samples fall outside the span of the recorded /odom)")
     else:
         lines.append("  no recorded /odom to compare with")
     return "\n".join(lines)
@@ -601,7 +609,7 @@ def write_csv(out: Path, path: list, dose: list, source: Path) -> None:
 
 
 def write_png(out: Path, path: list, dose: list, source: Path) -> None:
-    from matplotlib.figure import Figure   # no pyplot: no GUI backend, no global state
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend, no global state
 
     fig = Figure(figsize=(12, 5.5), layout="constrained")
     ax, ax2 = fig.subplots(1, 2, width_ratios=[1.2, 1])
