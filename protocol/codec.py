@@ -91,9 +91,9 @@ def _table_scaled(s: SignalSpec) -> bool:
 
 
 def _needs_mask(s: SignalSpec) -> bool:
-    """Whether a raw value of ``s`` must be masked to its bits before it is shifted into place."""
-    lo, hi = _raw_bounds(s)
-    return s.signed or lo < 0 or hi > s.raw_max
+    """Whether a raw value of ``s`` must be masked to its bits before it is shifted into place:
+    only negative ones (the compiler refuses ranges the bits cannot hold)."""
+    return s.signed or _raw_bounds(s)[0] < 0
 
 
 # Builder classes: plain slotted twins of the frozen message classes (see the module docstring).
@@ -159,6 +159,12 @@ class _FrameCompiler:
                 raise SpecError(f"{self.where}: signal {s.name} lies outside the {frame.dlc}-byte payload")
             if s.scale == 0:
                 raise SpecError(f"{self.where}: signal {s.name} has scale 0")
+            if math.isnan(s.minimum) or math.isnan(s.maximum) or s.minimum > s.maximum:
+                raise SpecError(f"{self.where}: signal {s.name} needs a range [min|max]")
+            lo, hi = _raw_bounds(s)
+            if lo < s.raw_min or hi > s.raw_max:  # else encoding could wrap a value: never compile that
+                raise SpecError(f"{self.where}: signal {s.name} range [{s.minimum:g}, {s.maximum:g}] needs raw "
+                                f"values {lo}..{hi}, its {s.length} bits hold {s.raw_min}..{s.raw_max}")
         if self.e2e:
             names = {s.name: s for s in sigs}
             crc, ctr = names.get("crc"), names.get("counter")
