@@ -36,8 +36,9 @@ Threading model
   callbacks, never the loop (the queue is bounded: beyond ``fanout_max`` values waiting, new
   ones are dropped and counted). Values are immutable. The fan-out thread also watches the
   buses: a bus going down or coming back is an ``event`` (``bus_down`` / ``bus_up``).
-- **Ground link** (:meth:`add_ground_link`): the MAVLink pump waits for datagrams in a thread
-  of its own; each step (parse, commands, telemetry) runs on the loop thread through ``call``.
+- **Ground link** (:meth:`add_ground_link`): the MAVLink link and its pump live in a thread of
+  their own (datagrams, parsing, telemetry encoding); the link reaches the core through the
+  thread-safe API and reads the state snapshots, so none of its work runs on the loop thread.
 - **GIL**: while the bridge runs, ``sys.setswitchinterval(switch_interval_s)`` (default 0.2 ms;
   CPython's default is 5 ms) so a busy Python thread gives the GIL back to the loop within a
   fraction of a WheelCommand period; the runner spins for ``spin_s`` before each wakeup.
@@ -289,27 +290,84 @@ class _FanOut:
             current = runner.buses
         except Exception:  # noqa: BLE001 - pragma: no cover
             return
-        seen = self._bus_seen
+        seen = self._bus_seen      # channel -> (bus object last seen, had one before)
         for ch, bus in current.items():
-            before = seen.get(ch, "unset")
-            if before == "unset":
-                seen[ch] = bus
-                continue
+            before, had = seen.get(ch, (None, False))
             if bus is before:
                 continue
-            seen[ch] = bus
-            if not runner.running:
-                continue
+            seen[ch] = (bus, had or bus is not None)
+            if not runner.running or not had:
+                continue           # the first open is not news
             st = runner.stats.buses.get(ch)
-            if bus is None:
-                ev = BridgeEvent(runner.t_s, "bus_down", f"{ch}: {st.last_error if st else ''}".rstrip(": "))
-            else:
-                ev = BridgeEvent(runner.t_s, "bus_up", f"{ch}: {st.info if st else ''} (reopen "
-                                                       f"{st.reopens if st else '?'})")
-            b._bus_events.append(ev)
-            log.warning("bridge %s: %s", ev.kind.replace("_", " "), ev.detail) if bus is None else \
-                log.info("bridge %s: %s", ev.kind.replace("_", " "), ev.detail)
-            self._deliver("event", ev)
+            t = runner.t_s
+            evs = []
+            if before is not None:     # down (and maybe already back up, between two looks)
+                evs.append(BridgeEvent(t, "bus_down", f"{ch}: {st.last_error if st else ''}".rstrip(": ")))
+            if bus is not None:
+                evs.append(BridgeEvent(t, "bus_up", f"{ch}: {st.info if st else ''} (reopen "
+                                                    f"{st.reopens if st else '?'})"))
+            for ev in evs:
+                b._bus_events.append(ev)
+                (log.warning if ev.kind == "bus_down" else log.info)("bridge %s: %s", ev.kind.replace("_", " "),
+                                                                     ev.detail)
+                self._deliver("event", ev)
+
+
+# =============================================================================================
+# The core as the ground link sees it, from the link's own thread
+
+class _LinkCore:
+    """The part of the BridgeCore API the MAVLink :class:`GroundLink` uses, made safe to call
+    from the link's thread: commands go through the Bridge's thread-safe API (the ``t_s`` the
+    link passes is replaced by the runner's clock where the call runs), ``state()`` is the
+    Bridge's snapshot, and ``event`` callbacks are queued by the fan-out and run in the link's
+    thread (:meth:`deliver`) -- so the link itself is only ever touched by one thread, as its
+    contract says, and its telemetry encoding never runs on the loop thread."""
+
+    def __init__(self, bridge: "Bridge") -> None:
+        self._b = bridge
+        self.spec = bridge.spec
+        self._cbs: dict[str, list[Callable[[Any], None]]] = {}
+        self._pending: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+
+    def subscribe(self, topic: str, callback: Callable[[Any], None]) -> None:
+        if topic not in self._cbs:
+            self._cbs[topic] = []
+            self._b.subscribe(topic, lambda v, topic=topic: self._pending.put((topic, v)))
+        self._cbs[topic].append(callback)
+
+    def deliver(self) -> None:
+        while True:
+            try:
+                topic, v = self._pending.get_nowait()
+            except queue.Empty:
+                return
+            for cb in self._cbs.get(topic, ()):
+                cb(v)
+
+    def state(self) -> BridgeState:
+        return self._b.state()
+
+    def set_twist(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float, *, t_s: float, frame: str = "base_link") -> None:
+        self._b.set_twist(vx_m_s, vy_m_s, wz_rad_s, frame=frame)
+
+    def stop(self, *, t_s: float) -> None:
+        self._b.stop_base()
+
+    def enable(self, *, t_s: float) -> None:
+        self._b.enable()
+
+    def disable(self, *, t_s: float) -> None:
+        self._b.disable()
+
+    def estop(self, *, t_s: float, source: EstopSource = EstopSource.HOST_API, why: str = "") -> None:
+        self._b.estop(source=source, why=why)
+
+    def clear_estop(self, *, t_s: float) -> None:
+        self._b.clear_estop()
+
+    def set_external_flag(self, flag: SafetyFlag, on: bool, *, t_s: float, why: str = "") -> None:
+        self._b.call(lambda core, t: core.set_external_flag(flag, on, t_s=t, why=why))
 
 
 # =============================================================================================
@@ -364,9 +422,12 @@ class Bridge:
         self.bus_configs: dict[str, BusConfig] = {}
         sources = self._sources(buses)
         sender_of = {f.frame_id: f.sender for f in spec.frames.values()}
+        # wake_window: the lateness statistics sort this many samples on each stats() call, in C,
+        # holding the GIL -- 20,000 (the runner's default) cost ~3 ms, a live status line's worth
+        # of delay for the loop; 2,048 (~9 s of wakeups) cost ~0.2 ms.
         self.runner = RealtimeRunner([self._port], sources, switch_interval_s=switch_interval_s, spin_s=spin_s,
                                      backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
-                                     sender_of=lambda i: sender_of.get(i, ""))
+                                     sender_of=lambda i: sender_of.get(i, ""), wake_window=2048)
         self.name = name
         self.gc_freeze = bool(gc_freeze)
         self.switch_interval_s = switch_interval_s
@@ -464,13 +525,14 @@ class Bridge:
 
             cfg = replace(cfg, signing_key=load_signing_key(key_file))
         transport = open_transport(address)
+        proxy = _LinkCore(self)
         try:
-            link = GroundLink(self.core, cfg, t0_s=0.0,
+            link = GroundLink(proxy, cfg, t0_s=0.0,
                               unix_time_s=time.time() if cfg.signing_key is not None else None)
         except BaseException:
             transport.close()
             raise
-        self._ground = (link, MavlinkPump(link, transport), transport)
+        self._ground = (link, MavlinkPump(link, transport), transport, proxy)
         return link
 
     @property
@@ -537,22 +599,27 @@ class Bridge:
         return f"SCHED_FIFO {prio}"
 
     def _ground_loop(self) -> None:
-        link, pump, transport = self._ground
+        # The link lives in this thread (parse, commands, telemetry encoding); the core is reached
+        # through _LinkCore. A command refused because the bridge is stopping is the link's
+        # business (it NACKs); anything else that escapes is logged and the link restarts.
+        link, pump, transport, proxy = self._ground
         runner = self.runner
 
-        def call(fn: Callable[[], float]) -> float:
-            try:
-                return runner.call(fn, timeout_s=self.call_timeout_s)
-            except InputError:
-                if not runner.running:
-                    self._ground_stop.set()
-                    return math.inf
-                raise
+        def step(fn: Callable[[], float]) -> float:
+            if not runner.running:
+                self._ground_stop.set()
+                return math.inf
+            proxy.deliver()
+            return fn()
 
-        try:
-            pump.run(lambda: runner.t_s, self._ground_stop, call=call)
-        except Exception:  # noqa: BLE001 - the link is not worth the robot: logged, the bridge carries on
-            log.exception("bridge: the MAVLink pump stopped")
+        while not self._ground_stop.is_set():
+            try:
+                pump.run(lambda: runner.t_s, self._ground_stop, call=step)
+            except Exception:  # noqa: BLE001 - the link is not worth the robot: logged, the bridge carries on
+                if self._ground_stop.is_set() or not runner.running:
+                    break
+                log.exception("bridge: the MAVLink pump failed; restarting it")
+                self._ground_stop.wait(0.5)
 
     def _close_ground(self) -> None:
         self._ground_stop.set()
@@ -790,13 +857,7 @@ class Bridge:
         last = self._port.last_wheel
         wheel = _payload_values(self.spec.frame("WheelCommand"), last[1]) if last is not None else None
         link = self._ground[0] if self._ground is not None else None
-        counters = None
-        if link is not None:
-            try:
-                counters = runner.call(link.counters, timeout_s=self.call_timeout_s) if runner.running \
-                    else link.counters()
-            except InputError:
-                counters = link.counters()
+        counters = link.counters() if link is not None else None   # a frozen snapshot of its counter dict
         err = runner.error
         return BridgeStatus(
             t_s=rs.t_s, running=rs.running, state=st, buses=rs.buses, rx_frames=rs.rx_frames, tx_frames=rs.tx_frames,

@@ -440,50 +440,93 @@ def test_rt_priority_is_applied_or_reported():
             assert status.startswith("not set:")
 
 
-def test_ground_link_over_udp_loopback():
-    """The MAVLink link attached to the bridge: a pymavlink client on 127.0.0.1 hears the
-    robot's HEARTBEAT and arms it (enable, ACKed)."""
-    pytest.importorskip("ammr.bridge.mavlink_io")
-    from pymavlink.dialects.v20 import common as M
+class Gcs:
+    """A pymavlink ground station on 127.0.0.1 (a plain UDP socket, parse in this thread)."""
 
+    def __init__(self, port: int, link) -> None:
+        import socket
+
+        from pymavlink.dialects.v20 import common as M
+
+        self.M = M
+        self.port = port
+        self.link = link
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.settimeout(0.02)
+        self.mav = M.MAVLink(None, srcSystem=link.config.gcs_sysid, srcComponent=190)
+        self.mav.robust_parsing = True
+        self.got: list = []
+
+    def send(self, msg) -> None:
+        self.sock.sendto(msg.pack(self.mav), ("127.0.0.1", self.port))
+
+    def heartbeat(self) -> None:
+        M = self.M
+        self.send(self.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0))
+
+    def pump(self, seconds: float) -> None:
+        import socket
+
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            try:
+                data = self.sock.recv(65535)
+            except socket.timeout:
+                continue
+            self.got.extend(self.mav.parse_buffer(data) or [])
+
+    def of(self, kind: str) -> list:
+        return [m for m in self.got if m.get_type() == kind]
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_ground_link_over_udp_loopback_arms_drives_and_fails_safe():
+    """The MAVLink link attached to the bridge, running in its own thread: a pymavlink client on
+    127.0.0.1 hears the robot, arms it (ACKed), drives it with MANUAL_CONTROL (odometry in the
+    telemetry moves), then goes silent: the failsafe stops the base and flags GCS_LOST."""
+    pytest.importorskip("ammr.bridge.mavlink_io")
     ch = unique_channel("mav")
     with Plant(ch):
         bridge = Bridge(BusConfig("virtual", ch))
         link = bridge.add_ground_link("udpin:127.0.0.1:0")
-        port = bridge.ground_transport.local_address[1]
-        import socket
-
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        sock.settimeout(0.1)
-        gcs = M.MAVLink(None, srcSystem=link.config.gcs_sysid, srcComponent=190)
-        gcs.robust_parsing = True
+        gcs = Gcs(bridge.ground_transport.local_address[1], link)
+        M = gcs.M
+        cfg = link.config
         try:
             with bridge:
-                start = time.monotonic()
-                got: list = []
-                acked = enabled = False
-                while time.monotonic() - start < 6.0 and not (acked and enabled):
-                    sock.sendto(gcs.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(gcs),
-                                ("127.0.0.1", port))
-                    if any(m.get_type() == "HEARTBEAT" for m in got) and \
-                            all(n.alive for n in bridge.state().nodes.values()):
-                        sock.sendto(gcs.command_long_encode(link.config.sysid, link.config.compid,
-                                                             M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0,
-                                                             0).pack(gcs), ("127.0.0.1", port))
-                    t_rx = time.monotonic() + 0.2
-                    while time.monotonic() < t_rx:
-                        try:
-                            data = sock.recv(65535)
-                        except socket.timeout:
-                            continue
-                        for m in gcs.parse_buffer(data) or []:
-                            got.append(m)
-                            if m.get_type() == "COMMAND_ACK" and m.command == M.MAV_CMD_COMPONENT_ARM_DISARM:
-                                acked = m.result == M.MAV_RESULT_ACCEPTED
-                    enabled = bridge.state().enabled
+                assert wait_for(lambda: all(n.alive for n in bridge.state().nodes.values()), 5.0)
+                deadline = time.monotonic() + 6.0
+                while not bridge.state().enabled and time.monotonic() < deadline:
+                    gcs.heartbeat()
+                    gcs.send(gcs.mav.command_long_encode(cfg.sysid, cfg.compid, M.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                         1, 0, 0, 0, 0, 0, 0))
+                    gcs.pump(0.2)
+                assert bridge.state().enabled
+                acks = [m for m in gcs.of("COMMAND_ACK") if m.command == M.MAV_CMD_COMPONENT_ARM_DISARM]
+                assert acks and acks[-1].result == M.MAV_RESULT_ACCEPTED
+                assert wait_for(lambda: bridge.state().nodes["wheel"].state == NodeState.OPERATIONAL, 3.0)
+                t_end = time.monotonic() + 1.2
+                next_hb = 0.0
+                while time.monotonic() < t_end:          # joystick forward at 20 Hz, heartbeat at 1 Hz
+                    if time.monotonic() >= next_hb:
+                        gcs.heartbeat()
+                        next_hb = time.monotonic() + 1.0
+                    gcs.send(gcs.mav.manual_control_encode(cfg.sysid, 400, 0, 500, 0, 0))
+                    gcs.pump(0.05)
+                st = bridge.state()
+                assert st.base.twist_requested[0] > 0.3 and st.odometry.pose.x_m > 0.05
+                odo = [m for m in gcs.of("ODOMETRY")]
+                assert odo and max(m.x for m in odo) > 0.02            # the telemetry shows it moving
+                # The ground station goes silent: after gcs_timeout_s the base stops, flagged.
+                t_silent = time.monotonic()
+                assert wait_for(lambda: bridge.state().flags & SafetyFlag.GCS_LOST, cfg.gcs_timeout_s + 3.0)
+                assert time.monotonic() - t_silent >= cfg.gcs_timeout_s - 0.6
+                assert wait_for(lambda: bridge.state().base.twist_commanded == (0.0, 0.0, 0.0), 3.0)
                 status = bridge.status()
         finally:
-            sock.close()
-    assert any(m.get_type() == "HEARTBEAT" and m.type == M.MAV_TYPE_GROUND_ROVER for m in got)
-    assert acked and enabled
+            gcs.close()
+    assert any(m.type == M.MAV_TYPE_GROUND_ROVER for m in gcs.of("HEARTBEAT"))
     assert status.ground_link is not None and status.ground_link.commands_accepted >= 1
+    assert status.ground_link.setpoints_accepted >= 10 and status.ground_link.gcs_lost == 1
