@@ -14,9 +14,9 @@ other byte zero and no init/xorout. :class:`FastE2ECrc` tabulates ``c_p`` per by
 (``byte(p)``, 256 entries) and per little-endian byte pair (``pair(p)``: bytes ``p`` and
 ``p+1``, 65536 entries), so the codec XORs one table entry per struct field of the frame, indexed
 by the field's raw value, instead of running nine table steps over re-extracted bytes. Because
-the tables are Python lists, a *signed* field's raw value indexes them directly: ``T[-1]`` is
+the tables are Python sequences, a *signed* field's raw value indexes them directly: ``T[-1]`` is
 ``T[len(T) - 1]``, the entry of the same bit pattern read unsigned. Both forms are tested against
-each other and against hand-computed values.
+each other and against published and hand-computed values (``tests/test_crc.py``).
 """
 
 from __future__ import annotations

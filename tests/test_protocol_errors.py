@@ -288,3 +288,16 @@ def test_messages_used_here_are_the_generated_ones() -> None:
     # A guard for this module's fixtures: if the DBC changes, these names must still exist.
     for cls in (ArmMode, EStop, EstopSource, JointState, ModeRequest, RequestedMode, TargetNode):
         assert cls.__module__ == "ammr.protocol.messages"
+
+
+def test_no_codec_from_a_spec_whose_ranges_the_bits_cannot_hold(tmp_path) -> None:
+    """With such a range an in-range value would wrap on the wire; the codec refuses to exist."""
+    from ammr.errors import SpecError
+    from ammr.firmware_spec import load_spec
+    from test_spec import BROKEN, apply_edits
+
+    dbc, behaviour = apply_edits(tmp_path, [case for case in BROKEN if "range" in case[2]])
+    spec = load_spec(dbc, behaviour, check=False)
+    with pytest.raises(SpecError, match=r"WheelSpeeds \(0x320\): signal speed_fl_rad_s range \[-40, 40\] needs raw "
+                                        r"values -40000..40000, its 16 bits hold -32768..32767"):
+        Codec(spec)
