@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import enum
 
+from ammr.errors import ConfigError
+
 __all__ = ["E2EStatus", "ACCEPTED", "E2EChecker"]
 
 
@@ -77,10 +79,12 @@ class E2EChecker:
                  "timeouts", "_timed_out", "_expect", "_next")
 
     def __init__(self, *, modulus: int = 16, max_delta: int = 2, sync_frames: int = 1, timeout_s: float = 0.0) -> None:
-        if modulus < 2 or not 1 <= max_delta < modulus or sync_frames < 0 or not timeout_s >= 0:
-            raise ValueError(f"E2EChecker(modulus={modulus}, max_delta={max_delta}, sync_frames={sync_frames}, "
-                             f"timeout_s={timeout_s}): needs modulus >= 2, 1 <= max_delta < modulus, "
-                             "sync_frames >= 0, timeout_s >= 0")
+        for name, value, ok, need in (("modulus", modulus, modulus >= 2, ">= 2"),
+                                      ("max_delta", max_delta, 1 <= max_delta < modulus, f"in 1..{modulus - 1}"),
+                                      ("sync_frames", sync_frames, sync_frames >= 0, ">= 0"),
+                                      ("timeout_s", timeout_s, timeout_s >= 0, ">= 0 (0: no timeout)")):
+            if not ok:
+                raise ConfigError(f"E2EChecker: {name} = {value!r} must be {need}", field=name, value=value)
         self.modulus = modulus
         self.max_delta = max_delta
         self.sync_frames = sync_frames

@@ -152,10 +152,15 @@ def test_reset_starts_a_new_sequence() -> None:
 
 
 def test_bad_settings_are_rejected() -> None:
+    from ammr.errors import ConfigError
+
     for kw in ({"modulus": 1}, {"max_delta": 0}, {"max_delta": 16}, {"sync_frames": -1}, {"timeout_s": -1.0},
                {"timeout_s": math.nan}):
-        with pytest.raises(ValueError):
+        with pytest.raises(ConfigError) as ei:
             E2EChecker(**kw)
+        (name, value), = kw.items()
+        assert ei.value.field == name and f"{name} = {value!r}" in str(ei.value)
+        assert isinstance(ei.value, ValueError)
 
 
 def test_status_accepted_property() -> None:
