@@ -1,10 +1,11 @@
 """Protocol codec throughput against cantools, on the same mixed frame stream, in the same run.
 
-    python bench/protocol.py [--seconds 16] [--repeats 15]
+    python bench/protocol.py [--seconds 16] [--repeats 30] [--clock wall|cpu]
 
 The stream is every periodic frame of the spec at its nominal rate (2197 frames/s of bus time;
 16 s of traffic by default, so every E2E alive counter wraps cleanly and replays stay in
-sequence), with random in-range values. Measured, each as the best of N passes over the stream:
+sequence), with random in-range values. Measured, each as the best of N passes over the stream
+(interleaved in rounds):
 
 - decode: ``Codec.decode(id, data, t_s)`` -> typed, scaled message with DLC, CRC-8, alive
   counter (E2E checker, receive timeout) and enum checks, vs cantools
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import sys
+from collections import Counter
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -35,7 +37,7 @@ TARGETS = {"decode": (1.5e6, 3.0), "encode": (1.0e6, 6.0)}
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=16.0, help="seconds of bus traffic in the stream (default 16)")
-    ap.add_argument("--repeats", type=int, default=15, help="passes per measurement; the best is kept (default 15)")
+    ap.add_argument("--repeats", type=int, default=30, help="passes per measurement; the best is kept (default 30)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--clock", choices=("wall", "cpu"), default="wall",
                     help="wall: perf_counter (default); cpu: this process's CPU time (ignores time descheduled)")
@@ -64,12 +66,21 @@ def main(argv: list[str] | None = None) -> int:
         for i, d, t in frames:
             pass
 
+    # Replays keep every alive counter in sequence only if each protected frame occurs a multiple
+    # of the counter modulus times in the stream (16 s does); otherwise each pass starts afresh.
+    per_id = Counter(i for i, _, _ in frames)
+    continuous = all(per_id[f.frame_id] % tx.spec.e2e.counter_modulus == 0
+                     for f in tx.spec.frames.values() if f.has_e2e and f.frame_id in per_id)
+    fresh = (lambda: None) if continuous else rx.reset_e2e
+
     def ours_decode():
+        fresh()
         decode = rx.decode
         for i, d, t in frames:
             decode(i, d, t)
 
     def ours_decoder():  # the hot-loop form: one decoder per ID, resolved once
+        fresh()
         get = rx.decoder
         for i, d, t in frames:
             get(i)(d, t)
