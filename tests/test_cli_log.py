@@ -116,6 +116,22 @@ def test_replay_says_different_when_frames_are_missing(session, tmp_path, capsys
     assert rc == 1 and "DIFFERENT" in out and "unmatched" in out
 
 
+def test_replay_of_frames_stamped_by_a_sniffer_pairs_samples_by_nearest_time(session, tmp_path, capsys, spec):
+    path = tmp_path / "sniffed.mcap"
+    with McapRecorder(path, spec, t0_unix_ns=T0_NS) as rec:
+        for s in session.frames:
+            if s.sender != "host":
+                rec.record_frame(s.t_s + 0.00031, s.frame, "rx")   # a sniffer sees them a little later
+        for st in session.odometry:
+            rec.record_odometry(st)
+    with log_cmd.LogFile(path) as log:
+        res = log_cmd.replay(log)
+    assert res.compared == 0 and res.nearest == res.recorded == len(session.odometry)
+    assert res.nearest_max_position_error_m == 0.0 and 0.0003 < res.nearest_max_dt_s < 0.0004
+    rc, out, _ = run(capsys, "replay", path)
+    assert rc == 0 and "no stamp in common" in out and "-> MATCH" in out
+
+
 def test_an_unfinished_log_is_read_as_far_as_it_goes(session, tmp_path, capsys):
     data = session.path.read_bytes()
     cut = tmp_path / "cut.mcap"

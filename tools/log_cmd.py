@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
 import json
 import math
 import sys
@@ -456,6 +457,9 @@ class ReplayResult:
     max_yaw_error_rad: float = 0.0
     unmatched: int = 0                    # replayed samples without a recorded one (or the reverse)
     outside: int = 0                      # replayed samples before the first / after the last recorded one
+    nearest: int = 0                      # no stamp in common: pairs matched by nearest time instead
+    nearest_max_dt_s: float = 0.0
+    nearest_max_position_error_m: float = 0.0
     rx: dict = field(default_factory=dict)
     events: list = field(default_factory=list)
     joints: int = 0
@@ -531,7 +535,31 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
             dyaw = math.remainder(yaw - rec[2], 2 * math.pi)
             res.max_yaw_error_rad = max(res.max_yaw_error_rad, abs(dyaw))
         res.unmatched += res.recorded - res.compared
+        if res.compared == 0 and recorded and res.odometry:
+            _compare_nearest(res, recorded, t0)
     return res
+
+
+def _compare_nearest(res: ReplayResult, recorded: dict[int, tuple[float, float, float]], t0: int) -> None:
+    """No stamp in common: the rx frames were stamped by someone else than the bridge (a bus
+    sniffer). Pair each recorded sample with the replayed one nearest in time (within half the
+    recorded period) to say how far apart the two runs are."""
+    import bisect
+
+    rep = [t0 + round(o[0] * 1e9) for o in res.odometry]
+    keys = sorted(recorded)
+    gaps = sorted(b - a for a, b in itertools.pairwise(keys))
+    half = gaps[len(gaps) // 2] // 2 if gaps else 10**9
+    for key in keys:
+        i = bisect.bisect_left(rep, key)
+        best = min((j for j in (i - 1, i) if 0 <= j < len(rep)), key=lambda j: abs(rep[j] - key))
+        if abs(rep[best] - key) > half:
+            continue
+        x, y = res.odometry[best][1:3]
+        rx, ry, _ = recorded[key]
+        res.nearest += 1
+        res.nearest_max_dt_s = max(res.nearest_max_dt_s, abs(rep[best] - key) / 1e9)
+        res.nearest_max_position_error_m = max(res.nearest_max_position_error_m, math.hypot(x - rx, y - ry))
 
 
 def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
@@ -545,10 +573,18 @@ def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
         x, y, yaw = res.final_pose
         lines.append(f"  final pose: x {x:.6f} m, y {y:.6f} m, yaw {yaw:.6f} rad ({math.degrees(yaw):.3f} deg)")
     if res.recorded:
-        ok = res.max_position_error_m <= tolerance and res.unmatched == 0
-        lines.append(f"  vs recorded /odom: {res.compared} of {res.recorded} samples compared, max position "
-                     f"difference {res.max_position_error_m:.3e} m, max yaw difference {res.max_yaw_error_rad:.3e} "
-                     f"rad, {res.unmatched} unmatched -> {'MATCH' if ok else 'DIFFERENT'} (tolerance {tolerance:g} m)")
+        verdict = "MATCH" if replay_matches(res, tolerance) else "DIFFERENT"
+        if res.compared or not res.nearest:
+            lines.append(f"  vs recorded /odom: {res.compared} of {res.recorded} samples compared stamp by stamp, max "
+                         f"position difference {res.max_position_error_m:.3e} m, max yaw difference "
+                         f"{res.max_yaw_error_rad:.3e} rad, {res.unmatched} unmatched -> {verdict} "
+                         f"(tolerance {tolerance:g} m)")
+        else:
+            lines.append(f"  vs recorded /odom: no stamp in common (the rx frames were probably stamped by a bus "
+                         f"sniffer, not by the bridge); paired by nearest time: {res.nearest} of {res.recorded} samples within "
+                         f"{res.nearest_max_dt_s * 1e3:.3f} ms, max position difference "
+                         f"{res.nearest_max_position_error_m:.3e} m -> {verdict} (tolerance {tolerance:g} m; "
+                         f"at least {NEAREST_COVERAGE:.0%} must pair)")
         if res.outside:
             lines.append(f"  ({res.outside} replayed samples fall outside the span of the recorded /odom)")
     else:
@@ -556,11 +592,20 @@ def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
     return "\n".join(lines)
 
 
+#: With no stamp in common, this share of the recorded samples must pair by nearest time.
+NEAREST_COVERAGE = 0.95
+
+
 def replay_matches(res: ReplayResult, tolerance: float) -> bool:
-    return not res.recorded or (res.max_position_error_m <= tolerance and res.unmatched == 0)
+    """The replayed odometry reproduces the recorded one: stamp by stamp (every sample, within
+    ``tolerance``), or, when no stamp is in common, by nearest time (``NEAREST_COVERAGE``)."""
+    if not res.recorded:
+        return True
+    if res.compared or not res.nearest:
+        return res.compared > 0 and res.max_position_error_m <= tolerance and res.unmatched == 0
+    return res.nearest >= NEAREST_COVERAGE * res.recorded and res.nearest_max_position_error_m <= tolerance
 
 
-@_pipe_safe
 def run_replay(args: argparse.Namespace) -> int:
     spec = _load_spec(args)
     with LogFile(args.file) as log:
