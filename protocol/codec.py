@@ -466,9 +466,11 @@ class Codec:
         # attribute lookups (the methods below document them and behave the same).
         ns: dict[str, Any] = {"_dec": self._dec, "_enc": self._enc, "_unknown": _unknown, "_not_ours": _not_ours}
         exec(_compiled(_DISPATCH_SOURCE, "<ammr codec dispatch>"), ns)
-        self.decode = ns["decode"]  # type: ignore[method-assign]
-        self.encode = ns["encode"]  # type: ignore[method-assign]
-        self.decode.__doc__, self.encode.__doc__ = Codec.decode.__doc__, Codec.encode.__doc__
+        ns["decode"].__doc__, ns["encode"].__doc__ = Codec.decode.__doc__, Codec.encode.__doc__
+        if type(self).decode is Codec.decode:  # a subclass's own decode/encode stays in charge
+            self.decode = ns["decode"]  # type: ignore[method-assign]
+        if type(self).encode is Codec.encode:
+            self.encode = ns["encode"]  # type: ignore[method-assign]
 
     # -- compilation ----------------------------------------------------------------------
     def _compile(self, frame: FrameSpec, cls: type, messages: ModuleType, fast: FastE2ECrc) -> None:

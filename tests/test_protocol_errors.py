@@ -301,3 +301,19 @@ def test_no_codec_from_a_spec_whose_ranges_the_bits_cannot_hold(tmp_path) -> Non
     with pytest.raises(SpecError, match=r"WheelSpeeds \(0x320\): signal speed_fl_rad_s range \[-40, 40\] needs raw "
                                         r"values -40000..40000, its 16 bits hold -32768..32767"):
         Codec(spec)
+
+
+def test_a_subclass_can_override_decode_and_encode(spec) -> None:
+    calls = []
+
+    class Logged(Codec):
+        def decode(self, arbitration_id, data, t_s=None):
+            calls.append(arbitration_id)
+            return super().decode(arbitration_id, data, t_s)
+
+    c = Logged(spec)
+    fid, data = c.encode(WheelSpeeds(0.0, 0.0, 0.0, 0.0))
+    c.decode(fid, data)
+    assert calls == [fid]
+    with pytest.raises(UnknownFrameError):
+        c.decode(0x7FF, b"")
