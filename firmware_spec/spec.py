@@ -382,6 +382,9 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
     schema = top.str("schema")
     if schema != "ammr-behaviour/1":
         raise top.error("schema", schema, "this version reads 'ammr-behaviour/1'")
+    # A typo in a key must not silently fall back to a default: every table names its keys.
+    top.unknown_keys(["schema", "buses", "nodes", "frames", "reactions", "e2e", "limits", "faults", "estop",
+                      "sensors", "ground_link"])
 
     # Buses and nodes.
     buses: dict[str, BusSpec] = {}
@@ -415,7 +418,10 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
 
     # E2E, reactions, limits, faults, e-stop.
     e = top.table("e2e")
+    e.unknown_keys(["crc", "crc_byte", "data_id_bytes", "counter_modulus", "max_delta_counter", "sync_frames",
+                    "required_for_senders"])
     crc_name = e.str("crc", choices=["CRC-8/SAE-J1850"])
+    e.str("data_id_bytes", "low_high", choices=["low_high"])  # the one layout the codecs implement
     e2e = E2ESpec(crc_name, 0x1D, 0xFF, 0xFF, e.int("crc_byte", 0, min=0, max=0),
                   e.int("counter_modulus", 16, min=16, max=16), e.int("max_delta_counter", 2, min=1, max=14),
                   e.int("sync_frames", 1, min=0, max=15), e.strs("required_for_senders", ["host"]))
@@ -427,14 +433,19 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         reactions[name] = Reaction(name, r.str("by"), r.str("action", choices=FRAME_ACTIONS), r.str("fault"),
                                    r.str("resume", choices=RESUMES))
     lim = top.table("limits")
+    lim.unknown_keys(["wheels", "base", "joints"])
     w = lim.table("wheels")
+    w.unknown_keys(["speed_max_rad_s", "accel_max_rad_s2", "stop_decel_rad_s2"])
     wheel_limits = WheelLimits(w.float("speed_max_rad_s", positive=True), w.float("accel_max_rad_s2", positive=True),
                                w.float("stop_decel_rad_s2", positive=True))
     bl = lim.table("base")
+    bl.unknown_keys(["vx_max_m_s", "vy_max_m_s", "wz_max_rad_s", "accel_max_m_s2", "alpha_max_rad_s2",
+                     "twist_timeout_s"])
     base_limits = BaseLimits(bl.float("vx_max_m_s", positive=True), bl.float("vy_max_m_s", positive=True),
                              bl.float("wz_max_rad_s", positive=True), bl.float("accel_max_m_s2", positive=True),
                              bl.float("alpha_max_rad_s2", positive=True), bl.float("twist_timeout_s", positive=True))
     jl = lim.table("joints")
+    jl.unknown_keys(["velocity_max_rad_s", "acceleration_max_rad_s2", "stream_max_step_rad"])
     nj = robot.arm.n_joints
     vmax = jl.floats("velocity_max_rad_s", nj)
     amax = jl.floats("acceleration_max_rad_s2", nj)
@@ -452,11 +463,14 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             problems.append(f"{bsource}: faults.{group} assigns one bit to two faults")
         faults[group] = MappingProxyType(bits)
     es = top.table("estop")
+    es.unknown_keys(["latched", "frame", "action", "release_frame", "release_requires_disabled", "after_release"])
     estop = EStopSpec(es.bool("latched"), es.str("frame"), es.str("action", choices=FRAME_ACTIONS),
                       es.str("release_frame"), es.bool("release_requires_disabled", True),
                       es.str("after_release", "pre_operational", choices=["pre_operational", "operational"]))
 
-    dose = _dose_behaviour(top.table("sensors").table("dose"))
+    sensors = top.table("sensors")
+    sensors.unknown_keys(["dose"])
+    dose = _dose_behaviour(sensors.table("dose"))
     ground_link = _ground_link(top.table("ground_link"))
 
     # Frames: DBC layout joined with [frames.<name or family>].

@@ -223,8 +223,6 @@ def test_spec_lookups_name_the_missing_thing(spec) -> None:
     assert spec.fault_bit("wheel", "estop") == 1 << 2
 
 
-@pytest.mark.xfail(reason="known gap in firmware_spec/spec.py: keys outside the per-table schemas "
-                          "(top level, [e2e], [limits.*], [estop]) are not rejected yet", strict=False)
 def test_unknown_top_level_keys_are_rejected(tmp_path: Path) -> None:
     p = tmp_path / "b.toml"
     p.write_text(resource_text("behaviour.toml") + "\n[frobnicate]\nx = 1\n", encoding="utf-8")
