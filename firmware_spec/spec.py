@@ -97,6 +97,7 @@ class FrameSpec:
     on_timeout: str
     repeat: int               # transmissions per event
     e2e_data_id: int | None
+    e2e_max_delta: int        # largest accepted alive-counter step ([e2e] max_delta_counter unless overridden)
     bus: tuple[str, ...]      # the bus(es) the frame travels on
     comment: str
 
@@ -487,7 +488,8 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             continue
         used_entries.add(entry)
         ft = ftabs.table(entry)
-        ft.unknown_keys(["sender", "period_s", "jitter_s", "timeout_s", "on_timeout", "repeat", "e2e_data_id"])
+        ft.unknown_keys(["sender", "period_s", "jitter_s", "timeout_s", "on_timeout", "repeat", "e2e_data_id",
+                         "e2e_max_delta_counter"])
         senders = msg.senders or []
         dbc_sender = dbc_to_node.get(senders[0]) if senders else None
         sender = ft.str("sender")
@@ -521,7 +523,10 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             signals=tuple(_signal(s) for s in sorted(msg.signals, key=lambda s: s.start)),
             period_s=ft.float("period_s", min=0.0), jitter_s=ft.float("jitter_s", 0.0, min=0.0),
             timeout_s=ft.float("timeout_s", 0.0, min=0.0), on_timeout=ft.str("on_timeout", "none"),
-            repeat=ft.int("repeat", 1, min=1, max=10), e2e_data_id=data_id, bus=on_bus,
+            repeat=ft.int("repeat", 1, min=1, max=10), e2e_data_id=data_id,
+            e2e_max_delta=ft.int("e2e_max_delta_counter", e2e.max_delta_counter, min=1,
+                                 max=e2e.counter_modulus - 2),
+            bus=on_bus,
             comment=msg.comment or "",
         )
     for entry in ftabs.keys():

@@ -578,7 +578,7 @@ class Codec:
 
         ns.update(_bad_data=bad_data, _bad_choice=bad_choice, _bad_value=bad_value, _slow=slow, _diagnose=diagnose)
         if frame.has_e2e:
-            checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=e2e.max_delta_counter,
+            checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=frame.e2e_max_delta,
                                  sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s)
             self.checkers[frame.name] = checker
             ctr = [0]

@@ -128,6 +128,7 @@ class E2EChecker:
         self.last_lost = 0
         if last is None or self._expired(t_s):
             status = _INIT
+            self._sync_left = 0   # a fresh start: a resynchronisation from before the silence is void
         else:
             delta = (counter - last) % self.modulus
             if delta == 0:

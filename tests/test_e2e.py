@@ -337,3 +337,32 @@ def test_inline_fast_path_without_timeout(spec) -> None:
     assert statuses == [S.INITIAL] + [S.OK] * 39
     assert rx.checkers["EStop"].accepted == 40 and rx.checkers["EStop"].last_t_s == 39.0
     assert e2e_crc(spec.frames["EStop"].e2e_data_id, tx.encode(m, counter=0)[1]) == tx.encode(m, counter=0)[1][0]
+
+
+def test_a_timeout_ends_a_resynchronisation_in_progress():
+    chk = E2EChecker(modulus=16, max_delta=2, sync_frames=1, timeout_s=0.05)
+    assert chk.check(7, 0.0) is E2EStatus.INITIAL
+    assert chk.check(12, 0.01) is E2EStatus.WRONG_SEQUENCE   # resync pending
+    assert chk.check(13, 0.2) is E2EStatus.INITIAL           # silence: a fresh start ...
+    assert chk.check(14, 0.21) is E2EStatus.OK               # ... so no SYNC frame afterwards
+    assert chk.sync == 0
+
+
+def test_heartbeats_accept_as_many_lost_frames_as_their_timeout_allows():
+    from ammr.firmware_spec import default_spec
+    from ammr.protocol.codec import Codec
+    from ammr.protocol.messages import Heartbeat, NodeState
+
+    spec = default_spec()
+    hb = spec.frame("Heartbeat_Wheel")
+    # [frames.Heartbeat] e2e_max_delta_counter: floor(timeout / period) lost + 1
+    assert hb.e2e_max_delta == int(hb.timeout_s / hb.period_s) + 1
+    assert spec.frame("WheelCommand").e2e_max_delta == spec.e2e.max_delta_counter
+    tx, rx = Codec(spec), Codec(spec)
+    msg = Heartbeat(1, NodeState.OPERATIONAL, 1.0, 0, 0)
+    rx.decode(*tx.encode(msg), 0.0)
+    for _ in range(3):
+        tx.encode(msg)                                         # three heartbeats lost on the bus
+    rx.decode(*tx.encode(msg), 0.3)
+    assert rx.checkers["Heartbeat_Wheel"].status is E2EStatus.OK_SOME_LOST
+    assert rx.checkers["Heartbeat_Wheel"].last_lost == 3

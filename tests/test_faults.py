@@ -196,9 +196,10 @@ def test_freeze_counter_of_a_command_frame_is_repeated_at_the_board():
     assert wheel.rx.e2e_crc_errors == 0  # the CRC is recomputed over the frozen counter
     assert checker.repeated == 3
     # The sender's own counter went on meanwhile: the first frame after is a jump of 4
-    # (WRONG_SEQUENCE), the next resynchronises (SYNC), then OK again.
-    assert checker.wrong_sequence == 1 and checker.sync == 1
-    assert wheel.rx.e2e_seq_errors == 5
+    # (WRONG_SEQUENCE). The next one comes more than [frames.WheelCommand] timeout_s after the
+    # last accepted command, so it is INITIAL: a fresh start, no resynchronisation needed.
+    assert checker.wrong_sequence == 1 and checker.sync == 0
+    assert wheel.rx.e2e_seq_errors == 4
     assert "counter frozen at" in r.inj.events[0].detail
 
 

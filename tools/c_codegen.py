@@ -128,17 +128,19 @@ def e2e_ids_header(spec: Spec) -> str:
          f"#define AMMR_E2E_CRC_XOR_OUT (0x{e.xor_out:02X}u)",
          f"#define AMMR_E2E_CRC_BYTE ({e.crc_byte}u)",
          f"#define AMMR_E2E_COUNTER_MODULUS ({e.counter_modulus}u)",
-         f"/* Largest accepted counter step (steps above 1 are OK_SOME_LOST). */",
+         f"/* Default largest accepted counter step (steps above 1 are OK_SOME_LOST). */",
          f"#define AMMR_E2E_MAX_DELTA_COUNTER ({e.max_delta_counter}u)",
          f"/* Consecutive frames that resynchronise after WRONG_SEQUENCE before OK. */",
          f"#define AMMR_E2E_SYNC_FRAMES ({e.sync_frames}u)",
          "",
-         f"/* The {len(frames)} protected frames: data ID (CRC input), receive timeout in ms (0: none). */",
+         f"/* The {len(frames)} protected frames: data ID (CRC input), receive timeout in ms (0: none),",
+        "   largest accepted counter step ([frames.*] e2e_max_delta_counter, else the default above). */",
          f"#define AMMR_E2E_FRAME_COUNT ({len(frames)}u)"]
     for f in frames:
         n = c_name(f.name).upper()
         L += [f"#define AMMR_E2E_DATA_ID_{n} (0x{f.e2e_data_id:04X}u)",
-              f"#define AMMR_E2E_TIMEOUT_MS_{n} ({_ms(f)}u)"]
+              f"#define AMMR_E2E_TIMEOUT_MS_{n} ({_ms(f)}u)",
+              f"#define AMMR_E2E_MAX_DELTA_{n} ({f.e2e_max_delta}u)"]
     L += ["",
           "/** The data ID of frame_id, or -1 if the frame is not E2E protected. */",
           "static inline int32_t ammr_e2e_data_id_of(uint32_t frame_id)",
@@ -153,6 +155,13 @@ def e2e_ids_header(spec: Spec) -> str:
           "    switch (frame_id) {"]
     for f in frames:
         L.append(f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_TIMEOUT_MS_{c_name(f.name).upper()};")
+    L += ["    default: return -1;", "    }", "}", "",
+          "/** The largest accepted counter step of protected frame frame_id, or -1 if not protected. */",
+          "static inline int32_t ammr_e2e_max_delta_of(uint32_t frame_id)",
+          "{",
+          "    switch (frame_id) {"]
+    for f in frames:
+        L.append(f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_MAX_DELTA_{c_name(f.name).upper()};")
     L += ["    default: return -1;", "    }", "}", "", "#endif /* AMMR_E2E_IDS_H */", ""]
     return "\n".join(L)
 
@@ -808,14 +817,17 @@ static void e2e_selftest(void)
     /* reset: the next frame is INITIAL whatever its counter. */
     ammr_e2e_checker_reset(&c);
     expect_status(&c, ammr_e2e_check(&c, 7u, 670u), AMMR_E2E_INITIAL, 0u, "after reset, the same counter");
-    /* As in Python's E2EChecker: a timeout does not cancel a resynchronisation in progress; the
-     * frame after the silence is INITIAL (accepted), the next one still a SYNC frame. */
+    /* As in Python's E2EChecker: a timeout ends a resynchronisation in progress; the frame after
+     * the silence is INITIAL (a fresh start) and the next one in sequence is OK. */
     expect_status(&c, ammr_e2e_check(&c, 12u, 680u), AMMR_E2E_WRONG_SEQUENCE, 4u, "+5 before a silence");
     expect_status(&c, ammr_e2e_check(&c, 13u, 800u), AMMR_E2E_INITIAL, 0u, "first frame after the silence");
-    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_SYNC, 0u, "sync_left survives the timeout");
-    expect_status(&c, ammr_e2e_check(&c, 15u, 820u), AMMR_E2E_OK, 0u, "then OK");
-    expect(c.timeouts == 2u && c.sync == 4u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
+    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_OK, 0u, "the silence ended the resync");
+    expect(c.timeouts == 2u && c.sync == 3u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
            (unsigned long)c.sync);
+    /* Per-frame settings from ammr_e2e_ids.h: a heartbeat tolerates a bigger jump. */
+    expect(ammr_e2e_checker_init_for(&c, 0x620u), "init_for a protected frame");
+    expect(c.max_delta == (uint8_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL, "init_for takes the frame's step");
+    expect(!ammr_e2e_checker_init_for(&c, 0x320u), "init_for refuses an unprotected frame");
     /* The millisecond tick wraps at 2^32. */
     ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);
     expect_status(&c, ammr_e2e_check(&c, 0u, 0xFFFFFFF0u), AMMR_E2E_INITIAL, 0u, "before the tick wraps");

@@ -183,6 +183,19 @@ void ammr_e2e_checker_init(ammr_e2e_checker_t *checker, uint32_t timeout_ms)
                                (uint8_t)AMMR_E2E_SYNC_FRAMES, timeout_ms);
 }
 
+bool ammr_e2e_checker_init_for(ammr_e2e_checker_t *checker, uint32_t frame_id)
+{
+    int32_t max_delta = ammr_e2e_max_delta_of(frame_id);
+    int32_t timeout_ms = ammr_e2e_timeout_ms_of(frame_id);
+
+    if (max_delta < 0 || timeout_ms < 0) {
+        return false;
+    }
+    ammr_e2e_checker_init_with(checker, (uint8_t)AMMR_E2E_COUNTER_MODULUS, (uint8_t)max_delta,
+                               (uint8_t)AMMR_E2E_SYNC_FRAMES, (uint32_t)timeout_ms);
+    return true;
+}
+
 void ammr_e2e_checker_reset(ammr_e2e_checker_t *checker)
 {
     checker->has_last = false;
@@ -202,6 +215,7 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
     checker->last_lost = 0u;
     if (!checker->has_last || expired(checker, now_ms)) {
         status = AMMR_E2E_INITIAL;
+        checker->sync_left = 0u; /* a fresh start: a resynchronisation from before the silence is void */
     } else {
         /* A modulus of 0 would divide by zero; it is a configuration error, treated as 16. */
         unsigned int modulus = (checker->modulus != 0u) ? checker->modulus : 16u;

@@ -130,6 +130,11 @@ typedef struct {
  *  ammr_e2e_checker_init(&c, AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND). */
 void ammr_e2e_checker_init(ammr_e2e_checker_t *checker, uint32_t timeout_ms);
 
+/** Init for one protected frame with its own settings from ammr_e2e_ids.h (largest step,
+ *  receive timeout). Returns false (and leaves the checker untouched) if frame_id is not E2E
+ *  protected. */
+bool ammr_e2e_checker_init_for(ammr_e2e_checker_t *checker, uint32_t frame_id);
+
 /** Init with explicit settings (tests, or a frame with its own settings). */
 void ammr_e2e_checker_init_with(ammr_e2e_checker_t *checker, uint8_t modulus, uint8_t max_delta,
                                 uint8_t sync_frames, uint32_t timeout_ms);

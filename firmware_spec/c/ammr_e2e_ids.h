@@ -17,43 +17,59 @@
 #define AMMR_E2E_CRC_XOR_OUT (0xFFu)
 #define AMMR_E2E_CRC_BYTE (0u)
 #define AMMR_E2E_COUNTER_MODULUS (16u)
-/* Largest accepted counter step (steps above 1 are OK_SOME_LOST). */
+/* Default largest accepted counter step (steps above 1 are OK_SOME_LOST). */
 #define AMMR_E2E_MAX_DELTA_COUNTER (2u)
 /* Consecutive frames that resynchronise after WRONG_SEQUENCE before OK. */
 #define AMMR_E2E_SYNC_FRAMES (1u)
 
-/* The 15 protected frames: data ID (CRC input), receive timeout in ms (0: none). */
+/* The 15 protected frames: data ID (CRC input), receive timeout in ms (0: none),
+   largest accepted counter step ([frames.*] e2e_max_delta_counter, else the default above). */
 #define AMMR_E2E_FRAME_COUNT (15u)
 #define AMMR_E2E_DATA_ID_E_STOP (0x0A00u)
 #define AMMR_E2E_TIMEOUT_MS_E_STOP (0u)
+#define AMMR_E2E_MAX_DELTA_E_STOP (2u)
 #define AMMR_E2E_DATA_ID_MODE_REQUEST (0x0A01u)
 #define AMMR_E2E_TIMEOUT_MS_MODE_REQUEST (0u)
+#define AMMR_E2E_MAX_DELTA_MODE_REQUEST (2u)
 #define AMMR_E2E_DATA_ID_FAULT_CLEAR (0x0A02u)
 #define AMMR_E2E_TIMEOUT_MS_FAULT_CLEAR (0u)
+#define AMMR_E2E_MAX_DELTA_FAULT_CLEAR (2u)
 #define AMMR_E2E_DATA_ID_WHEEL_COMMAND (0x0B20u)
 #define AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND (50u)
+#define AMMR_E2E_MAX_DELTA_WHEEL_COMMAND (2u)
 #define AMMR_E2E_DATA_ID_JOINT_COMMAND_1 (0x0B40u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_1 (50u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_1 (2u)
 #define AMMR_E2E_DATA_ID_JOINT_COMMAND_2 (0x0B41u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_2 (50u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_2 (2u)
 #define AMMR_E2E_DATA_ID_JOINT_COMMAND_3 (0x0B42u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_3 (50u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_3 (2u)
 #define AMMR_E2E_DATA_ID_JOINT_COMMAND_4 (0x0B43u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_4 (50u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_4 (2u)
 #define AMMR_E2E_DATA_ID_JOINT_COMMAND_5 (0x0B44u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_5 (50u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_5 (2u)
 #define AMMR_E2E_DATA_ID_JOINT_COMMAND_6 (0x0B45u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_6 (50u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_6 (2u)
 #define AMMR_E2E_DATA_ID_ARM_SYNC (0x0B46u)
 #define AMMR_E2E_TIMEOUT_MS_ARM_SYNC (50u)
+#define AMMR_E2E_MAX_DELTA_ARM_SYNC (2u)
 #define AMMR_E2E_DATA_ID_HEARTBEAT_HOST (0x0C00u)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_HOST (350u)
+#define AMMR_E2E_MAX_DELTA_HEARTBEAT_HOST (4u)
 #define AMMR_E2E_DATA_ID_HEARTBEAT_WHEEL (0x0C01u)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_WHEEL (350u)
+#define AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL (4u)
 #define AMMR_E2E_DATA_ID_HEARTBEAT_ARM (0x0C02u)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_ARM (350u)
+#define AMMR_E2E_MAX_DELTA_HEARTBEAT_ARM (4u)
 #define AMMR_E2E_DATA_ID_HEARTBEAT_SENSOR (0x0C03u)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_SENSOR (350u)
+#define AMMR_E2E_MAX_DELTA_HEARTBEAT_SENSOR (4u)
 
 /** The data ID of frame_id, or -1 if the frame is not E2E protected. */
 static inline int32_t ammr_e2e_data_id_of(uint32_t frame_id)
@@ -97,6 +113,29 @@ static inline int32_t ammr_e2e_timeout_ms_of(uint32_t frame_id)
     case 0x620u: return (int32_t)AMMR_E2E_TIMEOUT_MS_HEARTBEAT_WHEEL;
     case 0x640u: return (int32_t)AMMR_E2E_TIMEOUT_MS_HEARTBEAT_ARM;
     case 0x660u: return (int32_t)AMMR_E2E_TIMEOUT_MS_HEARTBEAT_SENSOR;
+    default: return -1;
+    }
+}
+
+/** The largest accepted counter step of protected frame frame_id, or -1 if not protected. */
+static inline int32_t ammr_e2e_max_delta_of(uint32_t frame_id)
+{
+    switch (frame_id) {
+    case 0x000u: return (int32_t)AMMR_E2E_MAX_DELTA_E_STOP;
+    case 0x100u: return (int32_t)AMMR_E2E_MAX_DELTA_MODE_REQUEST;
+    case 0x101u: return (int32_t)AMMR_E2E_MAX_DELTA_FAULT_CLEAR;
+    case 0x220u: return (int32_t)AMMR_E2E_MAX_DELTA_WHEEL_COMMAND;
+    case 0x240u: return (int32_t)AMMR_E2E_MAX_DELTA_JOINT_COMMAND_1;
+    case 0x241u: return (int32_t)AMMR_E2E_MAX_DELTA_JOINT_COMMAND_2;
+    case 0x242u: return (int32_t)AMMR_E2E_MAX_DELTA_JOINT_COMMAND_3;
+    case 0x243u: return (int32_t)AMMR_E2E_MAX_DELTA_JOINT_COMMAND_4;
+    case 0x244u: return (int32_t)AMMR_E2E_MAX_DELTA_JOINT_COMMAND_5;
+    case 0x245u: return (int32_t)AMMR_E2E_MAX_DELTA_JOINT_COMMAND_6;
+    case 0x246u: return (int32_t)AMMR_E2E_MAX_DELTA_ARM_SYNC;
+    case 0x600u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_HOST;
+    case 0x620u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL;
+    case 0x640u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_ARM;
+    case 0x660u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_SENSOR;
     default: return -1;
     }
 }

@@ -1352,14 +1352,17 @@ static void e2e_selftest(void)
     /* reset: the next frame is INITIAL whatever its counter. */
     ammr_e2e_checker_reset(&c);
     expect_status(&c, ammr_e2e_check(&c, 7u, 670u), AMMR_E2E_INITIAL, 0u, "after reset, the same counter");
-    /* As in Python's E2EChecker: a timeout does not cancel a resynchronisation in progress; the
-     * frame after the silence is INITIAL (accepted), the next one still a SYNC frame. */
+    /* As in Python's E2EChecker: a timeout ends a resynchronisation in progress; the frame after
+     * the silence is INITIAL (a fresh start) and the next one in sequence is OK. */
     expect_status(&c, ammr_e2e_check(&c, 12u, 680u), AMMR_E2E_WRONG_SEQUENCE, 4u, "+5 before a silence");
     expect_status(&c, ammr_e2e_check(&c, 13u, 800u), AMMR_E2E_INITIAL, 0u, "first frame after the silence");
-    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_SYNC, 0u, "sync_left survives the timeout");
-    expect_status(&c, ammr_e2e_check(&c, 15u, 820u), AMMR_E2E_OK, 0u, "then OK");
-    expect(c.timeouts == 2u && c.sync == 4u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
+    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_OK, 0u, "the silence ended the resync");
+    expect(c.timeouts == 2u && c.sync == 3u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
            (unsigned long)c.sync);
+    /* Per-frame settings from ammr_e2e_ids.h: a heartbeat tolerates a bigger jump. */
+    expect(ammr_e2e_checker_init_for(&c, 0x620u), "init_for a protected frame");
+    expect(c.max_delta == (uint8_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL, "init_for takes the frame's step");
+    expect(!ammr_e2e_checker_init_for(&c, 0x320u), "init_for refuses an unprotected frame");
     /* The millisecond tick wraps at 2^32. */
     ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);
     expect_status(&c, ammr_e2e_check(&c, 0u, 0xFFFFFFF0u), AMMR_E2E_INITIAL, 0u, "before the tick wraps");
