@@ -97,7 +97,7 @@ log = logging.getLogger(__name__)
 
 TOPICS = CORE_TOPICS
 DEFAULT_SWITCH_INTERVAL_S = 0.0002
-DEFAULT_SPIN_S = 0.0005
+DEFAULT_SPIN_S = 0.0003
 
 _STOP = object()
 _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_pose_stream", "enable", "clear_estop"})
