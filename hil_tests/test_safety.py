@@ -102,3 +102,72 @@ def test_wheel_limit_scales_the_twist_and_keeps_its_direction(rig):
     assert vx / lim.vx_max_m_s == pytest.approx(vy / lim.vy_max_m_s) == pytest.approx(wz / lim.wz_max_rad_s)
     # The board never had to clamp: what the bridge sends is within the firmware's limit.
     assert not rig.bridge.state().nodes["wheel"].faults & WheelFault.SPEED_CLAMPED
+
+
+@pytest.mark.faults
+def test_a_silent_wheel_board_is_lost_the_base_goes_safe_and_comes_back(rig):
+    spec = rig.spec
+    for _ in range(10):
+        rig.command(rig.bridge.set_twist, 0.4, 0.0, 0.0)
+        rig.run_for(0.05)
+    t0 = rig.t_s
+    rig.inject(f"silence:wheel@{t0:.6f}+0.6")
+    hb = spec.frame("Heartbeat_Wheel")
+    t_lost = rig.wait_for(lambda: rig.bridge.flags & SafetyFlag.WHEEL_NODE_LOST, 1.0, "wheel board lost")
+    # Lost within the heartbeat timeout after its last heartbeat (at most one period before t0).
+    assert t_lost - t0 <= hb.timeout_s + 0.002
+    # Safe state: the bridge stops commanding the base, so the board's own watchdog stops it
+    # (its timeout, the stop ramp and the drive's tail of 8 time constants).
+    w0 = 0.4 / spec.robot.base.wheel_radius_m
+    budget = (spec.frame("WheelCommand").timeout_s + w0 / spec.wheel_limits.stop_decel_rad_s2
+              + 8 * spec.robot.drive.time_constant_s)
+    rig.wait_for(lambda: max(map(abs, rig.world.wheels.speed_rad_s)) < 0.01, budget, "base stopped")
+    # The board speaks again: the bridge sees it, clears the flag and drives again on a fresh twist.
+    rig.wait_for(lambda: not rig.bridge.flags & SafetyFlag.WHEEL_NODE_LOST, 1.0, "wheel board back")
+    assert rig.bridge.state().nodes["wheel"].lost_count == 1
+    for _ in range(20):
+        rig.command(rig.bridge.set_twist, 0.4, 0.0, 0.0)
+        rig.run_for(0.05)
+    assert rig.world.base.vx_m_s > 0.2
+
+
+@pytest.mark.faults
+def test_a_board_that_reboots_is_re_enabled_and_odometry_keeps_its_pose(rig):
+    for _ in range(20):
+        rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.0)
+        rig.run_for(0.05)
+    x_before = rig.bridge.state().odometry.pose.x_m
+    rig.inject(f"reset:wheel@{rig.t_s:.6f}")
+    rig.wait_for(lambda: any(e.kind == "reenable" for e in rig.bridge.events), 1.5, "bridge re-enables the wheel board")
+    rig.wait_for(lambda: rig.bridge.state().nodes["wheel"].state == NodeState.OPERATIONAL, 1.0, "wheel operational")
+    for _ in range(20):
+        rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.0)
+        rig.run_for(0.05)
+    st = rig.bridge.state()
+    # The board's counters restarted at zero; the bridge took a new reference instead of a jump.
+    assert x_before < st.odometry.pose.x_m < x_before + 1.0
+    assert abs(st.odometry.pose.x_m - rig.world.base.x_m) < 0.02
+
+
+@pytest.mark.faults
+def test_corrupt_commands_are_rejected_by_the_board_and_reported_to_the_bridge(rig):
+    rig.inject(f"corrupt:WheelCommand@{rig.t_s:.6f}+#5")
+    for _ in range(10):
+        rig.command(rig.bridge.set_twist, 0.2, 0.0, 0.0)
+        rig.run_for(0.05)
+    rig.run_for(spec_status_period(rig) * 2)
+    health = rig.bridge.state().nodes["wheel"]
+    assert health.board_e2e_crc_errors == 5       # from the board's WheelStatus
+    assert rig.world.base.vx_m_s > 0.1            # the good commands around them still drive
+
+
+@pytest.mark.faults
+def test_a_frozen_heartbeat_counter_counts_as_a_lost_board(rig):
+    rig.inject(f"freeze_counter:arm@{rig.t_s:.6f}+0.8")
+    rig.wait_for(lambda: rig.bridge.flags & SafetyFlag.ARM_NODE_LOST, 1.0, "arm board lost (frozen counter)")
+    assert rig.bridge.state().nodes["arm"].e2e_repeated >= 2
+    rig.wait_for(lambda: not rig.bridge.flags & SafetyFlag.ARM_NODE_LOST, 1.5, "arm board back")
+
+
+def spec_status_period(rig) -> float:
+    return rig.spec.frame("WheelStatus").period_s
