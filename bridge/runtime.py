@@ -252,6 +252,8 @@ class _FanOut:
         if self.thread is not None:
             self.stopping = True      # from now on only events are still delivered (the final ones)
             self.q.put(_STOP)
+            if self.thread is threading.current_thread():
+                return                # Bridge.stop() from a subscriber: the thread ends after it
             self.thread.join(timeout_s)
             if self.thread.is_alive():   # pragma: no cover - a callback that never returns
                 log.warning("a subscriber callback did not return within %.1f s; its thread is left behind", timeout_s)
@@ -446,6 +448,7 @@ class Bridge:
         self._started = False
         self._stopped = False
         self._froze = False
+        self._loop_ident: int | None = None
         self._report: ShutdownReport | None = None
         self._stop_requested = threading.Event()
         self._ground: Any = None            # (link, pump, transport)
@@ -579,6 +582,7 @@ class Bridge:
                     gc.unfreeze()
                     self._froze = False
                 raise
+            self._loop_ident = self.runner.call(threading.get_ident)
             if self.rt_priority is not None:
                 self._rt_status = self.runner.call(self._set_rt_priority)
             if self._ground is not None:
@@ -671,6 +675,9 @@ class Bridge:
     def stop(self, timeout_s: float | None = None) -> ShutdownReport:
         """The clean shutdown (module docstring): zero twist and arm hold, a zero WheelCommand on
         the bus, disable, then the runner stops. Idempotent; returns the :class:`ShutdownReport`."""
+        if self._loop_ident is not None and threading.get_ident() == self._loop_ident and self.runner.running:
+            raise InputError("Bridge.stop() from the loop thread (inside call()) would wait for itself; call it from "
+                             "another thread, or request_stop()", field="bridge", value=self.name)
         with self._lifecycle:
             if self._report is not None:
                 return self._report

@@ -428,6 +428,41 @@ def test_a_bus_that_does_not_open_fails_start_and_leaves_nothing_behind():
         b.start()
 
 
+def test_stop_from_a_subscriber_and_not_from_the_loop_thread():
+    ch = unique_channel("self")
+    bridge = Bridge(BusConfig("virtual", ch)).start()
+    with pytest.raises(InputError, match="from the loop thread"):
+        bridge.call(lambda core, t: bridge.stop())
+    reports = []
+    bridge.subscribe("event", lambda ev: reports.append(bridge.stop()) if ev.kind == "disable" and not reports
+                     else None)
+    bridge.call(lambda core, t: core.disable(t_s=t))        # a "disable" event -> stop() in the fan-out thread
+    assert wait_for(lambda: not bridge.running, 5.0)
+    assert reports and reports[0] is bridge.stop()
+
+
+@pytest.mark.socketcan
+def test_bridge_on_socketcan_vcan0():
+    """The bridge against the plant on SocketCAN (the robot's transport); skipped without vcan0."""
+    import test_socketcan
+
+    if test_socketcan.REASON is not None:
+        pytest.skip(test_socketcan.REASON)
+    plant = RobotPlant(SPEC, seed=4)
+    prun = RealtimeRunner(plant.nodes, {"can0": bus_factory(BusConfig("socketcan", "vcan0"))},
+                          advance=plant.advance, name="plant")
+    with prun, Bridge.from_config("socketcan", "vcan0") as bridge:
+        start_and_enable(bridge)
+        t_end = time.monotonic() + 0.8
+        while time.monotonic() < t_end:
+            bridge.set_twist(0.3, 0.0, 0.0)
+            time.sleep(0.05)
+        assert bridge.state().odometry.pose.x_m > 0.05
+        report = bridge.stop()
+    assert report.zero_wheel_command_sent and report.disable_sent
+
+
+
 def test_rt_priority_is_applied_or_reported():
     ch = unique_channel("rt")
     with Bridge(BusConfig("virtual", ch), rt_priority=10) as bridge:

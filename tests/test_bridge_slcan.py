@@ -101,10 +101,19 @@ def test_python_can_slcan_opens_and_exchanges_frames_with_the_adapter(adapter, r
             msg = host.recv(0.1)     # the "z" acknowledgement and "\r" replies are skipped
         assert msg is not None and msg.arbitration_id == 0x621 and bytes(msg.data) == b"\x01\x02\x03"
         assert not msg.is_extended_id
-        dev_reader = threading.Thread(target=lambda: [dev.recv(0.05) for _ in range(20)])
+        answered = threading.Event()
+
+        def answer() -> None:          # the adapter answers while python-can waits for "V"
+            deadline = time.monotonic() + 3.0
+            while not answered.is_set() and time.monotonic() < deadline:
+                dev.recv(0.01)
+        dev_reader = threading.Thread(target=answer)
         dev_reader.start()
-        assert host.get_version(2.0) == (10, 13)
-        dev_reader.join()
+        try:
+            assert host.get_version(2.0) == (10, 13)
+        finally:
+            answered.set()
+            dev_reader.join()
     finally:
         close_bus(host)
     assert wait_for(lambda: (dev.recv(0.01), not adapter.open)[1], 2.0)
