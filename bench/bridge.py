@@ -45,7 +45,6 @@ import math
 import os
 import random
 import socket
-import statistics
 import sys
 import threading
 import time
@@ -360,7 +359,7 @@ def bench_latency(s: Session, args) -> dict:
         b.set_twist(v, 0.0, 0.0)
         t1 = time.time()
         ref = prev
-        m = wait_frame(lambda m: m.arbitration_id == wid and (ref is None or abs(fl(m) - ref) > 0.05), t0)
+        m = wait_frame(lambda m, ref=ref: m.arbitration_id == wid and (ref is None or abs(fl(m) - ref) > 0.05), t0)
         if m is not None:
             twist_lat.append(m.timestamp - t0)
             twist_call.append(t1 - t0)

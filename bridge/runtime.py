@@ -100,6 +100,8 @@ DEFAULT_SWITCH_INTERVAL_S = 0.0002
 DEFAULT_SPIN_S = 0.0003
 
 _STOP = object()
+_freeze_lock = threading.Lock()
+_freeze_users = 0          # running bridges that froze the heap (gc.unfreeze when the last one stops)
 _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_pose_stream", "enable", "clear_estop"})
 
 
@@ -568,8 +570,11 @@ class Bridge:
                 # move it out of the collector's reach, so a full collection -- which holds the
                 # GIL for its whole duration, ~10-20 ms with this heap -- scans only what came after.
                 # (gc.unfreeze() at stop hands it back.)
-                gc.collect()
-                gc.freeze()
+                global _freeze_users
+                with _freeze_lock:
+                    gc.collect()
+                    gc.freeze()
+                    _freeze_users += 1
                 self._froze = True
             self._fanout.start(self.name)
             try:
@@ -578,9 +583,7 @@ class Bridge:
                 self._fanout.stop()
                 self._close_ground()
                 self._stopped = True
-                if self._froze:
-                    gc.unfreeze()
-                    self._froze = False
+                self._unfreeze()
                 raise
             self._loop_ident = self.runner.call(threading.get_ident)
             if self.rt_priority is not None:
@@ -590,6 +593,16 @@ class Bridge:
                                                        daemon=True)
                 self._ground_thread.start()
         return self
+
+    def _unfreeze(self) -> None:
+        global _freeze_users
+        if not self._froze:
+            return
+        self._froze = False
+        with _freeze_lock:
+            _freeze_users -= 1
+            if _freeze_users == 0:
+                gc.unfreeze()
 
     def _set_rt_priority(self) -> str:
         prio = self.rt_priority
@@ -693,9 +706,7 @@ class Bridge:
             self.runner.stop()
             self._fanout.stop()
             self._stopped = True
-            if self._froze:
-                gc.unfreeze()
-                self._froze = False
+            self._unfreeze()
             self._report = ShutdownReport(report.zero_wheel_command_sent, report.base_was_active, report.zero_at_s,
                                           report.disable_sent, report.arm_held, time.monotonic() - t_start,
                                           report.detail)
