@@ -187,7 +187,7 @@ class _CorePort:
     shutdown waits for (WheelCommand, ModeRequest)."""
 
     __slots__ = ("core", "name", "channels", "on_frame", "next_wakeup_s", "_wheel_id", "_mode_id", "polls",
-                 "wheel_frames", "last_wheel", "mode_frames", "closing")
+                 "wheel_frames", "last_wheel", "mode_frames", "closing", "recording")
 
     def __init__(self, core: BridgeCore) -> None:
         self.core = core
@@ -202,9 +202,22 @@ class _CorePort:
         self.last_wheel: tuple[float, bytes] | None = None
         self.mode_frames = 0
         self.closing = False
+        self.recording: _Recording | None = None
+
+    def record(self, recording: "_Recording") -> None:
+        """Record every frame the core receives and sends (before the runner starts)."""
+        self.recording = recording
+        core_on_frame = self.core.on_frame
+
+        def on_frame(frame: Frame) -> None:
+            recording.rx(frame)
+            core_on_frame(frame)
+        self.on_frame = on_frame
 
     def poll(self, t_s: float) -> list[Frame]:
         out = self.core.poll(t_s)
+        if self.recording is not None and out:
+            self.recording.tx(t_s, out)
         self.polls += 1
         wid = self._wheel_id
         for fr in out:
@@ -215,6 +228,89 @@ class _CorePort:
             elif fid == self._mode_id:
                 self.mode_frames += 1
         return out
+
+
+# =============================================================================================
+# Recording a field session (MCAP), off the loop thread
+
+class _Recording:
+    """Feeds an :class:`~ammr.bridge.recorder.McapRecorder` from its own thread.
+
+    The loop thread only puts ``(t_s, frame, direction)`` on a queue — the very Frame handed to
+    ``core.on_frame`` and the very frames ``poll`` returned, so a replay of the log reproduces
+    the session stamp for stamp. Decoded topics come through the bridge's fan-out, diagnostics
+    once per ``diagnostics_period_s`` from a state snapshot. Why a thread: an MCAP write costs
+    ~20 us and a compressed chunk a few ms, which must never delay the periodic transmission.
+    """
+
+    def __init__(self, bridge: "Bridge", recorder: Any) -> None:
+        self.bridge = bridge
+        self.recorder = recorder
+        self.q: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        self.thread: threading.Thread | None = None
+        self.frames = 0
+
+    def rx(self, frame: Frame) -> None:
+        self.q.put((frame.timestamp_s, frame, "rx"))
+
+    def tx(self, t_s: float, frames: list[Frame]) -> None:
+        for fr in frames:
+            self.q.put((t_s, fr, "tx"))
+
+    def subscribe(self) -> None:
+        """The decoded topics, through the bridge's fan-out (before the bridge starts)."""
+        b, rec = self.bridge, self.recorder
+        for topic, fn in (("odometry", rec.record_odometry), ("joints", rec.record_joints), ("imu", rec.record_imu),
+                          ("dose", rec.record_dose), ("event", rec.record_event)):
+            b.subscribe(topic, self._guard(fn))
+
+    def start(self, name: str) -> None:
+        self.thread = threading.Thread(target=self._run, name=f"ammr-{name}-recorder", daemon=True)
+        self.thread.start()
+
+    def _guard(self, fn: Callable[[Any], None]) -> Callable[[Any], None]:
+        def cb(value: Any) -> None:
+            if self.recorder.finished or self.recorder.error is not None:
+                return
+            try:
+                fn(value)
+            except Exception as exc:  # noqa: BLE001 - a failing log (disk full) must not stop the bridge
+                self.recorder.error = exc
+        return cb
+
+    def _run(self) -> None:
+        rec, q = self.recorder, self.q
+        period = rec.diagnostics_period_s
+        next_diag = time.monotonic()
+        while True:
+            try:
+                item = q.get(timeout=0.1)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                return
+            if rec.error is not None or rec.finished:
+                continue
+            try:
+                if item is not None:
+                    t, fr, direction = item
+                    rec.record_frame(t, fr, direction)
+                    self.frames += 1
+                now = time.monotonic()
+                if now >= next_diag and self.bridge.running:
+                    next_diag = now + period
+                    rec.record_diagnostics(self.bridge.state())
+            except Exception as exc:  # noqa: BLE001
+                rec.error = exc
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self.thread is not None:
+            self.q.put(_STOP)
+            self.thread.join(timeout_s)
+        try:
+            self.recorder.finish()
+        except Exception as exc:  # noqa: BLE001 - reported through recorder.error
+            self.recorder.error = self.recorder.error or exc
 
 
 # =============================================================================================
@@ -453,6 +549,7 @@ class Bridge:
         self._loop_ident: int | None = None
         self._report: ShutdownReport | None = None
         self._stop_requested = threading.Event()
+        self._recording: _Recording | None = None
         self._ground: Any = None            # (link, pump, transport)
         self._ground_stop = threading.Event()
         self._ground_thread: threading.Thread | None = None
@@ -558,6 +655,26 @@ class Bridge:
         """The bridge's clock (the runner's: seconds since start)."""
         return self.runner.t_s
 
+    def record(self, path_or_stream: Any, **recorder_options: Any) -> Any:
+        """Log the session to an MCAP file (before :meth:`start`): every CAN frame the bridge
+        receives and sends, and the decoded topics (``ammr.bridge.recorder``). The file is
+        finished at :meth:`stop`. Returns the :class:`~ammr.bridge.recorder.McapRecorder`."""
+        from ammr.bridge.recorder import McapRecorder
+
+        if self._started:
+            raise InputError("record() must be called before start()", field="bridge", value=self.name)
+        if self._recording is not None:
+            raise InputError("the bridge is already recording", field="record", value=str(path_or_stream))
+        rec = McapRecorder(path_or_stream, self.spec, **recorder_options)
+        self._recording = _Recording(self, rec)
+        self._recording.subscribe()
+        self._port.record(self._recording)
+        return rec
+
+    @property
+    def recorder(self) -> Any:
+        return self._recording.recorder if self._recording is not None else None
+
     def start(self) -> "Bridge":
         """Open the buses and run (background threads). Raises
         :class:`~ammr.errors.TransportError` if a bus does not open."""
@@ -577,9 +694,13 @@ class Bridge:
                     _freeze_users += 1
                 self._froze = True
             self._fanout.start(self.name)
+            if self._recording is not None:
+                self._recording.start(self.name)
             try:
                 self.runner.start()
             except BaseException:
+                if self._recording is not None:
+                    self._recording.stop()
                 self._fanout.stop()
                 self._close_ground()
                 self._stopped = True
@@ -705,6 +826,8 @@ class Bridge:
             self._close_ground()
             self.runner.stop()
             self._fanout.stop()
+            if self._recording is not None:
+                self._recording.stop()
             self._stopped = True
             self._unfreeze()
             self._report = ShutdownReport(report.zero_wheel_command_sent, report.base_was_active, report.zero_at_s,

@@ -565,3 +565,32 @@ def test_ground_link_over_udp_loopback_arms_drives_and_fails_safe():
     assert any(m.type == M.MAV_TYPE_GROUND_ROVER for m in gcs.of("HEARTBEAT"))
     assert status.ground_link is not None and status.ground_link.commands_accepted >= 1
     assert status.ground_link.setpoints_accepted >= 10 and status.ground_link.gcs_lost == 1
+
+
+# -- recording a field session -------------------------------------------------------------------------
+
+def test_a_recorded_session_replays_stamp_for_stamp(tmp_path):
+    from ammr.tools.log_cmd import LogFile, replay
+
+    ch = unique_channel("record")
+    path = tmp_path / "session.mcap"
+    with Plant(ch):
+        bridge = Bridge(BusConfig("virtual", ch))
+        rec = bridge.record(path)
+        with pytest.raises(InputError, match="already recording"):
+            bridge.record(tmp_path / "other.mcap")
+        with bridge:
+            start_and_enable(bridge)
+            end = time.monotonic() + 1.0
+            while time.monotonic() < end:
+                bridge.set_twist(0.3, 0.0, 0.2)
+                time.sleep(0.05)
+    assert rec.finished and rec.error is None
+    assert rec.counts["/can/can0/rx"] > 500 and rec.counts["/can/can0/tx"] > 100
+    assert rec.counts["/odom"] > 50 and rec.counts["/diagnostics"] >= 1
+    # The log's rx topic is exactly what the core was fed, with the core's own stamps: a fresh
+    # core fed the log reproduces every recorded /odom sample at the same stamp.
+    with LogFile(path) as log:
+        res = replay(log)
+    assert res.nearest == 0 and res.compared == res.recorded > 50
+    assert res.max_position_error_m < 1e-9

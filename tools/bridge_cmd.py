@@ -70,6 +70,9 @@ def add_subparser(sub) -> None:
     run.add_argument("--enable-timeout", metavar="S", type=_nonneg_float, default=10.0,
                      help="how long --enable waits for the boards (default 10 s; then it is an error)")
     run.add_argument("--duration", metavar="S", type=_nonneg_float, help="stop after S seconds (default: until Ctrl-C)")
+    run.add_argument("--record", metavar="FILE.mcap",
+                     help="log the session: every CAN frame received and sent, and the decoded topics (ROS 2 "
+                          "schemas; opens in Foxglove; `ammr log info/decode/replay/plot FILE`)")
     run.add_argument("--status", choices=("auto", "tty", "lines", "off"), default="auto",
                      help="live status on stderr: auto (refreshed line on a terminal, else a line every 5 s), tty, "
                           "lines, off")
@@ -249,6 +252,12 @@ def run_bridge(args: argparse.Namespace) -> int:
         bridge.core.stop(t_s=0.0)
     if args.mavlink:
         bridge.add_ground_link(args.mavlink, key_file=args.mavlink_key)
+    if args.record:
+        try:
+            bridge.record(args.record)
+        except OSError as exc:
+            raise ConfigError(f"--record {args.record}: cannot write: {exc.strerror or exc}", field="record",
+                              value=args.record) from None
 
     stop_flag = [False]
 
@@ -289,6 +298,12 @@ def run_bridge(args: argparse.Namespace) -> int:
     print(f"ammr bridge: stopped after {st.t_s:.1f} s ({how}, disable {'sent' if report.disable_sent else 'NOT sent'}): "
           f"rx {st.rx_frames} tx {st.tx_frames} frames, bus errors {st.bus_errors}, reconnects {st.reconnects}",
           file=sys.stderr, flush=True)
+    rec = bridge.recorder
+    if rec is not None:
+        if rec.error is not None:
+            print(f"ammr bridge: the log {args.record} stopped early: {rec.error}", file=sys.stderr, flush=True)
+        else:
+            print(f"ammr bridge: log {args.record} ({sum(rec.counts.values())} messages)", file=sys.stderr, flush=True)
     return 0
 
 

@@ -225,7 +225,7 @@ class RealtimeRunner:
                  reopen: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
                  switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,
                  backoff_s: tuple[float, float] = (0.1, 5.0), tx_error_limit: int = 10,
-                 send_timeout_s: float | None = 0.005, wake_window: int = 20_000, name: str = "realtime",
+                 send_timeout_s: float | None = 0.005, wake_window: int = 2048, name: str = "realtime",
                  filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
