@@ -33,3 +33,33 @@ def codec(spec):
     from ammr.protocol.codec import Codec
 
     return Codec(spec)
+
+
+@pytest.fixture
+def no_leaks():
+    """Fail a test that leaves a python-can virtual channel or a thread behind (python-can's own
+    suites do the same for virtual channels); leftovers get a 3 s grace period to wind down."""
+    import threading
+    import time
+
+    import can.interfaces.virtual as can_virtual
+
+    channels_before = set(can_virtual.channels)
+    threads_before = set(threading.enumerate())
+    yield
+    deadline = time.monotonic() + 3.0
+    while True:
+        leaked_ch = set(can_virtual.channels) - channels_before
+        leaked_th = [t for t in threading.enumerate() if t not in threads_before and t.is_alive()]
+        if not (leaked_ch or leaked_th) or time.monotonic() > deadline:
+            break
+        time.sleep(0.02)
+    assert not leaked_ch, f"virtual channels left open: {sorted(map(str, leaked_ch))}"
+    assert not leaked_th, f"threads left running: {[t.name for t in leaked_th]}"
+
+
+@pytest.fixture
+def no_can_environment(monkeypatch):
+    """python-can's environment must not leak into a test (tests set it when they need it)."""
+    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
+        monkeypatch.delenv(var, raising=False)

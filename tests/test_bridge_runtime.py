@@ -17,7 +17,6 @@ import threading
 import time
 
 import can
-import can.interfaces.virtual as can_virtual
 import numpy as np
 import pytest
 
@@ -31,6 +30,8 @@ from ammr.plant_models.runners.realtime import RealtimeRunner
 from ammr.protocol.codec import Codec
 from ammr.protocol.messages import ModeRequest, NodeState, RequestedMode
 
+pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+
 SPEC = default_spec()
 WHEEL_ID = SPEC.frame("WheelCommand").frame_id
 MODE_ID = SPEC.frame("ModeRequest").frame_id
@@ -38,26 +39,8 @@ ESTOP_ID = SPEC.frame("EStop").frame_id
 _counter = iter(range(1, 1_000_000))
 
 
-@pytest.fixture(autouse=True)
-def no_leaks():
-    channels_before = set(can_virtual.channels)
-    threads_before = set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 3.0
-    while True:
-        leaked_ch = set(can_virtual.channels) - channels_before
-        leaked_th = [t for t in threading.enumerate() if t not in threads_before and t.is_alive()]
-        if not (leaked_ch or leaked_th) or time.monotonic() > deadline:
-            break
-        time.sleep(0.02)
-    assert not leaked_ch, f"virtual channels left open: {sorted(map(str, leaked_ch))}"
-    assert not leaked_th, f"threads left running: {[t.name for t in leaked_th]}"
 
 
-@pytest.fixture(autouse=True)
-def no_can_environment(monkeypatch):
-    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(var, raising=False)
 
 
 def unique_channel(tag: str) -> str:

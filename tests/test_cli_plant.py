@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import can
-import can.interfaces.virtual as can_virtual
 import pytest
 
 from ammr.errors import ProtocolError
@@ -36,29 +35,13 @@ from ammr.protocol.messages import (
 from ammr.plant_models.runners.canbus import close_bus
 from ammr.tools.cli import main
 
+pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+
 URL_RE = re.compile(r"served on (ws://127\.0\.0\.1:\d+/)")
 
 
-@pytest.fixture(autouse=True)
-def no_leaks():
-    channels_before = set(can_virtual.channels)
-    threads_before = set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 2.0
-    while True:
-        leaked_ch = set(can_virtual.channels) - channels_before
-        leaked_th = [t for t in threading.enumerate() if t not in threads_before and t.is_alive()]
-        if not (leaked_ch or leaked_th) or time.monotonic() > deadline:
-            break
-        time.sleep(0.02)
-    assert not leaked_ch, f"virtual channels left open: {sorted(map(str, leaked_ch))}"
-    assert not leaked_th, f"threads left running: {[t.name for t in leaked_th]}"
 
 
-@pytest.fixture(autouse=True)
-def no_can_environment(monkeypatch):
-    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(var, raising=False)
 
 
 # -- in-process ------------------------------------------------------------------------------------

@@ -16,7 +16,6 @@ import threading
 import time
 
 import can
-import can.interfaces.virtual as can_virtual
 import pytest
 
 from ammr.errors import ConfigError, InputError, TransportError
@@ -37,6 +36,8 @@ from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import Heartbeat, NodeState, WheelEncoders
 
+pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+
 _counter = iter(range(1, 1_000_000))
 
 
@@ -44,28 +45,8 @@ def unique_channel(tag: str = "rt") -> str:
     return f"ammr-test-{tag}-{next(_counter)}"
 
 
-@pytest.fixture(autouse=True)
-def no_leaks():
-    """Fail a test that leaves a virtual channel or a thread behind (after a 2 s grace period)."""
-    channels_before = set(can_virtual.channels)
-    threads_before = set(threading.enumerate())
-    yield
-    deadline = time.monotonic() + 2.0
-    while True:
-        leaked_ch = set(can_virtual.channels) - channels_before
-        leaked_th = [t for t in threading.enumerate() if t not in threads_before and t.is_alive()]
-        if not (leaked_ch or leaked_th) or time.monotonic() > deadline:
-            break
-        time.sleep(0.02)
-    assert not leaked_ch, f"virtual channels left open: {sorted(map(str, leaked_ch))}"
-    assert not leaked_th, f"threads left running: {[t.name for t in leaked_th]}"
 
 
-@pytest.fixture(autouse=True)
-def no_can_environment(monkeypatch):
-    """python-can's environment must not leak into these tests (they set it when they need it)."""
-    for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-        monkeypatch.delenv(var, raising=False)
 
 
 def wait_for(pred, timeout_s: float, step_s: float = 0.01) -> bool:
