@@ -16,6 +16,7 @@ import threading
 import time
 
 import can
+import can.interfaces.virtual as can_virtual
 import pytest
 
 from ammr.errors import ConfigError, InputError, TransportError
@@ -247,7 +248,7 @@ def test_periodic_wakeups_hit_their_times():
 
 # -- bus errors and reopening ------------------------------------------------------------------------
 
-class FlakySendBus(can.interfaces.virtual.VirtualBus):
+class FlakySendBus(can_virtual.VirtualBus):
     def send(self, msg, timeout=None):
         raise can.CanOperationError("transmit buffer full (test)")
 
