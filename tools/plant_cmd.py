@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from ammr.tools._args import nonneg_float as _nonneg_float
+from ammr.tools._args import positive_int as _positive_int
 from ammr.tools.spec_cmd import add_spec_arguments
 
 DEFAULT_SERVE_HOST = "127.0.0.1"
@@ -67,24 +69,6 @@ def add_subparser(sub) -> None:
     p.set_defaults(func=run_plant)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text, 0)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return v
-
-
-def _nonneg_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
-    return v
 
 
 # -- configuration ---------------------------------------------------------------------------------

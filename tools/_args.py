@@ -1,0 +1,29 @@
+"""argparse value types shared by the subcommands (a bad value is argparse's usage error)."""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["positive_int", "nonneg_float"]
+
+
+def positive_int(text: str) -> int:
+    """An integer > 0 (decimal, or 0x/0o/0b prefixed)."""
+    try:
+        v = int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return v
+
+
+def nonneg_float(text: str) -> float:
+    """A finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
+    return v
