@@ -911,7 +911,7 @@ class Bridge:
         return ShutdownReport(zero_ok, base_active, zero_at, disable_sent, held, 0.0, detail)
 
     # -- the API (thread-safe) -----------------------------------------------------------------------
-    def _command(self, name: str, fn: Callable[[float], Any]) -> Any:
+    def _command(self, name: str, fn: Callable[[float], Any], *, flush: bool = False) -> Any:
         runner = self.runner
         if not runner.running:
             why = "stopped" if self._started else "not started (start() it first)"
@@ -924,7 +924,7 @@ class Bridge:
             self._dirty = True
             return fn(runner.t_s)
 
-        return runner.call(job, timeout_s=self.call_timeout_s)
+        return runner.call(job, timeout_s=self.call_timeout_s, flush=flush)
 
     def set_twist(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float, *, frame: str = "base_link") -> None:
         """Twist request (m/s, m/s, rad/s) in ``base_link`` or ``odom``; see
@@ -950,17 +950,17 @@ class Bridge:
         self._command("restart_pose_stream", lambda t: self.core.restart_pose_stream(t_s=t))
 
     def enable(self) -> None:
-        self._command("enable", lambda t: self.core.enable(t_s=t))
+        self._command("enable", lambda t: self.core.enable(t_s=t), flush=True)
 
     def disable(self) -> None:
-        self._command("disable", lambda t: self.core.disable(t_s=t))
+        self._command("disable", lambda t: self.core.disable(t_s=t), flush=True)
 
     def estop(self, *, source: EstopSource = EstopSource.HOST_API, why: str = "") -> None:
         """Emergency stop, latched (EStop frames go out at once, before this returns)."""
-        self._command("estop", lambda t: self.core.estop(t_s=t, source=source, why=why))
+        self._command("estop", lambda t: self.core.estop(t_s=t, source=source, why=why), flush=True)
 
     def clear_estop(self) -> None:
-        self._command("clear_estop", lambda t: self.core.clear_estop(t_s=t))
+        self._command("clear_estop", lambda t: self.core.clear_estop(t_s=t), flush=True)
 
     def clear_faults(self, *, mask: int = 0xFFFF, node: TargetNode = TargetNode.ALL) -> None:
         self._command("clear_faults", lambda t: self.core.clear_faults(t_s=t, mask=mask, node=node))

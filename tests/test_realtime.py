@@ -617,3 +617,37 @@ def test_runner_over_remote_survives_a_server_restart():
             srv2.close()
     b = st.buses["can0"]
     assert b.rx_errors >= 1 and b.reopens >= 1
+
+
+class _OneShot:
+    """An endpoint that sends one frame whenever asked to (via the runner's call)."""
+
+    name = "oneshot"
+    channels = ("can0",)
+
+    def __init__(self) -> None:
+        self.outbox: list[Frame] = []
+
+    def on_frame(self, frame: Frame) -> None:
+        pass
+
+    def next_wakeup_s(self) -> float:
+        return -math.inf if self.outbox else math.inf
+
+    def poll(self, t_s: float) -> list[Frame]:
+        out, self.outbox = self.outbox, []
+        return out
+
+
+def test_call_with_flush_returns_after_the_frames_are_on_the_bus():
+    ch = unique_channel("flush")
+    ep = _OneShot()
+    observer = can.Bus(interface="virtual", channel=ch)
+    try:
+        with RealtimeRunner([ep], {"can0": lambda: can.Bus(interface="virtual", channel=ch)}) as runner:
+            for i in range(20):
+                runner.call(lambda i=i: ep.outbox.append(Frame(0x123, bytes([i] * 8), 0.0, "can0")), flush=True)
+                msg = observer.recv(0)            # no waiting: it must already be there
+                assert msg is not None and msg.data[0] == i
+    finally:
+        close_bus(observer)

@@ -113,11 +113,12 @@ _STOP = object()
 
 
 class _Job:
-    __slots__ = ("fn", "future")
+    __slots__ = ("fn", "future", "flush")
 
-    def __init__(self, fn: Callable[[], Any], future: Future) -> None:
+    def __init__(self, fn: Callable[[], Any], future: Future, flush: bool = False) -> None:
         self.fn = fn
         self.future = future
+        self.flush = flush
 
 
 @dataclass(frozen=True, slots=True)
@@ -409,15 +410,18 @@ class RealtimeRunner:
         if exc_type is None and self.error is not None:
             raise self.error
 
-    def call(self, fn: Callable[[], T], timeout_s: float | None = 2.0) -> T:
+    def call(self, fn: Callable[[], T], timeout_s: float | None = 2.0, *, flush: bool = False) -> T:
         """Run ``fn()`` on the loop thread (where the endpoints may be touched) and return its
-        result (or raise its exception). From the loop thread itself, ``fn`` runs at once."""
+        result (or raise its exception). From the loop thread itself, ``fn`` runs at once.
+
+        ``flush``: the result is handed back only after the endpoints were polled and what they
+        sent is on the bus — for calls whose frames must have left when they return (an e-stop)."""
         if self._loop_ident == threading.get_ident():
             return fn()
         if not self.running:
             raise InputError("the runner is not running", field="runner", value=self.name)
         fut: Future = Future()
-        self._q.put(_Job(fn, fut))
+        self._q.put(_Job(fn, fut, flush))
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             step = 0.05 if deadline is None else max(0.0, min(0.05, deadline - time.monotonic()))
@@ -525,6 +529,7 @@ class RealtimeRunner:
         by_name = self._by_name
         t_adv = -math.inf
         items: list[Any] = []
+        deferred: list[tuple[Future, bool, Any]] = []   # results of flush=True calls, handed back after the sends
         while not self._stopping:
             w = math.inf
             for ep in endpoints:
@@ -579,15 +584,26 @@ class RealtimeRunner:
                     elif isinstance(it, _Job):
                         if it.future.set_running_or_notify_cancel():
                             try:
-                                it.future.set_result(it.fn())
+                                result = it.fn()
                             except BaseException as exc:  # noqa: BLE001 - handed to the caller
-                                it.future.set_exception(exc)
+                                if it.flush:
+                                    deferred.append((it.future, False, exc))
+                                else:
+                                    it.future.set_exception(exc)
+                            else:
+                                if it.flush:
+                                    deferred.append((it.future, True, result))
+                                else:
+                                    it.future.set_result(result)
                         # The job may have called endpoints with runner.t_s: nothing after it is earlier.
                         tj = clock() - t0
                         if tj > self._t_last:
                             self._t_last = tj
                 items.clear()
                 if self._stopping:
+                    for fut, ok, value in deferred:   # stopping: hand the results back unsent
+                        fut.set_result(value) if ok else fut.set_exception(value)
+                    deferred.clear()
                     break
                 if self._t_last > t:
                     t = self._t_last
@@ -604,7 +620,7 @@ class RealtimeRunner:
                             self._send(src, fr, t)
                         else:                    # a held frame from outside: now to our endpoints
                             self._deliver(fr._replace(timestamp_s=t))
-            if w <= t:
+            if w <= t or deferred:
                 if advance is not None and t > t_adv:
                     advance(t)
                     t_adv = t
@@ -620,6 +636,13 @@ class RealtimeRunner:
                         frames = flt.process(t, ep.name, frames)
                     for fr in frames:
                         self._send(ep, fr, t)
+            if deferred:   # flush=True calls: their frames are on the bus now
+                for fut, ok, value in deferred:
+                    if ok:
+                        fut.set_result(value)
+                    else:
+                        fut.set_exception(value)
+                deferred.clear()
             if t_end is not None and t >= t_end:
                 break
 
