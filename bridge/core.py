@@ -91,6 +91,7 @@ from ammr.bridge.state import (
 __all__ = ["BridgeCore", "BridgeOptions", "TOPICS"]
 
 TOPICS = ("odometry", "joints", "imu", "dose", "node", "event")
+_STREAM_JITTER = 1.5   # tolerance of the pose stream's step check for a caller's timing jitter
 
 
 @dataclass(frozen=True, slots=True)
@@ -147,6 +148,8 @@ class BridgeCore:
                                       max_wheel_speed_rad_s=2 * spec.wheel_limits.speed_max_rad_s)
         self._bus = {name: spec.frame(name).bus[0] for name in spec.frames}
         self._hb_timeout_s = spec.frame(spec.nodes["host"].heartbeat).timeout_s
+        up = spec.frame(spec.nodes["host"].heartbeat).signal("uptime_s")
+        self._uptime_wrap_s = (up.raw_max + 1) * up.scale   # the uptime signal's range
         self._periods = {
             "heartbeat": spec.frame(spec.nodes["host"].heartbeat).period_s,
             "wheel": spec.frame("WheelCommand").period_s,
@@ -179,6 +182,7 @@ class BridgeCore:
         self._q_cmd: list[float] | None = None            # what was last commanded (rate limited)
         self._v_cmd: list[float] = [0.0] * robot.arm.n_joints
         self._ik: IKStream | None = None
+        self._stream_t = -math.inf                        # time of the last accepted pose
         self._set_id = 0
         # Latest feedback.
         self._joint_pos = [math.nan] * robot.arm.n_joints
@@ -261,17 +265,20 @@ class BridgeCore:
         except KinematicsError as exc:
             self._stop_arm_stream(t, f"{type(exc).__name__}: {exc}")
             raise
-        # The stream runs at the arm command rate: a step above vmax * period would be clamped
-        # by the firmware and leave the arm behind the stream, so it stops the stream instead.
-        period = self._periods["arm"]
+        # A step faster than the joint's velocity limit would be clamped by the firmware and
+        # leave the arm behind the stream, so it stops the stream instead. The step is judged over
+        # the time since the previous pose (at least one command period, the stream's own rate),
+        # with _STREAM_JITTER for a caller whose timing wobbles by up to half a period.
+        dt = max(self._periods["arm"], t - self._stream_t) if self._arm_mode == "pose" else math.inf
         vmax = self.spec.joint_limits.velocity_max_rad_s
         ref = self._q_target if self._q_target is not None else self._ik.q_rad
         for j, (a, b) in enumerate(zip(res.q_rad, ref)):
-            if abs(a - b) > vmax[j] * period * 1.5 and self._arm_mode == "pose":
-                self._stop_arm_stream(t, f"q{j + 1} would step {abs(a - b):.4f} rad in one period "
-                                         f"(limit {vmax[j] * period:.4f})")
-                raise KinematicsError(f"pose stream too fast: q{j + 1} steps {abs(a - b):.4f} rad in {period} s",
+            if abs(a - b) > vmax[j] * dt * _STREAM_JITTER:
+                self._stop_arm_stream(t, f"q{j + 1} would step {abs(a - b):.4f} rad in {dt:.4f} s "
+                                         f"(limit {vmax[j] * dt:.4f})")
+                raise KinematicsError(f"pose stream too fast: q{j + 1} steps {abs(a - b):.4f} rad in {dt:.4f} s",
                                       field="T_base_tool", value=j + 1)
+        self._stream_t = t
         self._q_target = tuple(res.q_rad)
         self._arm_mode = "pose"
         return res
@@ -415,7 +422,7 @@ class BridgeCore:
         if tk["heartbeat"].due_s <= t_s:
             up = t_s - self.t0_s
             out.extend(self._frames(Heartbeat(0, NodeState.OPERATIONAL if self.enabled else NodeState.PRE_OPERATIONAL,
-                                              round(up % 4294967.296, 3), 0, 0), t_s, None))
+                                              round(up % self._uptime_wrap_s, 3), 0, 0), t_s, None))
             tk["heartbeat"].fire(t_s)
         if tk["wheel"].due_s <= t_s:
             dt = self._periods["wheel"]

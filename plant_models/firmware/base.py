@@ -104,6 +104,8 @@ class FirmwareNode:
         self.frozen_counter: int | None = None
         self._wake: float | None = None
         self._heartbeat_frame = spec.frame(self.node.heartbeat)
+        up = self._heartbeat_frame.signal("uptime_s")
+        self._uptime_wrap_s = (up.raw_max + 1) * up.scale
         self._host_heartbeat = spec.frame(spec.nodes["host"].heartbeat)
         self._accepts = frozenset(f.frame_id for f in spec.frames.values() if name in f.receivers)
         self._tasks: list[PeriodicTask] = []
@@ -344,8 +346,8 @@ class FirmwareNode:
         return t
 
     def uptime_s(self, t_s: float) -> float:
-        # The uptime signal wraps as the board's 32-bit millisecond counter does.
-        return (t_s - self.boot_t_s) % 4294967.296
+        # The uptime wraps as the board's counter does: the signal's range (2^32 ms in the DBC).
+        return (t_s - self.boot_t_s) % self._uptime_wrap_s
 
     # -- frames -----------------------------------------------------------------------------
     def frame(self, msg: Any, t_s: float) -> Frame:
