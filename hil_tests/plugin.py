@@ -30,7 +30,17 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="lockstep (default), virtual, or INTERFACE:CHANNEL of a python-can bus with real boards")
 
 
+def _check_target(target: str) -> None:
+    if target in ("lockstep", "virtual"):
+        return
+    interface, sep, channel = target.partition(":")
+    if not sep or not interface or not channel:
+        raise pytest.UsageError(f"--hil-target {target!r}: use lockstep, virtual or INTERFACE:CHANNEL "
+                                "(e.g. socketcan:can0)")
+
+
 def pytest_configure(config: pytest.Config) -> None:
+    _check_target(config.getoption("--hil-target"))
     for line in ("truth: needs the emulated plant's ground truth",
                  "faults: needs fault injection (emulated plant)",
                  "lockstep_only: relies on the simulated clock"):
@@ -44,9 +54,8 @@ def make_rig(target: str, **kwargs) -> Rig:
 
     if target == "virtual":
         return RealtimeRig.with_plant(**kwargs)
-    interface, sep, channel = target.partition(":")
-    if not sep or not interface or not channel:
-        raise pytest.UsageError(f"--hil-target {target!r}: use lockstep, virtual or INTERFACE:CHANNEL")
+    _check_target(target)
+    interface, _, channel = target.partition(":")
     return RealtimeRig.on_bus(interface, channel, **kwargs)
 
 
