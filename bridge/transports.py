@@ -45,7 +45,7 @@ import can
 from can.interfaces.slcan import slcanBus
 
 from ammr.errors import ConfigError, TransportError
-from ammr.plant_models.runners.canbus import BusConfig, open_bus, resolve_bus_config
+from ammr.plant_models.runners.canbus import BusConfig, bus_factory, open_bus, resolve_bus_config
 
 __all__ = ["SlcanBus", "open_transport", "transport_factory", "resolve_host_buses", "is_glob"]
 
@@ -249,13 +249,7 @@ def open_transport(config: BusConfig) -> can.BusABC:
 
 def transport_factory(config: BusConfig) -> Callable[[], can.BusABC]:
     """A callable that opens ``config`` anew each time (the realtime runner reopens with it)."""
-
-    def open_() -> can.BusABC:
-        return open_transport(config)
-
-    open_.config = config  # type: ignore[attr-defined]
-    open_.__qualname__ = f"transport_factory({config.describe()})"
-    return open_
+    return bus_factory(config, open_transport)
 
 
 def resolve_host_buses(spec: Any, interface: str | None = None, channels: str | Sequence[str] | None = None,

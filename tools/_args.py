@@ -27,3 +27,32 @@ def nonneg_float(text: str) -> float:
     if not v >= 0 or v == float("inf"):
         raise argparse.ArgumentTypeError(f"{text!r} must be a finite number >= 0")
     return v
+
+
+class StopOnSignals:
+    """SIGINT and SIGTERM set ``self.stop`` instead of raising, for a long-running command's loop;
+    the previous handlers come back on exit. Outside the main thread (an embedding program) its
+    own handlers stay."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self._old: dict = {}
+
+    def _handler(self, signum, frame) -> None:  # noqa: ARG002 - a signal handler's signature
+        self.stop = True
+
+    def __enter__(self) -> "StopOnSignals":
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handler)
+            except ValueError:
+                pass
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        for sig, h in self._old.items():
+            signal.signal(sig, h)

@@ -26,6 +26,7 @@ import math
 import sys
 
 from ammr.tools._args import nonneg_float as _nonneg_float
+from ammr.tools._args import StopOnSignals
 from ammr.tools._args import positive_int as _positive_int
 from ammr.tools.spec_cmd import add_spec_arguments
 
@@ -196,7 +197,6 @@ def format_status(st, rates: tuple[float, float]) -> str:
 
 def run_bridge(args: argparse.Namespace) -> int:
     import logging
-    import signal
 
     from ammr.bridge.runtime import DEFAULT_SWITCH_INTERVAL_S, Bridge
     from ammr.errors import ConfigError, InputError
@@ -243,37 +243,25 @@ def run_bridge(args: argparse.Namespace) -> int:
             raise ConfigError(f"--record {args.record}: cannot write: {exc.strerror or exc}", field="record",
                               value=args.record) from None
 
-    stop_flag = [False]
-
-    def on_signal(signum, frame):  # noqa: ARG001 - signal handler signature
-        stop_flag[0] = True
-
-    old_handlers = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            old_handlers[sig] = signal.signal(sig, on_signal)
-        except ValueError:  # not the main thread (an embedding program): its own handlers stay
-            pass
     report = None
-    try:
-        bridge.start()
-        for name, cfg in bridge.bus_configs.items():
-            print(f"ammr bridge: bus {name} on {cfg.describe()}", flush=True)
-        if args.mavlink:
-            tr = bridge.ground_transport
-            where = tr.local_address if hasattr(tr, "local_address") else tr.description
-            print(f"ammr bridge: ground link {args.mavlink} ({where})", flush=True)
-        print("ammr bridge: running" + (f" for {args.duration:g} s" if args.duration is not None
-                                        else "; Ctrl-C or SIGTERM stops")
-              + ("; enabling when the boards are up" if args.enable else "; not enabled (arm from the ground station "
-                 "or the API, or --enable)"), flush=True)
-        if bridge.status().rt_priority.startswith("not set"):
-            print(f"ammr bridge: real-time priority {bridge.status().rt_priority}", file=sys.stderr, flush=True)
-        _loop(args, bridge, twist, stop_flag)
-    finally:
-        report = bridge.stop()
-        for sig, h in old_handlers.items():
-            signal.signal(sig, h)
+    with StopOnSignals() as signals:
+        try:
+            bridge.start()
+            for name, cfg in bridge.bus_configs.items():
+                print(f"ammr bridge: bus {name} on {cfg.describe()}", flush=True)
+            if args.mavlink:
+                tr = bridge.ground_transport
+                where = tr.local_address if hasattr(tr, "local_address") else tr.description
+                print(f"ammr bridge: ground link {args.mavlink} ({where})", flush=True)
+            print("ammr bridge: running" + (f" for {args.duration:g} s" if args.duration is not None
+                                            else "; Ctrl-C or SIGTERM stops")
+                  + ("; enabling when the boards are up" if args.enable else "; not enabled (arm from the ground station "
+                     "or the API, or --enable)"), flush=True)
+            if bridge.status().rt_priority.startswith("not set"):
+                print(f"ammr bridge: real-time priority {bridge.status().rt_priority}", file=sys.stderr, flush=True)
+            _loop(args, bridge, twist, signals)
+        finally:
+            report = bridge.stop()
     if bridge.runner.error is not None:
         raise bridge.runner.error
     st = bridge.status()
@@ -291,7 +279,7 @@ def run_bridge(args: argparse.Namespace) -> int:
     return 0
 
 
-def _loop(args, bridge, twist, stop_flag) -> None:
+def _loop(args, bridge, twist, signals) -> None:
     """Until a signal, --duration or the runner stopping: --enable/--twist and the status line."""
     import time
 
@@ -313,7 +301,7 @@ def _loop(args, bridge, twist, stop_flag) -> None:
     want_enable = args.enable
     enabled_at = None
     next_twist = 0.0
-    while not stop_flag[0] and bridge.running:
+    while not signals.stop and bridge.running:
         now = time.monotonic()
         if t_end is not None and now >= t_end:
             break

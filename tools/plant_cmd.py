@@ -19,6 +19,7 @@ import argparse
 import sys
 
 from ammr.tools._args import nonneg_float as _nonneg_float
+from ammr.tools._args import StopOnSignals
 from ammr.tools._args import positive_int as _positive_int
 from ammr.tools.spec_cmd import add_spec_arguments
 
@@ -224,7 +225,6 @@ def run_plant(args: argparse.Namespace) -> int:
     import inspect
     import logging
     import queue
-    import signal
 
     from ammr.errors import ConfigError
     from ammr.firmware_spec import load_spec
@@ -307,29 +307,17 @@ def run_plant(args: argparse.Namespace) -> int:
             injector = FaultInjector(plant, schedule, spec=spec).attach(runner)
             injector.listeners.append(events.put)
 
-        stop_flag = [False]
-
-        def on_signal(signum, frame):  # the signal handler's signature
-            stop_flag[0] = True
-
-        old_handlers = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        with StopOnSignals() as signals:
             try:
-                old_handlers[sig] = signal.signal(sig, on_signal)
-            except ValueError:  # not the main thread (an embedding program): its own handlers stay
-                pass
-        try:
-            runner.start(args.duration)
-            for line in lines:
-                print(line, flush=True)
-            print(f"ammr plant: running {len(plant.nodes)} boards ({', '.join(n.name for n in plant.nodes)})"
-                  + (f" for {args.duration:g} s" if args.duration is not None else "; Ctrl-C or SIGTERM stops")
-                  + (f", {len(schedule)} fault(s) scheduled" if schedule is not None else ""), flush=True)
-            mode = _status_loop(args, runner, plant, injector, events, stop_flag)
-        finally:
-            runner.stop()
-            for sig, h in old_handlers.items():
-                signal.signal(sig, h)
+                runner.start(args.duration)
+                for line in lines:
+                    print(line, flush=True)
+                print(f"ammr plant: running {len(plant.nodes)} boards ({', '.join(n.name for n in plant.nodes)})"
+                      + (f" for {args.duration:g} s" if args.duration is not None else "; Ctrl-C or SIGTERM stops")
+                      + (f", {len(schedule)} fault(s) scheduled" if schedule is not None else ""), flush=True)
+                mode = _status_loop(args, runner, plant, injector, events, signals)
+            finally:
+                runner.stop()
         if runner.error is not None:
             raise runner.error
         st = runner.stats
@@ -360,7 +348,7 @@ def _print_event(ev) -> None:
     sys.stderr.flush()
 
 
-def _status_loop(args, runner, plant, injector, events, stop_flag) -> str:
+def _status_loop(args, runner, plant, injector, events, signals) -> str:
     """Until a signal, the end of --duration or the runner stopping: print fault events and the
     live status line on stderr."""
     import queue
@@ -376,7 +364,7 @@ def _status_loop(args, runner, plant, injector, events, stop_flag) -> str:
     last_rx, last_tx = st0.rx_frames, st0.tx_frames
     next_status = last_t + 0.5
     width = 0
-    while not stop_flag[0] and not runner.wait(0.05):
+    while not signals.stop and not runner.wait(0.05):
         while True:
             try:
                 ev = events.get_nowait()

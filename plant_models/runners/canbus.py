@@ -157,14 +157,16 @@ def open_bus(config: BusConfig) -> can.BusABC:
                              field="channel", value=config.channel) from exc
 
 
-def bus_factory(config: BusConfig) -> Callable[[], can.BusABC]:
-    """A callable that opens ``config`` anew each time (the realtime runner reopens with it)."""
+def bus_factory(config: BusConfig, opener: Callable[[BusConfig], can.BusABC] | None = None) -> Callable[[], can.BusABC]:
+    """A callable that opens ``config`` anew each time (the realtime runner reopens with it),
+    with ``opener`` (default :func:`open_bus`; the bridge passes its transports' opener)."""
+    open_config = opener or open_bus
 
     def open_() -> can.BusABC:
-        return open_bus(config)
+        return open_config(config)
 
     open_.config = config  # type: ignore[attr-defined]
-    open_.__qualname__ = f"bus_factory({config.describe()})"
+    open_.__qualname__ = f"{getattr(open_config, '__name__', 'open')}({config.describe()})"
     return open_
 
 
