@@ -141,28 +141,16 @@ def e2e_ids_header(spec: Spec) -> str:
         L += [f"#define AMMR_E2E_DATA_ID_{n} (0x{f.e2e_data_id:04X}u)",
               f"#define AMMR_E2E_TIMEOUT_MS_{n} ({_ms(f)}u)",
               f"#define AMMR_E2E_MAX_DELTA_{n} ({f.e2e_max_delta}u)"]
-    L += ["",
-          "/** The data ID of frame_id, or -1 if the frame is not E2E protected. */",
-          "static inline int32_t ammr_e2e_data_id_of(uint32_t frame_id)",
-          "{",
-          "    switch (frame_id) {"]
-    for f in frames:
-        L.append(f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_DATA_ID_{c_name(f.name).upper()};")
-    L += ["    default: return -1;", "    }", "}", "",
-          "/** The receive timeout of protected frame frame_id in ms (0: none), or -1 if not protected. */",
-          "static inline int32_t ammr_e2e_timeout_ms_of(uint32_t frame_id)",
-          "{",
-          "    switch (frame_id) {"]
-    for f in frames:
-        L.append(f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_TIMEOUT_MS_{c_name(f.name).upper()};")
-    L += ["    default: return -1;", "    }", "}", "",
-          "/** The largest accepted counter step of protected frame frame_id, or -1 if not protected. */",
-          "static inline int32_t ammr_e2e_max_delta_of(uint32_t frame_id)",
-          "{",
-          "    switch (frame_id) {"]
-    for f in frames:
-        L.append(f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_MAX_DELTA_{c_name(f.name).upper()};")
-    L += ["    default: return -1;", "    }", "}", "", "#endif /* AMMR_E2E_IDS_H */", ""]
+    for doc, fn, macro in (("The data ID of frame_id, or -1 if the frame is not E2E protected.", "data_id", "DATA_ID"),
+                           ("The receive timeout of protected frame frame_id in ms (0: none), or -1 if not protected.",
+                            "timeout_ms", "TIMEOUT_MS"),
+                           ("The largest accepted counter step of protected frame frame_id, or -1 if not protected.",
+                            "max_delta", "MAX_DELTA")):
+        L += ["", f"/** {doc} */", f"static inline int32_t ammr_e2e_{fn}_of(uint32_t frame_id)", "{",
+              "    switch (frame_id) {"]
+        L += [f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_{macro}_{c_name(f.name).upper()};" for f in frames]
+        L += ["    default: return -1;", "    }", "}"]
+    L += ["", "#endif /* AMMR_E2E_IDS_H */", ""]
     return "\n".join(L)
 
 
