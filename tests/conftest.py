@@ -63,3 +63,26 @@ def no_can_environment(monkeypatch):
     """python-can's environment must not leak into a test (tests set it when they need it)."""
     for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
         monkeypatch.delenv(var, raising=False)
+
+
+@pytest.fixture
+def ammr_process():
+    """``ammr_process(command, *args)`` -> a running ``python -m ammr`` child (killed after the test)."""
+    from support_process import AmmrProcess
+
+    procs: list = []
+
+    def start(command: str, *args: str):
+        p = AmmrProcess(command, *args)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:
+        p.close()
+
+
+@pytest.fixture
+def plant_process(ammr_process):
+    """``plant_process(*args)`` -> ``ammr plant *args`` as a child process."""
+    return lambda *args: ammr_process("plant", *args)

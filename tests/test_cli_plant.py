@@ -8,11 +8,8 @@ still alive, and the ``no_leaks`` fixture fails a test that leaves a virtual cha
 from __future__ import annotations
 
 import os
-import queue
 import re
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -159,70 +156,6 @@ def test_argparse_rejects_a_negative_duration(capsys):
 
 # -- two processes through python-can-remote on 127.0.0.1 ----------------------------------------
 
-class PlantProcess:
-    """``python -m ammr plant ...`` with its output read by two threads (joined in close())."""
-
-    def __init__(self, *args: str) -> None:
-        env = dict(os.environ)
-        env["PYTHONUNBUFFERED"] = "1"
-        for var in ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG"):
-            env.pop(var, None)
-        self.proc = subprocess.Popen([sys.executable, "-m", "ammr", "plant", *args], stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
-        self.out: queue.SimpleQueue[str] = queue.SimpleQueue()
-        self.stdout: list[str] = []
-        self.stderr: list[str] = []
-        self._threads = [threading.Thread(target=self._pump, args=(self.proc.stdout, self.stdout, True), daemon=True),
-                         threading.Thread(target=self._pump, args=(self.proc.stderr, self.stderr, False), daemon=True)]
-        for t in self._threads:
-            t.start()
-
-    def _pump(self, stream, lines: list[str], to_queue: bool) -> None:
-        for line in stream:
-            lines.append(line)
-            if to_queue:
-                self.out.put(line)
-
-    def wait_for_line(self, pattern: re.Pattern, timeout_s: float) -> re.Match:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            try:
-                line = self.out.get(timeout=0.05)
-            except queue.Empty:
-                if self.proc.poll() is not None:
-                    break
-                continue
-            m = pattern.search(line)
-            if m:
-                return m
-        self.close()
-        raise AssertionError(f"no line matching {pattern.pattern!r} within {timeout_s} s; "
-                             f"stdout={''.join(self.stdout)!r} stderr={''.join(self.stderr)!r}")
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-        self.proc.wait(5)
-        for t in self._threads:
-            t.join(5)
-        self.proc.stdout.close()
-        self.proc.stderr.close()
-
-
-@pytest.fixture
-def plant_process():
-    procs: list[PlantProcess] = []
-
-    def start(*args: str) -> PlantProcess:
-        p = PlantProcess(*args)
-        procs.append(p)
-        return p
-
-    yield start
-    for p in procs:
-        p.close()
-
-
 def drive_plant_from_a_client(client: can.BusABC) -> None:
     """A plain python-can client: waits for the wheel board to boot, enables the boards, sends
     WheelCommands at 100 Hz with host heartbeats (encoded by ammr.protocol.Codec) and checks the
@@ -280,7 +213,7 @@ def drive_plant_from_a_client(client: can.BusABC) -> None:
     assert (counts[-1] - counts[0]) % 65536 > 100       # the wheels turn: the encoders count up
 
 
-def stop_with_sigterm(plant: "PlantProcess") -> None:
+def stop_with_sigterm(plant) -> None:
     """SIGTERM: exit 0 within 5 s, a closing line, no traceback, a live status line was printed."""
     t0 = time.monotonic()
     plant.proc.send_signal(signal.SIGTERM)

@@ -41,7 +41,7 @@ if REASON is None:  # the helpers import python-can and the plant; only needed w
     import can
 
     from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
-    from test_cli_plant import URL_RE, drive_plant_from_a_client, plant_process, stop_with_sigterm  # noqa: F401
+    from test_cli_plant import URL_RE, drive_plant_from_a_client, stop_with_sigterm  # noqa: F401
     from test_realtime import check_plant_and_host, no_leaks  # noqa: F401
 
     VCAN = BusConfig("socketcan", "vcan0")
@@ -66,7 +66,7 @@ def test_plant_and_host_on_vcan0():
     check_plant_and_host(bus_factory(VCAN), bus_factory(VCAN))
 
 
-def test_plant_process_on_vcan0(plant_process):  # the fixture imported from test_cli_plant
+def test_plant_process_on_vcan0(plant_process):  # the fixture from conftest
     plant = plant_process("--interface", "socketcan", "--channel", "vcan0", "--status", "lines")
     plant.wait_for_line(re.compile(r"bus can0 on socketcan:vcan0"), 20.0)
     client = open_bus(VCAN)
