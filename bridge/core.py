@@ -44,7 +44,6 @@ from ammr.errors import (
     InputError,
     KinematicsError,
     ProtocolError,
-    UnknownFrameError,
 )
 from ammr.firmware_spec.spec import Spec
 from ammr.plant_models.kinematics.arm import ArmKinematics

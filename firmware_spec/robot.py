@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ammr.errors import ConfigError
 from ammr.firmware_spec._fields import Table
 
 __all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "ThermalSpec", "DHRow", "ServoSpec", "ArmSpec",

@@ -155,7 +155,7 @@ class RealtimeRig(Rig):
         return None if late != late else late  # NaN before the first wakeup
 
     def command(self, fn, *args: Any, **kwargs: Any) -> Any:
-        core, runner = self.core, self.runner
+        runner = self.runner
         return runner.call(lambda: fn(*args, t_s=runner.t_s, **kwargs))
 
     def close(self) -> None:

@@ -182,6 +182,7 @@ class LockstepRig(Rig):
     injection: ``rig.inject(...)`` when :mod:`ammr.plant_models.faults` is present."""
 
     has_truth = True
+    has_faults = True
     deterministic = True
 
     def __init__(self, spec: Spec | None = None, *, seed: int = 0, options: BridgeOptions | None = None,
@@ -195,11 +196,6 @@ class LockstepRig(Rig):
         frames = self.frames
         self.runner.taps.append(lambda sender, frame: frames.append(SeenFrame(frame.timestamp_s, sender, frame)))
         self._injector = None
-        try:
-            import ammr.plant_models.faults  # noqa: F401
-            self.has_faults = True
-        except ImportError:
-            self.has_faults = False
 
     @property
     def t_s(self) -> float:

@@ -776,7 +776,7 @@ class FaultInjector:
         return n > 0
 
     def _apply(self, a: _Armed, t_s: float) -> str:
-        f, k = a.fault, a.fault.kind
+        k = a.fault.kind
         if k == "stick_encoder":
             wheels = self.plant.world.wheels
             wheels.stuck[a.slot] = self._flag(("stuck", a.slot), True)

@@ -35,14 +35,15 @@ def _socketcan_missing() -> str | None:
 
 
 REASON = _socketcan_missing()
-pytestmark = [pytest.mark.socketcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+pytestmark = [pytest.mark.socketcan, pytest.mark.skipif(REASON is not None, reason=REASON or ""),
+              pytest.mark.usefixtures("no_leaks")]
 
 if REASON is None:  # the helpers import python-can and the plant; only needed when the tests run
     import can
 
     from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
-    from test_cli_plant import URL_RE, drive_plant_from_a_client, stop_with_sigterm  # noqa: F401
-    from test_realtime import check_plant_and_host, no_leaks  # noqa: F401
+    from test_cli_plant import drive_plant_from_a_client, stop_with_sigterm
+    from test_realtime import check_plant_and_host
 
     VCAN = BusConfig("socketcan", "vcan0")
 

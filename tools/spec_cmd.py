@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def format_table(spec) -> str:
-    from ammr.firmware_spec.spec import CLASS_NAMES, frame_bits_nominal, frame_bits_worst_case
+    from ammr.firmware_spec.spec import (CLASS_NAMES, NODE_MASK, NODE_SHIFT, frame_bits_nominal,
+                                         frame_bits_worst_case)
 
     rows = [("ID", "name", "class", "sender", "period", "rate", "timeout", "DLC", "E2E", "bus")]
     for f in sorted(spec.frames.values(), key=lambda f: f.frame_id):
@@ -75,5 +76,5 @@ def format_table(spec) -> str:
         lines.append(f"bus {b.name} ({b.bitrate // 1000} kbit/s, nodes {', '.join(b.nodes)}): {n_frames:.0f} frames/s, "
                      f"load {nominal:.1%} nominal ({frame_bits_nominal(8)} bits/frame), {worst:.1%} worst case "
                      f"({frame_bits_worst_case(8)} bits/frame); budget {b.max_load:.0%}")
-    lines.append(f"filter one node's frames: can_id = node_id << 5, can_mask = 0x0E0")
+    lines.append(f"filter one node's frames: can_id = node_id << {NODE_SHIFT}, can_mask = 0x{NODE_MASK:03X}")
     return "\n".join(lines)

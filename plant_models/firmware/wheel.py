@@ -19,8 +19,6 @@ Behaviour, each from the spec:
 
 from __future__ import annotations
 
-import math
-
 from ammr.firmware_spec.spec import Spec
 from ammr.plant_models.firmware.base import FirmwareNode, NodeState
 from ammr.plant_models.physics.world import World
