@@ -41,6 +41,8 @@ __all__ = [
     "open_bus",
     "bus_factory",
     "close_bus",
+    "echo_mode",
+    "EchoFilter",
     "is_loopback_host",
     "RemoteServerHandle",
     "serve_remote",
@@ -201,6 +203,96 @@ def close_bus(bus: can.BusABC, timeout_s: float = 2.0) -> bool:
             pass
         return False
     return True
+
+
+# -- own frames coming back ------------------------------------------------------------------
+
+def echo_mode(bus: can.BusABC, options: Mapping[str, Any] | None = None) -> str:
+    """How ``bus`` hands this process's own sent frames back to its ``recv``. ``options``: the
+    keyword arguments it was opened with, where the bus object does not keep them (remote).
+
+    - ``"none"``: never. socketcan with ``receive_own_messages`` off (python-can's default:
+      ``CAN_RAW_RECV_OWN_MSGS`` = 0; read back from the socket), virtual with it off, slcan
+      (an adapter does not echo what it transmits), remote with it off.
+    - ``"is_rx"``: echoes come back with ``Message.is_rx`` False and nothing else does:
+      python-can's virtual bus with ``receive_own_messages``.
+    - ``"match_local"``: socketcan with ``CAN_RAW_RECV_OWN_MSGS``. python-can derives ``is_rx``
+      from ``MSG_DONTROUTE``, which the kernel sets on *every* frame created on this host
+      (another process, ``cansend``, a BCM socket), so ``is_rx`` False only says "local": among
+      those, a match against what this bus sent finds the echoes (``is_rx`` True -- another
+      host -- is never ours).
+    - ``"match"``: python-can-remote with ``receive_own_messages``: the protocol does not carry
+      ``is_rx`` at all, so every frame is matched against what this bus sent.
+    """
+    kind = type(bus).__name__
+    if kind == "SocketcanBus":
+        sock = getattr(bus, "socket", None)
+        try:
+            from can.interfaces.socketcan import constants
+
+            own = sock.getsockopt(constants.SOL_CAN_RAW, constants.CAN_RAW_RECV_OWN_MSGS) if sock else 0
+        except (OSError, AttributeError, ImportError):  # pragma: no cover - no such option: assume the default
+            own = 0
+        return "match_local" if own else "none"
+    own = getattr(bus, "receive_own_messages", None)
+    if own is None:
+        own = str((options or {}).get("receive_own_messages", "")).strip().lower() in ("1", "true", "yes", "on")
+    if not own:
+        return "none"
+    return "is_rx" if kind == "VirtualBus" else "match"
+
+
+class EchoFilter:
+    """Tells this process's own frames from peers' on one bus (see :func:`echo_mode`).
+
+    ``sent(id, data)`` on every successful send; ``is_echo(msg)`` on every received frame. In
+    the ``match`` modes the frames sent and not yet seen again wait in a FIFO (bounded: an echo that
+    never comes is forgotten after ``window`` newer sends); a received frame equal to one of them
+    is its echo -- echoes arrive in sending order, so the ones before it were lost and are
+    dropped too. A peer that sends exactly our frame while our echo is outstanding is taken for
+    the echo: the cost of an interface that cannot say which is which.
+    """
+
+    __slots__ = ("mode", "_pending", "_lock", "window", "echoes")
+
+    def __init__(self, mode: str, window: int = 256) -> None:
+        if mode not in ("none", "is_rx", "match_local", "match"):
+            raise ValueError(f"echo mode {mode!r}")
+        self.mode = mode
+        self.window = window
+        self._pending: list[tuple[int, bytes]] = []
+        self._lock = threading.Lock()
+        self.echoes = 0
+
+    def sent(self, arbitration_id: int, data: bytes) -> None:
+        if self.mode in ("none", "is_rx"):
+            return
+        with self._lock:
+            pending = self._pending
+            pending.append((arbitration_id, bytes(data)))
+            if len(pending) > self.window:
+                del pending[: len(pending) - self.window]
+
+    def is_echo(self, msg: can.Message) -> bool:
+        mode = self.mode
+        if mode == "none":
+            return False
+        if mode == "is_rx":
+            if not msg.is_rx:
+                self.echoes += 1
+                return True
+            return False
+        if mode == "match_local" and msg.is_rx:
+            return False      # socketcan: a frame from another host is never ours
+        key = (msg.arbitration_id, bytes(msg.data))
+        with self._lock:
+            pending = self._pending
+            for i, item in enumerate(pending):
+                if item == key:
+                    del pending[: i + 1]
+                    self.echoes += 1
+                    return True
+        return False
 
 
 def _bus_name(bus: can.BusABC) -> str:

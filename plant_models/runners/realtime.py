@@ -25,10 +25,15 @@ Peers inside one runner: one bus instance per channel, internal delivery
 A frame polled from one endpoint is handed directly (``on_frame``, timestamp = send time) to
 every *other* endpoint of this runner on the same channel, and sent once on the bus for the
 peers outside. The sender never gets its own frame back: the runner does not deliver to it, and
-a bus echo (``is_rx`` False, as python-can's virtual and socketcan buses mark it when
-``receive_own_messages`` is on) is dropped and counted as ignored. (python-can-remote does not
-carry ``is_rx``: leave ``receive_own_messages`` off for a ``remote`` bus, as by default, or
-the runner cannot tell the echo from a peer's frame.) Why not one bus instance per
+a bus echo is dropped and counted as ignored. How an echo is recognised depends on the
+interface (:func:`~ammr.plant_models.runners.canbus.echo_mode`): by default no interface
+echoes (python-can's ``receive_own_messages`` is off), so every received frame is a peer's --
+on socketcan that includes frames from other processes on this host, which python-can marks
+``is_rx`` False (the kernel's MSG_DONTROUTE means "created on this host", not "mine"). With
+``receive_own_messages`` on, virtual marks exactly the echoes ``is_rx`` False; socketcan and
+remote echoes are found by matching what this bus sent. Frames the kernel's broadcast manager
+sends for us (:mod:`ammr.plant_models.runners.bcm`) loop back to the raw socket too: their IDs
+are the port's ``own_ids``, counted as ``own_frames`` and handed to ``on_own``. Why not one bus instance per
 endpoint: a serial adapter (slcan) opens once, and N websocket connections to a remote server
 would cost N reader threads for nothing. Internal delivery also happens while the bus is down:
 the emulated boards share a local segment; only the outside link is lost.
@@ -98,7 +103,7 @@ from typing import Any, TypeVar
 import can
 
 from ammr.errors import InputError, TransportError
-from ammr.plant_models.runners.canbus import close_bus
+from ammr.plant_models.runners.canbus import EchoFilter, close_bus, echo_mode
 from ammr.plant_models.runners.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
@@ -187,7 +192,18 @@ class _Port:
         self.info = ""
         self.rx_frames = self.tx_frames = self.rx_errors = self.tx_errors = 0
         self.tx_dropped = self.error_frames = self.rx_ignored = self.reopens = self.open_errors = 0
+        self.own_frames = 0
         self.last_error = ""
+        self.echo = EchoFilter("none")
+        self.own_ids: frozenset[int] = frozenset()   # IDs the kernel sends for us (BCM): their loopback is ours
+        self.on_own: Callable[[int, bytes, float], None] | None = None
+
+    def set_bus(self, bus: can.BusABC | None) -> None:
+        """Swap the bus (hold ``lock``); the echo policy follows the new bus."""
+        self.bus = bus
+        if bus is not None:
+            cfg = getattr(self.factory, "config", None)
+            self.echo = EchoFilter(echo_mode(bus, getattr(cfg, "options", None)))
 
     def snapshot(self) -> BusStats:
         return BusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
@@ -452,12 +468,14 @@ class RealtimeRunner:
             for port in self._ports.values():
                 if port.bus is None:
                     try:
-                        port.bus = port.factory()  # type: ignore[misc]
+                        port.set_bus(port.factory())  # type: ignore[misc]
                     except TransportError:
                         raise
                     except Exception as exc:
                         raise TransportError(f"cannot open CAN bus {port.name!r}: {_describe(exc)}",
                                              field="channel", value=port.name) from exc
+                else:
+                    port.set_bus(port.bus)
                 port.state = "open"
                 port.info = str(getattr(port.bus, "channel_info", ""))
                 opened.append(port)
@@ -708,6 +726,7 @@ class RealtimeRunner:
             else:
                 port.tx_frames += 1
                 port.tx_fail_run = 0
+                port.echo.sent(fr.arbitration_id, fr.data)
 
     # -- reader threads --------------------------------------------------------------------------
     def _reader(self, port: _Port) -> None:
@@ -761,7 +780,18 @@ class RealtimeRunner:
             if msg.is_error_frame:
                 port.error_frames += 1
                 continue
-            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd or not msg.is_rx:
+            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+                port.rx_ignored += 1
+                continue
+            fid = msg.arbitration_id
+            if fid in port.own_ids and not msg.is_rx:
+                # Sent for us by the kernel (the broadcast manager) and looped back to this
+                # socket: our own frame, stamped when it went out -- not a peer's.
+                port.own_frames += 1
+                if port.on_own is not None:
+                    port.on_own(fid, bytes(msg.data), t)
+                continue
+            if port.echo.is_echo(msg):
                 port.rx_ignored += 1
                 continue
             port.rx_frames += 1
@@ -793,7 +823,7 @@ class RealtimeRunner:
             close_bus(bus)
             return False
         with port.lock:
-            port.bus = bus
+            port.set_bus(bus)
             port.state = "open"
             port.reopen_requested = False
             port.tx_fail_run = 0
