@@ -19,6 +19,51 @@ settings.register_profile("explore", derandomize=False, database=None, deadline=
 settings.load_profile(os.environ.get("AMMR_HYPOTHESIS_PROFILE", "ammr"))
 
 
+def _socketcan_required(config) -> bool:
+    """A missing SocketCAN is a failure, not a skip: inside the project's kernel (where it must
+    work) and where the run asks for it (``AMMR_REQUIRE_SOCKETCAN=1``)."""
+    from ammr.tools.kernel import GUEST_MARKER
+
+    return os.environ.get(GUEST_MARKER) == "1" or os.environ.get("AMMR_REQUIRE_SOCKETCAN") == "1"
+
+
+_SOCKETCAN_STATE: dict[str, str | None] = {}
+
+
+def socketcan_missing(channel: str = "vcan0") -> str | None:
+    """Why the SocketCAN tests cannot run on this kernel (None if AF_CAN and ``channel`` work)."""
+    if channel not in _SOCKETCAN_STATE:
+        from ammr.tools.kernel import host_has_socketcan
+
+        _SOCKETCAN_STATE[channel] = host_has_socketcan(channel)
+    return _SOCKETCAN_STATE[channel]
+
+
+def pytest_runtest_setup(item):
+    """``@pytest.mark.socketcan`` tests need AF_CAN and vcan0: on a kernel without them they skip
+    (tests/test_kernel.py runs them in the project's user-mode kernel instead), where SocketCAN is
+    required they fail."""
+    marker = item.get_closest_marker("socketcan")
+    if marker is None:
+        return
+    for channel in marker.kwargs.get("channels", ("vcan0",)):
+        why = socketcan_missing(channel)
+        if why is None:
+            continue
+        if _socketcan_required(item.config):
+            pytest.fail(f"SocketCAN is required here and missing: {why}", pytrace=False)
+        pytest.skip(f"{why}; tests/test_kernel.py runs the SocketCAN tests in user-mode Linux "
+                    "(or: ammr kernel run -- python -m pytest -m socketcan)")
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    lines = getattr(config, "_ammr_kernel_summary", None)
+    if lines:
+        terminalreporter.section("SocketCAN in the kernel (user-mode Linux)")
+        for line in lines:
+            terminalreporter.write_line(line)
+
+
 @pytest.fixture(scope="session")
 def spec():
     """The embedded firmware spec (loaded and checked once; immutable)."""

@@ -427,10 +427,6 @@ def test_stop_from_a_subscriber_and_not_from_the_loop_thread():
 @pytest.mark.socketcan
 def test_bridge_on_socketcan_vcan0():
     """The bridge against the plant on SocketCAN (the robot's transport); skipped without vcan0."""
-    import test_socketcan
-
-    if test_socketcan.REASON is not None:
-        pytest.skip(test_socketcan.REASON)
     plant = RobotPlant(SPEC, seed=4)
     prun = RealtimeRunner(plant.nodes, {"can0": bus_factory(BusConfig("socketcan", "vcan0"))},
                           advance=plant.advance, name="plant")

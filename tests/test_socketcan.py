@@ -5,47 +5,25 @@ as on ``virtual`` and python-can-remote, run where the kernel has AF_CAN and a v
 Set up vcan0 (root)::
 
     modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0
+
+or run them in the project's kernel: ``ammr kernel run -- python -m pytest -m socketcan``.
 """
 
 from __future__ import annotations
 
 import re
-import socket
 
+import can
 import pytest
 
+from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
+from test_cli_plant import drive_plant_from_a_client, stop_with_sigterm
+from test_realtime import check_plant_and_host
 
-def _socketcan_missing() -> str | None:
-    """Why SocketCAN tests cannot run here, or None if AF_CAN and vcan0 work."""
-    af_can = getattr(socket, "AF_CAN", None)
-    if af_can is None:
-        return "this Python has no socket.AF_CAN (SocketCAN is Linux only)"
-    try:
-        s = socket.socket(af_can, socket.SOCK_RAW, socket.CAN_RAW)
-    except OSError as exc:
-        return f"the kernel has no AF_CAN sockets ({exc.strerror or exc}): SocketCAN is not available here"
-    try:
-        s.bind(("vcan0",))
-    except OSError as exc:
-        return (f"no usable vcan0 interface ({exc.strerror or exc}); create it with "
-                "`ip link add dev vcan0 type vcan && ip link set up vcan0`")
-    finally:
-        s.close()
-    return None
+# conftest skips these without AF_CAN and vcan0 (and fails them where SocketCAN is required).
+pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
-
-REASON = _socketcan_missing()
-pytestmark = [pytest.mark.socketcan, pytest.mark.skipif(REASON is not None, reason=REASON or ""),
-              pytest.mark.usefixtures("no_leaks")]
-
-if REASON is None:  # the helpers import python-can and the plant; only needed when the tests run
-    import can
-
-    from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
-    from test_cli_plant import drive_plant_from_a_client, stop_with_sigterm
-    from test_realtime import check_plant_and_host
-
-    VCAN = BusConfig("socketcan", "vcan0")
+VCAN = BusConfig("socketcan", "vcan0")
 
 
 def test_back_to_back_frames_on_vcan0():

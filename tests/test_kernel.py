@@ -1,0 +1,130 @@
+"""The project's kernel tool (``ammr kernel``) and, through it, the SocketCAN suites on a real kernel.
+
+Where this machine's kernel has no AF_CAN (containers, CI), :func:`test_socketcan_suites_in_kernel`
+boots user-mode Linux (:mod:`ammr.tools.kernel`) and runs every ``socketcan``-marked test and
+the HIL suites on ``vcan0`` inside it, where a skip is a failure; the counts are printed in
+this session's summary. Where the host has vcan0 itself those tests run directly and the
+kernel run is skipped. Without the ``user-mode-linux`` package the kernel tests skip with the
+install command -- except in CI (``CI`` set), where they must run.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+from ammr.tools.kernel import GUEST_MARKER, KernelError, find_kernel, host_has_socketcan, run_in_kernel
+
+ROOT = Path(__file__).resolve().parent.parent
+IN_GUEST = os.environ.get(GUEST_MARKER) == "1"
+
+
+def _kernel_or_skip():
+    if IN_GUEST:
+        pytest.skip("already inside the project's kernel")
+    try:
+        return find_kernel()
+    except KernelError as exc:
+        if os.environ.get("CI"):
+            pytest.fail(f"CI must run the SocketCAN tests on a real kernel: {exc}", pytrace=False)
+        pytest.skip(str(exc))
+
+
+def test_exit_status_and_output_come_back():
+    _kernel_or_skip()
+    out, err = io.BytesIO(), io.BytesIO()
+    rc = run_in_kernel(["sh", "-c", "ip -br link show type vcan; echo to-stderr >&2; exit 7"], vcan=("vcan0", "vcan3"),
+                       stdout=out, stderr=err, timeout_s=120)
+    assert rc == 7
+    names = [line.split()[0] for line in out.getvalue().decode().splitlines() if line.strip()]
+    assert names == ["vcan0", "vcan3"]
+    assert err.getvalue().decode().strip() == "to-stderr"
+
+
+def test_the_guest_has_the_can_stack_and_this_environment(tmp_path):
+    _kernel_or_skip()
+    probe = tmp_path / "probe.py"
+    probe.write_text(
+        "import os, socket, sys\n"
+        "s = socket.socket(socket.AF_CAN, socket.SOCK_DGRAM, socket.CAN_BCM); s.connect(('vcan1',)); s.close()\n"
+        "print(sys.prefix, os.environ['AMMR_PROBE'], os.environ['AMMR_IN_KERNEL'], os.getcwd())\n")
+    out = io.BytesIO()
+    rc = run_in_kernel([sys.executable, str(probe)], cwd=tmp_path, env={**os.environ, "AMMR_PROBE": "x y"},
+                       stdout=out, stderr=io.BytesIO(), timeout_s=120)
+    assert rc == 0
+    prefix, probe_val, marker, cwd = out.getvalue().decode().split()[:2] + out.getvalue().decode().split()[-2:]
+    assert prefix == sys.prefix and marker == "1" and cwd == str(tmp_path)
+    assert "x y" in out.getvalue().decode()
+
+
+def test_a_kernel_that_does_not_finish_in_time_is_an_error():
+    _kernel_or_skip()
+    with pytest.raises(KernelError, match="did not finish within"):
+        run_in_kernel(["sleep", "60"], vcan=(), stdout=io.BytesIO(), stderr=io.BytesIO(), timeout_s=4)
+
+
+@pytest.mark.parametrize("bad", ["", "way-too-long-interface-name", "a b"])
+def test_bad_vcan_names_are_refused(bad):
+    with pytest.raises(KernelError, match="vcan interface name"):
+        run_in_kernel(["true"], vcan=(bad,))
+
+
+def test_cli_reports_the_command_status():
+    _kernel_or_skip()
+    p = subprocess.run([sys.executable, "-m", "ammr", "kernel", "run", "--vcan", "", "--", "sh", "-c", "exit 4"],
+                       capture_output=True, timeout=120)
+    assert p.returncode == 4, p.stderr
+    p = subprocess.run([sys.executable, "-m", "ammr", "kernel", "run"], capture_output=True, timeout=60)
+    assert p.returncode == 1 and b"no command given" in p.stderr
+
+
+# -- the SocketCAN suites, inside the kernel -------------------------------------------------------
+
+def _junit_counts(path: Path) -> tuple[dict[str, int], list[str]]:
+    root = ET.parse(path).getroot()
+    suites = [root] if root.tag == "testsuite" else list(root.iter("testsuite"))
+    counts = {k: sum(int(s.get(k, 0)) for s in suites) for k in ("tests", "failures", "errors", "skipped")}
+    bad = []
+    for case in root.iter("testcase"):
+        for child in case:
+            if child.tag in ("failure", "error", "skipped"):
+                bad.append(f"{child.tag}: {case.get('classname')}::{case.get('name')}: {child.get('message', '')[:300]}")
+    return counts, bad
+
+
+SUITES = {
+    # every socketcan-marked test of tests/
+    "socketcan-tests": ["-m", "socketcan", "tests"],
+    # the HIL suites with the bridge on vcan0 and the emulated plant as a separate process
+    "hil-on-vcan0": ["--pyargs", "ammr.hil_tests", "--hil-target", "socketcan:vcan0", "--hil-plant", "process"],
+}
+
+
+@pytest.mark.parametrize("suite", list(SUITES))
+def test_socketcan_suites_in_kernel(suite, tmp_path, request):
+    """Run a suite in user-mode Linux; every test must pass there (a skip is a failure)."""
+    if host_has_socketcan("vcan0") is None:
+        pytest.skip("this kernel has AF_CAN and vcan0: the SocketCAN tests ran directly")
+    _kernel_or_skip()
+    junit = tmp_path / "junit.xml"
+    out = io.BytesIO()
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit}",
+           *SUITES[suite]]
+    env = {**os.environ, "AMMR_REQUIRE_SOCKETCAN": "1"}
+    rc = run_in_kernel(cmd, cwd=ROOT, env=env, stdout=out, stderr=out, timeout_s=600)
+    text = out.getvalue().decode("utf-8", "replace")
+    assert junit.exists(), f"the suite did not run in the kernel (exit {rc}):\n{text[-4000:]}"
+    counts, bad = _junit_counts(junit)
+    summary = (f"{suite}: {counts['tests'] - counts['failures'] - counts['errors'] - counts['skipped']} passed, "
+               f"{counts['failures'] + counts['errors']} failed, {counts['skipped']} skipped (exit {rc})")
+    lines = request.config.__dict__.setdefault("_ammr_kernel_summary", [])
+    lines.append(summary)
+    lines += [f"  {b}" for b in bad]
+    assert counts["tests"] > 0, f"no test ran in the kernel:\n{text[-4000:]}"
+    assert rc == 0 and not bad, f"{summary}\n" + "\n".join(bad) + f"\n{text[-6000:]}"
