@@ -90,8 +90,8 @@ from ammr.bridge.core import BridgeCore, BridgeOptions
 from ammr.bridge.state import BridgeEvent, BridgeState, SafetyFlag
 from ammr.bridge.transports import transport_factory
 
-__all__ = ["Bridge", "BridgeStatus", "ShutdownReport", "Subscription", "TOPICS", "DEFAULT_SWITCH_INTERVAL_S",
-           "DEFAULT_SPIN_S"]
+__all__ = ["Bridge", "BridgeStatus", "CoreFacade", "ShutdownReport", "Subscription", "TOPICS",
+           "DEFAULT_SWITCH_INTERVAL_S", "DEFAULT_SPIN_S"]
 
 log = logging.getLogger(__name__)
 
@@ -414,29 +414,48 @@ class _FanOut:
 
 
 # =============================================================================================
-# The core as the ground link sees it, from the link's own thread
+# The core as drivers see it, from their own threads
 
-class _LinkCore:
-    """The part of the BridgeCore API the MAVLink :class:`GroundLink` uses, made safe to call
-    from the link's thread: commands go through the Bridge's thread-safe API (the ``t_s`` the
-    link passes is replaced by the runner's clock where the call runs), ``state()`` is the
-    Bridge's snapshot, and ``event`` callbacks are queued by the fan-out and run in the link's
-    thread (:meth:`deliver`) -- so the link itself is only ever touched by one thread, as its
-    contract says, and its telemetry encoding never runs on the loop thread."""
+_FLUSHED = frozenset({"enable", "disable", "estop", "clear_estop"})
 
-    def __init__(self, bridge: "Bridge") -> None:
-        self._b = bridge
-        self.spec = bridge.spec
-        self._cbs: dict[str, list[Callable[[Any], None]]] = {}
-        self._pending: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+
+class CoreFacade:
+    """BridgeCore's API, safe to call from any thread: the one way drivers reach a running core.
+
+    The MAVLink :class:`~ammr.bridge.mavlink_link.GroundLink` (in its own thread), the HIL rig
+    (in the test's thread) and any other driver written against :class:`BridgeCore` use this
+    object as if it were the core:
+
+    - a method call ``facade.set_twist(vx, vy, wz, t_s=..., frame=...)`` runs on the loop thread
+      through :meth:`Bridge._command` (so a motion command is refused while the bridge shuts
+      down, exactly as the API's), the ``t_s`` passed is replaced by the runner's clock where the
+      call runs, and the core's error is re-raised in the caller's thread; ``enable``,
+      ``disable``, ``estop`` and ``clear_estop`` return once their frames are on the bus;
+    - an attribute read (``facade.enabled``, ``facade.arm_kin``) is done on the loop thread;
+    - ``state()`` is the bridge's immutable snapshot;
+    - ``subscribe(topic, cb)``: with ``queued=False`` the callbacks run in the bridge's fan-out
+      thread; with ``queued=True`` they wait until the owner calls :meth:`deliver` in its own
+      thread (the ground link: the link is then only ever touched by one thread).
+    """
+
+    def __init__(self, bridge: "Bridge", *, queued: bool = False) -> None:
+        object.__setattr__(self, "_b", bridge)
+        object.__setattr__(self, "spec", bridge.spec)
+        object.__setattr__(self, "_queued", queued)
+        object.__setattr__(self, "_cbs", {})
+        object.__setattr__(self, "_pending", queue.SimpleQueue())
 
     def subscribe(self, topic: str, callback: Callable[[Any], None]) -> None:
+        if not self._queued:
+            self._b.subscribe(topic, callback)
+            return
         if topic not in self._cbs:
             self._cbs[topic] = []
             self._b.subscribe(topic, lambda v, topic=topic: self._pending.put((topic, v)))
         self._cbs[topic].append(callback)
 
     def deliver(self) -> None:
+        """Run the queued callbacks (``queued=True``) in the calling thread."""
         while True:
             try:
                 topic, v = self._pending.get_nowait()
@@ -445,29 +464,35 @@ class _LinkCore:
             for cb in self._cbs.get(topic, ()):
                 cb(v)
 
-    def state(self) -> BridgeState:
+    def state(self, *args: Any, **kwargs: Any) -> BridgeState:
         return self._b.state()
 
-    def set_twist(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float, *, t_s: float, frame: str = "base_link") -> None:
-        self._b.set_twist(vx_m_s, vy_m_s, wz_rad_s, frame=frame)
+    def __getattr__(self, name: str) -> Any:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        b = self._b
+        core = b.core
+        value = b.runner.call(lambda: getattr(core, name), timeout_s=b.call_timeout_s) if b.running \
+            else getattr(core, name)
+        if not callable(value) or isinstance(value, type):
+            return value
+        flush = name in _FLUSHED
 
-    def stop(self, *, t_s: float) -> None:
-        self._b.stop_base()
+        def call(*args: Any, **kwargs: Any) -> Any:
+            def job(t: float) -> Any:
+                if "t_s" in kwargs:
+                    kwargs["t_s"] = t
+                return value(*args, **kwargs)
+            return b._command(name, job, flush=flush)
+        call.__name__ = name
+        return call
 
-    def enable(self, *, t_s: float) -> None:
-        self._b.enable()
+    def __setattr__(self, name: str, value: Any) -> None:
+        b = self._b
+        b._command(f"set {name}", lambda t: setattr(b.core, name, value))
 
-    def disable(self, *, t_s: float) -> None:
-        self._b.disable()
-
-    def estop(self, *, t_s: float, source: EstopSource = EstopSource.HOST_API, why: str = "") -> None:
-        self._b.estop(source=source, why=why)
-
-    def clear_estop(self, *, t_s: float) -> None:
-        self._b.clear_estop()
-
-    def set_external_flag(self, flag: SafetyFlag, on: bool, *, t_s: float, why: str = "") -> None:
-        self._b.call(lambda core, t: core.set_external_flag(flag, on, t_s=t, why=why))
+    def __repr__(self) -> str:
+        return f"CoreFacade({self._b!r})"
 
 
 # =============================================================================================
@@ -611,11 +636,11 @@ class Bridge:
 
     def add_ground_link(self, address: str, *, key_file: Any = None, config: Any = None) -> Any:
         """Attach the MAVLink ground-station link (``udpin:HOST:PORT``, ``udpout:HOST:PORT``,
-        ``serial:DEVICE[:BAUD]``; :mod:`ammr.bridge.mavlink_io`), before :meth:`start`. The
-        transport opens now (a bad address or a port in use is an error here). Returns the
+        ``serial:DEVICE[:BAUD]``; :mod:`ammr.bridge.mavlink_io`), before or after :meth:`start`.
+        The transport opens now (a bad address or a port in use is an error here). Returns the
         :class:`~ammr.bridge.mavlink_link.GroundLink`."""
-        if self._started:
-            raise InputError("add_ground_link: the bridge is already running", field="mavlink", value=address)
+        if self._stopped:
+            raise InputError("add_ground_link: the bridge has stopped", field="mavlink", value=address)
         if self._ground is not None:
             raise InputError("add_ground_link: a ground link is already attached", field="mavlink", value=address)
         from ammr.bridge.mavlink_io import MavlinkPump, load_signing_key, open_transport
@@ -627,15 +652,26 @@ class Bridge:
 
             cfg = replace(cfg, signing_key=load_signing_key(key_file))
         transport = open_transport(address)
-        proxy = _LinkCore(self)
+        proxy = CoreFacade(self, queued=True)
+        running = self.runner.running
         try:
-            link = GroundLink(proxy, cfg, t0_s=0.0,
-                              unix_time_s=time.time() if cfg.signing_key is not None else None)
+            link = GroundLink(proxy, cfg, t0_s=0.0,   # the runner's t = 0, in wall-clock time:
+                              unix_time_s=(time.time() - self.runner.t_s) if cfg.signing_key is not None else None)
         except BaseException:
             transport.close()
             raise
         self._ground = (link, MavlinkPump(link, transport), transport, proxy)
+        if running:
+            self._start_ground()
         return link
+
+    def core_facade(self) -> CoreFacade:
+        """The core's API for drivers on other threads (:class:`CoreFacade`)."""
+        return CoreFacade(self)
+
+    def _start_ground(self) -> None:
+        self._ground_thread = threading.Thread(target=self._ground_loop, name=f"ammr-{self.name}-mavlink", daemon=True)
+        self._ground_thread.start()
 
     @property
     def ground_link(self) -> Any:
@@ -710,9 +746,7 @@ class Bridge:
             if self.rt_priority is not None:
                 self._rt_status = self.runner.call(self._set_rt_priority)
             if self._ground is not None:
-                self._ground_thread = threading.Thread(target=self._ground_loop, name=f"ammr-{self.name}-mavlink",
-                                                       daemon=True)
-                self._ground_thread.start()
+                self._start_ground()
         return self
 
     def _unfreeze(self) -> None:
@@ -738,7 +772,7 @@ class Bridge:
 
     def _ground_loop(self) -> None:
         # The link lives in this thread (parse, commands, telemetry encoding); the core is reached
-        # through _LinkCore. A command refused because the bridge is stopping is the link's
+        # through its CoreFacade. A command refused because the bridge is stopping is the link's
         # business (it NACKs); anything else that escapes is logged and the link restarts.
         link, pump, transport, proxy = self._ground
         runner = self.runner

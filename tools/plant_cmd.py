@@ -60,6 +60,9 @@ def add_subparser(sub) -> None:
     model.add_argument("--wheel-fmu", metavar="PATH", help="FMI 2.0 co-simulation FMU for the wheel drives")
     model.add_argument("--fault", metavar="SPEC", action="append", default=[],
                        help="inject a fault, e.g. drop:WheelCommand@5+0.5 or silence:arm@10+2 (repeatable)")
+    model.add_argument("--control", metavar="HOST:PORT",
+                       help="serve a control channel (ground truth, fault injection) on this loopback address "
+                            "(port 0: any free port; the address is printed), for HIL suites in another process")
     model.add_argument("--scenario", metavar="FILE|NAME", help="fault scenario TOML (or a shipped scenario's name)")
 
     run = p.add_argument_group("run")
@@ -301,15 +304,22 @@ def run_plant(args: argparse.Namespace) -> int:
                                 sender_of=lambda i: sender_of(i, ""))
         injector = None
         events: queue.SimpleQueue = queue.SimpleQueue()
-        if schedule is not None:
+        if schedule is not None or args.control:
             from ammr.plant_models.faults import FaultInjector
 
-            injector = FaultInjector(plant, schedule, spec=spec).attach(runner)
+            injector = FaultInjector(plant, schedule or [], spec=spec).attach(runner)
             injector.listeners.append(events.put)
+        control = None
 
         with StopOnSignals() as signals:
             try:
                 runner.start(args.duration)
+                if args.control:
+                    from ammr.plant_models.runners.control import PlantControlServer
+
+                    chost, cport = parse_serve(args.control)
+                    control = PlantControlServer(plant, runner, injector, chost, cport)
+                    lines.append(f"ammr plant: control on {control.address}")
                 for line in lines:
                     print(line, flush=True)
                 print(f"ammr plant: running {len(plant.nodes)} boards ({', '.join(n.name for n in plant.nodes)})"
@@ -317,6 +327,8 @@ def run_plant(args: argparse.Namespace) -> int:
                       + (f", {len(schedule)} fault(s) scheduled" if schedule is not None else ""), flush=True)
                 mode = _status_loop(args, runner, plant, injector, events, signals)
             finally:
+                if control is not None:
+                    control.close()
                 runner.stop()
         if runner.error is not None:
             raise runner.error
