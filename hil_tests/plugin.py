@@ -5,8 +5,11 @@
 - ``lockstep`` (default): the emulated plant on simulated buses, simulated clock. CI runs this.
 - ``virtual``: the emulated plant in-process on python-can's ``virtual`` interface, real time.
 - ``INTERFACE:CHANNEL`` (e.g. ``socketcan:can0``, ``remote:ws://127.0.0.1:54701/``): the
-  bridge alone on that python-can bus, against real boards on the bench (or a plant in another
-  process). Suites that need ground truth or fault injection skip there, saying why.
+  bridge alone on that python-can bus, against real boards on the bench. Suites that need ground
+  truth or fault injection skip there, saying why. With ``--hil-plant process`` each test starts
+  ``ammr plant`` on that bus as a separate process (``socketcan:vcan0`` in the project's kernel:
+  two processes on a real kernel, as on the robot) and reads truth / injects faults through the
+  plant's control channel.
 
 Markers: ``truth`` (needs the plant's ground truth), ``faults`` (needs fault injection),
 ``lockstep_only`` (relies on simulated time).
@@ -28,6 +31,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("ammr-hil")
     group.addoption("--hil-target", default=os.environ.get("AMMR_HIL_TARGET", "lockstep"),
                     help="lockstep (default), virtual, or INTERFACE:CHANNEL of a python-can bus with real boards")
+    group.addoption("--hil-plant", default=os.environ.get("AMMR_HIL_PLANT", "none"), choices=("none", "process"),
+                    help="with an INTERFACE:CHANNEL target: 'none' (default: real boards on the bus) or 'process' "
+                         "(start `ammr plant` on that bus for each test; ground truth and faults through its "
+                         "control channel)")
 
 
 def _check_target(target: str) -> None:
@@ -47,7 +54,7 @@ def pytest_configure(config: pytest.Config) -> None:
         config.addinivalue_line("markers", line)
 
 
-def make_rig(target: str, **kwargs) -> Rig:
+def make_rig(target: str, plant: str = "none", **kwargs) -> Rig:
     if target == "lockstep":
         return LockstepRig(**kwargs)
     from ammr.hil_tests.realtime_rig import RealtimeRig
@@ -56,7 +63,8 @@ def make_rig(target: str, **kwargs) -> Rig:
         return RealtimeRig.with_plant(**kwargs)
     _check_target(target)
     interface, _, channel = target.partition(":")
-    return RealtimeRig.on_bus(interface, channel, **kwargs)
+    kwargs.pop("plant_kwargs", None)    # a plant in another process has its own defaults
+    return RealtimeRig.on_bus(interface, channel, plant=None if plant == "none" else plant, **kwargs)
 
 
 @pytest.fixture
@@ -73,7 +81,7 @@ def rig_factory(request: pytest.FixtureRequest, hil_target: str):
         node = request.node
         if node.get_closest_marker("lockstep_only") and hil_target != "lockstep":
             pytest.skip(f"relies on the simulated clock; target is {hil_target}")
-        r = make_rig(hil_target, **kwargs)
+        r = make_rig(hil_target, request.config.getoption("--hil-plant"), **kwargs)
         if node.get_closest_marker("truth") and not r.has_truth:
             r.close()
             pytest.skip(f"needs the plant's ground truth; target {hil_target} has real boards")

@@ -1,18 +1,31 @@
-"""The HIL rig in real time: the bridge core on a :class:`RealtimeRunner` over a python-can bus.
+"""The HIL rig in real time: the very :class:`~ammr.bridge.runtime.Bridge` that ``ammr bridge``
+runs (its runner, transports, fan-out, GC freeze, switch interval and shutdown) over a python-can
+bus.
 
-Two targets: ``with_plant()`` runs the emulated plant in the same process on its own runner and
-its own ``virtual`` bus instance (frames really cross python-can), ``on_bus(interface, channel)``
-runs the bridge alone against whatever is on that bus (real boards on the bench, or ``ammr plant``
-in another process through python-can-remote).
+Targets:
 
-The suites talk to ``rig.bridge`` and ``rig.world`` as in lockstep; here those are proxies that
-run every access on the owning runner's loop thread (the endpoints are not thread-safe, by
-design), and time is the wall clock: ``run_for`` sleeps.
+- ``with_plant()``: the emulated plant in this process on its own runner and its own ``virtual``
+  bus instance (frames really cross python-can); ground truth is the plant object.
+- ``on_bus(interface, channel)``: the bridge alone against whatever is on that bus: real boards
+  on the bench (no ground truth, no faults), or -- ``plant="process"`` -- ``ammr plant`` started
+  as a separate process on the same bus with its control channel
+  (:mod:`ammr.plant_models.runners.control`), through which the suites read the ground truth
+  and inject faults (times shifted from the bridge's clock to the plant's: both count from their
+  own start on the same CLOCK_MONOTONIC).
+
+The suites talk to ``rig.bridge`` as in lockstep: here it is the bridge's
+:class:`~ammr.bridge.runtime.CoreFacade` (BridgeCore's API, run on the loop thread); ``rig.core``
+is the core itself (only for code that runs on the loop), ``rig.runtime`` the Bridge. Time is the
+wall clock: ``run_for`` sleeps.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
+import re
+import subprocess
+import sys
 import threading
 import time
 from typing import Any
@@ -24,13 +37,14 @@ from ammr.firmware_spec.spec import Spec
 from ammr.hil_tests.rig import Rig, SeenFrame
 from ammr.protocol.frame import Frame
 
-__all__ = ["RealtimeRig", "LoopProxy"]
+__all__ = ["RealtimeRig", "LoopProxy", "PlantProcess"]
 
 _channels = itertools.count()
 
 
 class LoopProxy:
-    """Attribute reads and method calls on ``target``, executed on ``runner``'s loop thread."""
+    """Attribute reads and method calls on ``target``, executed on ``runner``'s loop thread (the
+    in-process plant's world: its endpoints are not thread-safe, by design)."""
 
     __slots__ = ("_target", "_runner")
 
@@ -50,26 +64,83 @@ class LoopProxy:
         self._runner.call(lambda: setattr(target, name, value))
 
 
+class PlantProcess:
+    """``ammr plant`` as a child process on a python-can bus, with its control channel."""
+
+    def __init__(self, interface: str, channel: str, *, seed: int = 0, extra: tuple[str, ...] = (),
+                 timeout_s: float = 30.0) -> None:
+        from ammr.plant_models.runners.control import RemotePlant
+
+        cmd = [sys.executable, "-m", "ammr", "plant", "--interface", interface, "--channel", channel, "--seed",
+               str(seed), "--control", "127.0.0.1:0", "--status", "off", *extra]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.lines: list[str] = []
+        address = None
+        deadline = time.monotonic() + timeout_s
+        assert self.proc.stdout is not None
+        while time.monotonic() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                break
+            self.lines.append(line.rstrip())
+            m = re.search(r"control on (\S+)", line)
+            if m:
+                address = m.group(1)
+            if line.startswith("ammr plant: running"):
+                break
+        if address is None:
+            self.close()
+            err = self.proc.stderr.read() if self.proc.stderr else ""
+            raise RuntimeError(f"ammr plant did not start: {' | '.join(self.lines)} {err[-2000:]}")
+        self._drain = threading.Thread(target=self._drain_output, daemon=True, name="hil-plant-output")
+        self._drain.start()
+        self.control = RemotePlant(address)
+        self.pid = self.proc.pid
+
+    def _drain_output(self) -> None:
+        for line in self.proc.stdout:   # type: ignore[union-attr]
+            self.lines.append(line.rstrip())
+
+    def close(self) -> None:
+        ctl = getattr(self, "control", None)
+        if ctl is not None:
+            ctl.close()
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5.0)
+        for f in (self.proc.stdout, self.proc.stderr):
+            if f is not None:
+                f.close()
+
+
 class RealtimeRig(Rig):
     deterministic = False
 
-    def __init__(self, spec: Spec | None, bus_factory, *, plant: Any = None, options: BridgeOptions | None = None,
-                 sniffer_bus: can.BusABC | None = None) -> None:
-        super().__init__(spec, options=options)
-        from ammr.plant_models.runners.realtime import RealtimeRunner
+    def __init__(self, spec: Spec | None, buses: Any, *, plant: Any = None, plant_process: PlantProcess | None = None,
+                 options: BridgeOptions | None = None, sniffer_bus: can.BusABC | None = None,
+                 plant_runner: Any = None, **bridge_kwargs: Any) -> None:
+        from ammr.bridge.runtime import Bridge
 
-        channel = self.spec.nodes["host"].buses[0]
-        self.runner = RealtimeRunner([self.core], {channel: bus_factory}, switch_interval_s=0.0005,
-                                     name="hil-bridge")
+        super().__init__(spec, options=options)
+        self.runtime = Bridge(buses, spec=self.spec, options=options, name="hil-bridge", **bridge_kwargs)
+        self.core = self.runtime.core
+        self.bridge = self.runtime.core_facade()  # type: ignore[assignment]
+        self.runner = self.runtime.runner
         self.plant = plant
-        self._plant_runner = None
-        self.has_truth = plant is not None
-        self.has_faults = False
+        self._plant_runner = plant_runner
+        self._plant_process = plant_process
+        self.has_truth = plant is not None or plant_process is not None
+        self.has_faults = plant_process is not None
         self._sniffer = sniffer_bus
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._seen_callbacks: list[Any] = []
-        self.bridge = LoopProxy(self.core, self.runner)  # type: ignore[assignment]
+        self._clock_shift_s = 0.0
 
     # -- construction ---------------------------------------------------------------------------
     @classmethod
@@ -83,27 +154,37 @@ class RealtimeRig(Rig):
         name = f"ammr-hil-{next(_channels)}-{id(spec):x}"
         channel = spec.nodes["host"].buses[0]
         plant = RobotPlant(spec, seed=seed, **(plant_kwargs or {}))
+        prun = RealtimeRunner(plant.nodes, {channel: lambda: can.Bus(interface="virtual", channel=name)},
+                              advance=plant.advance, name="hil-plant")
         rig = cls(spec, lambda: can.Bus(interface="virtual", channel=name), plant=plant, options=options,
-                  sniffer_bus=can.Bus(interface="virtual", channel=name))
-        rig._plant_runner = RealtimeRunner(plant.nodes, {channel: lambda: can.Bus(interface="virtual", channel=name)},
-                                           advance=plant.advance, name="hil-plant")
+                  sniffer_bus=can.Bus(interface="virtual", channel=name), plant_runner=prun)
         rig._start()
         return rig
 
     @classmethod
     def on_bus(cls, interface: str, channel: str, spec: Spec | None = None, *, options: BridgeOptions | None = None,
-               **_: Any) -> "RealtimeRig":
-        from ammr.plant_models.runners.canbus import bus_factory, open_bus, resolve_bus_config
+               plant: str | None = None, seed: int = 0, **_: Any) -> "RealtimeRig":
+        from ammr.plant_models.runners.canbus import open_bus, resolve_bus_config
 
         config = resolve_bus_config(interface, channel)
-        rig = cls(spec, bus_factory(config), options=options, sniffer_bus=open_bus(config))
+        proc = PlantProcess(interface, channel, seed=seed) if plant == "process" else None
+        try:
+            rig = cls(spec, config, options=options, sniffer_bus=open_bus(config), plant_process=proc)
+        except BaseException:
+            if proc is not None:
+                proc.close()
+            raise
         rig._start()
         return rig
 
     def _start(self) -> None:
         if self._plant_runner is not None:
             self._plant_runner.start()
-        self.runner.start()
+        self.runtime.start()
+        if self._plant_process is not None:
+            # Both runners count from their own start on the same CLOCK_MONOTONIC (one kernel).
+            t_plant, mono = self._plant_process.control.clock()
+            self._clock_shift_s = t_plant - (self.runner.t_s - (time.monotonic() - mono))
         if self._sniffer is not None:
             th = threading.Thread(target=self._sniff, name="hil-sniffer", daemon=True)
             th.start()
@@ -132,19 +213,36 @@ class RealtimeRig(Rig):
 
     @property
     def world(self) -> Any:
+        if self._plant_process is not None:
+            return self._plant_process.control.world
         if self.plant is None:
             raise AttributeError("no ground truth: the rig runs against real boards")
         return LoopProxy(self.plant.world, self._plant_runner)
+
+    @property
+    def plant_view(self) -> Any:
+        """The plant as the suites may read it (the object, or the remote process's proxy)."""
+        if self._plant_process is not None:
+            return self._plant_process.control
+        return self.plant
 
     def run_for(self, duration_s: float) -> None:
         if duration_s > 0:
             time.sleep(duration_s)
 
     def true_joint_positions(self) -> list[float]:
+        if self._plant_process is not None:
+            return list(self._plant_process.control.get("arm.joints.q"))
         if self.plant is None:
             raise AttributeError("no ground truth: the rig runs against real boards")
         joints = self.plant.arm.joints
         return self._plant_runner.call(lambda: list(joints.q))
+
+    def inject(self, *faults: str) -> Any:
+        """Faults (CLI strings, times on the bridge's clock) into the plant process."""
+        if self._plant_process is None:
+            raise AttributeError("no fault injection: the rig runs against real boards")
+        return [self._plant_process.control.inject(f, self._clock_shift_s) for f in faults]
 
     def on_frame_seen(self, callback) -> None:
         """See :meth:`Rig.on_frame_seen`; here on the sniffer thread (no sniffer: no frames)."""
@@ -154,21 +252,16 @@ class RealtimeRig(Rig):
         late = self.runner.stats.wake_late_p99_s
         return None if late != late else late  # NaN before the first wakeup
 
-    def command(self, fn, *args: Any, **kwargs: Any) -> Any:
-        runner = self.runner
-        return runner.call(lambda: fn(*args, t_s=runner.t_s, **kwargs))
-
     def close(self) -> None:
         self._stop.set()
         for th in self._threads:
             th.join(timeout=2.0)
         try:
-            self.runner.call(lambda: self.core.disable(t_s=self.runner.t_s))
-            time.sleep(0.05)
-        except Exception:
-            pass
-        self.runner.stop()
-        if self._plant_runner is not None:
-            self._plant_runner.stop()
-        if self._sniffer is not None:
-            self._sniffer.shutdown()
+            self.runtime.stop()
+        finally:
+            if self._plant_runner is not None:
+                self._plant_runner.stop()
+            if self._plant_process is not None:
+                self._plant_process.close()
+            if self._sniffer is not None:
+                self._sniffer.shutdown()

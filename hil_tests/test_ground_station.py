@@ -2,8 +2,8 @@
 robot's ``udpin`` on 127.0.0.1, a free port) drives the emulated robot in real time.
 
 Targets: in lockstep the simulated clock is advanced in small steps to follow the wall clock,
-and the link is one more endpoint of the lockstep runner; on a realtime target the link's pump
-runs in a thread and reaches the core through the runner's loop (``runner.call``). Every time
+and the link is one more endpoint of the lockstep runner; on a realtime target the link is the
+bridge's own (``Bridge.add_ground_link``), as ``ammr bridge --mavlink`` runs it. Every time
 the assertions compare is the robot's (the runner's) clock, so a loaded machine that lets the
 lockstep lag cannot fake a failsafe or hide one.
 """
@@ -11,12 +11,11 @@ lockstep lag cannot fake a failsafe or hide one.
 from __future__ import annotations
 
 import hashlib
-import threading
 import time
 
 import pytest
 
-from ammr.bridge.mavlink_io import GroundLinkEndpoint, MavlinkPump, UdpTransport, parse_link_address
+from ammr.bridge.mavlink_io import GroundLinkEndpoint, UdpTransport, parse_link_address
 from ammr.bridge.mavlink_link import GroundLink, GroundLinkConfig
 from ammr.bridge.state import SafetyFlag
 
@@ -29,29 +28,27 @@ GCS_TIMEOUT_S = 1.0
 
 
 class Ground:
-    """The robot's side of the link on the rig, and the robot's clock."""
+    """The robot's side of the link on the rig, and the robot's clock.
+
+    Lockstep: the link is one more endpoint of the lockstep runner. Real time: the link the
+    bridge itself runs (``Bridge.add_ground_link``: its own thread, the core through the
+    bridge's CoreFacade) -- the same wiring as ``ammr bridge --mavlink``."""
 
     def __init__(self, rig, config: GroundLinkConfig, unix_time_s: float | None = None) -> None:
         self.rig = rig
-        self.transport = UdpTransport(parse_link_address("udpin:127.0.0.1:0"))
-        self.port = self.transport.local_address[1]
         runner = rig.runner
         self.lockstep = hasattr(runner, "run_until")
-        core = rig.core   # the core itself (a realtime rig proxies rig.bridge)
-        self.core = core
-        self._stop = threading.Event()
-        self._thread = None
         if self.lockstep:
-            self.link = GroundLink(core, config, t0_s=rig.t_s, unix_time_s=unix_time_s)
+            self.transport = UdpTransport(parse_link_address("udpin:127.0.0.1:0"))
+            self.core = rig.core
+            self.link = GroundLink(self.core, config, t0_s=rig.t_s, unix_time_s=unix_time_s)
             runner.add(GroundLinkEndpoint(self.link, self.transport, rx_poll_s=0.002))
             self._wall0, self._sim0 = time.monotonic(), rig.t_s
         else:
-            self.link = runner.call(lambda: GroundLink(core, config, t0_s=runner.t_s, unix_time_s=unix_time_s))
-            pump = MavlinkPump(self.link, self.transport)
-            self._thread = threading.Thread(target=pump.run, args=(lambda: runner.t_s, self._stop),
-                                            kwargs={"call": runner.call, "max_wait_s": 0.005}, daemon=True,
-                                            name="ground-link-pump")
-            self._thread.start()
+            self.core = rig.bridge          # the bridge's CoreFacade: safe from this thread
+            self.link = rig.runtime.add_ground_link("udpin:127.0.0.1:0", config=config)
+            self.transport = rig.runtime.ground_transport
+        self.port = self.transport.local_address[1]
 
     @property
     def t_s(self) -> float:
@@ -64,14 +61,13 @@ class Ground:
         time.sleep(0.002)
 
     def on_loop(self, fn):
-        """``fn()`` where the core may be touched."""
-        return fn() if self.lockstep else self.rig.runner.call(fn)
+        """``fn()`` where the core may be touched (the facade and the link's counters are safe to
+        read from here in real time)."""
+        return fn()
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(2.0)
-        self.transport.close()
+        if self.lockstep:
+            self.transport.close()
 
 
 class Client:

@@ -43,7 +43,7 @@ def stream(rig, poses_at, duration_s):
 
 
 def true_tool_pose(rig):
-    return rig.bridge.arm_kin.fk(rig.plant.arm.joints.q)
+    return rig.bridge.arm_kin.fk(rig.true_joint_positions())
 
 
 @pytest.mark.truth
