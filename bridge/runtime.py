@@ -106,6 +106,44 @@ _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_p
 
 
 # =============================================================================================
+# Kernel-timed cyclic transmission (SocketCAN)
+
+#: The host's periodic frames the kernel's broadcast manager sends on SocketCAN: single-ID frames
+#: whose every value stands alone. The arm's joint set (JointCommand_1..6 + ArmSync) spans seven
+#: IDs that must go out in order and change together: it stays on the loop (bcm.py says why).
+KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
+
+
+def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES) -> dict[str, dict[int, Any]]:
+    """Bus name -> frame ID -> :class:`~ammr.plant_models.runners.bcm.CyclicFrame` for ``names``:
+    the ring of 16 frames (alive counter 0..15, CRC) is built with the spec's codec, and the
+    kernel may send ``count`` frames unrenewed: half the receivers' timeout in periods, at least
+    2 (see :mod:`ammr.plant_models.runners.bcm`)."""
+    from ammr.plant_models.runners.bcm import CyclicFrame
+    from ammr.protocol.codec import Codec
+
+    codec = Codec(spec)
+    out: dict[str, dict[int, Any]] = {}
+    for name in names:
+        f = spec.frame(name)
+        if f.period_s <= 0 or not f.has_e2e:
+            raise ConfigError(f"{name}: only periodic E2E-protected frames can be sent by the kernel", field="frame",
+                              value=name)
+        modulus = spec.e2e.counter_modulus
+
+        def ring(data: bytes, f: Any = f, modulus: int = modulus) -> list[bytes]:
+            codec.reset_e2e([f.name])
+            msg = codec.decode(f.frame_id, data)
+            return [codec.encode(msg, counter=i)[1] for i in range(modulus)]
+
+        timeout = f.timeout_s if f.timeout_s > 0 else 5 * f.period_s
+        count = max(2, int(0.5 * timeout / f.period_s + 1e-9))
+        for bus in f.bus:
+            out.setdefault(bus, {})[f.frame_id] = CyclicFrame(f.frame_id, f.period_s, count, ring)
+    return out
+
+
+# =============================================================================================
 # Snapshots
 
 @dataclass(frozen=True, slots=True)
@@ -525,7 +563,7 @@ class Bridge:
                  rt_priority: int | None = None, backoff_s: tuple[float, float] = (0.1, 2.0),
                  recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
                  stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",
-                 filters: Sequence[Any] = (), gc_freeze: bool = True) -> None:
+                 filters: Sequence[Any] = (), gc_freeze: bool = True, kernel_cyclic: bool = True) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
@@ -550,9 +588,11 @@ class Bridge:
         # wake_window: the lateness statistics sort this many samples on each stats() call, in C,
         # holding the GIL -- 20,000 (the runner's default) cost ~3 ms, a live status line's worth
         # of delay for the loop; 2,048 (~9 s of wakeups) cost ~0.2 ms.
+        cyclic = {b: fr for b, fr in kernel_cyclic_frames(spec).items() if b in sources} if kernel_cyclic else None
         self.runner = RealtimeRunner([self._port], sources, switch_interval_s=switch_interval_s, spin_s=spin_s,
                                      backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
-                                     sender_of=lambda i: sender_of.get(i, ""), wake_window=2048)
+                                     sender_of=lambda i: sender_of.get(i, ""), wake_window=2048,
+                                     kernel_cyclic=cyclic)
         self.name = name
         self.gc_freeze = bool(gc_freeze)
         self.switch_interval_s = switch_interval_s

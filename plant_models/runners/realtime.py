@@ -144,6 +144,8 @@ class BusStats:
     open_errors: int     # failed reopen attempts
     last_error: str      # the latest error, "" if none
     info: str            # the bus's channel_info
+    own_frames: int = 0  # our frames sent by the kernel (BCM), seen on the bus
+    kernel_cyclic: str = ""   # "" (the loop sends every frame) or the IDs the kernel sends
 
 
 @dataclass(frozen=True, slots=True)
@@ -197,18 +199,38 @@ class _Port:
         self.echo = EchoFilter("none")
         self.own_ids: frozenset[int] = frozenset()   # IDs the kernel sends for us (BCM): their loopback is ours
         self.on_own: Callable[[int, bytes, float], None] | None = None
+        self.cyclic_frames: Mapping[int, Any] = {}   # ID -> CyclicFrame: sent by the kernel where it can
+        self.kcyc: Any = None                        # the KernelCyclicTx of the open bus, if any
+        self.kcyc_errors = 0
 
     def set_bus(self, bus: can.BusABC | None) -> None:
-        """Swap the bus (hold ``lock``); the echo policy follows the new bus."""
+        """Swap the bus (hold ``lock``); the echo policy and the kernel's cyclic frames follow it."""
+        if self.kcyc is not None:
+            self.kcyc.close()    # its BCM operations end with it; the next offer starts them anew
+            self.kcyc = None
+            self.own_ids = frozenset()
         self.bus = bus
         if bus is not None:
             cfg = getattr(self.factory, "config", None)
             self.echo = EchoFilter(echo_mode(bus, getattr(cfg, "options", None)))
+            if self.cyclic_frames:
+                from ammr.plant_models.runners.bcm import KernelCyclicTx, bcm_available
+
+                if bcm_available(bus):
+                    try:
+                        self.kcyc = KernelCyclicTx(bus, self.cyclic_frames)
+                        self.own_ids = self.kcyc.ids
+                    except OSError as exc:   # no can-bcm module: the user-space loop sends them
+                        self.kcyc_errors += 1
+                        self.last_error = f"broadcast manager: {_describe(exc)}"
+                        log.warning("bus %s: no broadcast manager (%s); periodic frames from the loop", self.name,
+                                    _describe(exc))
 
     def snapshot(self) -> BusStats:
         return BusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
                         self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
-                        self.last_error, self.info)
+                        self.last_error, self.info, self.own_frames,
+                        ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)))
 
 
 def _describe(exc: BaseException) -> str:
@@ -243,7 +265,8 @@ class RealtimeRunner:
                  switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,
                  backoff_s: tuple[float, float] = (0.1, 5.0), tx_error_limit: int = 10,
                  send_timeout_s: float | None = 0.005, wake_window: int = 2048, name: str = "realtime",
-                 filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None) -> None:
+                 filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None,
+                 kernel_cyclic: Mapping[str, Mapping[int, Any]] | None = None) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
         if switch_interval_s is not None and not (isinstance(switch_interval_s, (int, float))
@@ -285,6 +308,10 @@ class RealtimeRunner:
             else:
                 raise InputError(f"bus {ch!r}: {src!r} is neither a can.BusABC nor a factory returning one",
                                  field="buses", value=ch)
+        for ch, frames in (kernel_cyclic or {}).items():
+            if ch not in self._ports:
+                raise InputError(f"kernel_cyclic: no bus {ch!r}", field="kernel_cyclic", value=ch)
+            self._ports[ch].cyclic_frames = dict(frames)
         self.endpoints: list[Endpoint] = []
         self._by_name: dict[str, Endpoint] = {}
         for ep in endpoints:
@@ -519,7 +546,8 @@ class RealtimeRunner:
                     log.warning("reader thread of bus %s did not stop", port.name)
         for port in self._ports.values():
             with port.lock:
-                bus, port.bus = port.bus, None
+                bus = port.bus
+                port.set_bus(None)
                 port.state = "closed"
             if bus is not None:
                 close_bus(bus)
@@ -546,6 +574,7 @@ class RealtimeRunner:
         sender_of = self.sender_of
         by_name = self._by_name
         t_adv = -math.inf
+        kports = [p for p in ports.values() if p.cyclic_frames]
         items: list[Any] = []
         deferred: list[tuple[Future, bool, Any]] = []   # results of flush=True calls, handed back after the sends
         while not self._stopping:
@@ -654,6 +683,10 @@ class RealtimeRunner:
                         frames = flt.process(t, ep.name, frames)
                     for fr in frames:
                         self._send(ep, fr, t)
+            for port in kports:
+                kc = port.kcyc
+                if kc is not None:
+                    kc.tick()
             if deferred:   # flush=True calls: their frames are on the bus now
                 for fut, ok, value in deferred:
                     if ok:
@@ -706,6 +739,18 @@ class RealtimeRunner:
                 if ep is not sender:
                     ep.on_frame(local)
                     self.internal_frames += 1
+        kcyc = port.kcyc
+        if kcyc is not None and fr.arbitration_id in kcyc.ids:
+            try:
+                kcyc.offer(fr.arbitration_id, fr.data)   # the kernel sends it, at its period
+                port.tx_frames += 1
+                return
+            except OSError as exc:   # the BCM refused: this frame goes out from the loop
+                port.kcyc_errors += 1
+                port.last_error = f"broadcast manager: {_describe(exc)}"
+                if port.kcyc_errors == 1:
+                    log.warning("bus %s: broadcast manager failed (%s); sending from the loop", port.name,
+                                _describe(exc))
         msg = can.Message(arbitration_id=fr.arbitration_id, data=fr.data, is_extended_id=False)
         with port.lock:
             bus = port.bus
@@ -799,7 +844,8 @@ class RealtimeRunner:
 
     def _take_down(self, port: _Port) -> None:
         with port.lock:
-            bus, port.bus = port.bus, None
+            bus = port.bus
+            port.set_bus(None)
             port.state = "down"
             port.reopen_requested = False
         if bus is not None:

@@ -1,0 +1,199 @@
+"""Kernel-timed cyclic transmission on SocketCAN: the broadcast manager (BCM) sends the periodic
+command frames, the user-space loop only says what they carry and keeps them alive.
+
+Why: a Python loop's period jitter is the GIL's and the scheduler's (p99 of several ms under
+load, see bench/README.md); the kernel's hrtimer sends at the period whatever the process is
+doing. python-can's socketcan ``send_periodic`` is built on the BCM; :class:`DeadMansCyclicTask`
+extends its ``CyclicSendTask`` with the two things a robot needs:
+
+- **A ring of 16 frames per ID** (one per value of the 4-bit alive counter), each with its
+  counter and CRC precomputed: the BCM sends them in turn, so the counter advances every period
+  and never repeats. A new command replaces the ring in one ``TX_SETUP`` without touching the
+  timer (python-can's ``modify_data``): the phase and the position in the ring are kept, so the
+  counter sequence goes on where it was, and a single-ID frame cannot be torn.
+- **A dead man's handle.** The BCM is asked for ``count`` frames at a time (``ival1``, then
+  stop: ``ival2`` = 0), and the loop renews the count (``TX_SETUP`` with ``SETTIMER`` only: the
+  running timer keeps its phase) well before it runs out. A bridge that hangs (a deadlock, a
+  ``SIGSTOP``, a GIL held for long) stops renewing: the kernel sends at most ``count`` more frames
+  and falls silent, and the boards' command watchdog does the rest. ``count`` is the larger of 2
+  and half the receivers' timeout in periods (WheelCommand: 2 x 10 ms of a 50 ms watchdog; the
+  host heartbeat: 2 x 100 ms of 350 ms), so the boards stop within 1.5 timeouts of the hang
+  (the heartbeat: 200 ms + 350 ms). Process
+  death closes the BCM socket, which deletes its operations at once.
+
+If the loop was late by more than ``count`` periods the cycle has already ended; the next renewal
+restarts it (``STARTTIMER``: the frame goes out at once and the phase restarts).
+
+Limits: one BCM operation per CAN ID (python-can's tasks are single-ID). The arm's joint set
+(JointCommand_1..6 + ArmSync) is several IDs that must go out in order and change together, so
+it stays on the user-space loop (see the module docstring of the bridge runtime).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+
+import can
+
+__all__ = ["CyclicFrame", "DeadMansCyclicTask", "KernelCyclicTx", "bcm_available"]
+
+log = logging.getLogger(__name__)
+
+
+def bcm_available(bus: can.BusABC) -> bool:
+    """True if ``bus`` is python-can's socketcan bus (the BCM is its kernel's)."""
+    return type(bus).__name__ == "SocketcanBus"
+
+
+@dataclass(frozen=True, slots=True)
+class CyclicFrame:
+    """A frame the kernel sends for us: its ``period_s``, the ``count`` of frames the kernel may
+    send without a renewal, and ``ring(data) -> [16 x bytes]``, the frames of one command (the
+    data of the frame the core polled) with their alive counters 0..n-1 and CRCs filled."""
+
+    frame_id: int
+    period_s: float
+    count: int
+    ring: Callable[[bytes], Sequence[bytes]]
+
+
+class DeadMansCyclicTask:
+    """python-can's socketcan ``CyclicSendTask`` with a finite, renewable count (module docstring).
+
+    Built on python-can's BCM helpers (header layout, frame packing, the task's ``stop`` and
+    ``modify_data``); only the renewal (``SETTIMER`` without ``STARTTIMER``) is added.
+    """
+
+    def __init__(self, bcm_socket, frame_id: int, frames: Sequence[bytes], period_s: float, count: int) -> None:
+        from can.interfaces.socketcan.socketcan import CyclicSendTask
+
+        self.frame_id = frame_id
+        self.period_s = float(period_s)
+        if count < 2:
+            raise ValueError("count must be >= 2: with STARTTIMER the kernel sends the first frame at once and "
+                             "counts it, so a count of 1 would never start the timer")
+        self.count = int(count)
+        msgs = [can.Message(arbitration_id=frame_id, data=d, is_extended_id=False) for d in frames]
+        # duration = (count + 1/2) periods: python-can's int(duration / period) is then exactly count.
+        self._task = CyclicSendTask(bcm_socket, frame_id, msgs, self.period_s, (self.count + 0.5) * self.period_s)
+        self.started_at = self.renewed_at = time.monotonic()
+        self.renewals = self.restarts = self.updates = 0
+
+    def update(self, frames: Sequence[bytes]) -> None:
+        """New frames, same timer and ring position (python-can's ``modify_data``)."""
+        self._task.modify_data([can.Message(arbitration_id=self.frame_id, data=d, is_extended_id=False)
+                                for d in frames])
+        self.updates += 1
+
+    def renew(self, now: float | None = None) -> None:
+        """Give the kernel ``count`` more frames; restart the cycle if it may have ended."""
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import build_bcm_header, build_can_frame, send_bcm
+
+        now = time.monotonic() if now is None else now
+        task = self._task
+        if now - self.renewed_at >= (self.count - 1) * self.period_s:
+            # After a renewal at r the kernel has `count` frames: the timer is certainly still
+            # running until r + (count - 1) periods. Later it may have stopped, and a plain
+            # renewal would not wake a stopped timer: restart it.
+            task._tx_setup(task.messages, raise_if_task_exists=False)
+            self.restarts += 1
+        else:
+            sec = int(self.period_s)
+            usec = int(round((self.period_s - sec) * 1e6))
+            header = build_bcm_header(constants.CAN_BCM_TX_SETUP, task.flags | constants.SETTIMER, self.count,
+                                      sec, usec, 0, 0, self.frame_id, len(task.messages))
+            send_bcm(task.bcm_socket, header + b"".join(build_can_frame(m) for m in task.messages))
+            self.renewals += 1
+        self.renewed_at = now
+
+    def stop(self) -> None:
+        self._task.stop()
+
+
+class KernelCyclicTx:
+    """The periodic frames of one SocketCAN bus that the kernel sends (see the module docstring).
+
+    The runner hands it every frame the endpoint polls with a managed ID (:meth:`offer`); the
+    first starts the kernel's cycle, a changed payload updates the ring, an unchanged one costs
+    nothing. :meth:`tick` (every loop iteration) renews what is due. Thread-safe (one lock).
+    """
+
+    def __init__(self, bus: can.BusABC, frames: Mapping[int, CyclicFrame]) -> None:
+        from can.interfaces.socketcan.socketcan import create_bcm_socket
+
+        self.frames = dict(frames)
+        self.ids = frozenset(self.frames)
+        self._socket = create_bcm_socket(bus.channel)
+        self._tasks: dict[int, DeadMansCyclicTask] = {}
+        self._last: dict[int, bytes] = {}
+        self._lock = threading.Lock()
+        self._next_renew = math.inf
+        self.errors = 0
+        self.last_error = ""
+
+    def offer(self, frame_id: int, data: bytes) -> None:
+        """The core's latest frame of a managed ID: start, update or nothing. Raises OSError."""
+        spec = self.frames[frame_id]
+        key = self._payload_key(data)
+        with self._lock:
+            if self._last.get(frame_id) == key and frame_id in self._tasks:
+                return
+            ring = list(spec.ring(bytes(data)))
+            task = self._tasks.get(frame_id)
+            if task is None:
+                self._tasks[frame_id] = DeadMansCyclicTask(self._socket, frame_id, ring, spec.period_s, spec.count)
+            else:
+                task.update(ring)
+            self._last[frame_id] = key
+            self._next_renew = min(self._next_renew, self._due(frame_id))
+
+    @staticmethod
+    def _payload_key(data: bytes) -> bytes:
+        # The E2E fields (CRC byte 0, counter in byte 1's low nibble) differ frame to frame: the
+        # command is the rest.
+        return bytes([data[1] & 0xF0]) + bytes(data[2:]) if len(data) >= 2 else bytes(data)
+
+    def _due(self, frame_id: int) -> float:
+        t = self._tasks[frame_id]
+        return t.renewed_at + t.count * t.period_s / 3.0
+
+    def tick(self, now: float | None = None) -> None:
+        """Renew every task due (a third of its count used up). Cheap when nothing is due."""
+        now = time.monotonic() if now is None else now
+        if now < self._next_renew:
+            return
+        with self._lock:
+            nxt = math.inf
+            for fid, task in self._tasks.items():
+                if now >= self._due(fid):
+                    try:
+                        task.renew(now)
+                    except OSError as exc:
+                        self.errors += 1
+                        self.last_error = f"renew 0x{fid:03X}: {exc}"
+                nxt = min(nxt, self._due(fid))
+            self._next_renew = nxt
+
+    def stats(self) -> dict[int, tuple[int, int, int]]:
+        """ID -> (updates, renewals, restarts)."""
+        with self._lock:
+            return {fid: (t.updates, t.renewals, t.restarts) for fid, t in self._tasks.items()}
+
+    def close(self) -> None:
+        with self._lock:
+            for task in self._tasks.values():
+                try:
+                    task.stop()
+                except OSError:
+                    pass
+            self._tasks.clear()
+            try:
+                self._socket.close()
+            except OSError:
+                pass

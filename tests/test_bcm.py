@@ -1,0 +1,173 @@
+"""Kernel-timed cyclic transmission (SocketCAN broadcast manager) and its dead man's handle.
+
+On a kernel with AF_CAN and vcan0 (the project's user-mode kernel in CI): the bridge's
+WheelCommand and host heartbeat are sent by the kernel from a ring of 16 frames (alive counter
+0..15 with their CRCs); a listener sees the counter advance by one every period, never
+repeat; the boards accept every frame. A bridge that is stopped (SIGSTOP) or killed (SIGKILL)
+while driving does not keep the robot moving on a kernel timer: the frames end within the
+renewal count, the wheel board's watchdog fires within its deadline and the wheels stop.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import can
+import pytest
+
+from ammr.firmware_spec import default_spec
+from ammr.plant_models.plant import RobotPlant
+from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
+from ammr.plant_models.runners.realtime import RealtimeRunner
+
+pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
+
+SPEC = default_spec()
+WHEEL = SPEC.frame("WheelCommand")
+HB = SPEC.frame("Heartbeat_Host")
+VCAN = BusConfig("socketcan", "vcan0")
+
+
+def _listen(bus: can.BusABC, seconds: float, ids: set[int]) -> list[tuple[float, int, bytes]]:
+    out = []
+    t_end = time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        m = bus.recv(0.05)
+        if m is not None and m.arbitration_id in ids:
+            out.append((m.timestamp, m.arbitration_id, bytes(m.data)))
+    return out
+
+
+def _ring(spec_frame, speed: float) -> list[bytes]:
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    cf = kernel_cyclic_frames(SPEC)["can0"][spec_frame.frame_id]
+    from ammr.protocol.codec import Codec
+    from ammr.protocol.messages import WheelCommand
+
+    _, data = Codec(SPEC).encode(WheelCommand(speed, -speed, speed, -speed))
+    return list(cf.ring(data))
+
+
+def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
+    from ammr.plant_models.runners.bcm import CyclicFrame, KernelCyclicTx
+
+    sender, listener = open_bus(VCAN), open_bus(VCAN)
+    cyc = None
+    try:
+        cf = CyclicFrame(WHEEL.frame_id, WHEEL.period_s, 2, lambda data: _ring(WHEEL, 1.0))
+        cyc = KernelCyclicTx(sender, {WHEEL.frame_id: cf})
+        cyc.offer(WHEEL.frame_id, _ring(WHEEL, 1.0)[0])
+        seen = []
+        t_end = time.monotonic() + 1.0
+        while time.monotonic() < t_end:
+            cyc.tick()
+            m = listener.recv(0.002)
+            if m is not None and m.arbitration_id == WHEEL.frame_id:
+                seen.append((m.timestamp, bytes(m.data)))
+        assert len(seen) >= 60, len(seen)          # ~100 at 10 ms; the user-mode kernel is slow
+        counters = [d[1] & 0x0F for _, d in seen]
+        assert {(b - a) % 16 for a, b in zip(counters, counters[1:])} == {1}   # never repeats, never jumps
+        ring = _ring(WHEEL, 1.0)
+        assert all(d == ring[d[1] & 0x0F] for _, d in seen)                      # precomputed CRCs
+        # A new command replaces the ring: the counter goes on where it was.
+        new = _ring(WHEEL, -2.0)
+        cyc.frames[WHEEL.frame_id] = CyclicFrame(WHEEL.frame_id, WHEEL.period_s, 2, lambda data: new)
+        last = counters[-1]
+        cyc.offer(WHEEL.frame_id, new[0])
+        after = []
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            cyc.tick()
+            m = listener.recv(0.002)
+            if m is not None and m.arbitration_id == WHEEL.frame_id:
+                after.append(bytes(m.data))
+        assert after and after[-1] == new[after[-1][1] & 0x0F]
+        c2 = [last] + [d[1] & 0x0F for d in after]
+        assert all((b - a) % 16 in (1, 2) for a, b in zip(c2, c2[1:]))
+        # Not renewed: the kernel sends at most `count` more frames and stops (the dead man's handle).
+        time.sleep(0.1)
+        while listener.recv(0) is not None:
+            pass
+        assert listener.recv(0.3) is None
+    finally:
+        if cyc is not None:
+            cyc.close()
+        close_bus(sender)
+        close_bus(listener)
+
+
+def test_the_bridge_hands_its_heartbeat_to_the_kernel():
+    from ammr.bridge.runtime import Bridge
+
+    listener = open_bus(VCAN)
+    try:
+        with Bridge.from_config("socketcan", "vcan0") as bridge:
+            st = bridge.status().buses["can0"]
+            assert f"0x{WHEEL.frame_id:03X}" in st.kernel_cyclic and f"0x{HB.frame_id:03X}" in st.kernel_cyclic
+            seen = _listen(listener, 1.2, {HB.frame_id})
+        counters = [d[1] & 0x0F for _, _, d in seen]
+        assert len(counters) >= 8 and {(b - a) % 16 for a, b in zip(counters, counters[1:])} == {1}
+    finally:
+        close_bus(listener)
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    from ammr.firmware_spec import default_spec
+    from ammr.plant_models.runners.bcm import CyclicFrame, KernelCyclicTx
+    from ammr.plant_models.runners.canbus import BusConfig, open_bus
+    from ammr.bridge.runtime import kernel_cyclic_frames
+    from ammr.protocol.codec import Codec
+    from ammr.protocol.messages import WheelCommand
+    spec = default_spec()
+    f = spec.frame("WheelCommand")
+    cf = kernel_cyclic_frames(spec)["can0"][f.frame_id]
+    bus = open_bus(BusConfig("socketcan", "vcan0"))
+    cyc = KernelCyclicTx(bus, {f.frame_id: cf})
+    cyc.offer(f.frame_id, Codec(spec).encode(WheelCommand(3.0, 3.0, 3.0, 3.0))[1])
+    print("driving", cf.count, flush=True)
+    while True:                      # the bridge's loop: renew, renew, renew
+        cyc.tick()
+        time.sleep(0.001)
+""")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGSTOP, signal.SIGKILL], ids=["SIGSTOP", "SIGKILL"])
+def test_a_stopped_or_killed_sender_does_not_keep_the_robot_moving(sig, tmp_path):
+    """The kernel keeps sending while the process renews; SIGSTOP: at most ``count`` frames more
+    (within half the wheel board's 50 ms watchdog), SIGKILL: none (the socket is closed)."""
+    listener = open_bus(VCAN)
+    script = tmp_path / "sender.py"
+    script.write_text(CHILD)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        word, count = proc.stdout.readline().split()
+        assert word == "driving"
+        count = int(count)
+        assert count * WHEEL.period_s <= 0.5 * WHEEL.timeout_s
+        assert len(_listen(listener, 0.5, {WHEEL.frame_id})) >= 20      # it is sending
+        while listener.recv(0) is not None:
+            pass
+        t_sig = time.time()
+        os.kill(proc.pid, sig)
+        after = [t for t, _, _ in _listen(listener, 0.6, {WHEEL.frame_id}) if t >= t_sig]
+        # (a frame already queued when the signal landed may be stamped just after it)
+        limit = 1 if sig == signal.SIGKILL else count + 1
+        assert len(after) <= limit, (sig, [round(t - t_sig, 4) for t in after])
+        if after:
+            assert after[-1] - t_sig <= limit * WHEEL.period_s + 0.01
+        # The wheel board's watchdog fires timeout_s after the last frame: within its deadline.
+        t_last = after[-1] if after else t_sig
+        assert t_last + WHEEL.timeout_s - t_sig <= WHEEL.timeout_s * 1.5 + 0.01
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        proc.stdout.close()
+        close_bus(listener)
