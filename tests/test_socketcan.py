@@ -54,3 +54,53 @@ def test_plant_process_on_vcan0(plant_process):  # the fixture from conftest
     finally:
         close_bus(client)
     stop_with_sigterm(plant)
+
+
+def test_interface_down_and_up_is_reported_and_recovered():
+    """``ip link set vcan0 down`` under a running bridge: the bus is reported down (an event and
+    the status), the loop carries on, and the bridge is back on the bus once the link is up."""
+    import shutil
+    import subprocess
+    import time
+
+    from ammr.bridge.runtime import Bridge
+
+    ip = shutil.which("ip") or "/sbin/ip"
+    events = []
+    with Bridge.from_config("socketcan", "vcan0", backoff_s=(0.05, 0.2)) as bridge:
+        bridge.subscribe("event", events.append)
+        try:
+            subprocess.run([ip, "link", "set", "vcan0", "down"], check=True, timeout=10)
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and not any(e.kind == "bus_down" for e in events):
+                bridge.estop()          # sends fail while the link is down
+                time.sleep(0.05)
+            assert any(e.kind == "bus_down" for e in events), [e.kind for e in events]
+            assert bridge.running
+        finally:
+            subprocess.run([ip, "link", "set", "vcan0", "up"], check=True, timeout=10)
+        deadline = time.monotonic() + 5
+        while time.monotonic() < deadline and not any(e.kind == "bus_up" for e in events):
+            time.sleep(0.05)
+        assert any(e.kind == "bus_up" for e in events), [e.kind for e in events]
+        assert bridge.status().buses_open
+
+
+def test_candump_sees_the_bridge_as_a_third_listener():
+    """A public tool on the same bus (can-utils' candump) sees the bridge's frames, including the
+    heartbeat the kernel's broadcast manager sends for it."""
+    import shutil
+    import subprocess
+
+    from ammr.bridge.runtime import Bridge
+
+    candump = shutil.which("candump")
+    if candump is None:
+        pytest.fail("candump (can-utils) is not installed: .ci/run installs it", pytrace=False)
+    hb = "%03X" % __import__("ammr.firmware_spec", fromlist=["default_spec"]).default_spec().frame(
+        "Heartbeat_Host").frame_id
+    with Bridge.from_config("socketcan", "vcan0"):
+        out = subprocess.run([candump, "-n", "3", "-T", "3000", f"vcan0,{hb}:7FF"], capture_output=True, text=True,
+                             timeout=20).stdout
+    lines = [line for line in out.splitlines() if hb in line]
+    assert len(lines) == 3, out
