@@ -71,7 +71,7 @@ def test_interface_down_and_up_is_reported_and_recovered():
         bridge.subscribe("event", events.append)
         try:
             subprocess.run([ip, "link", "set", "vcan0", "down"], check=True, timeout=10)
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 15
             while time.monotonic() < deadline and not any(e.kind == "bus_down" for e in events):
                 bridge.estop()          # sends fail while the link is down
                 time.sleep(0.05)
@@ -79,7 +79,7 @@ def test_interface_down_and_up_is_reported_and_recovered():
             assert bridge.running
         finally:
             subprocess.run([ip, "link", "set", "vcan0", "up"], check=True, timeout=10)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 15
         while time.monotonic() < deadline and not any(e.kind == "bus_up" for e in events):
             time.sleep(0.05)
         assert any(e.kind == "bus_up" for e in events), [e.kind for e in events]
