@@ -123,7 +123,7 @@ def _count(log, cls, t0: float, t1: float) -> list[tuple[float, object]]:
     return [(t, m) for t, m in log if isinstance(m, cls) and t0 <= t < t1]
 
 
-def check_plant_and_host(plant_bus, host_bus) -> None:
+def check_plant_and_host(plant_bus, host_bus, min_rate_fraction: float = 0.7) -> None:
     """The plant on one runner, the scripted host on another, joined by the buses the two
     factories open: enable, command the wheels, and the feedback arrives at about the spec
     rate, counting up. (Also run on socketcan/vcan0 by test_socketcan.py.)"""
@@ -146,7 +146,7 @@ def check_plant_and_host(plant_bus, host_bus) -> None:
     period = spec.frame("WheelEncoders").period_s
     window = _count(log, WheelEncoders, t_enable + 0.2, t_enable + 1.0)
     expected = 0.8 / period
-    assert 0.7 * expected <= len(window) <= 1.1 * expected + 1, (len(window), expected)
+    assert min_rate_fraction * expected <= len(window) <= 1.1 * expected + 1, (len(window), expected)
     gaps = [b[0] - a[0] for a, b in zip(window, window[1:])]
     assert statistics.median(gaps) == pytest.approx(period, abs=0.3 * period)
     counts = [m.count_fl for _, m in window]
