@@ -248,7 +248,8 @@ def test_manipulability(arm):
     shoulder = np.array([0.3, math.pi / 2, 0.0, -math.pi / 2, 1.1, 0.2])   # wrist centre over the q1 axis
     for q in (wrist, elbow, shoulder):
         assert arm.manipulability(q) < 1e-12
-    assert arm.singularity_margins(shoulder)["shoulder_m"] < 1e-12
+    assert arm.singularity_margins(shoulder)["shoulder_m"] < 1e-15
+    assert arm.singularity_margins(shoulder)["shoulder"] < 1e-15
     assert arm.singularity_margins(wrist)["wrist"] < 1e-15
     assert arm.singularity_margins(elbow)["elbow"] < 1e-15
 
@@ -308,6 +309,8 @@ def test_singularity_margins_use_the_wrist_centre():
     for q in rng.uniform(-np.pi, np.pi, (20, 6)):
         o5 = arm.with_mount(None).fk_frames(q)[5][:3, 3]
         m = arm.singularity_margins(q)
-        assert m["shoulder_m"] == pytest.approx(abs(math.hypot(o5[0], o5[1]) - D), abs=1e-14)
+        R = math.hypot(o5[0], o5[1])
+        assert m["shoulder_m"] == pytest.approx(math.sqrt(R * R - D * D), abs=1e-12)   # z1 . p5 = D
+        assert m["shoulder"] == pytest.approx(m["shoulder_m"] / R, abs=1e-12)
         assert m["wrist"] == pytest.approx(abs(math.sin(q[4])), abs=1e-15)
         assert m["elbow"] == pytest.approx(abs(math.sin(q[2])), abs=1e-15)

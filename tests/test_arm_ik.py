@@ -9,10 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ammr.errors import InputError, KinematicsError, UnreachableError
+from ammr.errors import ConfigError, InputError, KinematicsError, UnreachableError
 from ammr.firmware_spec import load_robot
 from ammr.firmware_spec.robot import Pose3
-from ammr.plant_models.kinematics import ArmKinematics, IKFlag, nearest_representation, representations, wrap_to_pi
+from ammr.plant_models.kinematics import (IK_TOLERANCES, ArmKinematics, IKFlag, IKTolerances, dh_matrix,
+                                         nearest_representation, representations, wrap_to_pi)
 
 ROBOT = load_robot()
 ARM = ArmKinematics.from_spec(ROBOT.arm)
@@ -257,6 +258,314 @@ def test_degenerate_geometries_use_the_reference():
     assert [s.q_rad[1] for s in res0 if s.flags & IKFlag.REFERENCE_USED] == [0.0]
 
 
+# ------------------------------------------------------------------- singular sweeps --
+# Seeded sweeps of poses at and near each singularity. The oracle for "what is reachable" is built
+# from the DH matrices alone (no IK code): for wrist angles (q1, q5, q6), T14 = A1^-1 T (A5 A6)^-1
+# must be the planar A2 A3 A4, whose frame-4 origin at distance r from joint 2's axis needs
+# cos q3 = (r^2 - a2^2 - a3^2) / (2 a2 a3) (law of cosines).
+TOL = IK_TOLERANCES
+
+
+def dh_batch(arm: ArmKinematics, i: int, q_rad: np.ndarray) -> np.ndarray:
+    """A_i (paper eq. 7, corrected) for an array of joint angles, shape (M, 4, 4)."""
+    t = np.asarray(q_rad, dtype=float) + arm.dh.theta_offset_rad[i]
+    d, a, al = arm.dh.d_m[i], arm.dh.a_m[i], arm.dh.alpha_rad[i]
+    ct, st_, ca, sa = np.cos(t), np.sin(t), math.cos(al), math.sin(al)
+    A = np.zeros(t.shape + (4, 4))
+    A[..., 0, :] = np.stack([ct, -st_ * ca, st_ * sa, a * ct], axis=-1)
+    A[..., 1, :] = np.stack([st_, ct * ca, -ct * sa, a * st_], axis=-1)
+    A[..., 2, 1], A[..., 2, 2], A[..., 2, 3], A[..., 3, 3] = sa, ca, d, 1.0
+    return A
+
+
+def test_dh_batch_is_dh_matrix():
+    for i in range(6):
+        for q in (-2.0, 0.0, 0.7):
+            dh = BARE.dh
+            np.testing.assert_allclose(dh_batch(BARE, i, np.array([q]))[0],
+                                       dh_matrix(q + dh.theta_offset_rad[i], dh.d_m[i], dh.a_m[i], dh.alpha_rad[i]),
+                                       atol=1e-15)
+
+
+def elbow_sines(T_flange: np.ndarray, q1: float, q5: float, q6_rad, arm: ArmKinematics = BARE) -> np.ndarray:
+    """|sin q3| that the pose ``T_flange`` (T_arm_base_flange: ``arm``'s DH product) needs with
+    wrist angles (q1, q5, q6) for each q6 in ``q6_rad``; NaN where frame 4 is outside the 2-link
+    annulus (that q6 does not reach). Oracle: DH matrices and the law of cosines only."""
+    q6 = np.atleast_1d(np.asarray(q6_rad, dtype=float))
+    A1 = dh_batch(arm, 0, np.array([q1]))[0]
+    A5 = dh_batch(arm, 4, np.array([q5]))[0]
+    T14 = np.linalg.inv(A1) @ T_flange @ np.linalg.inv(A5 @ dh_batch(arm, 5, q6))
+    a2, a3 = arm.dh.a_m[1], arm.dh.a_m[2]
+    r2 = T14[:, 0, 3] ** 2 + T14[:, 1, 3] ** 2
+    c3 = (r2 - a2 ** 2 - a3 ** 2) / (2 * a2 * a3)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.abs(c3) <= 1.0, np.sqrt(1.0 - c3 * c3), np.nan)
+
+
+def assert_scalar_equals_batch(res, batch, i: int) -> None:
+    """Same branches, same flags, same angles (to rounding; +-pi compared mod 2 pi)."""
+    assert list(np.flatnonzero(batch.valid[i])) == list(res.branches)
+    assert [int(f) for f in batch.flags[i, list(res.branches)]] == [int(s.flags) for s in res]
+    if len(res):
+        assert distance_mod_2pi(batch.q_rad[i, list(res.branches)], res.q_rad).max() < 1e-12
+
+
+def shoulder_margin(q) -> float:
+    """sin of half the angle between the two q1 roots: |x1 . p5| / |p5_xy|, from FK frames
+    (x1: frame 1's x axis, p5: the wrist centre, DH frame 5's origin)."""
+    F = BARE.fk_frames(q)
+    p5 = F[5][:3, 3]
+    return abs(F[1][:3, 0] @ p5) / math.hypot(p5[0], p5[1])
+
+
+def signed_margins(rng, n: int, lo_exp: float, hi_exp: float, tol: float) -> np.ndarray:
+    """+-10^U(lo_exp, hi_exp), 10 % exact zeros, none within a factor 3 of ``tol`` (in that band
+    rounding of the pose decides which side of the tolerance it falls)."""
+    m = rng.choice([-1.0, 1.0], n) * 10.0 ** rng.uniform(lo_exp, hi_exp, n)
+    while True:
+        band = (np.abs(m) > tol / 3) & (np.abs(m) < 3 * tol)
+        if not band.any():
+            break
+        m[band] = rng.choice([-1.0, 1.0], band.sum()) * 10.0 ** rng.uniform(lo_exp, hi_exp, band.sum())
+    m[rng.random(n) < 0.1] = 0.0
+    return m
+
+
+def generic_q(rng, n: int) -> np.ndarray:
+    """Random joints away from every singularity (|sin q3|, |sin q5|, shoulder margin > 0.05)."""
+    out = []
+    while len(out) < n:
+        q = rng.uniform(-math.pi, math.pi, 6)
+        if abs(math.sin(q[2])) > 0.05 and abs(math.sin(q[4])) > 0.05 and shoulder_margin(q) > 0.05:
+            out.append(q)
+    return np.array(out)
+
+
+def test_the_issues_wrist_singular_example_solves_with_q6_in_its_interval():
+    """q5 = 0 and only q6 in about [0.680, 2.817] reaches (the issue's example): q6 is the nearest
+    point of that interval to the reference (inside it by the elbow margin: both elbow branches),
+    the reference itself when it is inside."""
+    q = np.array([0.0, 0.0, 0.5, -1.0, 0.0, 1.0])
+    T = ARM.fk(q)
+    grid = np.linspace(-math.pi, math.pi, 400001)
+    lo, hi = grid[np.isfinite(elbow_sines(BARE.fk(q), q[0], q[4], grid))][[0, -1]]
+    assert lo == pytest.approx(0.680, abs=2e-3) and hi == pytest.approx(2.817, abs=2e-3)
+    for ref6, expected in ((0.0, lo), (-1.0, lo), (2.0, 2.0), (3.0, hi), (-2.5, hi)):
+        res = ARM.ik(T, q_ref_rad=[0, 0, 0, 0, 0, ref6])
+        check_all_valid(ARM, res, T)
+        fam = [s for s in res if abs(wrap_to_pi(s.q_rad[0] - q[0])) < 1e-9]
+        assert sorted(s.elbow for s in fam) == [0, 1]
+        assert all(s.flags & IKFlag.WRIST_SINGULAR and s.flags & IKFlag.REFERENCE_USED for s in fam)
+        assert all(s.q_rad[5] == pytest.approx(expected, abs=2e-5) for s in fam)
+        b = ARM.ik_batch(T, q_ref_rad=[0, 0, 0, 0, 0, ref6])
+        assert_scalar_equals_batch(res, b, 0)
+
+
+def test_exactly_wrist_singular_poses_all_solve_with_every_reachable_branch():
+    """300 poses with sin q5 = 0 (each the FK of a valid q), references zero or random: every one
+    solves; the singular q1 root has both elbow branches wherever some q6 gives both; q6 is the
+    reference when that reaches with both elbows, else the nearest q6 that does (to the oracle's
+    grid step); scalar = batch."""
+    rng = np.random.default_rng(1105)
+    N = 300
+    Q = rng.uniform(-math.pi, math.pi, (N, 6))
+    Q[:, 4] = rng.choice([0.0, math.pi, -math.pi], N)
+    refs = np.where(rng.random((N, 1)) < 0.5, 0.0, rng.uniform(-math.pi, math.pi, (N, 6)))
+    Ts = ARM.fk_batch(Q)
+    batch = ARM.ik_batch(Ts, q_ref_rad=refs)
+    grid = np.linspace(-math.pi, math.pi, 3600, endpoint=False)
+    step = grid[1] - grid[0]
+    n_both = 0
+    for i, (q, T, ref) in enumerate(zip(Q, Ts, refs)):
+        res = ARM.ik(T, q_ref_rad=ref)                     # raises if the pose is refused
+        check_all_valid(ARM, res, T)
+        assert_scalar_equals_batch(res, batch, i)
+        fam = [s for s in res if abs(wrap_to_pi(s.q_rad[0] - q[0])) < 1e-9]
+        assert fam and all(s.flags & IKFlag.WRIST_SINGULAR and s.wrist == 0 for s in fam)
+        s3 = elbow_sines(BARE.fk(q), q[0], q[4], grid)
+        inner = s3 > 1e-6                                  # both elbow branches, clear of the tolerance
+        if inner.any():
+            n_both += 1
+            assert sorted(s.elbow for s in fam) == [0, 1], f"pose {i}: an elbow branch is missing"
+            q6 = fam[0].q_rad[5]
+            assert all(s.q_rad[5] == q6 for s in fam)
+            if elbow_sines(BARE.fk(q), q[0], q[4], ref[5])[0] > 1e-6:
+                assert abs(wrap_to_pi(q6 - ref[5])) < 1e-15           # the reference itself
+            else:
+                d = abs(wrap_to_pi(q6 - ref[5]))
+                d_grid = np.abs(wrap_to_pi(grid[inner] - ref[5])).min()
+                assert d_grid - step - 1e-9 <= d <= d_grid + 1e-12     # the nearest that reaches
+    assert n_both > 250
+
+
+def test_exactly_wrist_singular_poses_on_random_geometries():
+    """The same on 20 random tables of the handled family (signs of alpha, negative d5, offsets,
+    a6/alpha6) with a mount and a tool: every pose solves, with both elbow branches on the
+    singular root wherever some q6 gives both; scalar = batch."""
+    rng = np.random.default_rng(1106)
+    grid = np.linspace(-math.pi, math.pi, 720, endpoint=False)
+    n_both = 0
+    for _ in range(20):
+        arm = ArmKinematics(random_ur_family_table(rng), mount=Pose3((0.1, 0.2, 0.3), (0.1, 0.2, 0.3)),
+                            tool=Pose3((0.0, 0.01, 0.1), (0.0, 0.3, 0.0)))
+        bare = arm.with_mount(None).with_tool(None)
+        Q = rng.uniform(-math.pi, math.pi, (30, 6))
+        Q[:, 4] = rng.choice([0.0, math.pi], 30) - arm.dh.theta_offset_rad[4]     # theta5 = 0 or pi
+        refs = rng.uniform(-math.pi, math.pi, (30, 6))
+        Ts = arm.fk_batch(Q)
+        batch = arm.ik_batch(Ts, q_ref_rad=refs)
+        for i, (q, T) in enumerate(zip(Q, Ts)):
+            res = arm.ik(T, q_ref_rad=refs[i])
+            check_all_valid(arm, res, T)
+            assert_scalar_equals_batch(res, batch, i)
+            fam = [s for s in res if abs(wrap_to_pi(s.q_rad[0] - q[0])) < 1e-9]
+            assert fam and all(s.flags & IKFlag.WRIST_SINGULAR for s in fam)
+            if (elbow_sines(bare.fk(q), q[0], q[4], grid, bare) > 1e-5).any():
+                n_both += 1
+                assert sorted(s.elbow for s in fam) == [0, 1]
+    assert n_both > 400
+
+
+@pytest.mark.parametrize("kind", ["wrist", "elbow", "shoulder"])
+def test_near_singular_sweeps(kind):
+    """Hundreds of seeded poses at and near one singularity (margins 1e-16 .. 1e-3 and exact zeros,
+    the other joints generic): every pose solves, FK residual < 1e-9, scalar = batch, and the
+    number of solutions is what the documented tolerance says: merged (one, flagged) at or below
+    it, both branches above it."""
+    rng = np.random.default_rng({"wrist": 51, "elbow": 52, "shoulder": 53}[kind])
+    N = 300
+    Q = generic_q(rng, N)
+    refs = rng.uniform(-math.pi, math.pi, (N, 6))
+    if kind == "wrist":
+        margin = signed_margins(rng, N, -16, -3, TOL.wrist_rad)
+        Q[:, 4] = rng.choice([0.0, math.pi], N) + margin
+    elif kind == "elbow":
+        margin = signed_margins(rng, N, -16, -3, TOL.elbow_rad)
+        Q[:, 2] = rng.choice([0.0, math.pi], N) + margin
+    else:
+        margin = signed_margins(rng, N, -15, -3, TOL.shoulder_rad)
+        for i in range(N):
+            while True:   # q2, q3 such that the wrist centre can be put on the q1 axis with q4
+                q2, q3 = rng.uniform(-math.pi, math.pi, 2)
+                a2, a3, d5 = BARE.dh.a_m[1], BARE.dh.a_m[2], BARE.dh.d_m[4]
+                if abs(a2 * math.cos(q2) + a3 * math.cos(q2 + q3)) < 0.8 * d5 and abs(math.sin(q3)) > 0.05:
+                    break
+            Q[i] = shoulder_singular_q(ARM, Q[i, 0], q2, q3, Q[i, 4], Q[i, 5])
+            Q[i, 3] += margin[i]
+        margin = np.array([shoulder_margin(q) for q in Q])   # the margin as the tolerance measures it
+    Ts = ARM.fk_batch(Q)
+    batch = ARM.ik_batch(Ts, q_ref_rad=refs)
+    counts = {"merged": 0, "two": 0}
+    for i, (q, T) in enumerate(zip(Q, Ts)):
+        res = ARM.ik(T, q_ref_rad=refs[i])
+        check_all_valid(ARM, res, T)
+        assert_scalar_equals_batch(res, batch, i)
+        if kind == "wrist":
+            s5 = abs(math.sin(q[4]))
+            fam = [s for s in res if abs(wrap_to_pi(s.q_rad[0] - q[0])) < 1e-6]
+            if s5 <= TOL.wrist_rad:
+                counts["merged"] += 1
+                assert sorted(s.elbow for s in fam) == [0, 1] and all(s.wrist == 0 for s in fam)
+                assert all(s.flags & IKFlag.WRIST_SINGULAR for s in fam)
+            else:
+                counts["two"] += 1
+                assert not any(s.flags & IKFlag.WRIST_SINGULAR for s in res)
+                gen = int(math.sin(q[4]) < 0)
+                assert sorted(s.elbow for s in fam if s.wrist == gen) == [0, 1]
+                # the wrist flip (-q5, q6 + pi): its elbows as the oracle says (unless near its boundary)
+                s3 = elbow_sines(BARE.fk(q), q[0], -q[4], q[5] + math.pi + np.array([-1e-3, 0.0, 1e-3]))
+                flip = sorted(s.elbow for s in fam if s.wrist != gen)
+                if (s3 > 1e-3).all():
+                    assert flip == [0, 1]
+                elif np.isnan(s3).all():
+                    assert flip == []
+        elif kind == "elbow":
+            s3 = abs(math.sin(q[2]))
+            grp = [s for s in res if abs(wrap_to_pi(s.q_rad[0] - q[0])) < 1e-6 and s.wrist == int(math.sin(q[4]) < 0)]
+            if s3 <= TOL.elbow_rad:
+                counts["merged"] += 1
+                assert len(grp) == 1 and grp[0].elbow == 0 and grp[0].flags == IKFlag.ELBOW_SINGULAR
+            else:
+                counts["two"] += 1
+                assert sorted(s.elbow for s in grp) == [0, 1] and all(s.flags == IKFlag.NONE for s in grp)
+        else:
+            gen = int(math.sin(q[4]) < 0)
+            grp = [s for s in res if s.wrist == gen]
+            if margin[i] <= TOL.shoulder_rad:
+                counts["merged"] += 1
+                assert all(s.flags & IKFlag.SHOULDER_SINGULAR and s.shoulder == 0 for s in res)
+                assert sorted(s.elbow for s in grp) == [0, 1]
+            else:
+                counts["two"] += 1
+                assert not any(s.flags & IKFlag.SHOULDER_SINGULAR for s in res)
+                assert sorted((s.shoulder, s.elbow) for s in grp) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert counts["merged"] > 50 and counts["two"] > 50, counts
+
+
+@pytest.mark.parametrize("kinds", [("wrist", "elbow"), ("wrist", "shoulder"), ("elbow", "shoulder"),
+                                   ("wrist", "elbow", "shoulder")])
+def test_compound_near_singular_sweeps(kinds):
+    """Two or three singularities near at once (independent margins 1e-17 .. 1e-3): every pose
+    solves, FK residual < 1e-9, scalar = batch. This is where |sin q5| in [1e-10, 1e-5] leaves
+    q6 resolved only to ~1e-16 / |sin q5| and a stretched or folded elbow then missed its reach."""
+    rng = np.random.default_rng(71 + len(kinds) * 7 + ("elbow" in kinds) * 3)
+    N = 300
+    Q = generic_q(rng, N)
+    if "shoulder" in kinds:
+        a2, a3, d5 = BARE.dh.a_m[1], BARE.dh.a_m[2], BARE.dh.d_m[4]
+        for i in range(N):
+            q3 = Q[i, 2]
+            q2 = rng.uniform(-math.pi, math.pi)
+            while abs(a2 * math.cos(q2) + a3 * math.cos(q2 + q3)) >= 0.8 * d5:
+                q2, q3 = rng.uniform(-math.pi, math.pi, 2)
+            Q[i] = shoulder_singular_q(ARM, Q[i, 0], q2, q3, Q[i, 4], Q[i, 5])
+        Q[:, 3] += rng.choice([-1.0, 1.0], N) * 10.0 ** rng.uniform(-17, -3, N)
+    if "elbow" in kinds:    # after the shoulder: q3 -> 0 or pi moves the wrist centre, q4 keeps s234
+        Q[:, 2] = rng.choice([0.0, math.pi], N) + rng.choice([-1.0, 1.0], N) * 10.0 ** rng.uniform(-17, -3, N)
+    if "wrist" in kinds:
+        Q[:, 4] = rng.choice([0.0, math.pi], N) + rng.choice([-1.0, 1.0], N) * 10.0 ** rng.uniform(-17, -3, N)
+    Ts = ARM.fk_batch(Q)
+    refs = rng.uniform(-math.pi, math.pi, (N, 6))
+    batch = ARM.ik_batch(Ts, q_ref_rad=refs)
+    for i, T in enumerate(Ts):
+        res = ARM.ik(T, q_ref_rad=refs[i])
+        check_all_valid(ARM, res, T)
+        assert_scalar_equals_batch(res, batch, i)
+
+
+def test_one_tolerance_set_decides_in_scalar_and_batch():
+    """Another tolerance set moves every decision the same way in ik and ik_batch."""
+    loose = IKTolerances(wrist_rad=1e-5, elbow_rad=1e-4, shoulder_rad=1e-4, fk_residual=1e-4)
+    arm = ArmKinematics.from_spec(ROBOT.arm, tolerances=loose)
+    assert arm.tolerances == loose and ARM.tolerances == IK_TOLERANCES
+    rng = np.random.default_rng(61)
+    Q = generic_q(rng, 200)
+    Q[:100, 4] = signed_margins(rng, 100, -8, -2, loose.wrist_rad)
+    Q[100:, 2] = signed_margins(rng, 100, -8, -2, loose.elbow_rad)
+    Ts = arm.fk_batch(Q)
+    batch = arm.ik_batch(Ts)
+    for i, (q, T) in enumerate(zip(Q, Ts)):
+        res = arm.ik(T)
+        check_all_valid(arm, res, T, tol=1e-4)      # a loose wrist tolerance costs accuracy: ~ wrist_rad
+        assert_scalar_equals_batch(res, batch, i)
+        fam = [s for s in res if abs(wrap_to_pi(s.q_rad[0] - q[0])) < 1e-6]
+        if i < 100:
+            assert all(bool(s.flags & IKFlag.WRIST_SINGULAR) == (abs(q[4]) <= loose.wrist_rad) for s in fam)
+        else:
+            grp = [s for s in fam if s.wrist == int(math.sin(q[4]) < 0)]
+            assert len(grp) == (1 if abs(q[2]) <= loose.elbow_rad else 2)
+
+
+def test_tolerances_are_validated():
+    for bad in (dict(reach_m=0.0), dict(wrist_rad=float("nan")), dict(elbow_rad=-1e-7), dict(fk_residual=float("inf")),
+                dict(elbow_rad=0.6), dict(wrist_rad=1e-8)):
+        with pytest.raises(ConfigError) as e:
+            IKTolerances(**bad)
+        assert e.value.field == f"tolerances.{next(iter(bad))}"
+    with pytest.raises(ConfigError, match="tolerances"):
+        ArmKinematics.from_spec(ROBOT.arm, tolerances=1e-9)
+
+
 # ----------------------------------------------------------------------------------- reach --
 def test_unreachable_says_how_far():
     ur = BARE._ur
@@ -408,8 +717,8 @@ def test_bad_targets_raise_input_error():
 
 
 def test_verification_rejects_and_says_so():
-    """An absurdly strict verify_tol rejects every candidate: a KinematicsError, not an answer."""
-    strict = ArmKinematics.from_spec(ROBOT.arm, verify_tol=1e-30)
+    """An absurdly strict fk_residual tolerance rejects every candidate: a KinematicsError, not an answer."""
+    strict = ArmKinematics.from_spec(ROBOT.arm, tolerances=IKTolerances(wrist_rad=1e-31, fk_residual=1e-30))
     T = strict.fk(np.array([0.3, -1.0, 1.2, -0.5, 1.1, 0.2]))
     with pytest.raises(KinematicsError, match="verification") as e:
         strict.ik(T)
@@ -429,7 +738,7 @@ def same_solution_sets(ours: np.ndarray, theirs: np.ndarray, tol: float) -> bool
 def test_cross_check_against_ur_analytic_ik():
     """ur-analytic-ik (C++, UR's published DH) agrees after mapping conventions: the paper's
     Table 1 is UR's table with q2 offset by pi and the flange turned by pi about z, i.e.
-    FK_paper(q) = FK_UR(q + (0, pi, 0, 0, 0, 0)) Rz(pi)."""
+    FK_paper(q) = FK_UR(q + (0, pi, 0, 0, 0, 0)) Rz(pi) = FK_UR(q + (0, pi, 0, 0, 0, pi))."""
     ua = pytest.importorskip("ur_analytic_ik", reason="test-only dependency: pip install ur-analytic-ik")
     if ROBOT.arm.model != "UR5":
         pytest.skip("robot.toml is not a UR5")
@@ -438,6 +747,9 @@ def test_cross_check_against_ur_analytic_ik():
     rng = np.random.default_rng(31337)
     for q in rng.uniform(-math.pi, math.pi, (400, 6)):
         np.testing.assert_allclose(BARE.fk(q), ua.ur5.forward_kinematics(*(q + offset)) @ Rz_pi, atol=1e-12)
+        # the same as q6 + pi (UR5's a6 = alpha6 = 0: Rz(pi) commutes into A6), as the README says
+        np.testing.assert_allclose(BARE.fk(q), ua.ur5.forward_kinematics(*(q + offset + [0, 0, 0, 0, 0, math.pi])),
+                                   atol=1e-12)
         T = BARE.fk(q)
         theirs = np.array(ua.ur5.inverse_kinematics(np.ascontiguousarray(T @ Rz_pi))).reshape(-1, 6) - offset
         assert same_solution_sets(BARE.ik(T).q_rad, theirs, 1e-9)

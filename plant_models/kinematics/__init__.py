@@ -11,8 +11,9 @@
 Derivations and the paper's errata: ``docs/kinematics.md``.
 """
 
-from ammr.plant_models.kinematics.arm import (ArmKinematics, DHParams, IKBatch, IKFlag, IKResult, IKSolution,
-                                              dh_matrix, nearest_representation, representations, wrap_to_pi)
+from ammr.plant_models.kinematics.arm import (IK_TOLERANCES, ArmKinematics, DHParams, IKBatch, IKFlag, IKResult,
+                                              IKSolution, IKTolerances, dh_matrix, nearest_representation,
+                                              representations, wrap_to_pi)
 from ammr.plant_models.kinematics.mecanum import MecanumKinematics, WheelFit
 from ammr.plant_models.kinematics.odometry import OdometryFlag, OdometryState, WheelOdometry, counter_delta
 from ammr.plant_models.kinematics.planar import (INTEGRATION_METHODS, IntegrationMethod, Pose2D, Twist2D,
@@ -25,7 +26,7 @@ __all__ = [
     "integrate_twist", "step_pose", "twist_body_to_world", "twist_world_to_body",
     "MecanumKinematics", "WheelFit",
     "WheelOdometry", "OdometryState", "OdometryFlag", "counter_delta",
-    "ArmKinematics", "DHParams", "IKFlag", "IKSolution", "IKResult", "IKBatch", "dh_matrix", "representations",
-    "nearest_representation", "wrap_to_pi",
+    "ArmKinematics", "DHParams", "IKFlag", "IKSolution", "IKResult", "IKBatch", "IKTolerances", "IK_TOLERANCES",
+    "dh_matrix", "representations", "nearest_representation", "wrap_to_pi",
     "IKStream", "SelectionResult", "SelectFlag",
 ]

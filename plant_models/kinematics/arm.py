@@ -30,33 +30,67 @@ constant ``Tx(a6) Rx(alpha6)`` removed):
 
 1. Wrist centre ``p5 = p - d6 z``. Joints 2-4 are parallel to ``z1 = e1 (s1, -c1, 0)``, so
    ``z1 . p5 = D``: ``theta1 = atan2(p5y, p5x) + asin(e1 D / R)`` or ``... + pi - asin(e1 D / R)``,
-   ``R = |p5_xy|``. Out of reach if ``R < |D|``; **shoulder singularity** at ``R = |D|`` (the wrist
-   centre on the q1 axis, offset by ``D`` into the arm plane; the two q1 branches merge). If
-   ``D = 0`` and ``R = 0`` q1 is arbitrary: it is taken from the reference.
+   ``R = |p5_xy|``; the two roots lie ``+-gamma`` about the direction where ``x1 . p5 = 0``,
+   ``sin gamma = k / R``, ``k = sqrt(R^2 - D^2) = |x1 . p5|``. Out of reach if ``R < |D|``;
+   **shoulder singularity** at ``k = 0`` (the wrist centre on the q1 axis, offset by ``D`` into the
+   arm plane; the two q1 branches merge). If ``D = 0`` and ``R = 0`` q1 is arbitrary: it is taken
+   from the reference.
 2. ``z1`` seen from the flange is ``e4 (s5 c6, -s5 s6, -e5 c5)``, so with ``w = F^T z1``:
    ``c5 = -e4 e5 w_z``, ``|s5| = |w_xy|``, ``theta5 = atan2(+-|s5|, c5)`` and
    ``theta6 = atan2(-e4 w_y / s5, e4 w_x / s5)``. **Wrist singularity** at ``s5 = 0``: joint 6 is
    parallel to joints 2-4 and the pose leaves a one-parameter family (only the total rotation
-   ``theta234 -+ theta6`` about the common direction is fixed). Convention: q6 is taken from the
-   reference (default 0; the stream passes its prediction) and q2-q4 follow from step 3.
+   ``theta234 -+ theta6`` about the common direction is fixed), but not every theta6 of it
+   reaches: with ``z = +-z1`` the flange's ``x, y`` lie in the arm plane, ``z4 = e5 (s6 x + c6 y)``
+   turns in it with theta6, and frame 4's origin in step 3's plane coordinates,
+   ``(px, py) = (P, pz1) - d5 e5 (s6 u + c6 v)`` (``P = x1 . p5``, ``pz1 = e1 (p5_z - d1)``,
+   ``u``, ``v`` = ``x``, ``y`` in those coordinates, orthonormal), runs round a circle of radius
+   ``|d5|`` about the wrist centre::
+
+       r^2(theta6) = A - 2 (a c6 + b s6) = A - M cos(theta6 - psi),
+       A = P^2 + pz1^2 + d5^2,  (a, b) = d5 e5 ((P, pz1) . v, (P, pz1) . u),
+       M = 2 |(a, b)|,  psi = atan2(b, a).
+
+   Step 3 needs ``r_lo^2 <= r^2 <= r_hi^2``, i.e. ``(A - r_hi^2) / M <= cos(theta6 - psi) <=
+   (A - r_lo^2) / M``: ``|theta6 - psi|`` in ``[acos((A - r_lo^2)/M), acos((A - r_hi^2)/M)]``,
+   an arc on each side of psi. Convention: theta6 is the reference's (default 0; the stream
+   passes its prediction) if it lies in the arcs where ``|sin q3| >= 2 elbow_rad`` (both elbow
+   branches, not merged); else the nearest point of those arcs, ``psi +- acos((A - r_b^2) / M)``
+   on the reference's side, ``r_b`` the bound it violates; if those arcs are empty (only a
+   merged elbow reaches), the same with ``r_lo, r_hi = |a2| -+ |a3|``; if no theta6 reaches,
+   the circle's point nearest the annulus (how far out of reach is reported from it).
+   q2-q4 follow from step 3. *Near* the singularity (``|s5|`` just above ``wrist_rad``) theta6
+   is resolved only to ``~1e-16 / |s5|`` rad by the pose's rounding; a wrist branch whose 2-link
+   target then misses (a stretched or folded elbow) has theta6 moved along the same circle to
+   the nearest that reaches, if that turns the tool by at most ``wrist_rad`` (``|s5| |dtheta6|``;
+   the verification measures it).
 3. ``T14 = A1^-1 F (A5 Rz(theta6) Tz(d6))^-1 = A2 A3 A4`` is planar:
-   ``theta234 = atan2(T14[1,0], T14[0,0])``, ``(px, py) = T14[0:2, 3]``,
-   ``c3 = (px^2 + py^2 - a2^2 - a3^2) / (2 a2 a3)``, ``theta3 = +-acos(c3)``,
-   ``theta2 = atan2(py, px) - atan2(a3 s3, a2 + a3 c3)``, ``theta4 = theta234 - theta2 - theta3``.
-   Out of reach unless ``||a2| - |a3|| <= |(px, py)| <= |a2| + |a3|``; **elbow singularity** on
-   either bound (stretched or folded; the two q3 branches merge).
+   ``theta234 = atan2(T14[1,0], T14[0,0])``, ``(px, py) = T14[0:2, 3]``, ``r^2 = px^2 + py^2``,
+   ``c3 = (r^2 - a2^2 - a3^2) / (2 a2 a3)``, ``s3 = +-sqrt((rmax^2 - r^2)(r^2 - rmin^2)) / |2 a2 a3|``
+   (``rmax, rmin = |a2| +- |a3|``; the product form keeps ``r^2 - rmin^2`` exact when
+   ``rmin = 0``), ``theta3 = atan2(s3, c3)``, ``theta2 = atan2(py, px) - atan2(a3 s3, a2 + a3 c3)``
+   with ``a2 + a3 c3 = (r^2 + a2^2 - a3^2) / (2 a2)``, ``theta4 = theta234 - theta2 - theta3``.
+   Out of reach unless ``rmin <= r <= rmax``; **elbow singularity** at ``s3 = 0`` (stretched or
+   folded; the two q3 branches merge).
+
+Singular means within :class:`IKTolerances` (one set for the scalar and the batched code, which
+evaluate every compared quantity with the same operations): ``|sin q5| <= wrist_rad``,
+``|sin q3| <= elbow_rad``, ``sin gamma <= shoulder_rad``; a target up to ``reach_m`` outside the
+workspace is solved on its boundary. Merging the elbow or shoulder roots does not move the
+solution (the ``b = 0`` root is returned as computed, its twin dropped); only the wrist snaps
+``s5`` to 0.
 
 Solutions are numbered as in the paper's Table 2: ``branch = 4*b1 + 2*b5 + b3`` (``b1``: q1 root,
 ``b5``: sign of sin q5 (0 positive), ``b3``: sign of sin q3 (0 positive)). Where two roots merge at
 a singularity only ``b = 0`` is returned. Every solution is verified by FK in factored form:
 ``FK(q) = T`` is equivalent to ``A2 A3 A4 (q) = A1(q1)^-1 T (A5 A6 (q5, q6))^-1``; the residual of
-the latter (position in m, rotation entries) must be below ``verify_tol`` or the candidate is
-dropped and counted. Returned angles are in [-pi, pi]; :func:`representations` gives the
-``q + 2 pi k`` within the joint limits.
+the latter (position in m, rotation entries) must be below ``IKTolerances.fk_residual`` or the
+candidate is dropped and counted. Returned angles are in [-pi, pi]; :func:`representations` gives
+the ``q + 2 pi k`` within the joint limits.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import itertools
 import math
@@ -68,8 +102,8 @@ import numpy as np
 from ammr.errors import ConfigError, InputError, KinematicsError, UnreachableError
 from ammr.plant_models.kinematics._checks import as_transform, check_matrix_stack, check_vector
 
-__all__ = ["IKFlag", "IKSolution", "IKResult", "IKBatch", "DHParams", "ArmKinematics", "dh_matrix",
-           "representations", "nearest_representation", "wrap_to_pi"]
+__all__ = ["IKFlag", "IKSolution", "IKResult", "IKBatch", "IKTolerances", "IK_TOLERANCES", "DHParams", "ArmKinematics",
+           "dh_matrix", "representations", "nearest_representation", "wrap_to_pi"]
 
 _TWO_PI = 2.0 * math.pi
 _HALF_PI = 0.5 * math.pi
@@ -83,20 +117,85 @@ def wrap_to_pi(q_rad):
     return q - _TWO_PI * np.round(q / _TWO_PI)
 
 
+@dataclass(frozen=True, slots=True)
+class IKTolerances:
+    """The tolerances of the analytic IK: one set, read by :meth:`ArmKinematics.ik`,
+    :meth:`~ArmKinematics.ik_raw` and :meth:`~ArmKinematics.ik_batch` alike (the scalar and the
+    batched code evaluate every quantity compared here with the same floating-point operations, so
+    the same pose gets the same decisions in both).
+
+    Where two IK roots merge at a singularity, the tolerance is on the sine of *half the angle
+    between the two roots* (dimensionless; to first order the angle in rad), the same measure for
+    all three, which is what :meth:`ArmKinematics.singularity_margins` reports:
+
+    ``wrist_rad``: ``|sin q5|``. At or below it the wrist is singular: ``q5`` is snapped to 0 or pi
+        and ``q6`` chosen (see the module docstring). The snap moves the tool by about
+        ``wrist_rad`` (rad; times the lever, m), so it must stay below ``fk_residual``; above it
+        ``q6`` is resolved only to about ``1e-16 / |sin q5|`` rad (the pose's rounding).
+    ``elbow_rad``: ``|sin q3|``. At or below it the two elbow roots ``+-q3`` are returned once (the
+        ``b3 = 0`` one, as computed: merging does not move the solution, it drops its twin). The
+        pose determines ``|sin q3|`` near 0 only to about ``sqrt(rounding)``: an exactly stretched
+        or folded UR5 pose computes it below ``1e-7`` in 99.9 % of cases and up to ``~1e-6`` where
+        the wrist or the shoulder is near-singular too, hence ``1e-6``.
+    ``shoulder_rad``: ``|x1 . p5| / |p5_xy|`` (x1 = frame 1's x axis, p5 = the wrist centre). At or
+        below it the two q1 roots are returned once (the ``b1 = 0`` one, as computed). Rounding
+        floor about ``5e-8``, for the same reason as the elbow's.
+    ``reach_m`` (m): a target at most this far outside the workspace (the wrist centre inside the
+        shoulder cylinder ``R < |D|``, frame 4 outside the 2-link annulus) is solved on its
+        boundary; farther is :class:`UnreachableError`. The wrist centre within this of the q1 axis
+        leaves q1 free, frame 4 within this of joint 2's axis (``|a2| = |a3|``) leaves q2 free
+        (both then come from the reference).
+    ``fk_residual`` (m for positions, rotation-matrix entries ~ rad): the largest accepted FK
+        verification residual of a returned solution.
+    ``orthonormal``: the largest accepted ``|R^T R - I|`` entry of a target's rotation
+        (:meth:`ArmKinematics.ik` with ``check=True``).
+    """
+
+    wrist_rad: float = 1e-10
+    elbow_rad: float = 1e-6
+    shoulder_rad: float = 1e-6
+    reach_m: float = 1e-12
+    fk_residual: float = 1e-9
+    orthonormal: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0.0:
+                raise ConfigError(f"tolerances.{f.name} = {v!r}: must be a finite number > 0",
+                                  field=f"tolerances.{f.name}", value=v)
+        for name in ("wrist_rad", "elbow_rad", "shoulder_rad"):
+            v = getattr(self, name)
+            if v >= 0.25:
+                raise ConfigError(f"tolerances.{name} = {v!r}: must be < 0.25 (it is the sine of half the angle "
+                                  "between two merging roots)", field=f"tolerances.{name}", value=v)
+        if self.wrist_rad > self.fk_residual:
+            raise ConfigError(f"tolerances.wrist_rad = {self.wrist_rad!r} > fk_residual = {self.fk_residual!r}: "
+                              "snapping q5 moves the tool by about wrist_rad, so every singular-wrist solution "
+                              "would fail verification", field="tolerances.wrist_rad", value=self.wrist_rad)
+
+
+#: The default tolerances (see :class:`IKTolerances` for what each means).
+IK_TOLERANCES = IKTolerances()
+
+
 class IKFlag(enum.IntFlag):
     """Per-solution flags. Flags never mean the solution is inexact: every returned solution
     passed FK verification; they say *where* it is and which angles were a convention."""
 
     NONE = 0
-    #: sin q5 ~ 0 (joint 6 parallel to joints 2-4): q6 was taken from the reference, q2-q4 follow.
+    #: |sin q5| <= ``IKTolerances.wrist_rad`` (joint 6 parallel to joints 2-4): q6 is the
+    #: reference's if that reaches the pose, else the q6 nearest it that does; q2-q4 follow.
     WRIST_SINGULAR = 1
-    #: The arm is fully stretched or folded (sin q3 ~ 0): the two elbow branches merged.
+    #: The arm is stretched or folded (|sin q3| <= ``IKTolerances.elbow_rad``): the two elbow
+    #: branches merged.
     ELBOW_SINGULAR = 2
-    #: The wrist centre is on the (offset) q1 axis: the two shoulder branches merged.
+    #: The wrist centre is on the (offset) q1 axis (``IKTolerances.shoulder_rad``): the two
+    #: shoulder branches merged.
     SHOULDER_SINGULAR = 4
     #: An angle the pose does not determine was taken from ``q_ref`` (q6 at the wrist
-    #: singularity; q1 if ``D = 0`` and the wrist centre is on the q1 axis; q2 if ``|a2| = |a3|``
-    #: and the arm is folded onto joint 2).
+    #: singularity, or the nearest q6 that reaches; q1 if ``D = 0`` and the wrist centre is on
+    #: the q1 axis; q2 if ``|a2| = |a3|`` and the arm is folded onto joint 2).
     REFERENCE_USED = 8
 
 
@@ -346,6 +445,43 @@ def _ur_structure(dh: DHParams) -> _URStructure:
                         dh.a_m[1], dh.a_m[2], trailing)
 
 
+def _nearest_on_circle(t: float, r2_t: float, a: float, b: float, A: float, M: float, lo2: float,
+                       hi2: float) -> tuple[float, bool]:
+    """The angle nearest ``t`` (rad) at which ``r^2(th) = A - M cos(th - psi)``, ``psi = atan2(b, a)``,
+    lies in ``[lo2, hi2]``, given that ``r2_t = r^2(t)`` does not; and whether one exists. If none
+    does, the angle of the circle's point nearest the interval (``th = psi`` or ``psi + pi``).
+
+    ``lo2 <= A - M cos d <= hi2`` is ``|d|`` in ``[acos((A - lo2) / M), acos((A - hi2) / M)]``, an
+    interval on each side of ``d = 0``; from outside, the nearest point is the violated bound on
+    the same side as ``d = t - psi``. :func:`_nearest_on_circle_batch` is the same arithmetic."""
+    if not M > 0.0:
+        return t, False
+    psi = math.atan2(b, a)
+    d = t - psi
+    d = d - _TWO_PI * round(d / _TWO_PI)
+    if r2_t > hi2:
+        k = (A - hi2) / M
+        ok = k <= 1.0
+    else:
+        k = (A - lo2) / M
+        ok = k >= -1.0
+    k = -1.0 if k < -1.0 else (1.0 if k > 1.0 else k)
+    return psi + math.copysign(math.acos(k), d), ok
+
+
+def _nearest_on_circle_batch(t, r2_t, a, b, A, M, lo2: float, hi2: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_nearest_on_circle` elementwise (arrays of one shape), the same operations."""
+    psi = np.arctan2(b, a)
+    d = t - psi
+    d = d - _TWO_PI * np.round(d / _TWO_PI)
+    above = r2_t > hi2
+    pos = M > 0.0
+    k = np.where(above, A - hi2, A - lo2) / np.where(pos, M, 1.0)
+    ok = np.where(above, k <= 1.0, k >= -1.0) & pos
+    k = np.minimum(np.maximum(k, -1.0), 1.0)
+    return np.where(pos, psi + np.copysign(np.arccos(k), d), t), ok
+
+
 def _rigid_inverse(T: np.ndarray) -> np.ndarray:
     Ti = np.eye(4)
     Ti[:3, :3] = T[:3, :3].T
@@ -361,15 +497,14 @@ class ArmKinematics:
 
     ``mount``: ``T_base_arm_base`` (a ``Pose3``, a (4, 4) array or ``None`` = identity).
     ``tool``: ``T_flange_tool`` (same forms). ``position_min_rad``/``position_max_rad``: joint
-    limits (default +-2 pi). Tolerances: ``tol_m`` (m) and ``tol_rad`` decide when a pose is *on*
+    limits (default +-2 pi). ``tolerances``: an :class:`IKTolerances` (default
+    :data:`IK_TOLERANCES`), the one set the scalar and batched IK decide with: when a pose is *on*
     a singularity or the workspace boundary (then the merged branch is returned once and
-    flagged); ``verify_tol`` is the largest accepted FK residual; ``orthonormal_tol`` the
-    largest accepted ``|R^T R - I|`` of a target pose. Immutable.
+    flagged), the largest accepted FK residual, the orthonormality check. Immutable.
     """
 
     def __init__(self, dh, *, mount=None, tool=None, position_min_rad=None, position_max_rad=None,
-                 tol_m: float = 1e-12, tol_rad: float = 1e-12, verify_tol: float = 1e-8,
-                 orthonormal_tol: float = 1e-6, analytic_ik: bool = True) -> None:
+                 tolerances: IKTolerances = IK_TOLERANCES, analytic_ik: bool = True) -> None:
         self.dh = DHParams.from_rows(dh)
         n = self.dh.n
         self.n_joints = n
@@ -392,12 +527,10 @@ class ArmKinematics:
         self.q_max_rad = np.array(hi, dtype=float)
         self.q_min_rad.setflags(write=False)
         self.q_max_rad.setflags(write=False)
-        for name, v in (("tol_m", tol_m), ("tol_rad", tol_rad), ("verify_tol", verify_tol),
-                        ("orthonormal_tol", orthonormal_tol)):
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} = {v!r}: must be a finite number > 0", field=name, value=v)
-        self.tol_m, self.tol_rad, self.verify_tol, self.orthonormal_tol = (float(tol_m), float(tol_rad),
-                                                                          float(verify_tol), float(orthonormal_tol))
+        if not isinstance(tolerances, IKTolerances):
+            raise ConfigError(f"tolerances = {tolerances!r}: must be an IKTolerances", field="tolerances",
+                              value=repr(tolerances))
+        self.tolerances = tolerances
         # per-joint constants for FK: (offset, d, a, cos alpha, sin alpha)
         dh = self.dh
         self._fk_rows = tuple((dh.theta_offset_rad[i], dh.d_m[i], dh.a_m[i]) + _trig(dh.alpha_rad[i]) for i in range(n))
@@ -417,8 +550,7 @@ class ArmKinematics:
 
     def _replace(self, **changes) -> "ArmKinematics":
         kw: dict[str, Any] = dict(mount=self.T_base_arm_base, tool=self.T_flange_tool, position_min_rad=self.q_min_rad,
-                                  position_max_rad=self.q_max_rad, tol_m=self.tol_m, tol_rad=self.tol_rad,
-                                  verify_tol=self.verify_tol, orthonormal_tol=self.orthonormal_tol,
+                                  position_max_rad=self.q_max_rad, tolerances=self.tolerances,
                                   analytic_ik=self._analytic_ik)
         kw.update(changes)
         return ArmKinematics(self.dh, **kw)
@@ -611,18 +743,23 @@ class ArmKinematics:
         return float(math.sqrt(max(np.linalg.det(J @ J.T), 0.0)))
 
     def singularity_margins(self, q_rad) -> dict[str, float]:
-        """How far ``q_rad`` is from each singularity of the UR structure: ``wrist`` = |sin q5|,
-        ``elbow`` = |sin q3|, ``shoulder_m`` = the wrist centre's horizontal distance from the
-        shoulder singular cylinder ``R = |D|`` (m). For warnings; the IK flags use the same
-        quantities."""
-        ur = self._require_ik()
+        """How far ``q_rad`` is from each singularity of the UR structure, in the measures the IK's
+        :class:`IKTolerances` apply to (the sine of half the angle between the two roots that
+        merge there): ``wrist`` = |sin q5|, ``elbow`` = |sin q3|, ``shoulder`` = ``|x1 . p5| /
+        |p5_xy|`` (x1: frame 1's x axis; p5: the wrist centre, DH frame 5's origin; 0 when p5 is
+        on the q1 axis); and ``shoulder_m`` = ``|x1 . p5|`` (m), the wrist centre's distance
+        from the plane through the q1 axis that the two q1 roots meet in."""
+        self._require_ik()
         q = self._check_q(q_rad)
         o = self.dh.theta_offset_rad
         frames: list = []
         self._fk_flange_cols(q, frames)
         p5x, p5y = frames[5][3], frames[5][4]      # origin of DH frame 5: the wrist centre
+        t1 = q[0] + o[0]
+        x1p5 = abs(math.cos(t1) * p5x + math.sin(t1) * p5y)   # x1 = (cos t1, sin t1, 0) in the arm base
+        R = math.hypot(p5x, p5y)
         return {"wrist": abs(math.sin(q[4] + o[4])), "elbow": abs(math.sin(q[2] + o[2])),
-                "shoulder_m": abs(math.hypot(p5x, p5y) - abs(ur.D))}
+                "shoulder": x1p5 / R if R > 0.0 else 0.0, "shoulder_m": x1p5}
 
     # ----------------------------------------------------------------------- joint limits --
     def within_limits(self, q_rad) -> bool:
@@ -657,9 +794,19 @@ class ArmKinematics:
         self._g_identity = bool(np.array_equal(G, np.eye(4)))
         off = self.dh.theta_offset_rad
         a2, a3 = ur.a2, ur.a3
+        tol = self.tolerances
+        rmax, rmin = abs(a2) + abs(a3), abs(abs(a2) - abs(a3))
+        two_a2a3 = 2.0 * abs(a2 * a3)
+        # the 2-link part: sin^2 q3 = (rmax^2 - r^2)(r^2 - rmin^2) / (2 a2 a3)^2, so the two elbow
+        # roots are distinct iff that product exceeds e2lim; r^2 in [lo_c2, hi_c2] gives
+        # |sin q3| >= 2 elbow_rad (where the wrist-singular q6 is put when the reference does not reach)
+        half_c = two_a2a3 * math.sqrt(1.0 - (2.0 * tol.elbow_rad) ** 2)
         self._ikc = (ur.e1, ur.e4, ur.e5, ur.e4 * ur.e5, ur.d1, ur.D, abs(ur.D), ur.d5, ur.d6, a2, a3,
-                     a2 * a2 + a3 * a3, 1.0 / (2.0 * a2 * a3), abs(a2) + abs(a3), abs(abs(a2) - abs(a3)),
-                     off, all(o == 0.0 for o in off), self.tol_m, self.tol_rad, self.verify_tol)
+                     a2 * a2 + a3 * a3, 1.0 / (2.0 * a2 * a3), rmax, rmin, off, all(o == 0.0 for o in off),
+                     tol.reach_m, tol.wrist_rad, tol.shoulder_rad, tol.fk_residual,
+                     rmax * rmax, rmin * rmin, (two_a2a3 * tol.elbow_rad) ** 2, 1.0 / two_a2a3,
+                     a2 * a2 - a3 * a3, 1.0 / (2.0 * a2),
+                     a2 * a2 + a3 * a3 - half_c, a2 * a2 + a3 * a3 + half_c, tol.wrist_rad * abs(ur.d5))
 
     def _flange_pose(self, T, check: bool) -> tuple[float, ...]:
         """Validate ``T_base_tool`` and return the wrist flange pose F as 12 floats
@@ -689,9 +836,10 @@ class ArmKinematics:
                       abs(xx * zx + xy * zy + xz * zz), abs(yx * zx + yy * zy + yz * zz),
                       # z must be x cross y (rules out reflections)
                       abs(xy * yz - xz * yy - zx), abs(xz * yx - xx * yz - zy), abs(xx * yy - xy * yx - zz))
-            if err > self.orthonormal_tol:
+            if err > self.tolerances.orthonormal:
                 raise InputError(f"T_base_tool rotation is not a proper orthonormal matrix (error {err:.3g} > "
-                                 f"{self.orthonormal_tol:g})", field="T_base_tool", value=rows)
+                                 f"tolerances.orthonormal = {self.tolerances.orthonormal:g})", field="T_base_tool",
+                                 value=rows)
         if self._g_identity and self._m_rot_identity:
             mx, my, mz = self._m_shift
             return xx, xy, xz, yx, yy, yz, zx, zy, zz, px - mx, py - my, pz - mz
@@ -705,11 +853,13 @@ class ArmKinematics:
         module docstring). The second wrist branch is the wrist flip of the first,
         ``(theta4 + pi, -theta5, theta6 + pi)``: its frame 4 is the first one's rotated by pi
         about z4's normal, so ``x4 -> -x4``, ``z4 -> -z4``, the rest follows by sign changes.
+        :meth:`_solve_batch` evaluates every quantity a decision is made on with the same
+        operations in the same order (so both decide alike on the same pose).
 
         Returns (solutions, excess_m, n_rejected); each solution is
         ``((q1, ..., q6), branch, flags, residual)``."""
         (e1, e4, e5, e45, d1, D, absD, d5, d6, a2, a3, a2a3sq, inv2a2a3, rmax, rmin, off, zero_off,
-         tol_m, tol_w, vtol) = self._ikc
+         reach, tol_w, tol_sh, vtol, rmax2, rmin2, e2lim, inv2abs, a2a3d, inv2a2, lo_c2, hi_c2, tol_wd5) = self._ikc
         sqrt, atan2, cos, sin, rem, copysign = math.sqrt, math.atan2, math.cos, math.sin, math.remainder, math.copysign
         pi, two_pi = math.pi, _TWO_PI
         out: list = []
@@ -722,19 +872,23 @@ class ArmKinematics:
         sh = R - absD
         # out of reach at the shoulder: the wrist centre is inside the cylinder R < |D|. The rest
         # is still evaluated (at the nearest q1, on the cylinder) to tell how far out of reach.
-        es = -sh if sh < -tol_m else 0.0
+        es = -sh if sh < -reach else 0.0
         eD = e1 * D
-        if sh > tol_m:
+        if R <= reach:       # on the q1 axis (D = 0; else out of reach): q1 is free
+            t1 = ref[0] + off[0]
+            shoulders: tuple = ((0, cos(t1), sin(t1), _SHOULDER | _REF),)
+        elif sh > 0.0:
+            # the two roots are +-gamma about the merge point, sin gamma = k / R, k = |x1 . p5|
             k = sqrt(sh * (R + absD))
             inv = 1.0 / R2
-            shoulders: tuple = ((0, (p5x * k - p5y * eD) * inv, (p5y * k + p5x * eD) * inv, 0),
-                                (4, (-p5x * k - p5y * eD) * inv, (-p5y * k + p5x * eD) * inv, 0))
-        elif R > tol_m:
+            if k > tol_sh * R:
+                shoulders = ((0, (p5x * k - p5y * eD) * inv, (p5y * k + p5x * eD) * inv, 0),
+                             (4, (-p5x * k - p5y * eD) * inv, (-p5y * k + p5x * eD) * inv, 0))
+            else:
+                shoulders = ((0, (p5x * k - p5y * eD) * inv, (p5y * k + p5x * eD) * inv, _SHOULDER),)
+        else:                # on (or within reach_m inside) the cylinder R = |D|: x1 normal to p5
             g = (1.0 if eD >= 0.0 else -1.0) / R
             shoulders = ((0, -p5y * g, p5x * g, _SHOULDER),)
-        else:
-            t1 = ref[0] + off[0]
-            shoulders = ((0, cos(t1), sin(t1), _SHOULDER | _REF),)
         pz1 = e1 * (p5z - d1)          # frame-1 y of the wrist centre (same for every q1)
         ed5 = e1 * d5
         for b1, c1, s1, f1 in shoulders:
@@ -746,18 +900,36 @@ class ArmKinematics:
             zz1 = z1x * zx + z1y * zy
             c5 = -e45 * zz1
             s5 = sqrt(xz1 * xz1 + yz1 * yz1)
+            P = c1 * p5x + s1 * p5y
             if s5 > tol_w:
-                c6 = e4 * xz1 / s5
-                s6 = -e4 * yz1 / s5
+                i5 = 1.0 / s5
+                c6 = e4 * xz1 * i5
+                s6 = -e4 * yz1 * i5
                 f5 = f1
                 flip = True
             else:
-                t6 = ref[5] + off[5]
-                c6, s6 = cos(t6), sin(t6)
+                # wrist singular: frame 4's origin is on a circle of radius d5 about the wrist
+                # centre, r^2(theta6) = A - M cos(theta6 - psi) (module docstring, step 2)
                 s5 = 0.0
                 c5 = 1.0 if c5 >= 0.0 else -1.0
                 f5 = f1 | _WRIST | _REF
                 flip = False
+                t6 = ref[5] + off[5]
+                c6, s6 = cos(t6), sin(t6)
+                a = (e5 * d5) * (P * (c1 * yx + s1 * yy) + pz1 * (e1 * yz))
+                b = (e5 * d5) * (P * (c1 * xx + s1 * xy) + pz1 * (e1 * xz))
+                A = P * P + pz1 * pz1 + d5 * d5
+                r2_t = A - 2.0 * (a * c6 + b * s6)
+                if not lo_c2 <= r2_t <= hi_c2:
+                    M = 2.0 * sqrt(a * a + b * b)
+                    t, ok = _nearest_on_circle(t6, r2_t, a, b, A, M, lo_c2, hi_c2)   # both elbow branches
+                    if not ok:
+                        if rmin2 <= r2_t <= rmax2:
+                            t = t6
+                        else:   # the nearest q6 that reaches at all (or, if none, the nearest miss)
+                            t = _nearest_on_circle(t6, r2_t, a, b, A, M, rmin2, rmax2)[0]
+                    if t != t6:
+                        c6, s6 = cos(t), sin(t)
             th5 = atan2(s5, c5)
             th6 = atan2(s6, c6)
             # 3. frame 4: x4 = c5 (c6 x - s6 y) + e5 s5 z, z4 = e5 (s6 x + c6 y), o4 = p5 - d5 z4
@@ -770,7 +942,6 @@ class ArmKinematics:
             z4z = e5 * (s6 * xz + c6 * yz)
             # T14 = A1^-1 T04: theta234 and the planar target (qx, qy) = (P -+ Bx, pz1 -+ By)
             th234 = atan2(e1 * x4z, c1 * x4x + s1 * x4y)
-            P = c1 * p5x + s1 * p5y
             Bx = d5 * (c1 * z4x + s1 * z4y)
             By = ed5 * z4z
             # residual of the branch-level parts of T14 (p_z = D, R14[2,0] = 0, column 1 = e4 z)
@@ -792,34 +963,55 @@ class ArmKinematics:
                 # 4. the planar 2-link part: q3, q2, then q4
                 r2 = qx * qx + qy * qy
                 r = sqrt(r2)
-                if r > rmax + tol_m or r < rmin - tol_m or es:
-                    # how far out of reach: the planar miss (in the arm plane) and the shoulder
-                    # miss (along z1, normal to it) are orthogonal
-                    ep = r - rmax if r > rmax + tol_m else (rmin - r if r < rmin - tol_m else 0.0)
-                    v = sqrt(ep * ep + es * es)
-                    if v < excess:
-                        excess = v
-                    continue
-                c3 = (r2 - a2a3sq) * inv2a2a3
-                phi = atan2(qy, qx)
-                if r < rmax - tol_m and r > rmin + tol_m:
-                    s3 = sqrt((1.0 - c3) * (1.0 + c3))
-                    t3 = atan2(s3, c3)
-                    beta = atan2(a3 * s3, a2 + a3 * c3)
+                far = r - rmax
+                near = rmin - r
+                ebb = eb
+                if far > reach or near > reach or es:
+                    adj = None
+                    if flip and not es and s5 * (far if far > reach else near) <= tol_wd5:
+                        # near the wrist singularity the pose fixes q6 only to ~1e-16 / |sin q5|: the
+                        # miss may be the rounding's; move q6 along the circle if that costs <= wrist_rad
+                        sgn = -1.0 if b & 2 else 1.0
+                        adj = self._near_wrist_q6(t6, sgn * c6, sgn * s6, c5, sgn * s5, c1, s1, P, pz1, p5x, p5y,
+                                                  xz1, yz1, zz1, xx, xy, xz, yx, yy, yz, zx, zy, zz)
+                        if adj is not None:
+                            t6, t234, qx, qy, ebb = adj
+                            r2 = qx * qx + qy * qy
+                            r = sqrt(r2)
+                            far = r - rmax
+                            near = rmin - r
+                    if adj is None or far > reach or near > reach:
+                        # how far out of reach: the planar miss (in the arm plane) and the shoulder
+                        # miss (along z1, normal to it) are orthogonal
+                        ep = far if far > reach else (near if near > reach else 0.0)
+                        v = sqrt(ep * ep + es * es)
+                        if v < excess:
+                            excess = v
+                        continue
+                # sin q3 from the product form (no cancellation in r^2 - rmin^2 when rmin = 0)
+                pr = (rmax2 - r2) * (r2 - rmin2)
+                if pr > e2lim and r > reach:       # two elbow roots (then |cos q3| < 1)
+                    s3 = sqrt(pr) * inv2abs
+                    t3 = atan2(s3, (r2 - a2a3sq) * inv2a2a3)
+                    phi = atan2(qy, qx)
+                    beta = atan2(a3 * s3, (r2 + a2a3d) * inv2a2)     # (r2 + a2^2 - a3^2) / (2 a2) = a2 + a3 c3
                     elbows: tuple = ((b, t3, phi - beta, f5), (b + 1, -t3, phi + beta, f5))
                 else:
-                    c3 = 1.0 if c3 > 0.0 else -1.0
-                    t3 = 0.0 if c3 > 0.0 else pi
-                    if r > tol_m:
-                        elbows = ((b, t3, phi - (0.0 if a2 + a3 * c3 > 0.0 else pi), f5 | _ELBOW),)
+                    c3 = (r2 - a2a3sq) * inv2a2a3
+                    c3 = 1.0 if c3 > 1.0 else (-1.0 if c3 < -1.0 else c3)
+                    s3 = sqrt(pr) * inv2abs if pr > 0.0 else 0.0
+                    t3 = atan2(s3, c3)
+                    if r > reach:   # |sin q3| <= elbow_rad: the two roots are one; the b3 = 0 one as computed
+                        beta = atan2(a3 * s3, (r2 + a2a3d) * inv2a2)
+                        elbows = ((b, t3, atan2(qy, qx) - beta, f5 | _ELBOW),)
                     else:  # folded onto joint 2 (|a2| = |a3|): q2 is arbitrary
                         elbows = ((b, t3, ref[1] + off[1], f5 | _ELBOW | _REF),)
                 for bb, t3, t2, f in elbows:
                     t23 = t2 + t3
                     # FK of the planar part with the returned angles
                     err = abs(a2 * cos(t2) + a3 * cos(t23) - qx) + abs(a2 * sin(t2) + a3 * sin(t23) - qy)
-                    if eb > err:
-                        err = eb
+                    if ebb > err:
+                        err = ebb
                     if err > vtol:
                         rejected += 1
                         continue
@@ -831,10 +1023,55 @@ class ArmKinematics:
                                      rem(t6 - off[5], two_pi)), bb, f, err))
         return out, excess, rejected
 
+    def _near_wrist_q6(self, t6: float, c6: float, s6: float, c5: float, s5: float, c1: float, s1: float, P: float,
+                       pz1: float, p5x: float, p5y: float, xz1: float, yz1: float, zz1: float, xx: float, xy: float,
+                       xz: float, yx: float, yy: float, yz: float, zx: float, zy: float,
+                       zz: float) -> tuple[float, float, float, float, float] | None:
+        """One wrist branch (``theta6 = t6``, its ``(c6, s6)``, signed ``s5``) whose 2-link target
+        misses: the nearest theta6 on the circle ``r^2(theta6)`` (as at the singularity) at which
+        it reaches, if moving there turns the tool by at most ``wrist_rad`` (about
+        ``|s5| |dtheta6|``); then ``(theta6, theta234, qx, qy, branch residual)`` of the moved
+        branch, else None. :meth:`_solve_batch` does the same arithmetic."""
+        (e1, e4, e5, _, _, D, _, d5, _, _, _, _, _, _, _, _, _, _, tol_w, _, _, rmax2, rmin2, _, _, _, _,
+         lo_c2, hi_c2, _) = self._ikc
+        a = (e5 * d5) * (P * (c1 * yx + s1 * yy) + pz1 * (e1 * yz))
+        b = (e5 * d5) * (P * (c1 * xx + s1 * xy) + pz1 * (e1 * xz))
+        A = P * P + pz1 * pz1 + d5 * d5
+        r2_t = A - 2.0 * (a * c6 + b * s6)
+        if lo_c2 <= r2_t <= hi_c2:
+            return None
+        M = 2.0 * math.sqrt(a * a + b * b)
+        t, ok = _nearest_on_circle(t6, r2_t, a, b, A, M, lo_c2, hi_c2)
+        if not ok:
+            if rmin2 <= r2_t <= rmax2:
+                return None
+            t, ok = _nearest_on_circle(t6, r2_t, a, b, A, M, rmin2, rmax2)
+            if not ok:
+                return None
+        d = t - t6
+        d = d - _TWO_PI * round(d / _TWO_PI)
+        if not abs(s5) * abs(d) <= tol_w:
+            return None
+        c6, s6 = math.cos(t), math.sin(t)
+        es5 = e5 * s5
+        x4x = c5 * (c6 * xx - s6 * yx) + es5 * zx
+        x4y = c5 * (c6 * xy - s6 * yy) + es5 * zy
+        x4z = c5 * (c6 * xz - s6 * yz) + es5 * zz
+        z4x = e5 * (s6 * xx + c6 * yx)
+        z4y = e5 * (s6 * xy + c6 * yy)
+        z4z = e5 * (s6 * xz + c6 * yz)
+        z1x, z1y = e1 * s1, -e1 * c1
+        eb = abs(z1x * p5x + z1y * p5y - D) + abs(d5 * (z1x * z4x + z1y * z4y))
+        eb = max(eb, abs(z1x * x4x + z1y * x4y))
+        eb = max(eb, abs(s5 * c6 - e4 * xz1) + abs(s5 * s6 + e4 * yz1) + abs(e5 * c5 + e4 * zz1))
+        return (math.atan2(s6, c6), math.atan2(e1 * x4z, c1 * x4x + s1 * x4y), P - d5 * (c1 * z4x + s1 * z4y),
+                pz1 - (e1 * d5) * z4z, eb)
+
     def _raise_none(self, excess: float, rejected: int) -> None:
         if rejected and not math.isfinite(excess):
-            raise KinematicsError(f"all {rejected} IK candidates failed FK verification (verify_tol = "
-                                  f"{self.verify_tol:g}); the pose is numerically degenerate", field="T_base_tool")
+            raise KinematicsError(f"all {rejected} IK candidates failed FK verification (tolerances.fk_residual = "
+                                  f"{self.tolerances.fk_residual:g}); the pose is numerically degenerate",
+                                  field="T_base_tool")
         raise UnreachableError(f"T_base_tool is out of the arm's reach by {excess:.6g} m (the target position "
                                "would have to move that far, orientation fixed)", distance_m=excess,
                                field="T_base_tool")
@@ -923,37 +1160,38 @@ class ArmKinematics:
                      shift: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         """Vectorised :meth:`_solve` over n poses. Branch-major layout: arrays are (n,) per pose,
         (2, n) per q1 root, (2, 2, n) per (q1, q5) and (2, 2, 2, n) = (b1, b5, b3, n) per solution;
-        the wrist flip gives the b5 = 1 half from the b5 = 0 half by sign changes."""
+        the wrist flip gives the b5 = 1 half from the b5 = 0 half by sign changes. Every quantity
+        a decision is made on is computed with the same operations, in the same order, as in
+        :meth:`_solve`."""
         (e1, e4, e5, e45, d1, D, absD, d5, d6, a2, a3, a2a3sq, inv2a2a3, rmax, rmin, off, zero_off,
-         tol_m, tol_w, vtol) = self._ikc
+         reach, tol_w, tol_sh, vtol, rmax2, rmin2, e2lim, inv2abs, a2a3d, inv2a2, lo_c2, hi_c2, tol_wd5) = self._ikc
         n = T.shape[0]
         C = np.ascontiguousarray(T.reshape(n, 16)[:, :12].T)   # (12, n): rows of T
         xx, yx, zx, px, xy, yy, zy, py, xz, yz, zz, pz = C
         sg = np.array([[1.0], [-1.0]])                          # (2, 1): + / - root
         # 1. q1
-        p5x = px - (d6 * zx + shift[0])
-        p5y = py - (d6 * zy + shift[1])
-        p5z = pz - (d6 * zz + shift[2])
+        p5x = (px - shift[0]) - d6 * zx
+        p5y = (py - shift[1]) - d6 * zy
+        p5z = (pz - shift[2]) - d6 * zz
         R2 = p5x * p5x + p5y * p5y
         R = np.sqrt(R2)
         sh = R - absD
         eD = e1 * D
         k = np.sqrt(np.maximum(sh * (R + absD), 0.0))
         inv = 1.0 / R2
-        ax, ay = p5x * inv, p5y * inv
         kk = sg * k                                              # (2, n)
-        c1 = ax * kk - ay * eD
-        s1 = ay * kk + ax * eD
-        sh_two = sh > tol_m
-        sh_ok = sh >= -tol_m
+        c1 = (p5x * kk - p5y * eD) * inv
+        s1 = (p5y * kk + p5x * eD) * inv
+        sh_deg = R <= reach                                      # q1 free (from the reference)
+        sh_ok = sh >= -reach
+        sh_two = (sh > 0.0) & (k > tol_sh * R) & ~sh_deg
         es = np.maximum(-sh, 0.0) * ~sh_ok     # shoulder miss (m), evaluated at the nearest q1
         f1 = np.zeros(n, dtype=np.uint8)
         ok1 = np.empty((2, n), dtype=bool)
         ok1[0] = sh_ok
         ok1[1] = sh_two
         if not sh_two.all():
-            sh_deg = ~sh_two & (R <= tol_m)
-            on_cyl = ~sh_two & ~sh_deg
+            on_cyl = (sh <= 0.0) & ~sh_deg
             g = (1.0 if eD >= 0.0 else -1.0) / R
             t1 = ref[:, 0] + off[0]
             c1[0] = np.where(on_cyl, -p5y * g, np.where(sh_deg, np.cos(t1), c1[0]))
@@ -970,12 +1208,32 @@ class ArmKinematics:
         i5 = 1.0 / s5
         c6 = (e4 * xz1) * i5
         s6 = (-e4 * yz1) * i5
+        P = c1 * p5x + s1 * p5y
+        pz1 = e1 * (p5z - d1)
         w_two = s5 > tol_w                                        # (2, n)
         f5 = np.broadcast_to(f1, (2, n))
         if not w_two.all():
-            t6 = ref[:, 5] + off[5]
-            c6 = np.where(w_two, c6, np.cos(t6))
-            s6 = np.where(w_two, s6, np.sin(t6))
+            # wrist singular: q6 from the reference if it reaches with both elbow branches, else
+            # the nearest q6 that does, else the nearest that reaches at all (as in _solve)
+            sing = ~w_two
+            cols = [np.broadcast_to(v, (2, n))[sing] for v in (xx, xy, xz, yx, yy, yz, pz1)]
+            sxx, sxy, sxz, syx, syy, syz, spz1 = cols
+            sc1, ss1, sP = c1[sing], s1[sing], P[sing]
+            t6 = np.broadcast_to(ref[:, 5] + off[5], (2, n))[sing]
+            ct, st = np.cos(t6), np.sin(t6)
+            a = (e5 * d5) * (sP * (sc1 * syx + ss1 * syy) + spz1 * (e1 * syz))
+            b = (e5 * d5) * (sP * (sc1 * sxx + ss1 * sxy) + spz1 * (e1 * sxz))
+            A = sP * sP + spz1 * spz1 + d5 * d5
+            r2_t = A - 2.0 * (a * ct + b * st)
+            M = 2.0 * np.sqrt(a * a + b * b)
+            in_c = (lo_c2 <= r2_t) & (r2_t <= hi_c2)
+            in_e = (rmin2 <= r2_t) & (r2_t <= rmax2)
+            t_c, ok_c = _nearest_on_circle_batch(t6, r2_t, a, b, A, M, lo_c2, hi_c2)
+            t_e = _nearest_on_circle_batch(t6, r2_t, a, b, A, M, rmin2, rmax2)[0]
+            t = np.where(in_c, t6, np.where(ok_c, t_c, np.where(in_e, t6, t_e)))
+            moved = t != t6
+            c6[sing] = np.where(moved, np.cos(t), ct)
+            s6[sing] = np.where(moved, np.sin(t), st)
             s5 = np.where(w_two, s5, 0.0)
             c5 = np.where(w_two, c5, np.where(c5 >= 0.0, 1.0, -1.0))
             f5 = f5 | np.where(w_two, 0, _WRIST | _REF).astype(np.uint8)
@@ -990,10 +1248,8 @@ class ArmKinematics:
         z4y = e5 * (s6 * xy + c6 * yy)
         z4z = e5 * (s6 * xz + c6 * yz)
         th234 = np.arctan2(e1 * x4z, c1 * x4x + s1 * x4y)
-        P = c1 * p5x + s1 * p5y
         Bx = d5 * (c1 * z4x + s1 * z4y)
         By = (e1 * d5) * z4z
-        pz1 = e1 * (p5z - d1)
         eb = np.abs(z1x * p5x + z1y * p5y - D) + np.abs(d5 * (z1x * z4x + z1y * z4y))
         eb = np.maximum(eb, np.abs(z1x * x4x + z1y * x4y))
         eb = np.maximum(eb, np.abs(s5 * c6 - e4 * xz1) + np.abs(s5 * s6 + e4 * yz1) + np.abs(e5 * c5 + e4 * zz1))
@@ -1010,28 +1266,86 @@ class ArmKinematics:
         r = np.sqrt(r2)
         far = r - rmax
         near = rmin - r
-        reach_ok = (far <= tol_m) & (near <= tol_m)
-        e_two = (far < -tol_m) & (near < -tol_m)
+        reach_ok = (far <= reach) & (near <= reach)
+        eb5 = np.broadcast_to(eb[:, None, :], (2, 2, n))
+        retry = ~reach_ok & ok5 & w_two[:, None, :]          # (ok5 implies the shoulder reaches)
+        if retry.any():
+            retry &= s5[:, None, :] * np.where(far > reach, far, near) <= tol_wd5
+        if retry.any():   # near the wrist singularity: as _solve's _near_wrist_q6, elementwise
+            i1, i5, j = np.nonzero(retry)
+            sgn = np.where(i5 == 1, -1.0, 1.0)
+            gx = [v[j] for v in (xx, xy, xz, yx, yy, yz, zx, zy, zz, pz1, p5x, p5y)]
+            rxx, rxy, rxz, ryx, ryy, ryz, rzx, rzy, rzz, rpz1, rp5x, rp5y = gx
+            rc1, rs1, rP, rc5 = c1[i1, j], s1[i1, j], P[i1, j], c5[i1, j]
+            rs5 = sgn * s5[i1, j]
+            rc6, rs6 = sgn * c6[i1, j], sgn * s6[i1, j]
+            t6r = th6w[i1, i5, j]
+            a = (e5 * d5) * (rP * (rc1 * ryx + rs1 * ryy) + rpz1 * (e1 * ryz))
+            b = (e5 * d5) * (rP * (rc1 * rxx + rs1 * rxy) + rpz1 * (e1 * rxz))
+            A = rP * rP + rpz1 * rpz1 + d5 * d5
+            r2_t = A - 2.0 * (a * rc6 + b * rs6)
+            M = 2.0 * np.sqrt(a * a + b * b)
+            in_c = (lo_c2 <= r2_t) & (r2_t <= hi_c2)
+            in_e = (rmin2 <= r2_t) & (r2_t <= rmax2)
+            t_c, ok_c = _nearest_on_circle_batch(t6r, r2_t, a, b, A, M, lo_c2, hi_c2)
+            t_e, ok_e = _nearest_on_circle_batch(t6r, r2_t, a, b, A, M, rmin2, rmax2)
+            t = np.where(ok_c, t_c, t_e)
+            d = t - t6r
+            d = d - _TWO_PI * np.round(d / _TWO_PI)
+            acc = ~in_c & (ok_c | (~in_e & ok_e)) & (np.abs(rs5) * np.abs(d) <= tol_w)
+            if acc.any():
+                i1, i5, j, t = i1[acc], i5[acc], j[acc], t[acc]
+                rxx, rxy, rxz, ryx, ryy, ryz, rzx, rzy, rzz, rpz1, rp5x, rp5y = (v[acc] for v in gx)
+                rc1, rs1, rP, rc5, rs5 = rc1[acc], rs1[acc], rP[acc], rc5[acc], rs5[acc]
+                rc6, rs6 = np.cos(t), np.sin(t)
+                es5 = e5 * rs5
+                x4x = rc5 * (rc6 * rxx - rs6 * ryx) + es5 * rzx
+                x4y = rc5 * (rc6 * rxy - rs6 * ryy) + es5 * rzy
+                x4z = rc5 * (rc6 * rxz - rs6 * ryz) + es5 * rzz
+                z4x = e5 * (rs6 * rxx + rc6 * ryx)
+                z4y = e5 * (rs6 * rxy + rc6 * ryy)
+                z4z = e5 * (rs6 * rxz + rc6 * ryz)
+                z1x, z1y = e1 * rs1, -e1 * rc1
+                rxz1, ryz1, rzz1 = xz1[i1, j], yz1[i1, j], zz1[i1, j]
+                e = np.abs(z1x * rp5x + z1y * rp5y - D) + np.abs(d5 * (z1x * z4x + z1y * z4y))
+                e = np.maximum(e, np.abs(z1x * x4x + z1y * x4y))
+                e = np.maximum(e, np.abs(rs5 * rc6 - e4 * rxz1) + np.abs(rs5 * rs6 + e4 * ryz1) +
+                               np.abs(e5 * rc5 + e4 * rzz1))
+                eb5 = eb5.copy()
+                eb5[i1, i5, j] = e
+                th6w[i1, i5, j] = np.arctan2(rs6, rc6)
+                th234w[i1, i5, j] = np.arctan2(e1 * x4z, rc1 * x4x + rs1 * x4y)
+                qx[i1, i5, j] = rP - d5 * (rc1 * z4x + rs1 * z4y)
+                qy[i1, i5, j] = rpz1 - (e1 * d5) * z4z
+                r2 = qx * qx + qy * qy
+                r = np.sqrt(r2)
+                far = r - rmax
+                near = rmin - r
+                reach_ok = (far <= reach) & (near <= reach)
+        # as in _solve: two elbow roots where pr > e2lim (then |c3| < 1); merged (c3 clamped,
+        # s3 = 0 where pr <= 0) where the target reaches but pr <= e2lim; elsewhere unused
         c3 = (r2 - a2a3sq) * inv2a2a3
-        s3 = np.sqrt(np.maximum((1.0 - c3) * (1.0 + c3), 0.0))
+        pr = (rmax2 - r2) * (r2 - rmin2)
+        s3 = np.sqrt(pr) * inv2abs
+        folded = r <= reach        # folded onto joint 2 (|a2| = |a3|): q2 is arbitrary, from the reference
+        e_two = (pr > e2lim) & ~folded
         f3 = np.broadcast_to(f5[:, None], (2, 2, n))
-        snap = reach_ok & ~e_two                 # on the elbow singularity (within tol_m)
+        snap = reach_ok & ~e_two
         if snap.any():
-            c3 = np.where(snap, np.where(c3 > 0.0, 1.0, -1.0), c3)
-            s3 = np.where(snap, 0.0, s3)
+            c3 = np.where(snap, np.minimum(np.maximum(c3, -1.0), 1.0), c3)
+            s3 = np.where(snap & ~(pr > 0.0), 0.0, s3)
             f3 = f3 | np.where(snap, _ELBOW, 0).astype(np.uint8)
         th3 = np.arctan2(s3, c3)
         # q2 = atan2(s2, c2) with (c2, s2) = e^{i phi} e^{-i beta}, phi = atan2(qy, qx),
         # beta = atan2(+-a3 s3, a2 + a3 c3): a unit pair, so cos q2 = c2 and sin q2 = s2 to an ulp
-        bx = a2 + a3 * c3
+        bx = (r2 + a2a3d) * inv2a2
         by = a3 * s3
         inv = 1.0 / (r * np.sqrt(bx * bx + by * by))
         qxi, qyi = qx * inv, qy * inv
         byE = by[:, :, None] * sg                                # (2, 2, 2, n): b1, b5, b3
         c2 = (qxi * bx)[:, :, None] + qyi[:, :, None] * byE
         s2 = (qyi * bx)[:, :, None] - qxi[:, :, None] * byE
-        folded = r <= tol_m
-        if folded.any():  # folded onto joint 2 (|a2| = |a3|): q2 is arbitrary, from the reference
+        if folded.any():
             t2 = ref[:, 1] + off[1]
             c2 = np.where(folded[:, :, None], np.cos(t2), c2)
             s2 = np.where(folded[:, :, None], np.sin(t2), s2)
@@ -1046,10 +1360,10 @@ class ArmKinematics:
             s3e = s3[:, :, None] * sg
             err = np.abs(a2 * c2 + a3 * (c2 * c3e - s2 * s3e) - qx[:, :, None]) + \
                 np.abs(a2 * s2 + a3 * (s2 * c3e + c2 * s3e) - qy[:, :, None])
-            err = np.maximum(err, eb[:, None, None])
+            err = np.maximum(err, eb5[:, :, None])
             ok &= err <= vtol
         else:
-            err = np.broadcast_to(eb[:, None, None], (2, 2, 2, n))
+            err = np.broadcast_to(eb5[:, :, None], (2, 2, 2, n))
         # 5. the angles, wrapped, as (6, 8, n)
         Q = np.empty((6, 2, 2, 2, n))
         Q[0] = th1[:, None, None]
@@ -1076,7 +1390,8 @@ class ArmKinematics:
         if none.any():   # how far out of reach, over the evaluated branches
             ev1 = np.stack([np.ones(n, dtype=bool), sh_two])
             ev5 = np.stack([ev1, ev1 & w_two], axis=1)[..., none]
-            ep = np.maximum(np.maximum(far[..., none], near[..., none]), 0.0)
+            fn, nn = far[..., none], near[..., none]
+            ep = np.where(fn > reach, fn, np.where(nn > reach, nn, 0.0))     # as in _solve
             e2 = es[none]
             miss = np.where(ev5, np.sqrt(ep * ep + e2 * e2), np.inf).reshape(4, -1).min(axis=0)
             excess_out[none] = miss
