@@ -110,3 +110,74 @@ def test_candump_sees_the_bridge_as_a_third_listener():
                              timeout=20).stdout
     lines = [line for line in out.splitlines() if hb in line]
     assert len(lines) == 3, out
+
+
+def test_error_frames_on_the_bus_are_counted_not_delivered():
+    """CAN error frames (here sent by another socket on vcan0, as a controller would report a bus
+    error) are counted per bus and never reach the bridge core as data."""
+    import time
+
+    from ammr.bridge.runtime import Bridge
+
+    injector = open_bus(VCAN)
+    try:
+        with Bridge.from_config("socketcan", "vcan0") as bridge:
+            rx_before = bridge.state().rx.unknown_id if hasattr(bridge.state(), "rx") else None
+            for _ in range(5):
+                injector.send(can.Message(arbitration_id=0x004, is_error_frame=True, is_extended_id=False,
+                                          data=bytes([0, 0x04, 0, 0, 0, 0, 0, 0])))   # CAN_ERR_CTRL: RX warning
+            deadline = time.monotonic() + 5
+            while time.monotonic() < deadline and bridge.status().buses["can0"].error_frames < 5:
+                time.sleep(0.02)
+            st = bridge.status()
+            assert st.buses["can0"].error_frames == 5
+            if rx_before is not None:
+                assert bridge.state().rx.unknown_id == rx_before
+    finally:
+        close_bus(injector)
+
+
+def test_the_two_bus_spec_on_vcan0_and_vcan1(tmp_path):
+    """The base on can0 (vcan0) and the arm on can1 (vcan1): one plant and one bridge on both
+    kernel interfaces; each board is reached on its own bus and the heartbeat goes on both."""
+    import time
+
+    from ammr.bridge.runtime import Bridge
+    from ammr.firmware_spec import load_spec
+    from ammr.plant_models.plant import RobotPlant
+    from ammr.plant_models.runners.realtime import RealtimeRunner
+    from test_cli_plant import _two_bus_behaviour
+
+    spec = load_spec(None, _two_bus_behaviour(tmp_path), None)
+    assert list(spec.buses) == ["can0", "can1"]
+    plant = RobotPlant(spec, seed=5)
+    prun = RealtimeRunner(plant.nodes, {"can0": bus_factory(VCAN), "can1": bus_factory(BusConfig("socketcan", "vcan1"))},
+                          advance=plant.advance, name="plant")
+    listen1 = open_bus(BusConfig("socketcan", "vcan1"))
+    try:
+        with prun, Bridge.from_config("socketcan", "vcan0,vcan1", spec=spec) as bridge:
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline and not all(n.alive for n in bridge.state().nodes.values()):
+                time.sleep(0.05)
+            assert all(n.alive for n in bridge.state().nodes.values()), bridge.state().nodes
+            bridge.enable()
+            ids1 = set()
+            t_end = time.monotonic() + 1.0
+            while time.monotonic() < t_end:
+                bridge.set_twist(0.2, 0.0, 0.0)
+                m = listen1.recv(0.02)
+                if m is not None:
+                    ids1.add(m.arbitration_id)
+            st = bridge.state()
+            assert st.enabled and st.odometry.pose.x_m > 0.0
+            # The arm board, alone on can1, went operational on the enable and keeps hearing the
+            # host's heartbeat there (else it would fall back to pre-operational, host lost).
+            from ammr.protocol.messages import NodeState
+
+            assert st.nodes["arm"].state == NodeState.OPERATIONAL and st.nodes["arm"].alive
+            assert prun.call(lambda: plant.arm.state) == NodeState.OPERATIONAL
+            assert spec.frame("JointState_1").frame_id in ids1                         # the arm is on can1
+            assert spec.frame("WheelSpeeds").frame_id not in ids1                      # the base is not
+            assert set(bridge.status().buses) == {"can0", "can1"} and bridge.status().buses_open
+    finally:
+        close_bus(listen1)
