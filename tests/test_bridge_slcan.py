@@ -227,3 +227,48 @@ def test_bridge_over_slcan_drives_the_plant_and_survives_an_unplug(adapter):
         report = bridge.stop()
     assert report.zero_wheel_command_sent and report.disable_sent
     assert math.isfinite(report.duration_s)
+
+
+@pytest.mark.socketcan
+def test_the_kernels_slcan_line_discipline_against_the_emulated_adapter(adapter):
+    """The kernel's own slcan driver (can-utils' slcand attaches it to the adapter's serial port)
+    makes the emulated USB-CAN adapter a SocketCAN interface, slcan0; the bridge runs on it as on
+    a robot with such an adapter: the Lawicel set-up comes from the kernel, frames cross both
+    ways, the plant is enabled and driven."""
+    import shutil
+    import subprocess
+
+    slcand = shutil.which("slcand")
+    if slcand is None:
+        pytest.fail("slcand (can-utils) is not installed: .ci/run installs it", pytrace=False)
+    ip = shutil.which("ip") or "/sbin/ip"
+    plant, prun = _plant_on(adapter)
+    with prun:   # the adapter's firmware (the plant's bus) reads the serial port from now on
+        # -o open, -c close first, -s8 1 Mbit/s, -F foreground (this test owns the process);
+        # slcand names the tty relative to /dev (pts/N)
+        daemon = subprocess.Popen([slcand, "-o", "-c", "-s8", "-F", adapter.pts.removeprefix("/dev/"), "slcan0"])
+        try:
+            assert wait_for(lambda: subprocess.run([ip, "link", "show", "slcan0"], capture_output=True).returncode == 0,
+                            10.0), "slcand did not create slcan0"
+            # slcan's default queue is 10 frames: at 2,200 frames/s through a serial line that is a
+            # burst of ENOBUFS (what users of slcan set it for)
+            subprocess.run([ip, "link", "set", "slcan0", "txqueuelen", "1000"], check=True, timeout=10)
+            subprocess.run([ip, "link", "set", "slcan0", "up"], check=True, timeout=10)
+            assert wait_for(lambda: adapter.open, 5.0), adapter.commands     # the kernel's set-up reached it
+            assert "S8" in adapter.commands, adapter.commands
+            with Bridge.from_config("socketcan", "slcan0") as bridge:
+                assert wait_for(lambda: all(n.alive for n in bridge.state().nodes.values()), 10.0)
+                bridge.enable()
+                assert wait_for(lambda: _operational(bridge), 10.0)
+                x0 = bridge.state().odometry.pose.x_m
+                _drive(bridge, 2.0)
+                # it moves (the user-mode kernel's serial path is slow: the distance is not the point)
+                assert bridge.state().odometry.pose.x_m - x0 > 0.02
+                # A pty through the user-mode kernel carries ~1,000 frames/s of ASCII at best: a few
+                # sends meet a full queue (counted; never a bus reopen at this rate).
+                bus = bridge.status().buses["can0"]
+                assert bus.tx_errors < 0.05 * bus.tx_frames and bus.reopens == 0, bus
+        finally:
+            daemon.terminate()
+            daemon.wait(10)
+    assert adapter.host_frames > 50 and adapter.device_frames > 500
