@@ -97,7 +97,7 @@ log = logging.getLogger(__name__)
 
 TOPICS = CORE_TOPICS
 DEFAULT_SWITCH_INTERVAL_S = 0.0002
-DEFAULT_SPIN_S = 0.0003
+DEFAULT_SPIN_S: float | None = None   # the runner chooses: 0.3 ms at 0.2 ms switch interval, 0 on one CPU
 
 _STOP = object()
 _freeze_lock = threading.Lock()
@@ -559,7 +559,7 @@ class Bridge:
 
     def __init__(self, buses: Mapping[str, BusSource] | BusSource | None = None, *, spec: Spec | None = None,
                  options: BridgeOptions | None = None,
-                 switch_interval_s: float | None = DEFAULT_SWITCH_INTERVAL_S, spin_s: float = DEFAULT_SPIN_S,
+                 switch_interval_s: float | None = DEFAULT_SWITCH_INTERVAL_S, spin_s: float | None = DEFAULT_SPIN_S,
                  rt_priority: int | None = None, backoff_s: tuple[float, float] = (0.1, 2.0),
                  recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
                  stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",

@@ -90,6 +90,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
 import sys
 import threading
@@ -233,6 +234,13 @@ class _Port:
                         ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)))
 
 
+def _single_cpu() -> bool:
+    try:
+        return len(os.sched_getaffinity(0)) <= 1
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return (os.cpu_count() or 2) <= 1
+
+
 def _describe(exc: BaseException) -> str:
     text = str(exc)
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
@@ -275,6 +283,8 @@ class RealtimeRunner:
                              field="switch_interval_s", value=switch_interval_s)
         if spin_s is None:
             spin_s = 0.0003 if switch_interval_s is None else min(0.002, max(0.0003, 1.5 * switch_interval_s))
+            if _single_cpu():
+                spin_s = 0.0   # spinning on the only CPU keeps the thread we wait for from running
         for key, val in (("spin_s", spin_s), ("recv_timeout_s", recv_timeout_s)):
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val >= 0):
                 raise InputError(f"{key} = {val!r} must be a finite number of seconds >= 0", field=key, value=val)
@@ -295,6 +305,7 @@ class RealtimeRunner:
         self.tx_error_limit = max(1, int(tx_error_limit))
         self.send_timeout_s = send_timeout_s
         self.max_wait_s = 0.1       # the loop re-checks the stop flag at least this often
+        self.batch_max = 64         # frames a reader hands over in one item
         self._started = False
 
         self._ports: dict[str, _Port] = {}
@@ -593,9 +604,16 @@ class RealtimeRunner:
             if scheduled:
                 item = self._wait(target, now)
                 if item is not None:
-                    items.append(item)
+                    if item.__class__ is list:
+                        items.extend(item)
+                    else:
+                        items.append(item)
             while not q.empty():
-                items.append(q.get_nowait())
+                item = q.get_nowait()
+                if item.__class__ is list:
+                    items.extend(item)
+                else:
+                    items.append(item)
             t = clock() - t0
             if t < self._t_last:
                 t = self._t_last
@@ -822,25 +840,46 @@ class RealtimeRunner:
             t = clock() - t0
             if port.state != "open":
                 port.state = "open"  # a retried bus (no factory) works again
-            if msg.is_error_frame:
-                port.error_frames += 1
-                continue
-            if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
-                port.rx_ignored += 1
-                continue
-            fid = msg.arbitration_id
-            if fid in port.own_ids and not msg.is_rx:
-                # Sent for us by the kernel (the broadcast manager) and looped back to this
-                # socket: our own frame, stamped when it went out -- not a peer's.
-                port.own_frames += 1
-                if port.on_own is not None:
-                    port.on_own(fid, bytes(msg.data), t)
-                continue
-            if port.echo.is_echo(msg):
-                port.rx_ignored += 1
-                continue
-            port.rx_frames += 1
-            put(Frame(msg.arbitration_id, bytes(msg.data), t, name))
+            # A burst (the boards send several frames per tick) is handed to the loop as one item:
+            # one wakeup of the loop thread per burst, not per frame (a thread switch per frame is
+            # what a loaded machine -- or a user-mode kernel -- cannot afford).
+            batch: list[Frame] = []
+            for _ in range(self.batch_max):
+                fr = self._accept(port, msg, t)
+                if fr is not None:
+                    batch.append(fr)
+                try:
+                    msg = bus.recv(0.0)
+                except Exception:  # noqa: BLE001 - the next blocking recv reports it
+                    break
+                if msg is None:
+                    break
+                # (one clock read per burst: they all arrived by now; a clock read is a system
+                # call where there is no vDSO, ~20 us in a user-mode kernel)
+            if batch:
+                put(batch[0] if len(batch) == 1 else batch)
+
+    def _accept(self, port: _Port, msg: can.Message, t: float) -> Frame | None:
+        """A received message -> the Frame for the endpoints, or None (counted and skipped)."""
+        if msg.is_error_frame:
+            port.error_frames += 1
+            return None
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+            port.rx_ignored += 1
+            return None
+        fid = msg.arbitration_id
+        if fid in port.own_ids and not msg.is_rx:
+            # Sent for us by the kernel (the broadcast manager) and looped back to this
+            # socket: our own frame, stamped when it went out -- not a peer's.
+            port.own_frames += 1
+            if port.on_own is not None:
+                port.on_own(fid, bytes(msg.data), t)
+            return None
+        if port.echo.is_echo(msg):
+            port.rx_ignored += 1
+            return None
+        port.rx_frames += 1
+        return Frame(fid, bytes(msg.data), t, port.name)
 
     def _take_down(self, port: _Port) -> None:
         with port.lock:
