@@ -22,7 +22,10 @@ bridge re-enables it (``[reactions.heartbeat_lost] resume = on_enable``); an e-s
 is latched until :meth:`clear_estop`.
 
 Bad input from the bus never stops the loop: unknown, malformed, stale or corrupt frames are
-counted (``state().rx``) and skipped. Bad input through the API raises one clear
+counted (``state().rx``) and skipped. Valid feedback that no command can follow is not an error
+either: a measured joint angle outside the command's range (JointState carries +-2147 rad, a
+JointCommand the joint limits) holds the arm (no arm commands, ``SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE``
+and an ``arm_held`` event) while everything else goes on. Bad input through the API raises one clear
 :class:`~ammr.errors.InputError` naming the field and value.
 """
 
@@ -199,6 +202,14 @@ class BridgeCore:
         self._fault_names = {g: {b: n for n, b in bits.items()} for g, bits in spec.faults.items()}
         # The velocity feed-forward is saturated to its signal's range (the DBC's, not a number here).
         self._vff_max = spec.frame("JointCommand_1").signal("velocity_ff_rad_s").maximum
+        # The angles a JointCommand can hold: the joint limits (robot.toml) inside the command
+        # signal's range (the DBC). JointState reports a wider range (+-2147 rad on the wire).
+        jl = spec.joint_limits
+        self._q_cmd_range: tuple[tuple[float, float], ...] = tuple(
+            (max(jl.position_min_rad[j], spec.frame(f"JointCommand_{j + 1}").signal("position_rad").minimum),
+             min(jl.position_max_rad[j], spec.frame(f"JointCommand_{j + 1}").signal("position_rad").maximum))
+            for j in range(robot.arm.n_joints))
+        self._arm_hold_why = ""                           # why the arm is held (feedback out of range)
 
     # =========================================================================================
     # API: commands
@@ -254,6 +265,10 @@ class BridgeCore:
             if q0 is None:
                 raise InputError("no joint state from the arm yet: cannot start a pose stream", field="arm_stream",
                                  value=None)
+            bad = self._out_of_command_range(q0)
+            if bad is not None:
+                raise InputError(f"cannot start a pose stream from the measured joints: {bad}", field="arm_stream",
+                                 value=tuple(q0))
             # A timed stream: the prediction is a velocity times the actual step (paper eq. 10,
             # corrected), so an irregular pose stream is predicted right too.
             self._ik = IKStream(self.arm_kin, q0, k1=self.options.ik_k1,
@@ -386,7 +401,7 @@ class BridgeCore:
             imu=self._imu, dose=self._dose, nodes=nodes,
             base=BaseStatus(self._twist_req, self._twist_cmd, self._wheel_cmd),
             arm=ArmStreamStatus(self._arm_mode, tuple(self._q_cmd) if self._q_cmd is not None else None,
-                                self._arm_reason),
+                                self._arm_reason or self._arm_hold_why),
             rx=RxCounters(**self._rx), tx_frames=self.tx_frames, bus_voltage_v=self._bus_voltage)
 
     @property
@@ -614,6 +629,25 @@ class BridgeCore:
             q0 = self._measured_q()
             if q0 is None:
                 return []  # nothing known yet: nothing to hold
+            bad = self._out_of_command_range(q0)
+            if bad is not None:
+                # The command stream starts where the arm is, and this angle has no JointCommand
+                # (7.0 rad is valid JointState but beyond the joint limits and the +-6.3 rad of
+                # the command). Not wrapped: the board's positions are multi-turn (limits +-2 pi,
+                # robot.toml), so 7.0 - 2 pi is a different place, a full turn away; not clamped:
+                # that commands a move to the limit nobody asked for. So no arm command at all:
+                # the board's own watchdog holds the joints ([reactions.arm_watchdog]
+                # hold_position), the flag and an event say why, and the stream starts once the
+                # measured joints are back in range. Wheels, heartbeat and events go on.
+                self._arm_hold_why = bad
+                if not self._flags & SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE:   # one event per hold, not per tick
+                    self._flags |= SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE
+                    self._event(t, "arm_held", f"{bad}: no arm command, the board holds the joints")
+                return []
+            if self._flags & SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE:
+                self._flags &= ~SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE
+                self._arm_hold_why = ""
+                self._event(t, "arm_hold_released", "measured joints within the command range again")
             self._q_cmd = list(q0)
             self._v_cmd = [0.0] * len(q0)
         target = self._q_target if self._q_target is not None else tuple(self._q_cmd)
@@ -679,6 +713,13 @@ class BridgeCore:
         self._q_target = tuple(self._q_cmd) if self._q_cmd is not None else self._q_target
         self._flags |= SafetyFlag.ARM_STREAM_STOPPED
         self._event(t, "arm_stream_stopped", why)
+
+    def _out_of_command_range(self, q: Sequence[float]) -> str | None:
+        """None if a JointCommand can hold every angle of ``q``, else the first one that it cannot."""
+        for j, (x, (lo, hi)) in enumerate(zip(q, self._q_cmd_range)):
+            if not lo <= x <= hi:
+                return f"measured q{j + 1} = {x:.6f} rad is outside the command range [{lo:.6f}, {hi:.6f}] rad"
+        return None
 
     def _measured_q(self) -> tuple[float, ...] | None:
         if self._joints is None or any(math.isnan(x) for x in self._joints.position_rad):

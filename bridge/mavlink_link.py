@@ -163,6 +163,8 @@ EVENT_TEXT: dict[str, tuple[int, str]] = {
     "reenable": (M.MAV_SEVERITY_NOTICE, "re-enabling board {d}"),
     "twist_timeout": (M.MAV_SEVERITY_WARNING, "twist timeout, stopping: {d}"),
     "arm_stream_stopped": (M.MAV_SEVERITY_ERROR, "arm stream stopped: {d}"),
+    "arm_held": (M.MAV_SEVERITY_ERROR, "arm held: {d}"),
+    "arm_hold_released": (M.MAV_SEVERITY_NOTICE, "arm hold released: {d}"),
     "fault_clear": (M.MAV_SEVERITY_INFO, "fault clear sent ({d})"),
     "gcs_lost": (M.MAV_SEVERITY_CRITICAL, "GCS lost, stopping: {d}"),
     "gcs_lost_cleared": (M.MAV_SEVERITY_NOTICE, "GCS link restored"),

@@ -98,7 +98,7 @@ UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "w
 _INFO, _WARN, _ERROR = 20, 30, 40
 _OK, _DWARN, _DERROR, _STALE = 0, 1, 2, 3
 _EVENT_LEVEL = {"estop": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "arm_stream_stopped": _WARN,
-                "twist_timeout": _WARN, "gcs_lost": _WARN}
+                "arm_held": _WARN, "twist_timeout": _WARN, "gcs_lost": _WARN}
 
 
 def can_topic(channel: str, direction: str) -> str:
@@ -542,7 +542,7 @@ def _node_status(h: NodeHealth) -> tuple[int, str, str, str, list[tuple[str, str
 
 
 _BRIDGE_WARN = (SafetyFlag.WHEEL_NODE_LOST | SafetyFlag.ARM_NODE_LOST | SafetyFlag.SENSOR_NODE_LOST
-                | SafetyFlag.ARM_STREAM_STOPPED | SafetyFlag.GCS_LOST)
+                | SafetyFlag.ARM_STREAM_STOPPED | SafetyFlag.GCS_LOST | SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE)
 
 
 def _bridge_status(st: BridgeState) -> tuple[int, str, str, str, list[tuple[str, str]]]:

@@ -31,6 +31,8 @@ class SafetyFlag(enum.IntFlag):
     JOINT_LIMITED = 1 << 8       # joint targets rate-limited to the velocity/acceleration limits
     SENSOR_NODE_LOST = 1 << 9    # sensor board heartbeat lost: IMU and dose stale
     GCS_LOST = 1 << 10           # ground-station heartbeat lost (set by the MAVLink link)
+    ARM_FEEDBACK_OUT_OF_RANGE = 1 << 11  # a measured joint angle has no JointCommand that holds it (outside
+                                 # the joint limits / the command's range): the arm is not commanded
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,7 +98,7 @@ class BaseStatus:
 class ArmStreamStatus:
     mode: str                       # "idle", "joints", "pose", "stopped"
     q_commanded_rad: tuple[float, ...] | None
-    reason: str                     # why the stream stopped ("" otherwise)
+    reason: str                     # why the stream stopped or the arm is held ("" otherwise)
 
 
 @dataclass(frozen=True, slots=True)
