@@ -51,7 +51,7 @@ from ammr.errors import (
 from ammr.firmware_spec.spec import Spec
 from ammr.plant_models.kinematics.arm import ArmKinematics
 from ammr.plant_models.kinematics.mecanum import MecanumKinematics
-from ammr.plant_models.kinematics.odometry import WheelOdometry
+from ammr.plant_models.kinematics.odometry import SampleClock, WheelOdometry
 from ammr.plant_models.kinematics.planar import IntegrationMethod, Twist2D, twist_world_to_body
 from ammr.plant_models.kinematics.selection import IKStream, SelectionResult
 from ammr.protocol.codec import Codec
@@ -94,6 +94,7 @@ __all__ = ["BridgeCore", "BridgeOptions", "TOPICS"]
 
 TOPICS = ("odometry", "joints", "imu", "dose", "node", "event")
 _STREAM_JITTER = 1.5   # tolerance of the pose stream's step check for a caller's timing jitter
+_MAX_PERIODS_FROM_COUNTS = 8   # longer silences: the encoder sample count is the time's (see _encoder_periods)
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,7 +168,7 @@ class BridgeCore:
         self._subs: dict[str, list[Callable[[Any], None]]] = {t: [] for t in TOPICS}
         self.events: list[BridgeEvent] = []
         self._rx = {"frames": 0, "unknown_id": 0, "bad_dlc": 0, "decode_errors": 0, "e2e_crc_errors": 0,
-                    "e2e_seq_errors": 0, "not_for_host": 0, "odometry_skipped": 0}
+                    "e2e_seq_errors": 0, "not_for_host": 0}
         self.tx_frames = 0
         self._host_rx = frozenset(f.frame_id for f in spec.frames.values() if "host" in f.receivers)
         # Commands and safety state.
@@ -197,8 +198,10 @@ class BridgeCore:
         self._imu: ImuSample | None = None
         self._dose: DoseSample | None = None
         self._bus_voltage: float | None = None
-        self._enc_last_t = -math.inf
-        self._enc_min_dt_s = 0.25 * spec.frame("WheelEncoders").period_s
+        # The wheel board samples its encoders on its own timer: the velocity is the increments
+        # over that period (SampleClock), not over the jittered time between two receptions.
+        self._enc_clock = SampleClock(enc.period_s)
+        self._enc_period_s = enc.period_s
         self._fault_names = {g: {b: n for n, b in bits.items()} for g, bits in spec.faults.items()}
         # The velocity feed-forward is saturated to its signal's range (the DBC's, not a number here).
         self._vff_max = spec.frame("JointCommand_1").signal("velocity_ff_rad_s").maximum
@@ -503,6 +506,7 @@ class BridgeCore:
             self._event(t, "node_rebooted", n.name)
             if n.name == "wheel":
                 self.odometry.reset(self.odometry.pose)  # its counters restarted: keep the pose, new reference
+                self._enc_clock.reset()                  # and its sample timer
         if (self.options.auto_reenable and self.enabled and not self.estop_latched
                 and msg.node_state == NodeState.PRE_OPERATIONAL and t - n.last_reenable_s >= self._hb_timeout_s):
             # [reactions.heartbeat_lost] resume = on_enable: a board that came back (or dropped to
@@ -512,19 +516,38 @@ class BridgeCore:
             self._event(t, "reenable", n.name)
 
     def _on_encoders(self, msg: WheelEncoders, t: float) -> None:
-        if t - self._enc_last_t < self._enc_min_dt_s:
-            # Two samples stamped (almost) together: a real-time loop that saw them late. The
-            # position integration loses nothing by skipping one (the next delta covers it);
-            # integrating it would report an absurd twist over a ~0 s step.
-            self._rx["odometry_skipped"] += 1
-            return
+        # Each frame is the board's next sample (or a later one after a loss): stamped with its
+        # sample time and integrated over whole sample periods, so a frame received late, or
+        # two handed over together, still gives the velocity the counts say.
+        counts = (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl)
         try:
-            st = self.odometry.update(t, (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl))
+            n = self._enc_clock.periods(t)
+            if 2 <= n <= _MAX_PERIODS_FROM_COUNTS:
+                n = self._encoder_periods(counts, n)
+            t_sample, periods = self._enc_clock.update(t, periods=n or None)
+            st = self.odometry.update(t_sample, counts, dt_s=periods * self._enc_period_s if periods else None)
         except InputError:
             self._rx["decode_errors"] += 1
             return
-        self._enc_last_t = t
         self._emit("odometry", st)
+
+    def _encoder_periods(self, counts: tuple[int, int, int, int], n_time: int) -> int:
+        """How many sample periods a frame that arrived ``n_time`` (>= 2) periods after the previous
+        one covers. By time alone the next sample delivered late (a loop that woke late: the
+        next frame then comes right behind it) and a later one after a lost frame look the same;
+        the increments do not: the count k in 1..n_time whose per-period increments are nearest
+        the previous step's. A tie (standing still) keeps what the time says."""
+        prev = self.odometry.state
+        d = self.odometry.increments(counts)
+        if prev is None or d is None or prev.dt_s <= 0.0:
+            return n_time
+        k_prev = prev.dt_s / self._enc_period_s
+        rate = [x / k_prev for x in prev.delta_counts]
+
+        def misfit(k: int) -> float:
+            return max(abs(di / k - ri) for di, ri in zip(d, rate))
+
+        return min(range(n_time, 0, -1), key=misfit)   # min keeps the first of equals: the largest k
 
     def _on_joint_state(self, msg: JointState, t: float) -> None:
         j = msg.joint - 1

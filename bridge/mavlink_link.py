@@ -32,7 +32,8 @@ right, z down. Between FLU and FRD only y and z flip, ``F = diag(1, -1, -1)``; a
   ``odom`` twist (the core rotates it into the body with the odometry yaw).
 
 Telemetry (rates from ``[ground_link]``; 0 switches a stream off): HEARTBEAT, SYS_STATUS,
-ODOMETRY, LOCAL_POSITION_NED + ATTITUDE, NAMED_VALUE_FLOAT ``DOSE_USVH``, STATUSTEXT for every
+ODOMETRY, LOCAL_POSITION_NED + ATTITUDE (velocities: the mean over the message's period, not
+the last encoder sample), NAMED_VALUE_FLOAT ``DOSE_USVH``, STATUSTEXT for every
 bridge event, every fault bit that appears or clears, and refused commands (rate-limited per
 reason). docs/ground_station.md has the tables; :data:`SENSOR_BITS` the SYS_STATUS mapping.
 
@@ -323,6 +324,38 @@ class LinkCounters:
     statustext_dropped: int = 0
 
 
+class _MeanTwist:
+    """One telemetry period's odometry steps: the mean body twist (each step's twist weighted by
+    its duration) and the mean velocity in ``odom`` (the displacement over the period divided
+    by its duration). A stream at 10 Hz reports the motion of its 100 ms, not one encoder
+    sample of it."""
+
+    __slots__ = ("dt", "vx", "vy", "wz", "dx", "dy")
+
+    def __init__(self) -> None:
+        self._clear()
+
+    def _clear(self) -> None:
+        self.dt = self.vx = self.vy = self.wz = self.dx = self.dy = 0.0
+
+    def add(self, dt: float, vx: float, vy: float, wz: float, dx: float, dy: float) -> None:
+        self.dt += dt
+        self.vx += vx * dt
+        self.vy += vy * dt
+        self.wz += wz * dt
+        self.dx += dx
+        self.dy += dy
+
+    def take(self) -> tuple[float, float, float, float, float] | None:
+        """(vx, vy, wz) body, (vx, vy) odom, means since the last take; None if no step since."""
+        dt = self.dt
+        if not dt > 0.0:
+            return None
+        out = (self.vx / dt, self.vy / dt, self.wz / dt, self.dx / dt, self.dy / dt)
+        self._clear()
+        return out
+
+
 class _Stream:
     __slots__ = ("due", "period")
 
@@ -382,6 +415,10 @@ class GroundLink:
         self._imu_timeout_s = self.spec.frame("ImuGyro").timeout_s
         self._dose_timeout_s = self.spec.frame("DoseRate").timeout_s
         core.subscribe("event", self._on_event)
+        # Telemetry velocity is the mean over each message's period (see _MeanTwist).
+        self._means = {"odometry": _MeanTwist(), "local_position": _MeanTwist()}
+        self._odom_last_xy: tuple[float, float] | None = None
+        core.subscribe("odometry", self._on_odometry)
 
     # -----------------------------------------------------------------------------------------
     # Sans-IO interface
@@ -679,6 +716,14 @@ class GroundLink:
                 self._text(M.MAV_SEVERITY_INFO, f"{name} fault cleared: {f}")
             self._faults[name] = now
 
+    def _on_odometry(self, od: Any) -> None:
+        xy = (od.pose.x_m, od.pose.y_m)
+        last, self._odom_last_xy = self._odom_last_xy, xy
+        if od.dt_s > 0.0 and last is not None:
+            tw = od.twist
+            for m in self._means.values():
+                m.add(od.dt_s, tw.vx_m_s, tw.vy_m_s, tw.wz_rad_s, xy[0] - last[0], xy[1] - last[1])
+
     def _on_event(self, ev: BridgeEvent) -> None:
         sev, fmt = EVENT_TEXT.get(ev.kind, (M.MAV_SEVERITY_INFO, "{k}: {d}"))
         text = fmt.format(d=ev.detail, k=ev.kind)
@@ -816,11 +861,13 @@ class GroundLink:
         od = st.odometry
         if od is None:
             return []
-        p, v = od.pose, od.twist
+        p = od.pose
+        mean = self._means["odometry"].take()   # over this message's period; none new: the latest step
+        vxb, vyb, wz = mean[:3] if mean is not None else (od.twist.vx_m_s, od.twist.vy_m_s, od.twist.wz_rad_s)
         x, y, z = flu_to_frd(p.x_m, p.y_m, 0.0)
         yaw = _wrap(-p.yaw_rad)
-        vx, vy, vz = flu_to_frd(v.vx_m_s, v.vy_m_s, 0.0)
-        rr, pr, yr = flu_to_frd(0.0, 0.0, v.wz_rad_s)
+        vx, vy, vz = flu_to_frd(vxb, vyb, 0.0)
+        rr, pr, yr = flu_to_frd(0.0, 0.0, wz)
         unknown = [math.nan] + [0.0] * 20    # first element NaN: covariance unknown
         return [self.mav.odometry_encode(
             int(max(0.0, od.time_s - self.t0_s) * 1e6), M.MAV_FRAME_LOCAL_FRD, M.MAV_FRAME_BODY_FRD,
@@ -832,13 +879,17 @@ class GroundLink:
         if od is None:
             return []
         p, v = od.pose, od.twist
-        c, s = math.cos(p.yaw_rad), math.sin(p.yaw_rad)
-        vxo, vyo = c * v.vx_m_s - s * v.vy_m_s, s * v.vx_m_s + c * v.vy_m_s   # velocity in odom
+        mean = self._means["local_position"].take()
+        if mean is not None:
+            wz, vxo, vyo = mean[2], mean[3], mean[4]     # velocity in odom: displacement / time
+        else:
+            c, s = math.cos(p.yaw_rad), math.sin(p.yaw_rad)
+            wz, vxo, vyo = v.wz_rad_s, c * v.vx_m_s - s * v.vy_m_s, s * v.vx_m_s + c * v.vy_m_s
         x, y, z = flu_to_frd(p.x_m, p.y_m, 0.0)
         vn, ve, vd = flu_to_frd(vxo, vyo, 0.0)
         ms = self._boot_ms(od.time_s)
         return [self.mav.local_position_ned_encode(ms, x, y, z, vn, ve, vd),
-                self.mav.attitude_encode(ms, 0.0, 0.0, _wrap(-p.yaw_rad), 0.0, 0.0, -v.wz_rad_s + 0.0)]
+                self.mav.attitude_encode(ms, 0.0, 0.0, _wrap(-p.yaw_rad), 0.0, 0.0, -wz + 0.0)]
 
     def _tx_dose(self, t: float, st: BridgeState) -> list[Any]:
         d = st.dose

@@ -117,7 +117,6 @@ class RxCounters:
     e2e_crc_errors: int = 0
     e2e_seq_errors: int = 0
     not_for_host: int = 0
-    odometry_skipped: int = 0     # encoder samples stamped too close to the previous one (late loop)
 
 
 @dataclass(frozen=True, slots=True)

@@ -246,3 +246,116 @@ def test_random_feedback_never_raises_from_on_frame_or_poll(start, steps, q_targ
             assert CMD_LO[c.joint - 1] <= c.position_rad <= CMD_HI[c.joint - 1]
     q = core.state().arm.q_commanded_rad
     assert q is None or all(CMD_LO[j] <= x <= CMD_HI[j] for j, x in enumerate(q))
+
+
+# =============================================================================================
+# Odometry velocity: the boards' sample period, not the receive-time differences
+
+ENC = SPEC.frame("WheelEncoders")
+ENC_P = ENC.period_s
+MOD = 1 << ENC.payload_signals[0].length
+RPC = 2 * math.pi / SPEC.robot.encoder.counts_per_wheel_rev            # rad per count
+R_WHEEL = SPEC.robot.base.wheel_radius_m
+
+
+def _latencies(pattern: str, n: int, seed: int) -> list[float]:
+    """Receive latency of each encoder frame (s): the arrival patterns of a real-time receiver."""
+    import random
+
+    rng = random.Random(seed)
+    if pattern == "alternating":            # the ripple seen on /odom: arrivals 10.5 / 9.5 ms apart
+        return [0.0002 + (0.0005 if k % 2 else 0.0) for k in range(n)]
+    if pattern == "uniform":                # any latency in [0, 3 ms]
+        return [rng.uniform(0.0, 0.003) for _ in range(n)]
+    if pattern == "bursty":                 # mostly on time, now and then a loop that woke 4 ms late
+        return [0.004 if rng.random() < 0.1 else rng.uniform(0.0, 0.0005) for _ in range(n)]
+    if pattern == "bunched":                # two frames seen together: one stamp for both
+        out = [rng.uniform(0.0, 0.0005) for _ in range(n)]
+        for k in range(1, n, 7):
+            out[k - 1] = ENC_P + out[k]     # frame k-1 is handed over with frame k
+        return out
+    raise ValueError(pattern)
+
+
+def _encoder_stream(core, twist, n: int, latencies, *, phase_s: float = 0.0043, drop=()):
+    """The wheel board's encoder frames for a constant ``twist``: sampled every period on the
+    board's timer (counts = floor(angle / rad per count)), received ``latencies`` late."""
+    w = core.mecanum.wheel_matrix @ list(twist)          # rad/s per wheel
+    dec = []
+    boards = Boards()
+    offset = [1000, 20000, 40000, 60000]
+    for k in range(n):
+        if k in drop:
+            continue
+        ts = phase_s + k * ENC_P
+        counts = [(offset[i] + math.floor(w[i] * ts / RPC)) % MOD for i in range(4)]
+        dec.append(boards.frame(msgs.WheelEncoders(*counts), max(ts + latencies[k], dec[-1].timestamp_s if dec
+                                                                 else 0.0)))
+    return dec
+
+
+@pytest.mark.parametrize("pattern", ["alternating", "uniform", "bursty", "bunched"])
+@pytest.mark.parametrize("twist", [(0.3, 0.0, 0.0), (0.3, 0.0, 0.4), (0.0, -0.5, 0.0), (1.2, 0.6, -1.5)],
+                         ids=["vx", "vx+wz", "vy", "all"])
+def test_odometry_velocity_does_not_ripple_with_arrival_jitter(pattern, twist):
+    core = BridgeCore(SPEC)
+    got = []
+    core.subscribe("odometry", got.append)
+    frames = _encoder_stream(core, twist, 300, _latencies(pattern, 300, seed=len(pattern)))
+    for f in frames:
+        core.on_frame(f)
+    states = [s for s in got if s.dt_s > 0]
+    assert len(states) == len(frames) - 1              # every sample used, none skipped
+    # One count per wheel over one period is the resolution: the velocity may be off by that,
+    # never by the arrival jitter (before: 5 % at 0.5 ms, 30 % at 3 ms).
+    tol_v = R_WHEEL * RPC / ENC_P * 1.0001
+    tol_w = tol_v / (SPEC.robot.base.l1_m + SPEC.robot.base.l2_m)
+    for s in states:
+        assert s.dt_s == pytest.approx(ENC_P, rel=1e-9)
+        assert abs(s.twist.vx_m_s - twist[0]) <= tol_v, (s.time_s, s.twist)
+        assert abs(s.twist.vy_m_s - twist[1]) <= tol_v, (s.time_s, s.twist)
+        assert abs(s.twist.wz_rad_s - twist[2]) <= tol_w, (s.time_s, s.twist)
+    # The stamps are the board's sample times (never after the arrival, never going back).
+    assert all(b.time_s >= a.time_s for a, b in zip(states, states[1:]))
+    assert core.state().odometry.time_s <= frames[-1].timestamp_s + 1e-9     # (to the ns)
+
+
+def test_a_missed_encoder_sample_is_one_step_over_two_periods():
+    core = BridgeCore(SPEC)
+    got = []
+    core.subscribe("odometry", got.append)
+    twist = (0.3, 0.0, 0.4)
+    for f in _encoder_stream(core, twist, 60, _latencies("uniform", 60, seed=1), drop={20, 40, 41}):
+        core.on_frame(f)
+    steps = [s for s in got if s.dt_s > 0]
+    assert sorted({round(s.dt_s / ENC_P) for s in steps}) == [1, 2, 3]
+    from ammr.plant_models.kinematics.odometry import OdometryFlag
+
+    assert all(bool(s.flags & OdometryFlag.GAP) == (s.dt_s > 1.5 * ENC_P) for s in steps)
+    assert all(abs(s.twist.vx_m_s - twist[0]) <= R_WHEEL * RPC / ENC_P for s in steps)
+
+
+@pytest.mark.parametrize("twist", [(0.3, 0.0, 0.0), (0.3, 0.0, 0.4), (0.0, 0.4, 0.0), (0.6, -0.3, 0.8)],
+                         ids=["vx", "vx+wz", "vy", "all"])
+def test_odom_velocity_is_steady_sample_to_sample_in_lockstep(twist):
+    """The plant's wheel board against the core on the simulated bus (CAN timing: the encoder
+    frames arrive when arbitration lets them): at a steady twist each odometry sample reads it
+    within one count per wheel per period (before: a +-1 % ripple from the arrival times)."""
+    from ammr.hil_tests.rig import LockstepRig
+
+    rig = LockstepRig(SPEC, seed=2)
+    rig.start()
+    got = []
+    rig.bridge.subscribe("odometry", got.append)
+    end = rig.t_s + 2.5
+    while rig.t_s < end:
+        rig.command(rig.bridge.set_twist, *twist)
+        rig.run_for(0.05)
+    steady = [s for s in got if s.time_s > end - 1.0]
+    assert len(steady) >= 95
+    tol_v = R_WHEEL * RPC / ENC_P * 1.0001
+    tol_w = tol_v / (SPEC.robot.base.l1_m + SPEC.robot.base.l2_m)
+    for s in steady:
+        assert abs(s.twist.vx_m_s - twist[0]) <= tol_v, (s.time_s, s.twist)
+        assert abs(s.twist.vy_m_s - twist[1]) <= tol_v, (s.time_s, s.twist)
+        assert abs(s.twist.wz_rad_s - twist[2]) <= tol_w, (s.time_s, s.twist)

@@ -288,6 +288,111 @@ def test_odometry_in_local_frd_and_body_frd_derived_from_rotations(spec, robot):
     assert -1.6 < 2 * math.atan2(q_got[3], q_got[0]) < -1.2
 
 
+def _encoder_frames(spec, core, per_period_counts, latency_s, *, phase_s=0.0037, t0_s=0.5):
+    """The wheel board's WheelEncoders frames: sample k (on the board's timer, every period) adds
+    ``per_period_counts(k)`` (4 ints) to the counters; frame k is received ``latency_s(k)`` late."""
+    from ammr.protocol.codec import Codec
+    from ammr.protocol.messages import WheelEncoders
+
+    enc = spec.frame("WheelEncoders")
+    mod = 1 << enc.payload_signals[0].length
+    tx = Codec(spec)
+    counts = [100, 20000, 40000, 60000]
+    k = 0
+    while True:
+        ts = t0_s + phase_s + k * enc.period_s
+        counts = [(c + d) % mod for c, d in zip(counts, per_period_counts(k))]
+        arb, data = tx.encode(WheelEncoders(*counts))
+        yield Frame(arb, data, ts + latency_s(k), spec.nodes["host"].buses[0])
+        k += 1
+
+
+def _twist_counts(spec, core, twist):
+    """Counts per period of a constant ``twist`` (floats: the caller accumulates the fractions)."""
+    rpc = 2 * math.pi / spec.robot.encoder.counts_per_wheel_rev
+    return [w * spec.frame("WheelEncoders").period_s / rpc for w in core.mecanum.wheel_matrix @ np.array(twist)]
+
+
+def _drive_link(r, frames, t_end):
+    """Hand the core its encoder frames in time order and poll the link every millisecond."""
+    pending = next(frames)
+    t = r.t
+    while t < t_end - 1e-12:
+        t = round(t + 0.001, 9)
+        while pending.timestamp_s <= t:
+            r.core.on_frame(pending)
+            pending = next(frames)
+        r.t = t
+        r.out.extend((t, p) for p in r.link.poll(t))
+
+
+@pytest.mark.parametrize("latency", ["none", "alternating", "uniform"])
+@pytest.mark.parametrize("twist", [(0.3, 0.0, 0.4), (0.0, 0.5, 0.0), (1.0, -0.4, -1.2)], ids=["vx+wz", "vy", "all"])
+def test_odometry_stream_velocity_is_the_twist_whatever_the_arrival_jitter(spec, twist, latency):
+    """Counts of a constant twist, received with the jitter of a real-time receiver: every
+    ODOMETRY message reads the twist within 0.5 % (before: one phase of a +-5 % ripple)."""
+    import random
+
+    rng = random.Random(7)
+    lat = {"none": lambda k: 0.0002, "alternating": lambda k: 0.0002 + (0.0005 if k % 2 else 0.0),
+           "uniform": lambda k: rng.uniform(0.0, 0.003)}[latency]
+    r = Robot(spec, plant=False)
+    per = _twist_counts(spec, r.core, twist)
+    acc = [0.0] * 4
+    emitted = [0] * 4
+
+    def counts(k):
+        out = []
+        for i in range(4):
+            acc[i] += per[i]
+            n = math.floor(acc[i]) - emitted[i]
+            emitted[i] += n
+            out.append(n)
+        return out
+
+    _drive_link(r, _encoder_frames(spec, r.core, counts, lat), 3.0)
+    got = [m for m in of_type(Gcs().decode(r.since(1.0)), "ODOMETRY")]
+    assert len(got) >= 19
+    vmag = math.hypot(twist[0], twist[1])
+    for m in got:      # FRD: vy and the yaw rate flip sign
+        assert abs(m.vx - twist[0]) <= 0.005 * vmag + 1e-4, (m.time_usec, m.vx)
+        assert abs(-m.vy - twist[1]) <= 0.005 * vmag + 1e-4, (m.time_usec, m.vy)
+        assert abs(-m.yawspeed - twist[2]) <= 0.005 * abs(twist[2]) + 1e-3, (m.time_usec, m.yawspeed)
+
+
+def test_odometry_stream_velocity_is_the_mean_over_its_period(spec):
+    """A real ripple (alternate samples 480 and 540 counts per wheel: a motor's cogging, say) is
+    what the odometry reports sample by sample; the 10 Hz ODOMETRY reports its mean over the
+    message period, not whichever phase it happens to land on."""
+    r = Robot(spec, plant=False)
+    _drive_link(r, _encoder_frames(spec, r.core, lambda k: [540 if k % 2 else 480] * 4, lambda k: 0.0003), 3.0)
+    rpc = 2 * math.pi / spec.robot.encoder.counts_per_wheel_rev
+    r_w = spec.robot.base.wheel_radius_m
+    period = spec.frame("WheelEncoders").period_s
+    v_mean = r_w * 510 * rpc / period            # forward: every wheel turns alike
+    samples = {round(s, 4) for s in (r_w * 480 * rpc / period, r_w * 540 * rpc / period)}
+    assert {round(r.core.state().odometry.twist.vx_m_s, 4)} <= samples   # the odometry itself: per sample
+    got = of_type(Gcs().decode(r.since(1.0)), "ODOMETRY")
+    assert len(got) >= 19
+    for m in got:
+        assert m.vx == pytest.approx(v_mean, rel=1e-6), (m.time_usec, m.vx)
+        assert abs(m.vy) < 1e-9 and abs(m.yawspeed) < 1e-9
+
+
+def test_odometry_stream_reads_a_steady_twist_within_half_a_percent_in_lockstep(spec):
+    r = Robot(spec)
+    r.at(0.5)
+    r.core.enable(t_s=r.t)
+    twist = (0.3, 0.0, 0.4)
+    r.run(4.0, every=lambda t: r.core.set_twist(*twist, t_s=t) or ())      # ramp up and settle
+    got = of_type(Gcs().decode(r.since(2.0)), "ODOMETRY")
+    assert len(got) >= 19
+    for m in got:
+        assert m.vx == pytest.approx(twist[0], rel=0.005), m.time_usec
+        assert abs(m.vy) <= 0.005 * twist[0]
+        assert -m.yawspeed == pytest.approx(twist[2], rel=0.005), m.time_usec
+
+
 def test_local_position_ned_and_attitude_use_odom_x_as_north(spec):
     r = Robot(spec, local_position_hz=10.0)
     r.at(0.5)

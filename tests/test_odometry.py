@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from ammr.errors import ConfigError, InputError
 from ammr.firmware_spec import load_robot
+from ammr.plant_models.kinematics.odometry import SampleClock
 from ammr.plant_models.kinematics import (MecanumKinematics, OdometryFlag, OdometryState, Pose2D, Twist2D,
                                           WheelOdometry, counter_delta, integrate_twist, se2_exp, se2_log, wrap_angle)
 
@@ -208,6 +209,90 @@ def test_configuration_is_checked():
         assert e.value.field == field
     odo = WheelOdometry.from_spec(ROBOT, counter_modulus=2 ** 16)
     assert odo.counts_per_wheel_rev == CPR and odo.method == "exact"
+
+
+# ------------------------------------------------- the time base: the sender's sample clock --
+def test_dt_s_is_the_step_whatever_the_stamps():
+    """With ``dt_s`` the increments are divided by it; the stamps only have to be non-decreasing."""
+    for stamps in ([0.0, 0.0105, 0.0195, 0.0305], [0.0, 0.0, 0.0, 0.0], [0.0, 0.013, 0.014, 0.014]):
+        odo = make()
+        c = [100, 200, 300, 400]
+        odo.update(stamps[0], c)
+        for t in stamps[1:]:
+            c = [x + d for x, d in zip(c, STRAIGHT)]
+            st_ = odo.update(t, c, dt_s=0.01)
+            np.testing.assert_allclose(st_.twist.as_array(), xi(STRAIGHT) / 0.01, atol=1e-12)
+            assert st_.dt_s == 0.01 and st_.time_s == t
+    odo = make(nominal_period_s=0.01)
+    odo.update(0.0, [0] * 4)
+    assert odo.update(0.0, [600] * 4, dt_s=0.02).flags & OdometryFlag.GAP       # two periods: a gap
+    for bad in (0.0, -0.01, math.nan, math.inf, True, "0.01"):
+        with pytest.raises(InputError) as e:
+            odo.update(1.0, [900] * 4, dt_s=bad)
+        assert e.value.field == "dt_s"
+    with pytest.raises(InputError) as e:
+        odo.update(-1.0, [900] * 4, dt_s=0.01)                                   # earlier stamp
+    assert e.value.field == "time_s"
+
+
+def _clock_run(latencies, *, period=0.01, drift=0.0, drop=(), phase=0.37):
+    """True sample times of a sender every ``period * (1 + drift)``, received ``latencies`` late
+    (non-decreasing receive times, as a receiver sees them) -> (true times, results)."""
+    clock = SampleClock(period)
+    true, got, last = [], [], -math.inf
+    for k, lat in enumerate(latencies):
+        if k in drop:
+            continue
+        ts = phase + k * period * (1.0 + drift)
+        rx = max(ts + lat, last)
+        last = rx
+        true.append((k, ts))
+        got.append(clock.update(rx))
+    return true, got
+
+
+@pytest.mark.parametrize("spread_ms", [0.0, 0.5, 1.0, 2.0, 4.0, 4.9])
+@pytest.mark.parametrize("drift", [0.0, 2e-4, -2e-4], ids=["nominal", "slow_200ppm", "fast_200ppm"])
+def test_sample_clock_counts_every_period_while_the_latency_varies_by_less_than_half_of_it(spread_ms, drift):
+    import random
+
+    rng = random.Random(int(spread_ms * 10) + int(drift * 1e6))
+    n = 3000                                                          # 30 s: drift accumulates 6 ms
+    lat = [0.0003 + rng.uniform(0.0, spread_ms * 1e-3) for _ in range(n)]
+    true, got = _clock_run(lat, drift=drift, drop={500, 1700, 1701})
+    periods = [g[1] for g in got]
+    expected = [0] + [b[0] - a[0] for a, b in zip(true, true[1:])]   # 1, or 2 and 3 after the drops
+    assert periods == expected
+    # The estimated sample time: never after the arrival, never going back, and within the
+    # latency spread of the truth (plus what the drift adds between two corrections).
+    est = [g[0] for g in got]
+    assert all(b >= a for a, b in zip(est, est[1:]))
+    err = [e - ts for e, (_, ts) in zip(est, true)]
+    assert max(err) <= spread_ms * 1e-3 + 0.0003 + 1e-9
+    assert min(err) >= -(0.0005 + abs(drift) * 0.01 / 0.05 + 1e-9)
+
+
+def test_sample_clock_bad_input_and_reset():
+    clock = SampleClock(0.01)
+    assert clock.update(1.0) == (1.0, 0)
+    assert clock.periods(1.0101) == 1 and clock.periods(1.026) == 3
+    assert clock.update(1.0102, periods=1) == (pytest.approx(1.0 + 0.01 + 0.05 * 0.0002), 1)
+    for bad, field in ((math.nan, "rx_time_s"), (math.inf, "rx_time_s"), (None, "rx_time_s"), (True, "rx_time_s"),
+                       (1.0, "rx_time_s")):                          # 1.0: earlier than the previous frame
+        with pytest.raises(InputError) as e:
+            clock.update(bad)
+        assert e.value.field == field
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(InputError) as e:
+            clock.update(1.03, periods=bad)
+        assert e.value.field == "periods"
+    clock.reset()
+    assert clock.update(5.0) == (5.0, 0)
+    for kw, field in (({"period_s": 0.0}, "period_s"), ({"period_s": math.nan}, "period_s"),
+                      ({"period_s": 0.01, "follow": 0.0}, "follow"), ({"period_s": 0.01, "follow": 1.5}, "follow")):
+        with pytest.raises(ConfigError) as e:
+            SampleClock(**kw)
+        assert e.value.field == field
 
 
 # --------------------------------------------------------------------- the SE(2) functions --

@@ -20,6 +20,15 @@ mecanum least-squares fit); the pose update is
 
 The first sample only sets the reference (no jump); :meth:`WheelOdometry.reset` starts over.
 Time comes in as an argument: nothing here reads a clock.
+
+The velocity's time base. The increments cover the board's own sample period (its timer), not
+the time between two *receptions*: receive times jitter with the bus, the kernel and a loop that
+wakes late, and an increment divided by a jittered interval is a jittered velocity (a steady
+0.300 m/s read as 0.286 / 0.317 m/s on alternate samples when the arrivals alternate 10.5 /
+9.5 ms). :class:`SampleClock` recovers the board's sample times from the receive times (the
+frames carry none) and how many periods each increment covers; ``update(..., dt_s=)`` then
+divides by that, so the velocity is exact up to the count resolution whatever the arrival
+jitter. Positions never depended on time (they integrate counts).
 """
 
 from __future__ import annotations
@@ -34,7 +43,7 @@ from ammr.errors import ConfigError, InputError
 from ammr.plant_models.kinematics.mecanum import MecanumKinematics
 from ammr.plant_models.kinematics.planar import INTEGRATION_METHODS, IntegrationMethod, Pose2D, Twist2D, step_pose
 
-__all__ = ["OdometryFlag", "OdometryState", "WheelOdometry", "counter_delta"]
+__all__ = ["OdometryFlag", "OdometryState", "SampleClock", "WheelOdometry", "counter_delta"]
 
 
 def counter_delta(raw: int, prev: int, modulus: int) -> int:
@@ -179,12 +188,30 @@ class WheelOdometry:
                 raise InputError(f"raw_counts[{i}] = {c}: must be in [0, {m})", field=f"raw_counts[{i}]", value=c)
         return values
 
-    def update(self, time_s: float, raw_counts: Sequence[int]) -> OdometryState:
-        """Consume one sample: ``time_s`` (s, strictly increasing) and the four raw counters.
+    def increments(self, raw_counts: Sequence[int]) -> tuple[int, int, int, int] | None:
+        """The increments ``raw_counts`` would decode to against the previous sample (None before
+        the first); nothing changes. Raises :class:`InputError` for bad counts."""
+        counts = self._counts(raw_counts)
+        prev = self._prev_counts
+        if prev is None:
+            return None
+        m = self.counter_modulus
+        half = m // 2
+        d0, d1, d2, d3 = ((c - p + half) % m - half for c, p in zip(counts, prev))
+        return d0, d1, d2, d3
 
-        Returns the new :class:`OdometryState`. Bad input (non-finite or non-increasing time,
-        counts that are not integers in ``[0, counter_modulus)``) raises :class:`InputError` and
-        leaves the odometry unchanged.
+    def update(self, time_s: float, raw_counts: Sequence[int], *, dt_s: float | None = None) -> OdometryState:
+        """Consume one sample: ``time_s`` (s) and the four raw counters.
+
+        ``dt_s``: the time the increments since the previous sample cover, when it is known
+        better than the difference of the time stamps (the board's sample period times the
+        periods elapsed, from :class:`SampleClock`); the twist and the wheel speeds are the
+        increments over it. Without it, ``time_s`` must increase strictly and the step is the
+        difference; with it, ``time_s`` (the state's stamp) must not decrease.
+
+        Returns the new :class:`OdometryState`. Bad input (non-finite or decreasing time, a
+        ``dt_s`` that is not a finite number > 0, counts that are not integers in
+        ``[0, counter_modulus)``) raises :class:`InputError` and leaves the odometry unchanged.
         """
         try:
             t = float(time_s)
@@ -192,6 +219,9 @@ class WheelOdometry:
             raise InputError(f"time_s = {time_s!r}: must be a number", field="time_s", value=time_s) from None
         if not math.isfinite(t):
             raise InputError(f"time_s = {t!r}: must be finite", field="time_s", value=t)
+        if dt_s is not None and (isinstance(dt_s, bool) or not isinstance(dt_s, (int, float))
+                                 or not math.isfinite(dt_s) or dt_s <= 0):
+            raise InputError(f"dt_s = {dt_s!r}: must be a finite number > 0", field="dt_s", value=dt_s)
         counts = self._counts(raw_counts)
         prev, t_prev = self._prev_counts, self._prev_time
         if prev is None or t_prev is None:
@@ -199,10 +229,16 @@ class WheelOdometry:
             self._state = OdometryState(t, self._pose, Twist2D(), 0.0, (0.0, 0.0, 0.0, 0.0), 0.0, (0, 0, 0, 0), 1,
                                         OdometryFlag.FIRST_SAMPLE)
             return self._state
-        dt = t - t_prev
-        if not dt > 0.0:
-            raise InputError(f"time_s = {t!r}: must be later than the previous sample's {t_prev!r}",
-                             field="time_s", value=t)
+        if dt_s is None:
+            dt = t - t_prev
+            if not dt > 0.0:
+                raise InputError(f"time_s = {t!r}: must be later than the previous sample's {t_prev!r}",
+                                 field="time_s", value=t)
+        else:
+            if t < t_prev:
+                raise InputError(f"time_s = {t!r}: must not be earlier than the previous sample's {t_prev!r}",
+                                 field="time_s", value=t)
+            dt = float(dt_s)
         m = self.counter_modulus
         half = m // 2
         d0, d1, d2, d3 = ((c - p + half) % m - half for c, p in zip(counts, prev))
@@ -225,6 +261,86 @@ class WheelOdometry:
         self._state = OdometryState(t, pose, Twist2D(dx / dt, dy / dt, dyaw / dt), slip_m / dt, speeds, dt,
                                     (d0, d1, d2, d3), self._n, flags)
         return self._state
+
+
+class SampleClock:
+    """The sample times of a periodic sender, recovered from the receive times of its frames.
+
+    The sender samples every ``period_s`` on its own timer; its frames carry no time stamp and
+    arrive late by a varying latency (arbitration, the kernel, a receiving loop that wakes
+    late; two frames seen together get one stamp). :meth:`update` takes each frame's receive
+    time and returns ``(sample_time_s, periods)``: how many sample periods the sender's data
+    advanced since the previous frame (0 for the first, otherwise at least 1: every frame is a
+    new sample, and a missed one makes 2 or more), and the estimated sample time on the
+    receiver's clock.
+
+    The estimate is the earliest arrival the period allows: a frame may arrive late, never
+    before it was sampled, so an arrival earlier than predicted moves the estimate back to it,
+    and one later than predicted moves it forward by ``follow`` of the excess (a sender clock
+    slower than nominal is followed; latency jitter barely moves it). ``periods`` rounds the time
+    since the estimate to whole periods: exact while the latency varies by less than half a
+    period. Times are kept in integer nanoseconds, so receive times read back from a log with
+    nanosecond stamps (MCAP) give the same sample times again (``ammr log replay`` compares
+    stamp by stamp). Pure: no clock, the times come in.
+    """
+
+    __slots__ = ("period_s", "follow", "_period_ns", "_t", "_last_rx")
+
+    def __init__(self, period_s: float, *, follow: float = 0.05) -> None:
+        self.period_s = _positive(period_s, "period_s")
+        follow = _positive(follow, "follow")
+        if follow > 1.0:
+            raise ConfigError(f"follow = {follow!r}: must be in (0, 1]", field="follow", value=follow)
+        self.follow = follow
+        self._period_ns = round(self.period_s * 1e9)
+        if self._period_ns < 1:
+            raise ConfigError(f"period_s = {period_s!r}: must be at least 1 ns", field="period_s", value=period_s)
+        self._t: int | None = None          # the latest sample's estimated time, ns
+        self._last_rx = -math.inf
+
+    def reset(self) -> None:
+        """Forget the phase: the next frame is a first one (e.g. after the sender rebooted)."""
+        self._t = None
+        self._last_rx = -math.inf
+
+    def _check(self, rx_time_s: float) -> float:
+        if isinstance(rx_time_s, bool) or not isinstance(rx_time_s, (int, float)) or not math.isfinite(rx_time_s):
+            raise InputError(f"rx_time_s = {rx_time_s!r}: must be a finite time in seconds", field="rx_time_s",
+                             value=rx_time_s)
+        rx = float(rx_time_s)
+        if rx < self._last_rx:
+            raise InputError(f"rx_time_s = {rx!r} is earlier than the previous frame's {self._last_rx!r}",
+                             field="rx_time_s", value=rx)
+        return rx
+
+    def periods(self, rx_time_s: float) -> int:
+        """What :meth:`update` would count for a frame received at ``rx_time_s`` (nothing changes)."""
+        rx = round(self._check(rx_time_s) * 1e9)
+        return 0 if self._t is None else max(1, round((rx - self._t) / self._period_ns))
+
+    def update(self, rx_time_s: float, *, periods: int | None = None) -> tuple[float, int]:
+        """One frame received at ``rx_time_s`` (finite, not earlier than the previous one) ->
+        ``(sample_time_s, periods)``. ``periods`` (>= 1) overrides the count when the caller knows
+        better (a frame delayed by a period or more looks like one after a loss: the data tells).
+        Raises :class:`InputError` for bad input, changing nothing."""
+        rx = self._check(rx_time_s)
+        if periods is not None and (isinstance(periods, bool) or not isinstance(periods, int) or periods < 1):
+            raise InputError(f"periods = {periods!r}: must be an integer >= 1", field="periods", value=periods)
+        self._last_rx = rx
+        rx_ns = round(rx * 1e9)
+        t = self._t
+        if t is None:
+            self._t = rx_ns
+            return rx_ns / 1e9, 0
+        p = self._period_ns
+        n = max(1, round((rx_ns - t) / p)) if periods is None else periods
+        predicted = t + n * p
+        if rx_ns <= predicted:
+            est = rx_ns                 # earlier than the phase allows: the phase was late
+        else:
+            est = predicted + round(self.follow * (rx_ns - predicted))
+        self._t = est                   # <= rx, and >= the previous estimate: never backwards
+        return est / 1e9, n
 
 
 def _positive(value, field: str) -> float:
