@@ -308,7 +308,8 @@ def open_transport(address: str | LinkAddress) -> UdpTransport | SerialTransport
 
 def load_signing_key(path: str | Path) -> bytes:
     """Read a signing key file (format: :func:`~ammr.bridge.mavlink_link.signing_key_from_bytes`:
-    32 raw bytes, or a passphrase line hashed with SHA-256). Warns if others may read it."""
+    32 raw bytes, 64 hex digits, or a one-word passphrase line hashed with SHA-256). Warns if
+    others may read it."""
     p = Path(path)
     try:
         data = p.read_bytes()

@@ -78,6 +78,7 @@ import hashlib
 import hmac
 import math
 import struct
+import unicodedata
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -95,6 +96,7 @@ __all__ = [
     "EVENT_TEXT",
     "SENSOR_BITS",
     "SIGNING_EPOCH_UNIX_S",
+    "STATUSTEXT_MAX_BYTES",
     "VELOCITY_SETPOINT_FRAMES",
     "GroundLink",
     "GroundLinkConfig",
@@ -104,6 +106,7 @@ __all__ = [
     "manual_control_to_twist",
     "passphrase_to_key",
     "signing_key_from_bytes",
+    "statustext_chunks",
     "yaw_to_quaternion_wxyz",
 ]
 
@@ -173,6 +176,8 @@ EVENT_TEXT: dict[str, tuple[int, str]] = {
 
 _STATUSTEXT_LEN = 50
 _STATUSTEXT_MAX_CHUNKS = 4
+#: The longest text sent (4 chunks, the last one shorter than 50 bytes: it holds the NUL).
+STATUSTEXT_MAX_BYTES = _STATUSTEXT_LEN * _STATUSTEXT_MAX_CHUNKS - 1
 
 
 # =============================================================================================
@@ -209,28 +214,71 @@ def manual_control_to_twist(x: int, y: int, r: int, vx_max_m_s: float, vy_max_m_
 
 
 def passphrase_to_key(passphrase: str) -> bytes:
-    """The 32-byte signing key of a passphrase: SHA-256 of its UTF-8 bytes (MAVProxy's
-    ``signing setup PASSPHRASE``, and Mission Planner's and QGroundControl's key fields)."""
-    if not passphrase:
+    """The 32-byte signing key of a passphrase: SHA-256 of its bytes, as every ground station
+    derives it from the same passphrase -- if it is one word of printable ASCII without quotes
+    or ``;``.
+
+    - MAVProxy (1.8.75, ``MAVProxy/mavproxy.py`` and ``modules/mavproxy_signing.py``):
+      ``signing key PASSPHRASE`` / ``signing setup PASSPHRASE`` at the prompt: the input is cut
+      at ``;`` (one command each), split on whitespace (``shlex_quotes``: a word that starts
+      with ``"`` runs to the next ``"``), quotes around a word are stripped, and the first word
+      after the subcommand is hashed as ASCII (anything else raises in MAVProxy).
+      ``~/.mavproxy/signing.keys`` lines are ``device passphrase``: two words.
+    - QGroundControl 4.4 / 5.0 (``src/MAVLink/MAVLinkSigning.cc``): the "MAVLink 2 signing key"
+      setting's text, whole, UTF-8, SHA-256.
+    - pymavlink: whatever the script hashes (``hashlib.sha256(b"...").digest()``).
+
+    So a passphrase is refused (InputError naming the character and where) if it has
+    whitespace or characters outside printable ASCII (MAVProxy would hash something else, or
+    nothing), or a quote or ``;`` (which MAVProxy's prompt treats specially), rather than
+    accepted as a key no MAVProxy could derive. Newer QGroundControl (the signing keystore,
+    ``src/MAVLink/Signing/MAVLinkSigningKeys.cc``) stretches a passphrase with PBKDF2 instead:
+    give it the key itself (``key.hex()``, its "raw key" field).
+    """
+    if not isinstance(passphrase, str) or not passphrase:
         raise InputError("empty signing passphrase", field="signing_key", value=passphrase)
-    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+    for i, ch in enumerate(passphrase):
+        if ch.isspace():
+            what = "whitespace (MAVProxy hashes the first word only)"
+        elif not (ch.isascii() and ch.isprintable()):
+            what = "not printable ASCII (MAVProxy hashes ASCII only)"
+        elif ch in "\"';":
+            what = "a quote or ';' (MAVProxy's prompt strips quotes and splits commands at ';')"
+        else:
+            continue
+        raise InputError(f"signing passphrase: character {i + 1} ({ch!r}) is {what}; use one word of "
+                         "printable ASCII without quotes or ';' (every ground station then derives the same key), "
+                         "or a raw key", field="signing_key", value=f"character {i + 1}")
+    return hashlib.sha256(passphrase.encode("ascii")).digest()
+
+
+_HEX = frozenset("0123456789abcdefABCDEF")
 
 
 def signing_key_from_bytes(data: bytes, *, source: str = "<key>") -> bytes:
     """The key-file format: exactly 32 bytes -> the key itself (``head -c 32 /dev/urandom``);
-    anything else -> UTF-8 text, surrounding whitespace (the final newline) stripped, hashed
-    with :func:`passphrase_to_key`. A passphrase file must therefore not be exactly 32 bytes
-    long: end it with a newline, as editors do."""
+    64 hex digits (surrounding whitespace stripped) -> the key in hex (what QGroundControl's raw
+    key field and ``key.hex()`` show); anything else -> a passphrase line, surrounding
+    whitespace (the final newline) stripped, hashed with :func:`passphrase_to_key` (one word of
+    printable ASCII). A passphrase file must therefore not be exactly 32 bytes long (end it
+    with a newline, as editors do) nor 64 hex digits. Bad content raises ConfigError naming
+    ``source``."""
     if len(data) == 32:
         return bytes(data)
     try:
         text = data.decode("utf-8").strip()
     except UnicodeDecodeError:
-        raise ConfigError(f"{source}: a signing key file holds 32 raw bytes or a UTF-8 passphrase; this has "
-                          f"{len(data)} bytes that are not UTF-8", field="signing_key", value=source) from None
+        raise ConfigError(f"{source}: a signing key file holds 32 raw bytes, 64 hex digits or a passphrase "
+                          f"line; this has {len(data)} bytes that are not UTF-8", field="signing_key",
+                          value=source) from None
     if not text:
         raise ConfigError(f"{source}: the signing key file is empty", field="signing_key", value=source)
-    return passphrase_to_key(text)
+    if len(text) == 64 and set(text) <= _HEX:
+        return bytes.fromhex(text)
+    try:
+        return passphrase_to_key(text)
+    except InputError as exc:
+        raise ConfigError(f"{source}: {exc}", field="signing_key", value=source) from None
 
 
 # =============================================================================================
@@ -611,6 +659,10 @@ class GroundLink:
                 if p1 == 1.0:
                     if not self.gcs_link_up(t):
                         result, why = M.MAV_RESULT_DENIED, "arm refused: no GCS heartbeat (link not monitored)"
+                    elif core.estop_latched:
+                        # Said in the ground station's terms: the MAVLink command that releases it.
+                        result, why = M.MAV_RESULT_DENIED, ("arm refused: the e-stop is latched; release it with "
+                                                            "MAV_CMD_DO_FLIGHTTERMINATION param1 0, then arm")
                     else:
                         core.enable(t_s=t)
                         result = M.MAV_RESULT_ACCEPTED
@@ -628,8 +680,9 @@ class GroundLink:
                     result = M.MAV_RESULT_ACCEPTED
                 else:
                     result, why = M.MAV_RESULT_DENIED, f"flight termination param1 = {p1}: must be 1 (e-stop) or 0"
-        except AmmrError as exc:      # the core refused (enable while the e-stop is latched, ...)
-            result, why = M.MAV_RESULT_DENIED, f"command {cmd} refused: {exc}"
+        except AmmrError as exc:      # the core refused
+            name = M.enums["MAV_CMD"][cmd].name if cmd in M.enums["MAV_CMD"] else str(cmd)
+            result, why = M.MAV_RESULT_DENIED, f"{name} refused: {exc}"
         key = "commands_accepted" if result == M.MAV_RESULT_ACCEPTED else \
             "commands_unsupported" if result == M.MAV_RESULT_UNSUPPORTED else "commands_denied"
         self._c[key] += 1
@@ -739,19 +792,20 @@ class GroundLink:
             self._text(severity, text)
 
     def _text(self, severity: int, text: str) -> None:
+        if not text:
+            return                                    # nothing to say: an empty STATUSTEXT is noise
         if len(self._texts) >= self.config.statustext_queue:
             self._texts.popleft()
             self._c["statustext_dropped"] += 1
         self._texts.append((severity, text))
 
     def _statustext(self, severity: int, text: str) -> list[Any]:
-        """One STATUSTEXT, or MAVLink 2 chunks (id != 0, chunk_seq) for a text beyond 50 bytes."""
-        raw = _utf8_chunks(text, _STATUSTEXT_LEN, _STATUSTEXT_MAX_CHUNKS)
-        if len(raw) == 1 and len(raw[0]) < _STATUSTEXT_LEN:
+        """One STATUSTEXT (id 0) for up to 50 bytes, else MAVLink 2 chunks (one id != 0,
+        chunk_seq 0, 1, ...): see :func:`statustext_chunks`."""
+        raw = statustext_chunks(text)
+        if len(raw) == 1:
             return [self.mav.statustext_encode(severity, raw[0], 0, 0)]
         self._text_id = self._text_id % 65535 + 1
-        if len(raw[-1]) == _STATUSTEXT_LEN:
-            raw.append(b"")   # the receiver ends a message at the first NUL: send one
         return [self.mav.statustext_encode(severity, part, self._text_id, i) for i, part in enumerate(raw)]
 
     # -----------------------------------------------------------------------------------------
@@ -931,20 +985,41 @@ def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
 
 
-def _utf8_chunks(text: str, size: int, max_chunks: int) -> list[bytes]:
-    """``text`` as UTF-8 in pieces of at most ``size`` bytes, never splitting a character;
-    beyond ``max_chunks`` pieces the text is cut and ends with "..."."""
-    out: list[bytes] = []
-    cur = bytearray()
+def statustext_chunks(text: str) -> list[bytes]:
+    """The STATUSTEXT ``text`` fields that carry ``text`` (none for an empty text).
+
+    How receivers read them decides the shape. A text of up to 50 bytes is one message (id 0:
+    "the only chunk", shown at once; exactly 50 bytes needs no NUL). A longer one is chunks
+    that all but the last fill the 50 bytes: MAVProxy (``mavproxy_link.py``) and QGC
+    (``StatusTextHandler.cc``) both take a chunk shorter than 50 characters as the last, and
+    neither shows an empty terminating chunk well (pymavlink: an empty message; QGC: " ... ").
+    So the last chunk is 1..49 bytes: a text that would end on a full chunk gets one trailing
+    space. Beyond 4 chunks (:data:`STATUSTEXT_MAX_BYTES`) the text is cut and ends with "...".
+
+    ASCII only: pymavlink decodes the field as ASCII, and QGC counts characters, so a multi-byte
+    character would make a full chunk look short (the message would end there). Accents are
+    dropped ("é" -> "e"), other characters become "?", and so does a NUL (it would end the text).
+    """
+    b = _statustext_ascii(text)
+    if len(b) <= _STATUSTEXT_LEN:
+        return [b] if b else []
+    if len(b) % _STATUSTEXT_LEN == 0:
+        b += b" "
+    if len(b) > STATUSTEXT_MAX_BYTES:
+        b = b[: STATUSTEXT_MAX_BYTES - 3] + b"..."
+    return [b[i:i + _STATUSTEXT_LEN] for i in range(0, len(b), _STATUSTEXT_LEN)]
+
+
+def _statustext_ascii(text: str) -> bytes:
+    if text.isascii() and "\x00" not in text:
+        return text.encode("ascii")
+    out = []
     for ch in text:
-        b = ch.encode("utf-8")
-        if len(cur) + len(b) > size:
-            out.append(bytes(cur))
-            cur = bytearray()
-        cur += b
-    out.append(bytes(cur))
-    if len(out) > max_chunks:
-        out = out[:max_chunks]
-        out[-1] = out[-1][: size - 3].decode("utf-8", "ignore").encode("utf-8") + b"..."
-    return out
+        if ch == "\x00":
+            out.append("?")
+        elif ch.isascii():
+            out.append(ch)
+        else:
+            out.append(unicodedata.normalize("NFKD", ch).encode("ascii", "ignore").decode("ascii") or "?")
+    return "".join(out).encode("ascii")
 

@@ -229,10 +229,10 @@ def test_key_file_and_permission_warning(tmp_path, caplog):
         assert load_signing_key(raw) == bytes(range(32))
     assert "readable by other users" not in caplog.text
     phrase = tmp_path / "phrase.txt"
-    phrase.write_text("radiation survey 2024\n")
+    phrase.write_text("radiation-survey-2024\n")
     phrase.chmod(0o644)
     with caplog.at_level(logging.WARNING):
-        assert load_signing_key(phrase) == passphrase_to_key("radiation survey 2024")
+        assert load_signing_key(phrase) == passphrase_to_key("radiation-survey-2024")
     assert "readable by other users" in caplog.text
     with pytest.raises(ConfigError, match="cannot read the signing key"):
         load_signing_key(tmp_path / "missing.key")

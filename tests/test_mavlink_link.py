@@ -14,6 +14,8 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as M
 
 from ammr.bridge.core import BridgeCore
@@ -84,7 +86,8 @@ class Gcs:
 class Robot:
     """A core (with the plant in lockstep, or alone) and its GroundLink, stepped by hand."""
 
-    def __init__(self, spec, *, plant: bool = True, config: GroundLinkConfig | None = None, **overrides) -> None:
+    def __init__(self, spec, *, plant: bool = True, config: GroundLinkConfig | None = None, unix_time_s: float = UNIX0,
+                 **overrides) -> None:
         self.spec = spec
         self.core = BridgeCore(spec)
         self.runner = None
@@ -95,7 +98,7 @@ class Robot:
             self.plant = RobotPlant(spec)
             self.runner = LockstepRunner(spec, [self.core, *self.plant.nodes], advance=self.plant.advance)
         cfg = config or GroundLinkConfig.from_spec(spec, **overrides)
-        self.link = GroundLink(self.core, cfg, unix_time_s=UNIX0)
+        self.link = GroundLink(self.core, cfg, unix_time_s=unix_time_s)
         self.t = 0.0
         self.out: list[tuple[float, bytes]] = []
 
@@ -490,6 +493,111 @@ def test_dose_rate_as_named_value_float(spec, codec):
 # STATUSTEXT
 
 
+def _mavproxy_reassemble(msgs):
+    """MAVProxy's STATUSTEXT reassembly (MAVProxy 1.8.75, MAVProxy/modules/mavproxy_link.py,
+    ``PendingText``): chunks of one ``id`` keyed by ``chunk_seq``; a chunk whose text is not 50
+    characters long (or any text with id 0) is the last; the message is complete when every
+    chunk up to it has arrived. Returns the completed texts in order."""
+    pending: dict[int, dict] = {}
+    done = []
+    for m in msgs:
+        p = pending.setdefault(m.id, {"chunks": {}, "expected": None})
+        p["chunks"][m.chunk_seq if m.id else 0] = m.text
+        if len(m.text) != 50 or m.id == 0:
+            p["expected"] = (m.chunk_seq if m.id else 0) + 1
+        if p["expected"] is not None and p["expected"] == len(p["chunks"]):
+            done.append("".join(p["chunks"][k] for k in sorted(p["chunks"])))
+            del pending[m.id]
+    return done, pending
+
+
+def _qgc_reassemble(msgs):
+    """QGroundControl's (src/MAVLink/StatusTextHandler.cc, ``_handleStatusText``): id 0 is a
+    whole message; otherwise chunks collect until one is shorter than 50 characters (it held
+    the NUL); an empty chunk is shown as " ... " (a missing chunk)."""
+    done, chunks = [], None
+    for m in msgs:
+        if m.id == 0:
+            done.append(m.text)
+            continue
+        chunks = (chunks or []) + [m.text]
+        if len(m.text) < 50:
+            done.append("".join(c if c else " ... " for c in chunks))
+            chunks = None
+    return done, chunks
+
+
+def _expected_text(text: str) -> str:
+    """What the robot promises to deliver for ``text`` (docs/ground_station.md, STATUSTEXT)."""
+    import unicodedata
+
+    out = "".join(ch if ch < "\x80" and ch != "\x00" else
+                  (unicodedata.normalize("NFKD", ch).encode("ascii", "ignore").decode() or "?") for ch in text)
+    if len(out) > 50 and len(out) % 50 == 0:
+        out += " "               # the last chunk must hold the NUL: one trailing space
+    if len(out) > 199:
+        out = out[:196] + "..."
+    return out
+
+
+@pytest.mark.parametrize("alphabet", ["ascii", "unicode"])
+def test_statustext_of_every_length_arrives_whole_and_never_as_an_empty_message(spec, alphabet):
+    """Every length 0..300 (50, 100, 150, 200 included): pymavlink sees no empty STATUSTEXT, and
+    MAVProxy's and QGC's reassembly both give back the text (ASCII: pymavlink decodes the field
+    as ASCII and QGC ends a chunk at fewer than 50 characters, so a multi-byte character would
+    end the message early)."""
+    r = Robot(spec, plant=False, statustext_queue=400)
+    base = "arm stream stopped: q3 would step 0.5 rad " if alphabet == "ascii" else "dose 12 µSv/h at 25 °C, née "
+    texts_in = [(base * 10)[:n] for n in range(0, 301)]
+    for t in texts_in:
+        r.link._text(M.MAV_SEVERITY_INFO, t)
+    msgs = of_type(Gcs().decode(r.at(0.1)), "STATUSTEXT")
+    assert all(m.text for m in msgs), "an empty STATUSTEXT"
+    assert all(len(m.text.encode("ascii")) <= 50 for m in msgs)
+    expected = [_expected_text(t) for t in texts_in if t]
+    for reassemble in (_mavproxy_reassemble, _qgc_reassemble):
+        done, left = reassemble(msgs)
+        assert not left and done == expected
+    # One message for up to 50 bytes (id 0), chunks with one id and consecutive chunk_seq beyond.
+    by_id: dict[int, list] = {}
+    singles = [m for m in msgs if m.id == 0]
+    for m in msgs:
+        if m.id:
+            by_id.setdefault(m.id, []).append(m.chunk_seq)
+    assert len(singles) == sum(1 for e in expected if len(e) <= 50)
+    assert all(seqs == list(range(len(seqs))) and 2 <= len(seqs) <= 4 for seqs in by_id.values())
+
+
+@pytest.mark.parametrize("how", ["gcs", "host_api"])
+@pytest.mark.parametrize("encoding", ["COMMAND_LONG", "COMMAND_INT"])
+def test_arming_while_e_stopped_names_the_mavlink_command_that_releases_it(spec, bare, how, encoding):
+    gcs = Gcs()
+    ARM, TERM = M.MAV_CMD_COMPONENT_ARM_DISARM, M.MAV_CMD_DO_FLIGHTTERMINATION
+
+    def command(cmd, p1):
+        if encoding == "COMMAND_LONG":
+            return gcs.command(cmd, p1)
+        return gcs.pack(gcs.enc.command_int_encode(1, 1, 0, cmd, 0, 0, p1, 0, 0, 0, 0, 0, 0))
+
+    connect(bare, gcs)
+    if how == "gcs":
+        bare.at(0.6, command(TERM, 1))
+    else:
+        bare.core.estop(t_s=bare.t)
+    msgs = gcs.decode(bare.at(0.7, command(ARM, 1)))
+    (ack,) = acks(msgs)
+    assert ack.result == M.MAV_RESULT_DENIED
+    done, _ = _mavproxy_reassemble(of_type(msgs, "STATUSTEXT"))
+    (text,) = [t for t in done if "e-stop" in t]
+    assert "MAV_CMD_DO_FLIGHTTERMINATION" in text and "param1 0" in text, text
+    assert "()" not in text and "clear_estop" not in text          # not a Python call
+    # And that command does release it (as the text says); arming then works.
+    (ack,) = acks(gcs.decode(bare.at(0.8, command(TERM, 0))))
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    (ack,) = acks(gcs.decode(bare.at(0.9, command(ARM, 1))))
+    assert ack.result == M.MAV_RESULT_ACCEPTED and bare.core.enabled
+
+
 def test_events_and_faults_become_statustext_with_severity(spec, robot):
     gcs = Gcs()
     connect(robot, gcs)
@@ -513,10 +621,6 @@ def test_long_statustext_is_chunked_and_the_queue_is_bounded(spec):
     assert len(chunks) == math.ceil(len(long) / 50) and len({c.id for c in chunks}) == 1 and chunks[0].id != 0
     assert [c.chunk_seq for c in chunks] == list(range(len(chunks)))
     assert "".join(c.text for c in chunks) == long
-    exact = "x" * 50
-    r.link._text(M.MAV_SEVERITY_INFO, exact)
-    parts = of_type(Gcs().decode(r.at(0.2)), "STATUSTEXT")
-    assert [p.text for p in parts] == [exact, ""]      # an empty chunk ends a 50-byte text
     for i in range(5):
         r.link._text(M.MAV_SEVERITY_INFO, f"t{i}")
     got = texts(Gcs().decode(r.at(0.3)))
@@ -775,18 +879,224 @@ def test_signing_accepts_signed_rejects_unsigned_and_bad_signatures(spec):
     assert not r.core.enabled and r.link.counters().bad_signature == before + 1
 
 
-def test_key_file_format_raw_or_passphrase():
+def test_key_file_format_raw_hex_or_passphrase():
     raw = bytes(range(32))
     assert signing_key_from_bytes(raw) == raw
-    expected = hashlib.sha256(b"correct horse").digest()      # MAVProxy's "signing setup"
-    assert signing_key_from_bytes(b"correct horse\n") == expected == passphrase_to_key("correct horse")
-    assert signing_key_from_bytes(b"  correct horse  \r\n") == expected
+    assert signing_key_from_bytes(raw.hex().encode() + b"\n") == raw                  # QGC's raw key form
+    assert signing_key_from_bytes(b"  " + raw.hex().upper().encode() + b"  \r\n") == raw
+    expected = hashlib.sha256(b"correct-horse").digest()
+    assert signing_key_from_bytes(b"correct-horse\n") == expected == passphrase_to_key("correct-horse")
+    assert signing_key_from_bytes(b"  correct-horse  \r\n") == expected
     with pytest.raises(ConfigError, match="empty"):
         signing_key_from_bytes(b"\n\n")
     with pytest.raises(ConfigError, match="not UTF-8"):
         signing_key_from_bytes(b"\xff\xfe" * 20)
     with pytest.raises(InputError):
         passphrase_to_key("")
+
+
+# How each ground station derives a key from what the user types, read in its source (not from
+# bridge/mavlink_link.py):
+# - MAVProxy 1.8.75 (PyPI wheel mavproxy-1.8.75-py3-none-any.whl), MAVProxy/mavproxy.py: the
+#   input loop cuts a line at ';' (``cmds = line.split(';')``), ``process_stdin`` splits each
+#   with ``shlex_quotes`` (shlex, quotes='"', whitespace_split, no comments), strips quotes
+#   around each word, and calls the command with ``args[1:]``; MAVProxy/modules/
+#   mavproxy_signing.py ``cmd_signing_key``/``cmd_signing_setup`` hash ``args[0]`` after the
+#   subcommand with ``passphrase_to_key``: SHA-256 of ``passphrase.encode('ascii')``.
+# - QGroundControl 4.4/5.0: src/Comms/LinkInterface.cc ``initMavlinkSigning`` passes the
+#   "MAVLink 2 signing key" setting's text as bytes (UTF-8) to src/MAVLink/MAVLinkSigning.cc
+#   ``_setSigningKey``: QCryptographicHash::hash(key, Sha256).
+# - QGroundControl's signing keystore (src/MAVLink/Signing/MAVLinkSigningKeys.cc): ``addRawKey``
+#   QByteArray::fromHex of 64 hex digits (32 bytes); ``addKey`` PBKDF2-HMAC-SHA256 of the
+#   passphrase, salt "QGroundControl-MAVLink-Signing-v1", 600 000 iterations.
+
+def mavproxy_key_replica(command_line: str) -> bytes:
+    """MAVProxy's key for ``command_line`` typed at its prompt (the replica of the source above).
+    Raises ValueError (unbalanced quote), IndexError (no passphrase word) or UnicodeEncodeError
+    (non-ASCII) where MAVProxy fails."""
+    import shlex
+
+    first = command_line.split(";")[0].strip()
+    lex = shlex.shlex(first)
+    lex.quotes = '"'
+    lex.whitespace_split = True
+    lex.commenters = ""
+    args = []
+    for arg in lex:
+        for q in "'\"":
+            if arg.startswith(q) and arg.endswith(q):
+                arg = arg[1:-1]
+                break
+        args.append(arg)
+    if args[:2] not in (["signing", "key"], ["signing", "setup"]):
+        raise ValueError(f"not a signing command: {args}")
+    return hashlib.sha256(args[2].encode("ascii")).digest()
+
+
+def qgc_settings_key(text: str) -> bytes:
+    return hashlib.sha256(text.encode("utf-8")).digest()
+
+
+def qgc_keystore_raw_key(hex_key: str) -> bytes:
+    key = bytes.fromhex(hex_key)
+    assert len(key) == 32
+    return key
+
+
+def _mavproxy_master():
+    """What MAVProxy's signing module drives: a pymavlink connection (``mavfile``) whose bytes
+    are collected instead of sent; signing set up by pymavlink's own ``mavfile.setup_signing``."""
+    from pymavlink import mavutil
+
+    class Master(mavutil.mavfile):
+        def __init__(self) -> None:      # no socket: the link's bytes are handed over by hand
+            self.WIRE_PROTOCOL_VERSION = "2.0"
+            self.mav = M.MAVLink(self, srcSystem=GCS_SYS, srcComponent=GCS_COMP)
+            self.mav.robust_parsing = True
+            self.written: list[bytes] = []
+
+        def write(self, buf) -> None:
+            self.written.append(bytes(buf))
+
+    return Master()
+
+
+def mavproxy_connection(command_line: str):
+    """A ground station whose signing MAVProxy itself set up from ``command_line`` typed at its
+    prompt: MAVProxy's input handling (``;`` cut, ``process_stdin``) and its signing module, on
+    a pymavlink connection. Needs MAVProxy (``pip install MAVProxy``)."""
+    import types
+
+    mavproxy = pytest.importorskip("MAVProxy.mavproxy", reason="MAVProxy not installed (pip install MAVProxy)")
+    signing = pytest.importorskip("MAVProxy.modules.mavproxy_signing")
+    master = _mavproxy_master()
+    state = types.SimpleNamespace(
+        master=lambda: master, mav_master=[master], functions=types.SimpleNamespace(input_handler=None),
+        status=types.SimpleNamespace(setup_mode=False), aliases={}, modules=[],
+        settings=types.SimpleNamespace(target_system=1, target_component=1, allow_unsigned=False, requireexit=False,
+                                   moddebug=0))
+    module = object.__new__(signing.SigningModule)   # its __init__ wants a whole running MAVProxy
+    module.mpstate, module.allow, module.saved_key = state, None, None
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(mavproxy, "mpstate", state)
+        mp.setattr(mavproxy, "command_map", {"signing": (module.cmd_signing, "signing control")})
+        for cmd in command_line.split(";"):          # MAVProxy's input loop
+            mavproxy.process_stdin(cmd)
+    return master
+
+
+_PASSPHRASES = st.one_of(
+    st.text(st.characters(min_codepoint=0x21, max_codepoint=0x7E), min_size=1, max_size=40),   # one ASCII word
+    st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E), min_size=1, max_size=40),   # with spaces
+    st.text(min_size=1, max_size=20),                                                           # anything
+)
+
+
+@settings(max_examples=300)
+@given(phrase=_PASSPHRASES)
+def test_a_key_file_passphrase_is_accepted_only_if_every_ground_station_derives_its_key(phrase):
+    """Accepted -> MAVProxy (``signing key`` / ``signing setup`` as typed) and QGC 4.4/5.0 (the
+    settings field) derive the robot's key. Refused -> one ConfigError naming the character;
+    and where the refusal is for a space, tab or line break or for non-ASCII, MAVProxy's key
+    would indeed not be QGC's (quotes, ';' and control characters are refused as a simpler
+    rule: MAVProxy's prompt treats the first apart, and none can be typed reliably)."""
+    data = phrase.encode("utf-8") + b"\n"
+    text = data.decode("utf-8").strip()
+    if len(data) == 32 or not text or (len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text)):
+        return                                    # the raw-key forms, tested above
+    try:
+        robot = signing_key_from_bytes(data, source="robot.key")
+    except ConfigError as exc:
+        assert exc.field == "signing_key" and "robot.key" in str(exc) and "character" in str(exc)
+        if not any(c in " \t\r\n" or not c.isascii() for c in text):
+            assert any(c in "\"';" or not c.isprintable() for c in text)   # the simpler rule
+            return
+        try:
+            mav = mavproxy_key_replica(f"signing key {text}")
+        except (UnicodeEncodeError, ValueError, IndexError):
+            return                                # MAVProxy cannot even take it
+        assert mav != qgc_settings_key(text)      # they disagree: refusing was right
+        return
+    for sub in ("key", "setup"):
+        assert mavproxy_key_replica(f"signing {sub} {text}") == robot
+    assert qgc_settings_key(text) == robot
+    assert qgc_keystore_raw_key(robot.hex()) == robot
+
+
+@settings(max_examples=60)
+@given(phrase=_PASSPHRASES)
+def test_the_replica_is_mavproxys_own_derivation(phrase):
+    """The replica against MAVProxy itself (its prompt handling and its signing module): the
+    same key, or MAVProxy sets none where the replica raises."""
+    pytest.importorskip("MAVProxy.mavproxy", reason="MAVProxy not installed (pip install MAVProxy)")
+    line = f"signing key {phrase}"
+    try:
+        want = mavproxy_key_replica(line)
+    except (ValueError, IndexError, UnicodeEncodeError):
+        want = None
+    import contextlib
+    import io
+
+    with contextlib.redirect_stdout(io.StringIO()):   # MAVProxy prints its errors
+        got = mavproxy_connection(line).mav.signing.secret_key
+    assert (bytes(got) if got is not None else None) == want
+
+
+def _documented_signing_setup():
+    """The procedure as docs/ground_station.md gives it: the key file line and the MAVProxy
+    and pymavlink lines of its Signing section."""
+    import re
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "ground_station.md").read_text(encoding="utf-8")
+    section = doc[doc.index("## Signing"):]
+    key_file = re.search(r"echo '([^']*)' > robot\.key", section).group(1) + "\n"
+    mavproxy_line = re.search(r"MAVProxy:?\s+`(signing (?:key|setup) [^`]+)`", section).group(1)
+    pymavlink_phrase = re.search(r'hashlib\.sha256\(b"([^"]*)"\)', section).group(1)
+    return key_file.encode("utf-8"), mavproxy_line, pymavlink_phrase
+
+
+def test_the_documented_signing_setup_works_with_mavproxy(spec):
+    """docs/ground_station.md's key file on the robot, its MAVProxy command in MAVProxy's own
+    signing module: MAVProxy's signed heartbeat and arm command are accepted, and MAVProxy
+    verifies what the robot sends (before: the docs' passphrase had spaces, MAVProxy hashed
+    its first word, and every packet was refused)."""
+    import time
+
+    key_file, line, phrase = _documented_signing_setup()
+    robot_key = signing_key_from_bytes(key_file, source="docs key file")
+    assert hashlib.sha256(phrase.encode()).digest() == robot_key          # the docs' pymavlink line
+    assert qgc_settings_key(key_file.decode().strip()) == robot_key      # the QGC 4.4/5.0 field
+    assert mavproxy_key_replica(line) == robot_key
+    gcs = mavproxy_connection(line)
+    now = time.time()
+    r = Robot(spec, plant=False, signing_key=robot_key, unix_time_s=now)
+    r.at(0.5)
+    hb = gcs.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE).pack(gcs.mav)
+    arm = gcs.mav.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0).pack(gcs.mav)
+    got = r.at(0.6, hb) + r.at(0.7, arm)
+    c = r.link.counters()
+    assert c.bad_signature == 0 and c.unsigned_rejected == 0 and r.link.gcs_seen and r.core.enabled
+    msgs = [m for p in got for m in (gcs.mav.parse_buffer(p) or [])]
+    assert msgs and not of_type(msgs, "BAD_DATA") and all(m._signed for m in msgs)
+    assert acks(msgs, M.MAV_CMD_COMPONENT_ARM_DISARM)[0].result == M.MAV_RESULT_ACCEPTED
+    assert gcs.mav.signing.goodsig_count == len(msgs) and gcs.mav.signing.badsig_count == 0
+
+
+def test_the_documented_passphrase_with_the_replica_when_mavproxy_is_absent():
+    """The same check on the key alone, against the replica (runs without MAVProxy installed)."""
+    key_file, line, _ = _documented_signing_setup()
+    assert mavproxy_key_replica(line) == signing_key_from_bytes(key_file)
+
+
+def test_qgc_keystore_passphrases_give_another_key_so_the_docs_say_raw_key():
+    """Why the docs send keystore QGC users to the raw-key field: its passphrase derivation
+    (PBKDF2-HMAC-SHA256, fixed salt, 600 000 iterations) is not the SHA-256 the others use."""
+    key_file, _, _ = _documented_signing_setup()
+    phrase = key_file.decode().strip()
+    pbkdf2 = hashlib.pbkdf2_hmac("sha256", phrase.encode("utf-8"), b"QGroundControl-MAVLink-Signing-v1", 600_000, 32)
+    robot_key = signing_key_from_bytes(key_file)
+    assert pbkdf2 != robot_key and qgc_keystore_raw_key(robot_key.hex()) == robot_key
 
 
 # =============================================================================================

@@ -61,8 +61,8 @@ def add_subparser(sub) -> None:
     link.add_argument("--mavlink", metavar="ADDRESS",
                       help="ground-station link: udpin:HOST:PORT, udpout:HOST:PORT or serial:DEVICE[:BAUD]")
     link.add_argument("--mavlink-key", metavar="FILE",
-                      help="MAVLink 2 signing key file (32 bytes or a passphrase line): sign everything, reject "
-                           "unsigned commands")
+                      help="MAVLink 2 signing key file (32 raw bytes, 64 hex digits or a one-word ASCII passphrase "
+                           "line; docs/ground_station.md): sign everything, reject unsigned commands")
 
     run = p.add_argument_group("run")
     run.add_argument("--enable", action="store_true",
