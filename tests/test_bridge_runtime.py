@@ -285,23 +285,49 @@ def test_shutdown_sends_zero_twist_then_disable_then_stops():
 
 
 def test_run_stops_cleanly_on_sigterm_and_restores_the_handlers():
+    """SIGTERM while the base drives: run() returns the clean stop's report, and what the report
+    says is what the bus saw (a zero WheelCommand after the ramp, then ModeRequest disable)."""
     ch = unique_channel("sig")
     old = signal.getsignal(signal.SIGTERM)
-    with Plant(ch):
-        bridge = Bridge(BusConfig("virtual", ch))
-        ticks = []
-        timer = threading.Timer(0.6, os.kill, (os.getpid(), signal.SIGTERM))
-        timer.start()
-        try:
+    observer = can.Bus(interface="virtual", channel=ch)
+    sent_at: list[float] = []
+    try:
+        with Plant(ch):
+            bridge = Bridge(BusConfig("virtual", ch))
+            ticks = []
+
+            def on_tick(b: Bridge) -> None:      # enable, drive, and once the wheels turn: SIGTERM
+                ticks.append(time.monotonic())
+                st = b.state()
+                if not st.enabled:
+                    if all(n.alive for n in st.nodes.values()):
+                        b.enable()
+                    return
+                b.set_twist(0.4, 0.0, 0.3)
+                last = b.status().last_wheel_command_rad_s
+                if not sent_at and last and max(abs(w) for w in last) > 3.0:
+                    sent_at.append(time.monotonic())
+                    os.kill(os.getpid(), signal.SIGTERM)
+
             t0 = time.monotonic()
-            report = bridge.run(10.0, on_tick=ticks.append, tick_s=0.1)
+            report = bridge.run(15.0, on_tick=on_tick, tick_s=0.05)
             elapsed = time.monotonic() - t0
-        finally:
-            timer.cancel()
-            timer.join()
-    assert elapsed < 5.0 and ticks and not bridge.running
-    assert isinstance(report, ShutdownReport) and report.zero_wheel_command_sent   # base inactive: trivially
+            msgs = drain(observer)
+    finally:
+        close_bus(observer)
+    assert sent_at, "the base never drove: nothing to stop"
+    assert elapsed < 12.0 and ticks and not bridge.running
     assert signal.getsignal(signal.SIGTERM) is old
+    # The report against the bus.
+    wheel = [(m.timestamp, decode(m)) for m in msgs if m.arbitration_id == WHEEL_ID]
+    speeds = [max(abs(v) for v in (w.speed_fl_rad_s, w.speed_fr_rad_s, w.speed_rr_rad_s, w.speed_rl_rad_s))
+              for _, w in wheel]
+    modes = [(m.timestamp, decode(m)) for m in msgs if m.arbitration_id == MODE_ID]
+    disables = [t for t, m in modes if isinstance(m, ModeRequest) and m.requested_mode == RequestedMode.DISABLE]
+    assert isinstance(report, ShutdownReport) and report.base_was_active
+    assert max(speeds) > 3.0 and speeds[-1] == 0.0, speeds[-5:]       # a zero WheelCommand is the last one
+    assert report.zero_wheel_command_sent == (speeds[-1] == 0.0) and report.zero_at_s is not None
+    assert report.disable_sent and disables and disables[0] >= wheel[-1][0]
 
 
 # -- bus errors ---------------------------------------------------------------------------------------

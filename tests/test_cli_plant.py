@@ -78,15 +78,46 @@ def test_plant_status_line_shows_states_rates_and_faults(capsys):
     assert "fault start: silence:arm" in err and "fault end: silence:arm" in err
 
 
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML literal for {v!r} here")
+
+
 def _two_bus_behaviour(tmp_path: Path) -> Path:
+    """The shipped behaviour.toml with its bus tables replaced by two buses: can0 for the host
+    and every board but the arm, can1 for the host and the arm (same settings as the shipped
+    bus). Built from the parsed file, not a text pattern, so a reformatted file still gives the
+    two-bus spec; a file without one bus to split fails here (it is the test's premise)."""
+    import re
+    import tomllib
+
     text = resource_path("behaviour.toml").read_text(encoding="utf-8")
-    two = text.replace('[buses.can0]\nbitrate = 1_000_000\nnodes = ["host", "wheel", "arm", "sensor"]',
-                       '[buses.can0]\nbitrate = 1_000_000\nnodes = ["host", "wheel", "sensor"]\n\n'
-                       '[buses.can1]\nbitrate = 1_000_000\nnodes = ["host", "arm"]')
-    if two == text:
-        pytest.skip("the shipped behaviour.toml's [buses] table changed shape; cannot derive a two-bus spec")
+    buses = tomllib.loads(text).get("buses", {})
+    assert len(buses) == 1, f"the shipped behaviour.toml has buses {sorted(buses)}; this test splits one bus in two"
+    (name, bus), = buses.items()
+    assert "arm" in bus["nodes"] and "host" in bus["nodes"], bus
+    settings = {k: v for k, v in bus.items() if k != "nodes"}
+    tables = []
+    for bus_name, nodes in (("can0", [n for n in bus["nodes"] if n != "arm"]), ("can1", ["host", "arm"])):
+        lines = [f"[buses.{bus_name}]"] + [f"{k} = {_toml_value(v)}" for k, v in settings.items()]
+        tables.append("\n".join(lines + [f"nodes = {_toml_value(nodes)}"]) + "\n")
+    # Cut every [buses.*] table (header to the next table header) and put the two in its place.
+    spans = [(m.start(), m.end()) for m in re.finditer(r"(?ms)^\[buses\.[^\]]+\]\s*$.*?(?=^\[|\Z)", text)]
+    assert len(spans) == 1, spans
+    (a, b), = spans
+    two = text[:a] + "\n".join(tables) + "\n" + text[b:]
+    got = tomllib.loads(two)["buses"]
+    assert {k: v["nodes"] for k, v in got.items()} == {"can0": [n for n in bus["nodes"] if n != "arm"],
+                                                        "can1": ["host", "arm"]}
     p = tmp_path / "behaviour.toml"
-    p.write_text(two)
+    p.write_text(two, encoding="utf-8")
     return p
 
 
@@ -95,9 +126,7 @@ def test_two_bus_spec_maps_channels_in_order(tmp_path, capsys):
     rc = main(["plant", "--behaviour", str(beh), "--interface", "virtual", "--channel", "ammr-a,ammr-b",
                "--duration", "0.1", "--status", "off"])
     out, err = capsys.readouterr()
-    if rc != 0 and "spec" in err and "can1" not in err:
-        pytest.skip(f"this spec loader does not accept the derived two-bus spec: {err.strip()}")
-    assert rc == 0, err
+    assert rc == 0, f"the two-bus spec must load and run: {err.strip()}"
     assert "bus can0 on virtual:ammr-a" in out and "bus can1 on virtual:ammr-b" in out
     rc = main(["plant", "--behaviour", str(beh), "--interface", "virtual", "--channel", "ammr-a", "--duration", "0.1"])
     assert rc == 1

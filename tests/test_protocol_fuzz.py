@@ -65,14 +65,31 @@ def test_fuzz_raises_only_protocol_errors(spec) -> None:
     assert codec.decode(*tx.encode(m)) == m
 
 
+def _outcome(codec, fid, data, t_s):
+    try:
+        return ("ok", codec.decode(fid, data, t_s))
+    except ProtocolError as exc:
+        return (type(exc).__name__, str(exc), exc.frame_id, exc.field)
+
+
 def test_fuzz_with_bytearray_and_memoryview(spec) -> None:
-    codec = Codec(spec)
-    for i, (fid, data, t_s) in enumerate(fuzz_frames(spec, 5_000, seed=7)):
-        buf = bytearray(data) if i % 2 else memoryview(data)
-        try:
-            codec.decode(fid, buf, t_s)
-        except ProtocolError:
-            pass
+    """Every bytes-like buffer decodes exactly as ``bytes`` does: the same message, or the same
+    rejection (class, text, frame and field), frame after frame, with the same E2E state
+    behind it (two codecs fed the same sequence). A decoder that refused or misread a
+    bytearray or a memoryview (of bytes, of a bytearray, a slice of a larger buffer) fails here."""
+    ref, codec = Codec(spec), Codec(spec)
+    kinds: Counter[str] = Counter()
+    views = (bytearray, memoryview, lambda d: memoryview(bytearray(d)), lambda d: memoryview(b"\xa5" + d)[1:])
+    for i, (fid, data, t_s) in enumerate(fuzz_frames(spec, 20_000, seed=7)):
+        buf = views[i % len(views)](data)
+        want = _outcome(ref, fid, data, t_s)
+        got = _outcome(codec, fid, buf, t_s)
+        assert got == want, (i, hex(fid) if isinstance(fid, int) else fid, type(buf).__name__, data.hex())
+        kinds[want[0]] += 1
+    # Both paths were exercised: most frames decode, and every kind of rejection occurred.
+    assert kinds["ok"] > 2_000, kinds
+    for kind in ("UnknownFrameError", "DlcError", "CrcError", "SequenceError"):
+        assert kinds[kind] > 20, kinds
 
 
 def test_rejections_are_counted_by_the_checkers(spec) -> None:
