@@ -378,28 +378,31 @@ class _MeanTwist:
     by its duration). A stream at 10 Hz reports the motion of its 100 ms, not one encoder
     sample of it."""
 
-    __slots__ = ("dt", "vx", "vy", "wz", "dx", "dy")
+    __slots__ = ("dt", "vx", "vy", "wz", "span", "dx", "dy")
 
     def __init__(self) -> None:
         self._clear()
 
     def _clear(self) -> None:
-        self.dt = self.vx = self.vy = self.wz = self.dx = self.dy = 0.0
+        self.dt = self.vx = self.vy = self.wz = self.span = self.dx = self.dy = 0.0
 
-    def add(self, dt: float, vx: float, vy: float, wz: float, dx: float, dy: float) -> None:
+    def add(self, dt: float, vx: float, vy: float, wz: float, span: float, dx: float, dy: float) -> None:
+        """One step: its duration and body twist; the time since the previous sample seen and the
+        odom displacement over it."""
         self.dt += dt
         self.vx += vx * dt
         self.vy += vy * dt
         self.wz += wz * dt
+        self.span += span
         self.dx += dx
         self.dy += dy
 
     def take(self) -> tuple[float, float, float, float, float] | None:
         """(vx, vy, wz) body, (vx, vy) odom, means since the last take; None if no step since."""
-        dt = self.dt
-        if not dt > 0.0:
+        dt, span = self.dt, self.span
+        if not (dt > 0.0 and span > 0.0):
             return None
-        out = (self.vx / dt, self.vy / dt, self.wz / dt, self.dx / dt, self.dy / dt)
+        out = (self.vx / dt, self.vy / dt, self.wz / dt, self.dx / span, self.dy / span)
         self._clear()
         return out
 
@@ -465,7 +468,7 @@ class GroundLink:
         core.subscribe("event", self._on_event)
         # Telemetry velocity is the mean over each message's period (see _MeanTwist).
         self._means = {"odometry": _MeanTwist(), "local_position": _MeanTwist()}
-        self._odom_last_xy: tuple[float, float] | None = None
+        self._odom_last: tuple[float, float, float] | None = None   # (time_s, x, y) of the last sample seen
         core.subscribe("odometry", self._on_odometry)
 
     # -----------------------------------------------------------------------------------------
@@ -659,7 +662,7 @@ class GroundLink:
                 if p1 == 1.0:
                     if not self.gcs_link_up(t):
                         result, why = M.MAV_RESULT_DENIED, "arm refused: no GCS heartbeat (link not monitored)"
-                    elif core.estop_latched:
+                    elif core.state().flags & SafetyFlag.ESTOP:
                         # Said in the ground station's terms: the MAVLink command that releases it.
                         result, why = M.MAV_RESULT_DENIED, ("arm refused: the e-stop is latched; release it with "
                                                             "MAV_CMD_DO_FLIGHTTERMINATION param1 0, then arm")
@@ -770,12 +773,14 @@ class GroundLink:
             self._faults[name] = now
 
     def _on_odometry(self, od: Any) -> None:
-        xy = (od.pose.x_m, od.pose.y_m)
-        last, self._odom_last_xy = self._odom_last_xy, xy
-        if od.dt_s > 0.0 and last is not None:
+        # Robust to a sample not delivered (a lagging fan-out drops): the body twist is weighted
+        # by each step's own duration, the odom displacement by the time between the samples seen.
+        cur = (od.time_s, od.pose.x_m, od.pose.y_m)
+        last, self._odom_last = self._odom_last, cur
+        if od.dt_s > 0.0 and last is not None and cur[0] > last[0]:
             tw = od.twist
             for m in self._means.values():
-                m.add(od.dt_s, tw.vx_m_s, tw.vy_m_s, tw.wz_rad_s, xy[0] - last[0], xy[1] - last[1])
+                m.add(od.dt_s, tw.vx_m_s, tw.vy_m_s, tw.wz_rad_s, cur[0] - last[0], cur[1] - last[1], cur[2] - last[2])
 
     def _on_event(self, ev: BridgeEvent) -> None:
         sev, fmt = EVENT_TEXT.get(ev.kind, (M.MAV_SEVERITY_INFO, "{k}: {d}"))
