@@ -315,8 +315,10 @@ def test_odometry_velocity_does_not_ripple_with_arrival_jitter(pattern, twist):
         assert abs(s.twist.vx_m_s - twist[0]) <= tol_v, (s.time_s, s.twist)
         assert abs(s.twist.vy_m_s - twist[1]) <= tol_v, (s.time_s, s.twist)
         assert abs(s.twist.wz_rad_s - twist[2]) <= tol_w, (s.time_s, s.twist)
-    # The stamps are the board's sample times (never after the arrival, never going back).
-    assert all(b.time_s >= a.time_s for a, b in zip(states, states[1:]))
+    # The stamps are the board's sample times: one per sample, in order (two frames handed over
+    # with one stamp still get two: /odom and /tf must not repeat a stamp), never (but for a
+    # nanosecond per such frame) after the arrival.
+    assert all(b.time_s > a.time_s for a, b in zip(states, states[1:]))
     assert core.state().odometry.time_s <= frames[-1].timestamp_s + 1e-9     # (to the ns)
 
 

@@ -272,6 +272,17 @@ def test_sample_clock_counts_every_period_while_the_latency_varies_by_less_than_
     assert min(err) >= -(0.0005 + abs(drift) * 0.01 / 0.05 + 1e-9)
 
 
+def test_sample_clock_times_increase_strictly_when_frames_share_a_stamp():
+    """A receiving loop that stalls stamps the frames it then reads alike; a sample time is
+    still one per sample and in order (a repeated /odom stamp breaks tf and log replay)."""
+    clock = SampleClock(0.01)
+    rx = [0.0, 0.01, 0.02, 0.037, 0.037, 0.037, 0.05, 0.0505, 0.0505, 0.07]
+    got = [clock.update(t) for t in rx]
+    times = [round(g[0] * 1e9) for g in got]
+    assert all(b > a for a, b in zip(times, times[1:])), times
+    assert all(g[0] <= t + 3e-9 for g, t in zip(got, rx))       # never more than 1 ns a frame late
+
+
 def test_sample_clock_bad_input_and_reset():
     clock = SampleClock(0.01)
     assert clock.update(1.0) == (1.0, 0)

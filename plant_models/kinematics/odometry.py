@@ -277,7 +277,8 @@ class SampleClock:
     The estimate is the earliest arrival the period allows: a frame may arrive late, never
     before it was sampled, so an arrival earlier than predicted moves the estimate back to it,
     and one later than predicted moves it forward by ``follow`` of the excess (a sender clock
-    slower than nominal is followed; latency jitter barely moves it). ``periods`` rounds the time
+    slower than nominal is followed; latency jitter barely moves it). The sample times increase
+    strictly (a frame stamped like the previous one gets the previous time + 1 ns). ``periods`` rounds the time
     since the estimate to whole periods: exact while the latency varies by less than half a
     period. Times are kept in integer nanoseconds, so receive times read back from a log with
     nanosecond stamps (MCAP) give the same sample times again (``ammr log replay`` compares
@@ -339,7 +340,12 @@ class SampleClock:
             est = rx_ns                 # earlier than the phase allows: the phase was late
         else:
             est = predicted + round(self.follow * (rx_ns - predicted))
-        self._t = est                   # <= rx, and >= the previous estimate: never backwards
+        if est <= t:
+            # Two frames handed over with one stamp, the first taken for on time: its estimate
+            # was late. This one is still a later sample, and gets a later time (by 1 ns: the
+            # stamps stay unique and in order, as /odom and /tf need).
+            est = t + 1
+        self._t = est
         return est / 1e9, n
 
 
