@@ -22,7 +22,10 @@ bridge re-enables it (``[reactions.heartbeat_lost] resume = on_enable``); an e-s
 is latched until :meth:`clear_estop`.
 
 Bad input from the bus never stops the loop: unknown, malformed, stale or corrupt frames are
-counted (``state().rx``) and skipped. Bad input through the API raises one clear
+counted (``state().rx``) and skipped. Valid feedback that no command can follow is not an error
+either: a measured joint angle outside the command's range (JointState carries +-2147 rad, a
+JointCommand the joint limits) holds the arm (no arm commands, ``SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE``
+and an ``arm_held`` event) while everything else goes on. Bad input through the API raises one clear
 :class:`~ammr.errors.InputError` naming the field and value.
 """
 
@@ -48,7 +51,7 @@ from ammr.errors import (
 from ammr.firmware_spec.spec import Spec
 from ammr.plant_models.kinematics.arm import ArmKinematics
 from ammr.plant_models.kinematics.mecanum import MecanumKinematics
-from ammr.plant_models.kinematics.odometry import WheelOdometry
+from ammr.plant_models.kinematics.odometry import SampleClock, WheelOdometry
 from ammr.plant_models.kinematics.planar import IntegrationMethod, Twist2D, twist_world_to_body
 from ammr.plant_models.kinematics.selection import IKStream, SelectionResult
 from ammr.protocol.codec import Codec
@@ -91,6 +94,7 @@ __all__ = ["BridgeCore", "BridgeOptions", "TOPICS"]
 
 TOPICS = ("odometry", "joints", "imu", "dose", "node", "event")
 _STREAM_JITTER = 1.5   # tolerance of the pose stream's step check for a caller's timing jitter
+_MAX_PERIODS_FROM_COUNTS = 8   # longer silences: the encoder sample count is the time's (see _encoder_periods)
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,7 +168,7 @@ class BridgeCore:
         self._subs: dict[str, list[Callable[[Any], None]]] = {t: [] for t in TOPICS}
         self.events: list[BridgeEvent] = []
         self._rx = {"frames": 0, "unknown_id": 0, "bad_dlc": 0, "decode_errors": 0, "e2e_crc_errors": 0,
-                    "e2e_seq_errors": 0, "not_for_host": 0, "odometry_skipped": 0}
+                    "e2e_seq_errors": 0, "not_for_host": 0}
         self.tx_frames = 0
         self._host_rx = frozenset(f.frame_id for f in spec.frames.values() if "host" in f.receivers)
         # Commands and safety state.
@@ -194,11 +198,21 @@ class BridgeCore:
         self._imu: ImuSample | None = None
         self._dose: DoseSample | None = None
         self._bus_voltage: float | None = None
-        self._enc_last_t = -math.inf
-        self._enc_min_dt_s = 0.25 * spec.frame("WheelEncoders").period_s
+        # The wheel board samples its encoders on its own timer: the velocity is the increments
+        # over that period (SampleClock), not over the jittered time between two receptions.
+        self._enc_clock = SampleClock(enc.period_s)
+        self._enc_period_s = enc.period_s
         self._fault_names = {g: {b: n for n, b in bits.items()} for g, bits in spec.faults.items()}
         # The velocity feed-forward is saturated to its signal's range (the DBC's, not a number here).
         self._vff_max = spec.frame("JointCommand_1").signal("velocity_ff_rad_s").maximum
+        # The angles a JointCommand can hold: the joint limits (robot.toml) inside the command
+        # signal's range (the DBC). JointState reports a wider range (+-2147 rad on the wire).
+        jl = spec.joint_limits
+        self._q_cmd_range: tuple[tuple[float, float], ...] = tuple(
+            (max(jl.position_min_rad[j], spec.frame(f"JointCommand_{j + 1}").signal("position_rad").minimum),
+             min(jl.position_max_rad[j], spec.frame(f"JointCommand_{j + 1}").signal("position_rad").maximum))
+            for j in range(robot.arm.n_joints))
+        self._arm_hold_why = ""                           # why the arm is held (feedback out of range)
 
     # =========================================================================================
     # API: commands
@@ -254,6 +268,10 @@ class BridgeCore:
             if q0 is None:
                 raise InputError("no joint state from the arm yet: cannot start a pose stream", field="arm_stream",
                                  value=None)
+            bad = self._out_of_command_range(q0)
+            if bad is not None:
+                raise InputError(f"cannot start a pose stream from the measured joints: {bad}", field="arm_stream",
+                                 value=tuple(q0))
             # A timed stream: the prediction is a velocity times the actual step (paper eq. 10,
             # corrected), so an irregular pose stream is predicted right too.
             self._ik = IKStream(self.arm_kin, q0, k1=self.options.ik_k1,
@@ -386,7 +404,7 @@ class BridgeCore:
             imu=self._imu, dose=self._dose, nodes=nodes,
             base=BaseStatus(self._twist_req, self._twist_cmd, self._wheel_cmd),
             arm=ArmStreamStatus(self._arm_mode, tuple(self._q_cmd) if self._q_cmd is not None else None,
-                                self._arm_reason),
+                                self._arm_reason or self._arm_hold_why),
             rx=RxCounters(**self._rx), tx_frames=self.tx_frames, bus_voltage_v=self._bus_voltage)
 
     @property
@@ -488,6 +506,7 @@ class BridgeCore:
             self._event(t, "node_rebooted", n.name)
             if n.name == "wheel":
                 self.odometry.reset(self.odometry.pose)  # its counters restarted: keep the pose, new reference
+                self._enc_clock.reset()                  # and its sample timer
         if (self.options.auto_reenable and self.enabled and not self.estop_latched
                 and msg.node_state == NodeState.PRE_OPERATIONAL and t - n.last_reenable_s >= self._hb_timeout_s):
             # [reactions.heartbeat_lost] resume = on_enable: a board that came back (or dropped to
@@ -497,19 +516,38 @@ class BridgeCore:
             self._event(t, "reenable", n.name)
 
     def _on_encoders(self, msg: WheelEncoders, t: float) -> None:
-        if t - self._enc_last_t < self._enc_min_dt_s:
-            # Two samples stamped (almost) together: a real-time loop that saw them late. The
-            # position integration loses nothing by skipping one (the next delta covers it);
-            # integrating it would report an absurd twist over a ~0 s step.
-            self._rx["odometry_skipped"] += 1
-            return
+        # Each frame is the board's next sample (or a later one after a loss): stamped with its
+        # sample time and integrated over whole sample periods, so a frame received late, or
+        # two handed over together, still gives the velocity the counts say.
+        counts = (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl)
         try:
-            st = self.odometry.update(t, (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl))
+            n = self._enc_clock.periods(t)
+            if 2 <= n <= _MAX_PERIODS_FROM_COUNTS:
+                n = self._encoder_periods(counts, n)
+            t_sample, periods = self._enc_clock.update(t, periods=n or None)
+            st = self.odometry.update(t_sample, counts, dt_s=periods * self._enc_period_s if periods else None)
         except InputError:
             self._rx["decode_errors"] += 1
             return
-        self._enc_last_t = t
         self._emit("odometry", st)
+
+    def _encoder_periods(self, counts: tuple[int, int, int, int], n_time: int) -> int:
+        """How many sample periods a frame that arrived ``n_time`` (>= 2) periods after the previous
+        one covers. By time alone the next sample delivered late (a loop that woke late: the
+        next frame then comes right behind it) and a later one after a lost frame look the same;
+        the increments do not: the count k in 1..n_time whose per-period increments are nearest
+        the previous step's. A tie (standing still) keeps what the time says."""
+        prev = self.odometry.state
+        d = self.odometry.increments(counts)
+        if prev is None or d is None or prev.dt_s <= 0.0:
+            return n_time
+        k_prev = prev.dt_s / self._enc_period_s
+        rate = [x / k_prev for x in prev.delta_counts]
+
+        def misfit(k: int) -> float:
+            return max(abs(di / k - ri) for di, ri in zip(d, rate))
+
+        return min(range(n_time, 0, -1), key=misfit)   # min keeps the first of equals: the largest k
 
     def _on_joint_state(self, msg: JointState, t: float) -> None:
         j = msg.joint - 1
@@ -614,6 +652,25 @@ class BridgeCore:
             q0 = self._measured_q()
             if q0 is None:
                 return []  # nothing known yet: nothing to hold
+            bad = self._out_of_command_range(q0)
+            if bad is not None:
+                # The command stream starts where the arm is, and this angle has no JointCommand
+                # (7.0 rad is valid JointState but beyond the joint limits and the +-6.3 rad of
+                # the command). Not wrapped: the board's positions are multi-turn (limits +-2 pi,
+                # robot.toml), so 7.0 - 2 pi is a different place, a full turn away; not clamped:
+                # that commands a move to the limit nobody asked for. So no arm command at all:
+                # the board's own watchdog holds the joints ([reactions.arm_watchdog]
+                # hold_position), the flag and an event say why, and the stream starts once the
+                # measured joints are back in range. Wheels, heartbeat and events go on.
+                self._arm_hold_why = bad
+                if not self._flags & SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE:   # one event per hold, not per tick
+                    self._flags |= SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE
+                    self._event(t, "arm_held", f"{bad}: no arm command, the board holds the joints")
+                return []
+            if self._flags & SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE:
+                self._flags &= ~SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE
+                self._arm_hold_why = ""
+                self._event(t, "arm_hold_released", "measured joints within the command range again")
             self._q_cmd = list(q0)
             self._v_cmd = [0.0] * len(q0)
         target = self._q_target if self._q_target is not None else tuple(self._q_cmd)
@@ -679,6 +736,13 @@ class BridgeCore:
         self._q_target = tuple(self._q_cmd) if self._q_cmd is not None else self._q_target
         self._flags |= SafetyFlag.ARM_STREAM_STOPPED
         self._event(t, "arm_stream_stopped", why)
+
+    def _out_of_command_range(self, q: Sequence[float]) -> str | None:
+        """None if a JointCommand can hold every angle of ``q``, else the first one that it cannot."""
+        for j, (x, (lo, hi)) in enumerate(zip(q, self._q_cmd_range)):
+            if not lo <= x <= hi:
+                return f"measured q{j + 1} = {x:.6f} rad is outside the command range [{lo:.6f}, {hi:.6f}] rad"
+        return None
 
     def _measured_q(self) -> tuple[float, ...] | None:
         if self._joints is None or any(math.isnan(x) for x in self._joints.position_rad):

@@ -32,7 +32,8 @@ right, z down. Between FLU and FRD only y and z flip, ``F = diag(1, -1, -1)``; a
   ``odom`` twist (the core rotates it into the body with the odometry yaw).
 
 Telemetry (rates from ``[ground_link]``; 0 switches a stream off): HEARTBEAT, SYS_STATUS,
-ODOMETRY, LOCAL_POSITION_NED + ATTITUDE, NAMED_VALUE_FLOAT ``DOSE_USVH``, STATUSTEXT for every
+ODOMETRY, LOCAL_POSITION_NED + ATTITUDE (velocities: the mean over the message's period, not
+the last encoder sample), NAMED_VALUE_FLOAT ``DOSE_USVH``, STATUSTEXT for every
 bridge event, every fault bit that appears or clears, and refused commands (rate-limited per
 reason). docs/ground_station.md has the tables; :data:`SENSOR_BITS` the SYS_STATUS mapping.
 
@@ -77,6 +78,7 @@ import hashlib
 import hmac
 import math
 import struct
+import unicodedata
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -94,6 +96,7 @@ __all__ = [
     "EVENT_TEXT",
     "SENSOR_BITS",
     "SIGNING_EPOCH_UNIX_S",
+    "STATUSTEXT_MAX_BYTES",
     "VELOCITY_SETPOINT_FRAMES",
     "GroundLink",
     "GroundLinkConfig",
@@ -103,6 +106,7 @@ __all__ = [
     "manual_control_to_twist",
     "passphrase_to_key",
     "signing_key_from_bytes",
+    "statustext_chunks",
     "yaw_to_quaternion_wxyz",
 ]
 
@@ -163,6 +167,8 @@ EVENT_TEXT: dict[str, tuple[int, str]] = {
     "reenable": (M.MAV_SEVERITY_NOTICE, "re-enabling board {d}"),
     "twist_timeout": (M.MAV_SEVERITY_WARNING, "twist timeout, stopping: {d}"),
     "arm_stream_stopped": (M.MAV_SEVERITY_ERROR, "arm stream stopped: {d}"),
+    "arm_held": (M.MAV_SEVERITY_ERROR, "arm held: {d}"),
+    "arm_hold_released": (M.MAV_SEVERITY_NOTICE, "arm hold released: {d}"),
     "fault_clear": (M.MAV_SEVERITY_INFO, "fault clear sent ({d})"),
     "gcs_lost": (M.MAV_SEVERITY_CRITICAL, "GCS lost, stopping: {d}"),
     "gcs_lost_cleared": (M.MAV_SEVERITY_NOTICE, "GCS link restored"),
@@ -170,6 +176,8 @@ EVENT_TEXT: dict[str, tuple[int, str]] = {
 
 _STATUSTEXT_LEN = 50
 _STATUSTEXT_MAX_CHUNKS = 4
+#: The longest text sent (4 chunks, the last one shorter than 50 bytes: it holds the NUL).
+STATUSTEXT_MAX_BYTES = _STATUSTEXT_LEN * _STATUSTEXT_MAX_CHUNKS - 1
 
 
 # =============================================================================================
@@ -206,28 +214,71 @@ def manual_control_to_twist(x: int, y: int, r: int, vx_max_m_s: float, vy_max_m_
 
 
 def passphrase_to_key(passphrase: str) -> bytes:
-    """The 32-byte signing key of a passphrase: SHA-256 of its UTF-8 bytes (MAVProxy's
-    ``signing setup PASSPHRASE``, and Mission Planner's and QGroundControl's key fields)."""
-    if not passphrase:
+    """The 32-byte signing key of a passphrase: SHA-256 of its bytes, as every ground station
+    derives it from the same passphrase -- if it is one word of printable ASCII without quotes
+    or ``;``.
+
+    - MAVProxy (1.8.75, ``MAVProxy/mavproxy.py`` and ``modules/mavproxy_signing.py``):
+      ``signing key PASSPHRASE`` / ``signing setup PASSPHRASE`` at the prompt: the input is cut
+      at ``;`` (one command each), split on whitespace (``shlex_quotes``: a word that starts
+      with ``"`` runs to the next ``"``), quotes around a word are stripped, and the first word
+      after the subcommand is hashed as ASCII (anything else raises in MAVProxy).
+      ``~/.mavproxy/signing.keys`` lines are ``device passphrase``: two words.
+    - QGroundControl 4.4 / 5.0 (``src/MAVLink/MAVLinkSigning.cc``): the "MAVLink 2 signing key"
+      setting's text, whole, UTF-8, SHA-256.
+    - pymavlink: whatever the script hashes (``hashlib.sha256(b"...").digest()``).
+
+    So a passphrase is refused (InputError naming the character and where) if it has
+    whitespace or characters outside printable ASCII (MAVProxy would hash something else, or
+    nothing), or a quote or ``;`` (which MAVProxy's prompt treats specially), rather than
+    accepted as a key no MAVProxy could derive. Newer QGroundControl (the signing keystore,
+    ``src/MAVLink/Signing/MAVLinkSigningKeys.cc``) stretches a passphrase with PBKDF2 instead:
+    give it the key itself (``key.hex()``, its "raw key" field).
+    """
+    if not isinstance(passphrase, str) or not passphrase:
         raise InputError("empty signing passphrase", field="signing_key", value=passphrase)
-    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+    for i, ch in enumerate(passphrase):
+        if ch.isspace():
+            what = "whitespace (MAVProxy hashes the first word only)"
+        elif not (ch.isascii() and ch.isprintable()):
+            what = "not printable ASCII (MAVProxy hashes ASCII only)"
+        elif ch in "\"';":
+            what = "a quote or ';' (MAVProxy's prompt strips quotes and splits commands at ';')"
+        else:
+            continue
+        raise InputError(f"signing passphrase: character {i + 1} ({ch!r}) is {what}; use one word of "
+                         "printable ASCII without quotes or ';' (every ground station then derives the same key), "
+                         "or a raw key", field="signing_key", value=f"character {i + 1}")
+    return hashlib.sha256(passphrase.encode("ascii")).digest()
+
+
+_HEX = frozenset("0123456789abcdefABCDEF")
 
 
 def signing_key_from_bytes(data: bytes, *, source: str = "<key>") -> bytes:
     """The key-file format: exactly 32 bytes -> the key itself (``head -c 32 /dev/urandom``);
-    anything else -> UTF-8 text, surrounding whitespace (the final newline) stripped, hashed
-    with :func:`passphrase_to_key`. A passphrase file must therefore not be exactly 32 bytes
-    long: end it with a newline, as editors do."""
+    64 hex digits (surrounding whitespace stripped) -> the key in hex (what QGroundControl's raw
+    key field and ``key.hex()`` show); anything else -> a passphrase line, surrounding
+    whitespace (the final newline) stripped, hashed with :func:`passphrase_to_key` (one word of
+    printable ASCII). A passphrase file must therefore not be exactly 32 bytes long (end it
+    with a newline, as editors do) nor 64 hex digits. Bad content raises ConfigError naming
+    ``source``."""
     if len(data) == 32:
         return bytes(data)
     try:
         text = data.decode("utf-8").strip()
     except UnicodeDecodeError:
-        raise ConfigError(f"{source}: a signing key file holds 32 raw bytes or a UTF-8 passphrase; this has "
-                          f"{len(data)} bytes that are not UTF-8", field="signing_key", value=source) from None
+        raise ConfigError(f"{source}: a signing key file holds 32 raw bytes, 64 hex digits or a passphrase "
+                          f"line; this has {len(data)} bytes that are not UTF-8", field="signing_key",
+                          value=source) from None
     if not text:
         raise ConfigError(f"{source}: the signing key file is empty", field="signing_key", value=source)
-    return passphrase_to_key(text)
+    if len(text) == 64 and set(text) <= _HEX:
+        return bytes.fromhex(text)
+    try:
+        return passphrase_to_key(text)
+    except InputError as exc:
+        raise ConfigError(f"{source}: {exc}", field="signing_key", value=source) from None
 
 
 # =============================================================================================
@@ -321,6 +372,41 @@ class LinkCounters:
     statustext_dropped: int = 0
 
 
+class _MeanTwist:
+    """One telemetry period's odometry steps: the mean body twist (each step's twist weighted by
+    its duration) and the mean velocity in ``odom`` (the displacement over the period divided
+    by its duration). A stream at 10 Hz reports the motion of its 100 ms, not one encoder
+    sample of it."""
+
+    __slots__ = ("dt", "vx", "vy", "wz", "span", "dx", "dy")
+
+    def __init__(self) -> None:
+        self._clear()
+
+    def _clear(self) -> None:
+        self.dt = self.vx = self.vy = self.wz = self.span = self.dx = self.dy = 0.0
+
+    def add(self, dt: float, vx: float, vy: float, wz: float, span: float, dx: float, dy: float) -> None:
+        """One step: its duration and body twist; the time since the previous sample seen and the
+        odom displacement over it."""
+        self.dt += dt
+        self.vx += vx * dt
+        self.vy += vy * dt
+        self.wz += wz * dt
+        self.span += span
+        self.dx += dx
+        self.dy += dy
+
+    def take(self) -> tuple[float, float, float, float, float] | None:
+        """(vx, vy, wz) body, (vx, vy) odom, means since the last take; None if no step since."""
+        dt, span = self.dt, self.span
+        if not (dt > 0.0 and span > 0.0):
+            return None
+        out = (self.vx / dt, self.vy / dt, self.wz / dt, self.dx / span, self.dy / span)
+        self._clear()
+        return out
+
+
 class _Stream:
     __slots__ = ("due", "period")
 
@@ -380,6 +466,10 @@ class GroundLink:
         self._imu_timeout_s = self.spec.frame("ImuGyro").timeout_s
         self._dose_timeout_s = self.spec.frame("DoseRate").timeout_s
         core.subscribe("event", self._on_event)
+        # Telemetry velocity is the mean over each message's period (see _MeanTwist).
+        self._means = {"odometry": _MeanTwist(), "local_position": _MeanTwist()}
+        self._odom_last: tuple[float, float, float] | None = None   # (time_s, x, y) of the last sample seen
+        core.subscribe("odometry", self._on_odometry)
 
     # -----------------------------------------------------------------------------------------
     # Sans-IO interface
@@ -572,6 +662,10 @@ class GroundLink:
                 if p1 == 1.0:
                     if not self.gcs_link_up(t):
                         result, why = M.MAV_RESULT_DENIED, "arm refused: no GCS heartbeat (link not monitored)"
+                    elif core.state().flags & SafetyFlag.ESTOP:
+                        # Said in the ground station's terms: the MAVLink command that releases it.
+                        result, why = M.MAV_RESULT_DENIED, ("arm refused: the e-stop is latched; release it with "
+                                                            "MAV_CMD_DO_FLIGHTTERMINATION param1 0, then arm")
                     else:
                         core.enable(t_s=t)
                         result = M.MAV_RESULT_ACCEPTED
@@ -589,8 +683,9 @@ class GroundLink:
                     result = M.MAV_RESULT_ACCEPTED
                 else:
                     result, why = M.MAV_RESULT_DENIED, f"flight termination param1 = {p1}: must be 1 (e-stop) or 0"
-        except AmmrError as exc:      # the core refused (enable while the e-stop is latched, ...)
-            result, why = M.MAV_RESULT_DENIED, f"command {cmd} refused: {exc}"
+        except AmmrError as exc:      # the core refused
+            name = M.enums["MAV_CMD"][cmd].name if cmd in M.enums["MAV_CMD"] else str(cmd)
+            result, why = M.MAV_RESULT_DENIED, f"{name} refused: {exc}"
         key = "commands_accepted" if result == M.MAV_RESULT_ACCEPTED else \
             "commands_unsupported" if result == M.MAV_RESULT_UNSUPPORTED else "commands_denied"
         self._c[key] += 1
@@ -677,6 +772,16 @@ class GroundLink:
                 self._text(M.MAV_SEVERITY_INFO, f"{name} fault cleared: {f}")
             self._faults[name] = now
 
+    def _on_odometry(self, od: Any) -> None:
+        # Robust to a sample not delivered (a lagging fan-out drops): the body twist is weighted
+        # by each step's own duration, the odom displacement by the time between the samples seen.
+        cur = (od.time_s, od.pose.x_m, od.pose.y_m)
+        last, self._odom_last = self._odom_last, cur
+        if od.dt_s > 0.0 and last is not None and cur[0] > last[0]:
+            tw = od.twist
+            for m in self._means.values():
+                m.add(od.dt_s, tw.vx_m_s, tw.vy_m_s, tw.wz_rad_s, cur[0] - last[0], cur[1] - last[1], cur[2] - last[2])
+
     def _on_event(self, ev: BridgeEvent) -> None:
         sev, fmt = EVENT_TEXT.get(ev.kind, (M.MAV_SEVERITY_INFO, "{k}: {d}"))
         text = fmt.format(d=ev.detail, k=ev.kind)
@@ -692,19 +797,20 @@ class GroundLink:
             self._text(severity, text)
 
     def _text(self, severity: int, text: str) -> None:
+        if not text:
+            return                                    # nothing to say: an empty STATUSTEXT is noise
         if len(self._texts) >= self.config.statustext_queue:
             self._texts.popleft()
             self._c["statustext_dropped"] += 1
         self._texts.append((severity, text))
 
     def _statustext(self, severity: int, text: str) -> list[Any]:
-        """One STATUSTEXT, or MAVLink 2 chunks (id != 0, chunk_seq) for a text beyond 50 bytes."""
-        raw = _utf8_chunks(text, _STATUSTEXT_LEN, _STATUSTEXT_MAX_CHUNKS)
-        if len(raw) == 1 and len(raw[0]) < _STATUSTEXT_LEN:
+        """One STATUSTEXT (id 0) for up to 50 bytes, else MAVLink 2 chunks (one id != 0,
+        chunk_seq 0, 1, ...): see :func:`statustext_chunks`."""
+        raw = statustext_chunks(text)
+        if len(raw) == 1:
             return [self.mav.statustext_encode(severity, raw[0], 0, 0)]
         self._text_id = self._text_id % 65535 + 1
-        if len(raw[-1]) == _STATUSTEXT_LEN:
-            raw.append(b"")   # the receiver ends a message at the first NUL: send one
         return [self.mav.statustext_encode(severity, part, self._text_id, i) for i, part in enumerate(raw)]
 
     # -----------------------------------------------------------------------------------------
@@ -814,11 +920,13 @@ class GroundLink:
         od = st.odometry
         if od is None:
             return []
-        p, v = od.pose, od.twist
+        p = od.pose
+        mean = self._means["odometry"].take()   # over this message's period; none new: the latest step
+        vxb, vyb, wz = mean[:3] if mean is not None else (od.twist.vx_m_s, od.twist.vy_m_s, od.twist.wz_rad_s)
         x, y, z = flu_to_frd(p.x_m, p.y_m, 0.0)
         yaw = _wrap(-p.yaw_rad)
-        vx, vy, vz = flu_to_frd(v.vx_m_s, v.vy_m_s, 0.0)
-        rr, pr, yr = flu_to_frd(0.0, 0.0, v.wz_rad_s)
+        vx, vy, vz = flu_to_frd(vxb, vyb, 0.0)
+        rr, pr, yr = flu_to_frd(0.0, 0.0, wz)
         unknown = [math.nan] + [0.0] * 20    # first element NaN: covariance unknown
         return [self.mav.odometry_encode(
             int(max(0.0, od.time_s - self.t0_s) * 1e6), M.MAV_FRAME_LOCAL_FRD, M.MAV_FRAME_BODY_FRD,
@@ -830,13 +938,17 @@ class GroundLink:
         if od is None:
             return []
         p, v = od.pose, od.twist
-        c, s = math.cos(p.yaw_rad), math.sin(p.yaw_rad)
-        vxo, vyo = c * v.vx_m_s - s * v.vy_m_s, s * v.vx_m_s + c * v.vy_m_s   # velocity in odom
+        mean = self._means["local_position"].take()
+        if mean is not None:
+            wz, vxo, vyo = mean[2], mean[3], mean[4]     # velocity in odom: displacement / time
+        else:
+            c, s = math.cos(p.yaw_rad), math.sin(p.yaw_rad)
+            wz, vxo, vyo = v.wz_rad_s, c * v.vx_m_s - s * v.vy_m_s, s * v.vx_m_s + c * v.vy_m_s
         x, y, z = flu_to_frd(p.x_m, p.y_m, 0.0)
         vn, ve, vd = flu_to_frd(vxo, vyo, 0.0)
         ms = self._boot_ms(od.time_s)
         return [self.mav.local_position_ned_encode(ms, x, y, z, vn, ve, vd),
-                self.mav.attitude_encode(ms, 0.0, 0.0, _wrap(-p.yaw_rad), 0.0, 0.0, -v.wz_rad_s + 0.0)]
+                self.mav.attitude_encode(ms, 0.0, 0.0, _wrap(-p.yaw_rad), 0.0, 0.0, -wz + 0.0)]
 
     def _tx_dose(self, t: float, st: BridgeState) -> list[Any]:
         d = st.dose
@@ -878,20 +990,41 @@ def _wrap(a: float) -> float:
     return math.atan2(math.sin(a), math.cos(a))
 
 
-def _utf8_chunks(text: str, size: int, max_chunks: int) -> list[bytes]:
-    """``text`` as UTF-8 in pieces of at most ``size`` bytes, never splitting a character;
-    beyond ``max_chunks`` pieces the text is cut and ends with "..."."""
-    out: list[bytes] = []
-    cur = bytearray()
+def statustext_chunks(text: str) -> list[bytes]:
+    """The STATUSTEXT ``text`` fields that carry ``text`` (none for an empty text).
+
+    How receivers read them decides the shape. A text of up to 50 bytes is one message (id 0:
+    "the only chunk", shown at once; exactly 50 bytes needs no NUL). A longer one is chunks
+    that all but the last fill the 50 bytes: MAVProxy (``mavproxy_link.py``) and QGC
+    (``StatusTextHandler.cc``) both take a chunk shorter than 50 characters as the last, and
+    neither shows an empty terminating chunk well (pymavlink: an empty message; QGC: " ... ").
+    So the last chunk is 1..49 bytes: a text that would end on a full chunk gets one trailing
+    space. Beyond 4 chunks (:data:`STATUSTEXT_MAX_BYTES`) the text is cut and ends with "...".
+
+    ASCII only: pymavlink decodes the field as ASCII, and QGC counts characters, so a multi-byte
+    character would make a full chunk look short (the message would end there). Accents are
+    dropped ("é" -> "e"), other characters become "?", and so does a NUL (it would end the text).
+    """
+    b = _statustext_ascii(text)
+    if len(b) <= _STATUSTEXT_LEN:
+        return [b] if b else []
+    if len(b) % _STATUSTEXT_LEN == 0:
+        b += b" "
+    if len(b) > STATUSTEXT_MAX_BYTES:
+        b = b[: STATUSTEXT_MAX_BYTES - 3] + b"..."
+    return [b[i:i + _STATUSTEXT_LEN] for i in range(0, len(b), _STATUSTEXT_LEN)]
+
+
+def _statustext_ascii(text: str) -> bytes:
+    if text.isascii() and "\x00" not in text:
+        return text.encode("ascii")
+    out = []
     for ch in text:
-        b = ch.encode("utf-8")
-        if len(cur) + len(b) > size:
-            out.append(bytes(cur))
-            cur = bytearray()
-        cur += b
-    out.append(bytes(cur))
-    if len(out) > max_chunks:
-        out = out[:max_chunks]
-        out[-1] = out[-1][: size - 3].decode("utf-8", "ignore").encode("utf-8") + b"..."
-    return out
+        if ch == "\x00":
+            out.append("?")
+        elif ch.isascii():
+            out.append(ch)
+        else:
+            out.append(unicodedata.normalize("NFKD", ch).encode("ascii", "ignore").decode("ascii") or "?")
+    return "".join(out).encode("ascii")
 
