@@ -117,8 +117,8 @@ KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES) -> dict[str, dict[int, Any]]:
     """Bus name -> frame ID -> :class:`~ammr.plant_models.runners.bcm.CyclicFrame` for ``names``:
     the ring of 16 frames (alive counter 0..15, CRC) is built with the spec's codec, and the
-    kernel may send ``count`` frames unrenewed: half the receivers' timeout in periods, at least
-    2 (see :mod:`ammr.plant_models.runners.bcm`)."""
+    kernel may send ``count`` frames unrenewed: the receivers' timeout in periods less one, at
+    least 2 (see :mod:`ammr.plant_models.runners.bcm`)."""
     from ammr.plant_models.runners.bcm import CyclicFrame
     from ammr.protocol.codec import Codec
 
@@ -137,7 +137,9 @@ def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES
             return [codec.encode(msg, counter=i)[1] for i in range(modulus)]
 
         timeout = f.timeout_s if f.timeout_s > 0 else 5 * f.period_s
-        count = max(2, int(0.5 * timeout / f.period_s + 1e-9))
+        # As many frames as fit in the receivers' timeout less one period (so a hung loop's last
+        # frame still leaves the watchdog its whole timeout before the next would be due).
+        count = max(2, int(timeout / f.period_s + 1e-9) - 1)
         for bus in f.bus:
             out.setdefault(bus, {})[f.frame_id] = CyclicFrame(f.frame_id, f.period_s, count, ring)
     return out

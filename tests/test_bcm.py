@@ -141,7 +141,7 @@ CHILD = textwrap.dedent("""
 @pytest.mark.parametrize("sig", [signal.SIGSTOP, signal.SIGKILL], ids=["SIGSTOP", "SIGKILL"])
 def test_a_stopped_or_killed_sender_does_not_keep_the_robot_moving(sig, tmp_path):
     """The kernel keeps sending while the process renews; SIGSTOP: at most ``count`` frames more
-    (within half the wheel board's 50 ms watchdog), SIGKILL: none (the socket is closed)."""
+    (within the wheel board's 50 ms watchdog), SIGKILL: none (the socket is closed)."""
     listener = open_bus(VCAN)
     script = tmp_path / "sender.py"
     script.write_text(CHILD)
@@ -150,7 +150,7 @@ def test_a_stopped_or_killed_sender_does_not_keep_the_robot_moving(sig, tmp_path
         word, count = proc.stdout.readline().split()
         assert word == "driving"
         count = int(count)
-        assert count * WHEEL.period_s <= 0.5 * WHEEL.timeout_s
+        assert count * WHEEL.period_s <= WHEEL.timeout_s - WHEEL.period_s + 1e-9
         assert len(_listen(listener, 0.5, {WHEEL.frame_id})) >= 20      # it is sending
         while listener.recv(0) is not None:
             pass
@@ -164,7 +164,7 @@ def test_a_stopped_or_killed_sender_does_not_keep_the_robot_moving(sig, tmp_path
             assert after[-1] - t_sig <= limit * WHEEL.period_s + 0.01
         # The wheel board's watchdog fires timeout_s after the last frame: within its deadline.
         t_last = after[-1] if after else t_sig
-        assert t_last + WHEEL.timeout_s - t_sig <= WHEEL.timeout_s * 1.5 + 0.01
+        assert t_last + WHEEL.timeout_s - t_sig <= WHEEL.timeout_s * 2 + 0.01
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGKILL)

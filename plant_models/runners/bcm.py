@@ -15,14 +15,17 @@ extends its ``CyclicSendTask`` with the two things a robot needs:
   stop: ``ival2`` = 0), and the loop renews the count (``TX_SETUP`` with ``SETTIMER`` only: the
   running timer keeps its phase) well before it runs out. A bridge that hangs (a deadlock, a
   ``SIGSTOP``, a GIL held for long) stops renewing: the kernel sends at most ``count`` more frames
-  and falls silent, and the boards' command watchdog does the rest. ``count`` is the larger of 2
-  and half the receivers' timeout in periods (WheelCommand: 2 x 10 ms of a 50 ms watchdog; the
-  host heartbeat: 2 x 100 ms of 350 ms), so the boards stop within 1.5 timeouts of the hang
-  (the heartbeat: 200 ms + 350 ms). Process
+  and falls silent, and the boards' command watchdog does the rest. ``count`` is the receivers'
+  timeout in periods less one, at least 2 (WheelCommand: 4 x 10 ms of a 50 ms watchdog; the
+  host heartbeat: 2 x 100 ms of 350 ms): the cycle ends within the boards' timeout, and they
+  stop within two timeouts of the hang. Why not fewer: the loop must renew within the count, and
+  a loop late by more (a loaded machine) stops the cycle until it catches up -- bench/bcm.py
+  shows that trade in a user-mode kernel whose loop is late by tens of ms. Process
   death closes the BCM socket, which deletes its operations at once.
 
-If the loop was late by more than ``count`` periods the cycle has already ended; the next renewal
-restarts it (``STARTTIMER``: the frame goes out at once and the phase restarts).
+If the loop was late by more than ``count`` periods the cycle has already ended (``TX_READ``
+reports a count of 0); the next renewal restarts it (``STARTTIMER``: the frame goes out at once
+and the phase restarts).
 
 Limits: one BCM operation per CAN ID (python-can's tasks are single-ID). The arm's joint set
 (JointCommand_1..6 + ArmSync) is several IDs that must go out in order and change together, so
@@ -43,6 +46,8 @@ import can
 __all__ = ["CyclicFrame", "DeadMansCyclicTask", "KernelCyclicTx", "bcm_available"]
 
 log = logging.getLogger(__name__)
+
+_TX_STATUS = 8   # linux/can/bcm.h: the reply to TX_READ (python-can's constants stop at the requests)
 
 
 def bcm_available(bus: can.BusABC) -> bool:
@@ -90,18 +95,39 @@ class DeadMansCyclicTask:
                                 for d in frames])
         self.updates += 1
 
+    def remaining(self) -> int | None:
+        """Frames the kernel may still send (``TX_READ``: the operation's count), None if unknown."""
+        import ctypes
+        import socket as _socket
+
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import BcmMsgHead, build_bcm_header
+
+        sock = self._task.bcm_socket
+        sock.send(build_bcm_header(constants.CAN_BCM_TX_READ, 0, 0, 0, 0, 0, 0, self.frame_id, 0))
+        try:   # the kernel queues the TX_STATUS reply before send() returns
+            reply = sock.recv(4096, _socket.MSG_DONTWAIT)
+        except BlockingIOError:  # pragma: no cover
+            return None
+        size = ctypes.sizeof(BcmMsgHead)
+        if len(reply) < size:  # pragma: no cover
+            return None
+        head = BcmMsgHead.from_buffer_copy(reply[:size])
+        return int(head.count) if head.opcode == _TX_STATUS else None
+
     def renew(self, now: float | None = None) -> None:
-        """Give the kernel ``count`` more frames; restart the cycle if it may have ended."""
+        """Give the kernel ``count`` more frames; restart the cycle if it has ended."""
         from can.interfaces.socketcan import constants
         from can.interfaces.socketcan.socketcan import build_bcm_header, build_can_frame, send_bcm
 
         now = time.monotonic() if now is None else now
         task = self._task
-        if now - self.renewed_at >= (self.count - 1) * self.period_s:
-            # After a renewal at r the kernel has `count` frames: the timer is certainly still
-            # running until r + (count - 1) periods. Later it may have stopped, and a plain
-            # renewal would not wake a stopped timer: restart it.
-            task._tx_setup(task.messages, raise_if_task_exists=False)
+        # A running cycle has count > 0 (the timer re-arms itself while it does); a plain renewal
+        # would not wake a stopped one. (If the last frame goes between this read and the
+        # renewal, the next renewal finds the cycle stopped and restarts it.)
+        left = self.remaining()
+        if not left:
+            task._tx_setup(task.messages, raise_if_task_exists=False)   # STARTTIMER: one frame at once
             self.restarts += 1
         else:
             sec = int(self.period_s)
