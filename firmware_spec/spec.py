@@ -26,7 +26,7 @@ from ammr.firmware_spec.robot import RobotSpec, check_robot, parse_robot
 __all__ = [
     "SignalSpec", "FrameSpec", "NodeSpec", "BusSpec", "E2ESpec", "Reaction", "WheelLimits", "BaseLimits",
     "JointLimits", "EStopSpec", "DoseBehaviour", "GroundLinkSpec", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
-    "frame_bits_nominal", "frame_bits_worst_case",
+    "frame_bits_nominal", "frame_bits_worst_case", "round_half_away", "raw_bounds",
 ]
 
 NODE_SHIFT = 5
@@ -36,6 +36,26 @@ CLASS_NAMES = {0: "emergency", 1: "control", 2: "command", 3: "feedback", 4: "st
                6: "heartbeat", 7: "diagnostic"}
 FRAME_ACTIONS = ("ramp_to_zero", "hold_position", "safe_state", "mark_stale")
 RESUMES = ("on_valid_command", "on_enable", "on_valid_frame", "on_fault_clear")
+
+
+#: The largest double below 1/2. ``floor(x + HALF_DOWN)`` is ``x`` rounded half up for every
+#: finite double x >= 0 (with 0.5 itself, ``x + 0.5`` rounds 0.49999999999999994 up to 1).
+HALF_DOWN = 0.49999999999999994
+
+
+def round_half_away(x: float) -> int:
+    """The contract's one rounding rule, physical -> raw: to the nearest integer, exact halves
+    away from zero (C99 ``round()``, which the generated C's ``*_encode`` helpers call). Exact for
+    every finite double; the codec's compiled encoders inline the same expression."""
+    return math.floor(x + HALF_DOWN) if x >= 0.0 else math.ceil(x - HALF_DOWN)
+
+
+def raw_bounds(s: "SignalSpec") -> tuple[int, int]:
+    """The raw values the signal's physical range [min, max] maps to under
+    :func:`round_half_away`: what an encoder can produce, and what a decoder accepts."""
+    a = round_half_away((s.minimum - s.offset) / s.scale)
+    b = round_half_away((s.maximum - s.offset) / s.scale)
+    return min(a, b), max(a, b)
 
 
 def frame_bits_nominal(dlc: int) -> int:
@@ -611,11 +631,11 @@ def check_spec(spec: Spec) -> list[str]:
             if s.scale == 0:
                 problems.append(f"{where}: signal {s.name} has scale 0")
                 continue
-            lo_raw, hi_raw = sorted(((s.minimum - s.offset) / s.scale, (s.maximum - s.offset) / s.scale))
-            if round(lo_raw) < s.raw_min or round(hi_raw) > s.raw_max:
+            lo_raw, hi_raw = raw_bounds(s)
+            if lo_raw < s.raw_min or hi_raw > s.raw_max:
                 problems.append(
                     f"{where}: signal {s.name} range [{s.minimum}, {s.maximum}] {s.unit} needs raw values "
-                    f"{round(lo_raw)}..{round(hi_raw)}, but {s.length} {'signed' if s.signed else 'unsigned'} bits hold "
+                    f"{lo_raw}..{hi_raw}, but {s.length} {'signed' if s.signed else 'unsigned'} bits hold "
                     f"{s.raw_min}..{s.raw_max}")
         # Timing.
         if f.period_s > 0:

@@ -28,6 +28,20 @@ two small Python functions with its constants inlined. What they do, and why it 
   slow path that accepts it or raises :class:`~ammr.errors.EncodeError` naming the signal,
   value and range. Nothing is clamped.
 
+Rounding, physical -> raw (the one rule of both sides of the wire): the quotient
+``(value - offset) / scale`` in IEEE double, rounded to the nearest integer with exact halves
+**away from zero** — C99 ``round()``. Why this rule and not Python's half to even: it is what the
+generated C calls (cantools' ``*_encode`` helpers with ``use_round``, see
+``firmware_spec/c/README.md``), so the firmware can use cantools' C as generated; it needs no
+floating-point environment (``rint``/``nearbyint`` round half to even only under the default
+rounding mode, which firmware may change); and both sides compute the same quotient from the
+same double literals, so host and STM32 agree on every value, ties included (the tests sweep
+every half step of every scaled signal through both). Python's ``round()`` would disagree on
+about a third of the exact half steps (0.125 rad/s: raw 12 here, 13 on the board). The compiled
+encoders inline ``floor(q + 0.49999999999999994)`` / ``ceil(q - 0.49999999999999994)``, which
+is exactly ``round()`` for every finite double (and faster than Python's ``round``). Values of
+types with their own arithmetic (``numpy.float32``) are rounded in that arithmetic.
+
 The generated source is kept (``Codec.source(name)``) so a reader can see exactly what runs.
 
 Pure: no I/O, no clock (``t_s`` is passed in), no imports of ``can``, threads or sockets.
@@ -54,7 +68,7 @@ from ammr.errors import (
     SpecError,
     UnknownFrameError,
 )
-from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
+from ammr.firmware_spec.spec import HALF_DOWN, FrameSpec, SignalSpec, Spec, raw_bounds
 from ammr.protocol.crc import FastE2ECrc, e2e_crc
 from ammr.protocol.e2e import ACCEPTED, E2EChecker, E2EStatus
 from ammr.protocol.naming import enum_name
@@ -78,11 +92,7 @@ def _f(x: float) -> str:
     return repr(float(x))
 
 
-def _raw_bounds(s: SignalSpec) -> tuple[int, int]:
-    """The raw values the signal's physical range maps to (what the encoder can produce)."""
-    a = round((s.minimum - s.offset) / s.scale)
-    b = round((s.maximum - s.offset) / s.scale)
-    return min(a, b), max(a, b)
+_raw_bounds = raw_bounds  # the raw values the signal's physical range maps to (what the encoder can produce)
 
 
 def _table_scaled(s: SignalSpec) -> bool:
@@ -343,6 +353,25 @@ class _FrameCompiler:
         return "\n".join(L) + "\n"
 
     # -- encode ---------------------------------------------------------------------------
+    @staticmethod
+    def _round_source(s: SignalSpec, r: str) -> list[str]:
+        """Lines setting raw ``r`` from the range-checked physical ``v``: the quotient
+        ``(v - offset) / scale`` (the IEEE double the C ``*_encode`` computes) rounded half away
+        from zero, as ``floor(q + HALF_DOWN)`` / ``ceil(q - HALF_DOWN)`` (exact, see
+        :func:`~ammr.firmware_spec.spec.round_half_away`; math.floor is also faster than round)."""
+        h = repr(HALF_DOWN)
+        if s.offset == 0 and s.scale > 0:
+            q, test, pre = f"v / {_f(s.scale)}", "v", []   # sign(q) = sign(v): no temporary
+        else:
+            num = f"(v - {_f(s.offset)})" if s.offset else "v"
+            q, test, pre = "q", "q", [f"        q = {num} / {_f(s.scale)}"]
+        ends = ((s.minimum - s.offset) / s.scale, (s.maximum - s.offset) / s.scale)
+        if min(ends) >= 0:      # every in-range value has q >= 0 (a tiny negative q still gives 0)
+            return pre + [f"        {r} = _floor({q} + {h})"]
+        if max(ends) <= 0:
+            return pre + [f"        {r} = _ceil({q} - {h})"]
+        return pre + [f"        {r} = _floor({q} + {h}) if {test} >= 0.0 else _ceil({q} - {h})"]
+
     def encode_source(self) -> str:
         f = self.f
         L = [f"def enc_{f.name}(m, counter=None):", "    try:"]
@@ -358,11 +387,10 @@ class _FrameCompiler:
                       f"        if {r}.__class__ is not int or not {lo} <= {r} <= {hi}:",
                       f"            {r} = _slow('{s.name}', {r})"]
             else:
-                num = f"v - {_f(s.offset)}" if s.offset else "v"
                 L += [f"        v = m.{s.name}",
                       f"        if not {_f(s.minimum)} <= v <= {_f(s.maximum)}:",
-                      f"            raise _bad_value('{s.name}', v)",
-                      f"        {r} = _round({num} / {_f(s.scale)})"]
+                      f"            raise _bad_value('{s.name}', v)"]
+                L += self._round_source(s, r)
         if not self.payload:
             L.append("        pass")
         L += ["    except _EncodeError:", "        raise",
@@ -480,7 +508,7 @@ class Codec:
         builder = _builder(cls)
         ns: dict[str, Any] = {
             "_cls": cls, "_Builder": builder, "_new": object.__new__, "_from_bytes": int.from_bytes,
-            "_round": round, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
+            "_floor": math.floor, "_ceil": math.ceil, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
         }
         if comp.fmt is not None:
             ns.update(_unpack=struct.Struct(comp.dec_fmt).unpack, _pack=struct.Struct(comp.fmt).pack)

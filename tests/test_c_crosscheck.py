@@ -116,7 +116,32 @@ def test_golden_vectors_agree_with_reference_crc_and_cantools() -> None:
             assert raw[name] == r, (where, name)
             assert float(phys[name]) == p, (where, name, phys[name], p)
             s = spec.frames[v["name"]].signal(name)
-            assert abs(p - given) <= abs(s.scale) / 2 * (1 + 1e-9), (where, name)
+            assert abs(p - given) <= abs(s.scale) / 2 + 4 * math.ulp(max(abs(p), abs(given))), (where, name)
+
+
+def test_golden_vectors_include_ties_of_every_scaled_signal() -> None:
+    """Every scaled signal is given, in some vector, an exact half step on which the two usual
+    rules disagree (half to even would round toward zero), and the host rounded it away from
+    zero: the C side's encode(input) must give the same raw value."""
+    spec = default_spec()
+    seen: dict[tuple[str, str], set[str]] = {}
+    for v in parse_vectors(committed_vectors()):
+        if not v["kind"].startswith("tie"):
+            continue
+        for s in spec.frames[v["name"]].payload_signals:
+            if s.choices or s.is_integer:
+                continue
+            raw, _, given = v["signals"][s.name]
+            q = (given - s.offset) / s.scale if s.offset else given / s.scale
+            assert abs(q - math.trunc(q)) == 0.5, (v["name"], s.name, given, q)   # an exact tie
+            assert round(q) != raw == math.trunc(q) + (1 if q > 0 else -1), (v["name"], s.name, given, raw)
+            seen.setdefault((v["name"], s.name), set()).add("+" if q > 0 else "-")
+    want = {(f.name, s.name) for f in spec.frames.values() for s in f.payload_signals
+            if not (s.choices or s.is_integer)}
+    assert set(seen) == want, want - set(seen)
+    for (frame, name), signs in seen.items():
+        s = spec.frames[frame].signal(name)
+        assert signs == ({"+", "-"} if s.minimum < 0 < s.maximum else {"+"}), (frame, name, signs)
 
 
 def test_checker_traces_cover_every_status() -> None:
@@ -220,6 +245,81 @@ def test_c_side_accepts_1_ulp(golden_test_exe: Path, tmp_path: Path) -> None:
                            lambda p: math.nextafter(float.fromhex(p), math.inf).hex()), encoding="utf-8")
     proc = run(golden_test_exe, bad)
     assert proc.returncode == 0 and ", 1 within 1 ulp" in proc.stdout, proc.stdout + proc.stderr
+
+
+def test_c_encode_rounds_every_half_step_like_the_host(gcc: str, tmp_path: Path) -> None:
+    """The C ``*_encode`` of every scaled signal of every frame, on the sweep of
+    tests/test_protocol_rounding.py (every decimal half step, or windows for the 32-bit
+    signals), equals the rule the host's encoder follows there: half away from zero."""
+    import numpy as np
+
+    from ammr.tools.c_codegen import c_name
+    from support_sweep import half_step_values, quotient, round_half_away, scaled_signals, sweep_plan
+
+    spec = default_spec()
+    plan = sweep_plan(spec)
+    cases = [(f, s, np.array(half_step_values(s, full=plan[(f.name, s.name)])))
+             for f in sorted(spec.frames.values(), key=lambda f: f.frame_id) for s in scaled_signals(f)]
+    switch = "\n".join(f"        case {i}: r = (int64_t)ammr_{c_name(f.name)}_{c_name(s.name)}_encode(v); break;"
+                       for i, (f, s, _) in enumerate(cases))
+    src = tmp_path / "sweep.c"
+    src.write_text(SWEEP_PROGRAM.replace("@CASES@", switch), encoding="utf-8")
+    exe = tmp_path / "sweep"
+    cmd = [gcc, *CFLAGS, "-O2", "-I", str(c_dir()), str(c_dir() / "ammr.c"), str(src), "-lm", "-o", str(exe)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    values = tmp_path / "values.bin"
+    with values.open("wb") as fp:
+        for i, (_, _, v) in enumerate(cases):
+            fp.write(np.array([i, len(v)], dtype="<u4").tobytes() + v.astype("<f8").tobytes())
+    raws = tmp_path / "raws.bin"
+    proc = subprocess.run([str(exe), str(values), str(raws)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    got_all = np.fromfile(raws, dtype="<i8")
+    at, ties = 0, 0
+    for f, s, v in cases:
+        got, at = got_all[at:at + len(v)], at + len(v)
+        q = quotient(s, v)
+        want = round_half_away(q)
+        ties += int((np.abs(q - np.trunc(q)) == 0.5).sum())
+        bad = np.nonzero(got != want)[0]
+        assert not len(bad), (f"{f.name}.{s.name}: C encode differs from the host's rule on {len(bad)} of {len(v)} "
+                              f"half steps; first {v[bad[0]]!r}: C raw {got[bad[0]]}, host {want[bad[0]]}")
+    assert at == len(got_all) and ties > 100_000
+
+
+SWEEP_PROGRAM = r"""
+#include <stdint.h>
+#include <stdio.h>
+#include "ammr.h"
+
+int main(int argc, char **argv)
+{
+    FILE *in, *out;
+    uint32_t head[2], i;
+    double v;
+    int64_t r;
+
+    if (argc != 3 || (in = fopen(argv[1], "rb")) == NULL || (out = fopen(argv[2], "wb")) == NULL) {
+        return 2;
+    }
+    while (fread(head, sizeof(uint32_t), 2, in) == 2) {
+        for (i = 0; i < head[1]; i++) {
+            if (fread(&v, sizeof(v), 1, in) != 1) {
+                return 3;
+            }
+            switch (head[0]) {
+@CASES@
+        default: return 4;
+            }
+            fwrite(&r, sizeof(r), 1, out);
+        }
+    }
+    fclose(out);
+    fclose(in);
+    return 0;
+}
+"""
 
 
 README_STUBS = """\

@@ -4,8 +4,8 @@
 
 - ``firmware_spec/c/ammr.c``, ``ammr.h`` — cantools' C generator (the code behind
   ``cantools generate_c_source``) run on the DBC, database name ``ammr``, with rounding
-  encoders (``use_round=True``: ``*_encode`` rounds to nearest like the Python codec instead
-  of truncating). The line cantools stamps with its version and the current time is replaced
+  encoders (``use_round=True``: ``*_encode`` is C99 ``round()``, half away from zero, the
+  contract's rule, which the Python codec follows too, instead of truncating). The line cantools stamps with its version and the current time is replaced
   by a fixed one, so regeneration is byte-identical across runs and machines;
 - ``firmware_spec/c/ammr_e2e_ids.h`` — the ``[e2e]`` settings and each protected frame's data
   ID and receive timeout, for the hand-written ``ammr_e2e.c``;
@@ -180,15 +180,41 @@ def _raw(s: SignalSpec, data: bytes) -> int:
     return v
 
 
-def _is_tie(s: SignalSpec, v: float) -> bool:
-    """True when (v - offset) / scale is (within 1e-6) halfway between integers: Python's round
-    (half to even) and C's round (half away from zero) may disagree there."""
-    q = (v - s.offset) / s.scale
-    return abs(abs(q - math.floor(q)) - 0.5) < 1e-6
+def _tie(s: SignalSpec, rng: random.Random, positive: bool) -> float | None:
+    """An exact half step of ``s`` on which the two usual rules disagree: a decimal value
+    ``(k + 1/2) * scale + offset`` whose IEEE quotient ``(v - offset) / scale`` is exactly
+    ``k + 1/2`` with the even neighbour toward zero (half to even and half away from zero, the
+    contract's rule, give different raw values). None if the range has no such value."""
+    from decimal import Decimal
+
+    from ammr.firmware_spec.spec import raw_bounds, round_half_away
+
+    lo, hi = raw_bounds(s)
+    lo, hi = (max(lo, 0), hi - 1) if positive else (lo, min(hi, 0) - 1)
+    if lo > hi:
+        return None
+    scale, off = Decimal(repr(s.scale)), Decimal(repr(s.offset))
+    for _ in range(1000):
+        k = rng.randint(lo, hi)
+        v = float((2 * k + 1) * scale / 2 + off)
+        q = (v - s.offset) / s.scale if s.offset else v / s.scale
+        if q - math.floor(q) == 0.5 and round(q) != round_half_away(q) and s.minimum <= v <= s.maximum:
+            return v
+    return None
 
 
 def _value(s: SignalSpec, kind: str, rng: random.Random) -> float | int:
-    """A physical value of ``s`` for a vector of ``kind`` (min, max, zero, rand_phys, rand_raw)."""
+    """A physical value of ``s`` for a vector of ``kind``: min, max, zero, rand_phys, rand_raw,
+    or tie_pos/tie_neg: an exact half step (:func:`_tie`) for a scaled signal, a random grid value
+    for the others."""
+    if kind.startswith("tie"):
+        if s.choices or s.is_integer:
+            kind = "rand_raw"
+        else:
+            v = _tie(s, rng, kind == "tie_pos" or s.minimum >= 0)
+            if v is None:
+                raise SpecError(f"signal {s.name}: no exact half step in [{s.minimum}, {s.maximum}]")
+            return v
     if s.choices:
         keys = sorted(s.choices)
         if kind == "min":
@@ -215,10 +241,8 @@ def _value(s: SignalSpec, kind: str, rng: random.Random) -> float | int:
     if kind == "zero":
         return min(max(0.0, lo), hi)
     for _ in range(1000):
-        if kind == "rand_phys":
-            v = rng.uniform(lo, hi)
-            if not _is_tie(s, v):
-                return v
+        if kind == "rand_phys":  # anywhere in the range: host and C round alike, ties included
+            return rng.uniform(lo, hi)
         else:  # rand_raw: a value on the wire grid
             r_lo, r_hi = sorted(((lo - s.offset) / s.scale, (hi - s.offset) / s.scale))
             r = rng.randint(math.ceil(r_lo), math.floor(r_hi))
@@ -230,12 +254,17 @@ def _value(s: SignalSpec, kind: str, rng: random.Random) -> float | int:
 
 def _vector_plan(frame: FrameSpec, modulus: int) -> list[tuple[str, int | None]]:
     """(kind, counter) of each vector of ``frame``: min/max/zero, then random payloads; E2E
-    frames get one random vector per counter value 0..modulus-1."""
+    frames get one random vector per counter value 0..modulus-1. Frames with a scaled signal
+    end with four ``tie`` vectors, every scaled signal at an exact half step: two positive, two
+    negative (positive only where the range has no negative values)."""
+    scaled = any(not s.choices and not s.is_integer for s in frame.payload_signals)
+    ties = ["tie_pos", "tie_neg", "tie_pos", "tie_neg"] if scaled else []
     if frame.has_e2e:
         plan: list[tuple[str, int | None]] = [("min", 0), ("max", modulus - 1), ("zero", modulus // 2)]
         plan += [("rand_phys" if c % 2 == 0 else "rand_raw", c) for c in range(modulus)]
-        return plan
-    return [("min", None), ("max", None), ("zero", None)] + [("rand_phys", None), ("rand_raw", None)] * 4
+        return plan + [(kind, (3 + 5 * i) % modulus) for i, kind in enumerate(ties)]
+    return ([("min", None), ("max", None), ("zero", None)] + [("rand_phys", None), ("rand_raw", None)] * 4
+            + [(kind, None) for kind in ties])
 
 
 def _frame_vectors(spec: Spec, frame: FrameSpec, enc, dec, messages: types.ModuleType) -> list[str]:
@@ -282,7 +311,8 @@ def _frame_vectors(spec: Spec, frame: FrameSpec, enc, dec, messages: types.Modul
                 if phys != raw * s.scale + s.offset:
                     raise SpecError(f"{frame.name}.{s.name}: decoded {phys!r}, raw {raw} gives "
                                     f"{raw * s.scale + s.offset!r}")
-                if abs(phys - given) > abs(s.scale) * 0.5 * (1 + 1e-9):
+                # At most half a step apart (exactly half for a tie), plus the doubles' own rounding.
+                if abs(phys - given) > abs(s.scale) * 0.5 + 4 * math.ulp(max(abs(phys), abs(given))):
                     raise SpecError(f"{frame.name}.{s.name}: encoded {given!r}, decoded {phys!r}")
             else:
                 phys = given = float(raw)
