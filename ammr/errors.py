@@ -23,6 +23,7 @@ __all__ = [
     "RemoteProtocolError",
     "EncodeError",
     "DecodeError",
+    "OutOfRangeError",
     "UnknownFrameError",
     "DlcError",
     "E2EError",
@@ -92,6 +93,16 @@ class EncodeError(LocalProtocolError, ValueError):
 
 class DecodeError(RemoteProtocolError):
     """A received frame does not decode."""
+
+
+class OutOfRangeError(DecodeError):
+    """A received signal's value lies outside its DBC range [min|max]: the frame is rejected
+    whole. ``field`` is the signal, ``value`` its physical value, ``raw`` the integer on the
+    wire. A value the peer's encoder could never have produced (a firmware or bus fault)."""
+
+    def __init__(self, message: str, *, raw: int | None = None, **kwargs: Any) -> None:
+        super().__init__(message, **kwargs)
+        self.raw = raw
 
 
 class UnknownFrameError(DecodeError):

@@ -637,6 +637,15 @@ def check_spec(spec: Spec) -> list[str]:
                     f"{where}: signal {s.name} range [{s.minimum}, {s.maximum}] {s.unit} needs raw values "
                     f"{lo_raw}..{hi_raw}, but {s.length} {'signed' if s.signed else 'unsigned'} bits hold "
                     f"{s.raw_min}..{s.raw_max}")
+            for end in (s.minimum, s.maximum):
+                q = (end - s.offset) / s.scale
+                if q - math.floor(q) == 0.5:  # the decoders' bound: ours away from zero, cantools' C to even
+                    problems.append(f"{where}: signal {s.name} range end {end} is exactly half-way between raw steps "
+                                    f"{math.floor(q)} and {math.floor(q) + 1}; the host and the C range checks would "
+                                    "round it differently: put it on the raw grid (offset + k * scale)")
+            if s.choices and any(not lo_raw <= k <= hi_raw for k in s.choices):
+                problems.append(f"{where}: signal {s.name} has values {sorted(k for k in s.choices if not lo_raw <= k <= hi_raw)} "
+                                f"outside its range [{s.minimum}, {s.maximum}]")
         # Timing.
         if f.period_s > 0:
             if f.timeout_s and f.period_s >= f.timeout_s:

@@ -3,7 +3,10 @@
 :class:`Codec` is one endpoint's view of the bus (the bridge, or one emulated board): it encodes
 messages into ``(arbitration_id, bytes)`` — filling the alive counter and CRC of protected frames
 from its own per-frame counters — and decodes frames into messages, checking DLC, CRC, enum
-values and alive counter (one :class:`~ammr.protocol.e2e.E2EChecker` per protected frame).
+values, DBC ranges and alive counter (one :class:`~ammr.protocol.e2e.E2EChecker` per protected
+frame), in that order: a frame rejected for any of the first four never enters the sequence.
+A range check is compiled only for signals whose range is narrower than their bits (on the raw
+integer, against the raw values the range's ends round to: exactly what an encoder can produce).
 
 Why compiled: the layout (bit positions, scale, offset, ranges, data IDs) comes from the DBC, and
 interpreting it per frame, as cantools does, costs microseconds. At load time each frame becomes
@@ -64,6 +67,7 @@ from ammr.errors import (
     DlcError,
     EncodeError,
     LocalProtocolError,
+    OutOfRangeError,
     SequenceError,
     SpecError,
     UnknownFrameError,
@@ -95,9 +99,18 @@ def _f(x: float) -> str:
 _raw_bounds = raw_bounds  # the raw values the signal's physical range maps to (what the encoder can produce)
 
 
+def _range_checked(s: SignalSpec) -> bool:
+    """Whether a received raw value of ``s`` can lie outside its DBC range (the range is
+    narrower than the bits). Enum signals are checked by their value table, whose values the
+    compiler requires to lie in the range."""
+    lo, hi = raw_bounds(s)
+    return not s.choices and (lo > s.raw_min or hi < s.raw_max)
+
+
 def _table_scaled(s: SignalSpec) -> bool:
-    """An aligned 8-bit scaled signal: a tuple lookup is cheaper than the int * float multiply."""
-    return s.length == 8 and s.start % 8 == 0 and not s.choices and not s.is_integer
+    """An aligned 8-bit scaled signal: a tuple lookup is cheaper than the int * float multiply
+    (if every raw value is in range: the table is indexed by the unsigned byte)."""
+    return s.length == 8 and s.start % 8 == 0 and not s.choices and not s.is_integer and not _range_checked(s)
 
 
 def _needs_mask(s: SignalSpec) -> bool:
@@ -175,6 +188,9 @@ class _FrameCompiler:
             if lo < s.raw_min or hi > s.raw_max:  # else encoding could wrap a value: never compile that
                 raise SpecError(f"{self.where}: signal {s.name} range [{s.minimum:g}, {s.maximum:g}] needs raw "
                                 f"values {lo}..{hi}, its {s.length} bits hold {s.raw_min}..{s.raw_max}")
+            if s.choices and not all(lo <= k <= hi for k in s.choices):  # the table check is the range check
+                raise SpecError(f"{self.where}: signal {s.name} has values {sorted(k for k in s.choices if not lo <= k <= hi)} "
+                                f"outside its range [{s.minimum:g}, {s.maximum:g}]")
         if self.e2e:
             names = {s.name: s for s in sigs}
             crc, ctr = names.get("crc"), names.get("counter")
@@ -327,7 +343,7 @@ class _FrameCompiler:
             derived += [(fld.signal, f"(h_{fld.signal.name} * 65536 + l_{fld.signal.name})")  # type: ignore[union-attr]
                         for fld in self.fields if fld.role == "hi"]
             for s, expr in derived:
-                if s.choices or s.name == "counter":
+                if s.choices or s.name == "counter" or _range_checked(s):
                     L.append(f"    r_{s.name} = {expr}")
                 else:
                     inline[s.name] = expr
@@ -336,6 +352,13 @@ class _FrameCompiler:
                 lookup = f"_E_{s.name}[r_{s.name}]" if self._choice_list(s) else f"_E_{s.name}.get(r_{s.name})"
                 L += [f"    e_{s.name} = {lookup}", f"    if e_{s.name} is None:",
                       f"        raise _bad_choice('{s.name}', r_{s.name})"]
+        for s in self.payload:  # the DBC range, checked on the raw value (the bounds encoders produce)
+            if _range_checked(s):
+                lo, hi = _raw_bounds(s)
+                r = f"r_{s.name}"
+                test = (f"not {lo} <= {r} <= {hi}" if lo > s.raw_min and hi < s.raw_max
+                        else f"{r} < {lo}" if lo > s.raw_min else f"{r} > {hi}")
+                L += [f"    if {test}:", f"        raise _out_of_range('{s.name}', {r})"]
         if self.e2e:
             assert checker is not None
             L.append("    c = _chk")
@@ -452,9 +475,10 @@ class Codec:
       :class:`~ammr.errors.EncodeError` naming the signal, value and range.
     - ``decode(arbitration_id, data, t_s=None) -> message``: raises a
       :class:`~ammr.errors.RemoteProtocolError`: ``UnknownFrameError``, ``DlcError``,
-      ``CrcError``, ``DecodeError`` (a value outside its table), ``SequenceError`` (repeated /
-      out of sequence, after the checker counted it). A frame rejected for CRC or a value does
-      not touch the alive-counter sequence. Data that is not bytes-like raises
+      ``CrcError``, ``DecodeError`` (a value outside its table), ``OutOfRangeError`` (a value
+      outside its signal's DBC range [min|max], naming the signal, the value and the raw
+      integer), ``SequenceError`` (repeated / out of sequence, after the checker counted it). A
+      frame rejected for CRC or a value does not touch the alive-counter sequence. Data that is not bytes-like raises
       :class:`~ammr.errors.LocalProtocolError` (a bug on this side, not the peer's).
     - ``checkers``: frame name -> :class:`E2EChecker` with its counters.
     """
@@ -604,7 +628,16 @@ class Codec:
             return DecodeError(f"{where}: {name} = {raw} is not a defined value ({known})", frame_id=frame.frame_id,
                                field=name, value=raw)
 
-        ns.update(_bad_data=bad_data, _bad_choice=bad_choice, _bad_value=bad_value, _slow=slow, _diagnose=diagnose)
+        def out_of_range(name: str, raw: int) -> OutOfRangeError:
+            s = signals[name]
+            value = raw * s.scale + s.offset
+            unit = f" {s.unit}" if s.unit else ""
+            return OutOfRangeError(f"{where}: {name} = {value!r}{unit} (raw {raw}) is outside its range "
+                                   f"[{s.minimum:g}, {s.maximum:g}]{unit}", frame_id=frame.frame_id, field=name,
+                                   value=value, raw=raw)
+
+        ns.update(_bad_data=bad_data, _bad_choice=bad_choice, _bad_value=bad_value, _slow=slow, _diagnose=diagnose,
+                  _out_of_range=out_of_range)
         if frame.has_e2e:
             checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=frame.e2e_max_delta,
                                  sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s)

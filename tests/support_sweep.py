@@ -138,3 +138,32 @@ def _enum_name(s) -> str:
     from ammr.protocol.naming import enum_name
 
     return enum_name(s)
+
+
+def with_raw(frame, payload: bytes, s, raw: int) -> bytes:
+    """``payload`` with signal ``s`` set to ``raw`` (and, for an E2E frame, the CRC redone so
+    the frame is rejected, if at all, for its value)."""
+    from ammr.protocol.crc import e2e_crc
+
+    word = int.from_bytes(payload, "little")
+    mask = ((1 << s.length) - 1) << s.start
+    word = (word & ~mask) | ((raw << s.start) & mask)
+    data = bytearray(word.to_bytes(len(payload), "little"))
+    if frame.has_e2e:
+        data[0] = e2e_crc(frame.e2e_data_id, data)
+    return bytes(data)
+
+
+def raw_sweep(s, seed: str = "raw-sweep") -> list[int]:
+    """Raw values of ``s`` to try on receive: every one for signals of up to 13 bits; else
+    windows of 256 around both ends of the DBC range and of the bits' range, around zero, and
+    256 seeded random ones."""
+    lo_bits, hi_bits = s.raw_min, s.raw_max
+    if s.length <= 13:
+        return list(range(lo_bits, hi_bits + 1))
+    lo, hi = raw_range(s)
+    rng = random.Random(f"{seed}:{s.name}")
+    ks = {rng.randint(lo_bits, hi_bits) for _ in range(256)}
+    for c in (lo, hi, lo_bits, hi_bits, 0):
+        ks |= set(range(max(lo_bits, c - 128), min(hi_bits, c + 128) + 1))
+    return sorted(ks)

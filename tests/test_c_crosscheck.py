@@ -144,6 +144,52 @@ def test_golden_vectors_include_ties_of_every_scaled_signal() -> None:
         assert signs == ({"+", "-"} if s.minimum < 0 < s.maximum else {"+"}), (frame, name, signs)
 
 
+def parse_rejects(text: str) -> list[dict]:
+    out = []
+    for line in text.splitlines():
+        if line.startswith("R "):
+            t = line.split(" ")
+            assert len(t) == 7, line
+            out.append({"frame_id": int(t[1], 16), "name": t[2], "kind": t[3], "data": bytes.fromhex(t[4]),
+                        "signal": t[5], "raw": int(t[6])})
+    return out
+
+
+def test_golden_vectors_include_every_range_reject() -> None:
+    """Every signal whose DBC range is narrower than its bits gets frames with a raw value just
+    outside each end (and at the end of its bits): cantools reads that raw value outside its
+    range, the Python codec rejects the frame naming the signal; golden_test.c must find that
+    signal, and only it, out of range (ammr_range.h)."""
+    from ammr.errors import OutOfRangeError
+    from ammr.protocol.codec import Codec
+
+    spec = default_spec()
+    db = spec.db
+    rejects = parse_rejects(committed_vectors())
+    sides: dict[tuple[str, str], set[str]] = {}
+    for r in rejects:
+        f = spec.frames[r["name"]]
+        sig = db.get_message_by_frame_id(f.frame_id).get_signal_by_name(r["signal"])
+        raw = db.decode_message(f.frame_id, r["data"], decode_choices=False, scaling=False)[r["signal"]]
+        lo, hi = sig.scaled_to_raw(sig.minimum), sig.scaled_to_raw(sig.maximum)
+        assert raw == r["raw"] and not lo <= raw <= hi, r
+        rx = Codec(spec)
+        with pytest.raises(OutOfRangeError) as ei:
+            rx.decode(f.frame_id, r["data"])
+        assert (ei.value.field, ei.value.raw) == (r["signal"], r["raw"]), r
+        sides.setdefault((r["name"], r["signal"]), set()).add("low" if raw < lo else "high")
+    want = {}
+    for f in spec.frames.values():
+        for s in f.payload_signals:
+            if s.choices:
+                continue
+            lo, hi = s.minimum / s.scale, s.maximum / s.scale
+            need = ({"low"} if round(lo) > s.raw_min else set()) | ({"high"} if round(hi) < s.raw_max else set())
+            if need:
+                want[(f.name, s.name)] = need
+    assert sides == want
+
+
 def test_checker_traces_cover_every_status() -> None:
     text = committed_vectors()
     returned = {line.split(" ")[4] for line in text.splitlines() if line.startswith("E ")}
@@ -203,6 +249,8 @@ def test_c_side_agrees_with_every_golden_vector(variant: str, gcc: str, golden_t
     assert ulp == 0, "C and Python decode are both raw * scale + offset in IEEE double: expected bit-identical"
     assert e2e == sum(1 for v in parse_vectors(text) if v["data_id"] is not None)
     assert steps == sum(1 for line in text.splitlines() if line.startswith("E "))
+    rejects = re.search(r"(\d+) range rejects", proc.stdout)
+    assert rejects and int(rejects.group(1)) == len(parse_rejects(text)) > 0, proc.stdout
 
 
 def _mutate(text: str, prefix: str, field: int, new) -> str:
@@ -228,6 +276,9 @@ def _mutate(text: str, prefix: str, field: int, new) -> str:
     ("trace status", "E check", 4, lambda s: "REPEATED" if s != "REPEATED" else "OK", "trace spec"),
     ("trace counter", "E crc", 12, lambda s: str(int(s) + 1), "crc_errors"),
     ("truncated", "END", 1, lambda s: str(int(s) + 1), "END says"),
+    ("reject named wrong", "R 0x220 WheelCommand", 5, "speed_rl_rad_s", "out of range: expected speed_rl_rad_s"),
+    ("reject in range", "R 0x320 WheelSpeeds", 4, lambda d: "00" * 8, "nothing out of range"),
+    ("reject raw", "R 0x240 JointCommand_1", 6, lambda r: str(int(r) - 1), "position_rad: unpacked raw"),
 ])
 def test_c_side_fails_on_a_mismatch(case: str, prefix: str, field: int, new, message: str, golden_test_exe: Path,
                                     tmp_path: Path) -> None:

@@ -21,7 +21,7 @@ FILES = sorted(generated_files(default_spec()))
 
 def test_registry_lists_the_python_and_c_files() -> None:
     assert "protocol/messages.py" in FILES
-    for name in ("ammr.c", "ammr.h", "ammr_e2e_ids.h", "golden_test.c", "golden_vectors.txt"):
+    for name in ("ammr.c", "ammr.h", "ammr_e2e_ids.h", "ammr_range.h", "golden_test.c", "golden_vectors.txt"):
         assert f"firmware_spec/c/{name}" in FILES
 
 

@@ -97,6 +97,28 @@ def test_speed_beyond_the_limit_is_clamped_and_flagged():
     assert not st.faults & WheelFault.SPEED_CLAMPED
 
 
+def test_a_command_outside_the_dbc_range_is_rejected_whole_and_counted_not_clamped():
+    """behaviour.toml "Receiving": beyond [limits.wheels] but inside the DBC range is clamped and
+    flagged (above); outside the DBC range (the issue's -34.05 rad/s, valid CRC and counter) the
+    frame is rejected whole, counted, and changes nothing: not the other wheels either."""
+    from support_sweep import with_raw
+
+    b = Bench(speeds=(5.0, 5.0, 5.0, 5.0))
+    b.run_until(0.4)
+    b.host.enable()
+    b.run_until(1.5)
+    b.stop_stream()
+    arb, data = b.host.codec.encode(WheelCommand(9.0, 9.0, 9.0, 9.0))
+    bad = with_raw(WC, data, WC.signal("speed_fl_rad_s"), -3405)
+    b.host.send_raw(arb, bad)
+    b.run_until(1.52)
+    assert b.plant.world.wheels.target_rad_s == [5.0] * 4
+    assert b.wheel.rx.decode_errors == 1 and b.wheel.rx.e2e_crc_errors == 0
+    (ev,) = b.events("decode_error")
+    assert "speed_fl_rad_s = -34.05 rad/s (raw -3405) is outside its range [-32, 32]" in ev.detail
+    assert not b.wheel.faults & WheelFault.SPEED_CLAMPED and not b.events("fault")
+
+
 def test_watchdog_trips_at_its_deadline_ramps_down_and_resumes():
     b = Bench()
     b.run_until(0.4)

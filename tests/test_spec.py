@@ -156,6 +156,22 @@ def test_more_consistency_problems(tmp_path: Path) -> None:
     assert any("WheelStatus (0x420): jitter 0.2 s is not smaller than the period 0.1 s" in x for x in problems)
 
 
+@pytest.mark.parametrize("old, new, want", [
+    ('SG_ dose_range : 32|8@1+ (1,0) [0|255] "" Host', 'SG_ dose_range : 32|8@1+ (1,0) [0|1] "" Host',
+     "DoseRate (0x460): signal dose_range has values [2] outside its range [0.0, 1.0]"),
+    ("SG_ speed_fl_rad_s : 12|13@1- (0.01,0) [-32|32]", "SG_ speed_fl_rad_s : 12|13@1- (0.01,0) [-32|32.005]",
+     "WheelCommand (0x220): signal speed_fl_rad_s range end 32.005 is exactly half-way between raw steps "
+     "3200 and 3201"),
+])
+def test_ranges_the_two_sides_would_read_differently(tmp_path: Path, old: str, new: str, want: str) -> None:
+    """An enum value outside its range, or a range end on an exact half step (the host rounds it
+    away from zero, cantools' C range check to even): refused, not left to disagree."""
+    p = tmp_path / "x.dbc"
+    p.write_text(dbc_sub(resource_text("ammr.dbc"), old, new), encoding="utf-8")
+    problems = check_spec(load_spec(p, check=False))
+    assert any(want in x for x in problems), problems
+
+
 # -- bad input: one ConfigError naming file, key and value -----------------------------------
 
 @pytest.mark.parametrize("section, old, new, key, value, why", [

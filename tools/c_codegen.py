@@ -1,6 +1,6 @@
 """C sources for the STM32 side, generated from the same spec as the Python codecs.
 
-``c_files(spec)`` adds four files to the generated-file registry (:mod:`ammr.tools.codegen`):
+``c_files(spec)`` adds six files to the generated-file registry (:mod:`ammr.tools.codegen`):
 
 - ``firmware_spec/c/ammr.c``, ``ammr.h`` — cantools' C generator (the code behind
   ``cantools generate_c_source``) run on the DBC, database name ``ammr``, with rounding
@@ -9,6 +9,9 @@
   by a fixed one, so regeneration is byte-identical across runs and machines;
 - ``firmware_spec/c/ammr_e2e_ids.h`` — the ``[e2e]`` settings and each protected frame's data
   ID and receive timeout, for the hand-written ``ammr_e2e.c``;
+- ``firmware_spec/c/ammr_range.h`` — the receive-side range check: per frame, which signals of
+  an unpacked frame lie outside their DBC range (the host decoder's check, behaviour.toml
+  "Receiving"), and ``ammr_out_of_range(frame_id, data, size, &bad)`` over raw bytes;
 - ``firmware_spec/c/golden_vectors.txt`` — frames written and decoded by the Python codec
   (:class:`ammr.protocol.Codec`), seeded, plus receiver-checker traces written by
   :class:`ammr.protocol.e2e.E2EChecker`;
@@ -19,15 +22,19 @@ starts a comment line)::
 
     V <frame_id> <frame name> <kind> <data: 16 hex digits> <data_id|-> <counter|-> <n>
       then n times: <signal> <raw> <physical> <input>
+    R <frame_id> <frame name> <kind> <data: 16 hex digits> <signal> <raw>
     T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps>
     E <op> <counter|-> <t_ms> <returned> <status> <last_lost>
       <accepted> <lost> <repeated> <wrong_sequence> <sync> <crc_errors> <timeouts>
-    END <vectors> <traces> <steps>
+    END <vectors> <rejects> <traces> <steps>
 
 ``V``: one frame. ``raw`` is the signal's integer on the wire (decimal), ``physical`` the
 value the Python codec decoded (``raw * scale + offset`` in float64; enums as their integer),
 ``input`` the value that was given to the encoder; both as C99 hex floats (``float.hex``, read
 exactly by ``strtod``). Signals appear in bit order, the E2E ``crc`` and ``counter`` included.
+``R``: a frame the Python codec rejects because ``signal`` (raw value ``raw``) lies outside its
+DBC range, every other signal in range and the CRC valid (``kind``: ``below``/``above`` the
+range, or at the ``bits_min``/``bits_max`` end of the signal's bits).
 ``T``/``E``: a checker with those settings, then one operation per line (``check`` a counter
 at ``t_ms``, ``crc`` error, ``poll`` at ``t_ms``, ``reset``) with the status it returned
 (``NONE`` for a poll on fresh data, ``-`` for reset), the checker's ``status`` afterwards and
@@ -47,7 +54,7 @@ from typing import Any
 from ammr.errors import SpecError
 from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
 
-__all__ = ["c_files", "cantools_sources", "e2e_ids_header", "golden_vectors", "golden_test_source",
+__all__ = ["c_files", "cantools_sources", "e2e_ids_header", "range_header", "golden_vectors", "golden_test_source",
            "c_name", "C_DIR", "GOLDEN_SEED", "CANTOOLS_OPTIONS"]
 
 C_DIR = "firmware_spec/c"
@@ -151,6 +158,77 @@ def e2e_ids_header(spec: Spec) -> str:
         L += [f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_{macro}_{c_name(f.name).upper()};" for f in frames]
         L += ["    default: return -1;", "    }", "}"]
     L += ["", "#endif /* AMMR_E2E_IDS_H */", ""]
+    return "\n".join(L)
+
+
+# ---------------------------------------------------------------------------------------------
+# Range checks on receive
+
+
+def _narrow(s: SignalSpec) -> bool:
+    """A signal whose DBC range is narrower than its bits: a received raw value can be outside."""
+    from ammr.firmware_spec.spec import raw_bounds
+
+    lo, hi = raw_bounds(s)
+    return lo > s.raw_min or hi < s.raw_max
+
+
+def range_header(spec: Spec) -> str:
+    """``ammr_range.h``: the decoder's range check for the firmware (static inline, on top of
+    cantools' ``*_is_in_range``, which compare the raw value with the bounds the range's ends
+    round to: the host decoder's bounds, see ``check_spec``)."""
+    frames = sorted(spec.frames.values(), key=lambda f: f.frame_id)
+    L = [C_HEADER.rstrip("\n"),
+         "/**",
+         " * @file ammr_range.h",
+         " *",
+         " * @brief Receive-side range check (behaviour.toml \"Receiving\"): a frame with a signal outside",
+         " *        its DBC range [min|max] is rejected whole and counted, as the host's decoder",
+         " *        (ammr.protocol.codec) rejects it. Bit i of a result stands for signal i of the",
+         " *        frame in bit order (crc and counter included); only signals whose range is",
+         " *        narrower than their bits have a bit defined (AMMR_<FRAME>_<SIGNAL>_RANGE_BIT).",
+         " *",
+         " *        after ammr_<frame>_unpack():   if (ammr_<frame>_out_of_range(&msg) != 0u) { reject }",
+         " *        on raw bytes:                  ammr_out_of_range(frame_id, data, dlc, &bad)",
+         " */",
+         "",
+         "#ifndef AMMR_RANGE_H",
+         "#define AMMR_RANGE_H",
+         "",
+         "#include <stddef.h>",
+         "#include <stdint.h>",
+         "",
+         '#include "ammr.h"']
+    for f in frames:
+        n = c_name(f.name)
+        narrow = [(i, s) for i, s in enumerate(f.signals) if _narrow(s)]
+        L += ["", f"/* {f.name} (0x{f.frame_id:03X}) */"]
+        for i, s in narrow:
+            L.append(f"#define AMMR_{n.upper()}_{c_name(s.name).upper()}_RANGE_BIT (UINT64_C(1) << {i})")
+        L += [f"/** The signals of msg outside their DBC range (0: all in range). */",
+              f"static inline uint64_t ammr_{n}_out_of_range(const struct ammr_{n}_t *msg)", "{",
+              "    uint64_t bad = 0u;", ""]
+        if not narrow:
+            L.append("    (void)msg;")
+        for i, s in narrow:
+            sn = c_name(s.name)
+            L += [f"    if (!ammr_{n}_{sn}_is_in_range(msg->{sn})) {{",
+                  f"        bad |= AMMR_{n.upper()}_{sn.upper()}_RANGE_BIT;", "    }"]
+        L += ["    return bad;", "}"]
+    L += ["", "/**",
+          " * Unpack the payload of frame frame_id and set *bad to its signals outside their DBC range",
+          " * (the frame's RANGE_BIT values; 0: all in range). Returns 0, or -1 (and *bad = 0) for an",
+          " * unknown frame ID or a payload shorter than the frame.",
+          " */",
+          "static inline int ammr_out_of_range(uint32_t frame_id, const uint8_t *data, size_t size, uint64_t *bad)",
+          "{", "    *bad = 0u;", "    switch (frame_id) {"]
+    for f in frames:
+        n = c_name(f.name)
+        L += [f"    case AMMR_{n.upper()}_FRAME_ID: {{",
+              f"        struct ammr_{n}_t msg;",
+              f"        if (ammr_{n}_unpack(&msg, data, size) != 0) {{", "            return -1;", "        }",
+              f"        *bad = ammr_{n}_out_of_range(&msg);", "        return 0;", "    }"]
+    L += ["    default:", "        return -1;", "    }", "}", "", "#endif /* AMMR_RANGE_H */", ""]
     return "\n".join(L)
 
 
@@ -321,6 +399,54 @@ def _frame_vectors(spec: Spec, frame: FrameSpec, enc, dec, messages: types.Modul
     return lines
 
 
+def _frame_rejects(spec: Spec, frame: FrameSpec, enc, dec, messages: types.ModuleType) -> list[str]:
+    """R records: the frame's "zero" vector with one narrow signal (see :func:`_narrow`) set just
+    below / above its range and to the ends of its bits, CRC redone; the codec must reject each,
+    naming that signal."""
+    from ammr.errors import OutOfRangeError
+    from ammr.firmware_spec.spec import raw_bounds
+    from ammr.protocol.crc import e2e_crc
+
+    cls = getattr(messages, frame.family)
+    fields: dict[str, Any] = {frame.index_field: frame.index} if frame.index_field else {}
+    for s in frame.payload_signals:
+        v = _value(s, "zero", random.Random(0))
+        fields[s.name] = getattr(messages, _enum(s))(v) if s.choices else v
+    _, base = enc.encode(cls(**fields), counter=0 if frame.has_e2e else None)
+    lines = []
+    for s in frame.payload_signals:
+        if s.choices or not _narrow(s):
+            continue
+        lo, hi = raw_bounds(s)
+        raws = {}
+        if lo > s.raw_min:
+            raws.update({lo - 1: "below", s.raw_min: "bits_min"})
+        if hi < s.raw_max:
+            raws.update({hi + 1: "above", s.raw_max: "bits_max"})
+        for raw, kind in sorted(raws.items()):
+            word = int.from_bytes(base, "little") & ~(((1 << s.length) - 1) << s.start)
+            data = bytearray((word | ((raw & ((1 << s.length) - 1)) << s.start)).to_bytes(frame.dlc, "little"))
+            if frame.has_e2e:
+                data[0] = e2e_crc(frame.e2e_data_id, data)
+                dec.reset_e2e([frame.name])
+            try:
+                dec.decode(frame.frame_id, bytes(data))
+            except OutOfRangeError as exc:
+                if (exc.field, exc.raw) != (s.name, raw):
+                    raise SpecError(f"{frame.name}: raw {raw} of {s.name} rejected as {exc.field} = {exc.raw}") from None
+            else:
+                raise SpecError(f"{frame.name}: the codec accepted {s.name} = raw {raw}, outside [{lo}, {hi}]")
+            lines.append(" ".join(["R", f"0x{frame.frame_id:03X}", frame.name, kind, bytes(data).hex().upper(), s.name,
+                                   str(raw)]))
+    return lines
+
+
+def _enum(s: SignalSpec) -> str:
+    from ammr.protocol.naming import enum_name
+
+    return enum_name(s)
+
+
 # Receiver checker traces: (label, max_delta, sync_frames, timeout_ms, steps); the first uses
 # the spec's settings and WheelCommand's timeout, the others vary them.
 def _trace_configs(spec: Spec) -> list[tuple[str, int, int, int, int]]:
@@ -399,8 +525,10 @@ def golden_vectors(spec: Spec) -> str:
     enc, dec = Codec(spec, messages=messages), Codec(spec, messages=messages)
     frames = sorted(spec.frames.values(), key=lambda f: f.frame_id)
     vectors: list[str] = []
+    rejects: list[str] = []
     for f in frames:
         vectors += _frame_vectors(spec, f, enc, dec, messages)
+        rejects += _frame_rejects(spec, f, enc, dec, messages)
     traces: list[str] = []
     configs = _trace_configs(spec)
     for label, max_delta, sync_frames, timeout_ms, n in configs:
@@ -413,13 +541,16 @@ def golden_vectors(spec: Spec) -> str:
         f"{GOLDEN_SEED!r}.",
         "# Format: see the docstring of ammr/tools/c_codegen.py (ammr.tools.c_codegen).",
         "#   V <frame_id> <name> <kind> <data hex> <data_id|-> <counter|-> <n> {<signal> <raw> <physical> <input>}*n",
+        "#   R <frame_id> <name> <kind> <data hex> <signal> <raw>   (rejected: signal outside its DBC range)",
         "#   T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps>",
         "#   E <op> <counter|-> <t_ms> <returned> <status> <last_lost> <accepted> <lost> <repeated>"
         " <wrong_sequence> <sync> <crc_errors> <timeouts>",
         "# physical/input are C99 hex floats (Python float.hex()).",
-        f"# {len(vectors)} frame vectors over {len(frames)} frames, {len(configs)} checker traces, {steps} steps.",
+        f"# {len(vectors)} frame vectors over {len(frames)} frames, {len(rejects)} range rejects, "
+        f"{len(configs)} checker traces, {steps} steps.",
     ]
-    return "\n".join(head + vectors + traces + [f"END {len(vectors)} {len(configs)} {steps}", ""])
+    return "\n".join(head + vectors + rejects + traces
+                     + [f"END {len(vectors)} {len(rejects)} {len(configs)} {steps}", ""])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -445,7 +576,11 @@ def _frame_check(frame: FrameSpec) -> str:
         L += [f"    check_signal(v, {i}, \"{s.name}\", (int64_t)m.{sn}, {fn}_decode(m.{sn}),",
               f"                 (int64_t){fn}_encode(v->sig[{i}].phys), (int64_t){fn}_encode(v->sig[{i}].input),",
               f"                 {fn}_is_in_range(m.{sn}));"]
-    L += ["    memset(out, 0xFF, sizeof(out));",
+    L += [f"    if (ammr_{n}_out_of_range(&m) != 0u) {{",
+          f'        fail(v, "ammr_{n}_out_of_range() reports signals 0x%llX of a frame the host accepts",',
+          f"             (unsigned long long)ammr_{n}_out_of_range(&m));",
+          "    }",
+          "    memset(out, 0xFF, sizeof(out));",
           f"    if (ammr_{n}_pack(out, &m, sizeof(out)) != {frame.dlc}) {{",
           f'        fail(v, "ammr_{n}_pack() did not return {frame.dlc}");',
           "    }",
@@ -454,14 +589,22 @@ def _frame_check(frame: FrameSpec) -> str:
         L.append(f"    check_e2e(v, AMMR_E2E_DATA_ID_{n.upper()}, AMMR_E2E_TIMEOUT_MS_{n.upper()});")
     else:
         L.append("    check_no_e2e(v);")
-    L += ["}", ""]
+    L += ["}", "",
+          f"static const char *const signals_{n}[{len(frame.signals)}] = {{",
+          "    " + ", ".join(f'"{s.name}"' for s in frame.signals), "};", "",
+          f"static int64_t raw_{n}(const uint8_t *data, int i)", "{",
+          f"    struct ammr_{n}_t m;", "",
+          f"    (void)ammr_{n}_unpack(&m, data, 8u);", "    switch (i) {"]
+    L += [f"    case {i}: return (int64_t)m.{c_name(s.name)};" for i, s in enumerate(frame.signals)]
+    L += ["    default: return INT64_MIN;", "    }", "}", ""]
     return "\n".join(L)
 
 
 def golden_test_source(spec: Spec) -> str:
     frames = sorted(spec.frames.values(), key=lambda f: f.frame_id)
     checks = "\n".join(_frame_check(f) for f in frames)
-    table = "\n".join(f"    {{ AMMR_{c_name(f.name).upper()}_FRAME_ID, \"{f.name}\", check_{c_name(f.name)} }},"
+    table = "\n".join(f"    {{ AMMR_{c_name(f.name).upper()}_FRAME_ID, \"{f.name}\", check_{c_name(f.name)}, "
+                      f"{len(f.signals)}, signals_{c_name(f.name)}, raw_{c_name(f.name)} }},"
                       for f in frames)
     max_signals = max(len(f.signals) for f in frames)
     return (_GOLDEN_TEST_TEMPLATE
@@ -483,11 +626,14 @@ _GOLDEN_TEST_TEMPLATE = r"""@HEADER@
  * exactly, every *_decode() physical value must equal the Python codec's within 1 ulp (both
  * compute raw * scale + offset in IEEE double, so they are expected bit-identical; the summary
  * counts the bit-exact ones); *_encode() of the decoded value and of the value the Python
- * codec was given must give the same raw value; *_is_in_range() must hold; *_pack() of the
+ * codec was given must give the same raw value; *_is_in_range() must hold, and the frame's
+ * ammr_<frame>_out_of_range() (ammr_range.h) must be 0; *_pack() of the
  * unpacked struct must give the same 8 bytes. For E2E frames: the data ID in the file equals
  * ammr_e2e_ids.h's, ammr_e2e_crc() equals byte 0, the counter nibble equals the file's,
  * ammr_e2e_write()/ammr_e2e_protect() with that counter reproduce the bytes, and a receiver
  * accepts the frame as INITIAL and rejects it with a flipped bit as CRC_ERROR.
+ * Every R record (a frame the host rejects for one signal outside its DBC range):
+ * ammr_out_of_range() must report that signal and no other, at the file's raw value.
  * Every T/E trace is replayed through an ammr_e2e_checker_t: each returned status, the
  * status field, last_lost and all counters must equal Python's E2EChecker's.
  * Before the file: a self-test of the CRC check value, single-bit error detection and the
@@ -511,6 +657,7 @@ _GOLDEN_TEST_TEMPLATE = r"""@HEADER@
 #include "ammr.h"
 #include "ammr_e2e.h"
 #include "ammr_e2e_ids.h"
+#include "ammr_range.h"
 
 #define MAX_SIGNALS @MAX_SIGNALS@
 #define MAX_TOKENS (8 + 4 * MAX_SIGNALS)
@@ -546,7 +693,7 @@ struct golden_vector {
 
 static const char *g_path = "golden_vectors.txt";
 static long g_line;
-static unsigned long g_signals, g_phys_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_steps, g_selftests;
+static unsigned long g_signals, g_phys_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_steps, g_selftests, g_rejects;
 
 static NORETURN void die(void)
 {
@@ -742,6 +889,9 @@ struct frame_check {
     uint32_t frame_id;
     const char *name;
     void (*check)(const struct golden_vector *v);
+    int nsig;
+    const char *const *signals;
+    int64_t (*raw)(const uint8_t *data, int i);
 };
 
 static const struct frame_check frame_checks[N_FRAMES] = {
@@ -927,9 +1077,25 @@ static int hex_digit(char ch)
     return -1;
 }
 
+static void parse_data(const char *tok, uint8_t data[8])
+{
+    int i;
+
+    if (strlen(tok) != 16u) {
+        fail_line("data '%s' is not 16 hex digits", tok);
+    }
+    for (i = 0; i < 8; i++) {
+        int hi = hex_digit(tok[2 * i]), lo = hex_digit(tok[2 * i + 1]);
+        if (hi < 0 || lo < 0) {
+            fail_line("data '%s' is not hex", tok);
+        }
+        data[i] = (uint8_t)(hi * 16 + lo);
+    }
+}
+
 static void parse_vector(char **tok, int ntok, struct golden_vector *v)
 {
-    int i, k;
+    int k;
     int64_t x;
 
     if (ntok < 8) {
@@ -939,16 +1105,7 @@ static void parse_vector(char **tok, int ntok, struct golden_vector *v)
     v->frame_id = (uint32_t)parse_int(tok[1], "frame_id");
     v->frame = tok[2];
     v->kind = tok[3];
-    if (strlen(tok[4]) != 16u) {
-        fail_line("data '%s' is not 16 hex digits", tok[4]);
-    }
-    for (i = 0; i < 8; i++) {
-        int hi = hex_digit(tok[4][2 * i]), lo = hex_digit(tok[4][2 * i + 1]);
-        if (hi < 0 || lo < 0) {
-            fail_line("data '%s' is not hex", tok[4]);
-        }
-        v->data[i] = (uint8_t)(hi * 16 + lo);
-    }
+    parse_data(tok[4], v->data);
     v->has_e2e = strcmp(tok[5], "-") != 0;
     if (v->has_e2e) {
         x = parse_int(tok[5], "data_id");
@@ -1051,6 +1208,56 @@ static void trace_step(ammr_e2e_checker_t *c, const char *label, char **tok, int
     g_steps++;
 }
 
+/* An R record: the host rejected the frame because this signal lies outside its DBC range;
+ * ammr_out_of_range() must report that signal and no other. */
+static void check_reject(char **tok, int ntok)
+{
+    struct golden_vector v;
+    const struct frame_check *fc = NULL;
+    uint64_t bad, want;
+    int64_t raw, got;
+    int i, k;
+
+    if (ntok != 7) {
+        fail_line("an R line needs 7 fields, has %d", ntok);
+    }
+    memset(&v, 0, sizeof(v));
+    v.frame_id = (uint32_t)parse_int(tok[1], "frame_id");
+    v.frame = tok[2];
+    v.kind = tok[3];
+    parse_data(tok[4], v.data);
+    raw = parse_int(tok[6], "raw");
+    for (i = 0; i < N_FRAMES; i++) {
+        if (frame_checks[i].frame_id == v.frame_id && strcmp(frame_checks[i].name, v.frame) == 0) {
+            fc = &frame_checks[i];
+        }
+    }
+    if (fc == NULL) {
+        fail(&v, "no frame with this ID and name in ammr.h");
+    }
+    for (k = 0; k < fc->nsig && strcmp(fc->signals[k], tok[5]) != 0; k++) {
+    }
+    if (k == fc->nsig) {
+        fail(&v, "the frame has no signal '%s'", tok[5]);
+    }
+    want = (uint64_t)1u << k;
+    if (ammr_out_of_range(v.frame_id, v.data, sizeof(v.data), &bad) != 0) {
+        fail(&v, "ammr_out_of_range() does not know the frame");
+    }
+    if (bad == 0u) {
+        fail(&v, "ammr_out_of_range() finds nothing out of range: expected %s", tok[5]);
+    }
+    if (bad != want) {
+        fail(&v, "signals out of range: expected %s only (0x%llX), ammr_out_of_range() gives 0x%llX", tok[5],
+             (unsigned long long)want, (unsigned long long)bad);
+    }
+    got = fc->raw(v.data, k);
+    if (got != raw) {
+        fail(&v, "%s: unpacked raw %lld, file %lld", tok[5], (long long)got, (long long)raw);
+    }
+    g_rejects++;
+}
+
 int main(int argc, char **argv)
 {
     static char line[MAX_LINE];
@@ -1059,7 +1266,7 @@ int main(int argc, char **argv)
     ammr_e2e_checker_t checker;
     char label[64] = "";
     FILE *fp;
-    unsigned long vectors = 0u, traces = 0u, steps_declared = 0u, trace_steps = 0u, bits_exact;
+    unsigned long vectors = 0u, rejects = 0u, traces = 0u, steps_declared = 0u, trace_steps = 0u, bits_exact;
     int ntok, i, ended = 0, in_trace = 0;
 
     if (argc > 2) {
@@ -1114,6 +1321,12 @@ int main(int argc, char **argv)
             frame_checks[i].check(&v);
             frame_vectors[i]++;
             vectors++;
+        } else if (strcmp(tok[0], "R") == 0) {
+            if (in_trace) {
+                fail_line("a range reject inside a checker trace");
+            }
+            check_reject(tok, ntok);
+            rejects++;
         } else if (strcmp(tok[0], "T") == 0) {
             int64_t m, d, s, to, n;
             if (ntok != 7) {
@@ -1143,17 +1356,18 @@ int main(int argc, char **argv)
             trace_step(&checker, label, tok, ntok);
             trace_steps++;
         } else if (strcmp(tok[0], "END") == 0) {
-            if (ntok != 4) {
-                fail_line("an END line needs 4 fields");
+            if (ntok != 5) {
+                fail_line("an END line needs 5 fields");
             }
             if (in_trace && trace_steps != steps_declared) {
                 fail_line("trace %s has %lu steps, declares %lu", label, trace_steps, steps_declared);
             }
             if ((unsigned long)parse_int(tok[1], "vectors") != vectors
-                || (unsigned long)parse_int(tok[2], "traces") != traces
-                || (unsigned long)parse_int(tok[3], "steps") != g_steps) {
-                fail_line("END says %s vectors, %s traces, %s steps; read %lu, %lu, %lu", tok[1], tok[2], tok[3],
-                          vectors, traces, g_steps);
+                || (unsigned long)parse_int(tok[2], "rejects") != rejects
+                || (unsigned long)parse_int(tok[3], "traces") != traces
+                || (unsigned long)parse_int(tok[4], "steps") != g_steps) {
+                fail_line("END says %s vectors, %s rejects, %s traces, %s steps; read %lu, %lu, %lu, %lu", tok[1],
+                          tok[2], tok[3], tok[4], vectors, rejects, traces, g_steps);
             }
             ended = 1;
         } else {
@@ -1174,9 +1388,9 @@ int main(int argc, char **argv)
     bits_exact = g_phys_exact;
     printf("golden_test: OK: %lu frame vectors over %d frames, %lu signals (raw exact; physical %lu bit-exact, "
            "%lu within 1 ulp), %lu encodes, re-pack byte-exact; %lu E2E frames (CRC, counter, protect); "
-           "%lu checker traces, %lu steps; %lu self-test checks\n",
-           vectors, N_FRAMES, g_signals, bits_exact, g_phys_1ulp, g_encodes, g_e2e_frames, traces, g_steps,
-           g_selftests);
+           "%lu range rejects; %lu checker traces, %lu steps; %lu self-test checks\n",
+           vectors, N_FRAMES, g_signals, bits_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_rejects, traces,
+           g_steps, g_selftests);
     return 0;
 }
 """
@@ -1199,6 +1413,7 @@ def c_files(spec: Spec) -> dict[str, Callable[[], str]]:
         f"{C_DIR}/ammr.h": lambda: sources()[0],
         f"{C_DIR}/ammr.c": lambda: sources()[1],
         f"{C_DIR}/ammr_e2e_ids.h": lambda: e2e_ids_header(spec),
+        f"{C_DIR}/ammr_range.h": lambda: range_header(spec),
         f"{C_DIR}/golden_test.c": lambda: golden_test_source(spec),
         f"{C_DIR}/golden_vectors.txt": lambda: golden_vectors(spec),
     }

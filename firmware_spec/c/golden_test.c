@@ -9,11 +9,14 @@
  * exactly, every *_decode() physical value must equal the Python codec's within 1 ulp (both
  * compute raw * scale + offset in IEEE double, so they are expected bit-identical; the summary
  * counts the bit-exact ones); *_encode() of the decoded value and of the value the Python
- * codec was given must give the same raw value; *_is_in_range() must hold; *_pack() of the
+ * codec was given must give the same raw value; *_is_in_range() must hold, and the frame's
+ * ammr_<frame>_out_of_range() (ammr_range.h) must be 0; *_pack() of the
  * unpacked struct must give the same 8 bytes. For E2E frames: the data ID in the file equals
  * ammr_e2e_ids.h's, ammr_e2e_crc() equals byte 0, the counter nibble equals the file's,
  * ammr_e2e_write()/ammr_e2e_protect() with that counter reproduce the bytes, and a receiver
  * accepts the frame as INITIAL and rejects it with a flipped bit as CRC_ERROR.
+ * Every R record (a frame the host rejects for one signal outside its DBC range):
+ * ammr_out_of_range() must report that signal and no other, at the file's raw value.
  * Every T/E trace is replayed through an ammr_e2e_checker_t: each returned status, the
  * status field, last_lost and all counters must equal Python's E2EChecker's.
  * Before the file: a self-test of the CRC check value, single-bit error detection and the
@@ -37,6 +40,7 @@
 #include "ammr.h"
 #include "ammr_e2e.h"
 #include "ammr_e2e_ids.h"
+#include "ammr_range.h"
 
 #define MAX_SIGNALS 16
 #define MAX_TOKENS (8 + 4 * MAX_SIGNALS)
@@ -72,7 +76,7 @@ struct golden_vector {
 
 static const char *g_path = "golden_vectors.txt";
 static long g_line;
-static unsigned long g_signals, g_phys_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_steps, g_selftests;
+static unsigned long g_signals, g_phys_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_steps, g_selftests, g_rejects;
 
 static NORETURN void die(void)
 {
@@ -285,12 +289,34 @@ static void check_e_stop(const struct golden_vector *v)
     check_signal(v, 3, "estop_source", (int64_t)m.estop_source, ammr_e_stop_estop_source_decode(m.estop_source),
                  (int64_t)ammr_e_stop_estop_source_encode(v->sig[3].phys), (int64_t)ammr_e_stop_estop_source_encode(v->sig[3].input),
                  ammr_e_stop_estop_source_is_in_range(m.estop_source));
+    if (ammr_e_stop_out_of_range(&m) != 0u) {
+        fail(v, "ammr_e_stop_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_e_stop_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_e_stop_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_e_stop_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_e_stop_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_E_STOP, AMMR_E2E_TIMEOUT_MS_E_STOP);
+}
+
+static const char *const signals_e_stop[4] = {
+    "crc", "counter", "engage", "estop_source"
+};
+
+static int64_t raw_e_stop(const uint8_t *data, int i)
+{
+    struct ammr_e_stop_t m;
+
+    (void)ammr_e_stop_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.engage;
+    case 3: return (int64_t)m.estop_source;
+    default: return INT64_MIN;
+    }
 }
 
 /* ModeRequest (0x100), E2E data ID 0x0A01 */
@@ -316,12 +342,34 @@ static void check_mode_request(const struct golden_vector *v)
     check_signal(v, 3, "requested_mode", (int64_t)m.requested_mode, ammr_mode_request_requested_mode_decode(m.requested_mode),
                  (int64_t)ammr_mode_request_requested_mode_encode(v->sig[3].phys), (int64_t)ammr_mode_request_requested_mode_encode(v->sig[3].input),
                  ammr_mode_request_requested_mode_is_in_range(m.requested_mode));
+    if (ammr_mode_request_out_of_range(&m) != 0u) {
+        fail(v, "ammr_mode_request_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_mode_request_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_mode_request_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_mode_request_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_mode_request_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_MODE_REQUEST, AMMR_E2E_TIMEOUT_MS_MODE_REQUEST);
+}
+
+static const char *const signals_mode_request[4] = {
+    "crc", "counter", "target_node", "requested_mode"
+};
+
+static int64_t raw_mode_request(const uint8_t *data, int i)
+{
+    struct ammr_mode_request_t m;
+
+    (void)ammr_mode_request_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.target_node;
+    case 3: return (int64_t)m.requested_mode;
+    default: return INT64_MIN;
+    }
 }
 
 /* FaultClear (0x101), E2E data ID 0x0A02 */
@@ -350,12 +398,35 @@ static void check_fault_clear(const struct golden_vector *v)
     check_signal(v, 4, "clear_mask", (int64_t)m.clear_mask, ammr_fault_clear_clear_mask_decode(m.clear_mask),
                  (int64_t)ammr_fault_clear_clear_mask_encode(v->sig[4].phys), (int64_t)ammr_fault_clear_clear_mask_encode(v->sig[4].input),
                  ammr_fault_clear_clear_mask_is_in_range(m.clear_mask));
+    if (ammr_fault_clear_out_of_range(&m) != 0u) {
+        fail(v, "ammr_fault_clear_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_fault_clear_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_fault_clear_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_fault_clear_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_fault_clear_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_FAULT_CLEAR, AMMR_E2E_TIMEOUT_MS_FAULT_CLEAR);
+}
+
+static const char *const signals_fault_clear[5] = {
+    "crc", "counter", "target_node", "clear_estop", "clear_mask"
+};
+
+static int64_t raw_fault_clear(const uint8_t *data, int i)
+{
+    struct ammr_fault_clear_t m;
+
+    (void)ammr_fault_clear_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.target_node;
+    case 3: return (int64_t)m.clear_estop;
+    case 4: return (int64_t)m.clear_mask;
+    default: return INT64_MIN;
+    }
 }
 
 /* WheelCommand (0x220), E2E data ID 0x0B20 */
@@ -387,12 +458,36 @@ static void check_wheel_command(const struct golden_vector *v)
     check_signal(v, 5, "speed_rl_rad_s", (int64_t)m.speed_rl_rad_s, ammr_wheel_command_speed_rl_rad_s_decode(m.speed_rl_rad_s),
                  (int64_t)ammr_wheel_command_speed_rl_rad_s_encode(v->sig[5].phys), (int64_t)ammr_wheel_command_speed_rl_rad_s_encode(v->sig[5].input),
                  ammr_wheel_command_speed_rl_rad_s_is_in_range(m.speed_rl_rad_s));
+    if (ammr_wheel_command_out_of_range(&m) != 0u) {
+        fail(v, "ammr_wheel_command_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_wheel_command_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_wheel_command_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_wheel_command_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_wheel_command_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_WHEEL_COMMAND, AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND);
+}
+
+static const char *const signals_wheel_command[6] = {
+    "crc", "counter", "speed_fl_rad_s", "speed_fr_rad_s", "speed_rr_rad_s", "speed_rl_rad_s"
+};
+
+static int64_t raw_wheel_command(const uint8_t *data, int i)
+{
+    struct ammr_wheel_command_t m;
+
+    (void)ammr_wheel_command_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.speed_fl_rad_s;
+    case 3: return (int64_t)m.speed_fr_rad_s;
+    case 4: return (int64_t)m.speed_rr_rad_s;
+    case 5: return (int64_t)m.speed_rl_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointCommand_1 (0x240), E2E data ID 0x0B40 */
@@ -421,12 +516,35 @@ static void check_joint_command_1(const struct golden_vector *v)
     check_signal(v, 4, "velocity_ff_rad_s", (int64_t)m.velocity_ff_rad_s, ammr_joint_command_1_velocity_ff_rad_s_decode(m.velocity_ff_rad_s),
                  (int64_t)ammr_joint_command_1_velocity_ff_rad_s_encode(v->sig[4].phys), (int64_t)ammr_joint_command_1_velocity_ff_rad_s_encode(v->sig[4].input),
                  ammr_joint_command_1_velocity_ff_rad_s_is_in_range(m.velocity_ff_rad_s));
+    if (ammr_joint_command_1_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_command_1_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_command_1_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_command_1_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_command_1_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_command_1_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_JOINT_COMMAND_1, AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_1);
+}
+
+static const char *const signals_joint_command_1[5] = {
+    "crc", "counter", "set_id", "position_rad", "velocity_ff_rad_s"
+};
+
+static int64_t raw_joint_command_1(const uint8_t *data, int i)
+{
+    struct ammr_joint_command_1_t m;
+
+    (void)ammr_joint_command_1_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.position_rad;
+    case 4: return (int64_t)m.velocity_ff_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointCommand_2 (0x241), E2E data ID 0x0B41 */
@@ -455,12 +573,35 @@ static void check_joint_command_2(const struct golden_vector *v)
     check_signal(v, 4, "velocity_ff_rad_s", (int64_t)m.velocity_ff_rad_s, ammr_joint_command_2_velocity_ff_rad_s_decode(m.velocity_ff_rad_s),
                  (int64_t)ammr_joint_command_2_velocity_ff_rad_s_encode(v->sig[4].phys), (int64_t)ammr_joint_command_2_velocity_ff_rad_s_encode(v->sig[4].input),
                  ammr_joint_command_2_velocity_ff_rad_s_is_in_range(m.velocity_ff_rad_s));
+    if (ammr_joint_command_2_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_command_2_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_command_2_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_command_2_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_command_2_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_command_2_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_JOINT_COMMAND_2, AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_2);
+}
+
+static const char *const signals_joint_command_2[5] = {
+    "crc", "counter", "set_id", "position_rad", "velocity_ff_rad_s"
+};
+
+static int64_t raw_joint_command_2(const uint8_t *data, int i)
+{
+    struct ammr_joint_command_2_t m;
+
+    (void)ammr_joint_command_2_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.position_rad;
+    case 4: return (int64_t)m.velocity_ff_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointCommand_3 (0x242), E2E data ID 0x0B42 */
@@ -489,12 +630,35 @@ static void check_joint_command_3(const struct golden_vector *v)
     check_signal(v, 4, "velocity_ff_rad_s", (int64_t)m.velocity_ff_rad_s, ammr_joint_command_3_velocity_ff_rad_s_decode(m.velocity_ff_rad_s),
                  (int64_t)ammr_joint_command_3_velocity_ff_rad_s_encode(v->sig[4].phys), (int64_t)ammr_joint_command_3_velocity_ff_rad_s_encode(v->sig[4].input),
                  ammr_joint_command_3_velocity_ff_rad_s_is_in_range(m.velocity_ff_rad_s));
+    if (ammr_joint_command_3_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_command_3_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_command_3_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_command_3_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_command_3_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_command_3_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_JOINT_COMMAND_3, AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_3);
+}
+
+static const char *const signals_joint_command_3[5] = {
+    "crc", "counter", "set_id", "position_rad", "velocity_ff_rad_s"
+};
+
+static int64_t raw_joint_command_3(const uint8_t *data, int i)
+{
+    struct ammr_joint_command_3_t m;
+
+    (void)ammr_joint_command_3_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.position_rad;
+    case 4: return (int64_t)m.velocity_ff_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointCommand_4 (0x243), E2E data ID 0x0B43 */
@@ -523,12 +687,35 @@ static void check_joint_command_4(const struct golden_vector *v)
     check_signal(v, 4, "velocity_ff_rad_s", (int64_t)m.velocity_ff_rad_s, ammr_joint_command_4_velocity_ff_rad_s_decode(m.velocity_ff_rad_s),
                  (int64_t)ammr_joint_command_4_velocity_ff_rad_s_encode(v->sig[4].phys), (int64_t)ammr_joint_command_4_velocity_ff_rad_s_encode(v->sig[4].input),
                  ammr_joint_command_4_velocity_ff_rad_s_is_in_range(m.velocity_ff_rad_s));
+    if (ammr_joint_command_4_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_command_4_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_command_4_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_command_4_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_command_4_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_command_4_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_JOINT_COMMAND_4, AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_4);
+}
+
+static const char *const signals_joint_command_4[5] = {
+    "crc", "counter", "set_id", "position_rad", "velocity_ff_rad_s"
+};
+
+static int64_t raw_joint_command_4(const uint8_t *data, int i)
+{
+    struct ammr_joint_command_4_t m;
+
+    (void)ammr_joint_command_4_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.position_rad;
+    case 4: return (int64_t)m.velocity_ff_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointCommand_5 (0x244), E2E data ID 0x0B44 */
@@ -557,12 +744,35 @@ static void check_joint_command_5(const struct golden_vector *v)
     check_signal(v, 4, "velocity_ff_rad_s", (int64_t)m.velocity_ff_rad_s, ammr_joint_command_5_velocity_ff_rad_s_decode(m.velocity_ff_rad_s),
                  (int64_t)ammr_joint_command_5_velocity_ff_rad_s_encode(v->sig[4].phys), (int64_t)ammr_joint_command_5_velocity_ff_rad_s_encode(v->sig[4].input),
                  ammr_joint_command_5_velocity_ff_rad_s_is_in_range(m.velocity_ff_rad_s));
+    if (ammr_joint_command_5_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_command_5_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_command_5_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_command_5_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_command_5_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_command_5_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_JOINT_COMMAND_5, AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_5);
+}
+
+static const char *const signals_joint_command_5[5] = {
+    "crc", "counter", "set_id", "position_rad", "velocity_ff_rad_s"
+};
+
+static int64_t raw_joint_command_5(const uint8_t *data, int i)
+{
+    struct ammr_joint_command_5_t m;
+
+    (void)ammr_joint_command_5_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.position_rad;
+    case 4: return (int64_t)m.velocity_ff_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointCommand_6 (0x245), E2E data ID 0x0B45 */
@@ -591,12 +801,35 @@ static void check_joint_command_6(const struct golden_vector *v)
     check_signal(v, 4, "velocity_ff_rad_s", (int64_t)m.velocity_ff_rad_s, ammr_joint_command_6_velocity_ff_rad_s_decode(m.velocity_ff_rad_s),
                  (int64_t)ammr_joint_command_6_velocity_ff_rad_s_encode(v->sig[4].phys), (int64_t)ammr_joint_command_6_velocity_ff_rad_s_encode(v->sig[4].input),
                  ammr_joint_command_6_velocity_ff_rad_s_is_in_range(m.velocity_ff_rad_s));
+    if (ammr_joint_command_6_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_command_6_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_command_6_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_command_6_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_command_6_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_command_6_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_JOINT_COMMAND_6, AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_6);
+}
+
+static const char *const signals_joint_command_6[5] = {
+    "crc", "counter", "set_id", "position_rad", "velocity_ff_rad_s"
+};
+
+static int64_t raw_joint_command_6(const uint8_t *data, int i)
+{
+    struct ammr_joint_command_6_t m;
+
+    (void)ammr_joint_command_6_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.position_rad;
+    case 4: return (int64_t)m.velocity_ff_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* ArmSync (0x246), E2E data ID 0x0B46 */
@@ -622,12 +855,34 @@ static void check_arm_sync(const struct golden_vector *v)
     check_signal(v, 3, "joint_mask", (int64_t)m.joint_mask, ammr_arm_sync_joint_mask_decode(m.joint_mask),
                  (int64_t)ammr_arm_sync_joint_mask_encode(v->sig[3].phys), (int64_t)ammr_arm_sync_joint_mask_encode(v->sig[3].input),
                  ammr_arm_sync_joint_mask_is_in_range(m.joint_mask));
+    if (ammr_arm_sync_out_of_range(&m) != 0u) {
+        fail(v, "ammr_arm_sync_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_arm_sync_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_arm_sync_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_arm_sync_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_arm_sync_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_ARM_SYNC, AMMR_E2E_TIMEOUT_MS_ARM_SYNC);
+}
+
+static const char *const signals_arm_sync[4] = {
+    "crc", "counter", "set_id", "joint_mask"
+};
+
+static int64_t raw_arm_sync(const uint8_t *data, int i)
+{
+    struct ammr_arm_sync_t m;
+
+    (void)ammr_arm_sync_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.set_id;
+    case 3: return (int64_t)m.joint_mask;
+    default: return INT64_MIN;
+    }
 }
 
 /* WheelSpeeds (0x320) */
@@ -653,12 +908,34 @@ static void check_wheel_speeds(const struct golden_vector *v)
     check_signal(v, 3, "speed_rl_rad_s", (int64_t)m.speed_rl_rad_s, ammr_wheel_speeds_speed_rl_rad_s_decode(m.speed_rl_rad_s),
                  (int64_t)ammr_wheel_speeds_speed_rl_rad_s_encode(v->sig[3].phys), (int64_t)ammr_wheel_speeds_speed_rl_rad_s_encode(v->sig[3].input),
                  ammr_wheel_speeds_speed_rl_rad_s_is_in_range(m.speed_rl_rad_s));
+    if (ammr_wheel_speeds_out_of_range(&m) != 0u) {
+        fail(v, "ammr_wheel_speeds_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_wheel_speeds_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_wheel_speeds_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_wheel_speeds_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_wheel_speeds_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_wheel_speeds[4] = {
+    "speed_fl_rad_s", "speed_fr_rad_s", "speed_rr_rad_s", "speed_rl_rad_s"
+};
+
+static int64_t raw_wheel_speeds(const uint8_t *data, int i)
+{
+    struct ammr_wheel_speeds_t m;
+
+    (void)ammr_wheel_speeds_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.speed_fl_rad_s;
+    case 1: return (int64_t)m.speed_fr_rad_s;
+    case 2: return (int64_t)m.speed_rr_rad_s;
+    case 3: return (int64_t)m.speed_rl_rad_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* WheelEncoders (0x321) */
@@ -684,12 +961,34 @@ static void check_wheel_encoders(const struct golden_vector *v)
     check_signal(v, 3, "count_rl", (int64_t)m.count_rl, ammr_wheel_encoders_count_rl_decode(m.count_rl),
                  (int64_t)ammr_wheel_encoders_count_rl_encode(v->sig[3].phys), (int64_t)ammr_wheel_encoders_count_rl_encode(v->sig[3].input),
                  ammr_wheel_encoders_count_rl_is_in_range(m.count_rl));
+    if (ammr_wheel_encoders_out_of_range(&m) != 0u) {
+        fail(v, "ammr_wheel_encoders_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_wheel_encoders_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_wheel_encoders_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_wheel_encoders_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_wheel_encoders_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_wheel_encoders[4] = {
+    "count_fl", "count_fr", "count_rr", "count_rl"
+};
+
+static int64_t raw_wheel_encoders(const uint8_t *data, int i)
+{
+    struct ammr_wheel_encoders_t m;
+
+    (void)ammr_wheel_encoders_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.count_fl;
+    case 1: return (int64_t)m.count_fr;
+    case 2: return (int64_t)m.count_rr;
+    case 3: return (int64_t)m.count_rl;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointState_1 (0x340) */
@@ -715,12 +1014,34 @@ static void check_joint_state_1(const struct golden_vector *v)
     check_signal(v, 3, "joint_status", (int64_t)m.joint_status, ammr_joint_state_1_joint_status_decode(m.joint_status),
                  (int64_t)ammr_joint_state_1_joint_status_encode(v->sig[3].phys), (int64_t)ammr_joint_state_1_joint_status_encode(v->sig[3].input),
                  ammr_joint_state_1_joint_status_is_in_range(m.joint_status));
+    if (ammr_joint_state_1_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_state_1_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_state_1_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_state_1_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_state_1_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_state_1_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_joint_state_1[4] = {
+    "position_rad", "velocity_rad_s", "current_a", "joint_status"
+};
+
+static int64_t raw_joint_state_1(const uint8_t *data, int i)
+{
+    struct ammr_joint_state_1_t m;
+
+    (void)ammr_joint_state_1_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.position_rad;
+    case 1: return (int64_t)m.velocity_rad_s;
+    case 2: return (int64_t)m.current_a;
+    case 3: return (int64_t)m.joint_status;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointState_2 (0x341) */
@@ -746,12 +1067,34 @@ static void check_joint_state_2(const struct golden_vector *v)
     check_signal(v, 3, "joint_status", (int64_t)m.joint_status, ammr_joint_state_2_joint_status_decode(m.joint_status),
                  (int64_t)ammr_joint_state_2_joint_status_encode(v->sig[3].phys), (int64_t)ammr_joint_state_2_joint_status_encode(v->sig[3].input),
                  ammr_joint_state_2_joint_status_is_in_range(m.joint_status));
+    if (ammr_joint_state_2_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_state_2_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_state_2_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_state_2_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_state_2_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_state_2_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_joint_state_2[4] = {
+    "position_rad", "velocity_rad_s", "current_a", "joint_status"
+};
+
+static int64_t raw_joint_state_2(const uint8_t *data, int i)
+{
+    struct ammr_joint_state_2_t m;
+
+    (void)ammr_joint_state_2_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.position_rad;
+    case 1: return (int64_t)m.velocity_rad_s;
+    case 2: return (int64_t)m.current_a;
+    case 3: return (int64_t)m.joint_status;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointState_3 (0x342) */
@@ -777,12 +1120,34 @@ static void check_joint_state_3(const struct golden_vector *v)
     check_signal(v, 3, "joint_status", (int64_t)m.joint_status, ammr_joint_state_3_joint_status_decode(m.joint_status),
                  (int64_t)ammr_joint_state_3_joint_status_encode(v->sig[3].phys), (int64_t)ammr_joint_state_3_joint_status_encode(v->sig[3].input),
                  ammr_joint_state_3_joint_status_is_in_range(m.joint_status));
+    if (ammr_joint_state_3_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_state_3_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_state_3_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_state_3_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_state_3_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_state_3_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_joint_state_3[4] = {
+    "position_rad", "velocity_rad_s", "current_a", "joint_status"
+};
+
+static int64_t raw_joint_state_3(const uint8_t *data, int i)
+{
+    struct ammr_joint_state_3_t m;
+
+    (void)ammr_joint_state_3_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.position_rad;
+    case 1: return (int64_t)m.velocity_rad_s;
+    case 2: return (int64_t)m.current_a;
+    case 3: return (int64_t)m.joint_status;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointState_4 (0x343) */
@@ -808,12 +1173,34 @@ static void check_joint_state_4(const struct golden_vector *v)
     check_signal(v, 3, "joint_status", (int64_t)m.joint_status, ammr_joint_state_4_joint_status_decode(m.joint_status),
                  (int64_t)ammr_joint_state_4_joint_status_encode(v->sig[3].phys), (int64_t)ammr_joint_state_4_joint_status_encode(v->sig[3].input),
                  ammr_joint_state_4_joint_status_is_in_range(m.joint_status));
+    if (ammr_joint_state_4_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_state_4_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_state_4_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_state_4_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_state_4_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_state_4_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_joint_state_4[4] = {
+    "position_rad", "velocity_rad_s", "current_a", "joint_status"
+};
+
+static int64_t raw_joint_state_4(const uint8_t *data, int i)
+{
+    struct ammr_joint_state_4_t m;
+
+    (void)ammr_joint_state_4_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.position_rad;
+    case 1: return (int64_t)m.velocity_rad_s;
+    case 2: return (int64_t)m.current_a;
+    case 3: return (int64_t)m.joint_status;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointState_5 (0x344) */
@@ -839,12 +1226,34 @@ static void check_joint_state_5(const struct golden_vector *v)
     check_signal(v, 3, "joint_status", (int64_t)m.joint_status, ammr_joint_state_5_joint_status_decode(m.joint_status),
                  (int64_t)ammr_joint_state_5_joint_status_encode(v->sig[3].phys), (int64_t)ammr_joint_state_5_joint_status_encode(v->sig[3].input),
                  ammr_joint_state_5_joint_status_is_in_range(m.joint_status));
+    if (ammr_joint_state_5_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_state_5_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_state_5_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_state_5_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_state_5_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_state_5_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_joint_state_5[4] = {
+    "position_rad", "velocity_rad_s", "current_a", "joint_status"
+};
+
+static int64_t raw_joint_state_5(const uint8_t *data, int i)
+{
+    struct ammr_joint_state_5_t m;
+
+    (void)ammr_joint_state_5_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.position_rad;
+    case 1: return (int64_t)m.velocity_rad_s;
+    case 2: return (int64_t)m.current_a;
+    case 3: return (int64_t)m.joint_status;
+    default: return INT64_MIN;
+    }
 }
 
 /* JointState_6 (0x345) */
@@ -870,12 +1279,34 @@ static void check_joint_state_6(const struct golden_vector *v)
     check_signal(v, 3, "joint_status", (int64_t)m.joint_status, ammr_joint_state_6_joint_status_decode(m.joint_status),
                  (int64_t)ammr_joint_state_6_joint_status_encode(v->sig[3].phys), (int64_t)ammr_joint_state_6_joint_status_encode(v->sig[3].input),
                  ammr_joint_state_6_joint_status_is_in_range(m.joint_status));
+    if (ammr_joint_state_6_out_of_range(&m) != 0u) {
+        fail(v, "ammr_joint_state_6_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_joint_state_6_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_joint_state_6_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_joint_state_6_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_joint_state_6_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_joint_state_6[4] = {
+    "position_rad", "velocity_rad_s", "current_a", "joint_status"
+};
+
+static int64_t raw_joint_state_6(const uint8_t *data, int i)
+{
+    struct ammr_joint_state_6_t m;
+
+    (void)ammr_joint_state_6_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.position_rad;
+    case 1: return (int64_t)m.velocity_rad_s;
+    case 2: return (int64_t)m.current_a;
+    case 3: return (int64_t)m.joint_status;
+    default: return INT64_MIN;
+    }
 }
 
 /* ImuGyro (0x360) */
@@ -901,12 +1332,34 @@ static void check_imu_gyro(const struct golden_vector *v)
     check_signal(v, 3, "sample_counter", (int64_t)m.sample_counter, ammr_imu_gyro_sample_counter_decode(m.sample_counter),
                  (int64_t)ammr_imu_gyro_sample_counter_encode(v->sig[3].phys), (int64_t)ammr_imu_gyro_sample_counter_encode(v->sig[3].input),
                  ammr_imu_gyro_sample_counter_is_in_range(m.sample_counter));
+    if (ammr_imu_gyro_out_of_range(&m) != 0u) {
+        fail(v, "ammr_imu_gyro_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_imu_gyro_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_imu_gyro_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_imu_gyro_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_imu_gyro_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_imu_gyro[4] = {
+    "gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "sample_counter"
+};
+
+static int64_t raw_imu_gyro(const uint8_t *data, int i)
+{
+    struct ammr_imu_gyro_t m;
+
+    (void)ammr_imu_gyro_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.gyro_x_rad_s;
+    case 1: return (int64_t)m.gyro_y_rad_s;
+    case 2: return (int64_t)m.gyro_z_rad_s;
+    case 3: return (int64_t)m.sample_counter;
+    default: return INT64_MIN;
+    }
 }
 
 /* ImuAccel (0x361) */
@@ -932,12 +1385,34 @@ static void check_imu_accel(const struct golden_vector *v)
     check_signal(v, 3, "sample_counter", (int64_t)m.sample_counter, ammr_imu_accel_sample_counter_decode(m.sample_counter),
                  (int64_t)ammr_imu_accel_sample_counter_encode(v->sig[3].phys), (int64_t)ammr_imu_accel_sample_counter_encode(v->sig[3].input),
                  ammr_imu_accel_sample_counter_is_in_range(m.sample_counter));
+    if (ammr_imu_accel_out_of_range(&m) != 0u) {
+        fail(v, "ammr_imu_accel_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_imu_accel_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_imu_accel_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_imu_accel_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_imu_accel_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_imu_accel[4] = {
+    "accel_x_m_s2", "accel_y_m_s2", "accel_z_m_s2", "sample_counter"
+};
+
+static int64_t raw_imu_accel(const uint8_t *data, int i)
+{
+    struct ammr_imu_accel_t m;
+
+    (void)ammr_imu_accel_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.accel_x_m_s2;
+    case 1: return (int64_t)m.accel_y_m_s2;
+    case 2: return (int64_t)m.accel_z_m_s2;
+    case 3: return (int64_t)m.sample_counter;
+    default: return INT64_MIN;
+    }
 }
 
 /* WheelStatus (0x420) */
@@ -969,12 +1444,36 @@ static void check_wheel_status(const struct golden_vector *v)
     check_signal(v, 5, "e2e_seq_errors", (int64_t)m.e2e_seq_errors, ammr_wheel_status_e2e_seq_errors_decode(m.e2e_seq_errors),
                  (int64_t)ammr_wheel_status_e2e_seq_errors_encode(v->sig[5].phys), (int64_t)ammr_wheel_status_e2e_seq_errors_encode(v->sig[5].input),
                  ammr_wheel_status_e2e_seq_errors_is_in_range(m.e2e_seq_errors));
+    if (ammr_wheel_status_out_of_range(&m) != 0u) {
+        fail(v, "ammr_wheel_status_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_wheel_status_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_wheel_status_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_wheel_status_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_wheel_status_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_wheel_status[6] = {
+    "drive_mode", "faults", "bus_voltage_v", "temperature_c", "e2e_crc_errors", "e2e_seq_errors"
+};
+
+static int64_t raw_wheel_status(const uint8_t *data, int i)
+{
+    struct ammr_wheel_status_t m;
+
+    (void)ammr_wheel_status_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.drive_mode;
+    case 1: return (int64_t)m.faults;
+    case 2: return (int64_t)m.bus_voltage_v;
+    case 3: return (int64_t)m.temperature_c;
+    case 4: return (int64_t)m.e2e_crc_errors;
+    case 5: return (int64_t)m.e2e_seq_errors;
+    default: return INT64_MIN;
+    }
 }
 
 /* WheelCurrents (0x421) */
@@ -1000,12 +1499,34 @@ static void check_wheel_currents(const struct golden_vector *v)
     check_signal(v, 3, "current_rl_a", (int64_t)m.current_rl_a, ammr_wheel_currents_current_rl_a_decode(m.current_rl_a),
                  (int64_t)ammr_wheel_currents_current_rl_a_encode(v->sig[3].phys), (int64_t)ammr_wheel_currents_current_rl_a_encode(v->sig[3].input),
                  ammr_wheel_currents_current_rl_a_is_in_range(m.current_rl_a));
+    if (ammr_wheel_currents_out_of_range(&m) != 0u) {
+        fail(v, "ammr_wheel_currents_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_wheel_currents_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_wheel_currents_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_wheel_currents_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_wheel_currents_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_wheel_currents[4] = {
+    "current_fl_a", "current_fr_a", "current_rr_a", "current_rl_a"
+};
+
+static int64_t raw_wheel_currents(const uint8_t *data, int i)
+{
+    struct ammr_wheel_currents_t m;
+
+    (void)ammr_wheel_currents_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.current_fl_a;
+    case 1: return (int64_t)m.current_fr_a;
+    case 2: return (int64_t)m.current_rr_a;
+    case 3: return (int64_t)m.current_rl_a;
+    default: return INT64_MIN;
+    }
 }
 
 /* ArmStatus (0x440) */
@@ -1040,12 +1561,37 @@ static void check_arm_status(const struct golden_vector *v)
     check_signal(v, 6, "temperature_c", (int64_t)m.temperature_c, ammr_arm_status_temperature_c_decode(m.temperature_c),
                  (int64_t)ammr_arm_status_temperature_c_encode(v->sig[6].phys), (int64_t)ammr_arm_status_temperature_c_encode(v->sig[6].input),
                  ammr_arm_status_temperature_c_is_in_range(m.temperature_c));
+    if (ammr_arm_status_out_of_range(&m) != 0u) {
+        fail(v, "ammr_arm_status_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_arm_status_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_arm_status_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_arm_status_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_arm_status_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_arm_status[7] = {
+    "arm_mode", "faults", "applied_set_id", "sync_rejects", "e2e_crc_errors", "e2e_seq_errors", "temperature_c"
+};
+
+static int64_t raw_arm_status(const uint8_t *data, int i)
+{
+    struct ammr_arm_status_t m;
+
+    (void)ammr_arm_status_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.arm_mode;
+    case 1: return (int64_t)m.faults;
+    case 2: return (int64_t)m.applied_set_id;
+    case 3: return (int64_t)m.sync_rejects;
+    case 4: return (int64_t)m.e2e_crc_errors;
+    case 5: return (int64_t)m.e2e_seq_errors;
+    case 6: return (int64_t)m.temperature_c;
+    default: return INT64_MIN;
+    }
 }
 
 /* DoseRate (0x460) */
@@ -1071,12 +1617,34 @@ static void check_dose_rate(const struct golden_vector *v)
     check_signal(v, 3, "integration_time_s", (int64_t)m.integration_time_s, ammr_dose_rate_integration_time_s_decode(m.integration_time_s),
                  (int64_t)ammr_dose_rate_integration_time_s_encode(v->sig[3].phys), (int64_t)ammr_dose_rate_integration_time_s_encode(v->sig[3].input),
                  ammr_dose_rate_integration_time_s_is_in_range(m.integration_time_s));
+    if (ammr_dose_rate_out_of_range(&m) != 0u) {
+        fail(v, "ammr_dose_rate_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_dose_rate_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_dose_rate_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_dose_rate_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_dose_rate_pack() of the unpacked frame");
     check_no_e2e(v);
+}
+
+static const char *const signals_dose_rate[4] = {
+    "dose_rate_usv_h", "dose_range", "dose_status", "integration_time_s"
+};
+
+static int64_t raw_dose_rate(const uint8_t *data, int i)
+{
+    struct ammr_dose_rate_t m;
+
+    (void)ammr_dose_rate_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.dose_rate_usv_h;
+    case 1: return (int64_t)m.dose_range;
+    case 2: return (int64_t)m.dose_status;
+    case 3: return (int64_t)m.integration_time_s;
+    default: return INT64_MIN;
+    }
 }
 
 /* Heartbeat_Host (0x600), E2E data ID 0x0C00 */
@@ -1108,12 +1676,36 @@ static void check_heartbeat_host(const struct golden_vector *v)
     check_signal(v, 5, "can_rx_errors", (int64_t)m.can_rx_errors, ammr_heartbeat_host_can_rx_errors_decode(m.can_rx_errors),
                  (int64_t)ammr_heartbeat_host_can_rx_errors_encode(v->sig[5].phys), (int64_t)ammr_heartbeat_host_can_rx_errors_encode(v->sig[5].input),
                  ammr_heartbeat_host_can_rx_errors_is_in_range(m.can_rx_errors));
+    if (ammr_heartbeat_host_out_of_range(&m) != 0u) {
+        fail(v, "ammr_heartbeat_host_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_heartbeat_host_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_heartbeat_host_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_heartbeat_host_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_heartbeat_host_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_HEARTBEAT_HOST, AMMR_E2E_TIMEOUT_MS_HEARTBEAT_HOST);
+}
+
+static const char *const signals_heartbeat_host[6] = {
+    "crc", "counter", "node_state", "uptime_s", "can_tx_errors", "can_rx_errors"
+};
+
+static int64_t raw_heartbeat_host(const uint8_t *data, int i)
+{
+    struct ammr_heartbeat_host_t m;
+
+    (void)ammr_heartbeat_host_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.node_state;
+    case 3: return (int64_t)m.uptime_s;
+    case 4: return (int64_t)m.can_tx_errors;
+    case 5: return (int64_t)m.can_rx_errors;
+    default: return INT64_MIN;
+    }
 }
 
 /* Heartbeat_Wheel (0x620), E2E data ID 0x0C01 */
@@ -1145,12 +1737,36 @@ static void check_heartbeat_wheel(const struct golden_vector *v)
     check_signal(v, 5, "can_rx_errors", (int64_t)m.can_rx_errors, ammr_heartbeat_wheel_can_rx_errors_decode(m.can_rx_errors),
                  (int64_t)ammr_heartbeat_wheel_can_rx_errors_encode(v->sig[5].phys), (int64_t)ammr_heartbeat_wheel_can_rx_errors_encode(v->sig[5].input),
                  ammr_heartbeat_wheel_can_rx_errors_is_in_range(m.can_rx_errors));
+    if (ammr_heartbeat_wheel_out_of_range(&m) != 0u) {
+        fail(v, "ammr_heartbeat_wheel_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_heartbeat_wheel_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_heartbeat_wheel_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_heartbeat_wheel_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_heartbeat_wheel_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_HEARTBEAT_WHEEL, AMMR_E2E_TIMEOUT_MS_HEARTBEAT_WHEEL);
+}
+
+static const char *const signals_heartbeat_wheel[6] = {
+    "crc", "counter", "node_state", "uptime_s", "can_tx_errors", "can_rx_errors"
+};
+
+static int64_t raw_heartbeat_wheel(const uint8_t *data, int i)
+{
+    struct ammr_heartbeat_wheel_t m;
+
+    (void)ammr_heartbeat_wheel_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.node_state;
+    case 3: return (int64_t)m.uptime_s;
+    case 4: return (int64_t)m.can_tx_errors;
+    case 5: return (int64_t)m.can_rx_errors;
+    default: return INT64_MIN;
+    }
 }
 
 /* Heartbeat_Arm (0x640), E2E data ID 0x0C02 */
@@ -1182,12 +1798,36 @@ static void check_heartbeat_arm(const struct golden_vector *v)
     check_signal(v, 5, "can_rx_errors", (int64_t)m.can_rx_errors, ammr_heartbeat_arm_can_rx_errors_decode(m.can_rx_errors),
                  (int64_t)ammr_heartbeat_arm_can_rx_errors_encode(v->sig[5].phys), (int64_t)ammr_heartbeat_arm_can_rx_errors_encode(v->sig[5].input),
                  ammr_heartbeat_arm_can_rx_errors_is_in_range(m.can_rx_errors));
+    if (ammr_heartbeat_arm_out_of_range(&m) != 0u) {
+        fail(v, "ammr_heartbeat_arm_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_heartbeat_arm_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_heartbeat_arm_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_heartbeat_arm_pack() did not return 8");
     }
     check_bytes(v, out, "ammr_heartbeat_arm_pack() of the unpacked frame");
     check_e2e(v, AMMR_E2E_DATA_ID_HEARTBEAT_ARM, AMMR_E2E_TIMEOUT_MS_HEARTBEAT_ARM);
+}
+
+static const char *const signals_heartbeat_arm[6] = {
+    "crc", "counter", "node_state", "uptime_s", "can_tx_errors", "can_rx_errors"
+};
+
+static int64_t raw_heartbeat_arm(const uint8_t *data, int i)
+{
+    struct ammr_heartbeat_arm_t m;
+
+    (void)ammr_heartbeat_arm_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.node_state;
+    case 3: return (int64_t)m.uptime_s;
+    case 4: return (int64_t)m.can_tx_errors;
+    case 5: return (int64_t)m.can_rx_errors;
+    default: return INT64_MIN;
+    }
 }
 
 /* Heartbeat_Sensor (0x660), E2E data ID 0x0C03 */
@@ -1219,6 +1859,10 @@ static void check_heartbeat_sensor(const struct golden_vector *v)
     check_signal(v, 5, "can_rx_errors", (int64_t)m.can_rx_errors, ammr_heartbeat_sensor_can_rx_errors_decode(m.can_rx_errors),
                  (int64_t)ammr_heartbeat_sensor_can_rx_errors_encode(v->sig[5].phys), (int64_t)ammr_heartbeat_sensor_can_rx_errors_encode(v->sig[5].input),
                  ammr_heartbeat_sensor_can_rx_errors_is_in_range(m.can_rx_errors));
+    if (ammr_heartbeat_sensor_out_of_range(&m) != 0u) {
+        fail(v, "ammr_heartbeat_sensor_out_of_range() reports signals 0x%llX of a frame the host accepts",
+             (unsigned long long)ammr_heartbeat_sensor_out_of_range(&m));
+    }
     memset(out, 0xFF, sizeof(out));
     if (ammr_heartbeat_sensor_pack(out, &m, sizeof(out)) != 8) {
         fail(v, "ammr_heartbeat_sensor_pack() did not return 8");
@@ -1227,42 +1871,65 @@ static void check_heartbeat_sensor(const struct golden_vector *v)
     check_e2e(v, AMMR_E2E_DATA_ID_HEARTBEAT_SENSOR, AMMR_E2E_TIMEOUT_MS_HEARTBEAT_SENSOR);
 }
 
+static const char *const signals_heartbeat_sensor[6] = {
+    "crc", "counter", "node_state", "uptime_s", "can_tx_errors", "can_rx_errors"
+};
+
+static int64_t raw_heartbeat_sensor(const uint8_t *data, int i)
+{
+    struct ammr_heartbeat_sensor_t m;
+
+    (void)ammr_heartbeat_sensor_unpack(&m, data, 8u);
+    switch (i) {
+    case 0: return (int64_t)m.crc;
+    case 1: return (int64_t)m.counter;
+    case 2: return (int64_t)m.node_state;
+    case 3: return (int64_t)m.uptime_s;
+    case 4: return (int64_t)m.can_tx_errors;
+    case 5: return (int64_t)m.can_rx_errors;
+    default: return INT64_MIN;
+    }
+}
+
 struct frame_check {
     uint32_t frame_id;
     const char *name;
     void (*check)(const struct golden_vector *v);
+    int nsig;
+    const char *const *signals;
+    int64_t (*raw)(const uint8_t *data, int i);
 };
 
 static const struct frame_check frame_checks[N_FRAMES] = {
-    { AMMR_E_STOP_FRAME_ID, "EStop", check_e_stop },
-    { AMMR_MODE_REQUEST_FRAME_ID, "ModeRequest", check_mode_request },
-    { AMMR_FAULT_CLEAR_FRAME_ID, "FaultClear", check_fault_clear },
-    { AMMR_WHEEL_COMMAND_FRAME_ID, "WheelCommand", check_wheel_command },
-    { AMMR_JOINT_COMMAND_1_FRAME_ID, "JointCommand_1", check_joint_command_1 },
-    { AMMR_JOINT_COMMAND_2_FRAME_ID, "JointCommand_2", check_joint_command_2 },
-    { AMMR_JOINT_COMMAND_3_FRAME_ID, "JointCommand_3", check_joint_command_3 },
-    { AMMR_JOINT_COMMAND_4_FRAME_ID, "JointCommand_4", check_joint_command_4 },
-    { AMMR_JOINT_COMMAND_5_FRAME_ID, "JointCommand_5", check_joint_command_5 },
-    { AMMR_JOINT_COMMAND_6_FRAME_ID, "JointCommand_6", check_joint_command_6 },
-    { AMMR_ARM_SYNC_FRAME_ID, "ArmSync", check_arm_sync },
-    { AMMR_WHEEL_SPEEDS_FRAME_ID, "WheelSpeeds", check_wheel_speeds },
-    { AMMR_WHEEL_ENCODERS_FRAME_ID, "WheelEncoders", check_wheel_encoders },
-    { AMMR_JOINT_STATE_1_FRAME_ID, "JointState_1", check_joint_state_1 },
-    { AMMR_JOINT_STATE_2_FRAME_ID, "JointState_2", check_joint_state_2 },
-    { AMMR_JOINT_STATE_3_FRAME_ID, "JointState_3", check_joint_state_3 },
-    { AMMR_JOINT_STATE_4_FRAME_ID, "JointState_4", check_joint_state_4 },
-    { AMMR_JOINT_STATE_5_FRAME_ID, "JointState_5", check_joint_state_5 },
-    { AMMR_JOINT_STATE_6_FRAME_ID, "JointState_6", check_joint_state_6 },
-    { AMMR_IMU_GYRO_FRAME_ID, "ImuGyro", check_imu_gyro },
-    { AMMR_IMU_ACCEL_FRAME_ID, "ImuAccel", check_imu_accel },
-    { AMMR_WHEEL_STATUS_FRAME_ID, "WheelStatus", check_wheel_status },
-    { AMMR_WHEEL_CURRENTS_FRAME_ID, "WheelCurrents", check_wheel_currents },
-    { AMMR_ARM_STATUS_FRAME_ID, "ArmStatus", check_arm_status },
-    { AMMR_DOSE_RATE_FRAME_ID, "DoseRate", check_dose_rate },
-    { AMMR_HEARTBEAT_HOST_FRAME_ID, "Heartbeat_Host", check_heartbeat_host },
-    { AMMR_HEARTBEAT_WHEEL_FRAME_ID, "Heartbeat_Wheel", check_heartbeat_wheel },
-    { AMMR_HEARTBEAT_ARM_FRAME_ID, "Heartbeat_Arm", check_heartbeat_arm },
-    { AMMR_HEARTBEAT_SENSOR_FRAME_ID, "Heartbeat_Sensor", check_heartbeat_sensor },
+    { AMMR_E_STOP_FRAME_ID, "EStop", check_e_stop, 4, signals_e_stop, raw_e_stop },
+    { AMMR_MODE_REQUEST_FRAME_ID, "ModeRequest", check_mode_request, 4, signals_mode_request, raw_mode_request },
+    { AMMR_FAULT_CLEAR_FRAME_ID, "FaultClear", check_fault_clear, 5, signals_fault_clear, raw_fault_clear },
+    { AMMR_WHEEL_COMMAND_FRAME_ID, "WheelCommand", check_wheel_command, 6, signals_wheel_command, raw_wheel_command },
+    { AMMR_JOINT_COMMAND_1_FRAME_ID, "JointCommand_1", check_joint_command_1, 5, signals_joint_command_1, raw_joint_command_1 },
+    { AMMR_JOINT_COMMAND_2_FRAME_ID, "JointCommand_2", check_joint_command_2, 5, signals_joint_command_2, raw_joint_command_2 },
+    { AMMR_JOINT_COMMAND_3_FRAME_ID, "JointCommand_3", check_joint_command_3, 5, signals_joint_command_3, raw_joint_command_3 },
+    { AMMR_JOINT_COMMAND_4_FRAME_ID, "JointCommand_4", check_joint_command_4, 5, signals_joint_command_4, raw_joint_command_4 },
+    { AMMR_JOINT_COMMAND_5_FRAME_ID, "JointCommand_5", check_joint_command_5, 5, signals_joint_command_5, raw_joint_command_5 },
+    { AMMR_JOINT_COMMAND_6_FRAME_ID, "JointCommand_6", check_joint_command_6, 5, signals_joint_command_6, raw_joint_command_6 },
+    { AMMR_ARM_SYNC_FRAME_ID, "ArmSync", check_arm_sync, 4, signals_arm_sync, raw_arm_sync },
+    { AMMR_WHEEL_SPEEDS_FRAME_ID, "WheelSpeeds", check_wheel_speeds, 4, signals_wheel_speeds, raw_wheel_speeds },
+    { AMMR_WHEEL_ENCODERS_FRAME_ID, "WheelEncoders", check_wheel_encoders, 4, signals_wheel_encoders, raw_wheel_encoders },
+    { AMMR_JOINT_STATE_1_FRAME_ID, "JointState_1", check_joint_state_1, 4, signals_joint_state_1, raw_joint_state_1 },
+    { AMMR_JOINT_STATE_2_FRAME_ID, "JointState_2", check_joint_state_2, 4, signals_joint_state_2, raw_joint_state_2 },
+    { AMMR_JOINT_STATE_3_FRAME_ID, "JointState_3", check_joint_state_3, 4, signals_joint_state_3, raw_joint_state_3 },
+    { AMMR_JOINT_STATE_4_FRAME_ID, "JointState_4", check_joint_state_4, 4, signals_joint_state_4, raw_joint_state_4 },
+    { AMMR_JOINT_STATE_5_FRAME_ID, "JointState_5", check_joint_state_5, 4, signals_joint_state_5, raw_joint_state_5 },
+    { AMMR_JOINT_STATE_6_FRAME_ID, "JointState_6", check_joint_state_6, 4, signals_joint_state_6, raw_joint_state_6 },
+    { AMMR_IMU_GYRO_FRAME_ID, "ImuGyro", check_imu_gyro, 4, signals_imu_gyro, raw_imu_gyro },
+    { AMMR_IMU_ACCEL_FRAME_ID, "ImuAccel", check_imu_accel, 4, signals_imu_accel, raw_imu_accel },
+    { AMMR_WHEEL_STATUS_FRAME_ID, "WheelStatus", check_wheel_status, 6, signals_wheel_status, raw_wheel_status },
+    { AMMR_WHEEL_CURRENTS_FRAME_ID, "WheelCurrents", check_wheel_currents, 4, signals_wheel_currents, raw_wheel_currents },
+    { AMMR_ARM_STATUS_FRAME_ID, "ArmStatus", check_arm_status, 7, signals_arm_status, raw_arm_status },
+    { AMMR_DOSE_RATE_FRAME_ID, "DoseRate", check_dose_rate, 4, signals_dose_rate, raw_dose_rate },
+    { AMMR_HEARTBEAT_HOST_FRAME_ID, "Heartbeat_Host", check_heartbeat_host, 6, signals_heartbeat_host, raw_heartbeat_host },
+    { AMMR_HEARTBEAT_WHEEL_FRAME_ID, "Heartbeat_Wheel", check_heartbeat_wheel, 6, signals_heartbeat_wheel, raw_heartbeat_wheel },
+    { AMMR_HEARTBEAT_ARM_FRAME_ID, "Heartbeat_Arm", check_heartbeat_arm, 6, signals_heartbeat_arm, raw_heartbeat_arm },
+    { AMMR_HEARTBEAT_SENSOR_FRAME_ID, "Heartbeat_Sensor", check_heartbeat_sensor, 6, signals_heartbeat_sensor, raw_heartbeat_sensor },
 };
 
 static unsigned long frame_vectors[N_FRAMES];
@@ -1444,9 +2111,25 @@ static int hex_digit(char ch)
     return -1;
 }
 
+static void parse_data(const char *tok, uint8_t data[8])
+{
+    int i;
+
+    if (strlen(tok) != 16u) {
+        fail_line("data '%s' is not 16 hex digits", tok);
+    }
+    for (i = 0; i < 8; i++) {
+        int hi = hex_digit(tok[2 * i]), lo = hex_digit(tok[2 * i + 1]);
+        if (hi < 0 || lo < 0) {
+            fail_line("data '%s' is not hex", tok);
+        }
+        data[i] = (uint8_t)(hi * 16 + lo);
+    }
+}
+
 static void parse_vector(char **tok, int ntok, struct golden_vector *v)
 {
-    int i, k;
+    int k;
     int64_t x;
 
     if (ntok < 8) {
@@ -1456,16 +2139,7 @@ static void parse_vector(char **tok, int ntok, struct golden_vector *v)
     v->frame_id = (uint32_t)parse_int(tok[1], "frame_id");
     v->frame = tok[2];
     v->kind = tok[3];
-    if (strlen(tok[4]) != 16u) {
-        fail_line("data '%s' is not 16 hex digits", tok[4]);
-    }
-    for (i = 0; i < 8; i++) {
-        int hi = hex_digit(tok[4][2 * i]), lo = hex_digit(tok[4][2 * i + 1]);
-        if (hi < 0 || lo < 0) {
-            fail_line("data '%s' is not hex", tok[4]);
-        }
-        v->data[i] = (uint8_t)(hi * 16 + lo);
-    }
+    parse_data(tok[4], v->data);
     v->has_e2e = strcmp(tok[5], "-") != 0;
     if (v->has_e2e) {
         x = parse_int(tok[5], "data_id");
@@ -1568,6 +2242,56 @@ static void trace_step(ammr_e2e_checker_t *c, const char *label, char **tok, int
     g_steps++;
 }
 
+/* An R record: the host rejected the frame because this signal lies outside its DBC range;
+ * ammr_out_of_range() must report that signal and no other. */
+static void check_reject(char **tok, int ntok)
+{
+    struct golden_vector v;
+    const struct frame_check *fc = NULL;
+    uint64_t bad, want;
+    int64_t raw, got;
+    int i, k;
+
+    if (ntok != 7) {
+        fail_line("an R line needs 7 fields, has %d", ntok);
+    }
+    memset(&v, 0, sizeof(v));
+    v.frame_id = (uint32_t)parse_int(tok[1], "frame_id");
+    v.frame = tok[2];
+    v.kind = tok[3];
+    parse_data(tok[4], v.data);
+    raw = parse_int(tok[6], "raw");
+    for (i = 0; i < N_FRAMES; i++) {
+        if (frame_checks[i].frame_id == v.frame_id && strcmp(frame_checks[i].name, v.frame) == 0) {
+            fc = &frame_checks[i];
+        }
+    }
+    if (fc == NULL) {
+        fail(&v, "no frame with this ID and name in ammr.h");
+    }
+    for (k = 0; k < fc->nsig && strcmp(fc->signals[k], tok[5]) != 0; k++) {
+    }
+    if (k == fc->nsig) {
+        fail(&v, "the frame has no signal '%s'", tok[5]);
+    }
+    want = (uint64_t)1u << k;
+    if (ammr_out_of_range(v.frame_id, v.data, sizeof(v.data), &bad) != 0) {
+        fail(&v, "ammr_out_of_range() does not know the frame");
+    }
+    if (bad == 0u) {
+        fail(&v, "ammr_out_of_range() finds nothing out of range: expected %s", tok[5]);
+    }
+    if (bad != want) {
+        fail(&v, "signals out of range: expected %s only (0x%llX), ammr_out_of_range() gives 0x%llX", tok[5],
+             (unsigned long long)want, (unsigned long long)bad);
+    }
+    got = fc->raw(v.data, k);
+    if (got != raw) {
+        fail(&v, "%s: unpacked raw %lld, file %lld", tok[5], (long long)got, (long long)raw);
+    }
+    g_rejects++;
+}
+
 int main(int argc, char **argv)
 {
     static char line[MAX_LINE];
@@ -1576,7 +2300,7 @@ int main(int argc, char **argv)
     ammr_e2e_checker_t checker;
     char label[64] = "";
     FILE *fp;
-    unsigned long vectors = 0u, traces = 0u, steps_declared = 0u, trace_steps = 0u, bits_exact;
+    unsigned long vectors = 0u, rejects = 0u, traces = 0u, steps_declared = 0u, trace_steps = 0u, bits_exact;
     int ntok, i, ended = 0, in_trace = 0;
 
     if (argc > 2) {
@@ -1631,6 +2355,12 @@ int main(int argc, char **argv)
             frame_checks[i].check(&v);
             frame_vectors[i]++;
             vectors++;
+        } else if (strcmp(tok[0], "R") == 0) {
+            if (in_trace) {
+                fail_line("a range reject inside a checker trace");
+            }
+            check_reject(tok, ntok);
+            rejects++;
         } else if (strcmp(tok[0], "T") == 0) {
             int64_t m, d, s, to, n;
             if (ntok != 7) {
@@ -1660,17 +2390,18 @@ int main(int argc, char **argv)
             trace_step(&checker, label, tok, ntok);
             trace_steps++;
         } else if (strcmp(tok[0], "END") == 0) {
-            if (ntok != 4) {
-                fail_line("an END line needs 4 fields");
+            if (ntok != 5) {
+                fail_line("an END line needs 5 fields");
             }
             if (in_trace && trace_steps != steps_declared) {
                 fail_line("trace %s has %lu steps, declares %lu", label, trace_steps, steps_declared);
             }
             if ((unsigned long)parse_int(tok[1], "vectors") != vectors
-                || (unsigned long)parse_int(tok[2], "traces") != traces
-                || (unsigned long)parse_int(tok[3], "steps") != g_steps) {
-                fail_line("END says %s vectors, %s traces, %s steps; read %lu, %lu, %lu", tok[1], tok[2], tok[3],
-                          vectors, traces, g_steps);
+                || (unsigned long)parse_int(tok[2], "rejects") != rejects
+                || (unsigned long)parse_int(tok[3], "traces") != traces
+                || (unsigned long)parse_int(tok[4], "steps") != g_steps) {
+                fail_line("END says %s vectors, %s rejects, %s traces, %s steps; read %lu, %lu, %lu, %lu", tok[1],
+                          tok[2], tok[3], tok[4], vectors, rejects, traces, g_steps);
             }
             ended = 1;
         } else {
@@ -1691,8 +2422,8 @@ int main(int argc, char **argv)
     bits_exact = g_phys_exact;
     printf("golden_test: OK: %lu frame vectors over %d frames, %lu signals (raw exact; physical %lu bit-exact, "
            "%lu within 1 ulp), %lu encodes, re-pack byte-exact; %lu E2E frames (CRC, counter, protect); "
-           "%lu checker traces, %lu steps; %lu self-test checks\n",
-           vectors, N_FRAMES, g_signals, bits_exact, g_phys_1ulp, g_encodes, g_e2e_frames, traces, g_steps,
-           g_selftests);
+           "%lu range rejects; %lu checker traces, %lu steps; %lu self-test checks\n",
+           vectors, N_FRAMES, g_signals, bits_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_rejects, traces,
+           g_steps, g_selftests);
     return 0;
 }

@@ -202,7 +202,7 @@ class FirmwareNode:
                 self.rx.e2e_seq_errors += 1
             self.log(t, "e2e_reject", str(exc))
             return
-        except ProtocolError as exc:
+        except ProtocolError as exc:  # DLC, enum value, DBC range (behaviour.toml "Receiving")
             self.rx.decode_errors += 1
             self.log(t, "decode_error", str(exc))
             return

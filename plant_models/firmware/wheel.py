@@ -4,7 +4,9 @@ Behaviour, each from the spec:
 - WheelCommand (E2E checked by the base class) sets the four speed targets while the node is
   OPERATIONAL and no e-stop is latched; each target beyond ``[limits.wheels] speed_max_rad_s`` is
   clamped and the ``speed_clamped`` fault bit is set (it clears with the next command that needs
-  no clamping). The board slews its setpoints at ``accel_max_rad_s2``.
+  no clamping). The board slews its setpoints at ``accel_max_rad_s2``. A WheelCommand with a
+  speed outside the DBC range (+-32 rad/s) is rejected whole by the decoder and counted as a
+  decode error (behaviour.toml "Receiving"), never clamped.
 - Command watchdog (``[frames.WheelCommand] timeout_s``, ``[reactions.wheel_watchdog]``): no valid
   command for the timeout -> setpoints ramp to zero at ``stop_decel_rad_s2``, fault
   ``command_timeout``, drive mode STOPPING; the next valid command clears the fault and resumes.
