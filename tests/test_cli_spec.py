@@ -109,3 +109,76 @@ def test_subprocess_python_m_ammr(tmp_path: Path) -> None:
     assert bad.returncode == 1
     for want in EXPECTED_PROBLEMS:
         assert want in bad.stderr
+
+
+# -- --check covers the generated files ------------------------------------------------------
+
+def generated_copy(tmp_path: Path) -> Path:
+    """A copy of every generated file (and nothing else) under ``tmp_path``: a tree to tamper."""
+    from ammr.firmware_spec import default_spec
+    from ammr.tools.codegen import generated_files, repo_root
+
+    root = tmp_path / "tree"
+    for rel in generated_files(default_spec()):
+        dst = root / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes((repo_root() / rel).read_bytes())
+    return root
+
+
+def _generated() -> list[str]:
+    from ammr.firmware_spec import default_spec
+    from ammr.tools.codegen import generated_files
+
+    return sorted(generated_files(default_spec()))
+
+
+def test_check_passes_on_a_fresh_copy_of_the_generated_files(tmp_path: Path, capsys) -> None:
+    root = generated_copy(tmp_path)
+    assert main(["spec", "--check", "--root", str(root)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("spec OK:") and f"{len(_generated())} generated files up to date" in out
+
+
+@pytest.mark.parametrize("rel", _generated())
+@pytest.mark.parametrize("how", ["edited", "missing"])
+def test_check_fails_on_an_edited_or_missing_generated_file(tmp_path: Path, capsys, rel: str, how: str) -> None:
+    root = generated_copy(tmp_path)
+    p = root / rel
+    if how == "missing":
+        p.unlink()
+    else:  # one character changed in the middle of the file
+        text = p.read_text(encoding="utf-8")
+        i = len(text) // 2
+        p.write_text(text[:i] + ("X" if text[i] != "X" else "Y") + text[i + 1:], encoding="utf-8")
+    assert main(["spec", "--check", "--root", str(root)]) == 1
+    cap = capsys.readouterr()
+    assert cap.out == ""
+    assert cap.err.startswith("1 problem in the spec:") and f"  - {rel}" in cap.err
+    if how == "missing":
+        assert f"{rel} is missing" in cap.err
+    else:
+        line = text[:i].count("\n") + 1
+        assert f"{rel} is stale or edited: line {line} differs from what `ammr spec --generate` writes" in cap.err
+    assert "run `ammr spec --generate`" in cap.err
+
+
+def test_check_of_the_installed_tree_sees_a_tampered_file(tmp_path: Path, capsys, monkeypatch) -> None:
+    """The issue's case without --root: firmware_spec/c/ammr.c tampered in the tree ammr runs
+    from (here a copy, as the test must not touch the checkout)."""
+    root = generated_copy(tmp_path)
+    c = root / "firmware_spec/c/ammr.c"
+    c.write_text(c.read_text(encoding="utf-8").replace("round(value / 0.01)", "(value / 0.01)", 1), encoding="utf-8")
+    monkeypatch.setattr("ammr.tools.codegen.repo_root", lambda: root)
+    assert main(["spec", "--check"]) == 1
+    err = capsys.readouterr().err
+    assert "firmware_spec/c/ammr.c is stale or edited" in err and "spec OK" not in err
+
+
+def test_subprocess_check_of_a_tampered_tree(tmp_path: Path) -> None:
+    root = generated_copy(tmp_path)
+    m = root / "protocol/messages.py"
+    m.write_text(m.read_text(encoding="utf-8") + "# hand edit\n", encoding="utf-8")
+    proc = subprocess.run([sys.executable, "-m", "ammr", "spec", "--check", "--root", str(root)],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and "protocol/messages.py is stale or edited" in proc.stderr, proc.stderr

@@ -1,9 +1,11 @@
-"""``ammr spec``: print the frame table and bus load; ``--check`` validates; ``--generate`` writes code."""
+"""``ammr spec``: print the frame table and bus load; ``--check`` validates the spec and the
+generated files; ``--generate`` writes the generated files."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 
 def add_spec_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,9 +21,14 @@ def add_subparser(sub) -> None:
                        description="Print the frame table and the bus load of the firmware spec.")
     add_spec_arguments(p)
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--check", action="store_true", help="validate the spec; list every problem, exit 1 if any")
+    mode.add_argument("--check", action="store_true",
+                      help="validate the spec and the generated files (Python messages, C sources, golden vectors) "
+                           "against it; list every problem, exit 1 if any")
     mode.add_argument("--generate", action="store_true",
                       help="write the generated Python messages and C sources into the source tree")
+    p.add_argument("--root", metavar="DIR", type=Path,
+                   help="the source tree whose generated files --check compares and --generate writes "
+                        "(default: the checkout ammr runs from)")
     p.set_defaults(func=run)
 
 
@@ -31,13 +38,18 @@ def run(args: argparse.Namespace) -> int:
     spec = load_spec(args.dbc, args.behaviour, args.robot, check=False)
     problems = check_spec(spec)
     if args.check:
+        if not problems:  # generating from a spec with problems is refused: nothing to compare then
+            from ammr.tools.codegen import check_generated, generated_files
+
+            problems = check_generated(spec, args.root)
         if problems:
             print(f"{len(problems)} problem{'s' if len(problems) != 1 else ''} in the spec:", file=sys.stderr)
             for p in problems:
                 print(f"  - {p}", file=sys.stderr)
             return 1
         loads = ", ".join(f"{b}: {spec.bus_load(b)[1]:.1%} worst case" for b in spec.buses)
-        print(f"spec OK: {len(spec.frames)} frames, {len(spec.nodes)} nodes; {loads}")
+        print(f"spec OK: {len(spec.frames)} frames, {len(spec.nodes)} nodes; {loads}; "
+              f"{len(generated_files(spec))} generated files up to date")
         return 0
     if args.generate:
         from ammr.errors import SpecError
@@ -45,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
         if problems:
             raise SpecError(problems)
-        written = write_generated(spec)
+        written = write_generated(spec, args.root)
         print("\n".join(f"wrote {w}" for w in written) if written else "generated files are up to date")
         return 0
     print(format_table(spec))
