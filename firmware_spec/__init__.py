@@ -11,7 +11,7 @@ import tomllib
 from importlib import resources
 from pathlib import Path
 
-from ammr.errors import ConfigError
+from ammr.errors import ConfigError, SpecError
 from ammr.firmware_spec.robot import RobotSpec, parse_robot
 
 __all__ = ["RobotSpec", "Spec", "FrameSpec", "SignalSpec", "load_robot", "load_spec", "check_spec",
@@ -32,24 +32,37 @@ def resource_text(name: str) -> str:
 def load_toml(path: str | Path | None, default: str) -> tuple[dict, str]:
     """Parse a TOML file (or the shipped ``default``); returns (data, source name for messages)."""
     if path is None:
-        text, source = resource_text(default), f"<embedded {default}>"
+        data, source = resource_path(default).read_bytes(), f"<embedded {default}>"
     else:
         p = Path(path)
         try:
-            text = p.read_text(encoding="utf-8")
+            data = p.read_bytes()
         except OSError as exc:
             raise ConfigError(f"cannot read {p}: {exc.strerror or exc}", field="path", value=str(p)) from None
         source = str(p)
     try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:  # TOML is UTF-8 by definition: say where the first bad byte is
+        line = data.count(b"\n", 0, exc.start) + 1
+        col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise ConfigError(f"{source}: not UTF-8 (TOML files are UTF-8): byte 0x{data[exc.start]:02X} at line {line}, "
+                          f"column {col}", field="path", value=source) from None
+    try:
         return tomllib.loads(text), source
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, RecursionError) as exc:
         raise ConfigError(f"{source}: not valid TOML: {exc}", field="path", value=source) from None
 
 
 def load_robot(path: str | Path | None = None) -> RobotSpec:
-    """The robot geometry from ``path``, or the embedded default (UR5 arm on a mecanum base)."""
-    data, source = load_toml(path, DEFAULT_ROBOT)
-    return parse_robot(data, source)
+    """The robot geometry from ``path``, or the embedded default (UR5 arm on a mecanum base).
+    A bad file raises one :class:`~ammr.errors.SpecError` naming the file, the key and the value."""
+    try:
+        data, source = load_toml(path, DEFAULT_ROBOT)
+        return parse_robot(data, source)
+    except SpecError:
+        raise
+    except ConfigError as exc:
+        raise SpecError(str(exc), field=exc.field, value=exc.value) from None
 
 
 _DEFAULT: "Spec | None" = None

@@ -64,7 +64,10 @@ class Table:
         value = self.raw(name, default)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(name, value, "must be a number")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond any double
+            raise self.error(name, value, "must be finite") from None
         if not math.isfinite(value):
             raise self.error(name, value, "must be finite")
         if positive and value <= 0:
@@ -107,9 +110,13 @@ class Table:
             raise self.error(name, value, "must be an array of numbers")
         if length is not None and len(value) != length:
             raise self.error(name, value, f"must have {length} elements, has {len(value)}")
-        if not all(math.isfinite(v) for v in value):
+        try:
+            floats = tuple(float(v) for v in value)
+        except OverflowError:  # an integer beyond any double
+            raise self.error(name, value, "must be finite") from None
+        if not all(math.isfinite(v) for v in floats):
             raise self.error(name, value, "must be finite")
-        return tuple(float(v) for v in value)
+        return floats
 
     def strs(self, name: str, default: Any = _MISSING) -> tuple[str, ...]:
         value = self.raw(name, default)

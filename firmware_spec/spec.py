@@ -13,6 +13,7 @@ arbitration, so the class gives urgency (0 e-stop, 1 control, 2 commands, 3 feed
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +27,34 @@ from ammr.firmware_spec.robot import RobotSpec, check_robot, parse_robot
 __all__ = [
     "SignalSpec", "FrameSpec", "NodeSpec", "BusSpec", "E2ESpec", "Reaction", "WheelLimits", "BaseLimits",
     "JointLimits", "EStopSpec", "DoseBehaviour", "GroundLinkSpec", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
-    "frame_bits_nominal", "frame_bits_worst_case", "round_half_away", "raw_bounds",
+    "frame_bits_nominal", "frame_bits_worst_case", "round_half_away", "raw_bounds", "CODE_SIGNALS", "CODE_NODES",
 ]
+
+#: The frame families and signals the Python code reads or writes by name (the bridge, the
+#: emulated boards, the tools). ``check_spec`` reports a DBC without one of them: such a contract
+#: cannot be honoured (renaming a signal needs the code changed with it, then
+#: ``ammr spec --generate``). Other frames and signals may be added freely.
+CODE_SIGNALS: Mapping[str, tuple[str, ...]] = MappingProxyType({
+    "EStop": ("engage", "estop_source"),
+    "ModeRequest": ("target_node", "requested_mode"),
+    "FaultClear": ("target_node", "clear_estop", "clear_mask"),
+    "WheelCommand": ("speed_fl_rad_s", "speed_fr_rad_s", "speed_rr_rad_s", "speed_rl_rad_s"),
+    "JointCommand": ("set_id", "position_rad", "velocity_ff_rad_s"),
+    "ArmSync": ("set_id", "joint_mask"),
+    "WheelSpeeds": ("speed_fl_rad_s", "speed_fr_rad_s", "speed_rr_rad_s", "speed_rl_rad_s"),
+    "WheelEncoders": ("count_fl", "count_fr", "count_rr", "count_rl"),
+    "WheelStatus": ("drive_mode", "faults", "bus_voltage_v", "temperature_c", "e2e_crc_errors", "e2e_seq_errors"),
+    "WheelCurrents": ("current_fl_a", "current_fr_a", "current_rr_a", "current_rl_a"),
+    "JointState": ("position_rad", "velocity_rad_s", "current_a", "joint_status"),
+    "ArmStatus": ("arm_mode", "faults", "applied_set_id", "sync_rejects", "e2e_crc_errors", "e2e_seq_errors",
+                  "temperature_c"),
+    "ImuGyro": ("gyro_x_rad_s", "gyro_y_rad_s", "gyro_z_rad_s", "sample_counter"),
+    "ImuAccel": ("accel_x_m_s2", "accel_y_m_s2", "accel_z_m_s2", "sample_counter"),
+    "DoseRate": ("dose_rate_usv_h", "dose_range", "dose_status", "integration_time_s"),
+    "Heartbeat": ("node_state", "uptime_s", "can_tx_errors", "can_rx_errors"),
+})
+#: The nodes the code runs (the bridge is "host"; the plant emulates the three boards).
+CODE_NODES = ("host", "wheel", "arm", "sensor")
 
 NODE_SHIFT = 5
 NODE_MASK = 0x0E0
@@ -337,30 +364,59 @@ class Spec:
 # Loading
 
 
+# Sizes cantools allocates memory for before it checks anything (a DLC or bit position of 2**31
+# takes gigabytes): refused up front, with the line. CAN FD's 64 bytes bound both.
+_DBC_SIZES = re.compile(rb"^[ \t]*(?:BO_[ \t]+\d+[ \t]+[^:\s]+[ \t]*:[ \t]*(?P<dlc>\d+)"
+                        rb"|SG_[ \t]+[^:\s]+(?:[ \t]+[^:\s]+)?[ \t]*:[ \t]*(?P<start>\d+)[ \t]*\|[ \t]*(?P<length>\d+))",
+                        re.M)
+
+
+def _check_dbc_sizes(data: bytes, source: str) -> None:
+    for m in _DBC_SIZES.finditer(data):
+        line = data.count(b"\n", 0, m.start()) + 1
+        for key, limit, what in (("dlc", 64, "a DLC"), ("start", 511, "a start bit"), ("length", 512, "a length")):
+            if m.group(key) is not None and int(m.group(key)) > limit:
+                raise SpecError(f"{source}: line {line}: {what} of {int(m.group(key))} (CAN FD frames have 64 bytes)",
+                                field="dbc", value=source)
+
+
 def _load_dbc(path: str | Path | None):
+    """(cantools Database, source name) of ``path`` or the embedded DBC, read by cantools'
+    ``load_file`` as cantools reads every .dbc: cp1252 (what CANdb++ writes), undecodable bytes
+    replaced, so the spec, the generated C and cantools' own tools see the same text."""
+    import contextlib
+    from importlib import resources
+
     import cantools  # the one DBC parser users have; imported here to keep `import ammr` light
 
-    from ammr.firmware_spec import resource_text
+    from ammr.firmware_spec import resource_path
 
     if path is None:
-        text, source = resource_text("ammr.dbc"), "<embedded ammr.dbc>"
+        source, where = "<embedded ammr.dbc>", resources.as_file(resource_path("ammr.dbc"))
     else:
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot read {p}: {exc.strerror or exc}", field="dbc", value=str(p)) from None
-        source = str(p)
+        source, where = str(path), contextlib.nullcontext(Path(path))
     try:
-        # strict=False: overlaps and out-of-frame signals become problems we list, not one crash.
-        return cantools.database.load_string(text, database_format="dbc", strict=False), source
+        with where as p:
+            _check_dbc_sizes(Path(p).read_bytes(), source)
+            # strict=False: overlaps and out-of-frame signals become problems we list, not one crash.
+            return cantools.database.load_file(p, database_format="dbc", strict=False), source
+    except OSError as exc:
+        raise SpecError(f"cannot read {source}: {exc.strerror or exc}", field="dbc", value=source) from None
     except Exception as exc:  # cantools raises several unrelated types for a bad file
-        raise ConfigError(f"{source}: not a valid DBC: {exc}", field="dbc", value=source) from None
+        raise SpecError(f"{source}: not a valid DBC: {exc}", field="dbc", value=source) from None
 
 
 def _attr(msg, name: str, default: Any = None) -> Any:
     attrs = msg.dbc.attributes if msg.dbc is not None else {}
     return attrs[name].value if name in attrs else default
+
+
+def _real(x: Any) -> float:
+    """A DBC number as a float; an integer beyond any double becomes +-inf (check_spec reports it)."""
+    try:
+        return float(x)
+    except OverflowError:
+        return math.inf if x > 0 else -math.inf
 
 
 def _signal(sig) -> SignalSpec:
@@ -369,9 +425,9 @@ def _signal(sig) -> SignalSpec:
         choices = MappingProxyType({int(k): str(v) for k, v in sig.choices.items()})
     return SignalSpec(
         name=sig.name, start=sig.start, length=sig.length, signed=sig.is_signed,
-        scale=float(sig.scale), offset=float(sig.offset),
-        minimum=float(sig.minimum) if sig.minimum is not None else math.nan,
-        maximum=float(sig.maximum) if sig.maximum is not None else math.nan,
+        scale=_real(sig.scale), offset=_real(sig.offset),
+        minimum=_real(sig.minimum) if sig.minimum is not None else math.nan,
+        maximum=_real(sig.maximum) if sig.maximum is not None else math.nan,
         unit=sig.unit or "", comment=sig.comment or "", choices=choices,
     )
 
@@ -380,16 +436,25 @@ def load_spec(dbc: str | Path | None = None, behaviour: str | Path | None = None
               robot: str | Path | None = None, *, check: bool = True) -> Spec:
     """Load the spec (embedded defaults for any file not given).
 
+    Every bad file raises one :class:`SpecError` naming the file, the place in it and what is
+    wrong: unreadable, not a DBC (cantools' message, with its line), a TOML file that is not UTF-8
+    or not TOML (line and column), a key or value of the wrong kind. DBCs are read as cantools
+    reads them (``cantools.database.load_file``: cp1252, undecodable bytes replaced).
     With ``check=True`` (the default) every problem :func:`check_spec` finds is raised at once as
     one :class:`SpecError`; with ``check=False`` the caller runs :func:`check_spec` itself.
     """
     from ammr.firmware_spec import load_toml
 
-    db, dbc_source = _load_dbc(dbc)
-    bdata, bsource = load_toml(behaviour, "behaviour.toml")
-    rdata, rsource = load_toml(robot, "robot.toml")
-    robot_spec = parse_robot(rdata, rsource)
-    spec = _join(db, dbc_source, bdata, bsource, robot_spec)
+    try:
+        db, dbc_source = _load_dbc(dbc)
+        bdata, bsource = load_toml(behaviour, "behaviour.toml")
+        rdata, rsource = load_toml(robot, "robot.toml")
+        robot_spec = parse_robot(rdata, rsource)
+        spec = _join(db, dbc_source, bdata, bsource, robot_spec)
+    except SpecError:
+        raise
+    except ConfigError as exc:  # a spec file's key or value (the Table readers): the spec's error
+        raise SpecError(str(exc), field=exc.field, value=exc.value) from None
     if check:
         problems = check_spec(spec)
         if problems:
@@ -425,8 +490,11 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         on = tuple(b.name for b in buses.values() if name in b.nodes)
         if not on:
             problems.append(f"{bsource}: node {name!r} is on no bus ([buses.*].nodes)")
+        status_frame = n.raw("status_frame", None)
+        if status_frame is not None and not isinstance(status_frame, str):
+            raise n.error("status_frame", status_frame, "must be a frame name")
         nodes[name] = NodeSpec(name, n.int("id", min=0, max=7), n.str("dbc_name"), n.str("heartbeat"),
-                               n.float("boot_time_s", 0.0, min=0.0), n.raw("status_frame", None),
+                               n.float("boot_time_s", 0.0, min=0.0), status_frame,
                                n.bool("auto_enable", False), on)
     for b in buses.values():
         for n in b.nodes:
@@ -500,8 +568,18 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
     frames: dict[str, FrameSpec] = {}
     for msg in db.messages:
         family = _attr(msg, "AmmrFamily", "") or msg.name
+        if not isinstance(family, str) or not family.isidentifier():
+            problems.append(f"{dbc_source}: {msg.name} (0x{msg.frame_id:03X}): AmmrFamily = {family!r} must be a name "
+                            "(BA_DEF_ BO_ \"AmmrFamily\" STRING)")
+            family = msg.name
         index = _attr(msg, "AmmrIndex", None) if _attr(msg, "AmmrFamily", "") else None
+        if index is not None and (isinstance(index, bool) or not isinstance(index, int)):
+            problems.append(f"{dbc_source}: {msg.name} (0x{msg.frame_id:03X}): AmmrIndex = {index!r} must be an integer "
+                            "(BA_DEF_ BO_ \"AmmrIndex\" INT ...)")
+            index = None
         index_field = (_attr(msg, "AmmrIndexField", "") or None) if index is not None else None
+        if index_field is not None and not isinstance(index_field, str):
+            index_field = None  # check_spec: "family member without a valid AmmrIndexField"
         entry = msg.name if msg.name in ftabs else family
         if entry not in ftabs:
             problems.append(f"{bsource}: frame {msg.name} (0x{msg.frame_id:03X}) has no [frames.{family}] entry")
@@ -526,12 +604,15 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
                 raise ft.error("e2e_data_id", data_id, "must be an integer 0..0xFFFF")
             if index is not None:
                 data_id += index - 1 if index_field == "joint" else index
+                if not 0 <= data_id <= 0xFFFF:
+                    problems.append(f"{bsource}: {msg.name}: e2e_data_id {ft.raw('e2e_data_id')} + index {index} gives "
+                                    f"{data_id}, outside 0..0xFFFF")
         if msg.is_extended_frame:
-            problems.append(f"{msg.name}: 0x{msg.frame_id:X} is an extended (29-bit) ID; the contract is CAN 2.0A")
+            problems.append(f"{dbc_source}: {msg.name}: 0x{msg.frame_id:X} is an extended (29-bit) ID; the contract is CAN 2.0A")
         node_id = (msg.frame_id & NODE_MASK) >> NODE_SHIFT
         owner = id_to_node.get(node_id)
         if owner is None:
-            problems.append(f"{msg.name}: 0x{msg.frame_id:03X} carries node bits {node_id}, which no node has")
+            problems.append(f"{dbc_source}: {msg.name}: 0x{msg.frame_id:03X} carries node bits {node_id}, which no node has")
             on_bus: tuple[str, ...] = ()
         elif owner == "host":
             on_bus = tuple(buses)  # host broadcasts travel on every bus
@@ -556,7 +637,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
     by_id: dict[int, FrameSpec] = {}
     for f in frames.values():
         if f.frame_id in by_id:
-            problems.append(f"duplicate frame ID 0x{f.frame_id:03X}: {by_id[f.frame_id].name} and {f.name}")
+            problems.append(f"{dbc_source}: duplicate frame ID 0x{f.frame_id:03X}: {by_id[f.frame_id].name} and {f.name}")
         else:
             by_id[f.frame_id] = f
     fam: dict[str, list[FrameSpec]] = {}
@@ -606,122 +687,152 @@ def _ground_link(t: Table) -> GroundLinkSpec:
 
 
 def check_spec(spec: Spec) -> list[str]:
-    """Every problem in the spec, as one line each; an empty list means the spec is sound."""
+    """Every problem in the spec, one line each naming the file to change and the frame, signal or
+    key in it; an empty list means the spec is sound."""
     problems = list(spec.problems)
     problems += check_robot(spec.robot)
     data_ids: dict[int, str] = {}
+    # Every line names the file that has to change (and the frame, signal or key in it).
+    dbc = spec.sources.get("dbc", "the DBC")
+    beh = spec.sources.get("behaviour", "behaviour.toml")
+    rob = spec.sources.get("robot", "robot.toml")
 
     for f in spec.frames.values():
         where = f"{f.name} (0x{f.frame_id:03X})"
+        sig_where = f"{dbc}: {where}"       # a layout problem: the DBC
+        beh_where = f"{beh}: {where}"       # timing, reactions, E2E settings: [frames.*]
         if f.dlc != 8:
-            problems.append(f"{where}: DLC {f.dlc}; the contract uses 8-byte payloads")
+            problems.append(f"{sig_where}: DLC {f.dlc}; the contract uses 8-byte payloads")
         # Signals: inside the payload, not overlapping, range representable.
         used = 0
+        payload_bits = 8 * max(0, min(f.dlc, 64))  # CAN FD's most; a wilder DLC is reported above
         for s in f.signals:
-            if s.start < 0 or s.start + s.length > 8 * f.dlc:
-                problems.append(f"{where}: signal {s.name} (bits {s.start}..{s.start + s.length - 1}) lies outside the {f.dlc}-byte payload")
+            if s.start < 0 or s.length < 1 or s.start + s.length > payload_bits:
+                problems.append(f"{sig_where}: signal {s.name} (bits {s.start}..{s.start + s.length - 1}) lies outside the {f.dlc}-byte payload")
                 continue
             bits = ((1 << s.length) - 1) << s.start
             if used & bits:
-                problems.append(f"{where}: signal {s.name} overlaps another signal")
+                problems.append(f"{sig_where}: signal {s.name} overlaps another signal")
             used |= bits
             if math.isnan(s.minimum) or math.isnan(s.maximum) or s.minimum > s.maximum:
-                problems.append(f"{where}: signal {s.name} needs a range [min|max], has [{s.minimum}|{s.maximum}]")
+                problems.append(f"{sig_where}: signal {s.name} needs a range [min|max], has [{s.minimum}|{s.maximum}]")
                 continue
             if s.scale == 0:
-                problems.append(f"{where}: signal {s.name} has scale 0")
+                problems.append(f"{sig_where}: signal {s.name} has scale 0")
+                continue
+            ends = ((s.minimum - s.offset) / s.scale, (s.maximum - s.offset) / s.scale)
+            if not all(math.isfinite(x) for x in (s.minimum, s.maximum, s.scale, s.offset, *ends)):
+                problems.append(f"{sig_where}: signal {s.name} needs a finite scale, offset and range, has "
+                                f"({s.scale},{s.offset}) [{s.minimum}|{s.maximum}]")
                 continue
             lo_raw, hi_raw = raw_bounds(s)
             if lo_raw < s.raw_min or hi_raw > s.raw_max:
                 problems.append(
-                    f"{where}: signal {s.name} range [{s.minimum}, {s.maximum}] {s.unit} needs raw values "
+                    f"{sig_where}: signal {s.name} range [{s.minimum}, {s.maximum}] {s.unit} needs raw values "
                     f"{lo_raw}..{hi_raw}, but {s.length} {'signed' if s.signed else 'unsigned'} bits hold "
                     f"{s.raw_min}..{s.raw_max}")
             for end in (s.minimum, s.maximum):
                 q = (end - s.offset) / s.scale
                 if q - math.floor(q) == 0.5:  # the decoders' bound: ours away from zero, cantools' C to even
-                    problems.append(f"{where}: signal {s.name} range end {end} is exactly half-way between raw steps "
+                    problems.append(f"{sig_where}: signal {s.name} range end {end} is exactly half-way between raw steps "
                                     f"{math.floor(q)} and {math.floor(q) + 1}; the host and the C range checks would "
                                     "round it differently: put it on the raw grid (offset + k * scale)")
             if s.choices and any(not lo_raw <= k <= hi_raw for k in s.choices):
-                problems.append(f"{where}: signal {s.name} has values {sorted(k for k in s.choices if not lo_raw <= k <= hi_raw)} "
+                problems.append(f"{sig_where}: signal {s.name} has values {sorted(k for k in s.choices if not lo_raw <= k <= hi_raw)} "
                                 f"outside its range [{s.minimum}, {s.maximum}]")
         # Timing.
         if f.period_s > 0:
             if f.timeout_s and f.period_s >= f.timeout_s:
-                problems.append(f"{where}: period {f.period_s} s is not shorter than its timeout {f.timeout_s} s")
+                problems.append(f"{beh_where}: period {f.period_s} s is not shorter than its timeout {f.timeout_s} s")
             if f.jitter_s >= f.period_s:
-                problems.append(f"{where}: jitter {f.jitter_s} s is not smaller than the period {f.period_s} s")
+                problems.append(f"{beh_where}: jitter {f.jitter_s} s is not smaller than the period {f.period_s} s")
         if f.on_timeout != "none" and f.on_timeout not in spec.reactions:
-            problems.append(f"{where}: on_timeout names unknown reaction {f.on_timeout!r}")
+            problems.append(f"{beh_where}: on_timeout names unknown reaction {f.on_timeout!r}")
         if f.on_timeout != "none" and f.timeout_s == 0:
-            problems.append(f"{where}: on_timeout {f.on_timeout!r} without a timeout_s")
+            problems.append(f"{beh_where}: on_timeout {f.on_timeout!r} without a timeout_s")
         # E2E: every command frame, in the profile's layout.
         is_command = f.sender in spec.e2e.required_for_senders
         if is_command and not f.has_e2e:
-            problems.append(f"{where}: command frame sent by {f.sender!r} without E2E protection (e2e_data_id)")
+            problems.append(f"{beh_where}: command frame sent by {f.sender!r} without E2E protection (e2e_data_id)")
         if f.has_e2e:
             names = {s.name: s for s in f.signals}
             crc, ctr = names.get("crc"), names.get("counter")
             if crc is None or (crc.start, crc.length) != (8 * spec.e2e.crc_byte, 8):
-                problems.append(f"{where}: E2E frame needs signal crc at bits {8 * spec.e2e.crc_byte}..{8 * spec.e2e.crc_byte + 7}")
+                problems.append(f"{sig_where}: E2E frame needs signal crc at bits {8 * spec.e2e.crc_byte}..{8 * spec.e2e.crc_byte + 7}")
             if ctr is None or (ctr.start, ctr.length) != (8, 4):
-                problems.append(f"{where}: E2E frame needs signal counter at bits 8..11")
+                problems.append(f"{sig_where}: E2E frame needs signal counter at bits 8..11")
             if f.e2e_data_id in data_ids:
-                problems.append(f"{where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
+                problems.append(f"{beh_where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
             data_ids[f.e2e_data_id] = f.name
         if f.index is not None and (not f.index_field or not f.index_field.isidentifier()):
-            problems.append(f"{where}: family member without a valid AmmrIndexField")
+            problems.append(f"{sig_where}: family member without a valid AmmrIndexField")
 
     # Urgency follows priority: e-stop < control < commands < feedback < status < heartbeats.
     order = ["emergency", "control", "command", "feedback", "status", "heartbeat", "diagnostic"]
     for f in spec.frames.values():
         cls = CLASS_NAMES.get(f.frame_class, "?")
         if f.name == spec.estop.frame and f.frame_class != 0:
-            problems.append(f"{f.name}: the e-stop must have the highest-priority class 0, has class {f.frame_class}")
+            problems.append(f"{dbc}: {f.name}: the e-stop must have the highest-priority class 0, has class {f.frame_class}")
         if f.sender in spec.e2e.required_for_senders and cls in ("feedback", "status"):
-            problems.append(f"{f.name}: a command in the {cls} class (0x{f.frame_id:03X}) would lose arbitration to feedback")
+            problems.append(f"{dbc}: {f.name}: a command in the {cls} class (0x{f.frame_id:03X}) would lose arbitration to feedback")
         if f.sender not in spec.e2e.required_for_senders and cls in order[:3]:
-            problems.append(f"{f.name}: feedback from {f.sender!r} in the {cls} class (0x{f.frame_id:03X}) would outrank commands")
+            problems.append(f"{dbc}: {f.name}: feedback from {f.sender!r} in the {cls} class (0x{f.frame_id:03X}) would outrank commands")
         if f.family == "Heartbeat" and cls != "heartbeat":
-            problems.append(f"{f.name}: heartbeats belong in the heartbeat class, 0x{f.frame_id:03X} is {cls}")
+            problems.append(f"{dbc}: {f.name}: heartbeats belong in the heartbeat class, 0x{f.frame_id:03X} is {cls}")
 
     # Nodes, reactions, e-stop, limits against signal ranges.
     for n in spec.nodes.values():
         if n.heartbeat not in spec.frames:
-            problems.append(f"node {n.name}: heartbeat frame {n.heartbeat!r} is not in the DBC")
+            problems.append(f"{beh}: nodes.{n.name}: heartbeat frame {n.heartbeat!r} is not in the DBC")
         if n.status_frame is not None and n.status_frame not in spec.frames:
-            problems.append(f"node {n.name}: status frame {n.status_frame!r} is not in the DBC")
+            problems.append(f"{beh}: nodes.{n.name}: status frame {n.status_frame!r} is not in the DBC")
     for r in spec.reactions.values():
         if r.fault != "none" and r.by in spec.faults and r.fault not in spec.faults[r.by]:
-            problems.append(f"reaction {r.name}: fault {r.fault!r} is not in [faults.{r.by}]")
+            problems.append(f"{beh}: reactions.{r.name}: fault {r.fault!r} is not in [faults.{r.by}]")
     for fname in (spec.estop.frame, spec.estop.release_frame):
         if fname not in spec.frames:
-            problems.append(f"[estop] names frame {fname!r}, which is not in the DBC")
+            problems.append(f"{beh}: [estop] names frame {fname!r}, which is not in the DBC")
+    # What the code needs by name (CODE_SIGNALS, CODE_NODES): checked before anything below reads it.
+    for family, names in CODE_SIGNALS.items():
+        members = spec.families.get(family, ())
+        if not members:
+            problems.append(f"{dbc}: no {family} frame, which the code reads or writes (AmmrFamily or frame name)")
+        for f in members:
+            have = {s.name for s in f.signals}
+            for name in names:
+                if name not in have:
+                    problems.append(f"{dbc}: {f.name} (0x{f.frame_id:03X}) has no signal {name}, which the code reads "
+                                    "or writes (a renamed signal needs the code changed with it)")
+    for name in CODE_NODES:
+        if name not in spec.nodes:
+            problems.append(f"{beh}: no [nodes.{name}], which the code runs")
+
     wc = spec.frames.get("WheelCommand")
     if wc is not None:
         for s in wc.payload_signals:
             if spec.wheel_limits.speed_max_rad_s > s.maximum or -spec.wheel_limits.speed_max_rad_s < s.minimum:
-                problems.append(f"limits.wheels.speed_max_rad_s {spec.wheel_limits.speed_max_rad_s} is outside "
+                problems.append(f"{beh}: limits.wheels.speed_max_rad_s {spec.wheel_limits.speed_max_rad_s} is outside "
                                 f"WheelCommand.{s.name} [{s.minimum}, {s.maximum}]")
     for jc in spec.families.get("JointCommand", ()):
-        pos = jc.signal("position_rad")
+        pos = next((s for s in jc.signals if s.name == "position_rad"), None)
         j = (jc.index or 1) - 1
-        if j < len(spec.joint_limits.position_max_rad):
+        if pos is not None and 0 <= j < len(spec.joint_limits.position_max_rad):
             lo, hi = spec.joint_limits.position_min_rad[j], spec.joint_limits.position_max_rad[j]
             if lo < pos.minimum or hi > pos.maximum:
-                problems.append(f"{jc.name}: joint {j + 1} limits [{lo}, {hi}] rad exceed position_rad [{pos.minimum}, {pos.maximum}]")
+                problems.append(f"{rob}: arm.position_min/max_rad: joint {j + 1} limits [{lo}, {hi}] rad exceed "
+                                f"{jc.name}.position_rad [{pos.minimum}, {pos.maximum}] in the DBC")
     dr = spec.frames.get("DoseRate")
-    if dr is not None and spec.dose.overrange_usv_h > dr.signal("dose_rate_usv_h").maximum:
-        problems.append(f"sensors.dose.overrange_usv_h {spec.dose.overrange_usv_h} exceeds DoseRate.dose_rate_usv_h "
-                        f"maximum {dr.signal('dose_rate_usv_h').maximum}")
+    dose = next((s for s in dr.signals if s.name == "dose_rate_usv_h"), None) if dr is not None else None
+    if dose is not None and spec.dose.overrange_usv_h > dose.maximum:
+        problems.append(f"{beh}: sensors.dose.overrange_usv_h {spec.dose.overrange_usv_h} exceeds DoseRate.dose_rate_usv_h "
+                        f"maximum {dose.maximum}")
     n_joint_cmds = len(spec.families.get("JointCommand", ()))
     if n_joint_cmds and n_joint_cmds != spec.robot.arm.n_joints:
-        problems.append(f"the DBC has {n_joint_cmds} JointCommand frames for an arm with {spec.robot.arm.n_joints} joints")
+        problems.append(f"{dbc}: {n_joint_cmds} JointCommand frames for an arm with {spec.robot.arm.n_joints} joints ({rob})")
 
     # Bus budget.
     for b in spec.buses.values():
         _, worst = spec.bus_load(b.name)
         if worst > b.max_load:
-            problems.append(f"bus {b.name}: worst-case load {worst:.1%} at nominal rates exceeds its budget {b.max_load:.0%}")
+            problems.append(f"{beh}: bus {b.name}: worst-case load {worst:.1%} at nominal rates exceeds its budget {b.max_load:.0%}")
     return problems

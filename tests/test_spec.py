@@ -218,6 +218,127 @@ def test_unreadable_and_invalid_files(tmp_path: Path) -> None:
         load_spec(tmp_path / "nope.dbc")
 
 
+# -- every bad file: one SpecError naming the file, the place and what is wrong --------------
+
+def test_a_cp1252_dbc_is_read_as_cantools_reads_it(tmp_path: Path) -> None:
+    """CANdb++ saves DBCs in cp1252: "°C" is the byte 0xB0. cantools reads that; so does the spec."""
+    import cantools
+
+    p = tmp_path / "cp1252.dbc"
+    text = dbc_sub(resource_text("ammr.dbc"), 'SG_ temperature_c : 40|8@1- (1,0) [-128|127] "degC" Host',
+                   'SG_ temperature_c : 40|8@1- (1,0) [-128|127] "°C" Host')
+    p.write_bytes(text.encode("cp1252"))
+    assert b"\xb0C" in p.read_bytes()
+    spec = load_spec(p)
+    assert spec.frames["WheelStatus"].signal("temperature_c").unit == "°C"
+    ref = cantools.database.load_file(p, strict=False)
+    assert ref.get_message_by_name("WheelStatus").get_signal_by_name("temperature_c").unit == "°C"
+
+
+def test_a_utf8_dbc_reads_like_cantools_too(tmp_path: Path) -> None:
+    """Not guessed: the bytes are decoded as cantools decodes a .dbc (so "°C" in UTF-8 reads as
+    cantools reads it, and the generated C and Python agree with cantools' tools)."""
+    import cantools
+
+    p = tmp_path / "utf8.dbc"
+    p.write_text(resource_text("ammr.dbc").replace('[-128|127] "degC" Host', '[-128|127] "°C" Host'),
+                 encoding="utf-8")
+    spec = load_spec(p)
+    ref = cantools.database.load_file(p, strict=False)
+    for name in ("WheelStatus", "ArmStatus"):
+        assert spec.frames[name].signal("temperature_c").unit == \
+            ref.get_message_by_name(name).get_signal_by_name("temperature_c").unit
+
+
+@pytest.mark.parametrize("kind", ["behaviour", "robot"])
+def test_a_toml_file_that_is_not_utf8_is_one_spec_error(tmp_path: Path, kind: str) -> None:
+    name = "behaviour.toml" if kind == "behaviour" else "robot.toml"
+    text = resource_text(name)
+    i = text.index("\n", text.index("\n") + 1)    # the end of line 2
+    p = tmp_path / name
+    p.write_bytes(text[:i].encode() + " # 25 °C".encode("cp1252") + text[i:].encode())
+    args = (None, p, None) if kind == "behaviour" else (None, None, p)
+    with pytest.raises(SpecError) as ei:
+        load_spec(*args)
+    col = len(text[:i].splitlines()[-1]) + len(" # 25 ") + 1
+    assert str(ei.value) == f"{p}: not UTF-8 (TOML files are UTF-8): byte 0xB0 at line 2, column {col}"
+
+
+@pytest.mark.parametrize("old, new, frame, signal", [
+    ("SG_ dose_rate_usv_h : 0|32@1+", "SG_ dose_rate_uSv_h : 0|32@1+", "DoseRate (0x460)", "dose_rate_usv_h"),
+    ('BO_ 578 JointCommand_3: 8 Host\n SG_ crc : 0|8@1+ (1,0) [0|255] "" ArmBoard\n SG_ counter : 8|4@1+ (1,0) '
+     '[0|15] "" ArmBoard\n SG_ set_id : 12|4@1+ (1,0) [0|15] "" ArmBoard\n SG_ position_rad',
+     'BO_ 578 JointCommand_3: 8 Host\n SG_ crc : 0|8@1+ (1,0) [0|255] "" ArmBoard\n SG_ counter : 8|4@1+ (1,0) '
+     '[0|15] "" ArmBoard\n SG_ set_id : 12|4@1+ (1,0) [0|15] "" ArmBoard\n SG_ position',
+     "JointCommand_3 (0x242)", "position_rad"),
+    ("SG_ count_rl : 48|16@1+", "SG_ count_rear_left : 48|16@1+", "WheelEncoders (0x321)", "count_rl"),
+])
+def test_a_renamed_signal_the_code_needs_is_a_problem_not_a_key_error(tmp_path: Path, old, new, frame, signal) -> None:
+    p = tmp_path / "renamed.dbc"
+    text = resource_text("ammr.dbc")
+    assert text.count(old) == 1
+    p.write_text(text.replace(old, new).replace(f"CM_ SG_ 1120 dose_rate_usv_h", "CM_ SG_ 1120 dose_rate_uSv_h"),
+                 encoding="utf-8")
+    problems = check_spec(load_spec(p, check=False))
+    want = f"{p}: {frame} has no signal {signal}, which the code reads or writes"
+    assert any(x.startswith(want) for x in problems), problems
+    with pytest.raises(SpecError, match=re.escape(want)):
+        load_spec(p)
+
+
+def test_a_missing_frame_family_the_code_needs_is_a_problem(tmp_path: Path) -> None:
+    p = tmp_path / "no_dose.dbc"
+    p.write_text(resource_text("ammr.dbc").replace("BO_ 1120 DoseRate: 8 SensorBoard", "BO_ 1120 DoseRat: 8 SensorBoard"),
+                 encoding="utf-8")
+    problems = check_spec(load_spec(p, check=False))
+    assert any(f"{p}: no DoseRate frame, which the code reads or writes" in x for x in problems), problems
+
+
+@pytest.mark.parametrize("kind, old, new, want", [
+    ("dbc", 'BA_DEF_ BO_ "AmmrIndex" INT 0 255;', 'BA_DEF_ BO_ "AmmrIndex" STRING ;',
+     "JointCommand_1 (0x240): AmmrIndex = '1' must be an integer"),
+    ("dbc", "SG_ speed_fl_rad_s : 12|13@1- (0.01,0) [-32|32]", "SG_ speed_fl_rad_s : 12|13@1- (0.01,0) [-1e400|32]",
+     "WheelCommand (0x220): signal speed_fl_rad_s needs a finite scale, offset and range"),
+    ("dbc", "BO_ 800 WheelSpeeds: 8 WheelBoard", "BO_ 800 WheelSpeeds: 64 WheelBoard",
+     "WheelSpeeds (0x320): DLC 64; the contract uses 8-byte payloads"),
+    ("dbc", "BO_ 800 WheelSpeeds: 8 WheelBoard", "BO_ 800 WheelSpeeds: 2147483648 WheelBoard",
+     "line 89: a DLC of 2147483648 (CAN FD frames have 64 bytes)"),
+    ("dbc", "SG_ speed_fl_rad_s : 0|16@1-", "SG_ speed_fl_rad_s : 0|1000000000@1-",
+     "line 90: a length of 1000000000 (CAN FD frames have 64 bytes)"),
+    ("behaviour", 'status_frame = "WheelStatus"', 'status_frame = ["WheelStatus"]',
+     "nodes.wheel.status_frame = ['WheelStatus']: must be a frame name"),
+    ("behaviour", "max_load = 0.60", "max_load = 1" + "0" * 400, "buses.can0.max_load = 1000"),
+    ("robot", "xyz_m = [0.15, 0.0, 0.40]", "xyz_m = [1" + "0" * 400 + ", 0.0, 0.40]", "arm.mount.xyz_m = [1000"),
+])
+def test_malformed_values_are_spec_errors(tmp_path: Path, kind, old, new, want) -> None:
+    """Values of the right syntax but the wrong kind, found by tests/test_spec_fuzz.py: each was a
+    bare TypeError or OverflowError, or exhausted the memory (cantools allocates for a DLC or a
+    bit position of 2**31 before it checks anything; a DLC of 10**9 bits made the masks huge)."""
+    name = {"dbc": "ammr.dbc", "behaviour": "behaviour.toml", "robot": "robot.toml"}[kind]
+    text = resource_text(name)
+    assert text.count(old) >= 1, old
+    p = tmp_path / name
+    p.write_text(text.replace(old, new, 1), encoding="utf-8")
+    args = {"dbc": None, "behaviour": None, "robot": None, kind: p}
+    with pytest.raises(SpecError) as ei:
+        load_spec(args["dbc"], args["behaviour"], args["robot"])
+    assert want in str(ei.value) and str(p) in str(ei.value), str(ei.value)
+
+
+def test_every_loader_failure_is_a_spec_error(tmp_path: Path) -> None:
+    bad_toml = tmp_path / "bad.toml"
+    bad_toml.write_text("[frames\n", encoding="utf-8")
+    bad_dbc = tmp_path / "bad.dbc"
+    bad_dbc.write_text("BO_ this is not a dbc\n", encoding="utf-8")
+    typo = write_behaviour(tmp_path, "buses.can0", "bitrate = 1_000_000", "bitrate = 1.5")
+    for args, field in [((tmp_path / "nope.dbc",), "dbc"), ((None, tmp_path / "nope.toml"), "path"),
+                        ((bad_dbc,), "dbc"), ((None, bad_toml), "path"), ((None, None, bad_toml), "path"),
+                        ((None, typo), "buses.can0.bitrate"), ((None, tmp_path), "path")]:
+        with pytest.raises(SpecError) as ei:
+            load_spec(*args)
+        assert ei.value.field == field, (args, ei.value)
+
+
 def test_schema_version_is_checked(tmp_path: Path) -> None:
     p = tmp_path / "b.toml"
     p.write_text(resource_text("behaviour.toml").replace('schema = "ammr-behaviour/1"', 'schema = "ammr-behaviour/9"'),
