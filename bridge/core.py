@@ -29,6 +29,7 @@ counted (``state().rx``) and skipped. Bad input through the API raises one clear
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -140,6 +141,10 @@ class BridgeCore:
         robot = spec.robot
         self.mecanum = MecanumKinematics(robot.base)
         self.arm_kin = ArmKinematics.from_spec(robot.arm)
+        # Wheels by name (spec.wheel_fields): the kinematics number them in robot.toml wheel_order,
+        # the DBC names them (speed_fl_rad_s, count_rl, ...); these map one onto the other.
+        self._wheel_cmd_args = operator.itemgetter(*spec.wheel_positions("WheelCommand"))
+        self._encoder_counts = operator.attrgetter(*spec.wheel_fields("WheelEncoders"))
         enc = spec.frame("WheelEncoders")
         self.odometry = WheelOdometry(self.mecanum, counts_per_wheel_rev=robot.encoder.counts_per_wheel_rev,
                                       counter_modulus=1 << enc.payload_signals[0].length,
@@ -504,7 +509,7 @@ class BridgeCore:
             self._rx["odometry_skipped"] += 1
             return
         try:
-            st = self.odometry.update(t, (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl))
+            st = self.odometry.update(t, self._encoder_counts(msg))
         except InputError:
             self._rx["decode_errors"] += 1
             return
@@ -607,7 +612,7 @@ class BridgeCore:
         self._flags = flags
         self._twist_cmd = cmd
         self._wheel_cmd = tuple(float(x) for x in w)  # type: ignore[assignment]
-        return WheelCommand(*self._wheel_cmd)
+        return WheelCommand(*self._wheel_cmd_args(self._wheel_cmd))
 
     def _arm_commands(self, t: float, dt: float) -> list[Frame]:
         if self._q_cmd is None:

@@ -9,10 +9,13 @@ import numpy as np
 
 from ammr.firmware_spec._fields import Table
 
-__all__ = ["Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "ThermalSpec", "DHRow", "ServoSpec", "ArmSpec",
+__all__ = ["WHEEL_NAMES", "WHEEL_TOKENS", "Pose3", "MecanumGeometry", "EncoderSpec", "DriveSpec", "BatterySpec", "ThermalSpec", "DHRow", "ServoSpec", "ArmSpec",
            "ImuSpec", "DoseSensorSpec", "RobotSpec", "parse_robot"]
 
 WHEEL_NAMES = ("front_left", "front_right", "rear_right", "rear_left")
+#: The token that names a wheel in the DBC's signal names (speed_fl_rad_s, count_rl, ...): wheels
+#: are bound to signals by these names, never by position (``Spec.wheel_fields``).
+WHEEL_TOKENS = {"front_left": "fl", "front_right": "fr", "rear_right": "rr", "rear_left": "rl"}
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,7 +48,9 @@ class MecanumGeometry:
     """Base geometry in the paper's symbols (sec. 3.2).
 
     Wheel i (paper order 1 FL, 2 FR, 3 RR, 4 RL) sits at (x_i, y_i) = (+-l1, +-l2); its rim speed
-    is ``r*w_i = vx + roller_sign[i]*vy + (roller_sign[i]*x_i - y_i)*wz``.
+    is ``r*w_i = vx + roller_sign[i]*vy + (roller_sign[i]*x_i - y_i)*wz``. ``wheel_order`` numbers
+    the wheels for the kinematics and the plant (and ``roller_sign`` follows it); on the bus each
+    wheel is the signal its name says (``speed_fl_rad_s`` ...), whatever the order.
     """
 
     wheel_radius_m: float

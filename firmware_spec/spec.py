@@ -22,12 +22,12 @@ from typing import Any
 
 from ammr.errors import ConfigError, SpecError
 from ammr.firmware_spec._fields import Table
-from ammr.firmware_spec.robot import RobotSpec, check_robot, parse_robot
+from ammr.firmware_spec.robot import WHEEL_TOKENS, RobotSpec, check_robot, parse_robot
 
 __all__ = [
     "SignalSpec", "FrameSpec", "NodeSpec", "BusSpec", "E2ESpec", "Reaction", "WheelLimits", "BaseLimits",
     "JointLimits", "EStopSpec", "DoseBehaviour", "GroundLinkSpec", "Spec", "load_spec", "check_spec", "NODE_MASK", "CLASS_NAMES",
-    "frame_bits_nominal", "frame_bits_worst_case", "round_half_away", "raw_bounds", "CODE_SIGNALS", "CODE_NODES",
+    "frame_bits_nominal", "frame_bits_worst_case", "round_half_away", "raw_bounds", "CODE_SIGNALS", "CODE_NODES", "WHEEL_FAMILIES",
 ]
 
 #: The frame families and signals the Python code reads or writes by name (the bridge, the
@@ -55,6 +55,8 @@ CODE_SIGNALS: Mapping[str, tuple[str, ...]] = MappingProxyType({
 })
 #: The nodes the code runs (the bridge is "host"; the plant emulates the three boards).
 CODE_NODES = ("host", "wheel", "arm", "sensor")
+#: Families with one signal per wheel, bound to the wheels by name (robot.WHEEL_TOKENS).
+WHEEL_FAMILIES = ("WheelCommand", "WheelSpeeds", "WheelEncoders", "WheelCurrents")
 
 NODE_SHIFT = 5
 NODE_MASK = 0x0E0
@@ -312,6 +314,8 @@ class Spec:
     robot: RobotSpec
     sources: Mapping[str, str]
     problems: tuple[str, ...] = field(default=())  # found while joining the files
+    #: frame name -> its wheel signals in ``robot.base.wheel_order`` (WHEEL_FAMILIES' frames)
+    wheel_signals: Mapping[str, tuple[str, ...]] = field(default_factory=lambda: MappingProxyType({}))
 
     def frame(self, name: str) -> FrameSpec:
         try:
@@ -324,6 +328,28 @@ class Spec:
             return self.families[name]
         except KeyError:
             raise ConfigError(f"no message family {name!r} in the spec", field="family", value=name) from None
+
+    def wheel_fields(self, name: str) -> tuple[str, ...]:
+        """The signals (message fields) of wheel frame ``name``, in ``robot.base.wheel_order``:
+        the binding of the kinematics' and the plant's wheel numbers to the DBC, by name.
+        ``operator.attrgetter(*spec.wheel_fields("WheelEncoders"))(msg)`` reads a message in
+        wheel order."""
+        try:
+            return self.wheel_signals[name]
+        except KeyError:
+            raise ConfigError(f"{name} is not a wheel frame of the spec ({', '.join(self.wheel_signals)})",
+                              field="frame", value=name) from None
+
+    def wheel_positions(self, name: str) -> tuple[int, ...]:
+        """For each payload field of wheel frame ``name`` (message order), the index of its wheel
+        in ``robot.base.wheel_order``: ``operator.itemgetter(*positions)(speeds)`` turns speeds
+        in wheel order into the message's positional arguments."""
+        fields = self.wheel_fields(name)
+        payload = [s.name for s in self.frame(name).payload_signals]
+        if sorted(payload) != sorted(fields):
+            raise ConfigError(f"{name} carries {payload}, not only its wheel signals {list(fields)}",
+                              field="frame", value=name)
+        return tuple(fields.index(n) for n in payload)
 
     def node_by_id(self, node_id: int) -> NodeSpec:
         for n in self.nodes.values():
@@ -645,6 +671,26 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         fam.setdefault(f.family, []).append(f)
     families = {k: tuple(sorted(v, key=lambda f: (f.index or 0))) for k, v in fam.items()}
 
+    # Wheels bound to signals by name: the signal of wheel w is the one token WHEEL_TOKENS[w]
+    # names; robot.toml's wheel_order only numbers the wheels for the kinematics and the plant.
+    wheel_signals: dict[str, tuple[str, ...]] = {}
+    for family in WHEEL_FAMILIES:
+        for f in families.get(family, ()):
+            bound = []
+            for w in robot.base.wheel_order:
+                tok = WHEEL_TOKENS[w]
+                found = [s.name for s in f.payload_signals if tok in s.name.split("_")]
+                if len(found) == 1:
+                    bound.append(found[0])
+                    continue
+                where = f"{dbc_source}: {f.name} (0x{f.frame_id:03X}): wheel {w} ({robot.source} base.wheel_order)"
+                problems.append(f"{where} has no signal with {tok!r} in its name; each wheel needs exactly one"
+                                if not found else
+                                f"{where} has {len(found)} signals with {tok!r} in their name ({', '.join(found)}); "
+                                "each wheel needs exactly one")
+            if len(bound) == len(robot.base.wheel_order):
+                wheel_signals[f.name] = tuple(bound)
+
     return Spec(
         db=db, frames=MappingProxyType(frames), by_id=MappingProxyType(by_id),
         families=MappingProxyType(families), nodes=MappingProxyType(nodes), buses=MappingProxyType(buses),
@@ -652,7 +698,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         joint_limits=joint_limits, faults=MappingProxyType(faults), estop=estop, dose=dose,
         ground_link=ground_link, robot=robot,
         sources=MappingProxyType({"dbc": dbc_source, "behaviour": bsource, "robot": robot.source}),
-        problems=tuple(problems),
+        problems=tuple(problems), wheel_signals=MappingProxyType(wheel_signals),
     )
 
 

@@ -4,6 +4,7 @@ ground truth says where the robot really went."""
 from __future__ import annotations
 
 import math
+import operator
 
 import pytest
 
@@ -67,6 +68,7 @@ def test_exact_integration_beats_midpoint_and_euler_on_the_same_encoder_stream(r
     truth_dx = (b.x_m, b.y_m)
     start = rig.bridge.state().odometry  # the bridge's own estimate, for the starting pose
     modulus = 1 << rig.spec.frame("WheelEncoders").payload_signals[0].length
+    counts = operator.attrgetter(*rig.spec.wheel_fields("WheelEncoders"))   # in wheel_order, by name
     errors = {}
     for method in ("exact", "midpoint", "euler"):
         for decimate in (1, 10):
@@ -74,7 +76,7 @@ def test_exact_integration_beats_midpoint_and_euler_on_the_same_encoder_stream(r
             # replay from the pose the robot had at t0 (the origin here: nothing moved before)
             for i, (t, m) in enumerate(msgs):
                 if i % decimate == 0 or i == len(msgs) - 1:
-                    odo.update(t, (m.count_fl, m.count_fr, m.count_rr, m.count_rl))
+                    odo.update(t, counts(m))
             p = odo.pose
             errors[(method, decimate)] = math.hypot(p.x_m - truth_dx[0], p.y_m - truth_dx[1])
     assert start is not None

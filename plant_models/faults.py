@@ -361,8 +361,10 @@ def _node_of(spec: Spec, target: str, what: str = "target") -> str:
 
 
 def _wheel_names(spec: Spec) -> tuple[str, ...]:
-    # The wheel order of the encoder frame: count_fl, count_fr, count_rr, count_rl -> fl, fr, rr, rl.
-    return tuple(s.name.rsplit("_", 1)[-1].lower() for s in spec.frame("WheelEncoders").payload_signals)
+    # The plant's wheel slots (robot.toml wheel_order) by the names the signals use: fl, fr, rr, rl.
+    from ammr.firmware_spec.robot import WHEEL_TOKENS
+
+    return tuple(WHEEL_TOKENS[w] for w in spec.robot.base.wheel_order)
 
 
 def _wheel_of(spec: Spec, target: str) -> int:

@@ -6,6 +6,7 @@ robot runs the bridge core instead.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from typing import Any
 
@@ -37,7 +38,7 @@ JointFn = Callable[[float], tuple[float, ...]]
 class ScriptedHost:
     """An :class:`~ammr.protocol.frame.Endpoint` named "host".
 
-    ``wheels(t) -> 4 speeds`` and ``joints(t) -> 6 positions`` give the command streams (None:
+    ``wheels(t) -> 4 speeds`` (in ``robot.toml`` wheel_order, put on the signals that name them) and ``joints(t) -> 6 positions`` give the command streams (None:
     not sent). ``send(msg)`` queues a one-off frame (an event frame, or a hand-made one).
     ``received`` maps a message type to its last decoded message; ``rx_log`` keeps every
     ``(t_s, message)`` when ``keep_log`` is set; ``rx_errors`` counts frames that did not decode.
@@ -51,6 +52,7 @@ class ScriptedHost:
         self.channels = spec.nodes["host"].buses
         self.codec = Codec(spec)
         self.wheels = wheels
+        self._wheel_args = operator.itemgetter(*spec.wheel_positions("WheelCommand"))
         self.joints = joints
         self.heartbeat = heartbeat
         self.keep_log = keep_log
@@ -114,7 +116,7 @@ class ScriptedHost:
             out += [Frame(arb, data, t_s, ch) for ch in self.channels]
             tk["hb"].fire(t_s)
         if self.wheels is not None and tk["wheel"].due_s <= t_s:
-            arb, data = self.codec.encode(WheelCommand(*self.wheels(t_s)))
+            arb, data = self.codec.encode(WheelCommand(*self._wheel_args(self.wheels(t_s))))
             out.append(Frame(arb, data, t_s, self._bus_of(arb)))
             tk["wheel"].fire(t_s)
         if self.joints is not None and tk["arm"].due_s <= t_s:

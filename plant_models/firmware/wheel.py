@@ -12,6 +12,8 @@ Behaviour, each from the spec:
   ``command_timeout``, drive mode STOPPING; the next valid command clears the fault and resumes.
 - E-stop (``[estop]``), host heartbeat loss, disable and FAULT: ramp to zero at the stop
   deceleration; drive mode ESTOP / DISABLED.
+- Wheels by name: the world numbers its wheels in ``robot.toml`` ``wheel_order``; each frame's
+  ``*_fl``/``*_fr``/``*_rr``/``*_rl`` signal carries the wheel its name says (``Spec.wheel_fields``).
 - Feedback (``[frames.*] period_s``): WheelSpeeds (from encoder deltas over the period, as the
   firmware computes them) and WheelEncoders every 10 ms, WheelStatus and WheelCurrents every 100 ms.
 - Drive protection (robot.toml [base.drive], [base.battery]): a current above ``overcurrent_a``
@@ -20,6 +22,8 @@ Behaviour, each from the spec:
 """
 
 from __future__ import annotations
+
+import operator
 
 from ammr.firmware_spec.spec import Spec
 from ammr.plant_models.firmware.base import FirmwareNode, NodeState
@@ -43,6 +47,11 @@ class WheelBoard(FirmwareNode):
         self.watchdog_s = self.cmd_frame.timeout_s
         self._speeds_sig = spec.frame("WheelSpeeds").payload_signals
         self._current_sig = spec.frame("WheelCurrents").payload_signals
+        # The world numbers the wheels in robot.toml wheel_order; the frames name them.
+        self._command_targets = operator.attrgetter(*spec.wheel_fields("WheelCommand"))
+        self._to_speeds = operator.itemgetter(*spec.wheel_positions("WheelSpeeds"))
+        self._to_counts = operator.itemgetter(*spec.wheel_positions("WheelEncoders"))
+        self._to_currents = operator.itemgetter(*spec.wheel_positions("WheelCurrents"))
         self._status = spec.frame("WheelStatus")
         super().__init__(spec, "wheel", t0_s=t0_s)
 
@@ -75,7 +84,7 @@ class WheelBoard(FirmwareNode):
                         + (" (e-stop latched)" if self.estop_latched else ""))
             return
         vmax = self.limits.speed_max_rad_s
-        raw = (msg.speed_fl_rad_s, msg.speed_fr_rad_s, msg.speed_rr_rad_s, msg.speed_rl_rad_s)
+        raw = self._command_targets(msg)   # in wheel order
         clamped = [_sat(v, -vmax, vmax) for v in raw]
         if clamped != list(raw):
             self.set_fault("speed_clamped", t_s)
@@ -162,15 +171,16 @@ class WheelBoard(FirmwareNode):
             k = self.world.wheels.rad_per_count / dt
             self._measured = [(((c - p + mod // 2) % mod) - mod // 2) * k for c, p in zip(counts, self._last_counts)]
         self._last_counts, self._last_counts_t = counts, t_s
-        return WheelEncoders(*counts)
+        return WheelEncoders(*self._to_counts(counts))
 
     def _speeds(self, t_s: float) -> WheelSpeeds:
         s = self._speeds_sig[0]
-        return WheelSpeeds(*(round(_sat(v, s.minimum, s.maximum), 3) for v in self._measured))
+        return WheelSpeeds(*self._to_speeds([round(_sat(v, s.minimum, s.maximum), 3) for v in self._measured]))
 
     def _currents(self, t_s: float) -> WheelCurrents:
         s = self._current_sig[0]
-        return WheelCurrents(*(round(_sat(c, s.minimum, s.maximum), 3) for c in self.world.wheels.current_a))
+        return WheelCurrents(*self._to_currents([round(_sat(c, s.minimum, s.maximum), 3)
+                                                 for c in self.world.wheels.current_a]))
 
     def _status_msg(self, t_s: float) -> WheelStatus:
         v = self.world.battery_voltage_v()
