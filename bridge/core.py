@@ -32,6 +32,7 @@ and an ``arm_held`` event) while everything else goes on. Bad input through the 
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -144,6 +145,10 @@ class BridgeCore:
         robot = spec.robot
         self.mecanum = MecanumKinematics(robot.base)
         self.arm_kin = ArmKinematics.from_spec(robot.arm)
+        # Wheels by name (spec.wheel_fields): the kinematics number them in robot.toml wheel_order,
+        # the DBC names them (speed_fl_rad_s, count_rl, ...); these map one onto the other.
+        self._wheel_cmd_args = operator.itemgetter(*spec.wheel_positions("WheelCommand"))
+        self._encoder_counts = operator.attrgetter(*spec.wheel_fields("WheelEncoders"))
         enc = spec.frame("WheelEncoders")
         self.odometry = WheelOdometry(self.mecanum, counts_per_wheel_rev=robot.encoder.counts_per_wheel_rev,
                                       counter_modulus=1 << enc.payload_signals[0].length,
@@ -519,7 +524,7 @@ class BridgeCore:
         # Each frame is the board's next sample (or a later one after a loss): stamped with its
         # sample time and integrated over whole sample periods, so a frame received late, or
         # two handed over together, still gives the velocity the counts say.
-        counts = (msg.count_fl, msg.count_fr, msg.count_rr, msg.count_rl)
+        counts = self._encoder_counts(msg)
         try:
             n = self._enc_clock.periods(t)
             if 2 <= n <= _MAX_PERIODS_FROM_COUNTS:
@@ -645,7 +650,7 @@ class BridgeCore:
         self._flags = flags
         self._twist_cmd = cmd
         self._wheel_cmd = tuple(float(x) for x in w)  # type: ignore[assignment]
-        return WheelCommand(*self._wheel_cmd)
+        return WheelCommand(*self._wheel_cmd_args(self._wheel_cmd))
 
     def _arm_commands(self, t: float, dt: float) -> list[Frame]:
         if self._q_cmd is None:

@@ -3,7 +3,10 @@
 :class:`Codec` is one endpoint's view of the bus (the bridge, or one emulated board): it encodes
 messages into ``(arbitration_id, bytes)`` — filling the alive counter and CRC of protected frames
 from its own per-frame counters — and decodes frames into messages, checking DLC, CRC, enum
-values and alive counter (one :class:`~ammr.protocol.e2e.E2EChecker` per protected frame).
+values, DBC ranges and alive counter (one :class:`~ammr.protocol.e2e.E2EChecker` per protected
+frame), in that order: a frame rejected for any of the first four never enters the sequence.
+A range check is compiled only for signals whose range is narrower than their bits (on the raw
+integer, against the raw values the range's ends round to: exactly what an encoder can produce).
 
 Why compiled: the layout (bit positions, scale, offset, ranges, data IDs) comes from the DBC, and
 interpreting it per frame, as cantools does, costs microseconds. At load time each frame becomes
@@ -28,6 +31,20 @@ two small Python functions with its constants inlined. What they do, and why it 
   slow path that accepts it or raises :class:`~ammr.errors.EncodeError` naming the signal,
   value and range. Nothing is clamped.
 
+Rounding, physical -> raw (the one rule of both sides of the wire): the quotient
+``(value - offset) / scale`` in IEEE double, rounded to the nearest integer with exact halves
+**away from zero** — C99 ``round()``. Why this rule and not Python's half to even: it is what the
+generated C calls (cantools' ``*_encode`` helpers with ``use_round``, see
+``firmware_spec/c/README.md``), so the firmware can use cantools' C as generated; it needs no
+floating-point environment (``rint``/``nearbyint`` round half to even only under the default
+rounding mode, which firmware may change); and both sides compute the same quotient from the
+same double literals, so host and STM32 agree on every value, ties included (the tests sweep
+every half step of every scaled signal through both). Python's ``round()`` would disagree on
+about a third of the exact half steps (0.125 rad/s: raw 12 here, 13 on the board). The compiled
+encoders inline ``floor(q + 0.49999999999999994)`` / ``ceil(q - 0.49999999999999994)``, which
+is exactly ``round()`` for every finite double (and faster than Python's ``round``). Values of
+types with their own arithmetic (``numpy.float32``) are rounded in that arithmetic.
+
 The generated source is kept (``Codec.source(name)``) so a reader can see exactly what runs.
 
 Pure: no I/O, no clock (``t_s`` is passed in), no imports of ``can``, threads or sockets.
@@ -50,11 +67,12 @@ from ammr.errors import (
     DlcError,
     EncodeError,
     LocalProtocolError,
+    OutOfRangeError,
     SequenceError,
     SpecError,
     UnknownFrameError,
 )
-from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
+from ammr.firmware_spec.spec import HALF_DOWN, FrameSpec, SignalSpec, Spec, raw_bounds
 from ammr.protocol.crc import FastE2ECrc, e2e_crc
 from ammr.protocol.e2e import ACCEPTED, E2EChecker, E2EStatus
 from ammr.protocol.naming import enum_name
@@ -78,16 +96,21 @@ def _f(x: float) -> str:
     return repr(float(x))
 
 
-def _raw_bounds(s: SignalSpec) -> tuple[int, int]:
-    """The raw values the signal's physical range maps to (what the encoder can produce)."""
-    a = round((s.minimum - s.offset) / s.scale)
-    b = round((s.maximum - s.offset) / s.scale)
-    return min(a, b), max(a, b)
+_raw_bounds = raw_bounds  # the raw values the signal's physical range maps to (what the encoder can produce)
+
+
+def _range_checked(s: SignalSpec) -> bool:
+    """Whether a received raw value of ``s`` can lie outside its DBC range (the range is
+    narrower than the bits). Enum signals are checked by their value table, whose values the
+    compiler requires to lie in the range."""
+    lo, hi = raw_bounds(s)
+    return not s.choices and (lo > s.raw_min or hi < s.raw_max)
 
 
 def _table_scaled(s: SignalSpec) -> bool:
-    """An aligned 8-bit scaled signal: a tuple lookup is cheaper than the int * float multiply."""
-    return s.length == 8 and s.start % 8 == 0 and not s.choices and not s.is_integer
+    """An aligned 8-bit scaled signal: a tuple lookup is cheaper than the int * float multiply
+    (if every raw value is in range: the table is indexed by the unsigned byte)."""
+    return s.length == 8 and s.start % 8 == 0 and not s.choices and not s.is_integer and not _range_checked(s)
 
 
 def _needs_mask(s: SignalSpec) -> bool:
@@ -165,6 +188,9 @@ class _FrameCompiler:
             if lo < s.raw_min or hi > s.raw_max:  # else encoding could wrap a value: never compile that
                 raise SpecError(f"{self.where}: signal {s.name} range [{s.minimum:g}, {s.maximum:g}] needs raw "
                                 f"values {lo}..{hi}, its {s.length} bits hold {s.raw_min}..{s.raw_max}")
+            if s.choices and not all(lo <= k <= hi for k in s.choices):  # the table check is the range check
+                raise SpecError(f"{self.where}: signal {s.name} has values {sorted(k for k in s.choices if not lo <= k <= hi)} "
+                                f"outside its range [{s.minimum:g}, {s.maximum:g}]")
         if self.e2e:
             names = {s.name: s for s in sigs}
             crc, ctr = names.get("crc"), names.get("counter")
@@ -317,7 +343,7 @@ class _FrameCompiler:
             derived += [(fld.signal, f"(h_{fld.signal.name} * 65536 + l_{fld.signal.name})")  # type: ignore[union-attr]
                         for fld in self.fields if fld.role == "hi"]
             for s, expr in derived:
-                if s.choices or s.name == "counter":
+                if s.choices or s.name == "counter" or _range_checked(s):
                     L.append(f"    r_{s.name} = {expr}")
                 else:
                     inline[s.name] = expr
@@ -326,6 +352,13 @@ class _FrameCompiler:
                 lookup = f"_E_{s.name}[r_{s.name}]" if self._choice_list(s) else f"_E_{s.name}.get(r_{s.name})"
                 L += [f"    e_{s.name} = {lookup}", f"    if e_{s.name} is None:",
                       f"        raise _bad_choice('{s.name}', r_{s.name})"]
+        for s in self.payload:  # the DBC range, checked on the raw value (the bounds encoders produce)
+            if _range_checked(s):
+                lo, hi = _raw_bounds(s)
+                r = f"r_{s.name}"
+                test = (f"not {lo} <= {r} <= {hi}" if lo > s.raw_min and hi < s.raw_max
+                        else f"{r} < {lo}" if lo > s.raw_min else f"{r} > {hi}")
+                L += [f"    if {test}:", f"        raise _out_of_range('{s.name}', {r})"]
         if self.e2e:
             assert checker is not None
             L.append("    c = _chk")
@@ -343,6 +376,25 @@ class _FrameCompiler:
         return "\n".join(L) + "\n"
 
     # -- encode ---------------------------------------------------------------------------
+    @staticmethod
+    def _round_source(s: SignalSpec, r: str) -> list[str]:
+        """Lines setting raw ``r`` from the range-checked physical ``v``: the quotient
+        ``(v - offset) / scale`` (the IEEE double the C ``*_encode`` computes) rounded half away
+        from zero, as ``floor(q + HALF_DOWN)`` / ``ceil(q - HALF_DOWN)`` (exact, see
+        :func:`~ammr.firmware_spec.spec.round_half_away`; math.floor is also faster than round)."""
+        h = repr(HALF_DOWN)
+        if s.offset == 0 and s.scale > 0:
+            q, test, pre = f"v / {_f(s.scale)}", "v", []   # sign(q) = sign(v): no temporary
+        else:
+            num = f"(v - {_f(s.offset)})" if s.offset else "v"
+            q, test, pre = "q", "q", [f"        q = {num} / {_f(s.scale)}"]
+        ends = ((s.minimum - s.offset) / s.scale, (s.maximum - s.offset) / s.scale)
+        if min(ends) >= 0:      # every in-range value has q >= 0 (a tiny negative q still gives 0)
+            return pre + [f"        {r} = _floor({q} + {h})"]
+        if max(ends) <= 0:
+            return pre + [f"        {r} = _ceil({q} - {h})"]
+        return pre + [f"        {r} = _floor({q} + {h}) if {test} >= 0.0 else _ceil({q} - {h})"]
+
     def encode_source(self) -> str:
         f = self.f
         L = [f"def enc_{f.name}(m, counter=None):", "    try:"]
@@ -358,11 +410,10 @@ class _FrameCompiler:
                       f"        if {r}.__class__ is not int or not {lo} <= {r} <= {hi}:",
                       f"            {r} = _slow('{s.name}', {r})"]
             else:
-                num = f"v - {_f(s.offset)}" if s.offset else "v"
                 L += [f"        v = m.{s.name}",
                       f"        if not {_f(s.minimum)} <= v <= {_f(s.maximum)}:",
-                      f"            raise _bad_value('{s.name}', v)",
-                      f"        {r} = _round({num} / {_f(s.scale)})"]
+                      f"            raise _bad_value('{s.name}', v)"]
+                L += self._round_source(s, r)
         if not self.payload:
             L.append("        pass")
         L += ["    except _EncodeError:", "        raise",
@@ -424,9 +475,10 @@ class Codec:
       :class:`~ammr.errors.EncodeError` naming the signal, value and range.
     - ``decode(arbitration_id, data, t_s=None) -> message``: raises a
       :class:`~ammr.errors.RemoteProtocolError`: ``UnknownFrameError``, ``DlcError``,
-      ``CrcError``, ``DecodeError`` (a value outside its table), ``SequenceError`` (repeated /
-      out of sequence, after the checker counted it). A frame rejected for CRC or a value does
-      not touch the alive-counter sequence. Data that is not bytes-like raises
+      ``CrcError``, ``DecodeError`` (a value outside its table), ``OutOfRangeError`` (a value
+      outside its signal's DBC range [min|max], naming the signal, the value and the raw
+      integer), ``SequenceError`` (repeated / out of sequence, after the checker counted it). A
+      frame rejected for CRC or a value does not touch the alive-counter sequence. Data that is not bytes-like raises
       :class:`~ammr.errors.LocalProtocolError` (a bug on this side, not the peer's).
     - ``checkers``: frame name -> :class:`E2EChecker` with its counters.
     """
@@ -480,7 +532,7 @@ class Codec:
         builder = _builder(cls)
         ns: dict[str, Any] = {
             "_cls": cls, "_Builder": builder, "_new": object.__new__, "_from_bytes": int.from_bytes,
-            "_round": round, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
+            "_floor": math.floor, "_ceil": math.ceil, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
         }
         if comp.fmt is not None:
             ns.update(_unpack=struct.Struct(comp.dec_fmt).unpack, _pack=struct.Struct(comp.fmt).pack)
@@ -576,7 +628,16 @@ class Codec:
             return DecodeError(f"{where}: {name} = {raw} is not a defined value ({known})", frame_id=frame.frame_id,
                                field=name, value=raw)
 
-        ns.update(_bad_data=bad_data, _bad_choice=bad_choice, _bad_value=bad_value, _slow=slow, _diagnose=diagnose)
+        def out_of_range(name: str, raw: int) -> OutOfRangeError:
+            s = signals[name]
+            value = raw * s.scale + s.offset
+            unit = f" {s.unit}" if s.unit else ""
+            return OutOfRangeError(f"{where}: {name} = {value!r}{unit} (raw {raw}) is outside its range "
+                                   f"[{s.minimum:g}, {s.maximum:g}]{unit}", frame_id=frame.frame_id, field=name,
+                                   value=value, raw=raw)
+
+        ns.update(_bad_data=bad_data, _bad_choice=bad_choice, _bad_value=bad_value, _slow=slow, _diagnose=diagnose,
+                  _out_of_range=out_of_range)
         if frame.has_e2e:
             checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=frame.e2e_max_delta,
                                  sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s)
