@@ -151,8 +151,8 @@ def main() -> int:
             b.start()
         ref_q = mp.Queue()
         ref = mp.Process(target=_reference, args=(args.seconds, ref_q), daemon=True)
+        ref.start()        # forked before the sender opens its sockets (a child must not share them)
         handle = start()
-        ref.start()
         time.sleep(args.seconds)
         stop_fn(handle)
         stop.set()
@@ -178,6 +178,16 @@ def main() -> int:
             return r
         return start
 
+    restarts = [0, 0]
+
+    def stop_kernel(r) -> None:
+        k = r._ports["can0"].kcyc
+        if k is not None:
+            for _, (_, renewals, rs) in k.stats().items():
+                restarts[0] += rs
+                restarts[1] += renewals
+        r.stop()
+
     def start_periodic():
         from ammr.protocol.codec import Codec
         from ammr.protocol.messages import WheelCommand
@@ -199,13 +209,15 @@ def main() -> int:
           f"{args.rounds} round(s) x {args.seconds:g} s per phase\n")
     for _ in range(args.rounds):
         measure("loop (user space, the bridge without BCM)", run_loop(False), lambda r: r.stop())
-        measure("kernel (BCM ring + dead man's handle)", run_loop(True), lambda r: r.stop())
+        measure("kernel (BCM ring + dead man's handle)", run_loop(True), stop_kernel)
         measure("baseline: python-can send_periodic (BCM)", start_periodic, stop_periodic)
     rows = [("sender", "p99 |dt-T| ms", "max ms", "frames")]
     for name, errs in results.items():
         p99, mx, n = _stats(errs)
         rows.append((name, f"{p99 * 1e3:.3f}", f"{mx * 1e3:.3f}", str(n)))
     print_table(rows)
+    print(f"\nkernel phase: {restarts[1]} renewals, {restarts[0]} restarts (a restart: the loop was later "
+          "than the dead man's count, the cycle had stopped)")
     return 0
 
 
