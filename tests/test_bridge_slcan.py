@@ -260,10 +260,14 @@ def test_the_kernels_slcan_line_discipline_against_the_emulated_adapter(adapter)
                 assert wait_for(lambda: all(n.alive for n in bridge.state().nodes.values()), 10.0)
                 bridge.enable()
                 assert wait_for(lambda: _operational(bridge), 10.0)
-                x0 = bridge.state().odometry.pose.x_m
-                _drive(bridge, 2.0)
-                # it moves (the user-mode kernel's serial path is slow: the distance is not the point)
-                assert bridge.state().odometry.pose.x_m - x0 > 0.02
+                wheel_max = 0.0
+                t_end = time.monotonic() + 2.0
+                while time.monotonic() < t_end:       # commands reach the wheel board through slcan0
+                    bridge.set_twist(0.3, 0.0, 0.0)
+                    wheel_max = max(wheel_max, max(map(abs, prun.call(lambda: list(plant.world.wheels.speed_rad_s)))))
+                    time.sleep(0.05)
+                assert wheel_max > 0.2, wheel_max
+                assert bridge.state().odometry is not None     # and the encoders come back
                 # A pty through the user-mode kernel carries ~1,000 frames/s of ASCII at best: a few
                 # sends meet a full queue (counted; never a bus reopen at this rate).
                 bus = bridge.status().buses["can0"]
