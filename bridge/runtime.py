@@ -33,7 +33,8 @@ Threading model
   wake lateness and the fan-out counters.
 - **Subscriptions** (:meth:`subscribe`): the core's callbacks only put ``(topic, value)`` on a
   queue; one fan-out thread calls the subscribers. A slow or failing callback delays other
-  callbacks, never the loop (the queue is bounded: beyond ``fanout_max`` values waiting, new
+  callbacks, never the loop (the queue is bounded for samples -- events and node changes are
+  never dropped: beyond ``fanout_max`` values waiting, new
   ones are dropped and counted). Values are immutable. The fan-out thread also watches the
   buses: a bus going down or coming back is an ``event`` (``bus_down`` / ``bus_up``).
 - **Ground link** (:meth:`add_ground_link`): the MAVLink link and its pump live in a thread of
@@ -369,10 +370,17 @@ class _FanOut:
         self.errors = 0
         self.thread: threading.Thread | None = None
         self.stopping = False
-        self._bus_seen: dict[str, Any] = {}
+        self._bus_seen_n = 0       # bus transitions of the runner delivered so far
 
     def hook(self, topic: str) -> Callable[[Any], None]:
         q, subs = self.q, self.subs
+        if topic in ("event", "node"):
+            # Events and node changes are rare and each one matters: never dropped because a slow
+            # subscriber let the samples pile up (they are what the bound is for).
+            def put_always(value: Any) -> None:
+                if subs.get(topic):
+                    q.put((topic, value))
+            return put_always
 
         def put(value: Any) -> None:      # on the loop thread: cheap, never blocks
             if subs.get(topic):
@@ -424,33 +432,16 @@ class _FanOut:
             self._watch_buses()
 
     def _watch_buses(self) -> None:
+        # The runner logs every bus going down and coming back (from its reader threads): each
+        # becomes an event, in order, none lost between two looks. The stop's own closing is not.
         b = self.bridge
         runner = b.runner
-        try:
-            current = runner.buses
-        except Exception:  # noqa: BLE001 - pragma: no cover
-            return
-        seen = self._bus_seen      # channel -> (bus object last seen, had one before)
-        for ch, bus in current.items():
-            before, had = seen.get(ch, (None, False))
-            if bus is before:
-                continue
-            seen[ch] = (bus, had or bus is not None)
-            if not runner.running or not had:
-                continue           # the first open is not news
-            st = runner.stats.buses.get(ch)
-            t = runner.t_s
-            evs = []
-            if before is not None:     # down (and maybe already back up, between two looks)
-                evs.append(BridgeEvent(t, "bus_down", f"{ch}: {st.last_error if st else ''}".rstrip(": ")))
-            if bus is not None:
-                evs.append(BridgeEvent(t, "bus_up", f"{ch}: {st.info if st else ''} (reopen "
-                                                    f"{st.reopens if st else '?'})"))
-            for ev in evs:
-                b._bus_events.append(ev)
-                (log.warning if ev.kind == "bus_down" else log.info)("bridge %s: %s", ev.kind.replace("_", " "),
-                                                                     ev.detail)
-                self._deliver("event", ev)
+        for t, ch, kind, detail in runner.bus_transitions(self._bus_seen_n):
+            self._bus_seen_n += 1
+            ev = BridgeEvent(t, f"bus_{kind}", f"{ch}: {detail}".rstrip(": "))
+            b._bus_events.append(ev)
+            (log.warning if kind == "down" else log.info)("bridge bus %s: %s", kind, ev.detail)
+            self._deliver("event", ev)
 
 
 # =============================================================================================
@@ -945,6 +936,9 @@ class Bridge:
         wheel_spec = spec.frame("WheelCommand")
         zero_at = None
         detail = ""
+        # The core ramps one step per WheelCommand (its period): a loop that polls late ramps
+        # later in wall time, so the wait counts polls as well as seconds (bounded by the deadline).
+        polls_needed = port.wheel_frames + math.ceil(ramp / period) + 5
         wait_until = min(deadline, time.monotonic() + ramp + 5 * period + 0.25)
         if base_active:
             while True:
@@ -956,7 +950,8 @@ class Bridge:
                 if not runner.running:
                     detail = "runner stopped before a zero WheelCommand went out"
                     break
-                if time.monotonic() >= wait_until:
+                if time.monotonic() >= wait_until and (port.wheel_frames >= polls_needed
+                                                       or time.monotonic() >= deadline):
                     # Still ramping (or the wheel node went away): disabling makes the boards ramp
                     # to zero themselves ([reactions] safe state), which is the next step anyway.
                     st = call(core.state, timeout_s=self.call_timeout_s)

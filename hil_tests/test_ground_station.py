@@ -186,6 +186,10 @@ def test_joystick_drives_the_plant_and_the_robot_stops_when_the_gcs_heartbeat_st
         assert ground.on_loop(lambda: ground.link.counters().refused_link_down) > 0
         run_until(ground, [client], lambda: any(m.text.startswith("GCS lost") for m in client.of_type("STATUSTEXT")),
                   1.5, "the GCS-lost STATUSTEXT")
+        # Telemetry after the stop (the STATUSTEXT above may have come before the wheels stopped,
+        # and the last ODOMETRY then reports a period that ended before they did).
+        after = len(client.msgs)
+        run_until(ground, [client], lambda: len(client.of_type("ODOMETRY", after)) >= 2, 2.0, "ODOMETRY after the stop")
         assert abs(client.of_type("ODOMETRY")[-1].vx) < 0.05
 
         # The heartbeat returns: the flag clears.

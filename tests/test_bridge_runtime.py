@@ -210,10 +210,11 @@ def test_subscriptions_run_off_the_loop_and_slow_callbacks_do_not_delay_transmis
         raise RuntimeError("a subscriber bug (test)")
 
     try:
-        with Plant(ch), Bridge(BusConfig("virtual", ch), fanout_max=50) as bridge:
+        bridge = Bridge(BusConfig("virtual", ch), fanout_max=50)
+        bridge.subscribe("event", calls["event"].append)     # before start: no node_alive is missed
+        with Plant(ch), bridge:
             bridge.subscribe("odometry", slow)
             sub = bridge.subscribe("joints", failing)
-            bridge.subscribe("event", calls["event"].append)
             loop_ident = bridge.call(lambda core, t: threading.get_ident())
             start_and_enable(bridge)
             drain(observer)
@@ -458,8 +459,8 @@ def test_bridge_on_socketcan_vcan0():
                           advance=plant.advance, name="plant")
     with prun, Bridge.from_config("socketcan", "vcan0") as bridge:
         start_and_enable(bridge)
-        t_end = time.monotonic() + 0.8
-        while time.monotonic() < t_end:
+        t_end = time.monotonic() + 10.0     # typically 0.8 s; generous for a loaded user-mode kernel
+        while time.monotonic() < t_end and ((od := bridge.state().odometry) is None or od.pose.x_m <= 0.05):
             bridge.set_twist(0.3, 0.0, 0.0)
             time.sleep(0.05)
         assert bridge.state().odometry.pose.x_m > 0.05

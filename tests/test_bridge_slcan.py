@@ -261,8 +261,8 @@ def test_the_kernels_slcan_line_discipline_against_the_emulated_adapter(adapter)
                 bridge.enable()
                 assert wait_for(lambda: _operational(bridge), 10.0)
                 wheel_max = 0.0
-                t_end = time.monotonic() + 2.0
-                while time.monotonic() < t_end:       # commands reach the wheel board through slcan0
+                t_end = time.monotonic() + 10.0       # generous: a loaded user-mode kernel is slow
+                while time.monotonic() < t_end and wheel_max <= 0.2:   # commands reach the wheels via slcan0
                     bridge.set_twist(0.3, 0.0, 0.0)
                     wheel_max = max(wheel_max, max(map(abs, prun.call(lambda: list(plant.world.wheels.speed_rad_s)))))
                     time.sleep(0.05)

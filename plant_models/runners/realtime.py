@@ -346,6 +346,8 @@ class RealtimeRunner:
         self.unknown_channel = 0
         self._unknown_warned: set[str] = set()
         self._wake_late: deque[float] = deque(maxlen=max(1, int(wake_window)))
+        self._transitions: list[tuple[float, str, str, str]] = []   # (t_s, channel, "down"|"up", detail)
+        self._transitions_lock = threading.Lock()
         self.error: BaseException | None = None
         """The exception that stopped the loop (an endpoint or ``advance`` raised), else None."""
 
@@ -392,6 +394,21 @@ class RealtimeRunner:
     @property
     def running(self) -> bool:
         return self._started and not self._finished.is_set()
+
+    def bus_transitions(self, start: int = 0) -> list[tuple[float, str, str, str]]:
+        """Buses going down and coming back since start, in order: ``(t_s, channel, "down" or
+        "up", detail)``, from the ``start``-th on (a caller keeps its own count)."""
+        with self._transitions_lock:
+            return self._transitions[start:]
+
+    def _transition(self, port: _Port, kind: str, detail: str) -> None:
+        if self._stopping:
+            return     # the stop closes every bus: that is not news
+        t = self._clock() - self._t0 if self._t0 is not None else 0.0
+        with self._transitions_lock:
+            self._transitions.append((t, port.name, kind, detail))
+            if len(self._transitions) > 10_000:   # a flapping bus for days: keep the recent ones
+                del self._transitions[:5_000]
 
     def wake_errors_s(self) -> list[float]:
         """Lateness of the recent scheduled wakeups (poll time - wakeup time), seconds."""
@@ -829,8 +846,9 @@ class RealtimeRunner:
                                 "reopening" if port.factory else "retrying", backoff)
                 if port.factory is not None:
                     self._take_down(port)
-                else:
+                elif port.state == "open":
                     port.state = "down"
+                    self._transition(port, "down", port.last_error)
                 if self._stop_event.wait(backoff):
                     break
                 backoff = min(2 * backoff, b_max)
@@ -840,6 +858,7 @@ class RealtimeRunner:
             t = clock() - t0
             if port.state != "open":
                 port.state = "open"  # a retried bus (no factory) works again
+                self._transition(port, "up", port.info)
             # A burst (the boards send several frames per tick) is handed to the loop as one item:
             # one wakeup of the loop thread per burst, not per frame (a thread switch per frame is
             # what a loaded machine -- or a user-mode kernel -- cannot afford).
@@ -885,8 +904,11 @@ class RealtimeRunner:
         with port.lock:
             bus = port.bus
             port.set_bus(None)
+            was = port.state
             port.state = "down"
             port.reopen_requested = False
+        if was == "open":
+            self._transition(port, "down", port.last_error)
         if bus is not None:
             close_bus(bus)
 
@@ -915,5 +937,6 @@ class RealtimeRunner:
             port.reopens += 1
             port.info = str(getattr(bus, "channel_info", ""))
         port.warned = False
+        self._transition(port, "up", f"{port.info} (reopen {port.reopens})")
         log.info("bus %s reopened (%s)", port.name, port.info)
         return True
