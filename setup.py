@@ -8,7 +8,7 @@ setuptools records the same mapping in its editable finder.
 
 from setuptools import find_packages, setup
 
-LAYERS = ("firmware_spec", "protocol", "plant_models", "bridge", "hil_tests", "tools")
+LAYERS = ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests", "tools")
 
 package_dir = {"ammr": "ammr"}
 packages = ["ammr"] + [f"ammr.{p}" for p in find_packages("ammr")]

@@ -115,8 +115,8 @@ def main() -> int:
 
     from ammr.bridge.runtime import kernel_cyclic_frames
     from ammr.firmware_spec import default_spec
-    from ammr.plant_models.runners.canbus import BusConfig, bus_factory, open_bus
-    from ammr.plant_models.runners.realtime import RealtimeRunner
+    from ammr.runtime.canbus import BusConfig, bus_factory, open_bus
+    from ammr.runtime.realtime import RealtimeRunner
     from ammr.tools.kernel import GUEST_MARKER, host_has_socketcan
 
     why = host_has_socketcan("vcan0")

@@ -86,7 +86,7 @@ def record_stream(seconds: float, seed: int = 1):
     from ammr.bridge.core import BridgeCore
     from ammr.firmware_spec import default_spec
     from ammr.plant_models.plant import RobotPlant
-    from ammr.plant_models.runners.lockstep import LockstepRunner
+    from ammr.runtime.lockstep import LockstepRunner
 
     spec = default_spec()
     core = BridgeCore(spec)
@@ -176,8 +176,8 @@ class Session:
         from ammr.bridge.runtime import Bridge
         from ammr.firmware_spec import default_spec
         from ammr.plant_models.plant import RobotPlant
-        from ammr.plant_models.runners.canbus import BusConfig, bus_factory
-        from ammr.plant_models.runners.realtime import RealtimeRunner
+        from ammr.runtime.canbus import BusConfig, bus_factory
+        from ammr.runtime.realtime import RealtimeRunner
         from ammr.protocol.codec import Codec
 
         self.spec = spec = default_spec()

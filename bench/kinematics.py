@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 
 from ammr.firmware_spec import load_robot
-from ammr.plant_models.kinematics import ArmKinematics, IKStream, MecanumKinematics, WheelOdometry, wrap_to_pi
+from ammr.kinematics import ArmKinematics, IKStream, MecanumKinematics, WheelOdometry, wrap_to_pi
 
 
 CLOCK = time.process_time   # CPU time of this process: a shared machine's descheduling does not count

@@ -23,9 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _util import best_of, machine, print_table, use_cpu_time  # noqa: E402
 
 from ammr.firmware_spec import default_spec  # noqa: E402
-from ammr.plant_models.bus import SimBus  # noqa: E402
+from ammr.runtime.bus import SimBus  # noqa: E402
 from ammr.plant_models.plant import RobotPlant  # noqa: E402
-from ammr.plant_models.runners.lockstep import LockstepRunner  # noqa: E402
+from ammr.runtime.lockstep import LockstepRunner  # noqa: E402
 from ammr.plant_models.scripted_host import ScriptedHost  # noqa: E402
 from ammr.protocol.codec import Codec  # noqa: E402
 

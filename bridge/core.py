@@ -50,11 +50,11 @@ from ammr.errors import (
     ProtocolError,
 )
 from ammr.firmware_spec.spec import Spec
-from ammr.plant_models.kinematics.arm import ArmKinematics
-from ammr.plant_models.kinematics.mecanum import MecanumKinematics
-from ammr.plant_models.kinematics.odometry import SampleClock, WheelOdometry
-from ammr.plant_models.kinematics.planar import IntegrationMethod, Twist2D, twist_world_to_body
-from ammr.plant_models.kinematics.selection import IKStream, SelectionResult
+from ammr.kinematics.arm import ArmKinematics
+from ammr.kinematics.mecanum import MecanumKinematics
+from ammr.kinematics.odometry import SampleClock, WheelOdometry
+from ammr.kinematics.planar import IntegrationMethod, Twist2D, twist_world_to_body
+from ammr.kinematics.selection import IKStream, SelectionResult
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import (

@@ -904,7 +904,7 @@ class GroundLink:
             _u16(rx.e2e_crc_errors + rx.e2e_seq_errors), _u16(lost))]
 
     def _odometry_quality(self, t: float, st: BridgeState) -> int:
-        from ammr.plant_models.kinematics.odometry import OdometryFlag
+        from ammr.kinematics.odometry import OdometryFlag
 
         od = st.odometry
         assert od is not None

@@ -362,7 +362,7 @@ class McapRecorder:
 
     # -- add: decoded topics --------------------------------------------------------------------
     def record_odometry(self, odom: Any) -> None:
-        """An :class:`~ammr.plant_models.kinematics.odometry.OdometryState`: ``/odom`` and ``/tf``."""
+        """An :class:`~ammr.kinematics.odometry.OdometryState`: ``/odom`` and ``/tf``."""
         ns = self.ns(odom.time_s)
         p, tw = odom.pose, odom.twist
         qz, qw = math.sin(0.5 * p.yaw_rad), math.cos(0.5 * p.yaw_rad)

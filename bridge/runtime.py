@@ -1,5 +1,5 @@
 """Bridge: the robot-side program -- a :class:`~ammr.bridge.core.BridgeCore` on a
-:class:`~ammr.plant_models.runners.realtime.RealtimeRunner` over the spec's CAN bus(es).
+:class:`~ammr.runtime.realtime.RealtimeRunner` over the spec's CAN bus(es).
 
 Use::
 
@@ -49,7 +49,7 @@ Threading model
   that heap holds the GIL ~10-20 ms, which every thread, the loop included, would wait out.
   ``bench/bridge.py`` measures what each buys.
 
-Transports and failures: any python-can bus (:mod:`ammr.bridge.transports`: socketcan,
+Transports and failures: any python-can bus (:mod:`ammr.runtime.transports`: socketcan,
 virtual, remote, slcan through pyserial, ...). A bus that fails (``recv``/``send`` raising, an
 adapter unplugged) is counted and reopened by the runner with exponential backoff
 (``backoff_s``); :meth:`status` reports it, the loop carries on, and the boards' heartbeats
@@ -81,15 +81,15 @@ import can
 
 from ammr.errors import AmmrError, ConfigError, InputError
 from ammr.firmware_spec.spec import Spec
-from ammr.plant_models.runners.canbus import BusConfig
-from ammr.plant_models.runners.realtime import BusStats, RealtimeRunner
+from ammr.runtime.canbus import BusConfig
+from ammr.runtime.realtime import BusStats, RealtimeRunner
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import EstopSource, TargetNode
 
 from ammr.bridge.core import TOPICS as CORE_TOPICS
 from ammr.bridge.core import BridgeCore, BridgeOptions
 from ammr.bridge.state import BridgeEvent, BridgeState, SafetyFlag
-from ammr.bridge.transports import transport_factory
+from ammr.runtime.transports import transport_factory
 
 __all__ = ["Bridge", "BridgeStatus", "CoreFacade", "ShutdownReport", "Subscription", "TOPICS",
            "DEFAULT_SWITCH_INTERVAL_S", "DEFAULT_SPIN_S"]
@@ -116,11 +116,11 @@ KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
 
 
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES) -> dict[str, dict[int, Any]]:
-    """Bus name -> frame ID -> :class:`~ammr.plant_models.runners.bcm.CyclicFrame` for ``names``:
+    """Bus name -> frame ID -> :class:`~ammr.runtime.bcm.CyclicFrame` for ``names``:
     the ring of 16 frames (alive counter 0..15, CRC) is built with the spec's codec, and the
     kernel may send ``count`` frames unrenewed: the receivers' timeout in periods less one, at
-    least 2 (see :mod:`ammr.plant_models.runners.bcm`)."""
-    from ammr.plant_models.runners.bcm import CyclicFrame
+    least 2 (see :mod:`ammr.runtime.bcm`)."""
+    from ammr.runtime.bcm import CyclicFrame
     from ammr.protocol.codec import Codec
 
     codec = Codec(spec)
@@ -536,7 +536,7 @@ class Bridge:
     """The bridge core on real buses, in real time (see the module docstring).
 
     ``buses``: the host's spec bus name -> a :class:`BusConfig` (opened and reopened through
-    :func:`~ammr.bridge.transports.transport_factory`), an opened :class:`can.BusABC` or a
+    :func:`~ammr.runtime.transports.transport_factory`), an opened :class:`can.BusABC` or a
     zero-argument factory; for a one-bus spec a single source is enough. ``None``: python-can's
     configuration (``CAN_INTERFACE``/``CAN_CHANNEL``, its config file) for a one-bus spec.
     :meth:`from_config` resolves interface/channel/bitrate the way ``can.Bus()`` does.
@@ -623,7 +623,7 @@ class Bridge:
         the spec's) and build the bridge. ``channel``: one per host bus ("can0" or "can0,can1").
         ``bus_options`` go to the interface (e.g. ``{"sleep_after_open": 0}`` for slcan).
         Raises :class:`~ammr.errors.ConfigError` naming a bad or unknown interface."""
-        from ammr.bridge.transports import resolve_host_buses
+        from ammr.runtime.transports import resolve_host_buses
 
         if spec is None:
             from ammr.firmware_spec import default_spec
@@ -636,7 +636,7 @@ class Bridge:
     def _sources(self, buses: Any) -> dict[str, Any]:
         names = list(self.core.channels)
         if buses is None:
-            from ammr.bridge.transports import resolve_host_buses
+            from ammr.runtime.transports import resolve_host_buses
 
             buses = resolve_host_buses(self.spec)
         if isinstance(buses, Mapping):

@@ -9,7 +9,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-from ammr.plant_models.kinematics.odometry import OdometryState
+from ammr.kinematics.odometry import OdometryState
 from ammr.protocol.messages import NodeState
 
 __all__ = ["SafetyFlag", "NodeHealth", "JointStates", "ImuSample", "DoseSample", "BaseStatus", "ArmStreamStatus",

@@ -9,7 +9,7 @@ Targets:
 - ``on_bus(interface, channel)``: the bridge alone against whatever is on that bus: real boards
   on the bench (no ground truth, no faults), or -- ``plant="process"`` -- ``ammr plant`` started
   as a separate process on the same bus with its control channel
-  (:mod:`ammr.plant_models.runners.control`), through which the suites read the ground truth
+  (:mod:`ammr.plant_models.control`), through which the suites read the ground truth
   and inject faults (times shifted from the bridge's clock to the plant's: both count from their
   own start on the same CLOCK_MONOTONIC).
 
@@ -69,7 +69,7 @@ class PlantProcess:
 
     def __init__(self, interface: str, channel: str, *, seed: int = 0, extra: tuple[str, ...] = (),
                  timeout_s: float = 30.0) -> None:
-        from ammr.plant_models.runners.control import RemotePlant
+        from ammr.plant_models.control import RemotePlant
 
         cmd = [sys.executable, "-m", "ammr", "plant", "--interface", interface, "--channel", channel, "--seed",
                str(seed), "--control", "127.0.0.1:0", "--status", "off", *extra]
@@ -148,7 +148,7 @@ class RealtimeRig(Rig):
                    plant_kwargs: dict[str, Any] | None = None) -> "RealtimeRig":
         from ammr.firmware_spec import default_spec
         from ammr.plant_models.plant import RobotPlant
-        from ammr.plant_models.runners.realtime import RealtimeRunner
+        from ammr.runtime.realtime import RealtimeRunner
 
         spec = spec or default_spec()
         name = f"ammr-hil-{next(_channels)}-{id(spec):x}"
@@ -164,12 +164,13 @@ class RealtimeRig(Rig):
     @classmethod
     def on_bus(cls, interface: str, channel: str, spec: Spec | None = None, *, options: BridgeOptions | None = None,
                plant: str | None = None, seed: int = 0, **_: Any) -> "RealtimeRig":
-        from ammr.plant_models.runners.canbus import open_bus, resolve_bus_config
+        from ammr.runtime.canbus import resolve_bus_config
+        from ammr.runtime.transports import open_can_bus
 
         config = resolve_bus_config(interface, channel)
         proc = PlantProcess(interface, channel, seed=seed) if plant == "process" else None
         try:
-            rig = cls(spec, config, options=options, sniffer_bus=open_bus(config), plant_process=proc)
+            rig = cls(spec, config, options=options, sniffer_bus=open_can_bus(config), plant_process=proc)
         except BaseException:
             if proc is not None:
                 proc.close()

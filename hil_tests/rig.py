@@ -155,7 +155,7 @@ class Rig:
 
     def bus_load(self, since_s: float = 0.0) -> float:
         """Fraction of the bus busy since ``since_s``, from the frames seen (exact stuffing)."""
-        from ammr.plant_models.bus import frame_bits
+        from ammr.runtime.bus import frame_bits
 
         seen = [s for s in self.frames if s.t_s >= since_s]
         span = self.t_s - since_s
@@ -178,7 +178,7 @@ class Rig:
 
 class LockstepRig(Rig):
     """The bridge and the emulated plant on simulated buses, simulated clock (see
-    :mod:`ammr.plant_models.runners.lockstep`). Ground truth: ``rig.plant.world``; fault
+    :mod:`ammr.runtime.lockstep`). Ground truth: ``rig.plant.world``; fault
     injection: ``rig.inject(...)`` when :mod:`ammr.plant_models.faults` is present."""
 
     has_truth = True
@@ -189,7 +189,7 @@ class LockstepRig(Rig):
                  plant_kwargs: dict[str, Any] | None = None) -> None:
         super().__init__(spec, options=options)
         from ammr.plant_models.plant import RobotPlant
-        from ammr.plant_models.runners.lockstep import LockstepRunner
+        from ammr.runtime.lockstep import LockstepRunner
 
         self.plant = RobotPlant(self.spec, seed=seed, **(plant_kwargs or {}))
         self.runner = LockstepRunner(self.spec, [self.bridge, *self.plant.nodes], advance=self.plant.advance)

@@ -8,8 +8,8 @@ import operator
 
 import pytest
 
-from ammr.plant_models.kinematics.odometry import WheelOdometry
-from ammr.plant_models.kinematics.planar import wrap_angle
+from ammr.kinematics.odometry import WheelOdometry
+from ammr.kinematics.planar import wrap_angle
 
 pytestmark = pytest.mark.truth
 

@@ -53,7 +53,7 @@ the target is a DBC frame name (``JointCommand_3``), a family (``JointCommand``:
   node (the host) every frame it sends is dropped.
 
 How it runs in a runner (``attach``): the injector is a
-:class:`~ammr.plant_models.runners.lockstep.FrameFilter`. ``process(t_s, sender, frames)``
+:class:`~ammr.runtime.lockstep.FrameFilter`. ``process(t_s, sender, frames)``
 transforms the frames an endpoint sends; ``release(t_s)`` returns held (delayed) frames that are
 due *and* is the injector's time hook: every scheduled start and end at or before ``t_s`` is
 applied there; ``next_wakeup_s()`` returns the earliest of the next scheduled start/end and the

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from ammr.errors import ConfigError, InputError
 from ammr.firmware_spec import load_robot
 from ammr.firmware_spec.robot import Pose3
-from ammr.plant_models.kinematics import ArmKinematics, dh_matrix
+from ammr.kinematics import ArmKinematics, dh_matrix
 
 ROBOT = load_robot()
 DH = ROBOT.arm.dh

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from ammr.errors import ConfigError, InputError, KinematicsError, UnreachableError
 from ammr.firmware_spec import load_robot
 from ammr.firmware_spec.robot import Pose3
-from ammr.plant_models.kinematics import (IK_TOLERANCES, ArmKinematics, IKFlag, IKTolerances, dh_matrix,
+from ammr.kinematics import (IK_TOLERANCES, ArmKinematics, IKFlag, IKTolerances, dh_matrix,
                                          nearest_representation, representations, wrap_to_pi)
 
 ROBOT = load_robot()

@@ -22,8 +22,8 @@ import pytest
 
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
-from ammr.plant_models.runners.realtime import RealtimeRunner
+from ammr.runtime.canbus import BusConfig, bus_factory, close_bus, open_bus
+from ammr.runtime.realtime import RealtimeRunner
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
@@ -55,7 +55,7 @@ def _ring(spec_frame, speed: float) -> list[bytes]:
 
 
 def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
-    from ammr.plant_models.runners.bcm import CyclicFrame, KernelCyclicTx
+    from ammr.runtime.bcm import CyclicFrame, KernelCyclicTx
 
     sender, listener = open_bus(VCAN), open_bus(VCAN)
     cyc = None
@@ -120,8 +120,8 @@ def test_the_bridge_hands_its_heartbeat_to_the_kernel():
 CHILD = textwrap.dedent("""
     import sys, time
     from ammr.firmware_spec import default_spec
-    from ammr.plant_models.runners.bcm import CyclicFrame, KernelCyclicTx
-    from ammr.plant_models.runners.canbus import BusConfig, open_bus
+    from ammr.runtime.bcm import CyclicFrame, KernelCyclicTx
+    from ammr.runtime.canbus import BusConfig, open_bus
     from ammr.bridge.runtime import kernel_cyclic_frames
     from ammr.protocol.codec import Codec
     from ammr.protocol.messages import WheelCommand

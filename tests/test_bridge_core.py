@@ -331,7 +331,7 @@ def test_a_missed_encoder_sample_is_one_step_over_two_periods():
         core.on_frame(f)
     steps = [s for s in got if s.dt_s > 0]
     assert sorted({round(s.dt_s / ENC_P) for s in steps}) == [1, 2, 3]
-    from ammr.plant_models.kinematics.odometry import OdometryFlag
+    from ammr.kinematics.odometry import OdometryFlag
 
     assert all(bool(s.flags & OdometryFlag.GAP) == (s.dt_s > 1.5 * ENC_P) for s in steps)
     assert all(abs(s.twist.vx_m_s - twist[0]) <= R_WHEEL * RPC / ENC_P for s in steps)

@@ -25,8 +25,8 @@ from ammr.bridge.state import BridgeState, SafetyFlag
 from ammr.errors import ConfigError, InputError, KinematicsError, TransportError
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus
-from ammr.plant_models.runners.realtime import RealtimeRunner
+from ammr.runtime.canbus import BusConfig, bus_factory, close_bus
+from ammr.runtime.realtime import RealtimeRunner
 from ammr.protocol.codec import Codec
 from ammr.protocol.messages import ModeRequest, NodeState, RequestedMode
 

@@ -20,12 +20,12 @@ import pytest
 
 from ammr.bridge.runtime import Bridge
 from ammr.bridge.state import SafetyFlag
-from ammr.bridge.transports import SlcanBus, open_transport
+from ammr.runtime.transports import SlcanBus, open_can_bus
 from ammr.errors import TransportError
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.canbus import BusConfig, close_bus
-from ammr.plant_models.runners.realtime import RealtimeRunner
+from ammr.runtime.canbus import BusConfig, close_bus
+from ammr.runtime.realtime import RealtimeRunner
 from ammr.protocol.messages import NodeState
 
 from support_slcan import PtyAdapter
@@ -84,7 +84,7 @@ def test_python_can_slcan_opens_and_exchanges_frames_with_the_adapter(adapter, r
     """python-can's open sequence reaches the adapter (close, bitrate S8, open), a frame goes
     each way, the version query is answered, and shutdown closes the channel."""
     dev = adapter.device_bus()
-    host = open_transport(slcan_config(str(adapter.path), reader=reader))
+    host = open_can_bus(slcan_config(str(adapter.path), reader=reader))
     try:
         assert isinstance(host, can.interfaces.slcan.slcanBus)
         assert isinstance(host, SlcanBus) == (reader == "chunked")
@@ -141,13 +141,13 @@ def test_slcan_config_errors_name_the_option(tmp_path):
     from ammr.errors import ConfigError
 
     with pytest.raises(ConfigError, match="sleep_after_open = 'soon'"):
-        open_transport(BusConfig("slcan", str(tmp_path / "x"), None, {"sleep_after_open": "soon"}))
+        open_can_bus(BusConfig("slcan", str(tmp_path / "x"), None, {"sleep_after_open": "soon"}))
     with pytest.raises(ConfigError, match="reader = 'fast'"):
-        open_transport(BusConfig("slcan", str(tmp_path / "x"), None, {"reader": "fast"}))
+        open_can_bus(BusConfig("slcan", str(tmp_path / "x"), None, {"reader": "fast"}))
     with pytest.raises(TransportError, match="cannot open CAN bus slcan:.*nothing-here"):
-        open_transport(slcan_config(str(tmp_path / "nothing-here")))
+        open_can_bus(slcan_config(str(tmp_path / "nothing-here")))
     with pytest.raises(TransportError, match="no serial device matches"):
-        open_transport(slcan_config(str(tmp_path / "ttyNONE-*")))
+        open_can_bus(slcan_config(str(tmp_path / "ttyNONE-*")))
 
 
 # -- the bridge on slcan against the plant --------------------------------------------------------

@@ -10,9 +10,9 @@ import pytest
 
 from ammr.firmware_spec import default_spec
 from ammr.firmware_spec.spec import frame_bits_nominal, frame_bits_worst_case
-from ammr.plant_models.bus import SimBus, frame_bits, frame_bits_bitwise
+from ammr.runtime.bus import SimBus, frame_bits, frame_bits_bitwise
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.lockstep import LockstepRunner
+from ammr.runtime.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.frame import Frame
 

@@ -19,8 +19,8 @@ import pytest
 
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus
-from ammr.plant_models.runners.realtime import RealtimeRunner
+from ammr.runtime.canbus import BusConfig, bus_factory, close_bus
+from ammr.runtime.realtime import RealtimeRunner
 from ammr.protocol.codec import Codec
 from ammr.protocol.messages import ModeRequest, RequestedMode, WheelCommand
 from ammr.tools.cli import main

@@ -29,7 +29,7 @@ from ammr.protocol.messages import (
     WheelCommand,
     WheelEncoders,
 )
-from ammr.plant_models.runners.canbus import close_bus
+from ammr.runtime.canbus import close_bus
 from ammr.tools.cli import main
 
 pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")

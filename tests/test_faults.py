@@ -34,7 +34,7 @@ from ammr.plant_models.faults import (
 from ammr.plant_models.faults import _stall_flags
 from ammr.plant_models.firmware.base import NodeState
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.lockstep import LockstepRunner
+from ammr.runtime.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame

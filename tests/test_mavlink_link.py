@@ -93,7 +93,7 @@ class Robot:
         self.runner = None
         if plant:
             from ammr.plant_models.plant import RobotPlant
-            from ammr.plant_models.runners.lockstep import LockstepRunner
+            from ammr.runtime.lockstep import LockstepRunner
 
             self.plant = RobotPlant(spec)
             self.runner = LockstepRunner(spec, [self.core, *self.plant.nodes], advance=self.plant.advance)

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from ammr.errors import ConfigError, InputError
 from ammr.firmware_spec import load_robot
 from ammr.firmware_spec.robot import MecanumGeometry
-from ammr.plant_models.kinematics import MecanumKinematics, Twist2D, twist_body_to_world, twist_world_to_body
+from ammr.kinematics import MecanumKinematics, Twist2D, twist_body_to_world, twist_world_to_body
 
 ROBOT = load_robot()
 BASE = ROBOT.base

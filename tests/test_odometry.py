@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 
 from ammr.errors import ConfigError, InputError
 from ammr.firmware_spec import load_robot
-from ammr.plant_models.kinematics.odometry import SampleClock
-from ammr.plant_models.kinematics import (MecanumKinematics, OdometryFlag, OdometryState, Pose2D, Twist2D,
+from ammr.kinematics.odometry import SampleClock
+from ammr.kinematics import (MecanumKinematics, OdometryFlag, OdometryState, Pose2D, Twist2D,
                                           WheelOdometry, counter_delta, integrate_twist, se2_exp, se2_log, wrap_angle)
 
 ROBOT = load_robot()

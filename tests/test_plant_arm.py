@@ -14,7 +14,7 @@ from ammr.firmware_spec import default_spec
 from ammr.plant_models.firmware.arm import JointInterpolator
 from ammr.plant_models.physics.joints import ArmJoints
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.lockstep import LockstepRunner
+from ammr.runtime.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.codec import Codec
 from ammr.protocol.messages import (

@@ -16,7 +16,7 @@ import pytest
 from ammr.errors import ConfigError
 from ammr.firmware_spec import default_spec, load_spec, resource_text
 from ammr.plant_models.firmware.sensor import SensorBoard, select_range
-from ammr.plant_models.kinematics.planar import Twist2D
+from ammr.kinematics.planar import Twist2D
 from ammr.plant_models.physics.imu import ImuNoise, angular_rate_body, specific_force_body
 from ammr.plant_models.physics.radiation import (
     DoseDetector,
@@ -26,7 +26,7 @@ from ammr.plant_models.physics.radiation import (
     parse_field,
 )
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.lockstep import LockstepRunner
+from ammr.runtime.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.messages import (
     DoseRange,

@@ -10,7 +10,7 @@ import pytest
 
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.lockstep import LockstepRunner
+from ammr.runtime.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.messages import (
     DriveMode,

@@ -22,7 +22,7 @@ import pytest
 from ammr.errors import ConfigError, InputError, TransportError
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
-from ammr.plant_models.runners.canbus import (
+from ammr.runtime.canbus import (
     BusConfig,
     available_interfaces,
     bus_factory,
@@ -32,7 +32,7 @@ from ammr.plant_models.runners.canbus import (
     resolve_bus_config,
     serve_remote,
 )
-from ammr.plant_models.runners.realtime import RealtimeRunner
+from ammr.runtime.realtime import RealtimeRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import Heartbeat, NodeState, WheelEncoders

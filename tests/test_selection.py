@@ -9,8 +9,8 @@ import pytest
 
 from ammr.errors import BranchFlipError, ConfigError, InputError, KinematicsError, UnreachableError
 from ammr.firmware_spec import load_robot
-from ammr.plant_models.kinematics import ArmKinematics, IKFlag, IKStream, SelectFlag
-from ammr.plant_models.kinematics.selection import select_solution
+from ammr.kinematics import ArmKinematics, IKFlag, IKStream, SelectFlag
+from ammr.kinematics.selection import select_solution
 
 ROBOT = load_robot()
 ARM = ArmKinematics.from_spec(ROBOT.arm)

@@ -16,7 +16,7 @@ import re
 import can
 import pytest
 
-from ammr.plant_models.runners.canbus import BusConfig, bus_factory, close_bus, open_bus
+from ammr.runtime.canbus import BusConfig, bus_factory, close_bus, open_bus
 from test_cli_plant import drive_plant_from_a_client, stop_with_sigterm
 from test_realtime import check_plant_and_host
 
@@ -85,10 +85,13 @@ def test_interface_down_and_up_is_reported_and_recovered():
             assert bridge.running
         finally:
             subprocess.run([ip, "link", "set", "vcan0", "up"], check=True, timeout=10)
+        # (a reopen may succeed while the link is still down -- binding works -- and fail again:
+        # what counts is the last word once the link is up)
         deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and not any(e.kind == "bus_up" for e in events):
+        while time.monotonic() < deadline and not (events and events[-1].kind == "bus_up"
+                                                   and bridge.status().buses_open):
             time.sleep(0.05)
-        assert any(e.kind == "bus_up" for e in events), [e.kind for e in events]
+        assert events[-1].kind == "bus_up", [e.kind for e in events]
         assert bridge.status().buses_open
 
 
@@ -145,7 +148,7 @@ def test_the_two_bus_spec_on_vcan0_and_vcan1(tmp_path):
     from ammr.bridge.runtime import Bridge
     from ammr.firmware_spec import load_spec
     from ammr.plant_models.plant import RobotPlant
-    from ammr.plant_models.runners.realtime import RealtimeRunner
+    from ammr.runtime.realtime import RealtimeRunner
     from test_cli_plant import _two_bus_behaviour
 
     spec = load_spec(None, _two_bus_behaviour(tmp_path), None)

@@ -137,7 +137,7 @@ def parse_twist(text: str) -> tuple[float, float, float]:
 
 def host_bus_configs(args: argparse.Namespace, spec) -> dict:
     """The host's buses -> resolved BusConfig, like ``ammr plant`` (python-can's precedence)."""
-    from ammr.bridge.transports import resolve_host_buses
+    from ammr.runtime.transports import resolve_host_buses
     from ammr.tools.plant_cmd import split_channels
 
     chans = split_channels(args.channel) or None

@@ -111,7 +111,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: st
 def _program(rig, mode: str, progress) -> DemoResult:
     import numpy as np
 
-    from ammr.plant_models.kinematics.planar import wrap_angle
+    from ammr.kinematics.planar import wrap_angle
 
     res = DemoResult(mode=mode)
     wall0 = time.perf_counter()

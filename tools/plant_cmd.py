@@ -150,9 +150,9 @@ def split_channels(values: list[str] | None) -> list[str]:
 
 
 def bus_configs(args: argparse.Namespace, spec) -> dict:
-    """Spec bus name -> resolved :class:`~ammr.plant_models.runners.canbus.BusConfig` (no --serve)."""
+    """Spec bus name -> resolved :class:`~ammr.runtime.canbus.BusConfig` (no --serve)."""
     from ammr.errors import ConfigError
-    from ammr.plant_models.runners.canbus import resolve_bus_config
+    from ammr.runtime.canbus import resolve_bus_config
 
     names = list(spec.buses)
     chans = split_channels(args.channel)
@@ -232,8 +232,9 @@ def run_plant(args: argparse.Namespace) -> int:
     from ammr.errors import ConfigError
     from ammr.firmware_spec import load_spec
     from ammr.plant_models.plant import RobotPlant
-    from ammr.plant_models.runners.canbus import bus_factory, serve_remote
-    from ammr.plant_models.runners.realtime import RealtimeRunner
+    from ammr.runtime.canbus import bus_factory, serve_remote
+    from ammr.runtime.transports import transport_factory   # slcan opened as the bridge opens it
+    from ammr.runtime.realtime import RealtimeRunner
 
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO if args.debug else logging.WARNING, stream=sys.stderr,
@@ -246,7 +247,7 @@ def run_plant(args: argparse.Namespace) -> int:
                           "(clients join with interface=remote, channel=ws://HOST:PORT/)", field="serve",
                           value=args.serve)
     if serve is not None:
-        from ammr.plant_models.runners.canbus import is_loopback_host
+        from ammr.runtime.canbus import is_loopback_host
 
         if not is_loopback_host(serve[0]) and not args.serve_public:
             raise ConfigError(f"--serve {args.serve}: {serve[0]} is not a loopback address; python-can-remote has no "
@@ -296,7 +297,7 @@ def run_plant(args: argparse.Namespace) -> int:
                              f"(join with interface=remote, channel={srv.url})")
         else:
             for name, cfg in cfgs.items():
-                buses[name] = bus_factory(cfg)
+                buses[name] = transport_factory(cfg)
                 lines.append(f"ammr plant: bus {name} on {cfg.describe()}")
 
         sender_of = {f.frame_id: f.sender for f in spec.frames.values()}.get
@@ -315,7 +316,7 @@ def run_plant(args: argparse.Namespace) -> int:
             try:
                 runner.start(args.duration)
                 if args.control:
-                    from ammr.plant_models.runners.control import PlantControlServer
+                    from ammr.plant_models.control import PlantControlServer
 
                     chost, cport = parse_serve(args.control)
                     control = PlantControlServer(plant, runner, injector, chost, cport)

@@ -20,8 +20,8 @@ import numpy as np
 
 from ammr.errors import InputError
 from ammr.firmware_spec.robot import RobotSpec
-from ammr.plant_models.kinematics.mecanum import MecanumKinematics
-from ammr.plant_models.kinematics.planar import Pose2D, Twist2D, wrap_angle
+from ammr.kinematics.mecanum import MecanumKinematics
+from ammr.kinematics.planar import Pose2D, Twist2D, wrap_angle
 from ammr.plant_models.physics.drive import DriveModel, NativeDrive
 
 __all__ = ["World", "WheelSet", "BaseBody", "Component"]

@@ -17,7 +17,7 @@ from typing import Protocol
 
 from ammr.errors import InputError
 from ammr.firmware_spec.spec import Spec
-from ammr.plant_models.bus import SimBus
+from ammr.runtime.bus import SimBus
 from ammr.protocol.frame import Endpoint, Frame
 
 __all__ = ["LockstepRunner", "FrameFilter", "Tap"]

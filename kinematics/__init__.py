@@ -11,15 +11,15 @@
 Derivations and the paper's errata: ``docs/kinematics.md``.
 """
 
-from ammr.plant_models.kinematics.arm import (IK_TOLERANCES, ArmKinematics, DHParams, IKBatch, IKFlag, IKResult,
+from ammr.kinematics.arm import (IK_TOLERANCES, ArmKinematics, DHParams, IKBatch, IKFlag, IKResult,
                                               IKSolution, IKTolerances, dh_matrix, nearest_representation,
                                               representations, wrap_to_pi)
-from ammr.plant_models.kinematics.mecanum import MecanumKinematics, WheelFit
-from ammr.plant_models.kinematics.odometry import OdometryFlag, OdometryState, WheelOdometry, counter_delta
-from ammr.plant_models.kinematics.planar import (INTEGRATION_METHODS, IntegrationMethod, Pose2D, Twist2D,
+from ammr.kinematics.mecanum import MecanumKinematics, WheelFit
+from ammr.kinematics.odometry import OdometryFlag, OdometryState, WheelOdometry, counter_delta
+from ammr.kinematics.planar import (INTEGRATION_METHODS, IntegrationMethod, Pose2D, Twist2D,
                                                  integrate_twist, se2_exp, se2_log, step_pose, twist_body_to_world,
                                                  twist_world_to_body, wrap_angle)
-from ammr.plant_models.kinematics.selection import IKStream, SelectFlag, SelectionResult
+from ammr.kinematics.selection import IKStream, SelectFlag, SelectionResult
 
 __all__ = [
     "Pose2D", "Twist2D", "IntegrationMethod", "INTEGRATION_METHODS", "wrap_angle", "se2_exp", "se2_log",

@@ -40,8 +40,8 @@ from dataclasses import dataclass
 from typing import ClassVar, Sequence
 
 from ammr.errors import ConfigError, InputError
-from ammr.plant_models.kinematics.mecanum import MecanumKinematics
-from ammr.plant_models.kinematics.planar import INTEGRATION_METHODS, IntegrationMethod, Pose2D, Twist2D, step_pose
+from ammr.kinematics.mecanum import MecanumKinematics
+from ammr.kinematics.planar import INTEGRATION_METHODS, IntegrationMethod, Pose2D, Twist2D, step_pose
 
 __all__ = ["OdometryFlag", "OdometryState", "SampleClock", "WheelOdometry", "counter_delta"]
 
@@ -73,7 +73,7 @@ class OdometryState:
 
     ``pose`` is ``T_odom_base_link``; ``twist`` the mean body twist of ``base_link`` over the last
     step (its displacement integral / ``dt_s``); ``slip_residual_m_s`` the mean non-rigid rim
-    speed over the step (m/s, see :mod:`~ammr.plant_models.kinematics.mecanum`);
+    speed over the step (m/s, see :mod:`~ammr.kinematics.mecanum`);
     ``wheel_speeds_rad_s`` the mean wheel speeds; ``delta_counts`` the decoded increments.
     On the first sample ``dt_s`` is 0 and twist, slip and speeds are zero.
     """

@@ -81,7 +81,7 @@ class PlantControlServer:
     """
 
     def __init__(self, plant: Any, runner: Any, injector: Any = None, host: str = "127.0.0.1", port: int = 0) -> None:
-        from ammr.plant_models.runners.canbus import is_loopback_host
+        from ammr.runtime.canbus import is_loopback_host
 
         if not is_loopback_host(host):
             raise InputError(f"control host {host!r} is not a loopback address (the channel has no authentication)",

@@ -34,8 +34,8 @@ from typing import Literal
 import numpy as np
 
 from ammr.errors import BranchFlipError, ConfigError, InputError, KinematicsError
-from ammr.plant_models.kinematics._checks import check_vector
-from ammr.plant_models.kinematics.arm import ArmKinematics, IKFlag
+from ammr.kinematics._checks import check_vector
+from ammr.kinematics.arm import ArmKinematics, IKFlag
 
 __all__ = ["SelectFlag", "SelectionResult", "IKStream", "select_solution"]
 

@@ -38,8 +38,8 @@ import numpy as np
 
 from ammr.errors import ConfigError
 from ammr.firmware_spec.robot import MecanumGeometry
-from ammr.plant_models.kinematics._checks import check_matrix_stack, check_vector
-from ammr.plant_models.kinematics.planar import Twist2D
+from ammr.kinematics._checks import check_matrix_stack, check_vector
+from ammr.kinematics.planar import Twist2D
 
 __all__ = ["MecanumKinematics", "WheelFit"]
 

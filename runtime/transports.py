@@ -1,9 +1,11 @@
-"""The bridge's CAN transports: python-can buses from configuration, with a faster slcan reader.
+"""The CAN transports of the plant and the bridge alike: python-can buses from configuration,
+with a faster slcan reader. ``open_can_bus`` / ``transport_factory`` are the one way either
+opens a bus (the plant's ``ammr plant`` and the bridge open slcan the same way).
 
 Every transport is a python-can :class:`can.BusABC`, opened from a resolved
-:class:`~ammr.plant_models.runners.canbus.BusConfig` (python-can's own conventions: the given
+:class:`~ammr.runtime.canbus.BusConfig` (python-can's own conventions: the given
 values, else ``CAN_INTERFACE`` / ``CAN_CHANNEL`` / ``CAN_BITRATE``, else python-can's config
-file; see :func:`~ammr.plant_models.runners.canbus.resolve_bus_config`):
+file; see :func:`~ammr.runtime.canbus.resolve_bus_config`):
 
 - ``socketcan`` on the robot (``can0``; ``vcan0`` on a desktop), ``virtual`` in-process,
   ``remote`` (python-can-remote) across processes: opened by python-can unchanged.
@@ -45,9 +47,9 @@ import can
 from can.interfaces.slcan import slcanBus
 
 from ammr.errors import ConfigError, TransportError
-from ammr.plant_models.runners.canbus import BusConfig, bus_factory, open_bus, resolve_bus_config
+from ammr.runtime.canbus import BusConfig, bus_factory, open_bus, resolve_bus_config
 
-__all__ = ["SlcanBus", "open_transport", "transport_factory", "resolve_host_buses", "is_glob"]
+__all__ = ["SlcanBus", "open_can_bus", "transport_factory", "resolve_host_buses", "is_glob"]
 
 log = logging.getLogger(__name__)
 
@@ -220,7 +222,7 @@ class SlcanBus(slcanBus):
         super().flush()
 
 
-def open_transport(config: BusConfig) -> can.BusABC:
+def open_can_bus(config: BusConfig) -> can.BusABC:
     """Open ``config`` (already resolved). ``slcan`` -> :class:`SlcanBus` (unless the options
     say ``reader="bytewise"``); every other interface through python-can unchanged. Raises
     :class:`~ammr.errors.TransportError` with the cause."""
@@ -249,7 +251,7 @@ def open_transport(config: BusConfig) -> can.BusABC:
 
 def transport_factory(config: BusConfig) -> Callable[[], can.BusABC]:
     """A callable that opens ``config`` anew each time (the realtime runner reopens with it)."""
-    return bus_factory(config, open_transport)
+    return bus_factory(config, open_can_bus)
 
 
 def resolve_host_buses(spec: Any, interface: str | None = None, channels: str | Sequence[str] | None = None,

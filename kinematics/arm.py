@@ -100,7 +100,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from ammr.errors import ConfigError, InputError, KinematicsError, UnreachableError
-from ammr.plant_models.kinematics._checks import as_transform, check_matrix_stack, check_vector
+from ammr.kinematics._checks import as_transform, check_matrix_stack, check_vector
 
 __all__ = ["IKFlag", "IKSolution", "IKResult", "IKBatch", "IKTolerances", "IK_TOLERANCES", "DHParams", "ArmKinematics",
            "dh_matrix", "representations", "nearest_representation", "wrap_to_pi"]
@@ -209,7 +209,7 @@ _IKFLAGS = tuple(IKFlag(i) for i in range(16))
 @dataclass(frozen=True, slots=True)
 class IKSolution:
     """One IK solution: joint angles ``q_rad`` (6, in [-pi, pi]), its ``branch`` (0-7, paper
-    Table 2 order, see :mod:`~ammr.plant_models.kinematics.arm`), ``flags`` and the FK
+    Table 2 order, see :mod:`~ammr.kinematics.arm`), ``flags`` and the FK
     verification ``residual`` (m / rotation-matrix entries)."""
 
     q_rad: tuple[float, ...]

@@ -26,13 +26,13 @@ A frame polled from one endpoint is handed directly (``on_frame``, timestamp = s
 every *other* endpoint of this runner on the same channel, and sent once on the bus for the
 peers outside. The sender never gets its own frame back: the runner does not deliver to it, and
 a bus echo is dropped and counted as ignored. How an echo is recognised depends on the
-interface (:func:`~ammr.plant_models.runners.canbus.echo_mode`): by default no interface
+interface (:func:`~ammr.runtime.canbus.echo_mode`): by default no interface
 echoes (python-can's ``receive_own_messages`` is off), so every received frame is a peer's --
 on socketcan that includes frames from other processes on this host, which python-can marks
 ``is_rx`` False (the kernel's MSG_DONTROUTE means "created on this host", not "mine"). With
 ``receive_own_messages`` on, virtual marks exactly the echoes ``is_rx`` False; socketcan and
 remote echoes are found by matching what this bus sent. Frames the kernel's broadcast manager
-sends for us (:mod:`ammr.plant_models.runners.bcm`) loop back to the raw socket too: their IDs
+sends for us (:mod:`ammr.runtime.bcm`) loop back to the raw socket too: their IDs
 are the port's ``own_ids``, counted as ``own_frames`` and handed to ``on_own``. Why not one bus instance per
 endpoint: a serial adapter (slcan) opens once, and N websocket connections to a remote server
 would cost N reader threads for nothing. Internal delivery also happens while the bus is down:
@@ -40,7 +40,7 @@ the emulated boards share a local segment; only the outside link is lost.
 
 Frame filters (fault injection)
 -------------------------------
-``filters`` are :class:`~ammr.plant_models.runners.lockstep.FrameFilter` objects (the fault
+``filters`` are :class:`~ammr.runtime.lockstep.FrameFilter` objects (the fault
 injector of :mod:`ammr.plant_models.faults`), run on the loop thread as that module's runner
 contract says: the frames an endpoint polls pass ``process(t, endpoint.name, frames)`` before
 they are delivered and sent; a frame read from a bus passes ``process(t, sender_of(id), [frame])``
@@ -54,7 +54,7 @@ An exception from ``recv`` (``can.CanError``, ``OSError``, a closed websocket, a
 unplugged), or ``tx_error_limit`` consecutive failed sends, takes the bus down: it is counted in
 :attr:`RealtimeRunner.stats` and the reader thread reopens it with exponential backoff
 (``backoff_s = (initial, max)``) through its **factory**. ``buses`` maps each channel to an
-opened bus or a zero-argument factory (:func:`~ammr.plant_models.runners.canbus.bus_factory`);
+opened bus or a zero-argument factory (:func:`~ammr.runtime.canbus.bus_factory`);
 for an opened bus, ``reopen(channel) -> bus`` is the factory, and without one the same bus is
 retried after the backoff. Frames sent while a bus is down are dropped and counted. The loop
 never stops for a bus error or a bad frame (extended, remote, FD and error frames are counted
@@ -104,8 +104,8 @@ from typing import Any, TypeVar
 import can
 
 from ammr.errors import InputError, TransportError
-from ammr.plant_models.runners.canbus import EchoFilter, close_bus, echo_mode
-from ammr.plant_models.runners.lockstep import FrameFilter
+from ammr.runtime.canbus import EchoFilter, close_bus, echo_mode
+from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
 __all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusSource"]
@@ -215,7 +215,7 @@ class _Port:
             cfg = getattr(self.factory, "config", None)
             self.echo = EchoFilter(echo_mode(bus, getattr(cfg, "options", None)))
             if self.cyclic_frames:
-                from ammr.plant_models.runners.bcm import KernelCyclicTx, bcm_available
+                from ammr.runtime.bcm import KernelCyclicTx, bcm_available
 
                 if bcm_available(bus):
                     try:

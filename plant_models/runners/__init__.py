@@ -1,1 +1,0 @@
-"""Runtimes that drive sans-IO endpoints: lockstep (simulated clock and bus) and realtime (python-can)."""

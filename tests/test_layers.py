@@ -1,0 +1,135 @@
+"""The layering of DESIGN.md, enforced: every module's imports (top-level and lazy ones inside
+functions) point down the stack, siblings never import each other, and the cores do no I/O.
+
+    firmware_spec -> protocol -> kinematics -> runtime -> {plant_models, bridge} -> hil_tests -> tools
+
+(``ammr.errors`` and ``ammr.clock`` sit under everything.) A core -- the codecs, the kinematics,
+the boards' firmware and the physics, the bridge core and its state, the lockstep runner and its
+simulated bus -- is given time and frames and returns frames: it imports no threads, sockets,
+subprocesses, queues, python-can, serial ports or wall clocks.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+#: Layer -> rank; a module may import its own layer and any of lower rank.
+RANK = {"errors": 0, "clock": 0, "firmware_spec": 1, "protocol": 2, "kinematics": 3, "runtime": 4,
+        "plant_models": 5, "bridge": 5, "hil_tests": 6, "tools": 7, "__main__": 8}
+
+CORES = ("protocol/*.py", "kinematics/*.py", "plant_models/firmware/*.py", "plant_models/physics/*.py",
+         "bridge/core.py", "bridge/state.py", "runtime/lockstep.py", "runtime/bus.py")
+IMPURE = {"threading", "socket", "select", "selectors", "subprocess", "asyncio", "queue", "multiprocessing",
+          "can", "serial", "time", "signal", "ctypes", "urllib", "http"}
+
+
+def _layer_of_file(path: Path) -> str:
+    rel = path.relative_to(ROOT)
+    if rel.parts[0] == "ammr":
+        return rel.stem if rel.stem in RANK else "errors"   # ammr/__init__ etc.: the root
+    return rel.parts[0]
+
+
+def imports_of(source: str, module_package: str = "") -> list[tuple[int, str]]:
+    """``(line, dotted module)`` of every import in ``source`` (relative ones resolved against
+    ``module_package``), wherever it is: lazy imports inside functions count."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = module_package.split(".")[: len(module_package.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.append((node.lineno, mod))
+    return out
+
+
+def layer_of_module(name: str) -> str | None:
+    """The layer of an ``ammr.*`` module (None for anything outside the project)."""
+    parts = name.split(".")
+    if parts[0] != "ammr":
+        return None
+    if len(parts) == 1:
+        return "errors"
+    return parts[1] if parts[1] in RANK else "errors"
+
+
+def violations(path_layer: str, source: str, where: str, *, core: bool = False) -> list[str]:
+    """What is wrong with one module's imports (empty: nothing)."""
+    bad = []
+    mine = RANK[path_layer]
+    for line, mod in imports_of(source):
+        target = layer_of_module(mod)
+        if target is not None:
+            if target != path_layer and RANK[target] >= mine:
+                kind = "sideways" if RANK[target] == mine else "upward"
+                bad.append(f"{where}:{line}: {kind} import of {mod} ({path_layer} may import only layers below it)")
+        elif core and mod.split(".")[0] in IMPURE:
+            bad.append(f"{where}:{line}: a core imports {mod} (no I/O, threads or clocks in a core)")
+    return bad
+
+
+def _project_files() -> list[Path]:
+    files = []
+    for layer in RANK:
+        d = ROOT / layer
+        if d.is_dir():
+            files += sorted(d.rglob("*.py"))
+    files += sorted((ROOT / "ammr").glob("*.py"))
+    return [f for f in files if "__pycache__" not in f.parts]
+
+
+def _is_core(path: Path) -> bool:
+    rel = path.relative_to(ROOT)
+    return any(rel.match(pattern) for pattern in CORES)
+
+
+def test_every_import_points_down_the_layers_and_the_cores_are_pure():
+    files = _project_files()
+    assert len(files) > 50
+    bad = []
+    for f in files:
+        layer = _layer_of_file(f)
+        bad += violations(layer, f.read_text(encoding="utf-8"), str(f.relative_to(ROOT)), core=_is_core(f))
+    assert not bad, "\n".join(bad)
+
+
+def test_the_readme_lists_the_layers_the_folders_have():
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    for layer in ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests",
+                  "tools"):
+        assert (ROOT / layer).is_dir(), layer
+        assert f"`{layer}/`" in readme, f"README does not list {layer}/"
+
+
+@pytest.mark.parametrize("layer, source, expect", [
+    ("bridge", "from ammr.plant_models.plant import RobotPlant\n", "sideways import of ammr.plant_models.plant"),
+    ("kinematics", "def f():\n    from ammr.runtime.realtime import RealtimeRunner\n", "upward import"),
+    ("protocol", "import ammr.bridge.core\n", "upward import of ammr.bridge.core"),
+    ("runtime", "from ammr.hil_tests.rig import Rig\n", "upward import"),
+    ("plant_models", "from ammr.bridge import core\n", "sideways import"),
+])
+def test_a_wrong_import_is_caught(layer, source, expect):
+    found = violations(layer, source, "x.py")
+    assert found and expect in found[0], found
+
+
+@pytest.mark.parametrize("source", ["import threading\n", "import time\n", "from can import Bus\n",
+                                    "def f():\n    import socket\n", "import subprocess\n"])
+def test_io_in_a_core_is_caught(source):
+    assert violations("protocol", source, "x.py", core=True)
+    assert not violations("runtime", source, "x.py", core=False)
+
+
+def test_allowed_imports_pass():
+    ok = "from ammr.errors import InputError\nfrom ammr.protocol.codec import Codec\nimport math\n"
+    assert not violations("bridge", ok, "x.py", core=True)
+    assert not violations("kinematics", "from ammr.firmware_spec.robot import MecanumGeometry\n", "x.py", core=True)
