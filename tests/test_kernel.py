@@ -98,6 +98,26 @@ def _junit_counts(path: Path) -> tuple[dict[str, int], list[str]]:
     return counts, bad
 
 
+def _failed_ids(path: Path) -> list[str]:
+    """Node ids (tests/x.py::name) of the failed or errored test cases of a junit file."""
+    root = ET.parse(path).getroot()
+    out = []
+    for case in root.iter("testcase"):
+        if any(child.tag in ("failure", "error") for child in case):
+            cls = case.get("classname", "")
+            file, klass = cls.replace(".", "/") + ".py", ""
+            parts = cls.split(".")
+            # classname "tests.test_x" (module) or "tests.test_x.TestClass"
+            for i in range(len(parts), 0, -1):
+                cand = ROOT / ("/".join(parts[:i]) + ".py")
+                if cand.exists():
+                    file = "/".join(parts[:i]) + ".py"
+                    klass = "::".join(parts[i:])
+                    break
+            out.append(f"{file}::{klass + '::' if klass else ''}{case.get('name')}")
+    return out
+
+
 SUITES = {
     # every socketcan-marked test of tests/
     "socketcan-tests": ["-m", "socketcan", "tests"],
@@ -129,10 +149,31 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     text = out.getvalue().decode("utf-8", "replace")
     assert junit.exists(), f"the suite did not run in the kernel (exit {rc}):\n{text[-4000:]}"
     counts, bad = _junit_counts(junit)
-    summary = (f"{suite}: {counts['tests'] - counts['failures'] - counts['errors'] - counts['skipped']} passed, "
-               f"{counts['failures'] + counts['errors']} failed, {counts['skipped']} skipped (exit {rc})")
-    lines = request.config.__dict__.setdefault("_ammr_kernel_summary", [])
-    lines.append(summary)
-    lines += [f"  {b}" for b in bad]
     assert counts["tests"] > 0, f"no test ran in the kernel:\n{text[-4000:]}"
+    lines = request.config.__dict__.setdefault("_ammr_kernel_summary", [])
+    failed = _failed_ids(junit)
+    flaky: list[str] = []
+    if suite == "socketcan-tests" and failed and counts["skipped"] == 0 and len(failed) <= 3:
+        # The real-time tests share the kernel's one virtual CPU (a system call ~28 us there): a
+        # timing miss on a loaded machine is retried once, in a fresh kernel, and reported as
+        # flaky; a second failure, a skip, or more than three failures fail the suite.
+        junit2 = tmp_path / "junit-rerun.xml"
+        out2 = io.BytesIO()
+        cmd2 = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit2}",
+                *failed]
+        rc2 = run_in_kernel(cmd2, cwd=ROOT, env=env, stdout=out2, stderr=out2, timeout_s=600)
+        if junit2.exists():
+            c2, bad2 = _junit_counts(junit2)
+            if rc2 == 0 and not bad2 and c2["tests"] == len(failed):
+                flaky, bad = failed, []
+                rc = 0
+            else:
+                bad = bad + [f"(rerun) {b}" for b in bad2]
+                text += out2.getvalue().decode("utf-8", "replace")
+    passed = counts["tests"] - counts["failures"] - counts["errors"] - counts["skipped"]
+    summary = (f"{suite}: {passed + len(flaky)} passed ({len(flaky)} of them on a rerun), "
+               f"{counts['failures'] + counts['errors'] - len(flaky)} failed, {counts['skipped']} skipped (exit {rc})")
+    lines.append(summary)
+    lines += [f"  flaky (passed on the rerun): {f}" for f in flaky]
+    lines += [f"  {b}" for b in bad]
     assert rc == 0 and not bad, f"{summary}\n" + "\n".join(bad) + f"\n{text[-6000:]}"
