@@ -15,7 +15,11 @@ def test_demo_in_lockstep_drives_the_square_and_the_arm_circle():
     assert res.odom_yaw_error_rad < math.radians(0.05)
     assert res.arm_samples > 400 and res.arm_error_max_m < 0.01
     assert res.rx_rejects["e2e_crc_errors"] == 0 and res.rx_rejects["decode_errors"] == 0
-    assert all(s == "operational" for s in res.node_states.values())
+    # The last phase stops and disables: the boards end pre-operational, the bridge disabled, and
+    # the disable is on the bus (it used to end enabled, no ModeRequest sent).
+    assert res.node_states["wheel"] == "pre_operational" and res.node_states["arm"] == "pre_operational", \
+        res.node_states
+    assert "disabled" in res.flags, res.flags
     nominal, worst = __import__("ammr.firmware_spec", fromlist=["default_spec"]).default_spec().bus_load("can0")
     assert 0.5 * nominal < res.bus_load < worst
     text = format_summary(res)

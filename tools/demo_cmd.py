@@ -169,6 +169,8 @@ def _program(rig, mode: str, progress) -> DemoResult:
     phase("stop and disable")
     rig.command(rig.bridge.set_joint_targets, q_home)
     hold_twist((0.0, 0.0, 0.0), 0.5)
+    rig.command(rig.bridge.disable)           # ModeRequest DISABLE: the boards leave operational
+    rig.run_for(0.3)
     st = rig.bridge.state()
     phases[-1].t_end = rig.t_s
 
