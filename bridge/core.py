@@ -192,6 +192,9 @@ class BridgeCore:
         self._ik: IKStream | None = None
         self._stream_t = -math.inf                        # time of the last accepted pose
         self._set_id = 0
+        sid = spec.frame("ArmSync").signal("set_id")
+        self._set_id_modulus = sid.raw_max - sid.raw_min + 1     # the DBC's set_id width (4 bits: 16)
+        self._clear_mask_all = spec.frame("FaultClear").signal("clear_mask").raw_max
         # Latest feedback.
         self._joint_pos = [math.nan] * robot.arm.n_joints
         self._joint_vel = [0.0] * robot.arm.n_joints
@@ -356,10 +359,13 @@ class BridgeCore:
         self._flags &= ~SafetyFlag.ESTOP
         self._event(t, "estop_cleared")
 
-    def clear_faults(self, *, t_s: float, mask: int = 0xFFFF, node: TargetNode = TargetNode.ALL) -> None:
+    def clear_faults(self, *, t_s: float, mask: int | None = None, node: TargetNode = TargetNode.ALL) -> None:
         t = self._time(t_s)
-        if not (isinstance(mask, int) and 0 <= mask <= 0xFFFF):
-            raise InputError(f"fault mask = {mask!r}: must be an integer 0..0xFFFF", field="mask", value=mask)
+        full = self._clear_mask_all       # every bit of the DBC's clear_mask
+        if mask is None:
+            mask = full
+        if isinstance(mask, bool) or not (isinstance(mask, int) and 0 <= mask <= full):
+            raise InputError(f"fault mask = {mask!r}: must be an integer 0..0x{full:X}", field="mask", value=mask)
         self._queue(FaultClear(node, 0, mask))
         self._event(t, "fault_clear", f"mask 0x{mask:04X}")
 
@@ -691,7 +697,7 @@ class BridgeCore:
             self._flags |= SafetyFlag.JOINT_LIMITED
         else:
             self._flags &= ~SafetyFlag.JOINT_LIMITED
-        self._set_id = (self._set_id + 1) % 16
+        self._set_id = (self._set_id + 1) % self._set_id_modulus
         out: list[Frame] = []
         sid = self._set_id
         cap = self._vff_max

@@ -1033,7 +1033,8 @@ class Bridge:
     def clear_estop(self) -> None:
         self._command("clear_estop", lambda t: self.core.clear_estop(t_s=t), flush=True)
 
-    def clear_faults(self, *, mask: int = 0xFFFF, node: TargetNode = TargetNode.ALL) -> None:
+    def clear_faults(self, *, mask: int | None = None, node: TargetNode = TargetNode.ALL) -> None:
+        """Clear fault bits on the boards (``mask``: the bits; None: all the DBC's clear_mask holds)."""
         self._command("clear_faults", lambda t: self.core.clear_faults(t_s=t, mask=mask, node=node))
 
     def call(self, fn: Callable[[BridgeCore, float], Any]) -> Any:

@@ -22,7 +22,7 @@ from ammr.errors import CrcError, E2EError, ProtocolError
 from ammr.firmware_spec.spec import FrameSpec, Spec
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
-from ammr.protocol.messages import EStop, FaultClear, Heartbeat, ModeRequest, NodeState, RequestedMode
+from ammr.protocol.messages import EStop, FaultClear, Heartbeat, ModeRequest, NodeState, RequestedMode, TargetNode
 
 __all__ = ["NodeState", "TRANSITIONS", "PeriodicTask", "FirmwareNode", "NodeEvent"]
 
@@ -99,6 +99,7 @@ class FirmwareNode:
         self.estop_latched = False
         self.can_tx_errors = 0
         self.can_rx_errors = 0
+        self._err_counter_max = spec.frame(self.node.heartbeat).signal("can_tx_errors").raw_max
         # Fault-injection hooks (see plant_models.faults): read by this class only.
         self.silenced = False
         self.frozen_counter: int | None = None
@@ -229,7 +230,7 @@ class FirmwareNode:
                 self.engage_estop(t_s, f"source {msg.estop_source.name.lower()}")
 
     def _addressed(self, target: int) -> bool:
-        return int(target) in (self.node.node_id, 15)
+        return int(target) in (self.node.node_id, int(TargetNode.ALL))
 
     def on_mode_request(self, mode: RequestedMode, t_s: float) -> None:
         if mode == RequestedMode.ENABLE:
@@ -355,8 +356,9 @@ class FirmwareNode:
         return Frame(arb, data, t_s, self.channels[0])
 
     def _send_heartbeat(self, t_s: float) -> list[Frame]:
-        msg = Heartbeat(self.node.node_id, self.state, round(self.uptime_s(t_s), 3), min(self.can_tx_errors, 255),
-                        min(self.can_rx_errors, 255))
+        cap = self._err_counter_max        # the heartbeat's error counters saturate at their DBC maximum
+        msg = Heartbeat(self.node.node_id, self.state, round(self.uptime_s(t_s), 3), min(self.can_tx_errors, cap),
+                        min(self.can_rx_errors, cap))
         # Fault injection "freeze alive counter": the board keeps sending one counter value.
         arb, data = self.codec.encode(msg, counter=self.frozen_counter)
         return [Frame(arb, data, t_s, ch) for ch in self.channels]
