@@ -576,7 +576,7 @@ def test_ground_link_over_udp_loopback_arms_drives_and_fails_safe():
 # -- recording a field session -------------------------------------------------------------------------
 
 def test_a_recorded_session_replays_stamp_for_stamp(tmp_path):
-    from ammr.tools.log_cmd import LogFile, replay
+    from ammr.bridge.log_reader import LogFile, replay
 
     ch = unique_channel("record")
     path = tmp_path / "session.mcap"

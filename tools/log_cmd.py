@@ -20,18 +20,16 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import itertools
-import json
 import math
 import sys
-from collections.abc import Iterator
-from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Self
 
+# The library (reader, decoder, replay) lives beside the writer, in ammr.bridge.log_reader; the
+# names stay importable from here for the CLI's users.
+from ammr.bridge.log_reader import (MCAP_MAGIC, NEAREST_COVERAGE, CanDecoder, LogFile,  # noqa: F401
+                                    ReplayResult, TopicInfo, _format_message, iter_decoded_lines,
+                                    path_and_dose, replay, replay_matches, to_dict)
 from ammr.errors import InputError
-
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 PLOT_EXTRA = "pip install 'ammr-hil[plot]'"
 
 
@@ -104,188 +102,14 @@ def _nonneg_int(text: str) -> int:
 
 # =============================================================================================
 # Reading
-@dataclass
-class TopicInfo:
-    topic: str
-    schema: str
-    encoding: str
-    count: int = 0
-    first_ns: int | None = None
-    last_ns: int | None = None
 
 
-class LogFile:
-    """An MCAP log opened for reading (see the module docstring). Use as a context manager."""
-
-    def __init__(self, path: str | Path) -> None:
-        from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
-
-        self.path = Path(path)
-        if not self.path.exists():
-            raise InputError(f"{self.path}: no such file", field="FILE", value=str(self.path))
-        if self.path.is_dir():
-            raise InputError(f"{self.path}: is a directory, not an MCAP file", field="FILE", value=str(self.path))
-        self._f = open(self.path, "rb")  # noqa: SIM115 - closed by close() / __exit__
-        try:
-            magic = self._f.read(len(MCAP_MAGIC))
-            if magic != MCAP_MAGIC:
-                raise InputError(f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)",
-                                 field="FILE", value=str(self.path))
-            self._f.seek(0)
-            self._factory = DecoderFactory
-            self.reader = make_reader(self._f, decoder_factories=[DecoderFactory()])
-            try:
-                self.header = self.reader.get_header()
-            except Exception as exc:  # noqa: BLE001 - mcap raises several kinds on a bad header
-                raise InputError(f"{self.path}: not a readable MCAP file ({exc})", field="FILE",
-                                 value=str(self.path)) from None
-            try:
-                self.summary = self.reader.get_summary()
-                self.finished = True
-            except Exception:  # noqa: BLE001 - no footer: the recording did not finish
-                self.summary = None
-                self.finished = False
-            self.truncated_at: int | None = None
-            self.metadata = self._read_metadata()
-        except BaseException:
-            self._f.close()
-            raise
-        rec = self.metadata.get("ammr.recording", {})
-        try:
-            self.t0_ns: int | None = int(rec["t0_unix_ns"])
-        except (KeyError, ValueError):
-            self.t0_ns = None
-
-    def close(self) -> None:
-        self._f.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    # -- records ----------------------------------------------------------------------------
-    def _linear(self, decode: bool, topics: list[str] | None) -> Iterator[tuple[Any, Any, Any, Any]]:
-        """Records in file order, up to where an unfinished file ends."""
-        from mcap.reader import NonSeekingReader
-        from mcap_ros2.decoder import DecoderFactory
-
-        self._f.seek(0)
-        r = NonSeekingReader(self._f, decoder_factories=[DecoderFactory()] if decode else ())
-        it = (r.iter_decoded_messages(topics, log_time_order=False) if decode
-              else r.iter_messages(topics, log_time_order=False))
-        try:
-            for item in it:
-                if decode:
-                    yield item.schema, item.channel, item.message, item.decoded_message
-                else:
-                    yield item[0], item[1], item[2], None
-        except Exception:  # noqa: BLE001 - the unfinished end of the file
-            self.truncated_at = self._f.tell()
-
-    def _read_metadata(self) -> dict[str, dict[str, str]]:
-        out: dict[str, dict[str, str]] = {}
-        if self.summary is not None:
-            for m in self.reader.iter_metadata():
-                out[m.name] = dict(m.metadata)
-            return out
-        from mcap.records import Metadata
-        from mcap.stream_reader import StreamReader
-
-        self._f.seek(0)
-        try:
-            for rec in StreamReader(self._f).records:
-                if isinstance(rec, Metadata):
-                    out[rec.name] = dict(rec.metadata)
-        except Exception:  # noqa: BLE001, S110 - the unfinished end of the file: keep what was read
-            pass
-        return out
-
-    def messages(self, topics: list[str] | None = None, *, decode: bool = True) -> Iterator[tuple[Any, Any, Any, Any]]:
-        """``(schema, channel, message, decoded or None)`` in log-time order (file order for an
-        unfinished file)."""
-        if self.summary is None:
-            yield from self._linear(decode, topics)
-            return
-        if decode:
-            for item in self.reader.iter_decoded_messages(topics, log_time_order=True):
-                yield item.schema, item.channel, item.message, item.decoded_message
-        else:
-            for schema, channel, message in self.reader.iter_messages(topics, log_time_order=True):
-                yield schema, channel, message, None
-
-    def topics(self) -> dict[str, TopicInfo]:
-        """Every channel with its schema and message count (and first/last log time)."""
-        out: dict[str, TopicInfo] = {}
-        if self.summary is not None:
-            stats = self.summary.statistics
-            counts = stats.channel_message_counts if stats is not None else {}
-            for cid, ch in sorted(self.summary.channels.items()):
-                sch = self.summary.schemas.get(ch.schema_id)
-                out[ch.topic] = TopicInfo(ch.topic, sch.name if sch else "", sch.encoding if sch else "",
-                                          counts.get(cid, 0))
-            if stats is None:
-                for _, ch, msg, _ in self.messages(decode=False):
-                    out[ch.topic].count += 1
-            return out
-        for sch, ch, msg, _ in self.messages(decode=False):
-            ti = out.get(ch.topic)
-            if ti is None:
-                ti = out[ch.topic] = TopicInfo(ch.topic, sch.name if sch else "", sch.encoding if sch else "")
-            ti.count += 1
-            ti.first_ns = msg.log_time if ti.first_ns is None else min(ti.first_ns, msg.log_time)
-            ti.last_ns = msg.log_time if ti.last_ns is None else max(ti.last_ns, msg.log_time)
-        return out
-
-    def check_topics(self, wanted: list[str] | None) -> list[str] | None:
-        if not wanted:
-            return None
-        have = self.topics()
-        for t in wanted:
-            if t not in have:
-                raise InputError(f"topic {t!r} is not in {self.path} (topics: {', '.join(have) or 'none'})",
-                                 field="topic", value=t)
-        return wanted
-
-    def t_s(self, ns: int) -> float:
-        """Runner time of a log time (``t0_unix_ns`` from the metadata; else the first message)."""
-        if self.t0_ns is None:
-            self.t0_ns = self._first_ns()
-        return (ns - self.t0_ns) / 1e9
-
-    def _first_ns(self) -> int:
-        if self.summary is not None and self.summary.statistics is not None:
-            return self.summary.statistics.message_start_time
-        for _, _, msg, _ in self.messages(decode=False):
-            return msg.log_time
-        return 0
-
-    def warn_truncated(self) -> None:
-        if not self.finished:
-            where = f" (readable up to byte {self.truncated_at})" if self.truncated_at else ""
-            print(f"warning: {self.path} did not finish (no summary): read linearly{where}", file=sys.stderr)
 
 
-def to_dict(obj: Any) -> Any:
-    """A decoded ROS 2 message (mcap_ros2's generated classes) -> plain dicts and lists."""
-    slots = getattr(type(obj), "__slots__", None)
-    if slots and not isinstance(obj, (str, bytes)):
-        return {k: to_dict(getattr(obj, k)) for k in slots}
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return list(bytes(obj))
-    if isinstance(obj, (list, tuple)):
-        return [to_dict(x) for x in obj]
-    return obj
 
 
-def _is_can(topic: str, schema_name: str) -> bool:
-    return schema_name in ("can_msgs/msg/Frame", "can_msgs/Frame")
 
 
-def _direction(topic: str) -> str:
-    return topic.rsplit("/", 1)[-1]
 
 
 def _load_spec(args: argparse.Namespace):
@@ -368,64 +192,8 @@ def run_info(args: argparse.Namespace) -> int:
 
 # =============================================================================================
 # decode
-def _format_message(msg: Any) -> str:
-    parts = []
-    for f in fields(msg):
-        v = getattr(msg, f.name)
-        if hasattr(v, "name") and hasattr(v, "value"):   # enum
-            v = v.name
-        elif isinstance(v, float):
-            v = repr(v)
-        parts.append(f"{f.name}={v}")
-    return f"{type(msg).__name__}(" + ", ".join(parts) + ")"
 
 
-class CanDecoder:
-    """Decodes one topic's frames as a listener on the bus: E2E sequences judged in order; a
-    frame rejected for its sequence is still shown (decoded without the sequence check)."""
-
-    def __init__(self, spec) -> None:
-        from ammr.protocol.codec import Codec
-
-        self.spec = spec
-        self.codec = Codec(spec)
-        self.passive = Codec(spec)
-
-    def line(self, fid: int, data: bytes, t_s: float) -> str:
-        from ammr.errors import AmmrError, SequenceError
-
-        fs = self.spec.by_id.get(fid)
-        name = fs.name if fs is not None else "?"
-        head = f"0x{fid:03X} {name:<16}"
-        try:
-            return f"{head} {_format_message(self.codec.decode(fid, data, t_s))}"
-        except SequenceError as exc:
-            self.passive.reset_e2e([name])
-            try:
-                msg = self.passive.decode(fid, data, t_s)
-            except AmmrError:
-                return f"{head} [{len(data)}] {data.hex(' ')}  rejected: {type(exc).__name__}: {exc}"
-            return f"{head} {_format_message(msg)}  rejected: {type(exc).__name__}: {exc}"
-        except AmmrError as exc:
-            return f"{head} [{len(data)}] {data.hex(' ')}  rejected: {type(exc).__name__}: {exc}"
-
-
-def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None) -> Iterator[str]:
-    decoders: dict[str, CanDecoder] = {}
-    for schema, channel, message, decoded in log.messages(topics):
-        t = log.t_s(message.log_time)
-        topic = channel.topic
-        if schema is not None and _is_can(topic, schema.name) and decoded is not None:
-            dec = decoders.get(topic)
-            if dec is None:
-                dec = decoders[topic] = CanDecoder(spec)
-            data = bytes(decoded.data)[: decoded.dlc]
-            yield f"{t:12.6f}  {topic}  {dec.line(decoded.id, data, t)}"
-        elif decoded is not None:
-            yield f"{t:12.6f}  {topic}  {json.dumps(to_dict(decoded), separators=(', ', ': '))}"
-        else:
-            yield f"{t:12.6f}  {topic}  ({len(message.data)} bytes, schema {schema.name if schema else 'none'}: " \
-                  "not decodable)"
 
 
 @_pipe_safe
@@ -447,119 +215,10 @@ def run_decode(args: argparse.Namespace) -> int:
 
 # =============================================================================================
 # replay
-@dataclass
-class ReplayResult:
-    frames: int = 0                       # rx frames fed to the bridge
-    odometry: list = field(default_factory=list)   # (t_s, x, y, yaw, vx, vy, wz) replayed
-    recorded: int = 0                     # /odom messages in the log
-    compared: int = 0                     # replayed samples with a recorded /odom at the same stamp
-    max_position_error_m: float = 0.0
-    max_yaw_error_rad: float = 0.0
-    unmatched: int = 0                    # replayed samples without a recorded one (or the reverse)
-    outside: int = 0                      # replayed samples before the first / after the last recorded one
-    nearest: int = 0                      # no stamp in common: pairs matched by nearest time instead
-    nearest_max_dt_s: float = 0.0
-    nearest_max_position_error_m: float = 0.0
-    rx: dict = field(default_factory=dict)
-    events: list = field(default_factory=list)
-    joints: int = 0
-    imu: int = 0
-    dose: int = 0
-    method: str = "exact"
-
-    @property
-    def final_pose(self) -> tuple[float, float, float] | None:
-        return self.odometry[-1][1:4] if self.odometry else None
 
 
-def replay(log: LogFile, spec=None) -> ReplayResult:
-    """Feed the recorded rx frames of ``log`` into a fresh BridgeCore (its options from the
-    ``ammr.bridge`` metadata) at their recorded times, and compare its odometry with ``/odom``."""
-    from ammr.bridge.core import BridgeCore, BridgeOptions
-    from ammr.protocol.frame import Frame
-
-    if spec is None:
-        from ammr.firmware_spec import default_spec
-
-        spec = default_spec()
-    meta = log.metadata.get("ammr.bridge", {})
-    method = meta.get("odometry_method", "exact")
-    try:
-        t0_s = float(meta.get("t0_s", "0.0"))
-    except ValueError:
-        t0_s = 0.0
-    core = BridgeCore(spec, options=BridgeOptions(odometry_method=method), t0_s=t0_s)  # type: ignore[arg-type]
-    res = ReplayResult(method=method)
-    core.subscribe("odometry", lambda st: res.odometry.append(
-        (st.time_s, st.pose.x_m, st.pose.y_m, st.pose.yaw_rad, st.twist.vx_m_s, st.twist.vy_m_s, st.twist.wz_rad_s)))
-    core.subscribe("event", res.events.append)
-    counts = {"joints": 0, "imu": 0, "dose": 0}
-    for topic in counts:
-        core.subscribe(topic, lambda _v, k=topic: counts.__setitem__(k, counts[k] + 1))
-
-    topics = log.topics()
-    rx_topics = [t for t, ti in topics.items() if _is_can(t, ti.schema) and _direction(t) == "rx"]
-    if not rx_topics:
-        raise InputError(f"{log.path}: no raw CAN rx topic (/can/<bus>/rx) to replay (topics: "
-                         f"{', '.join(topics) or 'none'})", field="FILE", value=str(log.path))
-    for _, channel, message, decoded in log.messages(rx_topics):
-        bus = decoded.header.frame_id or channel.metadata.get("bus", "can0")
-        core.on_frame(Frame(decoded.id, bytes(decoded.data)[: decoded.dlc], log.t_s(message.log_time), bus))
-        res.frames += 1
-    res.joints, res.imu, res.dose = counts["joints"], counts["imu"], counts["dose"]
-    rx = core.state().rx
-    res.rx = {f.name: getattr(rx, f.name) for f in fields(rx)}
-
-    if "/odom" in topics:
-        recorded: dict[int, tuple[float, float, float]] = {}
-        for _, _, message, d in log.messages(["/odom"]):
-            p = d.pose.pose
-            q = p.orientation
-            recorded[message.log_time] = (p.position.x, p.position.y,
-                                          2.0 * math.atan2(q.z, q.w) if (q.z or q.w) else 0.0)
-        res.recorded = len(recorded)
-        t0 = log.t0_ns if log.t0_ns is not None else 0
-        lo, hi = (min(recorded), max(recorded)) if recorded else (0, -1)
-        for t, x, y, yaw, *_ in res.odometry:
-            key = t0 + round(t * 1e9)
-            rec = recorded.get(key)
-            if rec is None:
-                # An unfinished log can end between a frame and the /odom it produced.
-                if key < lo or key > hi:
-                    res.outside += 1
-                else:
-                    res.unmatched += 1
-                continue
-            res.compared += 1
-            res.max_position_error_m = max(res.max_position_error_m, math.hypot(x - rec[0], y - rec[1]))
-            dyaw = math.remainder(yaw - rec[2], 2 * math.pi)
-            res.max_yaw_error_rad = max(res.max_yaw_error_rad, abs(dyaw))
-        res.unmatched += res.recorded - res.compared
-        if res.compared == 0 and recorded and res.odometry:
-            _compare_nearest(res, recorded, t0)
-    return res
 
 
-def _compare_nearest(res: ReplayResult, recorded: dict[int, tuple[float, float, float]], t0: int) -> None:
-    """No stamp in common: the rx frames were stamped by someone else than the bridge (a bus
-    sniffer). Pair each recorded sample with the replayed one nearest in time (within half the
-    recorded period) to say how far apart the two runs are."""
-    import bisect
-
-    rep = [t0 + round(o[0] * 1e9) for o in res.odometry]
-    keys = sorted(recorded)
-    gaps = sorted(b - a for a, b in itertools.pairwise(keys))
-    half = gaps[len(gaps) // 2] // 2 if gaps else 10**9
-    for key in keys:
-        i = bisect.bisect_left(rep, key)
-        best = min((j for j in (i - 1, i) if 0 <= j < len(rep)), key=lambda j: abs(rep[j] - key))
-        if abs(rep[best] - key) > half:
-            continue
-        x, y = res.odometry[best][1:3]
-        rx, ry, _ = recorded[key]
-        res.nearest += 1
-        res.nearest_max_dt_s = max(res.nearest_max_dt_s, abs(rep[best] - key) / 1e9)
-        res.nearest_max_position_error_m = max(res.nearest_max_position_error_m, math.hypot(x - rx, y - ry))
 
 
 def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
@@ -593,17 +252,8 @@ def format_replay(log: LogFile, res: ReplayResult, tolerance: float) -> str:
 
 
 #: With no stamp in common, this share of the recorded samples must pair by nearest time.
-NEAREST_COVERAGE = 0.95
 
 
-def replay_matches(res: ReplayResult, tolerance: float) -> bool:
-    """The replayed odometry reproduces the recorded one: stamp by stamp (every sample, within
-    ``tolerance``), or, when no stamp is in common, by nearest time (``NEAREST_COVERAGE``)."""
-    if not res.recorded:
-        return True
-    if res.compared or not res.nearest:
-        return res.compared > 0 and res.max_position_error_m <= tolerance and res.unmatched == 0
-    return res.nearest >= NEAREST_COVERAGE * res.recorded and res.nearest_max_position_error_m <= tolerance
 
 
 def run_replay(args: argparse.Namespace) -> int:
@@ -620,24 +270,6 @@ def run_replay(args: argparse.Namespace) -> int:
 
 # =============================================================================================
 # plot
-def path_and_dose(log: LogFile) -> tuple[list[tuple[float, float, float, float]], list[tuple]]:
-    """``[(t_s, x, y, yaw)]`` from /odom and ``[(t_s, x, y, dose_usv_h, range, status)]`` from
-    /dose_rate."""
-    path: list[tuple[float, float, float, float]] = []
-    dose: list[tuple] = []
-    have = log.topics()
-    wanted = [t for t in ("/odom", "/dose_rate") if t in have]
-    if not wanted:
-        raise InputError(f"{log.path}: neither /odom nor /dose_rate to plot (topics: {', '.join(have) or 'none'})",
-                         field="FILE", value=str(log.path))
-    for _, channel, message, d in log.messages(wanted):
-        t = log.t_s(message.log_time)
-        if channel.topic == "/odom":
-            p = d.pose.pose
-            path.append((t, p.position.x, p.position.y, 2.0 * math.atan2(p.orientation.z, p.orientation.w)))
-        else:
-            dose.append((t, d.position.x, d.position.y, d.dose_rate_usv_h, d.range, d.status))
-    return path, dose
 
 
 def write_csv(out: Path, path: list, dose: list, source: Path) -> None:
