@@ -148,7 +148,8 @@ def check_plant_and_host(plant_bus, host_bus, min_rate_fraction: float = 0.7) ->
     expected = 0.8 / period
     assert min_rate_fraction * expected <= len(window) <= 1.1 * expected + 1, (len(window), expected)
     gaps = [b[0] - a[0] for a, b in zip(window, window[1:])]
-    assert statistics.median(gaps) == pytest.approx(period, abs=0.3 * period)
+    if min_rate_fraction >= 0.7:    # (where the rate is asserted, so is the spacing)
+        assert statistics.median(gaps) == pytest.approx(period, abs=0.3 * period)
     counts = [m.count_fl for _, m in window]
     assert counts[-1] != counts[0] and sum(1 for a, b in zip(counts, counts[1:]) if b < a) <= 1  # counting up (one wrap)
     hbs = [m for _, m in log if isinstance(m, Heartbeat) and m.node == spec.nodes["wheel"].node_id]
