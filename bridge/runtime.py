@@ -132,17 +132,22 @@ def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES
                               value=name)
         modulus = spec.e2e.counter_modulus
 
-        def ring(data: bytes, f: Any = f, modulus: int = modulus) -> list[bytes]:
-            codec.reset_e2e([f.name])
-            msg = codec.decode(f.frame_id, data)
+        def command(data: bytes, f: Any = f) -> Any:
+            codec.reset_e2e([f.name])      # each frame judged alone: the sequence is the ring's
+            return codec.decode(f.frame_id, data)   # the typed message: no counter, no CRC
+
+        def ring(data: bytes, modulus: int = modulus, command: Callable[[bytes], Any] = command) -> list[bytes]:
+            msg = command(data)       # (bound now: this frame's decoder, not the loop's last)
             return [codec.encode(msg, counter=i)[1] for i in range(modulus)]
 
-        timeout = f.timeout_s if f.timeout_s > 0 else 5 * f.period_s
+        if f.timeout_s <= 0:
+            raise ConfigError(f"{name}: the kernel's cycle is bounded by the receivers' timeout, and it has none",
+                              field="timeout_s", value=f.timeout_s)
         # As many frames as fit in the receivers' timeout less one period (so a hung loop's last
         # frame still leaves the watchdog its whole timeout before the next would be due).
-        count = max(2, int(timeout / f.period_s + 1e-9) - 1)
+        count = max(2, int(f.timeout_s / f.period_s + 1e-9) - 1)
         for bus in f.bus:
-            out.setdefault(bus, {})[f.frame_id] = CyclicFrame(f.frame_id, f.period_s, count, ring)
+            out.setdefault(bus, {})[f.frame_id] = CyclicFrame(f.frame_id, f.period_s, count, ring, command)
     return out
 
 
@@ -470,11 +475,11 @@ class CoreFacade:
     """
 
     def __init__(self, bridge: "Bridge", *, queued: bool = False) -> None:
-        object.__setattr__(self, "_b", bridge)
-        object.__setattr__(self, "spec", bridge.spec)
-        object.__setattr__(self, "_queued", queued)
-        object.__setattr__(self, "_cbs", {})
-        object.__setattr__(self, "_pending", queue.SimpleQueue())
+        self._b = bridge
+        self.spec = bridge.spec
+        self._queued = queued
+        self._cbs: dict[str, list[Callable[[Any], None]]] = {}
+        self._pending: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
 
     def subscribe(self, topic: str, callback: Callable[[Any], None]) -> None:
         if not self._queued:
@@ -517,10 +522,6 @@ class CoreFacade:
             return b._command(name, job, flush=flush)
         call.__name__ = name
         return call
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        b = self._b
-        b._command(f"set {name}", lambda t: setattr(b.core, name, value))
 
     def __repr__(self) -> str:
         return f"CoreFacade({self._b!r})"

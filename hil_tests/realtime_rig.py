@@ -220,13 +220,6 @@ class RealtimeRig(Rig):
             raise AttributeError("no ground truth: the rig runs against real boards")
         return LoopProxy(self.plant.world, self._plant_runner)
 
-    @property
-    def plant_view(self) -> Any:
-        """The plant as the suites may read it (the object, or the remote process's proxy)."""
-        if self._plant_process is not None:
-            return self._plant_process.control
-        return self.plant
-
     def run_for(self, duration_s: float) -> None:
         if duration_s > 0:
             time.sleep(duration_s)

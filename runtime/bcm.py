@@ -34,18 +34,16 @@ it stays on the user-space loop (see the module docstring of the bridge runtime)
 
 from __future__ import annotations
 
-import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 
 import can
 
 __all__ = ["CyclicFrame", "DeadMansCyclicTask", "KernelCyclicTx", "bcm_available"]
 
-log = logging.getLogger(__name__)
 
 _TX_STATUS = 8   # linux/can/bcm.h: the reply to TX_READ (python-can's constants stop at the requests)
 
@@ -58,13 +56,15 @@ def bcm_available(bus: can.BusABC) -> bool:
 @dataclass(frozen=True, slots=True)
 class CyclicFrame:
     """A frame the kernel sends for us: its ``period_s``, the ``count`` of frames the kernel may
-    send without a renewal, and ``ring(data) -> [16 x bytes]``, the frames of one command (the
-    data of the frame the core polled) with their alive counters 0..n-1 and CRCs filled."""
+    send without a renewal, ``ring(data) -> [16 x bytes]``, the frames of one command (the data
+    of the frame the core polled) with their alive counters 0..n-1 and CRCs filled, and
+    ``command(data)``, what the frame says without its E2E fields (equal commands: no update)."""
 
     frame_id: int
     period_s: float
     count: int
     ring: Callable[[bytes], Sequence[bytes]]
+    command: Callable[[bytes], Hashable]
 
 
 class DeadMansCyclicTask:
@@ -166,7 +166,7 @@ class KernelCyclicTx:
     def offer(self, frame_id: int, data: bytes) -> None:
         """The core's latest frame of a managed ID: start, update or nothing. Raises OSError."""
         spec = self.frames[frame_id]
-        key = self._payload_key(data)
+        key = spec.command(bytes(data))
         with self._lock:
             if self._last.get(frame_id) == key and frame_id in self._tasks:
                 return
@@ -178,12 +178,6 @@ class KernelCyclicTx:
                 task.update(ring)
             self._last[frame_id] = key
             self._next_renew = min(self._next_renew, self._due(frame_id))
-
-    @staticmethod
-    def _payload_key(data: bytes) -> bytes:
-        # The E2E fields (CRC byte 0, counter in byte 1's low nibble) differ frame to frame: the
-        # command is the rest.
-        return bytes([data[1] & 0xF0]) + bytes(data[2:]) if len(data) >= 2 else bytes(data)
 
     def _due(self, frame_id: int) -> float:
         t = self._tasks[frame_id]

@@ -33,7 +33,7 @@ on socketcan that includes frames from other processes on this host, which pytho
 ``receive_own_messages`` on, virtual marks exactly the echoes ``is_rx`` False; socketcan and
 remote echoes are found by matching what this bus sent. Frames the kernel's broadcast manager
 sends for us (:mod:`ammr.runtime.bcm`) loop back to the raw socket too: their IDs
-are the port's ``own_ids``, counted as ``own_frames`` and handed to ``on_own``. Why not one bus instance per
+are the port's ``own_ids``, counted as ``own_frames`` (never delivered as a peer's). Why not one bus instance per
 endpoint: a serial adapter (slcan) opens once, and N websocket connections to a remote server
 would cost N reader threads for nothing. Internal delivery also happens while the bus is down:
 the emulated boards share a local segment; only the outside link is lost.
@@ -199,7 +199,6 @@ class _Port:
         self.last_error = ""
         self.echo = EchoFilter("none")
         self.own_ids: frozenset[int] = frozenset()   # IDs the kernel sends for us (BCM): their loopback is ours
-        self.on_own: Callable[[int, bytes, float], None] | None = None
         self.cyclic_frames: Mapping[int, Any] = {}   # ID -> CyclicFrame: sent by the kernel where it can
         self.kcyc: Any = None                        # the KernelCyclicTx of the open bus, if any
         self.kcyc_errors = 0
@@ -891,8 +890,6 @@ class RealtimeRunner:
             # Sent for us by the kernel (the broadcast manager) and looped back to this
             # socket: our own frame, stamped when it went out -- not a peer's.
             port.own_frames += 1
-            if port.on_own is not None:
-                port.on_own(fid, bytes(msg.data), t)
             return None
         if port.echo.is_echo(msg):
             port.rx_ignored += 1

@@ -21,9 +21,7 @@ import can
 import pytest
 
 from ammr.firmware_spec import default_spec
-from ammr.plant_models.plant import RobotPlant
-from ammr.runtime.canbus import BusConfig, bus_factory, close_bus, open_bus
-from ammr.runtime.realtime import RealtimeRunner
+from ammr.runtime.canbus import BusConfig, close_bus, open_bus
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
@@ -55,12 +53,17 @@ def _ring(spec_frame, speed: float) -> list[bytes]:
 
 
 def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
-    from ammr.runtime.bcm import CyclicFrame, KernelCyclicTx
+    from ammr.runtime.bcm import KernelCyclicTx
 
     sender, listener = open_bus(VCAN), open_bus(VCAN)
     cyc = None
     try:
-        cf = CyclicFrame(WHEEL.frame_id, WHEEL.period_s, 2, lambda data: _ring(WHEEL, 1.0))
+        from dataclasses import replace
+
+        from ammr.bridge.runtime import kernel_cyclic_frames
+
+        spec_cf = kernel_cyclic_frames(SPEC)["can0"][WHEEL.frame_id]
+        cf = replace(spec_cf, count=2, ring=lambda data: _ring(WHEEL, 1.0))
         cyc = KernelCyclicTx(sender, {WHEEL.frame_id: cf})
         cyc.offer(WHEEL.frame_id, _ring(WHEEL, 1.0)[0])
         seen = []
@@ -77,7 +80,7 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
         assert all(d == ring[d[1] & 0x0F] for _, d in seen)                      # precomputed CRCs
         # A new command replaces the ring: the counter goes on where it was.
         new = _ring(WHEEL, -2.0)
-        cyc.frames[WHEEL.frame_id] = CyclicFrame(WHEEL.frame_id, WHEEL.period_s, 2, lambda data: new)
+        cyc.frames[WHEEL.frame_id] = replace(cf, ring=lambda data: new)
         last = counters[-1]
         cyc.offer(WHEEL.frame_id, new[0])
         after = []

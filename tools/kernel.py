@@ -38,7 +38,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -61,7 +61,7 @@ CAN_MODULES = (
 )
 #: Set in the guest's environment: tests use it to know they run inside the project's kernel.
 GUEST_MARKER = "AMMR_IN_KERNEL"
-_KERNEL_NAMES = ("linux.uml", "linux")
+_KERNEL_NAME = "linux.uml"
 _MODULE_ROOT = Path("/usr/lib/uml/modules")
 # Never copied into the guest: they describe the host's session, not the command's.
 _ENV_SKIP = frozenset({"_", "SHLVL", "OLDPWD", "PWD", "TERM_SESSION_ID", "SSH_AUTH_SOCK", "SSH_CONNECTION",
@@ -101,10 +101,10 @@ def find_kernel(binary: str | os.PathLike[str] | None = None) -> KernelInfo:
     elif os.environ.get("AMMR_UML"):
         candidates.append(os.environ["AMMR_UML"])
     else:
-        for name in _KERNEL_NAMES[:1]:
-            found = shutil.which(name) or (f"/usr/bin/{name}" if os.path.exists(f"/usr/bin/{name}") else None)
-            if found:
-                candidates.append(found)
+        found = shutil.which(_KERNEL_NAME) or (f"/usr/bin/{_KERNEL_NAME}" if os.path.exists(f"/usr/bin/{_KERNEL_NAME}")
+                                               else None)
+        if found:
+            candidates.append(found)
     path = next((Path(c) for c in candidates if os.path.isfile(c) and os.access(c, os.X_OK)), None)
     if path is None:
         what = candidates[0] if candidates else "linux.uml"
@@ -218,7 +218,7 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
                   timeout_s: float | None = None, cwd: str | os.PathLike[str] | None = None,
                   env: Mapping[str, str] | None = None, stdout: IO[bytes] | None = None,
                   stderr: IO[bytes] | None = None, kernel: str | os.PathLike[str] | None = None,
-                  keep_run_dir: bool = False, on_boot: Callable[[KernelInfo], None] | None = None) -> int:
+                  keep_run_dir: bool = False) -> int:
     """Boot the user-mode kernel, run ``command`` in it (see the module docstring) and return
     its exit status. Output is streamed to ``stdout``/``stderr`` (binary streams; default this
     process's). ``timeout_s``: the whole run, boot included (the kernel is killed then and
@@ -231,8 +231,6 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
             raise KernelError(f"vcan interface name {ifname!r} is not a valid interface name", field="vcan",
                               value=ifname)
     info = find_kernel(kernel)
-    if on_boot is not None:
-        on_boot(info)
     out = stdout if stdout is not None else sys.stdout.buffer
     err = stderr if stderr is not None else sys.stderr.buffer
     environ = dict(os.environ if env is None else env)
