@@ -20,6 +20,8 @@ plant, the bridge and the tools honour python-can's conventions the same way:
 
 from __future__ import annotations
 
+import errno
+
 import ipaddress
 import itertools
 import logging
@@ -240,6 +242,70 @@ def echo_mode(bus: can.BusABC, options: Mapping[str, Any] | None = None) -> str:
     if not own:
         return "none"
     return "is_rx" if kind == "VirtualBus" else "match"
+
+
+class SocketcanFastIO:
+    """One system call per frame on a python-can socketcan bus, where ``send``/``recv`` take three.
+
+    python-can's ``SocketcanBus.send`` reads the clock and ``select``s for writability before
+    each ``send``; ``recv`` reads the clock and ``select``s before each ``recvmsg`` (and reads the
+    clock again when nothing came). A clock read is a system call where there is no vDSO (a
+    user-mode kernel: ~30-60 us each), so a plant sending 1,200 frames/s spent most of its CPU
+    there. This uses python-can's own frame packing and parsing (``build_can_frame``,
+    ``capture_message``) and only drops the per-frame clock and ``select``:
+
+    - ``send(msg)``: one ``send`` on the raw socket. The kernel does not block a CAN raw socket
+      whose queue is full, it returns ENOBUFS: that is raised (``can.CanOperationError``), as
+      python-can raises it after its own zero-timeout wait.
+    - ``drain(first, limit)``: the frames already queued on the socket after ``first`` (which the
+      caller got from a blocking ``recv``): the socket is non-blocking, so each is one
+      ``recvmsg`` and the burst ends on EAGAIN.
+    """
+
+    __slots__ = ("bus", "_sock", "_build", "_capture")
+
+    def __init__(self, bus: can.BusABC) -> None:
+        from can.interfaces.socketcan import socketcan as sc
+
+        self.bus = bus
+        self._sock = bus.socket
+        self._sock.setblocking(False)   # python-can selects before every recvmsg/send: still correct
+        self._build = sc.build_can_frame
+        self._capture = sc.capture_message
+
+    def send(self, msg: can.Message) -> None:
+        try:
+            self._sock.send(self._build(msg))
+        except OSError as exc:
+            raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
+
+    def drain(self, limit: int) -> list[can.Message]:
+        out: list[can.Message] = []
+        capture, sock, channel = self._capture, self._sock, self.bus.channel
+        for _ in range(limit):
+            try:
+                msg = capture(sock, False)
+            except can.CanOperationError as exc:
+                if exc.error_code in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    break
+                raise
+            if msg is None:
+                break
+            msg.channel = channel
+            out.append(msg)
+        return out
+
+
+def fast_io(bus: can.BusABC) -> SocketcanFastIO | None:
+    """The one-syscall-per-frame path for ``bus`` (python-can socketcan), else None."""
+    if type(bus).__name__ != "SocketcanBus" or getattr(bus, "socket", None) is None:
+        return None
+    if getattr(bus, "_is_filtered", True) is False and getattr(bus, "_filters", None):
+        return None   # python-can filters in software on this bus: keep its recv
+    try:
+        return SocketcanFastIO(bus)
+    except (OSError, AttributeError, ImportError):   # pragma: no cover - an unexpected python-can layout
+        return None
 
 
 class EchoFilter:

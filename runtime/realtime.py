@@ -92,6 +92,8 @@ import logging
 import math
 import os
 import queue
+import select
+import socket
 import sys
 import threading
 import time
@@ -104,7 +106,7 @@ from typing import Any, TypeVar
 import can
 
 from ammr.errors import InputError, TransportError
-from ammr.runtime.canbus import EchoFilter, close_bus, echo_mode
+from ammr.runtime.canbus import EchoFilter, SocketcanFastIO, close_bus, echo_mode, fast_io
 from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
@@ -147,6 +149,7 @@ class BusStats:
     info: str            # the bus's channel_info
     own_frames: int = 0  # our frames sent by the kernel (BCM), seen on the bus
     kernel_cyclic: str = ""   # "" (the loop sends every frame) or the IDs the kernel sends
+    reader: str = ""     # "loop": read by the loop thread itself (select); "thread": a reader thread
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,8 +184,10 @@ class RunnerStats:
 class _Port:
     """One bus: the current python-can bus object, its factory, counters and reader thread."""
 
-    def __init__(self, name: str, bus: can.BusABC | None, factory: Callable[[], can.BusABC] | None) -> None:
+    def __init__(self, name: str, bus: can.BusABC | None, factory: Callable[[], can.BusABC] | None,
+                 fast_io_of: Callable[[can.BusABC], Any] = fast_io) -> None:
         self.name = name
+        self.fast_io_of = fast_io_of
         self.bus = bus
         self.factory = factory
         self.lock = threading.Lock()    # held while sending and while swapping self.bus
@@ -202,6 +207,8 @@ class _Port:
         self.cyclic_frames: Mapping[int, Any] = {}   # ID -> CyclicFrame: sent by the kernel where it can
         self.kcyc: Any = None                        # the KernelCyclicTx of the open bus, if any
         self.kcyc_errors = 0
+        self.fast: SocketcanFastIO | Any = None     # one syscall per frame where python-can takes three
+        self.inline = False     # read by the loop thread (select), not by a reader thread
 
     def set_bus(self, bus: can.BusABC | None) -> None:
         """Swap the bus (hold ``lock``); the echo policy and the kernel's cyclic frames follow it."""
@@ -210,6 +217,7 @@ class _Port:
             self.kcyc = None
             self.own_ids = frozenset()
         self.bus = bus
+        self.fast = self.fast_io_of(bus) if bus is not None else None
         if bus is not None:
             cfg = getattr(self.factory, "config", None)
             self.echo = EchoFilter(echo_mode(bus, getattr(cfg, "options", None)))
@@ -230,7 +238,8 @@ class _Port:
         return BusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
                         self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
                         self.last_error, self.info, self.own_frames,
-                        ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)))
+                        ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)),
+                        "" if self.state == "closed" else ("loop" if self.inline else "thread"))
 
 
 def _single_cpu() -> bool:
@@ -261,6 +270,11 @@ class RealtimeRunner:
     ``tx_error_limit`` (consecutive send failures that take a bus down), ``send_timeout_s``
     (passed to ``bus.send``), ``wake_window`` (wakeups kept for the lateness statistics).
 
+    Reception: ``inline_rx`` None (auto) or True reads every bus that ``fast_io_of(bus)`` gives a
+    fast path for (python-can socketcan: :func:`ammr.runtime.canbus.fast_io`) in the loop thread
+    itself, with ``select`` (see :meth:`_wait_inline`); other buses, and all with
+    ``inline_rx=False``, get a reader thread each. ``stats.buses[ch].reader`` says which.
+
     Use: ``run(duration_s)`` blocks in the calling thread; ``start()`` runs in a background thread
     until ``stop()``; ``with RealtimeRunner(...) as r:`` is ``start()``/``stop()``. A runner runs
     once.
@@ -273,7 +287,8 @@ class RealtimeRunner:
                  backoff_s: tuple[float, float] = (0.1, 5.0), tx_error_limit: int = 10,
                  send_timeout_s: float | None = 0.005, wake_window: int = 2048, name: str = "realtime",
                  filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None,
-                 kernel_cyclic: Mapping[str, Mapping[int, Any]] | None = None) -> None:
+                 kernel_cyclic: Mapping[str, Mapping[int, Any]] | None = None,
+                 inline_rx: bool | None = None, fast_io_of: Callable[[can.BusABC], Any] = fast_io) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
         if switch_interval_s is not None and not (isinstance(switch_interval_s, (int, float))
@@ -295,6 +310,10 @@ class RealtimeRunner:
             raise InputError(f"backoff_s = {backoff_s!r} must be (initial, max) with 0 < initial <= max",
                              field="backoff_s", value=backoff_s)
         self.name = name
+        self.inline_rx = inline_rx
+        self._wake_r: socket.socket | None = None   # the loop's select wakes on it for jobs (inline mode)
+        self._wake_w: socket.socket | None = None
+        self._inline: list[_Port] = []
         self._clock = clock
         self._advance = advance
         self.spin_s = float(spin_s)
@@ -312,9 +331,9 @@ class RealtimeRunner:
             ch = str(ch)
             if isinstance(src, can.BusABC):
                 factory = (lambda ch=ch: reopen(ch)) if reopen is not None else None
-                self._ports[ch] = _Port(ch, src, factory)
+                self._ports[ch] = _Port(ch, src, factory, fast_io_of)
             elif callable(src):
-                self._ports[ch] = _Port(ch, None, src)
+                self._ports[ch] = _Port(ch, None, src, fast_io_of)
             else:
                 raise InputError(f"bus {ch!r}: {src!r} is neither a can.BusABC nor a factory returning one",
                                  field="buses", value=ch)
@@ -458,7 +477,7 @@ class RealtimeRunner:
         loop ends at its next iteration and :meth:`run` then cleans up.
         """
         self._stopping = True
-        self._q.put(_STOP)   # SimpleQueue.put is reentrant: fine in a signal handler
+        self._post(_STOP)   # SimpleQueue.put and socket.send are reentrant: fine in a signal handler
         if not self._started:
             self._started = True
             self._cleanup()
@@ -491,7 +510,7 @@ class RealtimeRunner:
         if not self.running:
             raise InputError("the runner is not running", field="runner", value=self.name)
         fut: Future = Future()
-        self._q.put(_Job(fn, fut, flush))
+        self._post(_Job(fn, fut, flush))
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             step = 0.05 if deadline is None else max(0.0, min(0.05, deadline - time.monotonic()))
@@ -503,6 +522,16 @@ class RealtimeRunner:
                 if deadline is not None and time.monotonic() >= deadline:
                     fut.cancel()
                     raise
+
+    def _post(self, item: Any) -> None:
+        """Queue ``item`` for the loop; in inline mode also wake its ``select``."""
+        self._q.put(item)
+        w = self._wake_w
+        if w is not None:
+            try:
+                w.send(b"!")
+            except OSError:   # full (the loop is behind and will look anyway) or closed (stopped)
+                pass
 
     @staticmethod
     def _check_duration(duration_s: float | None) -> float | None:
@@ -541,10 +570,23 @@ class RealtimeRunner:
             self._saved_switch = sys.getswitchinterval()
             sys.setswitchinterval(self.switch_interval_s)
         self._t0 = self._clock()
+        if self.inline_rx is not False and os.name == "posix":
+            self._inline = [p for p in self._ports.values() if p.fast is not None]
+            if self.inline_rx and len(self._inline) < len(self._ports):
+                log.info("%s: inline reception needs socketcan buses; the others get reader threads", self.name)
+        if self._inline:
+            self._wake_r, self._wake_w = socket.socketpair()
+            self._wake_r.setblocking(False)
+            self._wake_w.setblocking(False)
         for port in self._ports.values():
-            port.thread = threading.Thread(target=self._reader, args=(port,), name=f"ammr-{self.name}-rx-{port.name}",
-                                           daemon=True)
-            port.thread.start()
+            port.inline = port in self._inline
+            if not port.inline:
+                self._start_reader(port)
+
+    def _start_reader(self, port: _Port) -> None:
+        port.thread = threading.Thread(target=self._reader, args=(port,), name=f"ammr-{self.name}-rx-{port.name}",
+                                       daemon=True)
+        port.thread.start()
 
     def _main(self, t_end: float | None) -> None:
         self._loop_ident = threading.get_ident()
@@ -581,6 +623,9 @@ class RealtimeRunner:
         if self._saved_switch is not None:
             sys.setswitchinterval(self._saved_switch)
             self._saved_switch = None
+        for sock in (self._wake_w, self._wake_r):
+            if sock is not None:
+                sock.close()   # a later _post's send raises on the closed object (never a reused fd)
         # Jobs nobody will run: fail them so their callers do not wait for the timeout.
         while True:
             try:
@@ -602,6 +647,7 @@ class RealtimeRunner:
         by_name = self._by_name
         t_adv = -math.inf
         kports = [p for p in ports.values() if p.cyclic_frames]
+        inline = bool(self._inline)
         items: list[Any] = []
         deferred: list[tuple[Future, bool, Any]] = []   # results of flush=True calls, handed back after the sends
         while not self._stopping:
@@ -617,7 +663,7 @@ class RealtimeRunner:
             target = w if t_end is None or w <= t_end else t_end
             now = clock() - t0
             scheduled = target > now
-            if scheduled:
+            if scheduled or inline:   # inline: the sockets are read here even when the loop is behind
                 item = self._wait(target, now)
                 if item is not None:
                     if item.__class__ is list:
@@ -721,6 +767,10 @@ class RealtimeRunner:
                 kc = port.kcyc
                 if kc is not None:
                     kc.tick()
+            if self._inline:
+                for port in self._inline:
+                    if port.inline and port.reopen_requested:
+                        self._to_thread(port, reopen=True)
             if deferred:   # flush=True calls: their frames are on the bus now
                 for fut, ok, value in deferred:
                     if ok:
@@ -733,6 +783,8 @@ class RealtimeRunner:
 
     def _wait(self, deadline: float, now: float) -> Any:
         """Wait until ``deadline`` (runner time) or the first queued item; returns it or None."""
+        if self._inline:
+            return self._wait_inline(deadline, now)
         q, clock, t0, spin = self._q, self._clock, self._t0, self.spin_s
         while True:
             remaining = deadline - now
@@ -750,6 +802,95 @@ class RealtimeRunner:
                         return q.get_nowait()
                 return None
             now = clock() - t0
+
+    def _wait_inline(self, deadline: float, now: float) -> Any:
+        """Inline reception: ``select`` on the buses' sockets and the wake socket until
+        ``deadline``; returns the frames read (a list), or None (a job was queued, or the time came).
+
+        Why: a reader thread per bus hands every burst to the loop thread -- a thread switch and
+        a GIL handover per burst, plus the queue's timed waits. Where a switch is cheap that is
+        noise; on one CPU, and above all in a user-mode kernel (~0.5 ms per thread round trip,
+        every system call a ptrace stop), it is most of the cost of a frame. Here the loop thread
+        reads the sockets itself: no second thread runs while frames flow. A bus that fails is
+        handed to a reader thread, which reopens it with the usual backoff and keeps reading it.
+        """
+        q, clock, t0, spin = self._q, self._clock, self._t0, self.spin_s
+        wake = self._wake_r
+        first = True
+        while True:
+            if not q.empty():
+                return q.get_nowait()
+            remaining = deadline - now
+            if remaining <= 0 and not first:
+                return None
+            first = False   # (one non-blocking look at the sockets even when the deadline has passed)
+            socks = [p.fast._sock for p in self._inline if p.inline and p.fast is not None]   # type: ignore[union-attr]
+            # until spin_s before the deadline: sleep in select; in the last spin_s (more than one
+            # CPU only), poll it -- the same busy wait as the threaded mode's
+            timeout = remaining - spin
+            try:
+                ready = select.select(socks + [wake], [], [], min(timeout, self.max_wait_s) if timeout > 0 else 0.0)[0]
+            except (OSError, ValueError):   # a socket closed under us: hand its bus to a thread, look again
+                ready = []
+                self._inline_health()
+            if ready:
+                frames: list[Frame] = []
+                for sock in ready:
+                    if sock is wake:
+                        try:
+                            while wake.recv(4096):
+                                pass
+                        except OSError:   # drained (EAGAIN)
+                            pass
+                        continue
+                    for port in self._inline:
+                        if port.inline and port.fast is not None and port.fast._sock is sock:
+                            self._read_inline(port, frames)
+                if frames:
+                    return frames
+            elif self._stopping:
+                return None
+            now = clock() - t0
+
+    def _read_inline(self, port: _Port, out: list[Frame]) -> None:
+        """The queued frames of an inline bus into ``out``; a failure hands the bus to a reader thread."""
+        fast = port.fast
+        assert fast is not None
+        try:
+            msgs = fast.drain(self.batch_max)
+        except Exception as exc:  # noqa: BLE001 - any transport failure: counted, reopened by a thread
+            port.rx_errors += 1
+            port.last_error = f"recv: {_describe(exc)}"
+            log.warning("bus %s: receive failed (%s); %s", port.name, _describe(exc),
+                        "reopening" if port.factory else "retrying")
+            self._to_thread(port, reopen=port.factory is not None)
+            return
+        if not msgs:
+            return
+        t = self._clock() - self._t0   # type: ignore[operator]
+        if port.state != "open":
+            port.state = "open"
+            self._transition(port, "up", port.info)
+        for m in msgs:
+            fr = self._accept(port, m, t)
+            if fr is not None:
+                out.append(fr)
+
+    def _to_thread(self, port: _Port, reopen: bool) -> None:
+        """Leave inline reception for ``port``: a reader thread takes it (and reopens it if asked)."""
+        port.inline = False
+        if reopen:
+            port.reopen_requested = True
+        elif port.state == "open":
+            port.state = "down"
+            self._transition(port, "down", port.last_error)
+        if not self._stopping:
+            self._start_reader(port)
+
+    def _inline_health(self) -> None:
+        for port in self._inline:
+            if port.inline and (port.bus is None or port.reopen_requested or port.fast is None):
+                self._to_thread(port, reopen=True)
 
     def _deliver(self, fr: Frame) -> None:
         port = self._ports.get(fr.channel)
@@ -792,7 +933,11 @@ class RealtimeRunner:
                 port.tx_dropped += 1
                 return
             try:
-                bus.send(msg, timeout=self.send_timeout_s)
+                fast = port.fast
+                if fast is not None:
+                    fast.send(msg)
+                else:
+                    bus.send(msg, timeout=self.send_timeout_s)
             except Exception as exc:  # noqa: BLE001 - counted and reported, the loop carries on
                 port.tx_errors += 1
                 port.tx_fail_run += 1
@@ -862,18 +1007,33 @@ class RealtimeRunner:
             # one wakeup of the loop thread per burst, not per frame (a thread switch per frame is
             # what a loaded machine -- or a user-mode kernel -- cannot afford).
             batch: list[Frame] = []
-            for _ in range(self.batch_max):
+            fast = port.fast
+            if fast is not None and fast.bus is bus:
+                # socketcan: the rest of the burst straight off the non-blocking socket
                 fr = self._accept(port, msg, t)
                 if fr is not None:
                     batch.append(fr)
                 try:
-                    msg = bus.recv(0.0)
+                    rest = fast.drain(self.batch_max - 1)
                 except Exception:  # noqa: BLE001 - the next blocking recv reports it
-                    break
-                if msg is None:
-                    break
-                # (one clock read per burst: they all arrived by now; a clock read is a system
-                # call where there is no vDSO, ~20 us in a user-mode kernel)
+                    rest = []
+                for m in rest:
+                    fr = self._accept(port, m, t)
+                    if fr is not None:
+                        batch.append(fr)
+            else:
+                for _ in range(self.batch_max):
+                    fr = self._accept(port, msg, t)
+                    if fr is not None:
+                        batch.append(fr)
+                    try:
+                        msg = bus.recv(0.0)
+                    except Exception:  # noqa: BLE001 - the next blocking recv reports it
+                        break
+                    if msg is None:
+                        break
+            # (one clock read per burst: they all arrived by now; a clock read is a system
+            # call where there is no vDSO, ~30-60 us in a user-mode kernel)
             if batch:
                 put(batch[0] if len(batch) == 1 else batch)
 

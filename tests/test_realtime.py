@@ -123,15 +123,15 @@ def _count(log, cls, t0: float, t1: float) -> list[tuple[float, object]]:
     return [(t, m) for t, m in log if isinstance(m, cls) and t0 <= t < t1]
 
 
-def check_plant_and_host(plant_bus, host_bus, min_rate_fraction: float = 0.7) -> None:
+def check_plant_and_host(plant_bus, host_bus, min_rate_fraction: float = 0.7, **runner_kwargs) -> None:
     """The plant on one runner, the scripted host on another, joined by the buses the two
     factories open: enable, command the wheels, and the feedback arrives at about the spec
     rate, counting up. (Also run on socketcan/vcan0 by test_socketcan.py.)"""
     spec = default_spec()
     plant = RobotPlant(spec, seed=1)
     host = ScriptedHost(spec, wheels=lambda t: (2.0, 2.0, 2.0, 2.0), keep_log=True)
-    prun = RealtimeRunner(plant.nodes, {"can0": plant_bus}, advance=plant.advance, name="plant")
-    hrun = RealtimeRunner([host], {"can0": host_bus}, name="host")
+    prun = RealtimeRunner(plant.nodes, {"can0": plant_bus}, advance=plant.advance, name="plant", **runner_kwargs)
+    hrun = RealtimeRunner([host], {"can0": host_bus}, name="host", **runner_kwargs)
     boot = max(n.boot_time_s for n in spec.nodes.values())
     with prun, hrun:
         assert wait_for(lambda: hrun.t_s > boot + 0.1, 5.0)

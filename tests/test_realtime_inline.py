@@ -1,0 +1,99 @@
+"""Inline reception: the realtime runner reads file-descriptor buses in its loop thread (select),
+with no reader thread. On the robot that is python-can's socketcan (tests/test_socketcan.py,
+in the kernel); here an AF_UNIX datagram bus (tests/support_dgram.py) has the same shape, so the
+mode's logic -- frames, jobs waking the select, stop, a failing bus handed to a reader thread --
+is checked on any kernel."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from ammr.runtime.realtime import RealtimeRunner
+from support_dgram import dgram_fast_io, dgram_pair
+from test_realtime import Ticker, check_plant_and_host, wait_for
+
+
+def _reader_threads(name: str) -> list[str]:
+    return [t.name for t in threading.enumerate() if t.name.startswith(f"ammr-{name}-rx-")]
+
+
+@pytest.mark.parametrize("inline", [True, False])
+def test_two_runners_exchange_frames_in_order(inline):
+    a_bus, b_bus = dgram_pair()
+    a, b = Ticker("a", period_s=0.005, arb=0x100), Ticker("b", period_s=0.007, arb=0x200)
+    ra = RealtimeRunner([a], {"can0": a_bus}, name="ia", inline_rx=inline, fast_io_of=dgram_fast_io)
+    rb = RealtimeRunner([b], {"can0": b_bus}, name="ib", inline_rx=inline, fast_io_of=dgram_fast_io)
+    with ra, rb:
+        assert wait_for(lambda: len(rb.call(lambda: list(b.got))) >= 60, 10.0)
+        assert wait_for(lambda: len(ra.call(lambda: list(a.got))) >= 40, 10.0)
+        mode = "loop" if inline else "thread"
+        assert ra.stats.buses["can0"].reader == mode and rb.stats.buses["can0"].reader == mode
+        assert bool(_reader_threads("ia")) is (not inline)
+        got_b = rb.call(lambda: list(b.got))
+    ks = [int.from_bytes(f.data, "little") for f in got_b]
+    assert ks == sorted(ks) and len(set(ks)) == len(ks)          # in order, none twice
+    assert all(f.arbitration_id == 0x100 and f.channel == "can0" for f in got_b)
+    assert [f.timestamp_s for f in got_b] == sorted(f.timestamp_s for f in got_b)
+
+
+@pytest.mark.parametrize("inline", [True, False])
+def test_the_plant_and_a_host_over_fd_buses(inline):
+    # (the rate bound is loose: this checks the mode's function on a shared CI machine; the
+    # rates are asserted on virtual and on vcan0)
+    p, h = dgram_pair()
+    check_plant_and_host(p, h, min_rate_fraction=0.3, fast_io_of=dgram_fast_io, inline_rx=inline)
+
+
+def test_a_job_wakes_the_select_at_once():
+    """With nothing scheduled and the loop's stop-flag check stretched to 5 s, a call() still
+    runs at once: the wake socket, not a timeout, ends the select."""
+
+    class Idle:
+        name, channels = "idle", ("can0",)
+
+        def next_wakeup_s(self):
+            return float("inf")
+
+        def poll(self, t_s):
+            return []
+
+        def on_frame(self, frame):
+            pass
+
+    bus, _peer = dgram_pair()
+    run = RealtimeRunner([Idle()], {"can0": bus}, name="iw", fast_io_of=dgram_fast_io)
+    run.max_wait_s = 5.0
+    with run:
+        time.sleep(0.2)
+        waits = []
+        for _ in range(20):
+            t0 = time.monotonic()
+            assert run.call(lambda: 7) == 7
+            waits.append(time.monotonic() - t0)
+        t0 = time.monotonic()
+    stop_s = time.monotonic() - t0
+    waits.sort()
+    assert waits[len(waits) // 2] < 0.5 and stop_s < 2.0, (waits, stop_s)   # vs 5 s without the wake
+    _peer.shutdown()
+
+
+def test_a_failing_inline_bus_goes_to_a_reader_thread_and_frames_flow_again():
+    a_bus, b_bus = dgram_pair()
+    a, b = Ticker("a", period_s=0.004, arb=0x100), Ticker("b", period_s=0.004, arb=0x200)
+    ra = RealtimeRunner([a], {"can0": a_bus}, name="fa", fast_io_of=dgram_fast_io)
+    rb = RealtimeRunner([b], {"can0": b_bus}, name="fb", fast_io_of=dgram_fast_io)
+    with ra, rb:
+        assert wait_for(lambda: rb.stats.buses["can0"].rx_frames > 20, 10.0)
+        assert rb.stats.buses["can0"].reader == "loop"
+        b_bus.fail_next_recv = True
+        assert wait_for(lambda: rb.stats.buses["can0"].reader == "thread", 5.0)
+        n = rb.stats.buses["can0"].rx_frames
+        assert wait_for(lambda: rb.stats.buses["can0"].rx_frames > n + 20, 10.0)   # the thread reads on
+        st = rb.stats.buses["can0"]
+        assert st.rx_errors == 1 and "went away" in st.last_error
+        kinds = [k for _, _, k, _ in rb.bus_transitions()]
+        assert kinds == ["down", "up"]
+        assert _reader_threads("fb") and not _reader_threads("fa")
