@@ -64,3 +64,15 @@ class StopOnSignals:
 
         for sig, h in self._old.items():
             signal.signal(sig, h)
+
+
+def add_reader_option(group: argparse._ArgumentGroup) -> None:
+    """``--reader loop|thread``: who reads a socketcan bus (the runner's ``inline_rx``)."""
+    group.add_argument("--reader", choices=("loop", "thread"), default="loop",
+                       help="who reads a socketcan bus: the loop thread itself with select (default: no thread "
+                            "switch per burst), or a reader thread (the mode of every other interface)")
+
+
+def inline_rx(args: argparse.Namespace) -> bool | None:
+    """The runner's ``inline_rx`` for ``--reader``."""
+    return None if getattr(args, "reader", "loop") == "loop" else False
