@@ -262,7 +262,7 @@ class SocketcanFastIO:
       ``recvmsg`` and the burst ends on EAGAIN.
     """
 
-    __slots__ = ("bus", "_sock", "_build", "_capture")
+    __slots__ = ("bus", "_sock", "_build", "_capture", "_mmsg")
 
     def __init__(self, bus: can.BusABC) -> None:
         from can.interfaces.socketcan import socketcan as sc
@@ -272,6 +272,24 @@ class SocketcanFastIO:
         self._sock.setblocking(False)   # python-can selects before every recvmsg/send: still correct
         self._build = sc.build_can_frame
         self._capture = sc.capture_message
+        self._mmsg = _SendMmsg.get()
+
+    def send_many(self, msgs: list[can.Message]) -> int:
+        """Send ``msgs`` in order with one ``sendmmsg`` where libc has it; returns how many went.
+
+        Fewer than ``len(msgs)`` means the next one failed: the caller sends it (and the rest) one
+        by one, which raises for it as :meth:`send` does. Why by hand: Python's socket module has
+        no ``sendmmsg``; a board's tick sends a burst (the joint set is 7 frames), and one system
+        call per burst instead of per frame is what a user-mode kernel (a ptrace stop per call)
+        needs to keep up with the bus.
+        """
+        mm = self._mmsg
+        if mm is None or len(msgs) < 2:
+            for m in msgs:
+                self.send(m)
+            return len(msgs)
+        build = self._build
+        return mm.send(self._sock.fileno(), [build(m) for m in msgs])
 
     def send(self, msg: can.Message) -> None:
         try:
@@ -294,6 +312,70 @@ class SocketcanFastIO:
             msg.channel = channel
             out.append(msg)
         return out
+
+
+class _SendMmsg:
+    """``sendmmsg(2)`` through ctypes, with preallocated message headers (see :meth:`SocketcanFastIO.send_many`)."""
+
+    MAX = 64
+    _shared: "_SendMmsg | None | bool" = False
+
+    def __init__(self) -> None:
+        import ctypes
+
+        class IoVec(ctypes.Structure):
+            _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+        class MsgHdr(ctypes.Structure):
+            _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
+                        ("msg_iov", ctypes.POINTER(IoVec)), ("msg_iovlen", ctypes.c_size_t),
+                        ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                        ("msg_flags", ctypes.c_int)]
+
+        class MMsgHdr(ctypes.Structure):
+            _fields_ = [("msg_hdr", MsgHdr), ("msg_len", ctypes.c_uint)]
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.sendmmsg
+        fn.argtypes = (ctypes.c_int, ctypes.POINTER(MMsgHdr), ctypes.c_uint, ctypes.c_int)
+        fn.restype = ctypes.c_int
+        self._fn = fn
+        self._ctypes = ctypes
+        self._slot = 72   # CANFD_MTU: room for a CAN FD frame too
+        self._buf = ctypes.create_string_buffer(self._slot * self.MAX)
+        self._iov = (IoVec * self.MAX)()
+        self._hdr = (MMsgHdr * self.MAX)()
+        base = ctypes.addressof(self._buf)
+        for i in range(self.MAX):
+            self._iov[i].iov_base = base + i * self._slot
+            self._hdr[i].msg_hdr.msg_iov = ctypes.pointer(self._iov[i])
+            self._hdr[i].msg_hdr.msg_iovlen = 1
+
+    @classmethod
+    def get(cls) -> "_SendMmsg | None":
+        if cls._shared is False:
+            try:
+                cls._shared = cls()
+            except (OSError, AttributeError):   # no sendmmsg in this libc: one send per frame
+                cls._shared = None
+        return cls._shared  # type: ignore[return-value]
+
+    def send(self, fd: int, frames: list[bytes]) -> int:
+        """Send ``frames`` (packed CAN frames) on ``fd``; returns how many the kernel took (0 on an error)."""
+        ct, done = self._ctypes, 0
+        base = ct.addressof(self._buf)
+        while done < len(frames):
+            chunk = frames[done:done + self.MAX]
+            for i, data in enumerate(chunk):
+                ct.memmove(base + i * self._slot, data, len(data))
+                self._iov[i].iov_len = len(data)
+            n = self._fn(fd, self._hdr, len(chunk), 0)
+            if n <= 0:
+                return done
+            done += n
+            if n < len(chunk):
+                return done
+        return done
 
 
 def fast_io(bus: can.BusABC) -> SocketcanFastIO | None:

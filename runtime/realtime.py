@@ -314,6 +314,7 @@ class RealtimeRunner:
         self._wake_r: socket.socket | None = None   # the loop's select wakes on it for jobs (inline mode)
         self._wake_w: socket.socket | None = None
         self._inline: list[_Port] = []
+        self._batch: dict[_Port, list[tuple[can.Message, Frame]]] | None = None   # a poll's frames per bus
         self._clock = clock
         self._advance = advance
         self.spin_s = float(spin_s)
@@ -648,6 +649,7 @@ class RealtimeRunner:
         t_adv = -math.inf
         kports = [p for p in ports.values() if p.cyclic_frames]
         inline = bool(self._inline)
+        batched = any(p.fast is not None and hasattr(p.fast, "send_many") for p in ports.values())
         items: list[Any] = []
         deferred: list[tuple[Future, bool, Any]] = []   # results of flush=True calls, handed back after the sends
         while not self._stopping:
@@ -758,11 +760,15 @@ class RealtimeRunner:
                         frames = ep.poll(t)
                         if frames:
                             out.append((ep, frames))
+                if batched:
+                    self._batch = {}
                 for ep, frames in out:
                     for flt in filters:
                         frames = flt.process(t, ep.name, frames)
                     for fr in frames:
                         self._send(ep, fr, t)
+                if batched:
+                    self._flush_batch()
             for port in kports:
                 kc = port.kcyc
                 if kc is not None:
@@ -927,6 +933,34 @@ class RealtimeRunner:
                     log.warning("bus %s: broadcast manager failed (%s); sending from the loop", port.name,
                                 _describe(exc))
         msg = can.Message(arbitration_id=fr.arbitration_id, data=fr.data, is_extended_id=False)
+        batch = self._batch
+        if batch is not None and port.fast is not None and port.bus is not None:
+            batch.setdefault(port, []).append((msg, fr))   # sent with the rest of this poll's burst
+            return
+        self._send_msg(port, msg, fr)
+
+    def _flush_batch(self) -> None:
+        """Send the frames the last poll queued per bus: one ``sendmmsg`` each where it can."""
+        batch, self._batch = self._batch, None
+        if not batch:
+            return
+        for port, items in batch.items():
+            with port.lock:
+                fast, bus = port.fast, port.bus
+                sent = 0
+                if fast is not None and bus is not None and len(items) > 1:
+                    try:
+                        sent = fast.send_many([m for m, _ in items])
+                    except Exception:  # noqa: BLE001 - the frame-by-frame path below counts the error
+                        sent = 0
+                    for m, fr in items[:sent]:
+                        port.tx_frames += 1
+                        port.tx_fail_run = 0
+                        port.echo.sent(fr.arbitration_id, fr.data)
+            for m, fr in items[sent:]:
+                self._send_msg(port, m, fr)
+
+    def _send_msg(self, port: _Port, msg: can.Message, fr: Frame) -> None:
         with port.lock:
             bus = port.bus
             if bus is None:

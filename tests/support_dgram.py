@@ -74,8 +74,18 @@ class DgramFastIO:
         self._sock = bus.socket
         self._sock.setblocking(False)
 
+    short_by = 0   # a test sets it: send_many takes that many frames fewer (a full queue mid-burst)
+    bursts: list[int] = []
+
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
+
+    def send_many(self, msgs: list[can.Message]) -> int:
+        n = max(0, len(msgs) - self.short_by)
+        for m in msgs[:n]:
+            self.bus.send(m)
+        DgramFastIO.bursts.append(len(msgs))
+        return n
 
     def drain(self, limit: int) -> list[can.Message]:
         if self.bus.fail_next_recv:

@@ -97,3 +97,70 @@ def test_a_failing_inline_bus_goes_to_a_reader_thread_and_frames_flow_again():
         kinds = [k for _, _, k, _ in rb.bus_transitions()]
         assert kinds == ["down", "up"]
         assert _reader_threads("fb") and not _reader_threads("fa")
+
+
+def test_sendmmsg_sends_a_burst_in_order_with_one_call():
+    import socket
+
+    from ammr.runtime.canbus import _SendMmsg
+
+    mm = _SendMmsg.get()
+    if mm is None:
+        pytest.skip("this libc has no sendmmsg")
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    try:
+        for n in (2, 7, 64, 65, 130):       # within one chunk, exactly one, across chunks
+            frames = [bytes([i % 256]) * 16 for i in range(n)]
+            b.setblocking(False)
+            got = []
+            sent = 0
+            while sent < n:                   # the peer's queue holds only a few datagrams
+                k = mm.send(a.fileno(), frames[sent:sent + 8])
+                assert k == len(frames[sent:sent + 8])
+                sent += k
+                while True:
+                    try:
+                        got.append(b.recv(64))
+                    except BlockingIOError:
+                        break
+            assert got == frames
+    finally:
+        a.close()
+        b.close()
+    c, d = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    d.close()
+    try:
+        assert mm.send(c.fileno(), [b"x" * 16, b"y" * 16]) == 0     # the first fails: nothing sent, caller retries one by one
+    finally:
+        c.close()
+
+
+def test_a_polled_burst_goes_out_as_one_batch_and_a_short_batch_is_finished_frame_by_frame():
+    from support_dgram import DgramFastIO
+
+    class Burst(Ticker):
+        def poll(self, t_s):
+            self.k += 1
+            return [Frame(0x300 + i, bytes([self.k % 256, i]), t_s, "can0") for i in range(7)]
+
+    from ammr.protocol.frame import Frame
+
+    a_bus, b_bus = dgram_pair()
+    src, sink = Burst("src", period_s=0.01), Ticker("sink", period_s=1e9)
+    DgramFastIO.bursts.clear()
+    DgramFastIO.short_by = 3
+    try:
+        ra = RealtimeRunner([src], {"can0": a_bus}, name="ba", fast_io_of=dgram_fast_io)
+        rb = RealtimeRunner([sink], {"can0": b_bus}, name="bb", fast_io_of=dgram_fast_io)
+        with ra, rb:
+            assert wait_for(lambda: len(rb.call(lambda: list(sink.got))) >= 70, 10.0)
+            got = rb.call(lambda: list(sink.got))
+            tx = ra.stats.buses["can0"].tx_frames
+    finally:
+        DgramFastIO.short_by = 0
+    assert DgramFastIO.bursts and set(DgramFastIO.bursts) == {7}      # one batch per poll
+    ids = [f.arbitration_id for f in got]
+    k0 = next(i for i, f in enumerate(got) if f.arbitration_id == 0x300)
+    ids = ids[k0:k0 + 70]
+    assert ids == [0x300 + i for _ in range(10) for i in range(7)]     # every frame, in order
+    assert tx >= 70
