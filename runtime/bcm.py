@@ -160,22 +160,42 @@ class KernelCyclicTx:
         self._last: dict[int, bytes] = {}
         self._lock = threading.Lock()
         self._next_renew = math.inf
+        self._offered: dict[int, float] = {}    # ID -> when the core last produced it
+        self._lapsed: set[int] = set()          # IDs the core stopped producing: no more renewals
+        self.lapses = 0
         self.errors = 0
         self.last_error = ""
 
-    def offer(self, frame_id: int, data: bytes) -> None:
-        """The core's latest frame of a managed ID: start, update or nothing. Raises OSError."""
+    def offer(self, frame_id: int, data: bytes, now: float | None = None) -> None:
+        """The core's latest frame of a managed ID (every time it polls one): start, update, restart
+        after a lapse, or nothing. Raises OSError.
+
+        The core producing the frame is what keeps the kernel's cycle alive: :meth:`tick` renews
+        only IDs offered within the last ``count`` periods. When the core stops sending one (the
+        base disabled, e-stopped or its board lost: ``BridgeCore.poll`` sends no WheelCommand),
+        the renewals stop and the kernel falls silent within ``count`` periods, as if the loop had
+        hung -- never a stale command repeated by a timer that nobody means any more.
+        """
+        now = time.monotonic() if now is None else now
         spec = self.frames[frame_id]
         key = spec.command(bytes(data))
         with self._lock:
-            if self._last.get(frame_id) == key and frame_id in self._tasks:
+            self._offered[frame_id] = now
+            task = self._tasks.get(frame_id)
+            if task is not None and self._last.get(frame_id) == key:
+                if frame_id in self._lapsed:
+                    self._lapsed.discard(frame_id)
+                    task.renew(now)          # restarts the cycle if it has run out meanwhile
+                    self._next_renew = min(self._next_renew, self._due(frame_id))
                 return
             ring = list(spec.ring(bytes(data)))
-            task = self._tasks.get(frame_id)
             if task is None:
                 self._tasks[frame_id] = DeadMansCyclicTask(self._socket, frame_id, ring, spec.period_s, spec.count)
             else:
                 task.update(ring)
+                if frame_id in self._lapsed:
+                    self._lapsed.discard(frame_id)
+                    task.renew(now)
             self._last[frame_id] = key
             self._next_renew = min(self._next_renew, self._due(frame_id))
 
@@ -191,7 +211,13 @@ class KernelCyclicTx:
         with self._lock:
             nxt = math.inf
             for fid, task in self._tasks.items():
+                if fid in self._lapsed:
+                    continue
                 if now >= self._due(fid):
+                    if now - self._offered.get(fid, -math.inf) > task.count * task.period_s:
+                        self._lapsed.add(fid)     # the core no longer sends it: let the kernel's count run out
+                        self.lapses += 1
+                        continue
                     try:
                         task.renew(now)
                     except OSError as exc:

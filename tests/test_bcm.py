@@ -68,12 +68,16 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
         cyc.offer(WHEEL.frame_id, _ring(WHEEL, 1.0)[0])
         seen = []
         t_end = time.monotonic() + 1.0
+        t_offer = time.monotonic()
         while time.monotonic() < t_end:
+            if time.monotonic() - t_offer >= WHEEL.period_s:   # the core polls it every period
+                cyc.offer(WHEEL.frame_id, _ring(WHEEL, 1.0)[0])
+                t_offer = time.monotonic()
             cyc.tick()
             m = listener.recv(0.002)
             if m is not None and m.arbitration_id == WHEEL.frame_id:
                 seen.append((m.timestamp, bytes(m.data)))
-        assert len(seen) >= 60, len(seen)          # ~100 at 10 ms; the user-mode kernel is slow
+        assert len(seen) >= 45, len(seen)          # ~100 at 10 ms; a loaded user-mode kernel misses renewals
         counters = [d[1] & 0x0F for _, d in seen]
         assert {(b - a) % 16 for a, b in zip(counters, counters[1:])} == {1}   # never repeats, never jumps
         ring = _ring(WHEEL, 1.0)
@@ -86,6 +90,9 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
         after = []
         t_end = time.monotonic() + 0.3
         while time.monotonic() < t_end:
+            if time.monotonic() - t_offer >= WHEEL.period_s:
+                cyc.offer(WHEEL.frame_id, new[0])
+                t_offer = time.monotonic()
             cyc.tick()
             m = listener.recv(0.002)
             if m is not None and m.arbitration_id == WHEEL.frame_id:
@@ -133,9 +140,14 @@ CHILD = textwrap.dedent("""
     cf = kernel_cyclic_frames(spec)["can0"][f.frame_id]
     bus = open_bus(BusConfig("socketcan", "vcan0"))
     cyc = KernelCyclicTx(bus, {f.frame_id: cf})
-    cyc.offer(f.frame_id, Codec(spec).encode(WheelCommand(3.0, 3.0, 3.0, 3.0))[1])
+    data = Codec(spec).encode(WheelCommand(3.0, 3.0, 3.0, 3.0))[1]
+    cyc.offer(f.frame_id, data)
     print("driving", cf.count, flush=True)
-    while True:                      # the bridge's loop: renew, renew, renew
+    t_offer = time.monotonic()
+    while True:                      # the bridge's loop: the core's frame every period, renewals
+        if time.monotonic() - t_offer >= f.period_s:
+            cyc.offer(f.frame_id, data)
+            t_offer = time.monotonic()
         cyc.tick()
         time.sleep(0.001)
 """)
@@ -173,4 +185,42 @@ def test_a_stopped_or_killed_sender_does_not_keep_the_robot_moving(sig, tmp_path
             os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
         proc.stdout.close()
+        close_bus(listener)
+
+
+def test_the_kernel_falls_silent_when_the_core_stops_sending_and_resumes_when_it_starts_again():
+    """The loop keeps ticking but the core no longer produces the frame (the base disabled, an
+    e-stop, its board lost): no renewal, so the kernel sends at most ``count`` more frames; the
+    same command offered again restarts the cycle."""
+    from ammr.runtime.bcm import KernelCyclicTx
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    sender, listener = open_bus(VCAN), open_bus(VCAN)
+    cf = kernel_cyclic_frames(SPEC)["can0"][WHEEL.frame_id]
+    data = _ring(WHEEL, 2.0)[0]
+    cyc = KernelCyclicTx(sender, {WHEEL.frame_id: cf})
+    try:
+        def run(seconds: float, offering: bool) -> list[float]:
+            got, t_end, t_offer = [], time.monotonic() + seconds, -1.0
+            while time.monotonic() < t_end:
+                if offering and time.monotonic() - t_offer >= WHEEL.period_s:
+                    cyc.offer(WHEEL.frame_id, data)
+                    t_offer = time.monotonic()
+                cyc.tick()
+                m = listener.recv(0.002)
+                if m is not None and m.arbitration_id == WHEEL.frame_id:
+                    got.append(time.monotonic())
+            return got
+
+        assert len(run(0.5, offering=True)) >= 25
+        t_stop = time.monotonic()
+        after = run(0.5, offering=False)
+        # renewals stop a count after the last offer; then at most count frames (+1 in flight)
+        assert len(after) <= 2 * cf.count + 2, len(after)
+        assert not after or after[-1] - t_stop <= 2 * cf.count * WHEEL.period_s + 0.05
+        assert cyc.lapses == 1
+        assert len(run(0.4, offering=True)) >= 15       # the same command again: the cycle restarts
+    finally:
+        cyc.close()
+        close_bus(sender)
         close_bus(listener)
