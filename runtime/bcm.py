@@ -22,6 +22,10 @@ extends its ``CyclicSendTask`` with the two things a robot needs:
   a loop late by more (a loaded machine) stops the cycle until it catches up -- bench/bcm.py
   shows that trade in a user-mode kernel whose loop is late by tens of ms. Process
   death closes the BCM socket, which deletes its operations at once.
+- **Only while the core means it.** A renewal needs the loop alive *and* the core still producing
+  the frame (:meth:`KernelCyclicTx.offer`, every period): when the core stops sending one (the
+  base disabled or e-stopped, its board lost), renewals stop after ``count`` periods and the
+  kernel falls silent; the next offer restarts the cycle.
 
 If the loop was late by more than ``count`` periods the cycle has already ended (``TX_READ``
 reports a count of 0); the next renewal restarts it (``STARTTIMER``: the frame goes out at once

@@ -17,8 +17,15 @@ Threading model
   receive time, raised to the time of the previous endpoint call when the loop saw it late (the
   contract: never earlier than the previous call). Before a frame is handled the physics is
   advanced to its time; before the due endpoints are polled, to the poll time.
+- **Inline reception** (socketcan, the default there): the loop thread itself ``select``\ s on
+  the bus sockets and a wake socket (jobs from :meth:`RealtimeRunner.call` write to it) until
+  the next wakeup, and reads each burst off the non-blocking socket
+  (:class:`~ammr.runtime.canbus.SocketcanFastIO`): no reader thread, no thread switch per burst.
+  A bus that fails is handed to a reader thread, which reopens it as below and keeps it.
+  ``inline_rx=False`` gives every bus a reader thread.
 - **Sending** happens on the loop thread: each polled frame goes to the bus named by
-  ``frame.channel`` as a standard 11-bit data frame (``can.Message(is_extended_id=False)``).
+  ``frame.channel`` as a standard 11-bit data frame (``can.Message(is_extended_id=False)``); on
+  socketcan the frames of one poll leave in one ``sendmmsg``.
 
 Peers inside one runner: one bus instance per channel, internal delivery
 -----------------------------------------------------------------------------
