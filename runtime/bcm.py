@@ -90,14 +90,22 @@ class DeadMansCyclicTask:
         msgs = [can.Message(arbitration_id=frame_id, data=d, is_extended_id=False) for d in frames]
         # duration = (count + 1/2) periods: python-can's int(duration / period) is then exactly count.
         self._task = CyclicSendTask(bcm_socket, frame_id, msgs, self.period_s, (self.count + 0.5) * self.period_s)
+        self._packed = self._pack(msgs)   # the frames as the kernel wants them, for every renewal
         self.started_at = self.renewed_at = time.monotonic()
         self.renewals = self.restarts = self.updates = 0
 
     def update(self, frames: Sequence[bytes]) -> None:
         """New frames, same timer and ring position (python-can's ``modify_data``)."""
-        self._task.modify_data([can.Message(arbitration_id=self.frame_id, data=d, is_extended_id=False)
-                                for d in frames])
+        msgs = [can.Message(arbitration_id=self.frame_id, data=d, is_extended_id=False) for d in frames]
+        self._task.modify_data(msgs)
+        self._packed = self._pack(msgs)
         self.updates += 1
+
+    @staticmethod
+    def _pack(msgs: Sequence[can.Message]) -> bytes:
+        from can.interfaces.socketcan.socketcan import build_can_frame
+
+        return b"".join(build_can_frame(m) for m in msgs)
 
     def remaining(self) -> int | None:
         """Frames the kernel may still send (``TX_READ``: the operation's count), None if unknown."""
@@ -122,7 +130,7 @@ class DeadMansCyclicTask:
     def renew(self, now: float | None = None) -> None:
         """Give the kernel ``count`` more frames; restart the cycle if it has ended."""
         from can.interfaces.socketcan import constants
-        from can.interfaces.socketcan.socketcan import build_bcm_header, build_can_frame, send_bcm
+        from can.interfaces.socketcan.socketcan import build_bcm_header, send_bcm
 
         now = time.monotonic() if now is None else now
         task = self._task
@@ -138,7 +146,7 @@ class DeadMansCyclicTask:
             usec = int(round((self.period_s - sec) * 1e6))
             header = build_bcm_header(constants.CAN_BCM_TX_SETUP, task.flags | constants.SETTIMER, self.count,
                                       sec, usec, 0, 0, self.frame_id, len(task.messages))
-            send_bcm(task.bcm_socket, header + b"".join(build_can_frame(m) for m in task.messages))
+            send_bcm(task.bcm_socket, header + self._packed)   # (packed once per ring, not per renewal)
             self.renewals += 1
         self.renewed_at = now
 

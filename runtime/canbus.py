@@ -27,6 +27,7 @@ import itertools
 import logging
 import os
 import socket
+import struct
 import threading
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -264,6 +265,12 @@ class SocketcanFastIO:
 
     __slots__ = ("bus", "_sock", "_build", "_capture", "_mmsg")
 
+    # struct can_frame for a standard-ID data frame of up to 8 bytes: can_id, len, __pad, __res0,
+    # len8_dlc, data[8]. python-can's build_can_frame (used for everything else) finds the length
+    # code by scanning the CAN FD DLC table with a generator per frame: a few microseconds that
+    # the loop pays for every frame of the bus.
+    _CLASSIC = struct.Struct("=IBBBB8s")
+
     def __init__(self, bus: can.BusABC) -> None:
         from can.interfaces.socketcan import socketcan as sc
 
@@ -283,17 +290,31 @@ class SocketcanFastIO:
         call per burst instead of per frame is what a user-mode kernel (a ptrace stop per call)
         needs to keep up with the bus.
         """
-        mm = self._mmsg
-        if mm is None or len(msgs) < 2:
-            for m in msgs:
-                self.send(m)
-            return len(msgs)
         build = self._build
-        return mm.send(self._sock.fileno(), [build(m) for m in msgs])
+        return self.send_many_packed([build(m) for m in msgs])
+
+    def send_many_packed(self, frames: list[bytes]) -> int:
+        """:meth:`send_many` for frames already packed (:meth:`pack`)."""
+        mm = self._mmsg
+        if mm is None or len(frames) < 2:
+            for f in frames:
+                self.send_packed(f)
+            return len(frames)
+        return mm.send(self._sock.fileno(), frames)
 
     def send(self, msg: can.Message) -> None:
+        self.send_packed(self._build(msg))
+
+    def pack(self, frame_id: int, data: bytes) -> bytes:
+        """A standard-ID data frame as ``struct can_frame`` (python-can's layout, without its DLC scan)."""
+        n = len(data)
+        if n > 8 or frame_id > 0x7FF:
+            return self._build(can.Message(arbitration_id=frame_id, data=data, is_extended_id=frame_id > 0x7FF))
+        return self._CLASSIC.pack(frame_id, n, 0, 0, n, data)
+
+    def send_packed(self, frame: bytes) -> None:
         try:
-            self._sock.send(self._build(msg))
+            self._sock.send(frame)
         except OSError as exc:
             raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
 

@@ -17,7 +17,7 @@ Threading model
   receive time, raised to the time of the previous endpoint call when the loop saw it late (the
   contract: never earlier than the previous call). Before a frame is handled the physics is
   advanced to its time; before the due endpoints are polled, to the poll time.
-- **Inline reception** (socketcan, the default there): the loop thread itself ``select``\ s on
+- **Inline reception** (socketcan, the default there): the loop thread itself waits in ``select`` on
   the bus sockets and a wake socket (jobs from :meth:`RealtimeRunner.call` write to it) until
   the next wakeup, and reads each burst off the non-blocking socket
   (:class:`~ammr.runtime.canbus.SocketcanFastIO`): no reader thread, no thread switch per burst.
@@ -656,7 +656,7 @@ class RealtimeRunner:
         t_adv = -math.inf
         kports = [p for p in ports.values() if p.cyclic_frames]
         inline = bool(self._inline)
-        batched = any(p.fast is not None and hasattr(p.fast, "send_many") for p in ports.values())
+        batched = any(p.fast is not None and hasattr(p.fast, "send_many_packed") for p in ports.values())
         items: list[Any] = []
         deferred: list[tuple[Future, bool, Any]] = []   # results of flush=True calls, handed back after the sends
         while not self._stopping:
@@ -939,12 +939,13 @@ class RealtimeRunner:
                 if port.kcyc_errors == 1:
                     log.warning("bus %s: broadcast manager failed (%s); sending from the loop", port.name,
                                 _describe(exc))
-        msg = can.Message(arbitration_id=fr.arbitration_id, data=fr.data, is_extended_id=False)
         batch = self._batch
-        if batch is not None and port.fast is not None and port.bus is not None:
-            batch.setdefault(port, []).append((msg, fr))   # sent with the rest of this poll's burst
+        fast = port.fast
+        if batch is not None and fast is not None and hasattr(fast, "send_many_packed") and port.bus is not None:
+            # sent with the rest of this poll's burst, packed here (no can.Message on this path)
+            batch.setdefault(port, []).append((fast.pack(fr.arbitration_id, fr.data), fr))
             return
-        self._send_msg(port, msg, fr)
+        self._send_msg(port, fr)
 
     def _flush_batch(self) -> None:
         """Send the frames the last poll queued per bus: one ``sendmmsg`` each where it can."""
@@ -955,19 +956,20 @@ class RealtimeRunner:
             with port.lock:
                 fast, bus = port.fast, port.bus
                 sent = 0
-                if fast is not None and bus is not None and len(items) > 1:
+                if fast is not None and bus is not None:
                     try:
-                        sent = fast.send_many([m for m, _ in items])
+                        sent = fast.send_many_packed([p for p, _ in items])
                     except Exception:  # noqa: BLE001 - the frame-by-frame path below counts the error
                         sent = 0
-                    for m, fr in items[:sent]:
+                    for _, fr in items[:sent]:
                         port.tx_frames += 1
                         port.tx_fail_run = 0
                         port.echo.sent(fr.arbitration_id, fr.data)
-            for m, fr in items[sent:]:
-                self._send_msg(port, m, fr)
+            for _, fr in items[sent:]:
+                self._send_msg(port, fr)
 
-    def _send_msg(self, port: _Port, msg: can.Message, fr: Frame) -> None:
+    def _send_msg(self, port: _Port, fr: Frame) -> None:
+        msg = can.Message(arbitration_id=fr.arbitration_id, data=fr.data, is_extended_id=False)
         with port.lock:
             bus = port.bus
             if bus is None:

@@ -80,7 +80,10 @@ class DgramFastIO:
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
 
-    def send_many(self, msgs: list[can.Message]) -> int:
+    def pack(self, frame_id: int, data: bytes) -> can.Message:
+        return can.Message(arbitration_id=frame_id, data=data, is_extended_id=False)
+
+    def send_many_packed(self, msgs: list[can.Message]) -> int:
         n = max(0, len(msgs) - self.short_by)
         for m in msgs[:n]:
             self.bus.send(m)

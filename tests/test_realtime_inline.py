@@ -164,3 +164,22 @@ def test_a_polled_burst_goes_out_as_one_batch_and_a_short_batch_is_finished_fram
     ids = ids[k0:k0 + 70]
     assert ids == [0x300 + i for _ in range(10) for i in range(7)]     # every frame, in order
     assert tx >= 70
+
+
+def test_the_fast_packer_equals_python_cans_for_every_standard_frame():
+    import random
+
+    import can
+    from can.interfaces.socketcan.socketcan import build_can_frame
+
+    from ammr.runtime.canbus import SocketcanFastIO
+
+    io = SocketcanFastIO.__new__(SocketcanFastIO)    # no socket needed to pack
+    io._build = build_can_frame
+    rng = random.Random(7)
+    cases = [(fid, bytes(rng.randrange(256) for _ in range(n))) for fid in (0, 1, 0x7FF) for n in range(9)]
+    cases += [(rng.randrange(0x800), bytes(rng.randrange(256) for _ in range(rng.randrange(9)))) for _ in range(3000)]
+    for fid, data in cases:
+        assert io.pack(fid, data) == build_can_frame(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+    # beyond the classic layout it is python-can's own packing
+    assert io.pack(0x1234567, b"\x01") == build_can_frame(can.Message(arbitration_id=0x1234567, data=b"\x01"))
