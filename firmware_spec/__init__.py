@@ -7,11 +7,10 @@ rate, a timeout, a limit or a dimension: it reads them from here.
 
 from __future__ import annotations
 
-import tomllib
-from importlib import resources
 from pathlib import Path
 
 from ammr.errors import ConfigError, SpecError
+from ammr.resources import read_toml, shipped
 from ammr.firmware_spec.robot import RobotSpec, parse_robot
 
 __all__ = ["RobotSpec", "Spec", "FrameSpec", "SignalSpec", "load_robot", "load_spec", "check_spec",
@@ -22,7 +21,7 @@ DEFAULT_ROBOT = "robot.toml"
 
 def resource_path(name: str):
     """A Traversable for one of the shipped spec files (``ammr.dbc``, ``behaviour.toml``, ...)."""
-    return resources.files(__name__).joinpath(name)
+    return shipped(__name__, name)
 
 
 def resource_text(name: str) -> str:
@@ -31,26 +30,7 @@ def resource_text(name: str) -> str:
 
 def load_toml(path: str | Path | None, default: str) -> tuple[dict, str]:
     """Parse a TOML file (or the shipped ``default``); returns (data, source name for messages)."""
-    if path is None:
-        data, source = resource_path(default).read_bytes(), f"<embedded {default}>"
-    else:
-        p = Path(path)
-        try:
-            data = p.read_bytes()
-        except OSError as exc:
-            raise ConfigError(f"cannot read {p}: {exc.strerror or exc}", field="path", value=str(p)) from None
-        source = str(p)
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:  # TOML is UTF-8 by definition: say where the first bad byte is
-        line = data.count(b"\n", 0, exc.start) + 1
-        col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
-        raise ConfigError(f"{source}: not UTF-8 (TOML files are UTF-8): byte 0x{data[exc.start]:02X} at line {line}, "
-                          f"column {col}", field="path", value=source) from None
-    try:
-        return tomllib.loads(text), source
-    except (tomllib.TOMLDecodeError, RecursionError) as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}", field="path", value=source) from None
+    return read_toml(path, __name__, default)
 
 
 def load_robot(path: str | Path | None = None) -> RobotSpec:

@@ -35,6 +35,19 @@ class RobotPlant:
         self.sensor = SensorBoard(spec, self.world, field=field, t0_s=t0_s)  # field: radiation field (None: default)
         self.nodes: list[FirmwareNode] = [self.wheel, self.arm, self.sensor]
 
+    # -- fault hooks (the explicit interface plant_models.faults drives) -----------------------
+    @property
+    def joint_count(self) -> int:
+        return self.arm.n
+
+    def set_encoder_stuck(self, wheel: int, stuck: bool) -> None:
+        """Wheel slot ``wheel``'s (0-based, robot.toml wheel_order) encoder stops counting (or counts again)."""
+        self.world.wheels.stuck[wheel] = bool(stuck)
+
+    def set_joint_stalled(self, joint: int, stalled: bool) -> None:
+        """Arm joint ``joint`` (0-based) does not move (or moves again)."""
+        self.arm.joints.stalled[joint] = bool(stalled)
+
     def advance(self, t_s: float) -> None:
         self.world.advance(t_s)
 

@@ -31,7 +31,6 @@ from ammr.plant_models.faults import (
     parse_faults,
     scenario_names,
 )
-from ammr.plant_models.faults import _stall_flags
 from ammr.plant_models.firmware.base import NodeState
 from ammr.plant_models.plant import RobotPlant
 from ammr.runtime.lockstep import LockstepRunner
@@ -388,21 +387,18 @@ def test_stick_encoder_count_is_constant_while_the_wheel_turns():
     assert parse_fault("stick_encoder:3").target == "3"
 
 
-def test_stall_joint_on_a_plant_without_joint_stall_flags_is_a_clear_error():
+def test_stall_joint_on_a_plant_without_the_stall_hook_is_a_clear_error():
     armless = SimpleNamespace(spec=SPEC, nodes=[], arm=SimpleNamespace(), world=SimpleNamespace())
-    with pytest.raises(InputError, match=r"no per-joint stall flags \(looked for plant.arm.joints.stalled\)"):
+    with pytest.raises(InputError, match=r"stall_joint:3: needs a plant with the fault hook 'set_joint_stalled'"):
         FaultInjector(armless, [parse_fault("stall_joint:3@1.0+0.5")])
 
 
-@pytest.mark.skipif(_stall_flags(RobotPlant(SPEC)) is None,
-                    reason="plant.arm has no per-joint stalled flags (plant.arm.joints.stalled)")
 def test_stall_joint_holds_the_joint_and_the_arm_board_flags_it():
     target = (0.0, -1.0, 1.0, 0.0, 0.5, 0.0)
     r = rig("stall_joint:3@1.0+0.5", joints=lambda t: target if t >= 0.9 else (0.0, -1.0, 0.3, 0.0, 0.5, 0.0))
     r.runner.run_until(1.6)
     assert phases(r.inj) == [(1.0, "stall_joint", "3", "start"), (1.5, "stall_joint", "3", "end")]
-    flags = _stall_flags(r.plant)
-    assert flags == [False] * len(flags)
+    assert r.plant.arm.joints.stalled == [False] * r.plant.joint_count
     # Joint 3 was moving toward 1.0 rad at 1.0 s; stalled, its angle stays put.
     states = [(t, m) for t, m in r.host_msgs(JointState, 1.0, 1.5) if m.joint == 3]
     assert len({m.position_rad for t, m in states if t > 1.01}) == 1

@@ -97,10 +97,10 @@ def test_wheel_signals_that_do_not_name_each_wheel_once_cannot_be_honoured(tmp_p
 
 def test_the_fault_injector_names_wheels_by_their_signals(tmp_path: Path) -> None:
     """``wheel rl`` in a fault string is the rear-left wheel in every order."""
-    from ammr.plant_models.faults import _wheel_of
+    from ammr.plant_models.faults.targets import wheel_of
 
     for order in (ORDERS[0], ORDERS[-1], ORDERS[7]):
         spec = load_spec(robot=robot_file(tmp_path, order))
         for wheel in WHEEL_NAMES:
-            assert _wheel_of(spec, TOKEN[wheel]) == order.index(wheel)
+            assert wheel_of(spec, TOKEN[wheel]) == order.index(wheel)
     assert math.isfinite(expected_rad_s(spec, "rear_left"))

@@ -100,9 +100,10 @@ class FirmwareNode:
         self.can_tx_errors = 0
         self.can_rx_errors = 0
         self._err_counter_max = spec.frame(self.node.heartbeat).signal("can_tx_errors").raw_max
-        # Fault-injection hooks (see plant_models.faults): read by this class only.
+        # Fault-injection state, set through the fault hooks below (plant_models.faults).
         self.silenced = False
         self.frozen_counter: int | None = None
+        self.deaf = False
         self._wake: float | None = None
         self._heartbeat_frame = spec.frame(self.node.heartbeat)
         up = self._heartbeat_frame.signal("uptime_s")
@@ -133,6 +134,19 @@ class FirmwareNode:
         """Brown-out: the board reboots; state, faults, counters and E2E sequences restart."""
         self.log(t_s, "reset")
         self._boot(t_s)
+
+    # -- fault hooks (the explicit interface plant_models.faults drives) -----------------------
+    def set_silenced(self, silenced: bool) -> None:
+        """The board runs but sends nothing (its transmitter is cut off)."""
+        self.silenced = bool(silenced)
+
+    def set_frozen_counter(self, counter: int | None) -> None:
+        """The heartbeat's alive counter stays at ``counter`` (None: it counts again)."""
+        self.frozen_counter = counter
+
+    def set_deaf(self, deaf: bool) -> None:
+        """The board ignores every frame it receives (an emulated bus-off controller)."""
+        self.deaf = bool(deaf)
 
     def add_task(self, task: PeriodicTask, t_s: float) -> PeriodicTask:
         task.restart(t_s)
@@ -188,7 +202,7 @@ class FirmwareNode:
 
     def on_frame(self, frame: Frame) -> None:
         fid = frame.arbitration_id
-        if fid not in self._accepts:  # the acceptance filter: not for this board
+        if fid not in self._accepts or self.deaf:  # the acceptance filter: not for this board
             return
         t = frame.timestamp_s
         self._wake = None

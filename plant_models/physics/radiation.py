@@ -38,13 +38,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from ammr.errors import ConfigError
 from ammr.firmware_spec._fields import Table
+from ammr.resources import read_toml
 
 __all__ = ["PointSource", "RadiationField", "DoseDetector", "load_field", "parse_field", "FIELD_SCHEMA",
            "DEFAULT_FIELD"]
@@ -120,23 +120,7 @@ def parse_field(data: dict, source: str) -> RadiationField:
 
 def load_field(path: str | Path | None = None) -> RadiationField:
     """The field in ``path`` (TOML), or the shipped default (``plant_models/data/radiation_field.toml``)."""
-    import tomllib
-
-    if path is None:
-        text = resources.files("ammr.plant_models").joinpath("data", DEFAULT_FIELD).read_text(encoding="utf-8")
-        source = f"<embedded {DEFAULT_FIELD}>"
-    else:
-        p = Path(path)
-        try:
-            text = p.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"cannot read radiation field {p}: {exc.strerror or exc}", field="path",
-                              value=str(p)) from None
-        source = str(p)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{source}: not valid TOML: {exc}", field="path", value=source) from None
+    data, source = read_toml(path, "ammr.plant_models", "data", DEFAULT_FIELD, what="radiation field")
     return parse_field(data, source)
 
 
