@@ -619,3 +619,110 @@ def test_every_example_in_the_user_doc_parses():
     assert len(examples) >= 12
     for text in examples:
         assert parse_fault(text) == parse_fault(format_fault(parse_fault(text)))
+
+
+# -- cost per step, and the counter writer ----------------------------------------------------
+
+def _injector_lines(inj: FaultInjector, t0: float, steps: int, frames: list[Frame]) -> int:
+    """Lines of the injector package executed over ``steps`` runner steps of 1 ms from ``t0``
+    (release, process of every frame, next wakeup: what a runner calls): work counted, not timed."""
+    import sys
+    from pathlib import Path
+
+    import ammr.plant_models.faults as pkg
+
+    folder = str(Path(pkg.__file__).parent)
+    count = 0
+
+    def local(frame, event, arg):
+        nonlocal count
+        if event == "line":
+            count += 1
+        return local
+
+    def tracer(frame, event, arg):
+        return local if frame.f_code.co_filename.startswith(folder) else None
+
+    sys.settrace(tracer)
+    try:
+        for i in range(steps):
+            t = t0 + i * 0.001
+            inj.release(t)
+            inj.process(t, "host", frames)
+            inj.next_wakeup_s()
+    finally:
+        sys.settrace(None)
+    return count
+
+
+def _finished(n: int) -> list[Fault]:
+    """``n`` faults of every way of ending (duration, frame count, instantaneous), all over by 0.5 s,
+    plus one fault still to come and one active for the whole measurement."""
+    out: list[Fault] = []
+    for i in range(n):
+        t = 0.4 * i / max(n, 1)
+        out.append([Fault("drop", "WheelCommand", at_s=t, duration_s=1e-4),
+                    Fault("corrupt", "Heartbeat_Host", at_s=t, frames=1),
+                    Fault("duplicate", "WheelCommand", at_s=t, duration_s=2e-4, copies=2),
+                    Fault("delay", "JointCommand", at_s=t, duration_s=1e-4, delay_s=0.001)][i % 4])
+    return out + [Fault("drop", "WheelSpeeds", at_s=5.0, duration_s=0.1),
+                  Fault("corrupt", "WheelCommand", at_s=0.45, byte=3)]
+
+
+@pytest.mark.parametrize("n", [250, 3000])
+def test_the_cost_of_a_step_does_not_grow_with_finished_faults(n):
+    # Issue 13: the injector looped over every fault it had seen on every step (real-time factor
+    # 6.2 -> 0.5 with 3,000 finished faults). Finished faults leave its working sets: the work of
+    # the same 300 steps is the same with 0 or n faults behind it.
+    frames = [Frame(WC_ID, bytes(8), 0.0, "can0"), Frame(SPEC.frame("Heartbeat_Host").frame_id, bytes(8), 0.0, "can0")]
+    counts = []
+    for faults in (_finished(0), _finished(n)):
+        inj = FaultInjector(None, faults)
+        for i in range(500):  # run through the finished ones (frame-counted ones need frames)
+            t = i * 0.001
+            inj.release(t)
+            inj.process(t, "host", frames)
+        assert len(inj.active()) == 1 and len(inj.events) == 2 * len(faults) - 3
+        counts.append(_injector_lines(inj, 0.5, 300, frames))
+    base, loaded = counts
+    assert loaded <= base * 1.02 + 50, (base, loaded)
+
+
+def test_the_frozen_counter_is_written_by_the_codec_over_a_sweep_of_frames():
+    # freeze_counter rewrites a protected frame's counter through the codec (no second E2E
+    # writer): over random messages of every protected frame and every counter value, the result
+    # is a valid frame carrying that counter and the same message.
+    import random
+
+    from ammr.plant_models.faults.kinds import CounterWriter
+    from ammr.protocol import messages as msgs
+
+    rng = random.Random(7)
+    writer = CounterWriter(SPEC)
+    sender, rx, ref = Codec(SPEC), Codec(SPEC), Codec(SPEC)
+    checked = 0
+    for fs in (fs for fs in SPEC.frames.values() if fs.has_e2e):
+        cls = getattr(msgs, fs.family)
+        for _ in range(40):
+            kw = {fs.index_field: fs.index} if fs.index_field else {}
+            for s in fs.payload_signals:
+                if s.choices:
+                    kw[s.name] = rng.choice(sorted(s.choices))
+                elif s.is_integer:
+                    kw[s.name] = rng.randint(math.ceil(s.minimum), math.floor(s.maximum))
+                else:
+                    kw[s.name] = rng.uniform(s.minimum, s.maximum)
+            arb, data = sender.encode(cls(**kw))
+            value = rng.randrange(SPEC.e2e.counter_modulus)
+            fr = writer.with_counter(Frame(arb, data, 0.0, "can0"), value)
+            rx.reset_e2e()
+            ref.reset_e2e()
+            got = rx.decode(arb, fr.data)  # the CRC is valid over the new counter
+            assert rx.checkers[fs.name].last_counter == value == writer.counter(fr)
+            assert got == ref.decode(arb, data)  # only the counter (and the CRC) changed
+            checked += 1
+    assert checked >= 5 * 40
+    # A frame the codec rejects (its CRC broken by a corrupt fault) is left as it is.
+    arb, data = sender.encode(msgs.WheelCommand(1.0, 1.0, 1.0, 1.0))
+    bad = Frame(arb, bytes([data[0] ^ 1]) + data[1:], 0.0, "can0")
+    assert writer.with_counter(bad, 3) == bad and writer.counter(bad) is None
