@@ -86,6 +86,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ammr.clock import Ticker
 from ammr.errors import AmmrError, ConfigError, InputError
 from ammr.protocol.messages import EstopSource
 
@@ -407,14 +408,6 @@ class _MeanTwist:
         return out
 
 
-class _Stream:
-    __slots__ = ("due", "period")
-
-    def __init__(self, hz: float, t0: float) -> None:
-        self.period = 1.0 / hz if hz > 0 else math.inf
-        self.due = t0 if hz > 0 else math.inf
-
-
 # =============================================================================================
 # The link
 
@@ -447,7 +440,7 @@ class GroundLink:
             self._signing_t0 = int(max(0.0, unix_time_s - SIGNING_EPOCH_UNIX_S) * 100_000)
             mav.signing.timestamp = self._signing_t0
         self._c = {f.name: 0 for f in fields(LinkCounters)}
-        self._streams = {name: _Stream(getattr(cfg, f"{name}_hz"), self.t0_s)
+        self._streams = {name: Ticker.at_rate(getattr(cfg, f"{name}_hz"), self.t0_s)
                          for name in ("heartbeat", "sys_status", "odometry", "local_position", "dose", "fault_check")}
         self._out: list[bytes] = []           # replies (ACKs) waiting for poll
         self._texts: deque[tuple[int, str]] = deque()
@@ -514,14 +507,14 @@ class GroundLink:
             self.mav.signing.timestamp = max(self.mav.signing.timestamp, now)
         st = self._streams
         state: BridgeState | None = None
-        if st["fault_check"].due <= t:
+        if st["fault_check"].due_s <= t:
             state = self.core.state()
             self._check_faults(t, state)
             self._reschedule("fault_check", t)
         out, self._out = self._out, []
         for name in ("heartbeat", "sys_status", "odometry", "local_position", "dose"):
             s = st[name]
-            if s.due <= t:
+            if s.due_s <= t:
                 if state is None:
                     state = self.core.state()
                 msgs = getattr(self, f"_tx_{name}")(t, state)
@@ -538,7 +531,7 @@ class GroundLink:
         """The earliest time :meth:`poll` has something to do (-inf: now)."""
         if self._out or self._texts:
             return -math.inf
-        w = min(s.due for s in self._streams.values())
+        w = min(s.due_s for s in self._streams.values())
         if self._gcs_seen and not self._gcs_lost:
             w = min(w, self._gcs_hb_s + self.config.gcs_timeout_s + 1e-9)
         return w
@@ -966,9 +959,7 @@ class GroundLink:
         return buf
 
     def _reschedule(self, name: str, t: float) -> None:
-        s = self._streams[name]
-        k = max(1, math.floor((t - s.due) / s.period) + 1)
-        s.due += k * s.period
+        self._streams[name].fire(t)
 
     def _advance_time(self, t_s: float) -> float:
         if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s):

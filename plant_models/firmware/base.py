@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from ammr.clock import next_tick
+from ammr.clock import Ticker
 from ammr.errors import CrcError, E2EError, ProtocolError
 from ammr.firmware_spec.spec import FrameSpec, Spec
 from ammr.protocol.codec import Codec
@@ -45,24 +45,16 @@ TRANSITIONS: dict[tuple[NodeState, str], NodeState] = {
 }
 
 
-@dataclass(slots=True)
-class PeriodicTask:
-    """A periodic job: due at ``phase_s + k * period_s`` (no drift), run by :meth:`FirmwareNode.poll`."""
+class PeriodicTask(Ticker):
+    """A periodic job on the shared schedule (:class:`~ammr.clock.Ticker`: due at
+    ``phase_s + k * period_s``, no drift), run by :meth:`FirmwareNode.poll`."""
 
-    name: str
-    period_s: float
-    run: Callable[[float], list[Frame]]
-    phase_s: float = 0.0
-    k: int = 0
-    enabled: bool = True
+    __slots__ = ("name", "run")
 
-    @property
-    def due_s(self) -> float:
-        return self.phase_s + self.k * self.period_s
-
-    def restart(self, t_s: float) -> None:
-        self.phase_s = t_s
-        self.k = 0
+    def __init__(self, name: str, period_s: float, run: Callable[[float], list[Frame]], phase_s: float = 0.0) -> None:
+        super().__init__(period_s, phase_s)
+        self.name = name
+        self.run = run
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,8 +186,7 @@ class FirmwareNode:
                 continue
             if task.due_s <= t_s:
                 frames = task.run(t_s)
-                # Catch up without bursts: the next due time is the first one after t_s.
-                task.k = next_tick(task.k, task.phase_s, task.period_s, t_s)
+                task.fire(t_s)  # catch up without bursts: the next due time is the first one after t_s
                 if not self.silenced:
                     out.extend(frames)
         return out
