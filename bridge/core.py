@@ -246,8 +246,9 @@ class BridgeCore:
         self._twist_req = (float(values[0]), float(values[1]), float(values[2]))
         self._twist_req_t = self._time(t_s)
 
-    def stop(self, *, t_s: float) -> None:
-        """Zero twist now (the ramp still applies)."""
+    def stop_base(self, *, t_s: float) -> None:
+        """Zero twist now (the ramp still applies). (:meth:`Bridge.stop` is another thing: it ends
+        the bridge's runtime.)"""
         self._twist_req = (0.0, 0.0, 0.0)
         self._twist_req_t = self._time(t_s)
 

@@ -59,7 +59,7 @@ our system (and component, or 0):
   Any other command -> ``MAV_RESULT_UNSUPPORTED``.
 
 Failsafe: no HEARTBEAT from the ground station for ``gcs_timeout_s`` after one was seen ->
-``core.stop`` and ``SafetyFlag.GCS_LOST`` (set in the core; its ``gcs_lost`` event becomes a
+``core.stop_base`` and ``SafetyFlag.GCS_LOST`` (set in the core; its ``gcs_lost`` event becomes a
 STATUSTEXT). Until a heartbeat arrives again, motion setpoints are refused and counted (arming
 too); disarm and the e-stop are always accepted. The link does not stop other command sources
 (the ROS API): the flag tells them.
@@ -748,7 +748,7 @@ class GroundLink:
         if self._gcs_seen and not self._gcs_lost and t - self._gcs_hb_s > self.config.gcs_timeout_s:
             self._gcs_lost = True
             self._c["gcs_lost"] += 1
-            self.core.stop(t_s=t)
+            self.core.stop_base(t_s=t)
             self.core.set_external_flag(SafetyFlag.GCS_LOST, True, t_s=t,
                                         why=f"no heartbeat for {t - self._gcs_hb_s:.2f} s")
 

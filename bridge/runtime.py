@@ -22,7 +22,7 @@ Threading model
   (:meth:`RealtimeRunner.call`), ``t_s`` is the runner's clock read there, and the core's error
   (an :class:`~ammr.errors.InputError` naming the field and value, a
   :class:`~ammr.errors.KinematicsError`) is re-raised in the caller's thread. The core's
-  ``stop(t_s)`` (zero twist) is :meth:`Bridge.stop_base` here; :meth:`Bridge.stop` ends the
+  ``stop_base(t_s)`` (zero twist) is :meth:`Bridge.stop_base` here; :meth:`Bridge.stop` ends the
   bridge.
 - **State**: :meth:`state` returns an immutable :class:`~ammr.bridge.state.BridgeState` built
   on the loop thread -- never torn. It is built on demand and cached for ``state_max_age_s``
@@ -916,7 +916,7 @@ class Bridge:
             st = core.state()
             wheel = st.nodes.get("wheel")
             base_active = (st.enabled and not st.flags & SafetyFlag.ESTOP and wheel is not None and wheel.alive)
-            core.stop(t_s=t)
+            core.stop_base(t_s=t)
             held = False
             q = st.arm.q_commanded_rad if st.arm is not None else None
             if q is not None and st.arm.mode in ("joints", "pose"):
@@ -1004,8 +1004,8 @@ class Bridge:
         self._command("set_twist", lambda t: self.core.set_twist(vx_m_s, vy_m_s, wz_rad_s, t_s=t, frame=frame))
 
     def stop_base(self) -> None:
-        """Zero twist now (the core's ``stop``; the acceleration ramp still applies)."""
-        self._command("stop_base", lambda t: self.core.stop(t_s=t))
+        """Zero twist now (the core's ``stop_base``; the acceleration ramp still applies)."""
+        self._command("stop_base", lambda t: self.core.stop_base(t_s=t))
 
     def set_joint_targets(self, q_rad: Sequence[float]) -> None:
         q = tuple(q_rad) if not isinstance(q_rad, tuple) else q_rad

@@ -233,7 +233,7 @@ def run_bridge(args: argparse.Namespace) -> int:
             bridge.core.set_twist(*twist, t_s=0.0)
         except InputError as exc:
             raise InputError(f"--twist {args.twist}: {exc}", field=exc.field, value=exc.value) from None
-        bridge.core.stop(t_s=0.0)
+        bridge.core.stop_base(t_s=0.0)
     if args.mavlink:
         bridge.add_ground_link(args.mavlink, key_file=args.mavlink_key)
     if args.record:
