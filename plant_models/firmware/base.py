@@ -69,7 +69,9 @@ class NodeEvent:
 
 
 @dataclass
-class RxCounters:
+class BoardRxCounters:
+    """What a board counted on reception (the bridge's own counters are :class:`ammr.bridge.state.RxCounters`)."""
+
     frames: int = 0
     e2e_crc_errors: int = 0
     e2e_seq_errors: int = 0
@@ -85,7 +87,7 @@ class FirmwareNode:
         self.name = name
         self.node = spec.nodes[name]
         self.channels = self.node.buses
-        self.rx = RxCounters()
+        self.rx = BoardRxCounters()
         self.events: list[NodeEvent] = []
         self.faults = 0
         self.estop_latched = False
