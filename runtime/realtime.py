@@ -108,11 +108,12 @@ from ammr.runtime.canbus import EchoFilter, close_bus, echo_mode
 from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
-__all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusSource"]
+__all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusOrFactory"]
 
 log = logging.getLogger(__name__)
 
-BusSource = can.BusABC | Callable[[], can.BusABC]
+#: What the runner takes per channel: an open python-can bus, or a factory it calls on start.
+BusOrFactory = can.BusABC | Callable[[], can.BusABC]
 T = TypeVar("T")
 
 _STOP = object()
@@ -266,7 +267,7 @@ class RealtimeRunner:
     once.
     """
 
-    def __init__(self, endpoints: Iterable[Endpoint], buses: Mapping[str, BusSource], *,
+    def __init__(self, endpoints: Iterable[Endpoint], buses: Mapping[str, BusOrFactory], *,
                  advance: Callable[[float], None] | None = None, clock: Callable[[], float] = time.monotonic,
                  reopen: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
                  switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,
