@@ -82,7 +82,7 @@ import can
 from ammr.errors import AmmrError, ConfigError, InputError
 from ammr.firmware_spec.spec import Spec
 from ammr.runtime.canbus import BusConfig
-from ammr.runtime.realtime import BusStats, RealtimeRunner
+from ammr.runtime.realtime import RealtimeBusStats, RealtimeRunner
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import EstopSource, TargetNode
 
@@ -161,7 +161,7 @@ class BridgeStatus:
     t_s: float
     running: bool
     state: BridgeState
-    buses: Mapping[str, BusStats]
+    buses: Mapping[str, RealtimeBusStats]
     rx_frames: int                      # frames received from the buses
     tx_frames: int                      # frames sent on the buses
     bus_errors: int                     # recv + send + reopen failures, all buses

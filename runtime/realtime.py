@@ -108,7 +108,7 @@ from ammr.runtime.canbus import EchoFilter, close_bus, echo_mode
 from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
-__all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusOrFactory"]
+__all__ = ["RealtimeRunner", "RunnerStats", "RealtimeBusStats", "BusOrFactory"]
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +129,7 @@ class _Job:
 
 
 @dataclass(frozen=True, slots=True)
-class BusStats:
+class RealtimeBusStats:
     """Counters of one bus (a snapshot). ``state``: "open", "down" (failed, being reopened) or
     "closed" (not started or stopped)."""
 
@@ -160,7 +160,7 @@ class RunnerStats:
     iterations: int
     internal_frames: int     # frames handed between endpoints of this runner
     unknown_channel: int     # frames an endpoint sent on a channel the runner does not have
-    buses: Mapping[str, BusStats]
+    buses: Mapping[str, RealtimeBusStats]
     wake_samples: int
     wake_late_p50_s: float
     wake_late_p99_s: float
@@ -227,8 +227,8 @@ class _Port:
                         log.warning("bus %s: no broadcast manager (%s); periodic frames from the loop", self.name,
                                     _describe(exc))
 
-    def snapshot(self) -> BusStats:
-        return BusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
+    def snapshot(self) -> RealtimeBusStats:
+        return RealtimeBusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
                         self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
                         self.last_error, self.info, self.own_frames,
                         ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)))
