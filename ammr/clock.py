@@ -50,6 +50,11 @@ class Ticker:
     def due_s(self) -> float:
         return self.phase_s + self.k * self.period_s if self.enabled else math.inf
 
+    def is_due(self, t_s: float) -> bool:
+        """``t_s`` has reached the due time, to the same 1e-9 of a period :func:`next_tick` allows
+        (a caller on its own grid -- 3.3 -- meets tick 33 of 0.1 s, computed 3.3000000000000003)."""
+        return self.enabled and t_s >= self.phase_s + (self.k - 1e-9) * self.period_s
+
     def fire(self, t_s: float) -> None:
         self.k = next_tick(self.k, self.phase_s, self.period_s, t_s)
 

@@ -507,14 +507,14 @@ class GroundLink:
             self.mav.signing.timestamp = max(self.mav.signing.timestamp, now)
         st = self._streams
         state: BridgeState | None = None
-        if st["fault_check"].due_s <= t:
+        if st["fault_check"].is_due(t):
             state = self.core.state()
             self._check_faults(t, state)
             self._reschedule("fault_check", t)
         out, self._out = self._out, []
         for name in ("heartbeat", "sys_status", "odometry", "local_position", "dose"):
             s = st[name]
-            if s.due_s <= t:
+            if s.is_due(t):
                 if state is None:
                     state = self.core.state()
                 msgs = getattr(self, f"_tx_{name}")(t, state)

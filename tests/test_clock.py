@@ -98,3 +98,16 @@ def test_the_ground_link_streams_do_not_drift_over_a_long_run(spec):
         t = link.next_wakeup_s()
     assert len(times) == 20_001
     assert all(tt == t0 + k * 0.1 for k, tt in enumerate(times))
+
+
+@pytest.mark.parametrize("period_s", (0.01, 0.1, 0.005, 0.0125, 0.02))
+def test_a_caller_on_its_own_grid_meets_every_tick(period_s):
+    # A poller whose clock is its own rounded grid (round(t + dt, 9), decimal periods) sees tick k at the grid
+    # point k * period even when phase + k * period rounds a hair above it: is_due agrees with
+    # fire's tolerance, so no tick is taken one grid step late and none is skipped.
+    tk = Ticker(period_s, 0.0)
+    for k in range(1, 20_000):
+        t = round(k * period_s, 9)
+        assert tk.is_due(t), (k, t, tk.due_s)
+        tk.fire(t)
+        assert tk.k == k + 1 and not tk.is_due(t)
