@@ -13,6 +13,7 @@ from typing import Any
 from ammr.clock import Ticker
 from ammr.errors import ProtocolError
 from ammr.firmware_spec.spec import Spec
+from ammr.plant_models.firmware.base import signal_modulus
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import (
@@ -66,6 +67,9 @@ class ScriptedHost:
         self._ticks = {"hb": Ticker(self._hb_period, t0_s), "wheel": Ticker(self._wheel_period, t0_s),
                        "arm": Ticker(self._arm_period, t0_s)}
         self._set_id = 0
+        sid = spec.frame("JointCommand_1").signal("set_id")
+        self._set_id_modulus = signal_modulus(sid)                            # the DBC's set_id range (16)
+        self._clear_mask_all = spec.frame("FaultClear").signal("clear_mask").raw_max
         self.t0_s = t0_s
 
     # -- one-off frames -------------------------------------------------------------------------
@@ -90,8 +94,9 @@ class ScriptedHost:
     def release_estop(self, target: TargetNode = TargetNode.ALL) -> None:
         self.send(FaultClear(target, 1, 0))
 
-    def clear_faults(self, mask: int = 0xFFFF, target: TargetNode = TargetNode.ALL) -> None:
-        self.send(FaultClear(target, 0, mask))
+    def clear_faults(self, mask: int | None = None, target: TargetNode = TargetNode.ALL) -> None:
+        """FaultClear of ``mask`` (default: every bit of the DBC's clear_mask)."""
+        self.send(FaultClear(target, 0, self._clear_mask_all if mask is None else mask))
 
     # -- Endpoint -------------------------------------------------------------------------------
     def next_wakeup_s(self) -> float:
@@ -121,7 +126,7 @@ class ScriptedHost:
             tk["wheel"].fire(t_s)
         if self.joints is not None and tk["arm"].due_s <= t_s:
             q = self.joints(t_s)
-            self._set_id = (self._set_id + 1) % 16
+            self._set_id = (self._set_id + 1) % self._set_id_modulus
             for j, qj in enumerate(q, start=1):
                 arb, data = self.codec.encode(JointCommand(j, self._set_id, qj, 0.0))
                 out.append(Frame(arb, data, t_s, self._bus_of(arb)))

@@ -3,7 +3,7 @@ functions) point down the stack, siblings never import each other, and the cores
 
     firmware_spec -> protocol -> kinematics -> runtime -> {plant_models, bridge} -> hil_tests -> tools
 
-(``ammr.errors`` and ``ammr.clock`` sit under everything.) A core -- the codecs, the kinematics,
+(``ammr.errors``, ``ammr.resources`` and ``ammr.clock`` sit under everything; the clock uses the errors.) A core -- the codecs, the kinematics,
 the boards' firmware and the physics, the bridge core and its state, the lockstep runner and its
 simulated bus -- is given time and frames and returns frames: it imports no threads, sockets,
 subprocesses, queues, python-can, serial ports or wall clocks.
@@ -19,7 +19,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 
 #: Layer -> rank; a module may import its own layer and any of lower rank.
-RANK = {"errors": 0, "clock": 0, "firmware_spec": 1, "protocol": 2, "kinematics": 3, "runtime": 4,
+RANK = {"errors": 0, "clock": 0.5, "firmware_spec": 1, "protocol": 2, "kinematics": 3, "runtime": 4,
         "plant_models": 5, "bridge": 5, "hil_tests": 6, "tools": 7, "__main__": 8}
 
 CORES = ("protocol/*.py", "kinematics/*.py", "plant_models/firmware/*.py", "plant_models/physics/*.py",
@@ -28,8 +28,8 @@ IMPURE = {"threading", "socket", "select", "selectors", "subprocess", "asyncio",
           "can", "serial", "time", "signal", "ctypes", "urllib", "http"}
 
 
-def _layer_of_file(path: Path) -> str:
-    rel = path.relative_to(ROOT)
+def _layer_of_file(path: Path, root: Path = ROOT) -> str:
+    rel = path.relative_to(root)
     if rel.parts[0] == "ammr":
         return rel.stem if rel.stem in RANK else "errors"   # ammr/__init__ etc.: the root
     return rel.parts[0]
@@ -77,29 +77,103 @@ def violations(path_layer: str, source: str, where: str, *, core: bool = False) 
     return bad
 
 
-def _project_files() -> list[Path]:
+def _project_files(root: Path = ROOT) -> list[Path]:
     files = []
     for layer in RANK:
-        d = ROOT / layer
+        d = root / layer
         if d.is_dir():
             files += sorted(d.rglob("*.py"))
-    files += sorted((ROOT / "ammr").glob("*.py"))
-    return [f for f in files if "__pycache__" not in f.parts]
+    files += sorted((root / "ammr").glob("*.py"))
+    return [f for f in files if "__pycache__" not in f.parts and ".venv" not in f.parts]
 
 
-def _is_core(path: Path) -> bool:
-    rel = path.relative_to(ROOT)
+def _is_core(path: Path, root: Path = ROOT) -> bool:
+    rel = path.relative_to(root)
     return any(rel.match(pattern) for pattern in CORES)
 
 
-def test_every_import_points_down_the_layers_and_the_cores_are_pure():
-    files = _project_files()
-    assert len(files) > 50
+def check_tree(root: Path = ROOT) -> tuple[int, list[str]]:
+    """``(files checked, violations)`` of the project tree at ``root`` (the layer folders, ammr/)."""
+    files = _project_files(root)
     bad = []
     for f in files:
-        layer = _layer_of_file(f)
-        bad += violations(layer, f.read_text(encoding="utf-8"), str(f.relative_to(ROOT)), core=_is_core(f))
+        layer = _layer_of_file(f, root)
+        bad += violations(layer, f.read_text(encoding="utf-8"), str(f.relative_to(root)), core=_is_core(f, root))
+    return len(files), bad
+
+
+def test_every_import_points_down_the_layers_and_the_cores_are_pure():
+    n, bad = check_tree()
+    assert n > 50
     assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("where, source, expect", [
+    ("protocol/evil.py", "from ammr.bridge.core import BridgeCore\n", "protocol/evil.py:1: upward import of ammr.bridge.core"),
+    ("bridge/evil.py", "def f():\n    import ammr.plant_models.plant\n", "bridge/evil.py:2: sideways import"),
+    ("kinematics/evil.py", "import time\n", "kinematics/evil.py:1: a core imports time"),
+    ("plant_models/physics/evil.py", "from socket import socket\n", "a core imports socket"),
+])
+def test_the_checker_flags_a_wrong_module_written_into_a_copy_of_the_tree(tree_copy, where, source, expect):
+    # The real check, run over a copy of the project's layer folders with one deliberately wrong
+    # module added: it must name that file and line, and only it.
+    root, n0 = tree_copy
+    bad_file = root / where
+    bad_file.write_text(source, encoding="utf-8")
+    try:
+        n1, found = check_tree(root)
+    finally:
+        bad_file.unlink()
+    assert n1 == n0 + 1
+    assert len(found) == 1 and expect in found[0], found
+
+
+@pytest.fixture(scope="module")
+def tree_copy(tmp_path_factory):
+    """A clean copy of the layer folders (checked clean) and its number of modules."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("tree")
+    for layer in [*RANK, "ammr"]:
+        if (ROOT / layer).is_dir():
+            shutil.copytree(ROOT / layer, root / layer,
+                            ignore=shutil.ignore_patterns("__pycache__", "*.pyc", "*.so", "*.o", "build"))
+    n0, clean = check_tree(root)
+    assert n0 > 50 and clean == []
+    return root, n0
+
+
+# Wire widths come from the spec (a signal's raw range), never from a literal: a modulus of a
+# power of two (``% 16``, ``% 256``) or a saturation at 2^n - 1 (``min(x, 255)``) in a core is a
+# width someone typed.
+_WIDTH_MODULI = {1 << n for n in range(4, 33)}
+_WIDTH_CAPS = {(1 << n) - 1 for n in range(4, 33)}
+
+
+def width_literals(source: str, where: str) -> list[str]:
+    bad = []
+    for node in ast.walk(ast.parse(source)):
+        if (isinstance(node, ast.BinOp) and isinstance(node.op, ast.Mod) and isinstance(node.right, ast.Constant)
+                and node.right.value in _WIDTH_MODULI):
+            bad.append(f"{where}:{node.lineno}: % {node.right.value} (a signal's width: take it from the spec)")
+        if (isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("min", "max")
+                and any(isinstance(a, ast.Constant) and a.value in _WIDTH_CAPS for a in node.args)):
+            bad.append(f"{where}:{node.lineno}: {node.func.id}(..., 2^n - 1) (a signal's maximum: take it from the spec)")
+    return bad
+
+
+def test_no_wire_width_literals_in_the_cores_or_the_scripted_host():
+    bad = []
+    for f in _project_files():
+        if _is_core(f) or f.name == "scripted_host.py":
+            bad += width_literals(f.read_text(encoding="utf-8"), str(f.relative_to(ROOT)))
+    assert not bad, "\n".join(bad)
+
+
+@pytest.mark.parametrize("source", ["s = (s + 1) % 16\n", "c = min(n, 255)\n", "x = y % 65536\n"])
+def test_a_width_literal_is_caught(source):
+    assert width_literals(source, "x.py")
+    assert not width_literals("s = (s + 1) % self._set_id_modulus\nc = min(n, cap)\nk = i % 3\n", "x.py")
 
 
 def test_the_readme_lists_the_layers_the_folders_have():

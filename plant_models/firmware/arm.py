@@ -82,7 +82,7 @@ import math
 from collections.abc import Sequence
 
 from ammr.firmware_spec.spec import Spec
-from ammr.plant_models.firmware.base import FirmwareNode, NodeState
+from ammr.plant_models.firmware.base import FirmwareNode, NodeState, signal_modulus
 from ammr.plant_models.physics.joints import ArmJoints
 from ammr.plant_models.physics.world import World
 from ammr.protocol.messages import ArmMode, ArmStatus, ArmSync, JointCommand, JointState
@@ -343,6 +343,10 @@ class ArmBoard(FirmwareNode):
         self._jb_ferr = 1 << fb["following_error"]
         self._jb_stalled = 1 << fb["stalled"]
         self._jb_motion = 1 << fb["in_motion"]
+        st = spec.frame("ArmStatus")  # D ArmStatus: counts wrap at their signals' width
+        self._no_set_id = st.signal("applied_set_id").raw_max
+        self._wraps = tuple(signal_modulus(st.signal(n)) for n in ("sync_rejects", "e2e_crc_errors", "e2e_seq_errors"))
+        self._temp_sig = st.signal("temperature_c")
         super().__init__(spec, "arm", t0_s=t0_s)
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -351,7 +355,7 @@ class ArmBoard(FirmwareNode):
         self.last_sync_s = t_s
         self.watchdog_tripped = False
         self.holding = True            # no target in effect (until the first applied sync)
-        self.applied_set_id = 255      # D ArmStatus applied_set_id: 255 before the first
+        self.applied_set_id = self._no_set_id  # D ArmStatus applied_set_id: its maximum (255) before the first
         self.sync_rejects = 0
         self._rejecting = False
         self._pend_set = [-1] * n
@@ -618,6 +622,8 @@ class ArmBoard(FirmwareNode):
         return th.ambient_c + th.rise_c_per_a2 * sum(self.joints.current_a(j) ** 2 for j in range(self.n))
 
     def _status_msg(self, t_s: float) -> ArmStatus:
-        return ArmStatus(self.arm_mode(), self.faults, self.applied_set_id, self.sync_rejects % 256,
-                         self.rx.e2e_crc_errors % 256, self.rx.e2e_seq_errors % 256,
-                         int(round(_sat(self.temperature_c(), -128, 127))))
+        w_sync, w_crc, w_seq = self._wraps
+        ts = self._temp_sig
+        return ArmStatus(self.arm_mode(), self.faults, self.applied_set_id, self.sync_rejects % w_sync,
+                         self.rx.e2e_crc_errors % w_crc, self.rx.e2e_seq_errors % w_seq,
+                         int(round(_sat(self.temperature_c(), ts.minimum, ts.maximum))))

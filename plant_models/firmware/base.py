@@ -19,12 +19,12 @@ from typing import Any
 
 from ammr.clock import Ticker
 from ammr.errors import CrcError, E2EError, ProtocolError
-from ammr.firmware_spec.spec import FrameSpec, Spec
+from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import EStop, FaultClear, Heartbeat, ModeRequest, NodeState, RequestedMode, TargetNode
 
-__all__ = ["NodeState", "TRANSITIONS", "PeriodicTask", "FirmwareNode", "NodeEvent"]
+__all__ = ["NodeState", "TRANSITIONS", "PeriodicTask", "FirmwareNode", "NodeEvent", "BoardRxCounters", "signal_modulus"]
 
 S = NodeState
 # (state, event) -> new state. Events: booted, enable, disable, host_lost, fatal, fault_clear.
@@ -43,6 +43,11 @@ TRANSITIONS: dict[tuple[NodeState, str], NodeState] = {
     (S.FAULT, "fault_clear"): S.PRE_OPERATIONAL,
     (S.FAULT, "disable"): S.FAULT,
 }
+
+
+def signal_modulus(sig: SignalSpec) -> int:
+    """How many raw values a signal has: a wrapping counter in it wraps there (8 bits: 256)."""
+    return sig.raw_max - sig.raw_min + 1
 
 
 class PeriodicTask(Ticker):

@@ -26,7 +26,7 @@ from __future__ import annotations
 import operator
 
 from ammr.firmware_spec.spec import Spec
-from ammr.plant_models.firmware.base import FirmwareNode, NodeState
+from ammr.plant_models.firmware.base import FirmwareNode, NodeState, signal_modulus
 from ammr.plant_models.physics.world import World
 from ammr.protocol.messages import DriveMode, WheelCommand, WheelCurrents, WheelEncoders, WheelSpeeds, WheelStatus
 
@@ -52,7 +52,12 @@ class WheelBoard(FirmwareNode):
         self._to_speeds = operator.itemgetter(*spec.wheel_positions("WheelSpeeds"))
         self._to_counts = operator.itemgetter(*spec.wheel_positions("WheelEncoders"))
         self._to_currents = operator.itemgetter(*spec.wheel_positions("WheelCurrents"))
-        self._status = spec.frame("WheelStatus")
+        self._status = st = spec.frame("WheelStatus")
+        # D WheelStatus: the error counts wrap at their signals' width; voltage and temperature
+        # saturate at their signals' range.
+        self._crc_wrap = signal_modulus(st.signal("e2e_crc_errors"))
+        self._seq_wrap = signal_modulus(st.signal("e2e_seq_errors"))
+        self._volt_sig, self._temp_sig = st.signal("bus_voltage_v"), st.signal("temperature_c")
         super().__init__(spec, "wheel", t0_s=t0_s)
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -184,9 +189,10 @@ class WheelBoard(FirmwareNode):
 
     def _status_msg(self, t_s: float) -> WheelStatus:
         v = self.world.battery_voltage_v()
-        return WheelStatus(self.drive_mode(), self.faults, round(_sat(v, 0.0, 655.35), 2),
-                           int(round(_sat(self.temperature_c(), -128, 127))),
-                           self.rx.e2e_crc_errors % 256, self.rx.e2e_seq_errors % 256)
+        vs, ts = self._volt_sig, self._temp_sig
+        return WheelStatus(self.drive_mode(), self.faults, round(_sat(v, vs.minimum, vs.maximum), 2),
+                           int(round(_sat(self.temperature_c(), ts.minimum, ts.maximum))),
+                           self.rx.e2e_crc_errors % self._crc_wrap, self.rx.e2e_seq_errors % self._seq_wrap)
 
     def temperature_c(self) -> float:
         th = self.spec.robot.thermal   # robot.toml [thermal]: ambient plus a rise with I^2
