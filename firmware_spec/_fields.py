@@ -6,6 +6,7 @@ raises one :class:`~ammr.errors.ConfigError` that says ``file: key = value: what
 
 from __future__ import annotations
 
+import builtins  # the annotations below the methods named str/int/float
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -103,7 +104,8 @@ class Table:
             raise self.error(name, value, f"must be one of {', '.join(choices)}")
         return value
 
-    def floats(self, name: str, length: int | None = None, default: Any = _MISSING) -> tuple[float, ...]:
+    def floats(self, name: builtins.str, length: builtins.int | None = None,
+               default: Any = _MISSING) -> tuple[builtins.float, ...]:
         value = self.raw(name, default)
         if (not isinstance(value, list) or
                 not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)):
@@ -118,13 +120,13 @@ class Table:
             raise self.error(name, value, "must be finite")
         return floats
 
-    def strs(self, name: str, default: Any = _MISSING) -> tuple[str, ...]:
+    def strs(self, name: builtins.str, default: Any = _MISSING) -> tuple[builtins.str, ...]:
         value = self.raw(name, default)
         if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
             raise self.error(name, value, "must be an array of strings")
         return tuple(value)
 
-    def unknown_keys(self, allowed: Sequence[str]) -> None:
+    def unknown_keys(self, allowed: Sequence[builtins.str]) -> None:
         """Reject typos: a key the schema does not know is an error, not silently ignored."""
         extra = [k for k in self.data if k not in allowed]
         if extra:

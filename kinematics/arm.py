@@ -117,6 +117,10 @@ def wrap_to_pi(q_rad):
     return q - _TWO_PI * np.round(q / _TWO_PI)
 
 
+#: The wrist flange pose as 12 floats: x column, y column, z column, position (arm base frame).
+_Pose12 = tuple[float, float, float, float, float, float, float, float, float, float, float, float]
+
+
 @dataclass(frozen=True, slots=True)
 class IKTolerances:
     """The tolerances of the analytic IK: one set, read by :meth:`ArmKinematics.ik`,
@@ -296,7 +300,7 @@ class IKBatch:
     @property
     def reachable(self) -> np.ndarray:
         """(N,) bool: the pose has at least one solution."""
-        return self.valid.any(axis=1)
+        return np.asarray(self.valid.any(axis=1))
 
     def __len__(self) -> int:
         return len(self.valid)
@@ -790,7 +794,8 @@ class ArmKinematics:
         self._Minv = _rigid_inverse(self.T_base_arm_base)
         eye = np.eye(3)
         self._m_rot_identity = bool(np.array_equal(self.T_base_arm_base[:3, :3], eye))
-        self._m_shift = tuple(float(v) for v in self.T_base_arm_base[:3, 3])
+        sx, sy, sz = (float(v) for v in self.T_base_arm_base[:3, 3])
+        self._m_shift = (sx, sy, sz)
         self._g_identity = bool(np.array_equal(G, np.eye(4)))
         off = self.dh.theta_offset_rad
         a2, a3 = ur.a2, ur.a3
@@ -808,7 +813,7 @@ class ArmKinematics:
                      a2 * a2 - a3 * a3, 1.0 / (2.0 * a2),
                      a2 * a2 + a3 * a3 - half_c, a2 * a2 + a3 * a3 + half_c, tol.wrist_rad * abs(ur.d5))
 
-    def _flange_pose(self, T, check: bool) -> tuple[float, ...]:
+    def _flange_pose(self, T, check: bool) -> _Pose12:
         """Validate ``T_base_tool`` and return the wrist flange pose F as 12 floats
         (x col, y col, z col, p) in the arm base frame."""
         if isinstance(T, np.ndarray):
@@ -1378,7 +1383,7 @@ class ArmKinematics:
         else:
             Q[3] -= _TWO_PI * np.round(Q[3] / _TWO_PI)
         ok8 = ok.reshape(8, n)
-        Q = Q.reshape(6, 8, n)
+        Q = Q.reshape(6, 8, n)  # type: ignore[assignment]  # numpy's shape types: same array, other view
         if not ok8.all():
             Q += np.where(ok8, 0.0, np.nan)
         q_out[:] = Q.transpose(2, 1, 0)

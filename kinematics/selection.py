@@ -244,6 +244,7 @@ class IKStream:
         if i < 0:
             raise KinematicsError(f"none of the {len(res)} IK solutions has a representation within the joint limits",
                                   field="T_base_tool")
+        assert rep is not None  # i >= 0: _select returned the chosen representation
         flags = SelectFlag.NONE
         if n_cand < len(res):
             flags |= SelectFlag.LIMITS_EXCLUDED

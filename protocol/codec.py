@@ -340,7 +340,7 @@ class _FrameCompiler:
         inline: dict[str, str] = {}  # raw values used once: computed where the field is set
         if not self.int_path:
             derived = [(s, self._extract(s)) for s in self.byte_sigs]
-            derived += [(fld.signal, f"(h_{fld.signal.name} * 65536 + l_{fld.signal.name})")  # type: ignore[union-attr]
+            derived += [(fld.signal, f"(h_{fld.signal.name} * 65536 + l_{fld.signal.name})")  # type: ignore[union-attr, misc]
                         for fld in self.fields if fld.role == "hi"]
             for s, expr in derived:
                 if s.choices or s.name == "counter" or _range_checked(s):
@@ -535,6 +535,7 @@ class Codec:
             "_floor": math.floor, "_ceil": math.ceil, "_EncodeError": EncodeError, "_UnpackErrors": (struct.error, TypeError),
         }
         if comp.fmt is not None:
+            assert comp.dec_fmt is not None  # set together with fmt
             ns.update(_unpack=struct.Struct(comp.dec_fmt).unpack, _pack=struct.Struct(comp.fmt).pack)
         if builder is None:
             if frame.index_field:
@@ -645,10 +646,11 @@ class Codec:
             ctr = [0]
             self.tx_counters[frame.name] = ctr
             data_id = frame.e2e_data_id
+            assert data_id is not None  # has_e2e
 
             def crc_fail(data: Any, checker: E2EChecker = checker) -> CrcError:
                 checker.crc_error()
-                want = e2e_crc(data_id, data)  # type: ignore[arg-type]
+                want = e2e_crc(data_id, data)
                 return CrcError(f"{where}: CRC mismatch: byte 0 = 0x{data[0]:02X}, expected 0x{want:02X} over data ID "
                                 f"0x{data_id:04X} and bytes 1..7 ({bytes(data).hex()})", frame_id=frame.frame_id,
                                 field="crc", value=data[0], status=E2EStatus.CRC_ERROR)

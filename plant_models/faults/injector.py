@@ -355,7 +355,7 @@ class FaultInjector:
                 heapq.heappop(self._agenda)
                 _, phase, a = nxt
                 if phase == _END:
-                    self._end(a, t_s, "after %g s" % a.fault.duration_s)
+                    self._end(a, t_s, f"after {a.fault.duration_s:g} s")
                 else:
                     self._start(a, t_s, a.why)
         finally:

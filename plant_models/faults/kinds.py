@@ -89,7 +89,7 @@ class FaultKind:
     """Base of the kinds (see the module docstring)."""
 
     name: ClassVar[str]
-    params: ClassVar[tuple[str, ...]] = ()
+    params: ClassVar[tuple[str, ...]] = ()  # names of model.PARAMS_BY_NAME
     target_doc: ClassVar[str] = ""
     counted: ClassVar[bool] = False
     instantaneous: ClassVar[bool] = False
@@ -125,7 +125,7 @@ _FRAME_PARAMS = ("sender", "probability", "seed")
 
 
 class FrameKind(FaultKind):
-    params = _FRAME_PARAMS
+    params: ClassVar[tuple[str, ...]] = _FRAME_PARAMS
     target_doc = "frame name/family/ID, ``*``"
     counted = True
 

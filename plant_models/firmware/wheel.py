@@ -170,9 +170,10 @@ class WheelBoard(FirmwareNode):
     def _encoders(self, t_s: float) -> WheelEncoders:
         counts = self.world.wheels.counts()
         # The measured speed is the encoder delta over the last period, as the firmware computes it.
-        if self._last_counts is not None and t_s > self._last_counts_t:
+        last_t = self._last_counts_t
+        if self._last_counts is not None and last_t is not None and t_s > last_t:
             mod = self.world.wheels.counter_modulus
-            dt = t_s - self._last_counts_t
+            dt = t_s - last_t
             k = self.world.wheels.rad_per_count / dt
             self._measured = [(((c - p + mod // 2) % mod) - mod // 2) * k for c, p in zip(counts, self._last_counts)]
         self._last_counts, self._last_counts_t = counts, t_s
