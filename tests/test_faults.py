@@ -726,3 +726,20 @@ def test_the_frozen_counter_is_written_by_the_codec_over_a_sweep_of_frames():
     arb, data = sender.encode(msgs.WheelCommand(1.0, 1.0, 1.0, 1.0))
     bad = Frame(arb, bytes([data[0] ^ 1]) + data[1:], 0.0, "can0")
     assert writer.with_counter(bad, 3) == bad and writer.counter(bad) is None
+
+
+def test_every_kind_of_the_table_has_its_row_in_the_user_doc_and_nothing_else_lists_kinds():
+    # A new kind is one class in kinds.py plus its documentation row: the row is checked here,
+    # and the parser and the scenario loader take the kind from the table.
+    from pathlib import Path
+
+    from ammr.plant_models.faults import KIND_TABLE, PARAMS
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "faults.md").read_text()
+    rows = re.findall(r"^\| `(\w+)` \|", doc, flags=re.M)
+    assert rows == list(KIND_TABLE), (rows, list(KIND_TABLE))
+    for name, kind in KIND_TABLE.items():
+        assert kind.name == name and PARAMS[name] == kind.params
+        row = next(line for line in doc.splitlines() if line.startswith(f"| `{name}` |"))
+        for p in kind.params:
+            assert f"`{p}`" in row, (name, p)
