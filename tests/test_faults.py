@@ -1,4 +1,4 @@
-"""Fault injection (plant_models/faults.py) in lockstep with RobotPlant + ScriptedHost.
+"""Fault injection (plant_models/faults/) in lockstep with RobotPlant + ScriptedHost.
 
 Each fault kind: the plant's reaction and its deadline from the spec, the fault's start and end
 in the log at the scheduled times, and recovery after the end. Then the compact syntax, the
