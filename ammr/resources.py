@@ -8,14 +8,16 @@ wheel or a zip, not on disk). No core calls this: loading is done at set-up, by 
 
 from __future__ import annotations
 
+import contextlib
 import tomllib
+from collections.abc import Iterator
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from ammr.errors import ConfigError
 
-__all__ = ["read_resource", "read_toml", "shipped", "shipped_names"]
+__all__ = ["read_resource", "read_toml", "resource_file", "source_name", "shipped", "shipped_names"]
 
 
 def shipped(package: str, *parts: str) -> Any:
@@ -32,12 +34,28 @@ def shipped_names(package: str, folder: str, suffix: str) -> list[str]:
         return []
 
 
+def source_name(path: str | Path | None, name: str) -> str:
+    """How messages name the user's file ``path``, or (None) the shipped file ``name``."""
+    return f"<embedded {name}>" if path is None else str(path)
+
+
+@contextlib.contextmanager
+def resource_file(path: str | Path | None, package: str, *parts: str) -> Iterator[Path]:
+    """A real file for the user's ``path`` or the shipped file ``parts`` of ``package`` (extracted
+    while the block runs if the package is not on disk): for libraries that take a file name."""
+    if path is not None:
+        yield Path(path)
+        return
+    with resources.as_file(shipped(package, *parts)) as p:
+        yield Path(p)
+
+
 def read_resource(path: str | Path | None, package: str, *parts: str, what: str = "") -> tuple[bytes, str]:
     """The bytes of the user's file ``path``, or (``path`` None) of the shipped file ``parts`` of
     ``package``; and the source name for messages (the path, or ``<embedded NAME>``). A file that
     cannot be read raises :class:`~ammr.errors.ConfigError` ``cannot read [what ]PATH: why``."""
     if path is None:
-        return shipped(package, *parts).read_bytes(), f"<embedded {parts[-1]}>"
+        return shipped(package, *parts).read_bytes(), source_name(None, parts[-1])
     p = Path(path)
     try:
         return p.read_bytes(), str(p)

@@ -410,20 +410,14 @@ def _load_dbc(path: str | Path | None):
     """(cantools Database, source name) of ``path`` or the embedded DBC, read by cantools'
     ``load_file`` as cantools reads every .dbc: cp1252 (what CANdb++ writes), undecodable bytes
     replaced, so the spec, the generated C and cantools' own tools see the same text."""
-    import contextlib
-    from importlib import resources
-
     import cantools  # the one DBC parser users have; imported here to keep `import ammr` light
 
-    from ammr.firmware_spec import resource_path
+    from ammr.resources import resource_file, source_name
 
-    if path is None:
-        source, where = "<embedded ammr.dbc>", resources.as_file(resource_path("ammr.dbc"))
-    else:
-        source, where = str(path), contextlib.nullcontext(Path(path))
+    source = source_name(path, "ammr.dbc")
     try:
-        with where as p:
-            _check_dbc_sizes(Path(p).read_bytes(), source)
+        with resource_file(path, "ammr.firmware_spec", "ammr.dbc") as p:
+            _check_dbc_sizes(p.read_bytes(), source)
             # strict=False: overlaps and out-of-frame signals become problems we list, not one crash.
             return cantools.database.load_file(p, database_format="dbc", strict=False), source
     except OSError as exc:
