@@ -117,11 +117,12 @@ from ammr.runtime.canbus import EchoFilter, SocketcanFastIO, close_bus, echo_mod
 from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
-__all__ = ["RealtimeRunner", "RunnerStats", "BusStats", "BusSource"]
+__all__ = ["RealtimeRunner", "RunnerStats", "RealtimeBusStats", "BusOrFactory"]
 
 log = logging.getLogger(__name__)
 
-BusSource = can.BusABC | Callable[[], can.BusABC]
+#: What the runner takes per channel: an open python-can bus, or a factory it calls on start.
+BusOrFactory = can.BusABC | Callable[[], can.BusABC]
 T = TypeVar("T")
 
 _STOP = object()
@@ -137,7 +138,7 @@ class _Job:
 
 
 @dataclass(frozen=True, slots=True)
-class BusStats:
+class RealtimeBusStats:
     """Counters of one bus (a snapshot). ``state``: "open", "down" (failed, being reopened) or
     "closed" (not started or stopped)."""
 
@@ -169,7 +170,7 @@ class RunnerStats:
     iterations: int
     internal_frames: int     # frames handed between endpoints of this runner
     unknown_channel: int     # frames an endpoint sent on a channel the runner does not have
-    buses: Mapping[str, BusStats]
+    buses: Mapping[str, RealtimeBusStats]
     wake_samples: int
     wake_late_p50_s: float
     wake_late_p99_s: float
@@ -241,8 +242,8 @@ class _Port:
                         log.warning("bus %s: no broadcast manager (%s); periodic frames from the loop", self.name,
                                     _describe(exc))
 
-    def snapshot(self) -> BusStats:
-        return BusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
+    def snapshot(self) -> RealtimeBusStats:
+        return RealtimeBusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
                         self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
                         self.last_error, self.info, self.own_frames,
                         ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)),
@@ -287,7 +288,7 @@ class RealtimeRunner:
     once.
     """
 
-    def __init__(self, endpoints: Iterable[Endpoint], buses: Mapping[str, BusSource], *,
+    def __init__(self, endpoints: Iterable[Endpoint], buses: Mapping[str, BusOrFactory], *,
                  advance: Callable[[float], None] | None = None, clock: Callable[[], float] = time.monotonic,
                  reopen: Callable[[str], can.BusABC] | None = None, spin_s: float | None = None,
                  switch_interval_s: float | None = None, recv_timeout_s: float = 0.05,

@@ -1,4 +1,4 @@
-"""Fault injection (plant_models/faults.py) in lockstep with RobotPlant + ScriptedHost.
+"""Fault injection (plant_models/faults/) in lockstep with RobotPlant + ScriptedHost.
 
 Each fault kind: the plant's reaction and its deadline from the spec, the fault's start and end
 in the log at the scheduled times, and recovery after the end. Then the compact syntax, the
@@ -31,7 +31,6 @@ from ammr.plant_models.faults import (
     parse_faults,
     scenario_names,
 )
-from ammr.plant_models.faults import _stall_flags
 from ammr.plant_models.firmware.base import NodeState
 from ammr.plant_models.plant import RobotPlant
 from ammr.runtime.lockstep import LockstepRunner
@@ -388,21 +387,18 @@ def test_stick_encoder_count_is_constant_while_the_wheel_turns():
     assert parse_fault("stick_encoder:3").target == "3"
 
 
-def test_stall_joint_on_a_plant_without_joint_stall_flags_is_a_clear_error():
+def test_stall_joint_on_a_plant_without_the_stall_hook_is_a_clear_error():
     armless = SimpleNamespace(spec=SPEC, nodes=[], arm=SimpleNamespace(), world=SimpleNamespace())
-    with pytest.raises(InputError, match=r"no per-joint stall flags \(looked for plant.arm.joints.stalled\)"):
+    with pytest.raises(InputError, match=r"stall_joint:3: needs a plant with the fault hook 'set_joint_stalled'"):
         FaultInjector(armless, [parse_fault("stall_joint:3@1.0+0.5")])
 
 
-@pytest.mark.skipif(_stall_flags(RobotPlant(SPEC)) is None,
-                    reason="plant.arm has no per-joint stalled flags (plant.arm.joints.stalled)")
 def test_stall_joint_holds_the_joint_and_the_arm_board_flags_it():
     target = (0.0, -1.0, 1.0, 0.0, 0.5, 0.0)
     r = rig("stall_joint:3@1.0+0.5", joints=lambda t: target if t >= 0.9 else (0.0, -1.0, 0.3, 0.0, 0.5, 0.0))
     r.runner.run_until(1.6)
     assert phases(r.inj) == [(1.0, "stall_joint", "3", "start"), (1.5, "stall_joint", "3", "end")]
-    flags = _stall_flags(r.plant)
-    assert flags == [False] * len(flags)
+    assert r.plant.arm.joints.stalled == [False] * r.plant.joint_count
     # Joint 3 was moving toward 1.0 rad at 1.0 s; stalled, its angle stays put.
     states = [(t, m) for t, m in r.host_msgs(JointState, 1.0, 1.5) if m.joint == 3]
     assert len({m.position_rad for t, m in states if t > 1.01}) == 1
@@ -623,3 +619,127 @@ def test_every_example_in_the_user_doc_parses():
     assert len(examples) >= 12
     for text in examples:
         assert parse_fault(text) == parse_fault(format_fault(parse_fault(text)))
+
+
+# -- cost per step, and the counter writer ----------------------------------------------------
+
+def _injector_lines(inj: FaultInjector, t0: float, steps: int, frames: list[Frame]) -> int:
+    """Lines of the injector package executed over ``steps`` runner steps of 1 ms from ``t0``
+    (release, process of every frame, next wakeup: what a runner calls): work counted, not timed."""
+    import sys
+    from pathlib import Path
+
+    import ammr.plant_models.faults as pkg
+
+    folder = str(Path(pkg.__file__).parent)
+    count = 0
+
+    def local(frame, event, arg):
+        nonlocal count
+        if event == "line":
+            count += 1
+        return local
+
+    def tracer(frame, event, arg):
+        return local if frame.f_code.co_filename.startswith(folder) else None
+
+    sys.settrace(tracer)
+    try:
+        for i in range(steps):
+            t = t0 + i * 0.001
+            inj.release(t)
+            inj.process(t, "host", frames)
+            inj.next_wakeup_s()
+    finally:
+        sys.settrace(None)
+    return count
+
+
+def _finished(n: int) -> list[Fault]:
+    """``n`` faults of every way of ending (duration, frame count, instantaneous), all over by 0.5 s,
+    plus one fault still to come and one active for the whole measurement."""
+    out: list[Fault] = []
+    for i in range(n):
+        t = 0.4 * i / max(n, 1)
+        out.append([Fault("drop", "WheelCommand", at_s=t, duration_s=1e-4),
+                    Fault("corrupt", "Heartbeat_Host", at_s=t, frames=1),
+                    Fault("duplicate", "WheelCommand", at_s=t, duration_s=2e-4, copies=2),
+                    Fault("delay", "JointCommand", at_s=t, duration_s=1e-4, delay_s=0.001)][i % 4])
+    return out + [Fault("drop", "WheelSpeeds", at_s=5.0, duration_s=0.1),
+                  Fault("corrupt", "WheelCommand", at_s=0.45, byte=3)]
+
+
+@pytest.mark.parametrize("n", [250, 3000])
+def test_the_cost_of_a_step_does_not_grow_with_finished_faults(n):
+    # Issue 13: the injector looped over every fault it had seen on every step (real-time factor
+    # 6.2 -> 0.5 with 3,000 finished faults). Finished faults leave its working sets: the work of
+    # the same 300 steps is the same with 0 or n faults behind it.
+    frames = [Frame(WC_ID, bytes(8), 0.0, "can0"), Frame(SPEC.frame("Heartbeat_Host").frame_id, bytes(8), 0.0, "can0")]
+    counts = []
+    for faults in (_finished(0), _finished(n)):
+        inj = FaultInjector(None, faults)
+        for i in range(500):  # run through the finished ones (frame-counted ones need frames)
+            t = i * 0.001
+            inj.release(t)
+            inj.process(t, "host", frames)
+        assert len(inj.active()) == 1 and len(inj.events) == 2 * len(faults) - 3
+        counts.append(_injector_lines(inj, 0.5, 300, frames))
+    base, loaded = counts
+    assert loaded <= base * 1.02 + 50, (base, loaded)
+
+
+def test_the_frozen_counter_is_written_by_the_codec_over_a_sweep_of_frames():
+    # freeze_counter rewrites a protected frame's counter through the codec (no second E2E
+    # writer): over random messages of every protected frame and every counter value, the result
+    # is a valid frame carrying that counter and the same message.
+    import random
+
+    from ammr.plant_models.faults.kinds import CounterWriter
+    from ammr.protocol import messages as msgs
+
+    rng = random.Random(7)
+    writer = CounterWriter(SPEC)
+    sender, rx, ref = Codec(SPEC), Codec(SPEC), Codec(SPEC)
+    checked = 0
+    for fs in (fs for fs in SPEC.frames.values() if fs.has_e2e):
+        cls = getattr(msgs, fs.family)
+        for _ in range(40):
+            kw = {fs.index_field: fs.index} if fs.index_field else {}
+            for s in fs.payload_signals:
+                if s.choices:
+                    kw[s.name] = rng.choice(sorted(s.choices))
+                elif s.is_integer:
+                    kw[s.name] = rng.randint(math.ceil(s.minimum), math.floor(s.maximum))
+                else:
+                    kw[s.name] = rng.uniform(s.minimum, s.maximum)
+            arb, data = sender.encode(cls(**kw))
+            value = rng.randrange(SPEC.e2e.counter_modulus)
+            fr = writer.with_counter(Frame(arb, data, 0.0, "can0"), value)
+            rx.reset_e2e()
+            ref.reset_e2e()
+            got = rx.decode(arb, fr.data)  # the CRC is valid over the new counter
+            assert rx.checkers[fs.name].last_counter == value == writer.counter(fr)
+            assert got == ref.decode(arb, data)  # only the counter (and the CRC) changed
+            checked += 1
+    assert checked >= 5 * 40
+    # A frame the codec rejects (its CRC broken by a corrupt fault) is left as it is.
+    arb, data = sender.encode(msgs.WheelCommand(1.0, 1.0, 1.0, 1.0))
+    bad = Frame(arb, bytes([data[0] ^ 1]) + data[1:], 0.0, "can0")
+    assert writer.with_counter(bad, 3) == bad and writer.counter(bad) is None
+
+
+def test_every_kind_of_the_table_has_its_row_in_the_user_doc_and_nothing_else_lists_kinds():
+    # A new kind is one class in kinds.py plus its documentation row: the row is checked here,
+    # and the parser and the scenario loader take the kind from the table.
+    from pathlib import Path
+
+    from ammr.plant_models.faults import KIND_TABLE, PARAMS
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "faults.md").read_text()
+    rows = re.findall(r"^\| `(\w+)` \|", doc, flags=re.M)
+    assert rows == list(KIND_TABLE), (rows, list(KIND_TABLE))
+    for name, kind in KIND_TABLE.items():
+        assert kind.name == name and PARAMS[name] == kind.params
+        row = next(line for line in doc.splitlines() if line.startswith(f"| `{name}` |"))
+        for p in kind.params:
+            assert f"`{p}`" in row, (name, p)

@@ -17,14 +17,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from ammr.clock import next_tick
+from ammr.clock import Ticker
 from ammr.errors import CrcError, E2EError, ProtocolError
-from ammr.firmware_spec.spec import FrameSpec, Spec
+from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import EStop, FaultClear, Heartbeat, ModeRequest, NodeState, RequestedMode, TargetNode
 
-__all__ = ["NodeState", "TRANSITIONS", "PeriodicTask", "FirmwareNode", "NodeEvent"]
+__all__ = ["NodeState", "TRANSITIONS", "PeriodicTask", "FirmwareNode", "NodeEvent", "BoardRxCounters", "signal_modulus"]
 
 S = NodeState
 # (state, event) -> new state. Events: booted, enable, disable, host_lost, fatal, fault_clear.
@@ -45,24 +45,21 @@ TRANSITIONS: dict[tuple[NodeState, str], NodeState] = {
 }
 
 
-@dataclass(slots=True)
-class PeriodicTask:
-    """A periodic job: due at ``phase_s + k * period_s`` (no drift), run by :meth:`FirmwareNode.poll`."""
+def signal_modulus(sig: SignalSpec) -> int:
+    """How many raw values a signal has: a wrapping counter in it wraps there (8 bits: 256)."""
+    return sig.raw_max - sig.raw_min + 1
 
-    name: str
-    period_s: float
-    run: Callable[[float], list[Frame]]
-    phase_s: float = 0.0
-    k: int = 0
-    enabled: bool = True
 
-    @property
-    def due_s(self) -> float:
-        return self.phase_s + self.k * self.period_s
+class PeriodicTask(Ticker):
+    """A periodic job on the shared schedule (:class:`~ammr.clock.Ticker`: due at
+    ``phase_s + k * period_s``, no drift), run by :meth:`FirmwareNode.poll`."""
 
-    def restart(self, t_s: float) -> None:
-        self.phase_s = t_s
-        self.k = 0
+    __slots__ = ("name", "run")
+
+    def __init__(self, name: str, period_s: float, run: Callable[[float], list[Frame]], phase_s: float = 0.0) -> None:
+        super().__init__(period_s, phase_s)
+        self.name = name
+        self.run = run
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,7 +74,9 @@ class NodeEvent:
 
 
 @dataclass
-class RxCounters:
+class BoardRxCounters:
+    """What a board counted on reception (the bridge's own counters are :class:`ammr.bridge.state.RxCounters`)."""
+
     frames: int = 0
     e2e_crc_errors: int = 0
     e2e_seq_errors: int = 0
@@ -93,16 +92,17 @@ class FirmwareNode:
         self.name = name
         self.node = spec.nodes[name]
         self.channels = self.node.buses
-        self.rx = RxCounters()
+        self.rx = BoardRxCounters()
         self.events: list[NodeEvent] = []
         self.faults = 0
         self.estop_latched = False
         self.can_tx_errors = 0
         self.can_rx_errors = 0
         self._err_counter_max = spec.frame(self.node.heartbeat).signal("can_tx_errors").raw_max
-        # Fault-injection hooks (see plant_models.faults): read by this class only.
+        # Fault-injection state, set through the fault hooks below (plant_models.faults).
         self.silenced = False
         self.frozen_counter: int | None = None
+        self.deaf = False
         self._wake: float | None = None
         self._heartbeat_frame = spec.frame(self.node.heartbeat)
         up = self._heartbeat_frame.signal("uptime_s")
@@ -133,6 +133,19 @@ class FirmwareNode:
         """Brown-out: the board reboots; state, faults, counters and E2E sequences restart."""
         self.log(t_s, "reset")
         self._boot(t_s)
+
+    # -- fault hooks (the explicit interface plant_models.faults drives) -----------------------
+    def set_silenced(self, silenced: bool) -> None:
+        """The board runs but sends nothing (its transmitter is cut off)."""
+        self.silenced = bool(silenced)
+
+    def set_frozen_counter(self, counter: int | None) -> None:
+        """The heartbeat's alive counter stays at ``counter`` (None: it counts again)."""
+        self.frozen_counter = counter
+
+    def set_deaf(self, deaf: bool) -> None:
+        """The board ignores every frame it receives (an emulated bus-off controller)."""
+        self.deaf = bool(deaf)
 
     def add_task(self, task: PeriodicTask, t_s: float) -> PeriodicTask:
         task.restart(t_s)
@@ -180,15 +193,14 @@ class FirmwareNode:
                 continue
             if task.due_s <= t_s:
                 frames = task.run(t_s)
-                # Catch up without bursts: the next due time is the first one after t_s.
-                task.k = next_tick(task.k, task.phase_s, task.period_s, t_s)
+                task.fire(t_s)  # catch up without bursts: the next due time is the first one after t_s
                 if not self.silenced:
                     out.extend(frames)
         return out
 
     def on_frame(self, frame: Frame) -> None:
         fid = frame.arbitration_id
-        if fid not in self._accepts:  # the acceptance filter: not for this board
+        if fid not in self._accepts or self.deaf:  # the acceptance filter: not for this board
             return
         t = frame.timestamp_s
         self._wake = None
