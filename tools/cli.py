@@ -17,7 +17,7 @@ from ammr.errors import AmmrError
 # Subcommand modules under ammr.tools, imported when the parser is built. Each defines
 # add_subparser(subparsers) and sets a `func(args) -> int` default on its parser; heavy
 # imports happen inside func, so `ammr --help` stays fast.
-SUBCOMMANDS = ("spec", "urdf", "plant", "bridge", "demo", "log", "kernel")
+SUBCOMMANDS = ("spec", "urdf", "plant", "bridge", "ros", "demo", "log", "kernel")
 
 
 def build_parser() -> argparse.ArgumentParser:
