@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parent.parent
 DEBIAN_PACKAGES = ("python3-rospy", "python3-rosmaster", "python3-rostopic", "python3-rosservice",
                    "python3-geometry-msgs", "python3-nav-msgs", "python3-sensor-msgs", "python3-trajectory-msgs",
                    "python3-tf2-msgs", "python3-diagnostic-msgs", "python3-std-srvs", "python3-tf2-ros",
-                   "ros-robot-state-publisher")
+                   "ros-robot-state-publisher", "catkin", "ros-std-msgs", "ros-geometry-msgs")
 SYSTEM_PYTHON = "/usr/bin/python3"
 RSP = "/usr/lib/robot_state_publisher/robot_state_publisher"
 _PROBE_IMPORTS = "import rospy, tf2_ros, genpy, nav_msgs.msg, sensor_msgs.msg, trajectory_msgs.msg, " \

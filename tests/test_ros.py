@@ -228,3 +228,37 @@ def test_sigint_sends_the_zero_twist_and_disable_before_the_node_exits(ros):
     # The boards were told: the wheel board's last command is zero and it is disabled.
     assert ros.plant_control.get("wheel.command_rad_s") == [0.0, 0.0, 0.0, 0.0]
     assert ros.plant_control.get("wheel.state") == 1 and ros.plant_control.get("arm.state") == 1   # PRE_OPERATIONAL
+
+
+def test_the_ammr_msgs_catkin_package_builds_and_matches_the_nodes_dose_rate_type(tmp_path):
+    """docs/ros/ammr_msgs (for `rostopic echo /dose_rate` and C++ users) builds with catkin, and the
+    built type is the one the node publishes (same text, same md5sum)."""
+    import shutil
+    import subprocess
+
+    from ammr.bridge.ros_interface import DOSE_RATE_MSG
+    from support_ros import ROOT, SYSTEM_PYTHON, ros_python
+
+    pkg = ROOT / "docs" / "ros" / "ammr_msgs"
+    assert (pkg / "msg" / "DoseRate.msg").read_text(encoding="utf-8") == DOSE_RATE_MSG
+    missing = [what for what, ok in (("catkin_make", shutil.which("catkin_make")),
+                                     ("ros-std-msgs", os.path.exists("/usr/share/std_msgs/msg/Header.msg")),
+                                     ("ros-geometry-msgs", os.path.exists("/usr/share/geometry_msgs/msg/Point.msg")))
+               if not ok]
+    if missing or missing_ros():
+        msg = f"catkin build of ammr_msgs: needs {', '.join(missing) or missing_ros()} ({install_hint()})"
+        if os.environ.get("CI"):
+            pytest.fail(msg)
+        pytest.skip(msg)
+    shutil.copytree(pkg, tmp_path / "src" / "ammr_msgs")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ROS_") and k != "PWD"}
+    env.update(PATH="/usr/bin:/bin", ROS_LANG_DISABLE="gencpp:genlisp:geneus:gennodejs")
+    r = subprocess.run(["catkin_make", "-C", str(tmp_path), f"-DPYTHON_EXECUTABLE={SYSTEM_PYTHON}", "-DCATKIN_ENABLE_TESTING=0"],
+                       cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    check = ("from ammr_msgs.msg import DoseRate; from ammr.bridge.ros1_node import dose_rate_class; "
+             "D = dose_rate_class(); print(DoseRate._md5sum, D._md5sum, DoseRate._type == D._type)")
+    r = subprocess.run([ros_python(), "-c", check], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONPATH": str(tmp_path / "devel" / "lib" / "python3" / "dist-packages")})
+    built, node, same_type = r.stdout.split()
+    assert built == node and same_type == "True", r.stdout + r.stderr
