@@ -12,6 +12,7 @@ rospy and the message packages) holding the project (``pip install -e .``):
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import queue
@@ -36,6 +37,10 @@ _PROBE_IMPORTS = "import rospy, tf2_ros, genpy, nav_msgs.msg, sensor_msgs.msg, t
                  "diagnostic_msgs.msg, std_srvs.srv, tf2_msgs.msg, geometry_msgs.msg"
 
 
+_venv_ok = False      # missing_ros() found .venv-ros importing ROS and the project
+
+
+@functools.lru_cache(maxsize=None)
 def missing_ros() -> str | None:
     """Why the ROS tests cannot run here (None: they can)."""
     if not Path(SYSTEM_PYTHON).exists():
@@ -44,9 +49,16 @@ def missing_ros() -> str | None:
         return "no rosmaster"
     if not Path(RSP).exists():
         return f"no {RSP}"
-    r = subprocess.run([SYSTEM_PYTHON, "-c", _PROBE_IMPORTS], capture_output=True, text=True, timeout=60)
+    venv_py = ROOT / ".venv-ros" / "bin" / "python"      # it sees the system's packages: one check for both
+    py = os.environ.get("AMMR_ROS_PYTHON") or (str(venv_py) if venv_py.exists() else SYSTEM_PYTHON)
+    global _venv_ok
+    r = subprocess.run([py, "-c", _PROBE_IMPORTS + ("; import ammr.bridge.runtime, numpy, can" if py == str(venv_py)
+                                                    else "")], capture_output=True, text=True, timeout=60)
+    if py == str(venv_py) and r.returncode == 0:
+        _venv_ok = True
+        return None
     if r.returncode != 0:
-        return f"{SYSTEM_PYTHON} cannot import the ROS packages: {r.stderr.strip().splitlines()[-1:]}"
+        return f"{py} cannot import the ROS packages: {r.stderr.strip().splitlines()[-1:]}"
     return None
 
 
@@ -56,6 +68,7 @@ def install_hint() -> str:
               "--system-site-packages .venv-ros && .venv-ros/bin/pip install -e .)")
 
 
+@functools.lru_cache(maxsize=None)
 def ros_python(timeout_s: float = 600.0) -> str:
     """The Python of the ROS venv (made if missing: one ``pip install -e .``, a minute or two)."""
     given = os.environ.get("AMMR_ROS_PYTHON")
@@ -64,7 +77,7 @@ def ros_python(timeout_s: float = 600.0) -> str:
     venv = ROOT / ".venv-ros"
     py = venv / "bin" / "python"
     check = [str(py), "-c", _PROBE_IMPORTS + "; import ammr.bridge.runtime, numpy, can"]
-    if py.exists() and subprocess.run(check, capture_output=True, timeout=120).returncode == 0:
+    if py.exists() and (_venv_ok or subprocess.run(check, capture_output=True, timeout=120).returncode == 0):
         return str(py)
     subprocess.run([SYSTEM_PYTHON, "-m", "venv", "--system-site-packages", str(venv)], check=True, timeout=120)
     subprocess.run([str(py), "-m", "pip", "install", "-q", "-e", str(ROOT)], check=True, timeout=timeout_s)
@@ -184,9 +197,11 @@ class RosGraph:
         self.children: list[Child] = []
         try:
             self.master = self._start("rosmaster", ["rosmaster", "--core", "-p", str(port), "-w", "3"])
-            self._wait_master()
             self.plant = self._start("plant", [sys.executable, "-m", "ammr", "plant", "--serve", "127.0.0.1:0",
                                                "--control", "127.0.0.1:0", "--status", "off", "--seed", "3"])
+            self._wait_master()
+            # the probe needs only the master: it starts while the plant does
+            probe = self._start("probe", [self.py, str(ROOT / "tests" / "ros_probe.py")], stdin=True)
             url = self.plant.wait_for(r"served on (ws://\S+/)", 30).group(1)
             control = self.plant.wait_for(r"control on (\S+)", 10).group(1)
             self.plant.wait_for(r"ammr plant: running", 10)
@@ -198,7 +213,7 @@ class RosGraph:
                                              *params])
             self.node.wait_for(r"ammr ros: node /ammr_bridge running", 40)
             self.rsp = self._start("robot_state_publisher", [RSP])
-            self.probe = Probe(self._start("probe", [self.py, str(ROOT / "tests" / "ros_probe.py")], stdin=True))
+            self.probe = Probe(probe)
         except BaseException:
             self.close()
             raise
