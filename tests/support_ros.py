@@ -202,7 +202,7 @@ class RosGraph:
             self._wait_master()
             # the probe needs only the master: it starts while the plant does
             probe = self._start("probe", [self.py, str(ROOT / "tests" / "ros_probe.py")], stdin=True)
-            url = self.plant.wait_for(r"served on (ws://\S+/)", 30).group(1)
+            url = self.plant_url = self.plant.wait_for(r"served on (ws://\S+/)", 30).group(1)
             control = self.plant.wait_for(r"control on (\S+)", 10).group(1)
             self.plant.wait_for(r"ammr plant: running", 10)
             from ammr.plant_models.control import RemotePlant

@@ -213,20 +213,63 @@ def test_an_injected_fault_shows_on_diagnostics(ros):
 
 
 def test_sigint_sends_the_zero_twist_and_disable_before_the_node_exits(ros):
+    """Watched on the bus itself (a python-can-remote client of the plant's bus): after SIGINT the
+    node's WheelCommands ramp to all-zero, then a ModeRequest disable, then the node exits 0."""
+    import threading
+
+    import can
+
+    from ammr.protocol.codec import Codec
+    from ammr.protocol.messages import ModeRequest, RequestedMode, WheelCommand
+
     p = ros.probe
-    p.call("twist", vx=0.4, rate_hz=20, duration_s=5.0, background=True)
-    deadline = time.monotonic() + 3
-    while ros.plant_control.get("world.base").vx_m_s < 0.2 and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert ros.plant_control.get("world.base").vx_m_s >= 0.2
-    os.kill(ros.node.pid, signal.SIGINT)       # what roslaunch sends
-    rc = ros.node.proc.wait(15)
-    p.call("stop_twist")
+    codec = Codec(SPEC)
+    wheel_id, mode_id = SPEC.frame("WheelCommand").frame_id, SPEC.frame("ModeRequest").frame_id
+    seen: list[tuple[float, object]] = []
+    stop = threading.Event()
+    bus = can.Bus(interface="remote", channel=ros.plant_url)
+
+    def sniff() -> None:
+        while not stop.is_set():
+            fr = bus.recv(0.05)
+            if fr is not None and fr.arbitration_id in (wheel_id, mode_id):
+                codec.reset_e2e()                  # each frame judged alone: we joined mid-stream
+                seen.append((time.monotonic(), codec.decode(fr.arbitration_id, bytes(fr.data))))
+
+    sniffer = threading.Thread(target=sniff, daemon=True)
+    sniffer.start()
+    try:
+        p.call("twist", vx=0.4, rate_hz=20, duration_s=6.0, background=True)
+        deadline = time.monotonic() + 3
+        while ros.plant_control.get("world.base").vx_m_s < 0.2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert ros.plant_control.get("world.base").vx_m_s >= 0.2
+        t_sig = time.monotonic()
+        os.kill(ros.node.pid, signal.SIGINT)       # what roslaunch sends
+        rc = ros.node.proc.wait(15)
+        t_exit = time.monotonic()
+        time.sleep(0.2)
+    finally:
+        stop.set()
+        sniffer.join(2)
+        bus.shutdown()
+        p.call("stop_twist")
     assert rc == 0, ros.node.output()
     assert any("stopped after" in line and "(zero WheelCommand sent, disable sent)" in line for line in ros.node.lines), \
         ros.node.output()
-    # The boards were told: the wheel board's last command is zero and it is disabled.
-    assert ros.plant_control.get("wheel.command_rad_s") == [0.0, 0.0, 0.0, 0.0]
+    after = [(t, m) for t, m in seen if t > t_sig]
+    wheel_after = [m for t, m in after if isinstance(m, WheelCommand)]
+    assert any(abs(m.speed_fl_rad_s) > 1.0 for t, m in seen if t < t_sig and isinstance(m, WheelCommand))
+    disables = [i for i, (t, m) in enumerate(after) if isinstance(m, ModeRequest)
+                and m.requested_mode == RequestedMode.DISABLE]
+    assert disables, "no ModeRequest disable on the bus after SIGINT"
+    before_disable = [m for t, m in after[:disables[0]] if isinstance(m, WheelCommand)]
+    assert before_disable, "no WheelCommand between SIGINT and the disable"
+    last = before_disable[-1]
+    assert (last.speed_fl_rad_s, last.speed_fr_rad_s, last.speed_rr_rad_s, last.speed_rl_rad_s) == (0.0, 0.0, 0.0, 0.0)
+    assert after[disables[0]][0] < t_exit
+    speeds = [(m.speed_fl_rad_s, m.speed_fr_rad_s, m.speed_rr_rad_s, m.speed_rl_rad_s) for m in wheel_after]
+    assert all(v == (0.0,) * 4 for v in speeds[len(before_disable):]), "a moving WheelCommand after the stop"
     assert ros.plant_control.get("wheel.state") == 1 and ros.plant_control.get("arm.state") == 1   # PRE_OPERATIONAL
 
 
