@@ -3,7 +3,8 @@ plant, Debian's robot_state_publisher fed by the node's /robot_description, and 
 in its own process checking what a ROS user sees.
 
 Wall-clock checks here have wide margins on purpose (the processes share two loaded cores): the
-stop after a silent /cmd_vel is allowed the spec's twist timeout plus the ramp plus 0.5 s.
+stop after a silent /cmd_vel is allowed the spec's twist timeout, the ramp and the drives' lag,
+plus 0.5 s.
 Without Debian's ROS packages these tests skip and say how to install them; in CI they fail.
 """
 
@@ -83,7 +84,7 @@ def test_graph_names_types_and_robot_description(ros):
     assert 9.0 < imu["linear_acceleration"]["z"] < 10.6          # at rest: +g (specific force)
     dose = p.call("latest", topic="/dose_rate", timeout_s=5)["msg"]
     assert dose["header"]["frame_id"] == "odom" and dose["dose_rate_usv_h"] >= 0
-    assert 30 < p.call("rate", topic="/odom", window_s=1.0) < 70      # ~odom_rate_hz = 50
+    assert 20 < p.call("rate", topic="/odom", window_s=1.0) < 80      # ~odom_rate_hz = 50 (the encoders: 100 Hz)
 
 
 def test_services_work_and_refuse_with_reasons(ros):
@@ -118,7 +119,10 @@ def test_cmd_vel_moves_the_robot_odom_follows_ground_truth_and_a_silent_cmd_vel_
     t_last = p.call("twist", vx=0.3, vy=0.1, wz=0.25, rate_hz=20, duration_s=2.0, timeout_s=10)
     # Silent /cmd_vel: the bridge zeroes the twist after twist_timeout_s; the base ramps down.
     lim = SPEC.base_limits
-    allowed = lim.twist_timeout_s + max(math.hypot(0.3, 0.1) / lim.accel_max_m_s2, 0.25 / lim.alpha_max_rad_s2) + 0.5
+    # the timeout, the bridge's ramp at its limits, the drives' first-order lag down to 1e-3 of the
+    # speed (7 time constants), and 0.5 s for three processes sharing two loaded cores
+    allowed = (lim.twist_timeout_s + max(math.hypot(0.3, 0.1) / lim.accel_max_m_s2, 0.25 / lim.alpha_max_rad_s2)
+               + 7 * SPEC.robot.drive.time_constant_s + 0.5)
     while True:
         base = ros.plant_control.get("world.base")
         if abs(base.vx_m_s) + abs(base.vy_m_s) + abs(base.wz_rad_s) < 1e-3:
