@@ -173,16 +173,17 @@ class Probe:
         self.pubs["/arm/target_pose"].publish(msg)
         return True
 
-    def op_wait_diag(self, name, min_level=None, contains="", timeout_s=5.0, since=None):
-        """The first status called ``name`` (received after monotonic ``since``) with level >=
-        ``min_level`` (or == 0 when min_level is None... see ``level``) whose message contains ``contains``."""
+    def op_wait_diag(self, name, min_level=None, contains="", timeout_s=5.0, since=None, max_level=None):
+        """The first status called ``name`` (received after monotonic ``since``) with
+        ``min_level <= level <= max_level`` (None: no bound) whose message contains ``contains``."""
         deadline = time.monotonic() + timeout_s
         since = since if since is not None else -math.inf
         while time.monotonic() < deadline:
             with self.lock:
                 for st in self.diagnostics:
                     if st["name"] == name and st["received"] > since and contains in st["message"] \
-                            and (min_level is None or st["level"] >= min_level):
+                            and (min_level is None or st["level"] >= min_level) \
+                            and (max_level is None or st["level"] <= max_level):
                         return st
             time.sleep(0.02)
         with self.lock:

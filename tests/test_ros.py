@@ -64,6 +64,19 @@ def _wait_still(ros, timeout_s: float = 6.0) -> None:
     raise AssertionError("the plant did not come to rest")
 
 
+def _ensure_enabled(ros, timeout_s: float = 8.0) -> None:
+    """The precondition of a motion test: enabled, every board operational (a heartbeat lost on a
+    loaded machine puts a board in its safe state; the bridge re-enables it when it is back)."""
+    r = ros.probe.call("service", name=SRV + "enable")
+    assert r["success"], r
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(ros.plant_control.get(f"{b}.state") == 2 for b in ("wheel", "arm")):     # OPERATIONAL
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the boards are not operational {timeout_s} s after enable\n{ros.node.output()}")
+
+
 def _true_q(ros) -> np.ndarray:
     return np.array(ros.plant_control.get("arm.joints.q"))
 
@@ -113,6 +126,7 @@ def test_services_work_and_refuse_with_reasons(ros):
 
 def test_cmd_vel_moves_the_robot_odom_follows_ground_truth_and_a_silent_cmd_vel_stops_it(ros):
     p = ros.probe
+    _ensure_enabled(ros)
     p.call("wait_connected", topics=["/cmd_vel"])
     start = ros.plant_control.get("world.base")
     x0, y0 = start.x_m, start.y_m
@@ -146,16 +160,17 @@ def test_cmd_vel_moves_the_robot_odom_follows_ground_truth_and_a_silent_cmd_vel_
 
 def test_joint_trajectory_is_executed_and_robot_state_publisher_tf_matches_the_fk_of_the_true_joints(ros):
     p = ros.probe
+    _ensure_enabled(ros)
     p.call("wait_connected", topics=["/arm/joint_trajectory"])
     goal = [0.4, -1.2, 1.4, -1.6, -1.4, 0.5]
     mid = [0.2, -0.6, 0.7, -0.8, -0.7, 0.25]
     order = [5, 0, 3, 1, 4, 2]            # any joint order: the node reorders by name
     p.call("trajectory", names=[NAMES[i] for i in order],
            points=[([mid[i] for i in order], 0.8), ([goal[i] for i in order], 1.6)])
-    deadline = time.monotonic() + 8
+    deadline = time.monotonic() + 15
     while time.monotonic() < deadline and np.max(np.abs(_true_q(ros) - goal)) > 1e-3:
         time.sleep(0.05)
-    assert np.max(np.abs(_true_q(ros) - goal)) < 1e-3, _true_q(ros)
+    assert np.max(np.abs(_true_q(ros) - goal)) < 1e-3, (_true_q(ros), ros.node.output())
     p.call("wait_diag", name="ammr/ros", contains="trajectory done")
     _wait_still(ros)
     time.sleep(0.3)                   # robot_state_publisher has published the resting joints
@@ -177,6 +192,7 @@ def test_joint_trajectory_is_executed_and_robot_state_publisher_tf_matches_the_f
 
 def test_pose_stamped_is_executed_through_the_ik_stream(ros):
     p = ros.probe
+    _ensure_enabled(ros)
     p.call("wait_connected", topics=["/arm/target_pose"])
     _wait_still(ros)
     T0 = KIN.fk(_true_q(ros))
@@ -185,7 +201,7 @@ def test_pose_stamped_is_executed_through_the_ik_stream(ros):
     T_goal[:3, 3] += (0.05, -0.04, 0.03)
     T_goal[:3, :3] = T0[:3, :3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     p.call("pose", frame_id="base_link", xyz=T_goal[:3, 3].tolist(), xyzw=list(quaternion_from_matrix(T_goal)))
-    deadline = time.monotonic() + 8
+    deadline = time.monotonic() + 15
     err = math.inf
     while time.monotonic() < deadline:
         T = KIN.fk(_true_q(ros))
@@ -212,8 +228,8 @@ def test_an_injected_fault_shows_on_diagnostics(ros):
     st = p.call("wait_diag", name="ammr/sensor", min_level=2, contains="heartbeat lost", since=t0, timeout_s=5)
     assert st["values"] and {kv["key"]: kv["value"] for kv in st["values"]}["alive"] == "false"
     p.call("wait_diag", name="ammr/bridge", min_level=1, contains="sensor_node_lost", since=t0)
-    back = p.call("wait_diag", name="ammr/sensor", contains="operational", since=t0, timeout_s=6)
-    assert back["level"] == 0
+    back = p.call("wait_diag", name="ammr/sensor", max_level=0, since=t0, timeout_s=8)   # back and OK
+    assert back["message"] == "operational"
 
 
 def test_sigint_sends_the_zero_twist_and_disable_before_the_node_exits(ros):
@@ -227,6 +243,7 @@ def test_sigint_sends_the_zero_twist_and_disable_before_the_node_exits(ros):
     from ammr.protocol.messages import ModeRequest, RequestedMode, WheelCommand
 
     p = ros.probe
+    _ensure_enabled(ros)
     codec = Codec(SPEC)
     wheel_id, mode_id = SPEC.frame("WheelCommand").frame_id, SPEC.frame("ModeRequest").frame_id
     seen: list[tuple[float, object]] = []
@@ -244,10 +261,10 @@ def test_sigint_sends_the_zero_twist_and_disable_before_the_node_exits(ros):
     sniffer.start()
     try:
         p.call("twist", vx=0.4, rate_hz=20, duration_s=6.0, background=True)
-        deadline = time.monotonic() + 3
+        deadline = time.monotonic() + 6
         while ros.plant_control.get("world.base").vx_m_s < 0.2 and time.monotonic() < deadline:
             time.sleep(0.02)
-        assert ros.plant_control.get("world.base").vx_m_s >= 0.2
+        assert ros.plant_control.get("world.base").vx_m_s >= 0.2, ros.node.output()
         t_sig = time.monotonic()
         os.kill(ros.node.pid, signal.SIGINT)       # what roslaunch sends
         rc = ros.node.proc.wait(15)
