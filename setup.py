@@ -23,6 +23,7 @@ setup(
     package_data={
         "ammr.firmware_spec": ["*.dbc", "*.toml", "c/*.c", "c/*.h", "c/*.txt", "c/*.md"],
         "ammr.plant_models": ["fmu_src/*", "data/*.toml", "data/scenarios/*.toml"],
+        "ammr.tools": ["templates/*.in"],
     },
     include_package_data=True,
 )

@@ -533,13 +533,18 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
 
     # E2E, reactions, limits, faults, e-stop.
     e = top.table("e2e")
-    e.unknown_keys(["crc", "crc_byte", "data_id_bytes", "counter_modulus", "max_delta_counter", "sync_frames",
-                    "required_for_senders"])
+    e.unknown_keys(["profile", "data_id_mode", "crc", "crc_byte", "counter_modulus", "max_delta_counter",
+                    "sync_frames", "required_for_senders"])
+    # The one profile the codecs implement: AUTOSAR E2E Profile 1 (E2E_P01) in data ID mode
+    # E2E_P01_DATAID_BOTH, CRC at byte 0, counter at bits 8..11: CRC-8/SAE-J1850 polynomial run
+    # from 0x00 without a final XOR over data ID low byte, high byte, then bytes 1..7; the
+    # counter counts 0..14 (15 is invalid).
+    e.str("profile", choices=["AUTOSAR_E2E_P01"])
+    e.str("data_id_mode", choices=["E2E_P01_DATAID_BOTH"])
     crc_name = e.str("crc", choices=["CRC-8/SAE-J1850"])
-    e.str("data_id_bytes", "low_high", choices=["low_high"])  # the one layout the codecs implement
-    e2e = E2ESpec(crc_name, 0x1D, 0xFF, 0xFF, e.int("crc_byte", 0, min=0, max=0),
-                  e.int("counter_modulus", 16, min=16, max=16), e.int("max_delta_counter", 2, min=1, max=14),
-                  e.int("sync_frames", 1, min=0, max=15), e.strs("required_for_senders", ["host"]))
+    e2e = E2ESpec(crc_name, 0x1D, 0x00, 0x00, e.int("crc_byte", 0, min=0, max=0),
+                  e.int("counter_modulus", 15, min=15, max=15), e.int("max_delta_counter", 2, min=1, max=14),
+                  e.int("sync_frames", 1, min=0, max=14), e.strs("required_for_senders", ["host"]))
     reactions: dict[str, Reaction] = {}
     rtab = top.table("reactions")
     for name in rtab.keys():
@@ -626,10 +631,23 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             receivers.update(dbc_to_node.get(r, r) for r in (sig.receivers or []))
         data_id = ft.raw("e2e_data_id", None)
         if data_id is not None:
+            # A family takes either one base (member k gets base + k: the joint index - 1, or the
+            # node id) or one data ID per member, in that order (a list). A list lets every ID be
+            # chosen for its CRC properties (README "E2E"), which consecutive IDs cannot all have.
+            slot = None if index is None else (index - 1 if index_field == "joint" else index)
+            if isinstance(data_id, list):
+                if not data_id:
+                    raise ft.error("e2e_data_id", data_id, "an empty list (one ID per family member)")
+                if slot is None or not 0 <= slot < len(data_id):
+                    problems.append(f"{bsource}: [frames.{entry}] e2e_data_id: a list of {len(data_id)} IDs has no "
+                                    f"entry for {msg.name} (member {slot})")
+                    slot = 0
+                data_id = data_id[slot]
+                slot = None
             if isinstance(data_id, bool) or not isinstance(data_id, int) or not 0 <= data_id <= 0xFFFF:
-                raise ft.error("e2e_data_id", data_id, "must be an integer 0..0xFFFF")
-            if index is not None:
-                data_id += index - 1 if index_field == "joint" else index
+                raise ft.error("e2e_data_id", data_id, "must be an integer 0..0xFFFF (or a list of them for a family)")
+            if slot is not None:
+                data_id += slot
                 if not 0 <= data_id <= 0xFFFF:
                     problems.append(f"{bsource}: {msg.name}: e2e_data_id {ft.raw('e2e_data_id')} + index {index} gives "
                                     f"{data_id}, outside 0..0xFFFF")
@@ -652,7 +670,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             timeout_s=ft.float("timeout_s", 0.0, min=0.0), on_timeout=ft.str("on_timeout", "none"),
             repeat=ft.int("repeat", 1, min=1, max=10), e2e_data_id=data_id,
             e2e_max_delta=ft.int("e2e_max_delta_counter", e2e.max_delta_counter, min=1,
-                                 max=e2e.counter_modulus - 2),
+                                 max=e2e.counter_modulus - 1),
             bus=on_bus,
             comment=msg.comment or "",
         )
@@ -807,6 +825,10 @@ def check_spec(spec: Spec) -> list[str]:
                 problems.append(f"{sig_where}: E2E frame needs signal crc at bits {8 * spec.e2e.crc_byte}..{8 * spec.e2e.crc_byte + 7}")
             if ctr is None or (ctr.start, ctr.length) != (8, 4):
                 problems.append(f"{sig_where}: E2E frame needs signal counter at bits 8..11")
+            elif (ctr.minimum, ctr.maximum) != (0, spec.e2e.counter_modulus - 1):
+                # E2E_P01: counter value 15 is invalid, so the DBC range says so (decode rejects it).
+                problems.append(f"{sig_where}: E2E counter range [{ctr.minimum:g}|{ctr.maximum:g}] must be "
+                                f"[0|{spec.e2e.counter_modulus - 1}] (the profile's counter values)")
             if f.e2e_data_id in data_ids:
                 problems.append(f"{beh_where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
             data_ids[f.e2e_data_id] = f.name

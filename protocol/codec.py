@@ -361,6 +361,8 @@ class _FrameCompiler:
                 L += [f"    if {test}:", f"        raise _out_of_range('{s.name}', {r})"]
         if self.e2e:
             assert checker is not None
+            if (1 << 4) > self.modulus:  # E2E_P01: counter values >= the modulus (15) are invalid: the DBC range
+                L += [f"    if r_counter >= {self.modulus}:", "        raise _out_of_range('counter', r_counter)"]
             L.append("    c = _chk")
             L.append(checker.inline_source("c", "r_counter", "t_s", "_e2e_slow(r_counter, t_s)").rstrip("\n"))
         values = ([(f.index_field, str(f.index))] if f.index_field else []) + \

@@ -1,11 +1,16 @@
-"""CRC-8/SAE-J1850 (polynomial 0x1D, init 0xFF, xorout 0xFF, not reflected), as AUTOSAR E2E
-profiles 1/2 use it, and the table form the compiled codecs use for 8-byte E2E frames.
+"""The E2E CRC of AUTOSAR E2E Profile 1 (data ID mode E2E_P01_DATAID_BOTH) and the table form the
+compiled codecs use for 8-byte E2E frames.
 
-Check value: ``crc8_j1850(b"123456789") == 0x4B``.
+The polynomial is CRC-8/SAE-J1850's (0x1D, not reflected). The catalogue CRC-8/SAE-J1850
+(:func:`crc8_j1850`, init 0xFF, xorout 0xFF, check ``crc8_j1850(b"123456789") == 0x4B``) is
+AUTOSAR's ``Crc_CalculateCRC8``; Profile 1 calls it with start value 0xFF and "not the first
+call" and XORs the result with 0xFF, which is the bare register run from 0x00 with no final XOR
+(``E2E_INIT`` = ``E2E_XOR_OUT`` = 0). The E2E CRC of a frame covers the 16-bit data ID (low
+byte, then high byte) and payload bytes 1..7; byte 0 carries it. Both forms are checked against
+the autosar-e2e package's ``e2e.p01`` and ``e2e.crc`` (``tests/test_e2e_autosar.py``).
 
-The E2E CRC of a frame covers the 16-bit data ID (low byte, then high byte) and payload bytes
-1..7; byte 0 carries it. CRC is linear over GF(2) (with init and xorout folded into one
-constant), so for that fixed layout::
+CRC is linear over GF(2) (with init and xorout folded into one constant), so for that fixed
+layout::
 
     e2e_crc(data_id, payload) == K(data_id) ^ c1(payload[1]) ^ c2(payload[2]) ^ ... ^ c7(payload[7])
 
@@ -23,11 +28,13 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-__all__ = ["POLY", "INIT", "XOR_OUT", "TABLE", "crc8_j1850", "e2e_crc", "FastE2ECrc"]
+__all__ = ["POLY", "INIT", "XOR_OUT", "E2E_INIT", "E2E_XOR_OUT", "TABLE", "crc8_j1850", "e2e_crc", "FastE2ECrc"]
 
 POLY = 0x1D
-INIT = 0xFF
+INIT = 0xFF         # CRC-8/SAE-J1850 as catalogued (AUTOSAR Crc_CalculateCRC8)
 XOR_OUT = 0xFF
+E2E_INIT = 0x00     # E2E Profile 1's register start and final XOR (see the module docstring)
+E2E_XOR_OUT = 0x00
 
 
 def _make_table() -> tuple[int, ...]:
@@ -55,8 +62,8 @@ def crc8_j1850(data: bytes | bytearray | Iterable[int], init: int = INIT, xor_ou
 
 
 def e2e_crc(data_id: int, payload: bytes | bytearray) -> int:
-    """The E2E CRC of an 8-byte frame: over the data ID (low, high byte) then bytes 1..7."""
-    return _run(_run(INIT, (data_id & 0xFF, (data_id >> 8) & 0xFF)), payload[1:8]) ^ XOR_OUT
+    """The E2E Profile 1 CRC of an 8-byte frame: over the data ID (low, high byte) then bytes 1..7."""
+    return _run(_run(E2E_INIT, (data_id & 0xFF, (data_id >> 8) & 0xFF)), payload[1:8]) ^ E2E_XOR_OUT
 
 
 class FastE2ECrc:
@@ -87,7 +94,7 @@ class FastE2ECrc:
     @staticmethod
     def K(data_id: int) -> int:
         """Register after the data ID and seven zero bytes, with the final XOR folded in."""
-        return _run(_run(INIT, (data_id & 0xFF, (data_id >> 8) & 0xFF)), bytes(7)) ^ XOR_OUT
+        return _run(_run(E2E_INIT, (data_id & 0xFF, (data_id >> 8) & 0xFF)), bytes(7)) ^ E2E_XOR_OUT
 
     def byte(self, p: int) -> tuple[int, ...]:
         """Contribution of payload byte ``p`` (1..7), indexed by its value (0..255, or -128..-1)."""

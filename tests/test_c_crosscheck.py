@@ -2,8 +2,8 @@
 
 - The committed ``golden_vectors.txt`` equals a fresh one written by the Python codec, so a
   codec change without ``ammr spec --generate`` fails here (and in test_codegen).
-- The vectors agree with independent references: the plain CRC-8/SAE-J1850 of
-  ``ammr.protocol.crc`` and cantools' own Python decoder.
+- The vectors agree with independent references: the autosar-e2e package's E2E Profile 1
+  (``e2e.p01``, data ID mode BOTH) and cantools' own Python decoder.
 - ``ammr.c`` (cantools) + ``ammr_e2e.c`` (hand-written) + ``golden_test.c`` compile with
   ``gcc -std=c99 -Wall -Wextra -Werror`` (at -O0, -O2, and -O2 with the bitwise CRC) and the
   program agrees with every vector and checker trace; a corrupted file makes it fail.
@@ -20,8 +20,10 @@ from pathlib import Path
 
 import pytest
 
+from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
+
 from ammr.firmware_spec import default_spec
-from ammr.protocol.crc import crc8_j1850, e2e_crc
+from ammr.protocol.crc import e2e_crc
 from ammr.tools.c_codegen import C_DIR, golden_vectors
 from ammr.tools.codegen import repo_root
 
@@ -108,7 +110,10 @@ def test_golden_vectors_agree_with_reference_crc_and_cantools() -> None:
         where = f"{v['name']} {v['kind']} {v['data'].hex()}"
         if v["data_id"] is not None:
             d = v["data_id"]
-            assert v["data"][0] == crc8_j1850(bytes([d & 0xFF, d >> 8]) + v["data"][1:8]) == e2e_crc(d, v["data"]), where
+            ref = bytearray(v["data"])
+            e2e_p01_protect(ref, d, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+            assert v["data"][0] == ref[0] == e2e_crc(d, v["data"]), where
+            assert e2e_p01_check(bytearray(v["data"]), d, data_id_mode=E2E_P01_DATAID_BOTH), where
             assert v["data"][1] & 0x0F == v["counter"], where
         raw = db.decode_message(v["frame_id"], v["data"], decode_choices=False, scaling=False)
         phys = db.decode_message(v["frame_id"], v["data"], decode_choices=False, scaling=True)
@@ -194,7 +199,9 @@ def test_checker_traces_cover_every_status() -> None:
     text = committed_vectors()
     returned = {line.split(" ")[4] for line in text.splitlines() if line.startswith("E ")}
     assert STATUSES <= returned, STATUSES - returned
-    assert re.search(r"^T spec 16 2 1 50 \d+$", text, re.M), "the first trace uses the spec's settings"
+    e = default_spec().e2e
+    first = rf"^T spec {e.counter_modulus} {e.max_delta_counter} {e.sync_frames} 50 \d+$"
+    assert re.search(first, text, re.M), "the first trace uses the spec's settings"
 
 
 # ---------------------------------------------------------------------------------------------

@@ -24,7 +24,7 @@ def test_spec_prints_the_frame_table_and_bus_load(capsys) -> None:
     assert set(lines[1]) <= {"-", " "}
     row = next(line for line in lines if line.startswith("0x220"))
     assert row.split() == ["0x220", "WheelCommand", "command", "host", "10", "ms", "100", "Hz", "50", "ms", "8",
-                           "0x0B20", "can0"]
+                           "0x0B70", "can0"]
     assert next(line for line in lines if line.startswith("0x000")).split()[:5] == ["0x000", "EStop", "emergency",
                                                                                   "host", "event"]
     assert sum(1 for line in lines if line.startswith("0x")) == 29

@@ -12,7 +12,7 @@ import random
 
 import pytest
 
-from ammr.protocol.crc import INIT, POLY, TABLE, XOR_OUT, FastE2ECrc, crc8_j1850, e2e_crc
+from ammr.protocol.crc import E2E_INIT, E2E_XOR_OUT, INIT, POLY, TABLE, XOR_OUT, FastE2ECrc, crc8_j1850, e2e_crc
 
 # AUTOSAR SWS CRC Routines, CRC8 (SAE-J1850) check table.
 AUTOSAR_VECTORS = [
@@ -26,17 +26,19 @@ AUTOSAR_VECTORS = [
 ]
 
 
-def _bitwise(data: bytes, crc: int = 0xFF) -> int:
+def _bitwise(data: bytes, init: int = 0xFF, xor_out: int = 0xFF) -> int:
     """Bit-by-bit polynomial division, MSB first (no tables)."""
+    crc = init
     for byte in data:
         crc ^= byte
         for _ in range(8):
             crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
+    return crc ^ xor_out
 
 
 def test_parameters_are_the_j1850_ones() -> None:
     assert (POLY, INIT, XOR_OUT) == (0x1D, 0xFF, 0xFF)
+    assert (E2E_INIT, E2E_XOR_OUT) == (0x00, 0x00)  # E2E Profile 1: Crc_CalculateCRC8(.., 0xFF, FALSE) ^ 0xFF
 
 
 def test_check_value() -> None:
@@ -67,17 +69,19 @@ def test_empty_and_custom_init() -> None:
 
 
 def test_e2e_crc_covers_data_id_low_high_then_bytes_1_to_7() -> None:
-    # JointCommand_3 (data ID 0x0B42), payload bytes 1..7 = 75 60 E3 16 00 06 FF; byte 0 is ignored.
+    # E2E Profile 1 (DATAID_BOTH): the register from 0x00, no final XOR. Values from the
+    # autosar-e2e package's e2e_p01_protect (tests/test_e2e_autosar.py sweeps it).
+    # Data ID 0x0B42, payload bytes 1..7 = 75 60 E3 16 00 06 FF; byte 0 is ignored.
     payload = bytes.fromhex("00" "7560E3160006FF")
-    assert e2e_crc(0x0B42, payload) == 0x57
-    assert e2e_crc(0x0B42, bytes([0xAA]) + payload[1:]) == 0x57
-    assert e2e_crc(0x0B42, payload) == _bitwise(bytes([0x42, 0x0B]) + payload[1:])
-    # EStop (data ID 0x0A00): counter 0, engage 1 -> byte 1 = 0x10; estop_source 3.
-    assert e2e_crc(0x0A00, bytes.fromhex("0010030000000000")) == 0x73
-    # Heartbeat_Wheel (data ID 0x0C01).
-    assert e2e_crc(0x0C01, bytes.fromhex("00293930000003FA")) == 0x7C
+    assert e2e_crc(0x0B42, payload) == 0x2B
+    assert e2e_crc(0x0B42, bytes([0xAA]) + payload[1:]) == 0x2B
+    assert e2e_crc(0x0B42, payload) == _bitwise(bytes([0x42, 0x0B]) + payload[1:], init=0x00, xor_out=0x00)
+    # Data ID 0x0A00: counter 0, engage 1 -> byte 1 = 0x10; estop_source 3.
+    assert e2e_crc(0x0A00, bytes.fromhex("0010030000000000")) == 0x0F
+    # Data ID 0x0C01.
+    assert e2e_crc(0x0C01, bytes.fromhex("00293930000003FA")) == 0x00
     # The data ID matters, and its byte order too.
-    assert e2e_crc(0x420B, payload) != 0x57
+    assert e2e_crc(0x420B, payload) != 0x2B
 
 
 def test_fast_tables_equal_the_reference() -> None:
@@ -88,7 +92,7 @@ def test_fast_tables_equal_the_reference() -> None:
         data_id = rng.randrange(0x10000)
         payload = bytes(rng.randrange(256) for _ in range(8))
         assert fast.crc(data_id, payload) == e2e_crc(data_id, payload) == _bitwise(
-            bytes([data_id & 0xFF, data_id >> 8]) + payload[1:])
+            bytes([data_id & 0xFF, data_id >> 8]) + payload[1:], init=E2E_INIT, xor_out=E2E_XOR_OUT)
 
 
 def test_fast_tables_are_linear_per_position() -> None:

@@ -1,6 +1,6 @@
 """E2E protection: the receiver's state machine on its own, and through the codec.
 
-The checker follows AUTOSAR E2E profile 1/2 with the spec's settings (modulus 16, max delta 2,
+The checker follows AUTOSAR E2E Profile 1 with the spec's settings (modulus 15, max delta 2,
 one sync frame). The codec's compiled decoders inline the checker's plainly-OK case; the last
 tests drive the same random sequences through the codec and through ``E2EChecker.check`` and
 require identical states after every step.
@@ -171,8 +171,8 @@ def test_status_accepted_property() -> None:
 
 def test_encode_increments_the_counter_and_wraps(codec: Codec) -> None:
     counters = [codec.encode(ArmSync(set_id=1, joint_mask=0x3F))[1][1] & 0x0F for _ in range(20)]
-    assert counters == [*range(16), 0, 1, 2, 3]
-    assert codec.tx_counters["ArmSync"] == [4]
+    assert counters == [*range(15), 0, 1, 2, 3, 4]   # E2E Profile 1: 0..14, never 15
+    assert codec.tx_counters["ArmSync"] == [5]
     # Each protected frame has its own counter.
     assert codec.encode(WheelCommand(0.0, 0.0, 0.0, 0.0))[1][1] & 0x0F == 0
 
@@ -181,10 +181,10 @@ def test_counter_override_leaves_the_own_counter_alone(codec: Codec) -> None:
     _, data = codec.encode(ArmSync(1, 1), counter=9)
     assert data[1] & 0x0F == 9
     assert codec.encode(ArmSync(1, 1))[1][1] & 0x0F == 0
-    for bad in (16, -1, 1.0, "3", True):
+    for bad in (15, 16, -1, 1.0, "3", True):
         with pytest.raises(EncodeError) as ei:
             codec.encode(ArmSync(1, 1), counter=bad)
-        assert ei.value.field == "counter" and "0x246" in str(ei.value) and "0..15" in str(ei.value)
+        assert ei.value.field == "counter" and "0x246" in str(ei.value) and "0..14" in str(ei.value)
     with pytest.raises(EncodeError, match="no E2E counter") as ei:
         codec.encode(WheelSpeeds(0.0, 0.0, 0.0, 0.0), counter=1)
     assert ei.value.field == "counter" and ei.value.frame_id == 0x320
@@ -235,7 +235,7 @@ def test_a_corrupt_byte_raises_crc_error_and_keeps_the_state(spec) -> None:
                 rx.decode(fid, bytes(bad))
             err = ei.value
             assert err.frame_id == 0x220 and err.field == "crc" and err.value == bad[0] and err.status is S.CRC_ERROR
-            assert "0x220" in str(err) and "0x0B20" in str(err)
+            assert "0x220" in str(err) and "0x0B70" in str(err)
     c = rx.checkers["WheelCommand"]
     assert c.crc_errors == 16 and c.accepted == 1 and c.status is S.CRC_ERROR
     assert rx.decode(fid, d1) == m and c.status is S.OK
@@ -284,13 +284,13 @@ def _drive(seed: int, frame_name: str, spec, steps: int = 3000) -> None:
         t += rng.choice((0.0, period, period, period, 2 * period, frame.timeout_s * 1.5 if frame.timeout_s else 0.5))
         use_t = None if rng.random() < 0.1 else t
         if r < 0.55:
-            ctr = (ctr + 1) % 16
+            ctr = (ctr + 1) % 15
         elif r < 0.65:
             pass
         elif r < 0.75:
-            ctr = (ctr + rng.randint(2, 3)) % 16
+            ctr = (ctr + rng.randint(2, 3)) % 15
         elif r < 0.83:
-            ctr = (ctr + rng.randint(3, 15)) % 16
+            ctr = (ctr + rng.randint(3, 14)) % 15
         elif r < 0.88:
             codec.e2e_poll(t)
             mirror.poll(t)

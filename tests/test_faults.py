@@ -196,10 +196,11 @@ def test_freeze_counter_of_a_command_frame_is_repeated_at_the_board():
     assert wheel.rx.e2e_crc_errors == 0  # the CRC is recomputed over the frozen counter
     assert checker.repeated == 3
     # The sender's own counter went on meanwhile: the first frame after is a jump of 4
-    # (WRONG_SEQUENCE). The next one comes more than [frames.WheelCommand] timeout_s after the
-    # last accepted command, so it is INITIAL: a fresh start, no resynchronisation needed.
-    assert checker.wrong_sequence == 1 and checker.sync == 0
-    assert wheel.rx.e2e_seq_errors == 4
+    # (WRONG_SEQUENCE). The next one comes about [frames.WheelCommand] timeout_s after the last
+    # accepted command: beyond it, it is INITIAL (a fresh start); within it (the frame's bit
+    # stuffing decides, by microseconds), it is the one SYNC frame of the resynchronisation.
+    assert checker.wrong_sequence == 1 and checker.sync in (0, 1)
+    assert wheel.rx.e2e_seq_errors == 4 + checker.sync
     assert "counter frozen at" in r.inj.events[0].detail
 
 
@@ -505,7 +506,7 @@ def test_compact_syntax_forms():
     ("silence:wheel@1+#3", "only frame faults"),
     ("reset:wheel@#3", "needs the frame to count"),
     ("freeze_counter:WheelSpeeds@1", "has no E2E alive counter"),
-    ("freeze_counter:wheel@1,value=16", "value = 16 must be 0..15"),
+    ("freeze_counter:wheel@1,value=15", "value = 15 must be 0..14"),
     ("drop:0x900", "a standard CAN ID is 0..0x7FF"),
     ("corrupt:WheelCommand,byte=8", "byte = 8 must be 0..7"),
 ])

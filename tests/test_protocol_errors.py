@@ -108,7 +108,7 @@ def test_crc_mismatch_names_the_frame_and_the_bytes(spec) -> None:
         rx.decode(fid, bad)
     err = ei.value
     assert (err.frame_id, err.field, err.value) == (0x246, "crc", bad[0])
-    assert f"byte 0 = 0x{bad[0]:02X}, expected 0x{data[0]:02X}" in str(err) and "data ID 0x0B46" in str(err)
+    assert f"byte 0 = 0x{bad[0]:02X}, expected 0x{data[0]:02X}" in str(err) and "data ID 0x0BA3" in str(err)
 
 
 def _with_crc(spec, name: str, data: bytes) -> bytes:

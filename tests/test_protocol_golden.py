@@ -2,10 +2,11 @@
 
 Each vector below was worked out on paper from ``firmware_spec/ammr.dbc`` (little-endian,
 ``start`` = LSB position, two's complement for signed signals) and the E2E CRC definition in
-``behaviour.toml [e2e]`` (CRC-8/SAE-J1850 over data ID low byte, high byte, then payload bytes
-1..7; byte 0 carries it). The CRCs were computed with the bit-by-bit long division of
-``tests/test_crc.py``, which reproduces the AUTOSAR check table; none of them comes from the
-codec. So the codec is not only tested against itself.
+``behaviour.toml [e2e]`` (AUTOSAR E2E Profile 1, data ID mode BOTH: the CRC-8/SAE-J1850
+polynomial from 0x00 without final XOR over data ID low byte, high byte, then payload bytes
+1..7; byte 0 carries it). The CRCs were computed with the autosar-e2e package's
+``e2e_p01_protect`` (and agree with the bit-by-bit long division of ``tests/test_crc.py``); none
+of them comes from the codec. So the codec is not only tested against itself.
 """
 
 from __future__ import annotations
@@ -51,23 +52,23 @@ GOLDEN = [
               integration_time_s=0.5), None,
      0x460, "DC 05 00 00 02 02 F4 01", "1500=0x05DC (0.001 uSv/h), range 2, status 2, 500=0x01F4 ms"),
     (JointCommand(joint=3, set_id=7, position_rad=1.5, velocity_ff_rad_s=-0.25), 5,
-     0x242, "57 75 60 E3 16 00 06 FF",
+     0x242, "6C 75 60 E3 16 00 06 FF",
      "byte1 = counter 5 | set_id 7 << 4 = 0x75; 1500000=0x0016E360; -250=0xFF06; "
-     "CRC over 42 0B 75 60 E3 16 00 06 FF (data ID 0x0B40 + 3 - 1) = 0x57"),
+     "CRC over 73 0B 75 60 E3 16 00 06 FF (data ID 0x0B73, joint 3) = 0x6C"),
     (Heartbeat(node=1, node_state=NodeState.OPERATIONAL, uptime_s=12.345, can_tx_errors=3, can_rx_errors=250), 9,
-     0x620, "7C 29 39 30 00 00 03 FA",
-     "Heartbeat_Wheel: byte1 = 9 | 2 << 4 = 0x29; 12345=0x3039; 3; 250=0xFA; CRC over 01 0C 29 39 30 00 00 03 FA = 0x7C"),
+     0x620, "86 29 39 30 00 00 03 FA",
+     "Heartbeat_Wheel: byte1 = 9 | 2 << 4 = 0x29; 12345=0x3039; 3; 250=0xFA; CRC over 0D 0C 29 39 30 00 00 03 FA = 0x86"),
     (EStop(engage=1, estop_source=EstopSource.BUTTON), 0,
-     0x000, "73 10 03 00 00 00 00 00",
-     "byte1 = counter 0 | engage 1 << 4 = 0x10; source 3; CRC over 00 0A 10 03 00 00 00 00 00 = 0x73"),
-    (ArmSync(set_id=7, joint_mask=0x3F), 15,
-     0x246, "C9 7F 3F 00 00 00 00 00",
-     "byte1 = 15 | 7 << 4 = 0x7F; mask 0x3F; CRC over 46 0B 7F 3F 00 00 00 00 00 = 0xC9"),
+     0x000, "33 10 03 00 00 00 00 00",
+     "byte1 = counter 0 | engage 1 << 4 = 0x10; source 3; CRC over 20 0A 10 03 00 00 00 00 00 = 0x33"),
+    (ArmSync(set_id=7, joint_mask=0x3F), 14,
+     0x246, "B0 7E 3F 00 00 00 00 00",
+     "byte1 = 14 (the largest Profile 1 counter) | 7 << 4 = 0x7E; mask 0x3F; CRC over A3 0B 7E 3F 00 00 00 00 00 = 0xB0"),
     (WheelCommand(speed_fl_rad_s=1.0, speed_fr_rad_s=-1.0, speed_rr_rad_s=0.0, speed_rl_rad_s=32.0), 1,
-     0x220, "D6 41 06 38 3F 00 00 64",
+     0x220, "CC 41 06 38 3F 00 00 64",
      "13-bit signed 0.01 rad/s at bits 12/25/38/51: 100, -100 = 0x1F9C, 0, 3200 = 0xC80; counter 1 at bits 8..11: "
      "byte1 = 1 | (100 & 0xF) << 4 = 0x41, byte2 = 100 >> 4 = 6, byte3 = (0x1F9C & 0x7F) << 1 = 0x38, "
-     "byte4 = 0x1F9C >> 7 = 0x3F, byte7 = 0xC80 >> 5 = 0x64; CRC over 20 0B 41 06 38 3F 00 00 64 = 0xD6"),
+     "byte4 = 0x1F9C >> 7 = 0x3F, byte7 = 0xC80 >> 5 = 0x64; CRC over 70 0B 41 06 38 3F 00 00 64 = 0xCC"),
 ]
 
 
@@ -113,6 +114,7 @@ def test_codec_equals_cantools_on_random_frames(spec) -> None:
             data = bytearray(rng.randrange(256) for _ in range(frame.dlc))
             if frame.has_e2e:
                 rx.reset_e2e([frame.name])
+                data[1] = (data[1] & 0xF0) | (data[1] & 0x0F) % spec.e2e.counter_modulus  # Profile 1: 0..14
                 data[0] = e2e_crc(frame.e2e_data_id, data)
             ref = db.decode_message(frame.frame_id, bytes(data), decode_choices=False)
             if any(s.choices and ref[s.name] not in s.choices for s in frame.payload_signals):

@@ -19,6 +19,7 @@ from ammr.errors import DecodeError, OutOfRangeError, RemoteProtocolError
 from ammr.firmware_spec import default_spec
 from ammr.protocol import messages
 from ammr.protocol.codec import Codec
+from ammr.protocol.crc import e2e_crc
 from ammr.protocol.frame import Frame
 from support_sweep import encode_sweep, fixed_value, raw_range, raw_sweep, with_raw
 
@@ -79,11 +80,18 @@ def test_every_raw_value_is_accepted_exactly_when_in_range(frame_name: str) -> N
     assert (rejected > 0) == narrow, (frame.name, rejected)
 
 
+def _with_crc(hexdata: str) -> bytes:
+    """The issue's payload with the CRC of the spec's data ID (it was written for the old profile)."""
+    data = bytearray.fromhex(hexdata)
+    data[0] = e2e_crc(SPEC.frames["WheelCommand"].e2e_data_id, data)
+    return bytes(data)
+
+
 def test_the_issue_example() -> None:
     """WheelCommand raw -3405 (-34.05 rad/s) with a valid CRC: the DBC says +-32."""
     rx = Codec(SPEC)
     with pytest.raises(OutOfRangeError) as ei:
-        rx.decode(0x220, bytes.fromhex("37302b0100000000"), 0.0)
+        rx.decode(0x220, _with_crc("37302b0100000000"), 0.0)
     err = ei.value
     assert isinstance(err, DecodeError) and isinstance(err, RemoteProtocolError)
     assert (err.frame_id, err.field, err.raw) == (0x220, "speed_fl_rad_s", -3405)

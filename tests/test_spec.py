@@ -39,7 +39,7 @@ BROKEN = [
      "duplicate frame ID 0x320: WheelSpeeds and WheelEncoders"),
     ("toml", ("frames.ImuGyro", "timeout_s = 0.050", "timeout_s = 0.005"),
      "ImuGyro (0x360): period 0.01 s is not shorter than its timeout 0.005 s"),
-    ("toml", ("frames.ArmSync", "e2e_data_id = 0x0B46", ""),
+    ("toml", ("frames.ArmSync", "e2e_data_id = 0x0BA3", ""),
      "ArmSync (0x246): command frame sent by 'host' without E2E protection"),
     ("dbc", ("SG_ speed_fl_rad_s : 0|16@1- (0.001,0) [-32.767|32.767]",
              "SG_ speed_fl_rad_s : 0|16@1- (0.001,0) [-40|40]"),
@@ -146,13 +146,13 @@ def test_each_problem_alone_is_found(tmp_path: Path, case) -> None:
 def test_more_consistency_problems(tmp_path: Path) -> None:
     behaviour = resource_text("behaviour.toml")
     behaviour = section_sub(behaviour, "frames.WheelSpeeds", 'on_timeout = "stale"', 'on_timeout = "explode"')
-    behaviour = section_sub(behaviour, "frames.JointCommand", "e2e_data_id = 0x0B40", "e2e_data_id = 0x0B20")
+    behaviour = section_sub(behaviour, "frames.JointCommand", "e2e_data_id = [0x0B71,", "e2e_data_id = [0x0B70,")
     behaviour = section_sub(behaviour, "frames.WheelStatus", "jitter_s = 0.010", "jitter_s = 0.200")
     p = tmp_path / "b.toml"
     p.write_text(behaviour, encoding="utf-8")
     problems = check_spec(load_spec(None, p, check=False))
     assert any("on_timeout names unknown reaction 'explode'" in x for x in problems)
-    assert any("E2E data ID 0x0B20 already used by WheelCommand" in x for x in problems)
+    assert any("E2E data ID 0x0B70 already used by WheelCommand" in x for x in problems)
     assert any("WheelStatus (0x420): jitter 0.2 s is not smaller than the period 0.1 s" in x for x in problems)
 
 
@@ -183,7 +183,7 @@ def test_ranges_the_two_sides_would_read_differently(tmp_path: Path, old: str, n
     ("buses.can0", "bitrate = 1_000_000", "bitrate = 1.5", "buses.can0.bitrate", 1.5, "must be an integer"),
     ("buses.can0", 'nodes = ["host", "wheel", "arm", "sensor"]', 'nodes = "host"', "buses.can0.nodes", "host",
      "must be an array of strings"),
-    ("frames.ArmSync", "e2e_data_id = 0x0B46", 'e2e_data_id = "0x0B46"', "frames.ArmSync.e2e_data_id", "0x0B46",
+    ("frames.ArmSync", "e2e_data_id = 0x0BA3", 'e2e_data_id = "0x0BA3"', "frames.ArmSync.e2e_data_id", "0x0BA3",
      "must be an integer 0..0xFFFF"),
     ("frames.WheelSpeeds", "timeout_s = 0.050", "timeout_s = -1.0", "frames.WheelSpeeds.timeout_s", -1.0,
      "must be >= 0.0"),
@@ -267,9 +267,9 @@ def test_a_toml_file_that_is_not_utf8_is_one_spec_error(tmp_path: Path, kind: st
 @pytest.mark.parametrize("old, new, frame, signal", [
     ("SG_ dose_rate_usv_h : 0|32@1+", "SG_ dose_rate_uSv_h : 0|32@1+", "DoseRate (0x460)", "dose_rate_usv_h"),
     ('BO_ 578 JointCommand_3: 8 Host\n SG_ crc : 0|8@1+ (1,0) [0|255] "" ArmBoard\n SG_ counter : 8|4@1+ (1,0) '
-     '[0|15] "" ArmBoard\n SG_ set_id : 12|4@1+ (1,0) [0|15] "" ArmBoard\n SG_ position_rad',
+     '[0|14] "" ArmBoard\n SG_ set_id : 12|4@1+ (1,0) [0|15] "" ArmBoard\n SG_ position_rad',
      'BO_ 578 JointCommand_3: 8 Host\n SG_ crc : 0|8@1+ (1,0) [0|255] "" ArmBoard\n SG_ counter : 8|4@1+ (1,0) '
-     '[0|15] "" ArmBoard\n SG_ set_id : 12|4@1+ (1,0) [0|15] "" ArmBoard\n SG_ position',
+     '[0|14] "" ArmBoard\n SG_ set_id : 12|4@1+ (1,0) [0|15] "" ArmBoard\n SG_ position',
      "JointCommand_3 (0x242)", "position_rad"),
     ("SG_ count_rl : 48|16@1+", "SG_ count_rear_left : 48|16@1+", "WheelEncoders (0x321)", "count_rl"),
 ])

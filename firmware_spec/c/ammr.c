@@ -203,12 +203,12 @@ double ammr_e_stop_counter_decode(uint8_t value)
 
 bool ammr_e_stop_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_e_stop_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_e_stop_engage_encode(double value)
@@ -332,12 +332,12 @@ double ammr_mode_request_counter_decode(uint8_t value)
 
 bool ammr_mode_request_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_mode_request_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_mode_request_target_node_encode(double value)
@@ -463,12 +463,12 @@ double ammr_fault_clear_counter_decode(uint8_t value)
 
 bool ammr_fault_clear_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_fault_clear_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_fault_clear_target_node_encode(double value)
@@ -666,12 +666,12 @@ double ammr_wheel_command_counter_decode(uint8_t value)
 
 bool ammr_wheel_command_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_wheel_command_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 int16_t ammr_wheel_command_speed_fl_rad_s_encode(double value)
@@ -853,12 +853,12 @@ double ammr_joint_command_1_counter_decode(uint8_t value)
 
 bool ammr_joint_command_1_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_joint_command_1_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_joint_command_1_set_id_encode(double value)
@@ -1020,12 +1020,12 @@ double ammr_joint_command_2_counter_decode(uint8_t value)
 
 bool ammr_joint_command_2_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_joint_command_2_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_joint_command_2_set_id_encode(double value)
@@ -1187,12 +1187,12 @@ double ammr_joint_command_3_counter_decode(uint8_t value)
 
 bool ammr_joint_command_3_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_joint_command_3_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_joint_command_3_set_id_encode(double value)
@@ -1354,12 +1354,12 @@ double ammr_joint_command_4_counter_decode(uint8_t value)
 
 bool ammr_joint_command_4_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_joint_command_4_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_joint_command_4_set_id_encode(double value)
@@ -1521,12 +1521,12 @@ double ammr_joint_command_5_counter_decode(uint8_t value)
 
 bool ammr_joint_command_5_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_joint_command_5_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_joint_command_5_set_id_encode(double value)
@@ -1688,12 +1688,12 @@ double ammr_joint_command_6_counter_decode(uint8_t value)
 
 bool ammr_joint_command_6_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_joint_command_6_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_joint_command_6_set_id_encode(double value)
@@ -1835,12 +1835,12 @@ double ammr_arm_sync_counter_decode(uint8_t value)
 
 bool ammr_arm_sync_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_arm_sync_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_arm_sync_set_id_encode(double value)
@@ -4200,12 +4200,12 @@ double ammr_heartbeat_host_counter_decode(uint8_t value)
 
 bool ammr_heartbeat_host_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_heartbeat_host_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_heartbeat_host_node_state_encode(double value)
@@ -4383,12 +4383,12 @@ double ammr_heartbeat_wheel_counter_decode(uint8_t value)
 
 bool ammr_heartbeat_wheel_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_heartbeat_wheel_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_heartbeat_wheel_node_state_encode(double value)
@@ -4566,12 +4566,12 @@ double ammr_heartbeat_arm_counter_decode(uint8_t value)
 
 bool ammr_heartbeat_arm_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_heartbeat_arm_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_heartbeat_arm_node_state_encode(double value)
@@ -4749,12 +4749,12 @@ double ammr_heartbeat_sensor_counter_decode(uint8_t value)
 
 bool ammr_heartbeat_sensor_counter_is_in_range(uint8_t value)
 {
-    return (value <= 15u);
+    return (value <= 14u);
 }
 
 bool ammr_heartbeat_sensor_counter_is_in_phys_range(double value)
 {
-    return ((value >= 0.0) && (value <= 15.0));
+    return ((value >= 0.0) && (value <= 14.0));
 }
 
 uint8_t ammr_heartbeat_sensor_node_state_encode(double value)

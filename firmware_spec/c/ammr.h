@@ -381,7 +381,7 @@ extern "C" {
  */
 struct ammr_e_stop_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -390,9 +390,9 @@ struct ammr_e_stop_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -426,7 +426,7 @@ struct ammr_e_stop_t {
  */
 struct ammr_mode_request_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -435,9 +435,9 @@ struct ammr_mode_request_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -471,7 +471,7 @@ struct ammr_mode_request_t {
  */
 struct ammr_fault_clear_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -480,9 +480,9 @@ struct ammr_fault_clear_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -525,7 +525,7 @@ struct ammr_fault_clear_t {
  */
 struct ammr_wheel_command_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -534,9 +534,9 @@ struct ammr_wheel_command_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -588,7 +588,7 @@ struct ammr_wheel_command_t {
  */
 struct ammr_joint_command_1_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -597,9 +597,9 @@ struct ammr_joint_command_1_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -642,7 +642,7 @@ struct ammr_joint_command_1_t {
  */
 struct ammr_joint_command_2_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -651,9 +651,9 @@ struct ammr_joint_command_2_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -696,7 +696,7 @@ struct ammr_joint_command_2_t {
  */
 struct ammr_joint_command_3_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -705,9 +705,9 @@ struct ammr_joint_command_3_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -750,7 +750,7 @@ struct ammr_joint_command_3_t {
  */
 struct ammr_joint_command_4_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -759,9 +759,9 @@ struct ammr_joint_command_4_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -804,7 +804,7 @@ struct ammr_joint_command_4_t {
  */
 struct ammr_joint_command_5_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -813,9 +813,9 @@ struct ammr_joint_command_5_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -858,7 +858,7 @@ struct ammr_joint_command_5_t {
  */
 struct ammr_joint_command_6_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -867,9 +867,9 @@ struct ammr_joint_command_6_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -912,7 +912,7 @@ struct ammr_joint_command_6_t {
  */
 struct ammr_arm_sync_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -921,9 +921,9 @@ struct ammr_arm_sync_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -1632,7 +1632,7 @@ struct ammr_dose_rate_t {
  */
 struct ammr_heartbeat_host_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -1641,9 +1641,9 @@ struct ammr_heartbeat_host_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -1695,7 +1695,7 @@ struct ammr_heartbeat_host_t {
  */
 struct ammr_heartbeat_wheel_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -1704,9 +1704,9 @@ struct ammr_heartbeat_wheel_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -1758,7 +1758,7 @@ struct ammr_heartbeat_wheel_t {
  */
 struct ammr_heartbeat_arm_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -1767,9 +1767,9 @@ struct ammr_heartbeat_arm_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */
@@ -1821,7 +1821,7 @@ struct ammr_heartbeat_arm_t {
  */
 struct ammr_heartbeat_sensor_t {
     /**
-     * CRC-8 SAE J1850 over data ID and bytes 1..7 (E2E)
+     * E2E Profile 1 CRC (DATAID_BOTH): CRC-8 SAE J1850 polynomial, start 0x00, no final XOR, over data ID low, high byte, then bytes 1..7
      *
      * Range: 0..255 (0..255 -)
      * Scale: 1
@@ -1830,9 +1830,9 @@ struct ammr_heartbeat_sensor_t {
     uint8_t crc;
 
     /**
-     * E2E alive counter, +1 per transmission, wraps 15 -> 0
+     * E2E alive counter (AUTOSAR E2E Profile 1): +1 per transmission, wraps 14 -> 0; 15 is invalid
      *
-     * Range: 0..15 (0..15 -)
+     * Range: 0..14 (0..14 -)
      * Scale: 1
      * Offset: 0
      */

@@ -10,14 +10,14 @@
 #include "ammr_e2e.h"
 
 /* The code below implements exactly these settings; a spec that changes them must change it. */
-#if AMMR_E2E_CRC_POLY != 0x1D || AMMR_E2E_CRC_INIT != 0xFF || AMMR_E2E_CRC_XOR_OUT != 0xFF
-#error "ammr_e2e.c implements CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF); the spec says otherwise"
+#if AMMR_E2E_CRC_POLY != 0x1D || AMMR_E2E_CRC_INIT != 0x00 || AMMR_E2E_CRC_XOR_OUT != 0x00
+#error "ammr_e2e.c implements the E2E Profile 1 CRC (poly 0x1D, start 0x00, no final XOR); the spec says otherwise"
 #endif
 #if AMMR_E2E_CRC_BYTE != 0
 #error "ammr_e2e.c puts the CRC in byte 0 and the counter in the low nibble of byte 1"
 #endif
-#if AMMR_E2E_COUNTER_MODULUS != 16
-#error "ammr_e2e.c assumes a 4-bit alive counter (modulus 16)"
+#if AMMR_E2E_COUNTER_MODULUS != 15
+#error "ammr_e2e.c assumes the E2E Profile 1 alive counter (0..14, modulus 15)"
 #endif
 
 #ifndef AMMR_E2E_CRC_BITWISE
@@ -96,16 +96,20 @@ const char *ammr_e2e_status_name(ammr_e2e_status_t status)
     }
 }
 
-uint8_t ammr_crc8_sae_j1850(const uint8_t *data, size_t len)
+uint8_t ammr_crc8_update(uint8_t crc, const uint8_t *data, size_t len)
 {
-    uint8_t crc = (uint8_t)AMMR_E2E_CRC_INIT;
     size_t i;
 
     for (i = 0u; i < len; i++) {
         crc = crc8_step(crc, data[i]);
     }
 
-    return (uint8_t)(crc ^ (uint8_t)AMMR_E2E_CRC_XOR_OUT);
+    return crc;
+}
+
+uint8_t ammr_crc8_sae_j1850(const uint8_t *data, size_t len)
+{
+    return (uint8_t)(ammr_crc8_update(0xFFu, data, len) ^ 0xFFu);
 }
 
 uint8_t ammr_e2e_crc(uint16_t data_id, const uint8_t payload[8])
@@ -113,6 +117,7 @@ uint8_t ammr_e2e_crc(uint16_t data_id, const uint8_t payload[8])
     uint8_t crc = (uint8_t)AMMR_E2E_CRC_INIT;
     size_t i;
 
+    /* E2E_P01_DATAID_BOTH: data ID low byte, high byte, then the frame without its CRC byte. */
     crc = crc8_step(crc, (uint8_t)(data_id & 0xFFu));
     crc = crc8_step(crc, (uint8_t)(data_id >> 8));
     for (i = 1u; i < 8u; i++) {
@@ -217,8 +222,8 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
         status = AMMR_E2E_INITIAL;
         checker->sync_left = 0u; /* a fresh start: a resynchronisation from before the silence is void */
     } else {
-        /* A modulus of 0 would divide by zero; it is a configuration error, treated as 16. */
-        unsigned int modulus = (checker->modulus != 0u) ? checker->modulus : 16u;
+        /* A modulus of 0 would divide by zero; it is a configuration error, treated as the spec's. */
+        unsigned int modulus = (checker->modulus != 0u) ? checker->modulus : (unsigned int)AMMR_E2E_COUNTER_MODULUS;
         unsigned int delta = ((unsigned int)counter % modulus + modulus
                               - (unsigned int)checker->last_counter % modulus) % modulus;
 
@@ -276,7 +281,8 @@ ammr_e2e_status_t ammr_e2e_crc_error(ammr_e2e_checker_t *checker)
 ammr_e2e_status_t ammr_e2e_receive(ammr_e2e_checker_t *checker, uint16_t data_id,
                                    const uint8_t payload[8], uint32_t now_ms)
 {
-    if (!ammr_e2e_crc_ok(data_id, payload)) {
+    /* A counter of 15 is not a Profile 1 frame (E2E_P01Check rejects it like a bad CRC). */
+    if (!ammr_e2e_crc_ok(data_id, payload) || ammr_e2e_counter_of(payload) >= AMMR_E2E_COUNTER_MODULUS) {
         return ammr_e2e_crc_error(checker);
     }
 

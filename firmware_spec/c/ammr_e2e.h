@@ -1,16 +1,19 @@
 /**
  * @file ammr_e2e.h
  *
- * @brief E2E protection of the AMMR CAN contract: CRC-8/SAE-J1850, alive counter, receiver checker.
+ * @brief E2E protection of the AMMR CAN contract: AUTOSAR E2E Profile 1 (E2E_P01, data ID mode
+ *        E2E_P01_DATAID_BOTH): CRC, alive counter, receiver checker.
  *
  * Hand-written (not generated); the numbers it depends on (data IDs, counter modulus, max delta,
  * sync frames, receive timeouts) come from the generated ammr_e2e_ids.h. Semantics mirror the
  * Python side (ammr.protocol.crc, ammr.protocol.e2e); golden_test.c checks that they agree.
  *
  * Frame layout of every protected frame (8 bytes, little-endian, see ammr.dbc):
- *   byte 0      CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF, not reflected) over
- *               data ID low byte, data ID high byte, then payload bytes 1..7;
- *   byte 1      bits 0..3: alive counter (0..15, +1 per transmission), bits 4..7: payload;
+ *   byte 0      Profile 1 CRC: the CRC-8/SAE-J1850 polynomial (0x1D, not reflected) run from
+ *               0x00 with no final XOR over data ID low byte, data ID high byte, then payload
+ *               bytes 1..7 (an E2E library's E2E_P01Protect with CRCOffset 0, CounterOffset 8
+ *               writes the same bytes);
+ *   byte 1      bits 0..3: alive counter (0..14, +1 per transmission; 15 is invalid), bits 4..7: payload;
  *   bytes 2..7  payload.
  *
  * Receiver statuses (ammr_e2e_check):
@@ -64,10 +67,13 @@ const char *ammr_e2e_status_name(ammr_e2e_status_t status);
 
 /* ---- CRC ------------------------------------------------------------------------------- */
 
-/** Plain CRC-8/SAE-J1850 of len bytes (init 0xFF, xorout 0xFF). Check: "123456789" -> 0x4B. */
+/** The bare CRC register (polynomial 0x1D, MSB first) after running len bytes from crc. */
+uint8_t ammr_crc8_update(uint8_t crc, const uint8_t *data, size_t len);
+
+/** Catalogue CRC-8/SAE-J1850 of len bytes (init 0xFF, xorout 0xFF). Check: "123456789" -> 0x4B. */
 uint8_t ammr_crc8_sae_j1850(const uint8_t *data, size_t len);
 
-/** The E2E CRC of an 8-byte frame: over data_id (low, high byte), then payload[1..7]. */
+/** The E2E Profile 1 CRC of an 8-byte frame: over data_id (low, high byte), then payload[1..7]. */
 uint8_t ammr_e2e_crc(uint16_t data_id, const uint8_t payload[8]);
 
 /** True if payload[0] holds the E2E CRC of the frame. */
@@ -79,7 +85,7 @@ uint8_t ammr_e2e_counter_of(const uint8_t payload[8]);
 /* ---- Sender ---------------------------------------------------------------------------- */
 
 /**
- * Write counter (0..15, taken modulo 16) into the low nibble of payload[1] (the high nibble is
+ * Write counter (0..14) into the low nibble of payload[1] (the high nibble is
  * kept) and then the CRC into payload[0]. Call it after *_pack() of the frame.
  */
 void ammr_e2e_write(uint8_t payload[8], uint16_t data_id, uint8_t counter);
@@ -93,7 +99,7 @@ void ammr_e2e_sender_init(ammr_e2e_sender_t *sender);
 
 /**
  * Protect one packed frame with the sender's next counter (ammr_e2e_write) and advance the
- * counter (15 wraps to 0). Returns the counter written. One sender state per frame (data ID).
+ * counter (14 wraps to 0). Returns the counter written. One sender state per frame (data ID).
  */
 uint8_t ammr_e2e_protect(ammr_e2e_sender_t *sender, uint16_t data_id, uint8_t payload[8]);
 
@@ -102,7 +108,7 @@ uint8_t ammr_e2e_protect(ammr_e2e_sender_t *sender, uint16_t data_id, uint8_t pa
 /** Receiver-side state of one protected frame. Read the fields; change them only through the API. */
 typedef struct {
     /* settings */
-    uint8_t modulus;            /**< counter modulus (16) */
+    uint8_t modulus;            /**< counter modulus (15) */
     uint8_t max_delta;          /**< largest accepted counter step (OK_SOME_LOST above 1) */
     uint8_t sync_frames;        /**< consecutive frames needed after WRONG_SEQUENCE */
     uint32_t timeout_ms;        /**< receive timeout; 0: no timeout */
@@ -151,7 +157,8 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
 /** Count a frame whose CRC was wrong; returns AMMR_E2E_CRC_ERROR. Sequence state unchanged. */
 ammr_e2e_status_t ammr_e2e_crc_error(ammr_e2e_checker_t *checker);
 
-/** CRC check, then counter check, of one received frame: what a receive ISR/task calls. */
+/** CRC check, then counter check, of one received frame: what a receive ISR/task calls. A
+ *  counter of 15 (not a Profile 1 value) is rejected as AMMR_E2E_CRC_ERROR. */
 ammr_e2e_status_t ammr_e2e_receive(ammr_e2e_checker_t *checker, uint16_t data_id,
                                    const uint8_t payload[8], uint32_t now_ms);
 

@@ -21,36 +21,46 @@
 #include "ammr.h"
 
 /* EStop (0x000) */
+#define AMMR_E_STOP_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_e_stop_out_of_range(const struct ammr_e_stop_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_e_stop_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_E_STOP_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
 /* ModeRequest (0x100) */
+#define AMMR_MODE_REQUEST_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_mode_request_out_of_range(const struct ammr_mode_request_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_mode_request_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_MODE_REQUEST_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
 /* FaultClear (0x101) */
+#define AMMR_FAULT_CLEAR_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_fault_clear_out_of_range(const struct ammr_fault_clear_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_fault_clear_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_FAULT_CLEAR_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
 /* WheelCommand (0x220) */
+#define AMMR_WHEEL_COMMAND_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_WHEEL_COMMAND_SPEED_FL_RAD_S_RANGE_BIT (UINT64_C(1) << 2)
 #define AMMR_WHEEL_COMMAND_SPEED_FR_RAD_S_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_WHEEL_COMMAND_SPEED_RR_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
@@ -60,6 +70,9 @@ static inline uint64_t ammr_wheel_command_out_of_range(const struct ammr_wheel_c
 {
     uint64_t bad = 0u;
 
+    if (!ammr_wheel_command_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_WHEEL_COMMAND_COUNTER_RANGE_BIT;
+    }
     if (!ammr_wheel_command_speed_fl_rad_s_is_in_range(msg->speed_fl_rad_s)) {
         bad |= AMMR_WHEEL_COMMAND_SPEED_FL_RAD_S_RANGE_BIT;
     }
@@ -76,6 +89,7 @@ static inline uint64_t ammr_wheel_command_out_of_range(const struct ammr_wheel_c
 }
 
 /* JointCommand_1 (0x240) */
+#define AMMR_JOINT_COMMAND_1_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_JOINT_COMMAND_1_POSITION_RAD_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_JOINT_COMMAND_1_VELOCITY_FF_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
 /** The signals of msg outside their DBC range (0: all in range). */
@@ -83,6 +97,9 @@ static inline uint64_t ammr_joint_command_1_out_of_range(const struct ammr_joint
 {
     uint64_t bad = 0u;
 
+    if (!ammr_joint_command_1_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_JOINT_COMMAND_1_COUNTER_RANGE_BIT;
+    }
     if (!ammr_joint_command_1_position_rad_is_in_range(msg->position_rad)) {
         bad |= AMMR_JOINT_COMMAND_1_POSITION_RAD_RANGE_BIT;
     }
@@ -93,6 +110,7 @@ static inline uint64_t ammr_joint_command_1_out_of_range(const struct ammr_joint
 }
 
 /* JointCommand_2 (0x241) */
+#define AMMR_JOINT_COMMAND_2_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_JOINT_COMMAND_2_POSITION_RAD_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_JOINT_COMMAND_2_VELOCITY_FF_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
 /** The signals of msg outside their DBC range (0: all in range). */
@@ -100,6 +118,9 @@ static inline uint64_t ammr_joint_command_2_out_of_range(const struct ammr_joint
 {
     uint64_t bad = 0u;
 
+    if (!ammr_joint_command_2_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_JOINT_COMMAND_2_COUNTER_RANGE_BIT;
+    }
     if (!ammr_joint_command_2_position_rad_is_in_range(msg->position_rad)) {
         bad |= AMMR_JOINT_COMMAND_2_POSITION_RAD_RANGE_BIT;
     }
@@ -110,6 +131,7 @@ static inline uint64_t ammr_joint_command_2_out_of_range(const struct ammr_joint
 }
 
 /* JointCommand_3 (0x242) */
+#define AMMR_JOINT_COMMAND_3_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_JOINT_COMMAND_3_POSITION_RAD_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_JOINT_COMMAND_3_VELOCITY_FF_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
 /** The signals of msg outside their DBC range (0: all in range). */
@@ -117,6 +139,9 @@ static inline uint64_t ammr_joint_command_3_out_of_range(const struct ammr_joint
 {
     uint64_t bad = 0u;
 
+    if (!ammr_joint_command_3_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_JOINT_COMMAND_3_COUNTER_RANGE_BIT;
+    }
     if (!ammr_joint_command_3_position_rad_is_in_range(msg->position_rad)) {
         bad |= AMMR_JOINT_COMMAND_3_POSITION_RAD_RANGE_BIT;
     }
@@ -127,6 +152,7 @@ static inline uint64_t ammr_joint_command_3_out_of_range(const struct ammr_joint
 }
 
 /* JointCommand_4 (0x243) */
+#define AMMR_JOINT_COMMAND_4_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_JOINT_COMMAND_4_POSITION_RAD_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_JOINT_COMMAND_4_VELOCITY_FF_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
 /** The signals of msg outside their DBC range (0: all in range). */
@@ -134,6 +160,9 @@ static inline uint64_t ammr_joint_command_4_out_of_range(const struct ammr_joint
 {
     uint64_t bad = 0u;
 
+    if (!ammr_joint_command_4_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_JOINT_COMMAND_4_COUNTER_RANGE_BIT;
+    }
     if (!ammr_joint_command_4_position_rad_is_in_range(msg->position_rad)) {
         bad |= AMMR_JOINT_COMMAND_4_POSITION_RAD_RANGE_BIT;
     }
@@ -144,6 +173,7 @@ static inline uint64_t ammr_joint_command_4_out_of_range(const struct ammr_joint
 }
 
 /* JointCommand_5 (0x244) */
+#define AMMR_JOINT_COMMAND_5_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_JOINT_COMMAND_5_POSITION_RAD_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_JOINT_COMMAND_5_VELOCITY_FF_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
 /** The signals of msg outside their DBC range (0: all in range). */
@@ -151,6 +181,9 @@ static inline uint64_t ammr_joint_command_5_out_of_range(const struct ammr_joint
 {
     uint64_t bad = 0u;
 
+    if (!ammr_joint_command_5_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_JOINT_COMMAND_5_COUNTER_RANGE_BIT;
+    }
     if (!ammr_joint_command_5_position_rad_is_in_range(msg->position_rad)) {
         bad |= AMMR_JOINT_COMMAND_5_POSITION_RAD_RANGE_BIT;
     }
@@ -161,6 +194,7 @@ static inline uint64_t ammr_joint_command_5_out_of_range(const struct ammr_joint
 }
 
 /* JointCommand_6 (0x245) */
+#define AMMR_JOINT_COMMAND_6_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 #define AMMR_JOINT_COMMAND_6_POSITION_RAD_RANGE_BIT (UINT64_C(1) << 3)
 #define AMMR_JOINT_COMMAND_6_VELOCITY_FF_RAD_S_RANGE_BIT (UINT64_C(1) << 4)
 /** The signals of msg outside their DBC range (0: all in range). */
@@ -168,6 +202,9 @@ static inline uint64_t ammr_joint_command_6_out_of_range(const struct ammr_joint
 {
     uint64_t bad = 0u;
 
+    if (!ammr_joint_command_6_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_JOINT_COMMAND_6_COUNTER_RANGE_BIT;
+    }
     if (!ammr_joint_command_6_position_rad_is_in_range(msg->position_rad)) {
         bad |= AMMR_JOINT_COMMAND_6_POSITION_RAD_RANGE_BIT;
     }
@@ -178,12 +215,15 @@ static inline uint64_t ammr_joint_command_6_out_of_range(const struct ammr_joint
 }
 
 /* ArmSync (0x246) */
+#define AMMR_ARM_SYNC_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_arm_sync_out_of_range(const struct ammr_arm_sync_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_arm_sync_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_ARM_SYNC_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
@@ -358,42 +398,54 @@ static inline uint64_t ammr_dose_rate_out_of_range(const struct ammr_dose_rate_t
 }
 
 /* Heartbeat_Host (0x600) */
+#define AMMR_HEARTBEAT_HOST_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_heartbeat_host_out_of_range(const struct ammr_heartbeat_host_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_heartbeat_host_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_HEARTBEAT_HOST_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
 /* Heartbeat_Wheel (0x620) */
+#define AMMR_HEARTBEAT_WHEEL_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_heartbeat_wheel_out_of_range(const struct ammr_heartbeat_wheel_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_heartbeat_wheel_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_HEARTBEAT_WHEEL_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
 /* Heartbeat_Arm (0x640) */
+#define AMMR_HEARTBEAT_ARM_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_heartbeat_arm_out_of_range(const struct ammr_heartbeat_arm_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_heartbeat_arm_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_HEARTBEAT_ARM_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 
 /* Heartbeat_Sensor (0x660) */
+#define AMMR_HEARTBEAT_SENSOR_COUNTER_RANGE_BIT (UINT64_C(1) << 1)
 /** The signals of msg outside their DBC range (0: all in range). */
 static inline uint64_t ammr_heartbeat_sensor_out_of_range(const struct ammr_heartbeat_sensor_t *msg)
 {
     uint64_t bad = 0u;
 
-    (void)msg;
+    if (!ammr_heartbeat_sensor_counter_is_in_range(msg->counter)) {
+        bad |= AMMR_HEARTBEAT_SENSOR_COUNTER_RANGE_BIT;
+    }
     return bad;
 }
 

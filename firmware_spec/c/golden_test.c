@@ -266,7 +266,7 @@ static void check_no_e2e(const struct golden_vector *v)
     }
 }
 
-/* EStop (0x000), E2E data ID 0x0A00 */
+/* EStop (0x000), E2E data ID 0x0A20 */
 static void check_e_stop(const struct golden_vector *v)
 {
     struct ammr_e_stop_t m;
@@ -319,7 +319,7 @@ static int64_t raw_e_stop(const uint8_t *data, int i)
     }
 }
 
-/* ModeRequest (0x100), E2E data ID 0x0A01 */
+/* ModeRequest (0x100), E2E data ID 0x0A21 */
 static void check_mode_request(const struct golden_vector *v)
 {
     struct ammr_mode_request_t m;
@@ -372,7 +372,7 @@ static int64_t raw_mode_request(const uint8_t *data, int i)
     }
 }
 
-/* FaultClear (0x101), E2E data ID 0x0A02 */
+/* FaultClear (0x101), E2E data ID 0x0A22 */
 static void check_fault_clear(const struct golden_vector *v)
 {
     struct ammr_fault_clear_t m;
@@ -429,7 +429,7 @@ static int64_t raw_fault_clear(const uint8_t *data, int i)
     }
 }
 
-/* WheelCommand (0x220), E2E data ID 0x0B20 */
+/* WheelCommand (0x220), E2E data ID 0x0B70 */
 static void check_wheel_command(const struct golden_vector *v)
 {
     struct ammr_wheel_command_t m;
@@ -490,7 +490,7 @@ static int64_t raw_wheel_command(const uint8_t *data, int i)
     }
 }
 
-/* JointCommand_1 (0x240), E2E data ID 0x0B40 */
+/* JointCommand_1 (0x240), E2E data ID 0x0B71 */
 static void check_joint_command_1(const struct golden_vector *v)
 {
     struct ammr_joint_command_1_t m;
@@ -547,7 +547,7 @@ static int64_t raw_joint_command_1(const uint8_t *data, int i)
     }
 }
 
-/* JointCommand_2 (0x241), E2E data ID 0x0B41 */
+/* JointCommand_2 (0x241), E2E data ID 0x0B72 */
 static void check_joint_command_2(const struct golden_vector *v)
 {
     struct ammr_joint_command_2_t m;
@@ -604,7 +604,7 @@ static int64_t raw_joint_command_2(const uint8_t *data, int i)
     }
 }
 
-/* JointCommand_3 (0x242), E2E data ID 0x0B42 */
+/* JointCommand_3 (0x242), E2E data ID 0x0B73 */
 static void check_joint_command_3(const struct golden_vector *v)
 {
     struct ammr_joint_command_3_t m;
@@ -661,7 +661,7 @@ static int64_t raw_joint_command_3(const uint8_t *data, int i)
     }
 }
 
-/* JointCommand_4 (0x243), E2E data ID 0x0B43 */
+/* JointCommand_4 (0x243), E2E data ID 0x0BA0 */
 static void check_joint_command_4(const struct golden_vector *v)
 {
     struct ammr_joint_command_4_t m;
@@ -718,7 +718,7 @@ static int64_t raw_joint_command_4(const uint8_t *data, int i)
     }
 }
 
-/* JointCommand_5 (0x244), E2E data ID 0x0B44 */
+/* JointCommand_5 (0x244), E2E data ID 0x0BA1 */
 static void check_joint_command_5(const struct golden_vector *v)
 {
     struct ammr_joint_command_5_t m;
@@ -775,7 +775,7 @@ static int64_t raw_joint_command_5(const uint8_t *data, int i)
     }
 }
 
-/* JointCommand_6 (0x245), E2E data ID 0x0B45 */
+/* JointCommand_6 (0x245), E2E data ID 0x0BA2 */
 static void check_joint_command_6(const struct golden_vector *v)
 {
     struct ammr_joint_command_6_t m;
@@ -832,7 +832,7 @@ static int64_t raw_joint_command_6(const uint8_t *data, int i)
     }
 }
 
-/* ArmSync (0x246), E2E data ID 0x0B46 */
+/* ArmSync (0x246), E2E data ID 0x0BA3 */
 static void check_arm_sync(const struct golden_vector *v)
 {
     struct ammr_arm_sync_t m;
@@ -1647,7 +1647,7 @@ static int64_t raw_dose_rate(const uint8_t *data, int i)
     }
 }
 
-/* Heartbeat_Host (0x600), E2E data ID 0x0C00 */
+/* Heartbeat_Host (0x600), E2E data ID 0x0C0C */
 static void check_heartbeat_host(const struct golden_vector *v)
 {
     struct ammr_heartbeat_host_t m;
@@ -1708,7 +1708,7 @@ static int64_t raw_heartbeat_host(const uint8_t *data, int i)
     }
 }
 
-/* Heartbeat_Wheel (0x620), E2E data ID 0x0C01 */
+/* Heartbeat_Wheel (0x620), E2E data ID 0x0C0D */
 static void check_heartbeat_wheel(const struct golden_vector *v)
 {
     struct ammr_heartbeat_wheel_t m;
@@ -1769,7 +1769,7 @@ static int64_t raw_heartbeat_wheel(const uint8_t *data, int i)
     }
 }
 
-/* Heartbeat_Arm (0x640), E2E data ID 0x0C02 */
+/* Heartbeat_Arm (0x640), E2E data ID 0x0C0E */
 static void check_heartbeat_arm(const struct golden_vector *v)
 {
     struct ammr_heartbeat_arm_t m;
@@ -1830,7 +1830,7 @@ static int64_t raw_heartbeat_arm(const uint8_t *data, int i)
     }
 }
 
-/* Heartbeat_Sensor (0x660), E2E data ID 0x0C03 */
+/* Heartbeat_Sensor (0x660), E2E data ID 0x0C0F */
 static void check_heartbeat_sensor(const struct golden_vector *v)
 {
     struct ammr_heartbeat_sensor_t m;
@@ -1959,11 +1959,15 @@ static void e2e_selftest(void)
            ammr_crc8_sae_j1850(check_string, sizeof(check_string)));
     expect(ammr_crc8_sae_j1850(check_string, 0u) == 0x00u, "CRC of no bytes is 0x%02X, expected 0x00",
            ammr_crc8_sae_j1850(check_string, 0u));
-    /* The E2E CRC is the plain CRC over (id low, id high, bytes 1..7). */
+    /* The E2E Profile 1 CRC is the bare register run from 0x00 over (id low, id high, bytes 1..7):
+     * AUTOSAR's Crc_CalculateCRC8(.., 0xFF, FALSE) ^ 0xFF. */
     {
         uint8_t msg[9] = { 0x34u, 0x12u, 0x50u, 0x11u, 0x22u, 0x33u, 0x44u, 0x55u, 0x66u };
-        expect(ammr_e2e_crc(0x1234u, frame) == ammr_crc8_sae_j1850(msg, sizeof(msg)),
-               "ammr_e2e_crc() is not the CRC over data ID low, high, bytes 1..7");
+        expect(ammr_e2e_crc(0x1234u, frame) == ammr_crc8_update(0x00u, msg, sizeof(msg)),
+               "ammr_e2e_crc() is not the Profile 1 CRC over data ID low, high, bytes 1..7");
+        uint8_t catalogue = (uint8_t)(ammr_crc8_update(0xFFu, msg, sizeof(msg)) ^ 0xFFu);
+        expect(ammr_crc8_sae_j1850(msg, sizeof(msg)) == catalogue,
+               "the catalogue CRC-8/SAE-J1850 is the register run from 0xFF, XOR 0xFF");
     }
     /* Every single-bit error in bytes 1..7 and in the CRC byte is detected; byte 0 is not an input. */
     ammr_e2e_write(frame, 0x0B20u, 3u);
@@ -1977,26 +1981,26 @@ static void e2e_selftest(void)
     /* The data ID is part of the CRC: a frame misrouted to another ID fails. */
     expect(!ammr_e2e_crc_ok(0x0B21u, frame) && !ammr_e2e_crc_ok(0x0A20u, frame), "data ID not covered by the CRC");
 
-    /* The sender counts 0, 1, ..., 15, 0. */
+    /* The sender counts 0, 1, ..., 14, 0 (Profile 1: 15 is never sent). */
     ammr_e2e_sender_init(&s);
     for (i = 0u; i < 17u; i++) {
-        expect(ammr_e2e_protect(&s, 0x0B20u, frame) == (uint8_t)(i % 16u) && ammr_e2e_counter_of(frame) == i % 16u
+        expect(ammr_e2e_protect(&s, 0x0B20u, frame) == (uint8_t)(i % 15u) && ammr_e2e_counter_of(frame) == i % 15u
                && ammr_e2e_crc_ok(0x0B20u, frame), "sender frame %u", i);
     }
 
-    /* Receiver, spec-like settings: modulus 16, max delta 2, 1 sync frame, timeout 50 ms. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);
+    /* Receiver, spec-like settings: modulus 15, max delta 2, 1 sync frame, timeout 50 ms. */
+    ammr_e2e_checker_init_with(&c, 15u, 2u, 1u, 50u);
     expect(c.status == AMMR_E2E_NONE && ammr_e2e_poll(&c, 1000u) == AMMR_E2E_NONE, "a new checker has no status");
     expect_status(&c, ammr_e2e_check(&c, 7u, 0u), AMMR_E2E_INITIAL, 0u, "first frame");
     expect_status(&c, ammr_e2e_check(&c, 8u, 10u), AMMR_E2E_OK, 0u, "+1");
     expect_status(&c, ammr_e2e_check(&c, 8u, 20u), AMMR_E2E_REPEATED, 0u, "same counter");
     expect_status(&c, ammr_e2e_check(&c, 10u, 30u), AMMR_E2E_OK_SOME_LOST, 1u, "+2");
-    expect_status(&c, ammr_e2e_check(&c, 15u, 40u), AMMR_E2E_WRONG_SEQUENCE, 4u, "+5");
-    expect_status(&c, ammr_e2e_check(&c, 0u, 50u), AMMR_E2E_SYNC, 0u, "+1 after a wrong sequence (wraps 15 -> 0)");
+    expect_status(&c, ammr_e2e_check(&c, 14u, 40u), AMMR_E2E_WRONG_SEQUENCE, 3u, "+4");
+    expect_status(&c, ammr_e2e_check(&c, 0u, 50u), AMMR_E2E_SYNC, 0u, "+1 after a wrong sequence (wraps 14 -> 0)");
     expect_status(&c, ammr_e2e_check(&c, 1u, 60u), AMMR_E2E_OK, 0u, "+1 after the sync frame");
     expect_status(&c, ammr_e2e_crc_error(&c), AMMR_E2E_CRC_ERROR, 0u, "CRC error");
     expect_status(&c, ammr_e2e_check(&c, 2u, 70u), AMMR_E2E_OK, 0u, "+1 after a CRC error (state unchanged)");
-    expect_status(&c, ammr_e2e_check(&c, 1u, 80u), AMMR_E2E_WRONG_SEQUENCE, 14u, "-1 (a delta of 15)");
+    expect_status(&c, ammr_e2e_check(&c, 1u, 80u), AMMR_E2E_WRONG_SEQUENCE, 13u, "-1 (a delta of 14)");
     expect_status(&c, ammr_e2e_check(&c, 3u, 90u), AMMR_E2E_SYNC, 0u, "+2 while resynchronising");
     expect(c.sync_left == 1u, "a +2 step restarts the sync frames");
     expect_status(&c, ammr_e2e_check(&c, 4u, 100u), AMMR_E2E_SYNC, 0u, "+1 sync frame");
@@ -2031,18 +2035,18 @@ static void e2e_selftest(void)
     expect(c.max_delta == (uint8_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL, "init_for takes the frame's step");
     expect(!ammr_e2e_checker_init_for(&c, 0x320u), "init_for refuses an unprotected frame");
     /* The millisecond tick wraps at 2^32. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);
+    ammr_e2e_checker_init_with(&c, 15u, 2u, 1u, 50u);
     expect_status(&c, ammr_e2e_check(&c, 0u, 0xFFFFFFF0u), AMMR_E2E_INITIAL, 0u, "before the tick wraps");
     expect_status(&c, ammr_e2e_check(&c, 1u, 0x00000010u), AMMR_E2E_OK, 0u, "32 ms later, across the wrap");
     expect(ammr_e2e_poll(&c, 0x00000042u) == AMMR_E2E_NONE, "50 ms after, across the wrap: fresh");
     expect(ammr_e2e_poll(&c, 0x00000043u) == AMMR_E2E_NO_NEW_DATA, "51 ms after, across the wrap: timed out");
     /* No timeout configured: never NO_NEW_DATA. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 0u);
+    ammr_e2e_checker_init_with(&c, 15u, 2u, 1u, 0u);
     expect_status(&c, ammr_e2e_check(&c, 4u, 0u), AMMR_E2E_INITIAL, 0u, "no timeout: first");
     expect(ammr_e2e_poll(&c, 100000u) == AMMR_E2E_NONE, "no timeout: poll");
     expect_status(&c, ammr_e2e_check(&c, 5u, 100000u), AMMR_E2E_OK, 0u, "no timeout: +1 much later");
     /* sync_frames 0: a wrong sequence is rejected, the next +1 is OK. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 0u, 50u);
+    ammr_e2e_checker_init_with(&c, 15u, 2u, 0u, 50u);
     expect_status(&c, ammr_e2e_check(&c, 0u, 0u), AMMR_E2E_INITIAL, 0u, "sync 0: first");
     expect_status(&c, ammr_e2e_check(&c, 9u, 1u), AMMR_E2E_WRONG_SEQUENCE, 8u, "sync 0: +9");
     expect_status(&c, ammr_e2e_check(&c, 10u, 2u), AMMR_E2E_OK, 0u, "sync 0: +1");
@@ -2065,6 +2069,11 @@ static void e2e_selftest(void)
     frame[5] = (uint8_t)(frame[5] ^ 0x10u);
     expect(ammr_e2e_receive(&c, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame, 3u) == AMMR_E2E_OK,
            "receive: the frame intact");
+    /* Counter 15 is not a Profile 1 value: rejected even with a correct CRC. */
+    ammr_e2e_write(frame, AMMR_E2E_DATA_ID_WHEEL_COMMAND, 15u);
+    expect(ammr_e2e_crc_ok(AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame)
+           && ammr_e2e_receive(&c, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame, 4u) == AMMR_E2E_CRC_ERROR,
+           "receive: counter 15 is rejected");
     expect(!ammr_e2e_accepted(AMMR_E2E_REPEATED) && !ammr_e2e_accepted(AMMR_E2E_NO_NEW_DATA)
            && ammr_e2e_accepted(AMMR_E2E_OK_SOME_LOST), "ammr_e2e_accepted()");
 }
