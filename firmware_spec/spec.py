@@ -829,6 +829,10 @@ def check_spec(spec: Spec) -> list[str]:
                 # E2E_P01: counter value 15 is invalid, so the DBC range says so (decode rejects it).
                 problems.append(f"{sig_where}: E2E counter range [{ctr.minimum:g}|{ctr.maximum:g}] must be "
                                 f"[0|{spec.e2e.counter_modulus - 1}] (the profile's counter values)")
+            if f.period_s == 0 and f.e2e_max_delta != spec.e2e.counter_modulus - 1:
+                # An event frame: a receiver cannot tell how many it missed (behaviour.toml [frames]).
+                problems.append(f"{beh_where}: event frame (period 0) needs e2e_max_delta_counter = "
+                                f"{spec.e2e.counter_modulus - 1} (any step but a repeat), has {f.e2e_max_delta}")
             if f.e2e_data_id in data_ids:
                 problems.append(f"{beh_where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
             data_ids[f.e2e_data_id] = f.name
