@@ -701,9 +701,13 @@ class BridgeCore:
         out: list[Frame] = []
         sid = self._set_id
         cap = self._vff_max
+        # One alive counter for the whole set (behaviour.toml [frames.ArmSync]): the ArmSync's
+        # next counter, written into every JointCommand of the set too, so the board can tell a
+        # target sent for this set from one sent 16 sets (one set_id wrap) earlier.
+        set_ctr = self.codec.tx_counters["ArmSync"][0]
         for j in range(len(q)):
             out.extend(self._frames(JointCommand(j + 1, sid, q[j], max(-cap, min(cap, v[j]))), t,
-                                    self._bus[f"JointCommand_{j + 1}"]))
+                                    self._bus[f"JointCommand_{j + 1}"], counter=set_ctr))
         out.extend(self._frames(ArmSync(sid, (1 << len(q)) - 1), t, self._bus["ArmSync"]))
         return out
 
@@ -730,8 +734,8 @@ class BridgeCore:
 
     # =========================================================================================
     # helpers
-    def _frames(self, msg: Any, t: float, bus: str | None) -> list[Frame]:
-        arb, data = self.codec.encode(msg)
+    def _frames(self, msg: Any, t: float, bus: str | None, counter: int | None = None) -> list[Frame]:
+        arb, data = self.codec.encode(msg, counter=counter)
         if bus is None:
             return [Frame(arb, data, t, ch) for ch in self.channels]
         return [Frame(arb, data, t, bus)]

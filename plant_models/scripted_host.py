@@ -70,9 +70,16 @@ class ScriptedHost:
 
     # -- one-off frames -------------------------------------------------------------------------
     def send(self, msg: Any, *, counter: int | None = None) -> None:
+        if counter is None and isinstance(msg, JointCommand):
+            counter = self._set_counter()
         arb, data = self.codec.encode(msg, counter=counter)
         for ch in self.channels:
             self._outbox.append(Frame(arb, data, 0.0, ch))
+
+    def _set_counter(self) -> int:
+        """The alive counter of the set being built: the next ArmSync's (behaviour.toml
+        [frames.ArmSync]: the JointCommands of a set carry their sync's counter)."""
+        return self.codec.tx_counters["ArmSync"][0]
 
     def send_raw(self, arbitration_id: int, data: bytes) -> None:
         for ch in self.channels:
@@ -122,8 +129,9 @@ class ScriptedHost:
         if self.joints is not None and tk["arm"].due_s <= t_s:
             q = self.joints(t_s)
             self._set_id = (self._set_id + 1) % 16
+            set_ctr = self._set_counter()
             for j, qj in enumerate(q, start=1):
-                arb, data = self.codec.encode(JointCommand(j, self._set_id, qj, 0.0))
+                arb, data = self.codec.encode(JointCommand(j, self._set_id, qj, 0.0), counter=set_ctr)
                 out.append(Frame(arb, data, t_s, self._bus_of(arb)))
             arb, data = self.codec.encode(ArmSync(self._set_id, (1 << len(q)) - 1))
             out.append(Frame(arb, data, t_s, self._bus_of(arb)))

@@ -6,7 +6,9 @@ Behaviour, each from the spec (``B`` = behaviour.toml, ``R`` = robot.toml, ``D``
 - **Latch and sync** (D JointCommand_1..6, ArmSync). ``JointCommand_j`` (E2E checked by the base
   class) latches a pending target ``(position, velocity_ff, set_id)`` for joint ``j``.
   ``ArmSync(set_id, joint_mask)`` applies the pending targets of every joint in the mask together
-  iff each of them has a pending target with that ``set_id``; otherwise the whole sync is
+  iff each of them has a pending target with that ``set_id`` that came with the sync's E2E
+  alive counter (the host writes one counter into the seven frames of a set, so a target sent
+  for an earlier set with a recycled ``set_id`` does not match); otherwise the whole sync is
   rejected: ``ArmStatus.sync_rejects`` +1, fault ``sync_torn`` (B [faults.arm]), and the targets
   in effect stay as they were -- never a torn mix. An empty mask is rejected too (an empty set is
   an incomplete one, and it must not feed the watchdog). A sync, applied or rejected, consumes
@@ -358,6 +360,8 @@ class ArmBoard(FirmwareNode):
         self._pend_t = [0.0] * n
         self._pend_q = [0.0] * n
         self._pend_v = [0.0] * n
+        self._pend_ctr = [-1] * n      # the E2E alive counter each pending target came with
+        self._jc_checkers = [self.codec.checkers[f"JointCommand_{j + 1}"] for j in range(n)]  # this boot's codec
         self._pos_clamped = [False] * n
         self._vel_flag = [False] * n   # velocity_clamped status per joint (see the module docstring)
         self._acc_flag = [False] * n
@@ -399,6 +403,7 @@ class ArmBoard(FirmwareNode):
             self._pend_t[j] = t_s
             self._pend_q[j] = msg.position_rad
             self._pend_v[j] = msg.velocity_ff_rad_s
+            self._pend_ctr[j] = self._jc_checkers[j].last_counter   # the counter of the frame just accepted
 
     def _sync(self, msg: ArmSync, t_s: float) -> None:
         if not self._accepting("ArmSync", t_s):
@@ -406,8 +411,15 @@ class ArmBoard(FirmwareNode):
         mask = msg.joint_mask & self._full_mask
         sid = msg.set_id
         pend, t_old = self._pend_set, t_s - self.pending_life_s
+        ctr, pctr = self.codec.checkers["ArmSync"].last_counter, self._pend_ctr
         members = [j for j in range(self.n) if mask >> j & 1]
-        missing = [j + 1 for j in members if pend[j] != sid or self._pend_t[j] < t_old]
+        # A member is a target sent *for this set*: its set_id and the alive counter of its
+        # JointCommand equal the sync's (the host writes the set's counter into all seven
+        # frames). set_id wraps every 16 sets and the counter every 15, so a target delayed or
+        # duplicated by a whole number of set_id wraps no longer matches. The pair repeats every
+        # 240 sets (1.92 s): a target delayed by a multiple of that (within a period) is the
+        # residual (behaviour.toml [frames.ArmSync]).
+        missing = [j + 1 for j in members if pend[j] != sid or pctr[j] != ctr or self._pend_t[j] < t_old]
         if not members or missing:
             self._consume(sid)
             self.sync_rejects += 1
