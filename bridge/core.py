@@ -112,7 +112,8 @@ class _Node:
     """Host-side bookkeeping for one board."""
 
     __slots__ = ("name", "node_id", "state", "last_hb_s", "uptime_s", "heartbeats", "alive", "lost_count",
-                 "faults", "mode", "board_crc", "board_seq", "tx_err", "rx_err", "hb_frame", "last_reenable_s")
+                 "faults", "mode", "board_crc", "board_seq", "tx_err", "rx_err", "hb_frame", "last_reenable_s",
+                 "status_t_s")
 
     def __init__(self, name: str, node_id: int, hb_frame: str) -> None:
         self.name, self.node_id, self.hb_frame = name, node_id, hb_frame
@@ -126,6 +127,14 @@ class _Node:
         self.mode: int | None = None
         self.board_crc = self.board_seq = self.tx_err = self.rx_err = 0
         self.last_reenable_s = -math.inf
+        self.status_t_s = -math.inf   # time of its last status frame (WheelStatus / ArmStatus)
+
+
+#: An e-stop release is re-sent this often until every board with a status frame reports its
+#: e-stop released (two status periods, [frames.WheelStatus] / [frames.ArmStatus] 0.1 s, plus
+#: margin), at most this many times; then the bridge gives up with an event naming the boards.
+ESTOP_RELEASE_RETRY_S = 0.25
+ESTOP_RELEASE_TRIES = 8
 
 
 class BridgeCore:
@@ -179,6 +188,7 @@ class BridgeCore:
         # Commands and safety state.
         self.enabled = False
         self.estop_latched = False
+        self._release: dict[str, Any] | None = None   # an e-stop release awaiting the boards' confirmation
         self._flags = SafetyFlag.DISABLED
         self._twist_req = (0.0, 0.0, 0.0)          # body frame, validated
         self._twist_req_t = -math.inf
@@ -358,6 +368,48 @@ class BridgeCore:
         self.estop_latched = False
         self._flags &= ~SafetyFlag.ESTOP
         self._event(t, "estop_cleared")
+        # Confirmed by the boards' own status (their e-stop fault bit), retried until then: a
+        # lost disable or FaultClear must not leave a board latched while the bridge is not.
+        self._release = {"t0": t, "next": t + ESTOP_RELEASE_RETRY_S, "tries": 1}
+
+    def _boards_latched(self, since_s: float) -> list[str]:
+        """Boards whose latest status (received after ``since_s``) reports the e-stop latched,
+        and alive boards with no status since then (not yet confirmed)."""
+        out = []
+        for name in ("wheel", "arm"):
+            n = self._nodes.get(name)
+            if n is None or not n.alive:
+                continue
+            if n.status_t_s <= since_s or n.faults & (1 << self.spec.faults[name]["estop"]):
+                out.append(name)
+        return out
+
+    def _check_release(self, t: float) -> None:
+        rel = self._release
+        if rel is None or self.estop_latched:
+            return
+        latched = self._boards_latched(rel["t0"])
+        if not latched:
+            self._release = None
+            if self._flags & SafetyFlag.ESTOP_MISMATCH:
+                self._flags &= ~SafetyFlag.ESTOP_MISMATCH
+            self._event(t, "estop_release_confirmed", f"after {rel['tries']} attempt(s)")
+            return
+        if t < rel["next"]:
+            return
+        self._flags |= SafetyFlag.ESTOP_MISMATCH
+        if rel["tries"] >= ESTOP_RELEASE_TRIES:
+            if not rel.get("gave_up"):
+                rel["gave_up"] = True
+                self._event(t, "estop_release_failed", f"{', '.join(latched)} still report the e-stop latched after "
+                            f"{rel['tries']} attempts over {t - rel['t0']:.2f} s")
+            rel["next"] = t + ESTOP_RELEASE_RETRY_S   # keep watching: the flag clears when they agree
+            return
+        rel["tries"] += 1
+        rel["next"] = t + ESTOP_RELEASE_RETRY_S
+        self._queue(ModeRequest(TargetNode.ALL, RequestedMode.DISABLE))
+        self._queue(FaultClear(TargetNode.ALL, 1, 0))
+        self._event(t, "estop_release_retry", f"attempt {rel['tries']}: {', '.join(latched)} still latched")
 
     def clear_faults(self, *, t_s: float, mask: int | None = None, node: TargetNode = TargetNode.ALL) -> None:
         t = self._time(t_s)
@@ -443,6 +495,7 @@ class BridgeCore:
         self.t_s = t_s
         out: list[Frame] = []
         self._check_nodes(t_s)
+        self._check_release(t_s)
         for msg, bus in self._outbox:
             out.extend(self._frames(msg, t_s, bus))
         self._outbox.clear()
@@ -592,13 +645,13 @@ class BridgeCore:
 
     def _on_wheel_status(self, msg: WheelStatus, t: float) -> None:
         n = self._nodes["wheel"]
-        n.faults, n.mode = msg.faults, int(msg.drive_mode)
+        n.faults, n.mode, n.status_t_s = msg.faults, int(msg.drive_mode), t
         n.board_crc, n.board_seq = msg.e2e_crc_errors, msg.e2e_seq_errors
         self._bus_voltage = msg.bus_voltage_v
 
     def _on_arm_status(self, msg: ArmStatus, t: float) -> None:
         n = self._nodes["arm"]
-        n.faults, n.mode = msg.faults, int(msg.arm_mode)
+        n.faults, n.mode, n.status_t_s = msg.faults, int(msg.arm_mode), t
         n.board_crc, n.board_seq = msg.e2e_crc_errors, msg.e2e_seq_errors
 
     _handlers: dict[type, Callable[["BridgeCore", Any, float], None]] = {

@@ -33,6 +33,8 @@ class SafetyFlag(enum.IntFlag):
     GCS_LOST = 1 << 10           # ground-station heartbeat lost (set by the MAVLink link)
     ARM_FEEDBACK_OUT_OF_RANGE = 1 << 11  # a measured joint angle has no JointCommand that holds it (outside
                                  # the joint limits / the command's range): the arm is not commanded
+    ESTOP_MISMATCH = 1 << 12     # the bridge has released its e-stop but a board's status still reports
+                                 # its e-stop latched (release being retried, or given up: see events)
 
 
 @dataclass(frozen=True, slots=True)
