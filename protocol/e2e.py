@@ -1,6 +1,6 @@
 """End-to-end protection state machines: the sender's alive counter and the receiver's checker.
 
-AUTOSAR E2E profile 1/2 style, with the spec's ``[e2e]`` settings. The receiver keeps one
+AUTOSAR E2E Profile 1 (E2E_P01) state machine, with the spec's ``[e2e]`` settings. The receiver keeps one
 :class:`E2EChecker` per protected frame. For each received frame it reports one
 :class:`E2EStatus`:
 
