@@ -147,6 +147,7 @@ class FrameSpec:
     repeat: int               # transmissions per event
     e2e_data_id: int | None
     e2e_max_delta: int        # largest accepted alive-counter step ([e2e] max_delta_counter unless overridden)
+    e2e_resync: bool          # False: a larger step is a stale frame, rejected without resynchronising
     bus: tuple[str, ...]      # the bus(es) the frame travels on
     comment: str
 
@@ -618,7 +619,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         used_entries.add(entry)
         ft = ftabs.table(entry)
         ft.unknown_keys(["sender", "period_s", "jitter_s", "timeout_s", "on_timeout", "repeat", "e2e_data_id",
-                         "e2e_max_delta_counter"])
+                         "e2e_max_delta_counter", "e2e_resync"])
         senders = msg.senders or []
         dbc_sender = dbc_to_node.get(senders[0]) if senders else None
         sender = ft.str("sender")
@@ -671,6 +672,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             repeat=ft.int("repeat", 1, min=1, max=10), e2e_data_id=data_id,
             e2e_max_delta=ft.int("e2e_max_delta_counter", e2e.max_delta_counter, min=1,
                                  max=e2e.counter_modulus - 1),
+            e2e_resync=ft.bool("e2e_resync", True),
             bus=on_bus,
             comment=msg.comment or "",
         )
@@ -829,10 +831,12 @@ def check_spec(spec: Spec) -> list[str]:
                 # E2E_P01: counter value 15 is invalid, so the DBC range says so (decode rejects it).
                 problems.append(f"{sig_where}: E2E counter range [{ctr.minimum:g}|{ctr.maximum:g}] must be "
                                 f"[0|{spec.e2e.counter_modulus - 1}] (the profile's counter values)")
-            if f.period_s == 0 and f.e2e_max_delta != spec.e2e.counter_modulus - 1:
-                # An event frame: a receiver cannot tell how many it missed (behaviour.toml [frames]).
+            if f.period_s == 0 and f.e2e_resync and f.e2e_max_delta != spec.e2e.counter_modulus - 1:
+                # An event frame: a receiver cannot tell how many it missed (behaviour.toml [frames]):
+                # any step but a repeat, or a forward window that never resynchronises to a stale copy.
                 problems.append(f"{beh_where}: event frame (period 0) needs e2e_max_delta_counter = "
-                                f"{spec.e2e.counter_modulus - 1} (any step but a repeat), has {f.e2e_max_delta}")
+                                f"{spec.e2e.counter_modulus - 1} (any step but a repeat) or e2e_resync = false "
+                                f"(a forward window), has {f.e2e_max_delta} with resynchronisation")
             if f.e2e_data_id in data_ids:
                 problems.append(f"{beh_where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
             data_ids[f.e2e_data_id] = f.name

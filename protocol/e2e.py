@@ -11,7 +11,9 @@ INITIAL            yes       first frame, or first after a timeout (NO_NEW_DATA)
 OK                 yes       counter advanced by 1
 OK_SOME_LOST       yes       advanced by 2..max_delta_counter (``lost`` = delta - 1)
 REPEATED           no        same counter as the last accepted frame (stale / frozen sender)
-WRONG_SEQUENCE     no        advanced by more than max_delta_counter; resynchronises
+WRONG_SEQUENCE     no        advanced by more than max_delta_counter; resynchronises (``resync``), or,
+                             with ``resync=False`` (a forward window: event frames), a stale
+                             frame that changes nothing
 SYNC               no        one of the ``sync_frames`` consecutive frames after WRONG_SEQUENCE
 CRC_ERROR          no        CRC mismatch (corrupt or misrouted frame); state unchanged
 NO_NEW_DATA        (poll)    nothing accepted for longer than the frame's timeout
@@ -76,9 +78,10 @@ class E2EChecker:
 
     __slots__ = ("modulus", "max_delta", "sync_frames", "timeout_s", "last_counter", "_t", "_sync_left",
                  "status", "last_lost", "accepted", "lost", "repeated", "wrong_sequence", "sync", "crc_errors",
-                 "timeouts", "_timed_out", "_expect", "_next")
+                 "timeouts", "_timed_out", "_expect", "_next", "resync")
 
-    def __init__(self, *, modulus: int = 16, max_delta: int = 2, sync_frames: int = 1, timeout_s: float = 0.0) -> None:
+    def __init__(self, *, modulus: int = 16, max_delta: int = 2, sync_frames: int = 1, timeout_s: float = 0.0,
+                 resync: bool = True) -> None:
         for name, value, ok, need in (("modulus", modulus, modulus >= 2, ">= 2"),
                                       ("max_delta", max_delta, 1 <= max_delta < modulus, f"in 1..{modulus - 1}"),
                                       ("sync_frames", sync_frames, sync_frames >= 0, ">= 0"),
@@ -89,6 +92,9 @@ class E2EChecker:
         self.max_delta = max_delta
         self.sync_frames = sync_frames
         self.timeout_s = timeout_s
+        # False: a step beyond max_delta is a stale frame (a copy of one already seen), rejected
+        # without moving the sequence, so it cannot make the next genuine frame a SYNC.
+        self.resync = bool(resync)
         self._next = tuple((c + 1) % modulus for c in range(modulus))
         self.last_counter: int | None = None
         self._t = _NEG_INF
@@ -138,6 +144,10 @@ class E2EChecker:
                 return _REP
             if delta > self.max_delta:
                 self.wrong_sequence += 1
+                if not self.resync:
+                    self._expect = -1
+                    self.status = _WRONG
+                    return _WRONG
                 self.last_lost = delta - 1
                 self.last_counter = counter
                 self._sync_left = self.sync_frames

@@ -165,6 +165,7 @@ void ammr_e2e_checker_init_with(ammr_e2e_checker_t *checker, uint8_t modulus, ui
     checker->max_delta = max_delta;
     checker->sync_frames = sync_frames;
     checker->timeout_ms = timeout_ms;
+    checker->resync = true;
     checker->has_last = false;
     checker->last_counter = 0u;
     checker->has_time = false;
@@ -198,7 +199,13 @@ bool ammr_e2e_checker_init_for(ammr_e2e_checker_t *checker, uint32_t frame_id)
     }
     ammr_e2e_checker_init_with(checker, (uint8_t)AMMR_E2E_COUNTER_MODULUS, (uint8_t)max_delta,
                                (uint8_t)AMMR_E2E_SYNC_FRAMES, (uint32_t)timeout_ms);
+    checker->resync = ammr_e2e_resync_of(frame_id) != 0;
     return true;
+}
+
+void ammr_e2e_checker_set_resync(ammr_e2e_checker_t *checker, bool resync)
+{
+    checker->resync = resync;
 }
 
 void ammr_e2e_checker_reset(ammr_e2e_checker_t *checker)
@@ -234,6 +241,10 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
         }
         if (delta > checker->max_delta) {
             checker->wrong_sequence++;
+            if (!checker->resync) {
+                checker->status = AMMR_E2E_WRONG_SEQUENCE;
+                return AMMR_E2E_WRONG_SEQUENCE;
+            }
             checker->last_lost = (uint8_t)(delta - 1u);
             checker->last_counter = counter;
             checker->sync_left = checker->sync_frames;

@@ -22,7 +22,8 @@
  *   OK              accepted  counter advanced by 1
  *   OK_SOME_LOST    accepted  advanced by 2..max_delta (last_lost = delta - 1)
  *   REPEATED        rejected  same counter as the last accepted frame
- *   WRONG_SEQUENCE  rejected  advanced by more than max_delta; resynchronises
+ *   WRONG_SEQUENCE  rejected  advanced by more than max_delta; resynchronises, or (resync false:
+ *                             a forward window, the event frames) a stale copy, state unchanged
  *   SYNC            rejected  one of the sync_frames consecutive frames after WRONG_SEQUENCE
  *   CRC_ERROR       rejected  CRC mismatch; sequence state unchanged
  *   NO_NEW_DATA     (poll)    nothing accepted for longer than timeout_ms
@@ -112,6 +113,7 @@ typedef struct {
     uint8_t max_delta;          /**< largest accepted counter step (OK_SOME_LOST above 1) */
     uint8_t sync_frames;        /**< consecutive frames needed after WRONG_SEQUENCE */
     uint32_t timeout_ms;        /**< receive timeout; 0: no timeout */
+    bool resync;                /**< false: a step beyond max_delta is a stale copy, state unchanged */
     /* sequence state */
     bool has_last;              /**< last_counter valid (false: next frame is INITIAL) */
     uint8_t last_counter;
@@ -144,6 +146,10 @@ bool ammr_e2e_checker_init_for(ammr_e2e_checker_t *checker, uint32_t frame_id);
 /** Init with explicit settings (tests, or a frame with its own settings). */
 void ammr_e2e_checker_init_with(ammr_e2e_checker_t *checker, uint8_t modulus, uint8_t max_delta,
                                 uint8_t sync_frames, uint32_t timeout_ms);
+
+/** resync false: a step beyond max_delta is rejected as WRONG_SEQUENCE without adopting its
+ *  counter (a forward window; ammr_e2e_checker_init_for sets it from ammr_e2e_ids.h). */
+void ammr_e2e_checker_set_resync(ammr_e2e_checker_t *checker, bool resync);
 
 /** Forget the sequence (e.g. the sender rebooted): the next frame is INITIAL. Counters,
  *  last_ms and the timeout state are kept (as in Python's E2EChecker.reset). */

@@ -2050,6 +2050,18 @@ static void e2e_selftest(void)
     expect_status(&c, ammr_e2e_check(&c, 0u, 0u), AMMR_E2E_INITIAL, 0u, "sync 0: first");
     expect_status(&c, ammr_e2e_check(&c, 9u, 1u), AMMR_E2E_WRONG_SEQUENCE, 8u, "sync 0: +9");
     expect_status(&c, ammr_e2e_check(&c, 10u, 2u), AMMR_E2E_OK, 0u, "sync 0: +1");
+    /* A forward window (resync false, the event frames ModeRequest/FaultClear): a step beyond
+     * max_delta is a stale copy, rejected without moving the sequence. */
+    ammr_e2e_checker_init_with(&c, 15u, 7u, 1u, 0u);
+    ammr_e2e_checker_set_resync(&c, false);
+    expect_status(&c, ammr_e2e_check(&c, 3u, 0u), AMMR_E2E_INITIAL, 0u, "window: first");
+    expect_status(&c, ammr_e2e_check(&c, 2u, 1u), AMMR_E2E_WRONG_SEQUENCE, 0u, "window: a copy of the previous frame");
+    expect(c.last_counter == 3u && c.sync_left == 0u, "window: a stale copy moves nothing");
+    expect_status(&c, ammr_e2e_check(&c, 10u, 2u), AMMR_E2E_OK_SOME_LOST, 6u, "window: +7 (6 missed)");
+    expect_status(&c, ammr_e2e_check(&c, 11u, 3u), AMMR_E2E_OK, 0u, "window: +1 right after a stale copy");
+    expect(ammr_e2e_checker_init_for(&c, 0x101u) && !c.resync, "init_for: FaultClear has a forward window");
+    expect(ammr_e2e_checker_init_for(&c, 0x220u) && c.resync, "init_for: WheelCommand resynchronises");
+
     /* The receive path: CRC first, then the counter. */
     ammr_e2e_checker_init(&c, AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND);
     expect(c.modulus == AMMR_E2E_COUNTER_MODULUS && c.max_delta == AMMR_E2E_MAX_DELTA_COUNTER
@@ -2371,9 +2383,9 @@ int main(int argc, char **argv)
             check_reject(tok, ntok);
             rejects++;
         } else if (strcmp(tok[0], "T") == 0) {
-            int64_t m, d, s, to, n;
-            if (ntok != 7) {
-                fail_line("a T line needs 7 fields, has %d", ntok);
+            int64_t m, d, s, to, n, rs;
+            if (ntok != 8) {
+                fail_line("a T line needs 8 fields, has %d", ntok);
             }
             if (in_trace && trace_steps != steps_declared) {
                 fail_line("trace %s has %lu steps, declares %lu", label, trace_steps, steps_declared);
@@ -2383,11 +2395,13 @@ int main(int argc, char **argv)
             s = parse_int(tok[4], "sync_frames");
             to = parse_int(tok[5], "timeout_ms");
             n = parse_int(tok[6], "steps");
-            if (m < 2 || m > 16 || d < 1 || d > 15 || s < 0 || s > 255 || to < 0 || n < 1) {
+            rs = parse_int(tok[7], "resync");
+            if (m < 2 || m > 16 || d < 1 || d > 15 || s < 0 || s > 255 || to < 0 || n < 1 || rs < 0 || rs > 1) {
                 fail_line("bad checker settings");
             }
             strncpy(label, tok[1], sizeof(label) - 1u);
             ammr_e2e_checker_init_with(&checker, (uint8_t)m, (uint8_t)d, (uint8_t)s, (uint32_t)to);
+            ammr_e2e_checker_set_resync(&checker, rs != 0);
             in_trace = 1;
             trace_steps = 0u;
             steps_declared = (unsigned long)n;

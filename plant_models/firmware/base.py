@@ -332,6 +332,10 @@ class FirmwareNode:
                 and t_s - self._host_seen_s > hb_timeout):
             # behaviour.toml [reactions.heartbeat_lost]: safe state, fault host_lost, re-enable needed.
             self._host_lost = True
+            # behaviour.toml [frames] event frames: the host may have sent any number meanwhile,
+            # so their sequences start afresh (the next one is INITIAL, never a stale-window reject).
+            self.codec.reset_e2e([f.name for f in self.spec.frames.values()
+                                  if f.has_e2e and f.period_s == 0 and f.frame_id in self._accepts])
             self.set_fault("host_lost", t_s)
             self.log(t_s, "host_lost", f"no host heartbeat for {t_s - self._host_seen_s:.3f} s")
             self.transition("host_lost", t_s)
