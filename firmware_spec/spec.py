@@ -148,6 +148,7 @@ class FrameSpec:
     e2e_data_id: int | None
     e2e_max_delta: int        # largest accepted alive-counter step ([e2e] max_delta_counter unless overridden)
     e2e_resync: bool          # False: a larger step is a stale frame, rejected without resynchronising
+    e2e_freshness_s: float    # > 0: the freshness rule's tolerance (2 * jitter_s); 0: no freshness rule
     bus: tuple[str, ...]      # the bus(es) the frame travels on
     comment: str
 
@@ -619,7 +620,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         used_entries.add(entry)
         ft = ftabs.table(entry)
         ft.unknown_keys(["sender", "period_s", "jitter_s", "timeout_s", "on_timeout", "repeat", "e2e_data_id",
-                         "e2e_max_delta_counter", "e2e_resync"])
+                         "e2e_max_delta_counter", "e2e_resync", "e2e_freshness"])
         senders = msg.senders or []
         dbc_sender = dbc_to_node.get(senders[0]) if senders else None
         sender = ft.str("sender")
@@ -673,6 +674,7 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             e2e_max_delta=ft.int("e2e_max_delta_counter", e2e.max_delta_counter, min=1,
                                  max=e2e.counter_modulus - 1),
             e2e_resync=ft.bool("e2e_resync", True),
+            e2e_freshness_s=(2.0 * ft.float("jitter_s", 0.0, min=0.0)) if ft.bool("e2e_freshness", False) else 0.0,
             bus=on_bus,
             comment=msg.comment or "",
         )
@@ -837,6 +839,9 @@ def check_spec(spec: Spec) -> list[str]:
                 problems.append(f"{beh_where}: event frame (period 0) needs e2e_max_delta_counter = "
                                 f"{spec.e2e.counter_modulus - 1} (any step but a repeat) or e2e_resync = false "
                                 f"(a forward window), has {f.e2e_max_delta} with resynchronisation")
+            if f.e2e_freshness_s and not 0 < f.e2e_freshness_s < f.period_s:
+                problems.append(f"{beh_where}: e2e_freshness needs a period and 2 * jitter_s < period_s "
+                                f"(tolerance {f.e2e_freshness_s:g} s, period {f.period_s:g} s)")
             if f.e2e_data_id in data_ids:
                 problems.append(f"{beh_where}: E2E data ID 0x{f.e2e_data_id:04X} already used by {data_ids[f.e2e_data_id]}")
             data_ids[f.e2e_data_id] = f.name

@@ -642,7 +642,9 @@ class Codec:
                   _out_of_range=out_of_range)
         if frame.has_e2e:
             checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=frame.e2e_max_delta,
-                                 sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s, resync=frame.e2e_resync)
+                                 sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s, resync=frame.e2e_resync,
+                                 period_s=frame.period_s if frame.e2e_freshness_s else 0.0,
+                                 tolerance_s=frame.e2e_freshness_s)
             self.checkers[frame.name] = checker
             ctr = [0]
             self.tx_counters[frame.name] = ctr
@@ -658,6 +660,10 @@ class Codec:
             def seq_fail(status: E2EStatus, counter: int, prev: int | None, checker: E2EChecker = checker) -> SequenceError:
                 if status is E2EStatus.REPEATED:
                     what = f"alive counter {counter} repeated (stale or frozen sender)"
+                elif status is E2EStatus.WRONG_SEQUENCE and prev is not None and \
+                        (counter - prev) % checker.modulus <= checker.max_delta:
+                    what = (f"alive counter {counter} after {prev} arrived sooner than the sender's schedule "
+                            f"allows: a stale copy, ignored")
                 elif status is E2EStatus.WRONG_SEQUENCE and not checker.resync:
                     what = (f"alive counter {counter} after {prev} is outside the forward window of "
                             f"{checker.max_delta}: a stale copy, ignored")

@@ -19,6 +19,20 @@ CRC_ERROR          no        CRC mismatch (corrupt or misrouted frame); state un
 NO_NEW_DATA        (poll)    nothing accepted for longer than the frame's timeout
 =================  ========  ==========================================================
 
+Freshness (``period_s`` > 0, the periodic command frames): a periodic sender sends one counter
+per period, so a frame ``delta`` counters after the last accepted one cannot arrive sooner than
+``delta`` periods after it, less ``tolerance_s``. The reference is the sender's schedule, not
+the last arrival: ``_ref`` is the earliest phase seen (on each accepted frame
+``_ref = min(_ref + delta * period_s, t)``, reset to the arrival of an INITIAL frame), so a late
+frame does not make the next on-time one look early, a burst of held frames is accepted in order,
+and a clock drift either way is followed. A frame arriving earlier than ``_ref + delta *
+period_s - tolerance_s`` is a stale copy: WRONG_SEQUENCE, nothing changes (as with
+``resync=False``). Only a copy delayed by a whole number of counter wraps and arriving within
+``tolerance_s`` before the genuine frame is indistinguishable (behaviour.toml [e2e]). When the
+schedule itself moves earlier (a transport delay ends), the old schedule goes silent: a frame
+early for it is accepted once nothing was accepted for two periods plus the tolerance, and the
+reference re-anchors there (a copy can only win that way if two genuine frames were lost).
+
 Pure: time is passed in (``t_s``), never read.
 """
 
@@ -78,14 +92,17 @@ class E2EChecker:
 
     __slots__ = ("modulus", "max_delta", "sync_frames", "timeout_s", "last_counter", "_t", "_sync_left",
                  "status", "last_lost", "accepted", "lost", "repeated", "wrong_sequence", "sync", "crc_errors",
-                 "timeouts", "_timed_out", "_expect", "_next", "resync")
+                 "timeouts", "_timed_out", "_expect", "_next", "resync", "period_s", "tolerance_s", "_ref")
 
     def __init__(self, *, modulus: int = 16, max_delta: int = 2, sync_frames: int = 1, timeout_s: float = 0.0,
-                 resync: bool = True) -> None:
+                 resync: bool = True, period_s: float = 0.0, tolerance_s: float = 0.0) -> None:
         for name, value, ok, need in (("modulus", modulus, modulus >= 2, ">= 2"),
                                       ("max_delta", max_delta, 1 <= max_delta < modulus, f"in 1..{modulus - 1}"),
                                       ("sync_frames", sync_frames, sync_frames >= 0, ">= 0"),
-                                      ("timeout_s", timeout_s, timeout_s >= 0, ">= 0 (0: no timeout)")):
+                                      ("timeout_s", timeout_s, timeout_s >= 0, ">= 0 (0: no timeout)"),
+                                      ("period_s", period_s, period_s >= 0, ">= 0 (0: no freshness rule)"),
+                                      ("tolerance_s", tolerance_s, 0 <= tolerance_s < max(period_s, 1e-300)
+                                       or (period_s == 0 and tolerance_s == 0), "in [0, period_s)")):
             if not ok:
                 raise ConfigError(f"E2EChecker: {name} = {value!r} must be {need}", field=name, value=value)
         self.modulus = modulus
@@ -95,6 +112,9 @@ class E2EChecker:
         # False: a step beyond max_delta is a stale frame (a copy of one already seen), rejected
         # without moving the sequence, so it cannot make the next genuine frame a SYNC.
         self.resync = bool(resync)
+        self.period_s = period_s
+        self.tolerance_s = tolerance_s
+        self._ref = _NEG_INF      # the sender's earliest schedule phase (freshness rule)
         self._next = tuple((c + 1) % modulus for c in range(modulus))
         self.last_counter: int | None = None
         self._t = _NEG_INF
@@ -114,6 +134,7 @@ class E2EChecker:
     def reset(self) -> None:
         """Forget the sequence (e.g. the sender rebooted): the next frame is INITIAL."""
         self.last_counter = None
+        self._ref = _NEG_INF
         self._sync_left = 0
         self._expect = -1
 
@@ -142,6 +163,14 @@ class E2EChecker:
                 self.status = _REP
                 self._expect = -1
                 return _REP
+            if (self.period_s and t_s is not None and delta <= self.max_delta
+                    and t_s - self._ref < delta * self.period_s - self.tolerance_s
+                    and t_s - self._t <= 2.0 * self.period_s + self.tolerance_s):
+                # Sooner than the sender can have sent it: a stale copy (module docstring).
+                self.wrong_sequence += 1
+                self._expect = -1
+                self.status = _WRONG
+                return _WRONG
             if delta > self.max_delta:
                 self.wrong_sequence += 1
                 if not self.resync:
@@ -150,6 +179,7 @@ class E2EChecker:
                     return _WRONG
                 self.last_lost = delta - 1
                 self.last_counter = counter
+                self._ref = _NEG_INF
                 self._sync_left = self.sync_frames
                 self._expect = -1
                 self.status = _WRONG
@@ -170,6 +200,14 @@ class E2EChecker:
                 status = _LOST
                 self.last_lost = delta - 1
                 self.lost += delta - 1
+        if self.period_s:
+            if t_s is None:
+                self._ref = _NEG_INF
+            elif status is _INIT or self._ref == _NEG_INF:
+                self._ref = t_s
+            else:
+                nxt = self._ref + ((counter - last) % self.modulus) * self.period_s  # type: ignore[operator]
+                self._ref = nxt if nxt < t_s else t_s
         self.last_counter = counter
         self._expect = self._next[counter] if status is _OK and not self._sync_left else -1
         self._t = _NEG_INF if t_s is None else t_s
@@ -204,7 +242,17 @@ class E2EChecker:
         n, c = name, counter
         ok = [f"    {n}.last_counter = {c}", f"    {n}._expect = _E2E_NEXT[{c}]", f"    {n}.accepted += 1"]
         lines = [f"if {c} != {n}._expect:", f"    {slow}"]
-        if self.timeout_s:
+        if self.period_s:
+            # Freshness: on time for its schedule (module docstring); the reference follows.
+            P, early = self.period_s, self.period_s - self.tolerance_s
+            fresh = f"{t} - {n}._ref >= {early!r}"
+            if self.timeout_s:
+                fresh = f"{t} - {n}._t <= {self.timeout_s!r} and {fresh}"
+            lines += [f"elif {t} is None:", *ok, f"    {n}._t = {n}._ref = _E2E_NO_TIME",
+                      f"elif {fresh}:", *ok, f"    {n}._t = {t}", f"    _e2e_r = {n}._ref + {P!r}",
+                      f"    {n}._ref = _e2e_r if _E2E_NO_TIME < _e2e_r < {t} else {t}",
+                      "else:", f"    {slow}"]
+        elif self.timeout_s:
             lines += [f"elif {t} is None:", *ok, f"    {n}._t = _E2E_NO_TIME",
                       f"elif {t} - {n}._t <= {self.timeout_s!r}:", *ok, f"    {n}._t = {t}",
                       "else:", f"    {slow}"]

@@ -200,7 +200,7 @@ def test_checker_traces_cover_every_status() -> None:
     returned = {line.split(" ")[4] for line in text.splitlines() if line.startswith("E ")}
     assert STATUSES <= returned, STATUSES - returned
     e = default_spec().e2e
-    first = rf"^T spec {e.counter_modulus} {e.max_delta_counter} {e.sync_frames} 50 \d+ 1$"
+    first = rf"^T spec {e.counter_modulus} {e.max_delta_counter} {e.sync_frames} 50 \d+ 1 0 0$"
     assert re.search(first, text, re.M), "the first trace uses the spec's settings"
 
 

@@ -17,7 +17,7 @@ from ammr.errors import CrcError, E2EError, EncodeError, RemoteProtocolError, Se
 from ammr.protocol.codec import Codec
 from ammr.protocol.crc import e2e_crc
 from ammr.protocol.e2e import ACCEPTED, E2EChecker, E2EStatus
-from ammr.protocol.messages import ArmSync, JointCommand, WheelCommand, WheelSpeeds
+from ammr.protocol.messages import ArmSync, Heartbeat, JointCommand, NodeState, WheelCommand, WheelSpeeds
 
 S = E2EStatus
 PUBLIC = ("status", "last_lost", "last_counter", "last_t_s", "accepted", "lost", "repeated", "wrong_sequence",
@@ -191,34 +191,36 @@ def test_counter_override_leaves_the_own_counter_alone(codec: Codec) -> None:
 
 
 def test_decode_checks_the_sequence(spec) -> None:
+    # A frame with the resynchronising rule (the heartbeats; the command frames have a forward
+    # window and the freshness rule, tests/test_stale_commands.py).
     tx, rx = Codec(spec), Codec(spec)
-    m = JointCommand(joint=2, set_id=3, position_rad=0.5, velocity_ff_rad_s=0.0)
+    m = Heartbeat(node=0, node_state=NodeState.OPERATIONAL, uptime_s=1.0, can_tx_errors=0, can_rx_errors=0)
     fid, d0 = tx.encode(m)
     assert rx.decode(fid, d0, 0.0) == m
-    assert rx.checkers["JointCommand_2"].status is S.INITIAL
+    assert rx.checkers["Heartbeat_Host"].status is S.INITIAL
     with pytest.raises(SequenceError) as ei:
         rx.decode(fid, d0, 0.001)                         # the same frame again
     err = ei.value
-    assert err.status is S.REPEATED and err.frame_id == 0x241 and err.field == "counter" and err.value == 0
+    assert err.status is S.REPEATED and err.frame_id == 0x600 and err.field == "counter" and err.value == 0
     assert isinstance(err, E2EError) and isinstance(err, RemoteProtocolError)
-    assert "0x241" in str(err) and "repeated" in str(err)
+    assert "0x600" in str(err) and "repeated" in str(err)
     _, d1 = tx.encode(m)
-    assert rx.decode(fid, d1, 0.008) == m and rx.checkers["JointCommand_2"].status is S.OK
-    for _ in range(4):
-        tx.encode(m)                                      # four frames lost on the way
-    _, d6 = tx.encode(m)
-    with pytest.raises(SequenceError) as ei:
-        rx.decode(fid, d6, 0.016)
-    assert ei.value.status is S.WRONG_SEQUENCE and ei.value.lost == 4 and "from 1 to 6" in str(ei.value)
+    assert rx.decode(fid, d1, 0.1) == m and rx.checkers["Heartbeat_Host"].status is S.OK
+    for _ in range(5):
+        tx.encode(m)                                      # five frames lost on the way
     _, d7 = tx.encode(m)
     with pytest.raises(SequenceError) as ei:
-        rx.decode(fid, d7, 0.024)
-    assert ei.value.status is S.SYNC
+        rx.decode(fid, d7, 0.2)
+    assert ei.value.status is S.WRONG_SEQUENCE and ei.value.lost == 5 and "from 1 to 7" in str(ei.value)
     _, d8 = tx.encode(m)
-    assert rx.decode(fid, d8, 0.032) == m
-    c = rx.checkers["JointCommand_2"]
+    with pytest.raises(SequenceError) as ei:
+        rx.decode(fid, d8, 0.3)
+    assert ei.value.status is S.SYNC
+    _, d9 = tx.encode(m)
+    assert rx.decode(fid, d9, 0.4) == m
+    c = rx.checkers["Heartbeat_Host"]
     assert (c.accepted, c.repeated, c.wrong_sequence, c.sync) == (3, 1, 1, 1)
-    assert rx.checkers["JointCommand_1"].accepted == 0   # one checker per frame
+    assert rx.checkers["Heartbeat_Wheel"].accepted == 0   # one checker per frame
 
 
 def test_a_corrupt_byte_raises_crc_error_and_keeps_the_state(spec) -> None:
@@ -270,8 +272,9 @@ def test_timeouts_through_the_codec(spec) -> None:
 def _drive(seed: int, frame_name: str, spec, steps: int = 3000) -> None:
     frame = spec.frames[frame_name]
     codec = Codec(spec)
-    mirror = E2EChecker(modulus=spec.e2e.counter_modulus, max_delta=spec.e2e.max_delta_counter,
-                        sync_frames=spec.e2e.sync_frames, timeout_s=frame.timeout_s)
+    mirror = E2EChecker(modulus=spec.e2e.counter_modulus, max_delta=frame.e2e_max_delta,
+                        sync_frames=spec.e2e.sync_frames, timeout_s=frame.timeout_s, resync=frame.e2e_resync,
+                        period_s=frame.period_s if frame.e2e_freshness_s else 0.0, tolerance_s=frame.e2e_freshness_s)
     rng = random.Random(seed)
     tx = Codec(spec)
     msgs = {"WheelCommand": WheelCommand(1.0, 2.0, 3.0, 4.0), "ArmSync": ArmSync(3, 0x3F),
@@ -357,7 +360,8 @@ def test_heartbeats_accept_as_many_lost_frames_as_their_timeout_allows():
     hb = spec.frame("Heartbeat_Wheel")
     # [frames.Heartbeat] e2e_max_delta_counter: floor(timeout / period) lost + 1
     assert hb.e2e_max_delta == int(hb.timeout_s / hb.period_s) + 1
-    assert spec.frame("WheelCommand").e2e_max_delta == spec.e2e.max_delta_counter
+    wc = spec.frame("WheelCommand")   # a command: as many as its watchdog allows, never resynchronising
+    assert wc.e2e_max_delta == int(wc.timeout_s / wc.period_s) and not wc.e2e_resync
     tx, rx = Codec(spec), Codec(spec)
     msg = Heartbeat(1, NodeState.OPERATIONAL, 1.0, 0, 0)
     rx.decode(*tx.encode(msg), 0.0)

@@ -133,7 +133,14 @@ def test_delay_holds_frames_and_the_watchdog_sees_the_gap(delay_s, trips):
     assert late[0] == pytest.approx(1.0 + delay_s, abs=0.001) and late[-1] == pytest.approx(1.29 + delay_s, abs=0.002)
     assert [t for t in on_time if 1.0 <= t < late[-1]] == [] and len(on_time) == len(phase) - len(late)
     assert r.inj.affected(0) == 30
-    assert r.plant.wheel.rx.e2e_seq_errors == 0  # in order: nothing stale
+    # In order: nothing stale during the delay. When it ends, the frames that waited behind the
+    # held ones arrive bunched, and the stream is back on its earlier schedule: sooner than the
+    # board's freshness rule allows for the schedule it followed ([frames.WheelCommand]
+    # e2e_freshness), so they are rejected until two periods pass with nothing accepted; then the
+    # board follows the new schedule (fewer than the watchdog's five periods).
+    rejects = [e.t_s for e in r.plant.wheel.events if e.kind == "e2e_reject"]
+    assert all(t >= 1.29 + delay_s - 0.002 for t in rejects), rejects   # from the release of the held frames
+    assert len(rejects) <= trailing + 6     # the bunched ones, then a few of the new schedule
     trip = r.node_events("wheel", "fault", "command_timeout")
     if trips:
         # The gap is delay_s + one period > the timeout; the first delayed frame resumes the wheels.
@@ -195,12 +202,11 @@ def test_freeze_counter_of_a_command_frame_is_repeated_at_the_board():
     checker = wheel.codec.checkers["WheelCommand"]
     assert wheel.rx.e2e_crc_errors == 0  # the CRC is recomputed over the frozen counter
     assert checker.repeated == 3
-    # The sender's own counter went on meanwhile: the first frame after is a jump of 4
-    # (WRONG_SEQUENCE). The next one comes about [frames.WheelCommand] timeout_s after the last
-    # accepted command: beyond it, it is INITIAL (a fresh start); within it (the frame's bit
-    # stuffing decides, by microseconds), it is the one SYNC frame of the resynchronisation.
-    assert checker.wrong_sequence == 1 and checker.sync in (0, 1)
-    assert wheel.rx.e2e_seq_errors == 4 + checker.sync
+    # The sender's own counter went on meanwhile: the first frame after is a jump of 4, inside
+    # the command's forward window ([frames.WheelCommand] e2e_max_delta_counter = 5) and on the
+    # sender's schedule (four periods after the last accepted one): accepted, 3 frames lost.
+    assert checker.wrong_sequence == 0 and checker.sync == 0 and checker.lost >= 3
+    assert wheel.rx.e2e_seq_errors == 3
     assert "counter frozen at" in r.inj.events[0].detail
 
 

@@ -83,5 +83,5 @@ DELAYS_MS = [2, 61, 119, 125, 127, 128, 131, 187, 253, 256, 259, 299]
 @pytest.mark.parametrize("delay_ms", DELAYS_MS)
 def test_no_torn_set_is_applied(kind: str, delay_ms: int) -> None:
     n_applied, rejects, torn = _run(f"{kind}:JointCommand_3@1.2+0.4,delay_s={delay_ms / 1000}")
-    assert n_applied > 100
+    assert n_applied > 60
     assert torn == [], torn[:3]

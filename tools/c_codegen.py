@@ -23,7 +23,7 @@ starts a comment line)::
     V <frame_id> <frame name> <kind> <data: 16 hex digits> <data_id|-> <counter|-> <n>
       then n times: <signal> <raw> <physical> <input>
     R <frame_id> <frame name> <kind> <data: 16 hex digits> <signal> <raw>
-    T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps> <resync>
+    T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps> <resync> <period_ms> <tol_ms>
     E <op> <counter|-> <t_ms> <returned> <status> <last_lost>
       <accepted> <lost> <repeated> <wrong_sequence> <sync> <crc_errors> <timeouts>
     END <vectors> <rejects> <traces> <steps>
@@ -149,14 +149,20 @@ def e2e_ids_header(spec: Spec) -> str:
         L += [f"#define AMMR_E2E_DATA_ID_{n} (0x{f.e2e_data_id:04X}u)",
               f"#define AMMR_E2E_TIMEOUT_MS_{n} ({_ms(f)}u)",
               f"#define AMMR_E2E_MAX_DELTA_{n} ({f.e2e_max_delta}u)",
-              f"#define AMMR_E2E_RESYNC_{n} ({int(f.e2e_resync)}u)"]
+              f"#define AMMR_E2E_RESYNC_{n} ({int(f.e2e_resync)}u)",
+              f"#define AMMR_E2E_FRESH_PERIOD_MS_{n} ({round(f.period_s * 1000) if f.e2e_freshness_s else 0}u)",
+              f"#define AMMR_E2E_FRESH_TOL_MS_{n} ({round(f.e2e_freshness_s * 1000)}u)"]
     for doc, fn, macro in (("The data ID of frame_id, or -1 if the frame is not E2E protected.", "data_id", "DATA_ID"),
                            ("The receive timeout of protected frame frame_id in ms (0: none), or -1 if not protected.",
                             "timeout_ms", "TIMEOUT_MS"),
                            ("The largest accepted counter step of protected frame frame_id, or -1 if not protected.",
                             "max_delta", "MAX_DELTA"),
                            ("1 if a larger step resynchronises, 0 if it is a stale copy (a forward window), -1 if "
-                            "not protected.", "resync", "RESYNC")):
+                            "not protected.", "resync", "RESYNC"),
+                           ("The freshness rule's period in ms (0: no rule), or -1 if not protected.",
+                            "fresh_period_ms", "FRESH_PERIOD_MS"),
+                           ("The freshness rule's tolerance in ms, or -1 if not protected.",
+                            "fresh_tol_ms", "FRESH_TOL_MS")):
         L += ["", f"/** {doc} */", f"static inline int32_t ammr_e2e_{fn}_of(uint32_t frame_id)", "{",
               "    switch (frame_id) {"]
         L += [f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_{macro}_{c_name(f.name).upper()};" for f in frames]
@@ -454,21 +460,24 @@ def _enum(s: SignalSpec) -> str:
 
 # Receiver checker traces: (label, max_delta, sync_frames, timeout_ms, steps); the first uses
 # the spec's settings and WheelCommand's timeout, the others vary them.
-def _trace_configs(spec: Spec) -> list[tuple[str, int, int, int, int, bool]]:
+def _trace_configs(spec: Spec) -> list[tuple[str, int, int, int, int, bool, int, int]]:
     e = spec.e2e
     timed = [f for f in _protected(spec) if f.timeout_s > 0]
     timeout = _ms(timed[0]) if timed else 50
     windows = sorted({f.e2e_max_delta for f in _protected(spec) if not f.e2e_resync}) or [7]
-    return [("spec", e.max_delta_counter, e.sync_frames, timeout, 400, True),
-            ("spec_no_timeout", e.max_delta_counter, e.sync_frames, 0, 150, True),
-            ("sync0", 2, 0, timeout, 150, True),
-            ("delta3_sync2", 3, 2, 20, 200, True),
-            ("delta1_sync3", 1, 3, 35, 150, True),
-            *[(f"window{w}", w, e.sync_frames, 0, 200, False) for w in windows]]
+    fresh = [f for f in _protected(spec) if f.e2e_freshness_s]
+    return [("spec", e.max_delta_counter, e.sync_frames, timeout, 400, True, 0, 0),
+            ("spec_no_timeout", e.max_delta_counter, e.sync_frames, 0, 150, True, 0, 0),
+            ("sync0", 2, 0, timeout, 150, True, 0, 0),
+            ("delta3_sync2", 3, 2, 20, 200, True, 0, 0),
+            ("delta1_sync3", 1, 3, 35, 150, True, 0, 0),
+            *[(f"window{w}", w, e.sync_frames, 0, 200, False, 0, 0) for w in windows],
+            *[(f"fresh_{c_name(f.name)}", f.e2e_max_delta, e.sync_frames, _ms(f), 400, f.e2e_resync,
+               round(f.period_s * 1000), round(f.e2e_freshness_s * 1000)) for f in fresh[:1]]]
 
 
 def _trace(label: str, modulus: int, max_delta: int, sync_frames: int, timeout_ms: int, n: int,
-           resync: bool = True) -> list[str]:
+           resync: bool = True, period_ms: int = 0, tol_ms: int = 0) -> list[str]:
     from ammr.protocol.e2e import ACCEPTED, E2EChecker
 
     def name(st) -> str:
@@ -476,10 +485,10 @@ def _trace(label: str, modulus: int, max_delta: int, sync_frames: int, timeout_m
 
     rng = random.Random(f"{GOLDEN_SEED}:trace:{label}")
     chk = E2EChecker(modulus=modulus, max_delta=max_delta, sync_frames=sync_frames, timeout_s=timeout_ms / 1000,
-                     resync=resync)
-    lines = [f"T {label} {modulus} {max_delta} {sync_frames} {timeout_ms} {n} {int(resync)}"]
+                     resync=resync, period_s=period_ms / 1000, tolerance_s=tol_ms / 1000)
+    lines = [f"T {label} {modulus} {max_delta} {sync_frames} {timeout_ms} {n} {int(resync)} {period_ms} {tol_ms}"]
     t, ctr, last_accepted_ms = 0, rng.randrange(modulus), None
-    period = max(1, timeout_ms // 5) if timeout_ms else 10
+    period = period_ms or (max(1, timeout_ms // 5) if timeout_ms else 10)
     for _ in range(n):
         r = rng.random()
         if r < 0.08 and timeout_ms:
@@ -509,6 +518,17 @@ def _trace(label: str, modulus: int, max_delta: int, sync_frames: int, timeout_m
             op = "reset"
         if op == "check":
             counter = ctr
+            # Nor on the freshness rule's boundary (the same float-versus-ms reason).
+            for _ in range(3):
+                ref = chk._ref
+                on_edge = (period_ms and chk.last_counter is not None and ref != float("-inf")
+                           and abs((t - ref * 1000) - ((ctr - chk.last_counter) % modulus * period_ms - tol_ms)) < 1e-6)
+                on_timeout = last_accepted_ms is not None and (
+                    (timeout_ms and t - last_accepted_ms == timeout_ms)
+                    or (period_ms and t - last_accepted_ms == 2 * period_ms + tol_ms))
+                if not (on_edge or on_timeout):
+                    break
+                t += 1
             ret = chk.check(ctr, t / 1000)
             if ret in ACCEPTED:
                 last_accepted_ms = t
@@ -540,8 +560,9 @@ def golden_vectors(spec: Spec) -> str:
         rejects += _frame_rejects(spec, f, enc, dec, messages)
     traces: list[str] = []
     configs = _trace_configs(spec)
-    for label, max_delta, sync_frames, timeout_ms, n, resync in configs:
-        traces += _trace(label, spec.e2e.counter_modulus, max_delta, sync_frames, timeout_ms, n, resync)
+    for label, max_delta, sync_frames, timeout_ms, n, resync, period_ms, tol_ms in configs:
+        traces += _trace(label, spec.e2e.counter_modulus, max_delta, sync_frames, timeout_ms, n, resync,
+                         period_ms, tol_ms)
     steps = sum(c[4] for c in configs)
     head = [
         "# GENERATED by `ammr spec --generate` from firmware_spec/ (ammr.dbc, behaviour.toml). Do not edit.",
@@ -551,7 +572,7 @@ def golden_vectors(spec: Spec) -> str:
         "# Format: see the docstring of ammr/tools/c_codegen.py (ammr.tools.c_codegen).",
         "#   V <frame_id> <name> <kind> <data hex> <data_id|-> <counter|-> <n> {<signal> <raw> <physical> <input>}*n",
         "#   R <frame_id> <name> <kind> <data hex> <signal> <raw>   (rejected: signal outside its DBC range)",
-        "#   T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps> <resync>",
+        "#   T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps> <resync> <period_ms> <tol_ms>",
         "#   E <op> <counter|-> <t_ms> <returned> <status> <last_lost> <accepted> <lost> <repeated>"
         " <wrong_sequence> <sync> <crc_errors> <timeouts>",
         "# physical/input are C99 hex floats (Python float.hex()).",

@@ -166,6 +166,10 @@ void ammr_e2e_checker_init_with(ammr_e2e_checker_t *checker, uint8_t modulus, ui
     checker->sync_frames = sync_frames;
     checker->timeout_ms = timeout_ms;
     checker->resync = true;
+    checker->period_ms = 0u;
+    checker->fresh_tol_ms = 0u;
+    checker->has_ref = false;
+    checker->ref_ms = 0u;
     checker->has_last = false;
     checker->last_counter = 0u;
     checker->has_time = false;
@@ -200,7 +204,16 @@ bool ammr_e2e_checker_init_for(ammr_e2e_checker_t *checker, uint32_t frame_id)
     ammr_e2e_checker_init_with(checker, (uint8_t)AMMR_E2E_COUNTER_MODULUS, (uint8_t)max_delta,
                                (uint8_t)AMMR_E2E_SYNC_FRAMES, (uint32_t)timeout_ms);
     checker->resync = ammr_e2e_resync_of(frame_id) != 0;
+    ammr_e2e_checker_set_freshness(checker, (uint32_t)ammr_e2e_fresh_period_ms_of(frame_id),
+                                   (uint32_t)ammr_e2e_fresh_tol_ms_of(frame_id));
     return true;
+}
+
+void ammr_e2e_checker_set_freshness(ammr_e2e_checker_t *checker, uint32_t period_ms, uint32_t tol_ms)
+{
+    checker->period_ms = period_ms;
+    checker->fresh_tol_ms = tol_ms;
+    checker->has_ref = false;
 }
 
 void ammr_e2e_checker_set_resync(ammr_e2e_checker_t *checker, bool resync)
@@ -211,6 +224,7 @@ void ammr_e2e_checker_set_resync(ammr_e2e_checker_t *checker, bool resync)
 void ammr_e2e_checker_reset(ammr_e2e_checker_t *checker)
 {
     checker->has_last = false;
+    checker->has_ref = false;
     checker->sync_left = 0u;
 }
 
@@ -239,6 +253,17 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
             checker->status = AMMR_E2E_REPEATED;
             return AMMR_E2E_REPEATED;
         }
+        if (checker->period_ms != 0u && checker->has_ref && delta <= checker->max_delta) {
+            /* Freshness: sooner than the sender's schedule allows is a stale copy. */
+            int64_t since = (int64_t)(int32_t)(now_ms - checker->ref_ms);
+            int64_t quiet = (int64_t)(int32_t)(now_ms - checker->last_ms);
+            if (since < (int64_t)delta * (int64_t)checker->period_ms - (int64_t)checker->fresh_tol_ms
+                && quiet <= 2 * (int64_t)checker->period_ms + (int64_t)checker->fresh_tol_ms) {
+                checker->wrong_sequence++;
+                checker->status = AMMR_E2E_WRONG_SEQUENCE;
+                return AMMR_E2E_WRONG_SEQUENCE;
+            }
+        }
         if (delta > checker->max_delta) {
             checker->wrong_sequence++;
             if (!checker->resync) {
@@ -247,6 +272,7 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
             }
             checker->last_lost = (uint8_t)(delta - 1u);
             checker->last_counter = counter;
+            checker->has_ref = false;
             checker->sync_left = checker->sync_frames;
             checker->status = AMMR_E2E_WRONG_SEQUENCE;
             return AMMR_E2E_WRONG_SEQUENCE;
@@ -269,6 +295,18 @@ ammr_e2e_status_t ammr_e2e_check(ammr_e2e_checker_t *checker, uint8_t counter, u
             checker->last_lost = (uint8_t)(delta - 1u);
             checker->lost += delta - 1u;
         }
+    }
+    if (checker->period_ms != 0u) {
+        if (status == AMMR_E2E_INITIAL || !checker->has_ref) {
+            checker->ref_ms = now_ms;
+        } else {
+            unsigned int modulus = (checker->modulus != 0u) ? checker->modulus : (unsigned int)AMMR_E2E_COUNTER_MODULUS;
+            unsigned int step = ((unsigned int)counter % modulus + modulus
+                                 - (unsigned int)checker->last_counter % modulus) % modulus;
+            uint32_t next = checker->ref_ms + (uint32_t)step * checker->period_ms;
+            checker->ref_ms = ((int32_t)(next - now_ms) < 0) ? next : now_ms;
+        }
+        checker->has_ref = true;
     }
     checker->has_last = true;
     checker->last_counter = counter;

@@ -114,6 +114,10 @@ typedef struct {
     uint8_t sync_frames;        /**< consecutive frames needed after WRONG_SEQUENCE */
     uint32_t timeout_ms;        /**< receive timeout; 0: no timeout */
     bool resync;                /**< false: a step beyond max_delta is a stale copy, state unchanged */
+    uint32_t period_ms;         /**< freshness rule: the sender's period (0: off) */
+    uint32_t fresh_tol_ms;      /**< freshness rule: how much sooner than its schedule a frame may arrive */
+    bool has_ref;               /**< ref_ms valid */
+    uint32_t ref_ms;            /**< the sender's earliest schedule phase (see ammr_e2e_checker_set_freshness) */
     /* sequence state */
     bool has_last;              /**< last_counter valid (false: next frame is INITIAL) */
     uint8_t last_counter;
@@ -150,6 +154,13 @@ void ammr_e2e_checker_init_with(ammr_e2e_checker_t *checker, uint8_t modulus, ui
 /** resync false: a step beyond max_delta is rejected as WRONG_SEQUENCE without adopting its
  *  counter (a forward window; ammr_e2e_checker_init_for sets it from ammr_e2e_ids.h). */
 void ammr_e2e_checker_set_resync(ammr_e2e_checker_t *checker, bool resync);
+
+/** Freshness rule of a periodic frame (behaviour.toml e2e_freshness; init_for sets it): a frame
+ *  delta counters after the last accepted one must arrive no sooner than ref_ms + delta *
+ *  period_ms - tol_ms, where ref_ms is the earliest schedule phase seen (ref = min(ref + delta *
+ *  period, now) on each accepted frame, now on an INITIAL one); else it is a stale copy:
+ *  WRONG_SEQUENCE, state unchanged. period_ms 0 turns it off. */
+void ammr_e2e_checker_set_freshness(ammr_e2e_checker_t *checker, uint32_t period_ms, uint32_t tol_ms);
 
 /** Forget the sequence (e.g. the sender rebooted): the next frame is INITIAL. Counters,
  *  last_ms and the timeout state are kept (as in Python's E2EChecker.reset). */

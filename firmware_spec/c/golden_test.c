@@ -2060,7 +2060,21 @@ static void e2e_selftest(void)
     expect_status(&c, ammr_e2e_check(&c, 10u, 2u), AMMR_E2E_OK_SOME_LOST, 6u, "window: +7 (6 missed)");
     expect_status(&c, ammr_e2e_check(&c, 11u, 3u), AMMR_E2E_OK, 0u, "window: +1 right after a stale copy");
     expect(ammr_e2e_checker_init_for(&c, 0x101u) && !c.resync, "init_for: FaultClear has a forward window");
-    expect(ammr_e2e_checker_init_for(&c, 0x220u) && c.resync, "init_for: WheelCommand resynchronises");
+    expect(ammr_e2e_checker_init_for(&c, 0x220u) && !c.resync && c.period_ms == 10u && c.fresh_tol_ms == 4u,
+           "init_for: WheelCommand has a forward window and the freshness rule");
+    /* Freshness: period 10 ms, tolerance 4 ms; the reference is the earliest schedule phase. */
+    ammr_e2e_checker_init_with(&c, 15u, 5u, 1u, 50u);
+    ammr_e2e_checker_set_resync(&c, false);
+    ammr_e2e_checker_set_freshness(&c, 10u, 4u);
+    expect_status(&c, ammr_e2e_check(&c, 0u, 1000u), AMMR_E2E_INITIAL, 0u, "fresh: first (ref 1000)");
+    expect_status(&c, ammr_e2e_check(&c, 1u, 1013u), AMMR_E2E_OK, 0u, "fresh: 3 ms late (ref 1010)");
+    expect_status(&c, ammr_e2e_check(&c, 2u, 1020u), AMMR_E2E_OK, 0u, "fresh: on time after a late one");
+    expect_status(&c, ammr_e2e_check(&c, 3u, 1025u), AMMR_E2E_WRONG_SEQUENCE, 0u, "fresh: 5 ms early is a stale copy");
+    expect(c.last_counter == 2u && c.ref_ms == 1020u, "fresh: a stale copy moves nothing");
+    expect_status(&c, ammr_e2e_check(&c, 3u, 1026u), AMMR_E2E_OK, 0u, "fresh: 4 ms early is within the tolerance");
+    expect(c.ref_ms == 1026u, "fresh: an early frame moves the reference to its arrival");
+    expect_status(&c, ammr_e2e_check(&c, 5u, 1046u), AMMR_E2E_OK_SOME_LOST, 1u, "fresh: +2 after two periods");
+    expect_status(&c, ammr_e2e_check(&c, 6u, 1047u), AMMR_E2E_WRONG_SEQUENCE, 0u, "fresh: +1 a ms later");
 
     /* The receive path: CRC first, then the counter. */
     ammr_e2e_checker_init(&c, AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND);
@@ -2383,9 +2397,9 @@ int main(int argc, char **argv)
             check_reject(tok, ntok);
             rejects++;
         } else if (strcmp(tok[0], "T") == 0) {
-            int64_t m, d, s, to, n, rs;
-            if (ntok != 8) {
-                fail_line("a T line needs 8 fields, has %d", ntok);
+            int64_t m, d, s, to, n, rs, pm, tm;
+            if (ntok != 10) {
+                fail_line("a T line needs 10 fields, has %d", ntok);
             }
             if (in_trace && trace_steps != steps_declared) {
                 fail_line("trace %s has %lu steps, declares %lu", label, trace_steps, steps_declared);
@@ -2396,12 +2410,16 @@ int main(int argc, char **argv)
             to = parse_int(tok[5], "timeout_ms");
             n = parse_int(tok[6], "steps");
             rs = parse_int(tok[7], "resync");
-            if (m < 2 || m > 16 || d < 1 || d > 15 || s < 0 || s > 255 || to < 0 || n < 1 || rs < 0 || rs > 1) {
+            pm = parse_int(tok[8], "period_ms");
+            tm = parse_int(tok[9], "tol_ms");
+            if (m < 2 || m > 16 || d < 1 || d > 15 || s < 0 || s > 255 || to < 0 || n < 1 || rs < 0 || rs > 1
+                || pm < 0 || tm < 0 || (pm > 0 && tm >= pm)) {
                 fail_line("bad checker settings");
             }
             strncpy(label, tok[1], sizeof(label) - 1u);
             ammr_e2e_checker_init_with(&checker, (uint8_t)m, (uint8_t)d, (uint8_t)s, (uint32_t)to);
             ammr_e2e_checker_set_resync(&checker, rs != 0);
+            ammr_e2e_checker_set_freshness(&checker, (uint32_t)pm, (uint32_t)tm);
             in_trace = 1;
             trace_steps = 0u;
             steps_declared = (unsigned long)n;
