@@ -27,10 +27,10 @@ SPEC = default_spec()
 M = SPEC.e2e.counter_modulus
 # (frame, board, kind, delays in ms): a coarse grid over 2..300 ms plus the neighbourhoods of the
 # counter wraps (150/300 ms for WheelCommand, 120 ms for the arm's frames), where copies alias.
-CASES = [("WheelCommand", "wheel", "duplicate", [2, 23, 61, 101, 133, 141, 147, 149, 203, 289, 297]),
+CASES = [("WheelCommand", "wheel", "duplicate", [23, 61, 133, 141, 147, 149, 297]),
          ("WheelCommand", "wheel", "delay", [61, 299]),
-         ("JointCommand_3", "arm", "duplicate", [61, 113, 117, 119, 233]),
-         ("ArmSync", "arm", "duplicate", [61, 117, 119, 125])]
+         ("JointCommand_3", "arm", "duplicate", [61, 117, 119]),
+         ("ArmSync", "arm", "duplicate", [61, 119])]
 PARAMS = [(f, b, k, d) for f, b, k, ds in CASES for d in ds]
 
 

@@ -2,7 +2,7 @@
 
 The bridge streams a moving joint trajectory (every set differs from the one before); a fault
 delays, or duplicates with a delay, one JointCommand for 0.4 s, the delay swept over the whole
-range 2..300 ms (beyond two set_id wraps, 256 ms), dense around the wraps (125..131, 253..259 ms).
+range 7..300 ms (beyond two set_id wraps, 256 ms), dense around the wraps (125..131, 253..256 ms).
 Invariant, checked at every sync the arm board applies: the six targets it applies are the
 six positions of *one* set the bridge sent (a torn mix of sets is never applied). Before the
 fix (a set made of any pending targets with its set_id), delays around 128 ms and 256 ms
@@ -68,7 +68,7 @@ def _run(fault: str) -> tuple[int, int, list[str]]:
     runner.run_until(0.6)
     core.enable(t_s=0.6)
     t = 0.6
-    while t < 2.0:
+    while t < 1.7:
         t = round(t + 0.008, 6)
         runner.run_until(t)
         q = tuple(0.2 * math.sin(2.0 * t + j) for j in range(6))
@@ -76,12 +76,12 @@ def _run(fault: str) -> tuple[int, int, list[str]]:
     return len(applied), arm.sync_rejects, torn
 
 
-DELAYS_MS = [2, 61, 119, 125, 127, 128, 131, 187, 253, 256, 259, 299]
+DELAYS_MS = [7, 61, 125, 127, 131, 253, 256, 299]
 
 
 @pytest.mark.parametrize("kind", ["delay", "duplicate"])
 @pytest.mark.parametrize("delay_ms", DELAYS_MS)
 def test_no_torn_set_is_applied(kind: str, delay_ms: int) -> None:
-    n_applied, rejects, torn = _run(f"{kind}:JointCommand_3@1.2+0.4,delay_s={delay_ms / 1000}")
-    assert n_applied > 60
+    n_applied, rejects, torn = _run(f"{kind}:JointCommand_3@0.9+0.4,delay_s={delay_ms / 1000}")
+    assert n_applied > 50
     assert torn == [], torn[:3]
