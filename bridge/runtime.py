@@ -117,7 +117,7 @@ KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
 
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES) -> dict[str, dict[int, Any]]:
     """Bus name -> frame ID -> :class:`~ammr.runtime.bcm.CyclicFrame` for ``names``:
-    the ring of 16 frames (alive counter 0..15, CRC) is built with the spec's codec, and the
+    the ring of counter_modulus frames (alive counter 0..14, CRC) is built with the spec's codec, and the
     kernel may send ``count`` frames unrenewed: the receivers' timeout in periods less one, at
     least 2 (see :mod:`ammr.runtime.bcm`)."""
     from ammr.runtime.bcm import CyclicFrame

@@ -6,7 +6,7 @@ load, see bench/README.md); the kernel's hrtimer sends at the period whatever th
 doing. python-can's socketcan ``send_periodic`` is built on the BCM; :class:`DeadMansCyclicTask`
 extends its ``CyclicSendTask`` with the two things a robot needs:
 
-- **A ring of 16 frames per ID** (one per value of the 4-bit alive counter), each with its
+- **A ring of 15 frames per ID** (one per value of the E2E Profile 1 alive counter, 0..14), each with its
   counter and CRC precomputed: the BCM sends them in turn, so the counter advances every period
   and never repeats. A new command replaces the ring in one ``TX_SETUP`` without touching the
   timer (python-can's ``modify_data``): the phase and the position in the ring are kept, so the
