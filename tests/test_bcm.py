@@ -1,8 +1,8 @@
 """Kernel-timed cyclic transmission (SocketCAN broadcast manager) and its dead man's handle.
 
 On a kernel with AF_CAN and vcan0 (the project's user-mode kernel in CI): the bridge's
-WheelCommand and host heartbeat are sent by the kernel from a ring of 16 frames (alive counter
-0..15 with their CRCs); a listener sees the counter advance by one every period, never
+WheelCommand and host heartbeat are sent by the kernel from a ring of 15 frames (alive counter
+0..14 with their CRCs); a listener sees the counter advance by one every period, never
 repeat; the boards accept every frame. A bridge that is stopped (SIGSTOP) or killed (SIGKILL)
 while driving does not keep the robot moving on a kernel timer: the frames end within the
 renewal count, the wheel board's watchdog fires within its deadline and the wheels stop.
@@ -28,6 +28,7 @@ pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 SPEC = default_spec()
 WHEEL = SPEC.frame("WheelCommand")
 HB = SPEC.frame("Heartbeat_Host")
+MOD = SPEC.e2e.counter_modulus   # E2E Profile 1: counters 0..14
 VCAN = BusConfig("socketcan", "vcan0")
 
 
@@ -75,7 +76,7 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
                 seen.append((m.timestamp, bytes(m.data)))
         assert len(seen) >= 60, len(seen)          # ~100 at 10 ms; the user-mode kernel is slow
         counters = [d[1] & 0x0F for _, d in seen]
-        assert {(b - a) % 16 for a, b in zip(counters, counters[1:])} == {1}   # never repeats, never jumps
+        assert {(b - a) % MOD for a, b in zip(counters, counters[1:])} == {1}   # never repeats, never jumps
         ring = _ring(WHEEL, 1.0)
         assert all(d == ring[d[1] & 0x0F] for _, d in seen)                      # precomputed CRCs
         # A new command replaces the ring: the counter goes on where it was.
@@ -92,7 +93,7 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
                 after.append(bytes(m.data))
         assert after and after[-1] == new[after[-1][1] & 0x0F]
         c2 = [last] + [d[1] & 0x0F for d in after]
-        assert all((b - a) % 16 in (1, 2) for a, b in zip(c2, c2[1:]))
+        assert all((b - a) % MOD in (1, 2) for a, b in zip(c2, c2[1:]))
         # Not renewed: the kernel sends at most `count` more frames and stops (the dead man's handle).
         time.sleep(0.1)
         while listener.recv(0) is not None:
@@ -115,7 +116,7 @@ def test_the_bridge_hands_its_heartbeat_to_the_kernel():
             assert f"0x{WHEEL.frame_id:03X}" in st.kernel_cyclic and f"0x{HB.frame_id:03X}" in st.kernel_cyclic
             seen = _listen(listener, 1.2, {HB.frame_id})
         counters = [d[1] & 0x0F for _, _, d in seen]
-        assert len(counters) >= 8 and {(b - a) % 16 for a, b in zip(counters, counters[1:])} == {1}
+        assert len(counters) >= 8 and {(b - a) % MOD for a, b in zip(counters, counters[1:])} == {1}
     finally:
         close_bus(listener)
 
