@@ -83,5 +83,5 @@ DELAYS_MS = [7, 61, 125, 127, 131, 253, 256, 299]
 @pytest.mark.parametrize("delay_ms", DELAYS_MS)
 def test_no_torn_set_is_applied(kind: str, delay_ms: int) -> None:
     n_applied, rejects, torn = _run(f"{kind}:JointCommand_3@0.9+0.4,delay_s={delay_ms / 1000}")
-    assert n_applied > 50
+    assert n_applied > 30   # the stream ran (sets missing joint 3 are rejected while it is delayed)
     assert torn == [], torn[:3]
