@@ -361,6 +361,8 @@ class _FrameCompiler:
                 L += [f"    if {test}:", f"        raise _out_of_range('{s.name}', {r})"]
         if self.e2e:
             assert checker is not None
+            if (1 << 4) > self.modulus:  # E2E_P01: counter values >= the modulus (15) are invalid: the DBC range
+                L += [f"    if r_counter >= {self.modulus}:", "        raise _out_of_range('counter', r_counter)"]
             L.append("    c = _chk")
             L.append(checker.inline_source("c", "r_counter", "t_s", "_e2e_slow(r_counter, t_s)").rstrip("\n"))
         values = ([(f.index_field, str(f.index))] if f.index_field else []) + \
@@ -641,7 +643,9 @@ class Codec:
                   _out_of_range=out_of_range)
         if frame.has_e2e:
             checker = E2EChecker(modulus=e2e.counter_modulus, max_delta=frame.e2e_max_delta,
-                                 sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s)
+                                 sync_frames=e2e.sync_frames, timeout_s=frame.timeout_s, resync=frame.e2e_resync,
+                                 period_s=frame.period_s if frame.e2e_freshness_s else 0.0,
+                                 tolerance_s=frame.e2e_freshness_s)
             self.checkers[frame.name] = checker
             ctr = [0]
             self.tx_counters[frame.name] = ctr
@@ -658,6 +662,13 @@ class Codec:
             def seq_fail(status: E2EStatus, counter: int, prev: int | None, checker: E2EChecker = checker) -> SequenceError:
                 if status is E2EStatus.REPEATED:
                     what = f"alive counter {counter} repeated (stale or frozen sender)"
+                elif status is E2EStatus.WRONG_SEQUENCE and prev is not None and \
+                        (counter - prev) % checker.modulus <= checker.max_delta:
+                    what = (f"alive counter {counter} after {prev} arrived sooner than the sender's schedule "
+                            f"allows: a stale copy, ignored")
+                elif status is E2EStatus.WRONG_SEQUENCE and not checker.resync:
+                    what = (f"alive counter {counter} after {prev} is outside the forward window of "
+                            f"{checker.max_delta}: a stale copy, ignored")
                 elif status is E2EStatus.WRONG_SEQUENCE:
                     what = f"alive counter jumped from {prev} to {counter}, {checker.last_lost} frames lost"
                 elif status is E2EStatus.SYNC:

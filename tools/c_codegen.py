@@ -23,7 +23,7 @@ starts a comment line)::
     V <frame_id> <frame name> <kind> <data: 16 hex digits> <data_id|-> <counter|-> <n>
       then n times: <signal> <raw> <physical> <input>
     R <frame_id> <frame name> <kind> <data: 16 hex digits> <signal> <raw>
-    T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps>
+    T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps> <resync> <period_ms> <tol_ms>
     E <op> <counter|-> <t_ms> <returned> <status> <last_lost>
       <accepted> <lost> <repeated> <wrong_sequence> <sync> <crc_errors> <timeouts>
     END <vectors> <rejects> <traces> <steps>
@@ -49,6 +49,7 @@ import re
 import sys
 import types
 from collections.abc import Callable
+from importlib import resources
 from typing import Any
 
 from ammr.errors import SpecError
@@ -147,12 +148,21 @@ def e2e_ids_header(spec: Spec) -> str:
         n = c_name(f.name).upper()
         L += [f"#define AMMR_E2E_DATA_ID_{n} (0x{f.e2e_data_id:04X}u)",
               f"#define AMMR_E2E_TIMEOUT_MS_{n} ({_ms(f)}u)",
-              f"#define AMMR_E2E_MAX_DELTA_{n} ({f.e2e_max_delta}u)"]
+              f"#define AMMR_E2E_MAX_DELTA_{n} ({f.e2e_max_delta}u)",
+              f"#define AMMR_E2E_RESYNC_{n} ({int(f.e2e_resync)}u)",
+              f"#define AMMR_E2E_FRESH_PERIOD_MS_{n} ({round(f.period_s * 1000) if f.e2e_freshness_s else 0}u)",
+              f"#define AMMR_E2E_FRESH_TOL_MS_{n} ({round(f.e2e_freshness_s * 1000)}u)"]
     for doc, fn, macro in (("The data ID of frame_id, or -1 if the frame is not E2E protected.", "data_id", "DATA_ID"),
                            ("The receive timeout of protected frame frame_id in ms (0: none), or -1 if not protected.",
                             "timeout_ms", "TIMEOUT_MS"),
                            ("The largest accepted counter step of protected frame frame_id, or -1 if not protected.",
-                            "max_delta", "MAX_DELTA")):
+                            "max_delta", "MAX_DELTA"),
+                           ("1 if a larger step resynchronises, 0 if it is a stale copy (a forward window), -1 if "
+                            "not protected.", "resync", "RESYNC"),
+                           ("The freshness rule's period in ms (0: no rule), or -1 if not protected.",
+                            "fresh_period_ms", "FRESH_PERIOD_MS"),
+                           ("The freshness rule's tolerance in ms, or -1 if not protected.",
+                            "fresh_tol_ms", "FRESH_TOL_MS")):
         L += ["", f"/** {doc} */", f"static inline int32_t ammr_e2e_{fn}_of(uint32_t frame_id)", "{",
               "    switch (frame_id) {"]
         L += [f"    case 0x{f.frame_id:03X}u: return (int32_t)AMMR_E2E_{macro}_{c_name(f.name).upper()};" for f in frames]
@@ -372,7 +382,8 @@ def _frame_vectors(spec: Spec, frame: FrameSpec, enc, dec, messages: types.Modul
             raise SpecError(f"{frame.name}: {msg!r} decoded as {out!r}")
         toks = ["V", f"0x{frame.frame_id:03X}", frame.name, kind, data.hex().upper()]
         if frame.has_e2e:
-            crc = crc8_j1850(bytes([frame.e2e_data_id & 0xFF, frame.e2e_data_id >> 8]) + data[1:8])
+            crc = crc8_j1850(bytes([frame.e2e_data_id & 0xFF, frame.e2e_data_id >> 8]) + data[1:8],
+                             init=spec.e2e.init, xor_out=spec.e2e.xor_out)
             if data[0] != crc or data[1] & 0x0F != counter:
                 raise SpecError(f"{frame.name}: codec wrote CRC 0x{data[0]:02X} counter {data[1] & 15}, "
                                 f"reference CRC 0x{crc:02X} counter {counter}")
@@ -449,28 +460,35 @@ def _enum(s: SignalSpec) -> str:
 
 # Receiver checker traces: (label, max_delta, sync_frames, timeout_ms, steps); the first uses
 # the spec's settings and WheelCommand's timeout, the others vary them.
-def _trace_configs(spec: Spec) -> list[tuple[str, int, int, int, int]]:
+def _trace_configs(spec: Spec) -> list[tuple[str, int, int, int, int, bool, int, int]]:
     e = spec.e2e
     timed = [f for f in _protected(spec) if f.timeout_s > 0]
     timeout = _ms(timed[0]) if timed else 50
-    return [("spec", e.max_delta_counter, e.sync_frames, timeout, 400),
-            ("spec_no_timeout", e.max_delta_counter, e.sync_frames, 0, 150),
-            ("sync0", 2, 0, timeout, 150),
-            ("delta3_sync2", 3, 2, 20, 200),
-            ("delta1_sync3", 1, 3, 35, 150)]
+    windows = sorted({f.e2e_max_delta for f in _protected(spec) if not f.e2e_resync}) or [7]
+    fresh = [f for f in _protected(spec) if f.e2e_freshness_s]
+    return [("spec", e.max_delta_counter, e.sync_frames, timeout, 400, True, 0, 0),
+            ("spec_no_timeout", e.max_delta_counter, e.sync_frames, 0, 150, True, 0, 0),
+            ("sync0", 2, 0, timeout, 150, True, 0, 0),
+            ("delta3_sync2", 3, 2, 20, 200, True, 0, 0),
+            ("delta1_sync3", 1, 3, 35, 150, True, 0, 0),
+            *[(f"window{w}", w, e.sync_frames, 0, 200, False, 0, 0) for w in windows],
+            *[(f"fresh_{c_name(f.name)}", f.e2e_max_delta, e.sync_frames, _ms(f), 400, f.e2e_resync,
+               round(f.period_s * 1000), round(f.e2e_freshness_s * 1000)) for f in fresh[:1]]]
 
 
-def _trace(label: str, modulus: int, max_delta: int, sync_frames: int, timeout_ms: int, n: int) -> list[str]:
+def _trace(label: str, modulus: int, max_delta: int, sync_frames: int, timeout_ms: int, n: int,
+           resync: bool = True, period_ms: int = 0, tol_ms: int = 0) -> list[str]:
     from ammr.protocol.e2e import ACCEPTED, E2EChecker
 
     def name(st) -> str:
         return "NONE" if st is None else st.name
 
     rng = random.Random(f"{GOLDEN_SEED}:trace:{label}")
-    chk = E2EChecker(modulus=modulus, max_delta=max_delta, sync_frames=sync_frames, timeout_s=timeout_ms / 1000)
-    lines = [f"T {label} {modulus} {max_delta} {sync_frames} {timeout_ms} {n}"]
+    chk = E2EChecker(modulus=modulus, max_delta=max_delta, sync_frames=sync_frames, timeout_s=timeout_ms / 1000,
+                     resync=resync, period_s=period_ms / 1000, tolerance_s=tol_ms / 1000)
+    lines = [f"T {label} {modulus} {max_delta} {sync_frames} {timeout_ms} {n} {int(resync)} {period_ms} {tol_ms}"]
     t, ctr, last_accepted_ms = 0, rng.randrange(modulus), None
-    period = max(1, timeout_ms // 5) if timeout_ms else 10
+    period = period_ms or (max(1, timeout_ms // 5) if timeout_ms else 10)
     for _ in range(n):
         r = rng.random()
         if r < 0.08 and timeout_ms:
@@ -500,6 +518,17 @@ def _trace(label: str, modulus: int, max_delta: int, sync_frames: int, timeout_m
             op = "reset"
         if op == "check":
             counter = ctr
+            # Nor on the freshness rule's boundary (the same float-versus-ms reason).
+            for _ in range(3):
+                ref = chk._ref
+                on_edge = (period_ms and chk.last_counter is not None and ref != float("-inf")
+                           and abs((t - ref * 1000) - ((ctr - chk.last_counter) % modulus * period_ms - tol_ms)) < 1e-6)
+                on_timeout = last_accepted_ms is not None and (
+                    (timeout_ms and t - last_accepted_ms == timeout_ms)
+                    or (period_ms and t - last_accepted_ms == 2 * period_ms + tol_ms))
+                if not (on_edge or on_timeout):
+                    break
+                t += 1
             ret = chk.check(ctr, t / 1000)
             if ret in ACCEPTED:
                 last_accepted_ms = t
@@ -531,9 +560,10 @@ def golden_vectors(spec: Spec) -> str:
         rejects += _frame_rejects(spec, f, enc, dec, messages)
     traces: list[str] = []
     configs = _trace_configs(spec)
-    for label, max_delta, sync_frames, timeout_ms, n in configs:
-        traces += _trace(label, spec.e2e.counter_modulus, max_delta, sync_frames, timeout_ms, n)
-    steps = sum(c[-1] for c in configs)
+    for label, max_delta, sync_frames, timeout_ms, n, resync, period_ms, tol_ms in configs:
+        traces += _trace(label, spec.e2e.counter_modulus, max_delta, sync_frames, timeout_ms, n, resync,
+                         period_ms, tol_ms)
+    steps = sum(c[4] for c in configs)
     head = [
         "# GENERATED by `ammr spec --generate` from firmware_spec/ (ammr.dbc, behaviour.toml). Do not edit.",
         "# Golden vectors for golden_test.c: frames encoded and decoded by the Python codec",
@@ -542,7 +572,7 @@ def golden_vectors(spec: Spec) -> str:
         "# Format: see the docstring of ammr/tools/c_codegen.py (ammr.tools.c_codegen).",
         "#   V <frame_id> <name> <kind> <data hex> <data_id|-> <counter|-> <n> {<signal> <raw> <physical> <input>}*n",
         "#   R <frame_id> <name> <kind> <data hex> <signal> <raw>   (rejected: signal outside its DBC range)",
-        "#   T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps>",
+        "#   T <label> <modulus> <max_delta> <sync_frames> <timeout_ms> <steps> <resync> <period_ms> <tol_ms>",
         "#   E <op> <counter|-> <t_ms> <returned> <status> <last_lost> <accepted> <lost> <repeated>"
         " <wrong_sequence> <sync> <crc_errors> <timeouts>",
         "# physical/input are C99 hex floats (Python float.hex()).",
@@ -607,7 +637,7 @@ def golden_test_source(spec: Spec) -> str:
                       f"{len(f.signals)}, signals_{c_name(f.name)}, raw_{c_name(f.name)} }},"
                       for f in frames)
     max_signals = max(len(f.signals) for f in frames)
-    return (_GOLDEN_TEST_TEMPLATE
+    return (_golden_test_template()
             .replace("@HEADER@", C_HEADER.rstrip("\n"))
             .replace("@MAX_SIGNALS@", str(max(16, max_signals)))
             .replace("@N_FRAMES@", str(len(frames)))
@@ -615,785 +645,9 @@ def golden_test_source(spec: Spec) -> str:
             .replace("@FRAME_TABLE@", table))
 
 
-_GOLDEN_TEST_TEMPLATE = r"""@HEADER@
-/**
- * @file golden_test.c
- *
- * @brief Cross-check of the C side (cantools' ammr.c, the hand-written ammr_e2e.c) against the
- *        Python codec, which wrote golden_vectors.txt.
- *
- * For every frame vector: *_unpack() the bytes; every raw signal value must equal the file's
- * exactly, every *_decode() physical value must equal the Python codec's within 1 ulp (both
- * compute raw * scale + offset in IEEE double, so they are expected bit-identical; the summary
- * counts the bit-exact ones); *_encode() of the decoded value and of the value the Python
- * codec was given must give the same raw value; *_is_in_range() must hold, and the frame's
- * ammr_<frame>_out_of_range() (ammr_range.h) must be 0; *_pack() of the
- * unpacked struct must give the same 8 bytes. For E2E frames: the data ID in the file equals
- * ammr_e2e_ids.h's, ammr_e2e_crc() equals byte 0, the counter nibble equals the file's,
- * ammr_e2e_write()/ammr_e2e_protect() with that counter reproduce the bytes, and a receiver
- * accepts the frame as INITIAL and rejects it with a flipped bit as CRC_ERROR.
- * Every R record (a frame the host rejects for one signal outside its DBC range):
- * ammr_out_of_range() must report that signal and no other, at the file's raw value.
- * Every T/E trace is replayed through an ammr_e2e_checker_t: each returned status, the
- * status field, last_lost and all counters must equal Python's E2EChecker's.
- * Before the file: a self-test of the CRC check value, single-bit error detection and the
- * checker's state transitions (the table in ammr_e2e.h), boundaries in milliseconds included.
- *
- * Exits 1 with a message naming the file line, frame and field at the first mismatch;
- * prints a summary and exits 0 when everything agrees.
- *
- * Build and run (tests/test_c_crosscheck.py does this in CI):
- *   gcc -std=c99 -Wall -Wextra -Werror ammr.c ammr_e2e.c golden_test.c -lm -o golden_test
- *   ./golden_test golden_vectors.txt
- */
-
-#include <math.h>
-#include <stdarg.h>
-#include <stdint.h>
-#include <stdio.h>
-#include <stdlib.h>
-#include <string.h>
-
-#include "ammr.h"
-#include "ammr_e2e.h"
-#include "ammr_e2e_ids.h"
-#include "ammr_range.h"
-
-#define MAX_SIGNALS @MAX_SIGNALS@
-#define MAX_TOKENS (8 + 4 * MAX_SIGNALS)
-#define MAX_LINE 4096
-#define N_FRAMES @N_FRAMES@
-
-#if defined(__GNUC__)
-#define PRINTF_LIKE(f, a) __attribute__((format(printf, f, a)))
-#define NORETURN __attribute__((noreturn))
-#else
-#define PRINTF_LIKE(f, a)
-#define NORETURN
-#endif
-
-struct golden_signal {
-    const char *name;
-    int64_t raw;
-    double phys;
-    double input;
-};
-
-struct golden_vector {
-    uint32_t frame_id;
-    const char *frame;
-    const char *kind;
-    uint8_t data[8];
-    int has_e2e;
-    uint16_t data_id;
-    uint8_t counter;
-    int nsig;
-    struct golden_signal sig[MAX_SIGNALS];
-};
-
-static const char *g_path = "golden_vectors.txt";
-static long g_line;
-static unsigned long g_signals, g_phys_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_steps, g_selftests, g_rejects;
-
-static NORETURN void die(void)
-{
-    exit(1);
-}
-
-static PRINTF_LIKE(1, 2) NORETURN void fail_line(const char *fmt, ...)
-{
-    va_list ap;
-
-    fprintf(stderr, "golden_test: FAIL %s:%ld: ", g_path, g_line);
-    va_start(ap, fmt);
-    vfprintf(stderr, fmt, ap);
-    va_end(ap);
-    fputc('\n', stderr);
-    die();
-}
-
-static PRINTF_LIKE(2, 3) NORETURN void fail(const struct golden_vector *v, const char *fmt, ...)
-{
-    va_list ap;
-
-    fprintf(stderr, "golden_test: FAIL %s:%ld: %s (0x%03lX) [%s]: ", g_path, g_line, v->frame,
-            (unsigned long)v->frame_id, v->kind);
-    va_start(ap, fmt);
-    vfprintf(stderr, fmt, ap);
-    va_end(ap);
-    fputc('\n', stderr);
-    die();
-}
-
-static PRINTF_LIKE(2, 3) void expect(int ok, const char *fmt, ...)
-{
-    va_list ap;
-
-    g_selftests++;
-    if (ok) {
-        return;
-    }
-    fprintf(stderr, "golden_test: FAIL self-test: ");
-    va_start(ap, fmt);
-    vfprintf(stderr, fmt, ap);
-    va_end(ap);
-    fputc('\n', stderr);
-    die();
-}
-
-static void hex8(char out[17], const uint8_t data[8])
-{
-    static const char digits[] = "0123456789ABCDEF";
-    int i;
-
-    for (i = 0; i < 8; i++) {
-        out[2 * i] = digits[data[i] >> 4];
-        out[2 * i + 1] = digits[data[i] & 0x0Fu];
-    }
-    out[16] = '\0';
-}
-
-/* ---- per-vector checks ---------------------------------------------------------------- */
-
-static void expect_signals(const struct golden_vector *v, int n)
-{
-    if (v->nsig != n) {
-        fail(v, "the file lists %d signals, ammr.h's struct has %d", v->nsig, n);
-    }
-}
-
-/* Equal, or adjacent doubles (1 ulp). */
-static int within_1ulp(double got, double want)
-{
-    return (got == want) || (nextafter(want, got) == got);
-}
-
-static void check_signal(const struct golden_vector *v, int i, const char *name, int64_t raw, double phys,
-                         int64_t raw_of_phys, int64_t raw_of_input, int in_range)
-{
-    const struct golden_signal *s = &v->sig[i];
-
-    if (strcmp(s->name, name) != 0) {
-        fail(v, "signal %d is '%s' in the file, '%s' in ammr.h", i, s->name, name);
-    }
-    if (raw != s->raw) {
-        fail(v, "%s: unpacked raw %lld, Python raw %lld", name, (long long)raw, (long long)s->raw);
-    }
-    if (!within_1ulp(phys, s->phys)) {
-        fail(v, "%s: decoded %.17g (%a), Python %.17g (%a): more than 1 ulp apart", name, phys, phys, s->phys,
-             s->phys);
-    }
-    if (phys == s->phys) {
-        g_phys_exact++;
-    } else {
-        g_phys_1ulp++;
-    }
-    if (raw_of_phys != s->raw) {
-        fail(v, "%s: encode(%.17g) gives raw %lld, expected %lld", name, s->phys, (long long)raw_of_phys,
-             (long long)s->raw);
-    }
-    if (raw_of_input != s->raw) {
-        fail(v, "%s: encode(%.17g) (the value the Python codec encoded) gives raw %lld, Python %lld", name,
-             s->input, (long long)raw_of_input, (long long)s->raw);
-    }
-    if (!in_range) {
-        fail(v, "%s: raw %lld is outside the range ammr.c checks (*_is_in_range)", name, (long long)raw);
-    }
-    g_signals++;
-    g_encodes += 2;
-}
-
-static void check_bytes(const struct golden_vector *v, const uint8_t out[8], const char *what)
-{
-    char got[17], want[17];
-
-    if (memcmp(out, v->data, 8) != 0) {
-        hex8(got, out);
-        hex8(want, v->data);
-        fail(v, "%s gives %s, Python %s", what, got, want);
-    }
-}
-
-static void check_e2e(const struct golden_vector *v, uint16_t data_id, uint32_t timeout_ms)
-{
-    uint8_t buf[8];
-    ammr_e2e_sender_t sender;
-    ammr_e2e_checker_t checker;
-    ammr_e2e_status_t st;
-    unsigned int bit;
-
-    if (!v->has_e2e) {
-        fail(v, "ammr_e2e_ids.h protects this frame (data ID 0x%04X), the file does not", data_id);
-    }
-    if (v->data_id != data_id) {
-        fail(v, "data ID 0x%04X in the file, 0x%04X in ammr_e2e_ids.h", v->data_id, data_id);
-    }
-    if (ammr_e2e_data_id_of(v->frame_id) != (int32_t)data_id) {
-        fail(v, "ammr_e2e_data_id_of() gives %ld", (long)ammr_e2e_data_id_of(v->frame_id));
-    }
-    if (ammr_e2e_timeout_ms_of(v->frame_id) != (int32_t)timeout_ms) {
-        fail(v, "ammr_e2e_timeout_ms_of() gives %ld, expected %lu", (long)ammr_e2e_timeout_ms_of(v->frame_id),
-             (unsigned long)timeout_ms);
-    }
-    if (ammr_e2e_crc(data_id, v->data) != v->data[0]) {
-        fail(v, "ammr_e2e_crc() = 0x%02X, Python wrote CRC 0x%02X", ammr_e2e_crc(data_id, v->data), v->data[0]);
-    }
-    if (ammr_e2e_counter_of(v->data) != v->counter) {
-        fail(v, "counter nibble %u, file says %u", ammr_e2e_counter_of(v->data), v->counter);
-    }
-    /* protect a copy whose CRC byte and counter nibble are garbage */
-    memcpy(buf, v->data, 8);
-    buf[0] = (uint8_t)~v->data[0];
-    buf[1] = (uint8_t)(buf[1] ^ 0x0Fu);
-    ammr_e2e_write(buf, data_id, v->counter);
-    check_bytes(v, buf, "ammr_e2e_write() with the file's counter");
-    memcpy(buf, v->data, 8);
-    buf[0] = 0u;
-    buf[1] = (uint8_t)(buf[1] & 0xF0u);
-    ammr_e2e_sender_init(&sender);
-    sender.counter = v->counter;
-    if (ammr_e2e_protect(&sender, data_id, buf) != v->counter
-        || sender.counter != (uint8_t)((v->counter + 1u) % AMMR_E2E_COUNTER_MODULUS)) {
-        fail(v, "ammr_e2e_protect() did not use counter %u and advance it", v->counter);
-    }
-    check_bytes(v, buf, "ammr_e2e_protect() with the file's counter");
-    /* a receiver accepts it as INITIAL; with one payload bit flipped it is a CRC error */
-    ammr_e2e_checker_init(&checker, timeout_ms);
-    st = ammr_e2e_receive(&checker, data_id, v->data, 1000u);
-    if (st != AMMR_E2E_INITIAL) {
-        fail(v, "ammr_e2e_receive() on a fresh checker gives %s", ammr_e2e_status_name(st));
-    }
-    memcpy(buf, v->data, 8);
-    bit = 8u + (unsigned int)(g_line % 56);
-    buf[bit / 8u] = (uint8_t)(buf[bit / 8u] ^ (1u << (bit % 8u)));
-    st = ammr_e2e_receive(&checker, data_id, buf, 1001u);
-    if (st != AMMR_E2E_CRC_ERROR || checker.crc_errors != 1u || checker.accepted != 1u) {
-        fail(v, "with bit %u flipped ammr_e2e_receive() gives %s", bit, ammr_e2e_status_name(st));
-    }
-    g_e2e_frames++;
-}
-
-static void check_no_e2e(const struct golden_vector *v)
-{
-    if (v->has_e2e) {
-        fail(v, "the file gives data ID 0x%04X, ammr_e2e_ids.h does not protect this frame", v->data_id);
-    }
-    if (ammr_e2e_data_id_of(v->frame_id) != -1 || ammr_e2e_timeout_ms_of(v->frame_id) != -1) {
-        fail(v, "ammr_e2e_data_id_of() knows an unprotected frame");
-    }
-}
-
-@FRAME_CHECKS@
-
-struct frame_check {
-    uint32_t frame_id;
-    const char *name;
-    void (*check)(const struct golden_vector *v);
-    int nsig;
-    const char *const *signals;
-    int64_t (*raw)(const uint8_t *data, int i);
-};
-
-static const struct frame_check frame_checks[N_FRAMES] = {
-@FRAME_TABLE@
-};
-
-static unsigned long frame_vectors[N_FRAMES];
-
-/* ---- E2E self-test: the state table of ammr_e2e.h, written out ------------------------ */
-
-static void expect_status(ammr_e2e_checker_t *c, ammr_e2e_status_t got, ammr_e2e_status_t want,
-                          unsigned int lost, const char *step)
-{
-    expect(got == want && c->status == want && c->last_lost == lost, "%s: got %s (last_lost %u), expected %s (%u)",
-           step, ammr_e2e_status_name(got), c->last_lost, ammr_e2e_status_name(want), lost);
-}
-
-static void e2e_selftest(void)
-{
-    static const uint8_t check_string[9] = { '1', '2', '3', '4', '5', '6', '7', '8', '9' };
-    uint8_t frame[8] = { 0u, 0x50u, 0x11u, 0x22u, 0x33u, 0x44u, 0x55u, 0x66u };
-    uint8_t copy[8];
-    ammr_e2e_checker_t c;
-    ammr_e2e_sender_t s;
-    ammr_e2e_status_t st;
-    unsigned int bit, i;
-    uint8_t crc;
-
-    expect(ammr_crc8_sae_j1850(check_string, sizeof(check_string)) == 0x4Bu,
-           "CRC-8/SAE-J1850 check value of \"123456789\" is 0x%02X, expected 0x4B",
-           ammr_crc8_sae_j1850(check_string, sizeof(check_string)));
-    expect(ammr_crc8_sae_j1850(check_string, 0u) == 0x00u, "CRC of no bytes is 0x%02X, expected 0x00",
-           ammr_crc8_sae_j1850(check_string, 0u));
-    /* The E2E CRC is the plain CRC over (id low, id high, bytes 1..7). */
-    {
-        uint8_t msg[9] = { 0x34u, 0x12u, 0x50u, 0x11u, 0x22u, 0x33u, 0x44u, 0x55u, 0x66u };
-        expect(ammr_e2e_crc(0x1234u, frame) == ammr_crc8_sae_j1850(msg, sizeof(msg)),
-               "ammr_e2e_crc() is not the CRC over data ID low, high, bytes 1..7");
-    }
-    /* Every single-bit error in bytes 1..7 and in the CRC byte is detected; byte 0 is not an input. */
-    ammr_e2e_write(frame, 0x0B20u, 3u);
-    expect(ammr_e2e_crc_ok(0x0B20u, frame) && ammr_e2e_counter_of(frame) == 3u && (frame[1] & 0xF0u) == 0x50u,
-           "ammr_e2e_write() result");
-    for (bit = 0u; bit < 64u; bit++) {
-        memcpy(copy, frame, 8);
-        copy[bit / 8u] = (uint8_t)(copy[bit / 8u] ^ (1u << (bit % 8u)));
-        expect(!ammr_e2e_crc_ok(0x0B20u, copy), "bit %u flipped is not detected", bit);
-    }
-    /* The data ID is part of the CRC: a frame misrouted to another ID fails. */
-    expect(!ammr_e2e_crc_ok(0x0B21u, frame) && !ammr_e2e_crc_ok(0x0A20u, frame), "data ID not covered by the CRC");
-
-    /* The sender counts 0, 1, ..., 15, 0. */
-    ammr_e2e_sender_init(&s);
-    for (i = 0u; i < 17u; i++) {
-        expect(ammr_e2e_protect(&s, 0x0B20u, frame) == (uint8_t)(i % 16u) && ammr_e2e_counter_of(frame) == i % 16u
-               && ammr_e2e_crc_ok(0x0B20u, frame), "sender frame %u", i);
-    }
-
-    /* Receiver, spec-like settings: modulus 16, max delta 2, 1 sync frame, timeout 50 ms. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);
-    expect(c.status == AMMR_E2E_NONE && ammr_e2e_poll(&c, 1000u) == AMMR_E2E_NONE, "a new checker has no status");
-    expect_status(&c, ammr_e2e_check(&c, 7u, 0u), AMMR_E2E_INITIAL, 0u, "first frame");
-    expect_status(&c, ammr_e2e_check(&c, 8u, 10u), AMMR_E2E_OK, 0u, "+1");
-    expect_status(&c, ammr_e2e_check(&c, 8u, 20u), AMMR_E2E_REPEATED, 0u, "same counter");
-    expect_status(&c, ammr_e2e_check(&c, 10u, 30u), AMMR_E2E_OK_SOME_LOST, 1u, "+2");
-    expect_status(&c, ammr_e2e_check(&c, 15u, 40u), AMMR_E2E_WRONG_SEQUENCE, 4u, "+5");
-    expect_status(&c, ammr_e2e_check(&c, 0u, 50u), AMMR_E2E_SYNC, 0u, "+1 after a wrong sequence (wraps 15 -> 0)");
-    expect_status(&c, ammr_e2e_check(&c, 1u, 60u), AMMR_E2E_OK, 0u, "+1 after the sync frame");
-    expect_status(&c, ammr_e2e_crc_error(&c), AMMR_E2E_CRC_ERROR, 0u, "CRC error");
-    expect_status(&c, ammr_e2e_check(&c, 2u, 70u), AMMR_E2E_OK, 0u, "+1 after a CRC error (state unchanged)");
-    expect_status(&c, ammr_e2e_check(&c, 1u, 80u), AMMR_E2E_WRONG_SEQUENCE, 14u, "-1 (a delta of 15)");
-    expect_status(&c, ammr_e2e_check(&c, 3u, 90u), AMMR_E2E_SYNC, 0u, "+2 while resynchronising");
-    expect(c.sync_left == 1u, "a +2 step restarts the sync frames");
-    expect_status(&c, ammr_e2e_check(&c, 4u, 100u), AMMR_E2E_SYNC, 0u, "+1 sync frame");
-    expect_status(&c, ammr_e2e_check(&c, 5u, 110u), AMMR_E2E_OK, 0u, "resynchronised");
-    expect(c.accepted == 6u && c.lost == 1u && c.repeated == 1u && c.wrong_sequence == 2u && c.sync == 3u
-           && c.crc_errors == 1u && c.timeouts == 0u, "counters after the sequence test");
-    /* Timeout: strictly more than timeout_ms after the last accepted frame (t = 110). */
-    expect(ammr_e2e_poll(&c, 160u) == AMMR_E2E_NONE, "poll exactly timeout_ms after the last frame is fresh");
-    expect_status(&c, ammr_e2e_poll(&c, 161u), AMMR_E2E_NO_NEW_DATA, 0u, "poll 1 ms after the timeout");
-    expect_status(&c, ammr_e2e_poll(&c, 500u), AMMR_E2E_NO_NEW_DATA, 0u, "poll again");
-    expect(c.timeouts == 1u, "one silence counts one timeout, got %lu", (unsigned long)c.timeouts);
-    expect_status(&c, ammr_e2e_check(&c, 5u, 510u), AMMR_E2E_INITIAL, 0u, "first frame after a timeout");
-    expect(ammr_e2e_poll(&c, 520u) == AMMR_E2E_NONE, "fresh after the INITIAL frame");
-    expect_status(&c, ammr_e2e_check(&c, 6u, 560u), AMMR_E2E_OK, 0u, "a frame exactly timeout_ms later");
-    expect_status(&c, ammr_e2e_check(&c, 7u, 611u), AMMR_E2E_INITIAL, 0u, "a frame timeout_ms + 1 later");
-    expect(c.timeouts == 1u, "only poll counts timeouts, got %lu", (unsigned long)c.timeouts);
-    /* Rejected frames do not refresh the timeout. */
-    expect_status(&c, ammr_e2e_check(&c, 7u, 640u), AMMR_E2E_REPEATED, 0u, "repeat");
-    expect_status(&c, ammr_e2e_poll(&c, 662u), AMMR_E2E_NO_NEW_DATA, 0u, "repeats do not count as new data");
-    /* reset: the next frame is INITIAL whatever its counter. */
-    ammr_e2e_checker_reset(&c);
-    expect_status(&c, ammr_e2e_check(&c, 7u, 670u), AMMR_E2E_INITIAL, 0u, "after reset, the same counter");
-    /* As in Python's E2EChecker: a timeout ends a resynchronisation in progress; the frame after
-     * the silence is INITIAL (a fresh start) and the next one in sequence is OK. */
-    expect_status(&c, ammr_e2e_check(&c, 12u, 680u), AMMR_E2E_WRONG_SEQUENCE, 4u, "+5 before a silence");
-    expect_status(&c, ammr_e2e_check(&c, 13u, 800u), AMMR_E2E_INITIAL, 0u, "first frame after the silence");
-    expect_status(&c, ammr_e2e_check(&c, 14u, 810u), AMMR_E2E_OK, 0u, "the silence ended the resync");
-    expect(c.timeouts == 2u && c.sync == 3u, "timeouts %lu, sync %lu", (unsigned long)c.timeouts,
-           (unsigned long)c.sync);
-    /* Per-frame settings from ammr_e2e_ids.h: a heartbeat tolerates a bigger jump. */
-    expect(ammr_e2e_checker_init_for(&c, 0x620u), "init_for a protected frame");
-    expect(c.max_delta == (uint8_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL, "init_for takes the frame's step");
-    expect(!ammr_e2e_checker_init_for(&c, 0x320u), "init_for refuses an unprotected frame");
-    /* The millisecond tick wraps at 2^32. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 50u);
-    expect_status(&c, ammr_e2e_check(&c, 0u, 0xFFFFFFF0u), AMMR_E2E_INITIAL, 0u, "before the tick wraps");
-    expect_status(&c, ammr_e2e_check(&c, 1u, 0x00000010u), AMMR_E2E_OK, 0u, "32 ms later, across the wrap");
-    expect(ammr_e2e_poll(&c, 0x00000042u) == AMMR_E2E_NONE, "50 ms after, across the wrap: fresh");
-    expect(ammr_e2e_poll(&c, 0x00000043u) == AMMR_E2E_NO_NEW_DATA, "51 ms after, across the wrap: timed out");
-    /* No timeout configured: never NO_NEW_DATA. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 1u, 0u);
-    expect_status(&c, ammr_e2e_check(&c, 4u, 0u), AMMR_E2E_INITIAL, 0u, "no timeout: first");
-    expect(ammr_e2e_poll(&c, 100000u) == AMMR_E2E_NONE, "no timeout: poll");
-    expect_status(&c, ammr_e2e_check(&c, 5u, 100000u), AMMR_E2E_OK, 0u, "no timeout: +1 much later");
-    /* sync_frames 0: a wrong sequence is rejected, the next +1 is OK. */
-    ammr_e2e_checker_init_with(&c, 16u, 2u, 0u, 50u);
-    expect_status(&c, ammr_e2e_check(&c, 0u, 0u), AMMR_E2E_INITIAL, 0u, "sync 0: first");
-    expect_status(&c, ammr_e2e_check(&c, 9u, 1u), AMMR_E2E_WRONG_SEQUENCE, 8u, "sync 0: +9");
-    expect_status(&c, ammr_e2e_check(&c, 10u, 2u), AMMR_E2E_OK, 0u, "sync 0: +1");
-    /* The receive path: CRC first, then the counter. */
-    ammr_e2e_checker_init(&c, AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND);
-    expect(c.modulus == AMMR_E2E_COUNTER_MODULUS && c.max_delta == AMMR_E2E_MAX_DELTA_COUNTER
-           && c.sync_frames == AMMR_E2E_SYNC_FRAMES, "ammr_e2e_checker_init() takes the spec's settings");
-    ammr_e2e_sender_init(&s);
-    ammr_e2e_protect(&s, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame);
-    st = ammr_e2e_receive(&c, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame, 0u);
-    expect(st == AMMR_E2E_INITIAL && ammr_e2e_accepted(st), "receive: first protected frame gives %s",
-           ammr_e2e_status_name(st));
-    expect(ammr_e2e_receive(&c, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame, 1u) == AMMR_E2E_REPEATED,
-           "receive: the same frame again");
-    crc = ammr_e2e_protect(&s, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame);
-    expect(crc == 1u, "second counter");
-    frame[5] = (uint8_t)(frame[5] ^ 0x10u);
-    expect(ammr_e2e_receive(&c, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame, 2u) == AMMR_E2E_CRC_ERROR,
-           "receive: a corrupt frame");
-    frame[5] = (uint8_t)(frame[5] ^ 0x10u);
-    expect(ammr_e2e_receive(&c, AMMR_E2E_DATA_ID_WHEEL_COMMAND, frame, 3u) == AMMR_E2E_OK,
-           "receive: the frame intact");
-    expect(!ammr_e2e_accepted(AMMR_E2E_REPEATED) && !ammr_e2e_accepted(AMMR_E2E_NO_NEW_DATA)
-           && ammr_e2e_accepted(AMMR_E2E_OK_SOME_LOST), "ammr_e2e_accepted()");
-}
-
-/* ---- reading the file ------------------------------------------------------------------ */
-
-static int64_t parse_int(const char *tok, const char *what)
-{
-    char *end;
-    long long v;
-
-    if (strcmp(tok, "-") == 0) {
-        return -1;
-    }
-    v = strtoll(tok, &end, 0);
-    if (*tok == '\0' || *end != '\0') {
-        fail_line("%s: '%s' is not an integer", what, tok);
-    }
-    return (int64_t)v;
-}
-
-static double parse_double(const char *tok, const char *what)
-{
-    char *end;
-    double v = strtod(tok, &end);
-
-    if (*tok == '\0' || *end != '\0') {
-        fail_line("%s: '%s' is not a number", what, tok);
-    }
-    return v;
-}
-
-static int hex_digit(char ch)
-{
-    if (ch >= '0' && ch <= '9') {
-        return ch - '0';
-    }
-    if (ch >= 'A' && ch <= 'F') {
-        return ch - 'A' + 10;
-    }
-    if (ch >= 'a' && ch <= 'f') {
-        return ch - 'a' + 10;
-    }
-    return -1;
-}
-
-static void parse_data(const char *tok, uint8_t data[8])
-{
-    int i;
-
-    if (strlen(tok) != 16u) {
-        fail_line("data '%s' is not 16 hex digits", tok);
-    }
-    for (i = 0; i < 8; i++) {
-        int hi = hex_digit(tok[2 * i]), lo = hex_digit(tok[2 * i + 1]);
-        if (hi < 0 || lo < 0) {
-            fail_line("data '%s' is not hex", tok);
-        }
-        data[i] = (uint8_t)(hi * 16 + lo);
-    }
-}
-
-static void parse_vector(char **tok, int ntok, struct golden_vector *v)
-{
-    int k;
-    int64_t x;
-
-    if (ntok < 8) {
-        fail_line("a V line needs at least 8 fields, has %d", ntok);
-    }
-    memset(v, 0, sizeof(*v));
-    v->frame_id = (uint32_t)parse_int(tok[1], "frame_id");
-    v->frame = tok[2];
-    v->kind = tok[3];
-    parse_data(tok[4], v->data);
-    v->has_e2e = strcmp(tok[5], "-") != 0;
-    if (v->has_e2e) {
-        x = parse_int(tok[5], "data_id");
-        if (x < 0 || x > 0xFFFF) {
-            fail_line("data ID %s out of range", tok[5]);
-        }
-        v->data_id = (uint16_t)x;
-        x = parse_int(tok[6], "counter");
-        if (x < 0 || x > 15) {
-            fail_line("counter %s out of range", tok[6]);
-        }
-        v->counter = (uint8_t)x;
-    }
-    v->nsig = (int)parse_int(tok[7], "signal count");
-    if (v->nsig < 0 || v->nsig > MAX_SIGNALS || ntok != 8 + 4 * v->nsig) {
-        fail_line("signal count %d does not match the %d fields of the line", v->nsig, ntok);
-    }
-    for (k = 0; k < v->nsig; k++) {
-        v->sig[k].name = tok[8 + 4 * k];
-        v->sig[k].raw = parse_int(tok[9 + 4 * k], "raw");
-        v->sig[k].phys = parse_double(tok[10 + 4 * k], "physical");
-        v->sig[k].input = parse_double(tok[11 + 4 * k], "input");
-    }
-}
-
-static ammr_e2e_status_t parse_status(const char *tok)
-{
-    static const ammr_e2e_status_t all[] = {
-        AMMR_E2E_NONE, AMMR_E2E_OK, AMMR_E2E_OK_SOME_LOST, AMMR_E2E_INITIAL, AMMR_E2E_REPEATED,
-        AMMR_E2E_WRONG_SEQUENCE, AMMR_E2E_SYNC, AMMR_E2E_CRC_ERROR, AMMR_E2E_NO_NEW_DATA
-    };
-    size_t i;
-
-    for (i = 0u; i < sizeof(all) / sizeof(all[0]); i++) {
-        if (strcmp(tok, ammr_e2e_status_name(all[i])) == 0) {
-            return all[i];
-        }
-    }
-    fail_line("unknown E2E status '%s'", tok);
-}
-
-static void trace_step(ammr_e2e_checker_t *c, const char *label, char **tok, int ntok)
-{
-    const char *op;
-    ammr_e2e_status_t got = AMMR_E2E_NONE, want_status;
-    uint32_t t;
-    int64_t counter;
-    uint32_t want[7];
-    uint32_t have[7];
-    static const char *names[7] = { "accepted", "lost", "repeated", "wrong_sequence", "sync", "crc_errors",
-                                    "timeouts" };
-    int i, returns = 1;
-
-    if (ntok != 14) {
-        fail_line("an E line needs 14 fields, has %d", ntok);
-    }
-    op = tok[1];
-    counter = parse_int(tok[2], "counter");
-    t = (uint32_t)parse_int(tok[3], "t_ms");
-    if (strcmp(op, "check") == 0) {
-        if (counter < 0 || counter > 255) {
-            fail_line("check needs a counter");
-        }
-        got = ammr_e2e_check(c, (uint8_t)counter, t);
-    } else if (strcmp(op, "crc") == 0) {
-        got = ammr_e2e_crc_error(c);
-    } else if (strcmp(op, "poll") == 0) {
-        got = ammr_e2e_poll(c, t);
-    } else if (strcmp(op, "reset") == 0) {
-        ammr_e2e_checker_reset(c);
-        returns = 0;
-    } else {
-        fail_line("unknown checker operation '%s'", op);
-    }
-    if (returns && got != parse_status(tok[4])) {
-        fail_line("trace %s: %s %s at %lu ms returned %s, Python %s", label, op, tok[2], (unsigned long)t,
-                  ammr_e2e_status_name(got), tok[4]);
-    }
-    want_status = parse_status(tok[5]);
-    if (c->status != want_status) {
-        fail_line("trace %s: status %s after %s, Python %s", label, ammr_e2e_status_name(c->status), op, tok[5]);
-    }
-    if (c->last_lost != (uint8_t)parse_int(tok[6], "last_lost")) {
-        fail_line("trace %s: last_lost %u after %s, Python %s", label, c->last_lost, op, tok[6]);
-    }
-    have[0] = c->accepted;
-    have[1] = c->lost;
-    have[2] = c->repeated;
-    have[3] = c->wrong_sequence;
-    have[4] = c->sync;
-    have[5] = c->crc_errors;
-    have[6] = c->timeouts;
-    for (i = 0; i < 7; i++) {
-        want[i] = (uint32_t)parse_int(tok[7 + i], names[i]);
-        if (have[i] != want[i]) {
-            fail_line("trace %s: %s = %lu after %s, Python %lu", label, names[i], (unsigned long)have[i], op,
-                      (unsigned long)want[i]);
-        }
-    }
-    g_steps++;
-}
-
-/* An R record: the host rejected the frame because this signal lies outside its DBC range;
- * ammr_out_of_range() must report that signal and no other. */
-static void check_reject(char **tok, int ntok)
-{
-    struct golden_vector v;
-    const struct frame_check *fc = NULL;
-    uint64_t bad, want;
-    int64_t raw, got;
-    int i, k;
-
-    if (ntok != 7) {
-        fail_line("an R line needs 7 fields, has %d", ntok);
-    }
-    memset(&v, 0, sizeof(v));
-    v.frame_id = (uint32_t)parse_int(tok[1], "frame_id");
-    v.frame = tok[2];
-    v.kind = tok[3];
-    parse_data(tok[4], v.data);
-    raw = parse_int(tok[6], "raw");
-    for (i = 0; i < N_FRAMES; i++) {
-        if (frame_checks[i].frame_id == v.frame_id && strcmp(frame_checks[i].name, v.frame) == 0) {
-            fc = &frame_checks[i];
-        }
-    }
-    if (fc == NULL) {
-        fail(&v, "no frame with this ID and name in ammr.h");
-    }
-    for (k = 0; k < fc->nsig && strcmp(fc->signals[k], tok[5]) != 0; k++) {
-    }
-    if (k == fc->nsig) {
-        fail(&v, "the frame has no signal '%s'", tok[5]);
-    }
-    want = (uint64_t)1u << k;
-    if (ammr_out_of_range(v.frame_id, v.data, sizeof(v.data), &bad) != 0) {
-        fail(&v, "ammr_out_of_range() does not know the frame");
-    }
-    if (bad == 0u) {
-        fail(&v, "ammr_out_of_range() finds nothing out of range: expected %s", tok[5]);
-    }
-    if (bad != want) {
-        fail(&v, "signals out of range: expected %s only (0x%llX), ammr_out_of_range() gives 0x%llX", tok[5],
-             (unsigned long long)want, (unsigned long long)bad);
-    }
-    got = fc->raw(v.data, k);
-    if (got != raw) {
-        fail(&v, "%s: unpacked raw %lld, file %lld", tok[5], (long long)got, (long long)raw);
-    }
-    g_rejects++;
-}
-
-int main(int argc, char **argv)
-{
-    static char line[MAX_LINE];
-    char *tok[MAX_TOKENS];
-    struct golden_vector v;
-    ammr_e2e_checker_t checker;
-    char label[64] = "";
-    FILE *fp;
-    unsigned long vectors = 0u, rejects = 0u, traces = 0u, steps_declared = 0u, trace_steps = 0u, bits_exact;
-    int ntok, i, ended = 0, in_trace = 0;
-
-    if (argc > 2) {
-        fprintf(stderr, "usage: %s [golden_vectors.txt]\n", argv[0]);
-        return 2;
-    }
-    if (argc == 2) {
-        g_path = argv[1];
-    }
-    e2e_selftest();
-    fp = fopen(g_path, "r");
-    if (fp == NULL) {
-        fprintf(stderr, "golden_test: FAIL cannot open %s\n", g_path);
-        return 1;
-    }
-    while (fgets(line, sizeof(line), fp) != NULL) {
-        g_line++;
-        if (strchr(line, '\n') == NULL && !feof(fp)) {
-            fail_line("line longer than %d characters", MAX_LINE - 1);
-        }
-        if (line[0] == '#' || line[0] == '\n' || line[0] == '\r') {
-            continue;
-        }
-        if (ended) {
-            fail_line("data after END");
-        }
-        ntok = 0;
-        for (tok[ntok] = strtok(line, " \t\r\n"); tok[ntok] != NULL; tok[ntok] = strtok(NULL, " \t\r\n")) {
-            if (++ntok == MAX_TOKENS) {
-                fail_line("more than %d fields", MAX_TOKENS - 1);
-            }
-        }
-        if (ntok == 0) {
-            continue;
-        }
-        if (strcmp(tok[0], "V") == 0) {
-            if (in_trace) {
-                fail_line("a frame vector inside a checker trace");
-            }
-            parse_vector(tok, ntok, &v);
-            for (i = 0; i < N_FRAMES; i++) {
-                if (frame_checks[i].frame_id == v.frame_id) {
-                    break;
-                }
-            }
-            if (i == N_FRAMES) {
-                fail(&v, "no frame with this ID in ammr.h");
-            }
-            if (strcmp(frame_checks[i].name, v.frame) != 0) {
-                fail(&v, "ammr.h calls frame 0x%03lX '%s'", (unsigned long)v.frame_id, frame_checks[i].name);
-            }
-            frame_checks[i].check(&v);
-            frame_vectors[i]++;
-            vectors++;
-        } else if (strcmp(tok[0], "R") == 0) {
-            if (in_trace) {
-                fail_line("a range reject inside a checker trace");
-            }
-            check_reject(tok, ntok);
-            rejects++;
-        } else if (strcmp(tok[0], "T") == 0) {
-            int64_t m, d, s, to, n;
-            if (ntok != 7) {
-                fail_line("a T line needs 7 fields, has %d", ntok);
-            }
-            if (in_trace && trace_steps != steps_declared) {
-                fail_line("trace %s has %lu steps, declares %lu", label, trace_steps, steps_declared);
-            }
-            m = parse_int(tok[2], "modulus");
-            d = parse_int(tok[3], "max_delta");
-            s = parse_int(tok[4], "sync_frames");
-            to = parse_int(tok[5], "timeout_ms");
-            n = parse_int(tok[6], "steps");
-            if (m < 2 || m > 16 || d < 1 || d > 15 || s < 0 || s > 255 || to < 0 || n < 1) {
-                fail_line("bad checker settings");
-            }
-            strncpy(label, tok[1], sizeof(label) - 1u);
-            ammr_e2e_checker_init_with(&checker, (uint8_t)m, (uint8_t)d, (uint8_t)s, (uint32_t)to);
-            in_trace = 1;
-            trace_steps = 0u;
-            steps_declared = (unsigned long)n;
-            traces++;
-        } else if (strcmp(tok[0], "E") == 0) {
-            if (!in_trace) {
-                fail_line("a checker step outside a trace");
-            }
-            trace_step(&checker, label, tok, ntok);
-            trace_steps++;
-        } else if (strcmp(tok[0], "END") == 0) {
-            if (ntok != 5) {
-                fail_line("an END line needs 5 fields");
-            }
-            if (in_trace && trace_steps != steps_declared) {
-                fail_line("trace %s has %lu steps, declares %lu", label, trace_steps, steps_declared);
-            }
-            if ((unsigned long)parse_int(tok[1], "vectors") != vectors
-                || (unsigned long)parse_int(tok[2], "rejects") != rejects
-                || (unsigned long)parse_int(tok[3], "traces") != traces
-                || (unsigned long)parse_int(tok[4], "steps") != g_steps) {
-                fail_line("END says %s vectors, %s rejects, %s traces, %s steps; read %lu, %lu, %lu, %lu", tok[1],
-                          tok[2], tok[3], tok[4], vectors, rejects, traces, g_steps);
-            }
-            ended = 1;
-        } else {
-            fail_line("unknown record '%s'", tok[0]);
-        }
-    }
-    fclose(fp);
-    if (!ended) {
-        fail_line("no END line: the file is truncated");
-    }
-    for (i = 0; i < N_FRAMES; i++) {
-        if (frame_vectors[i] == 0u) {
-            fprintf(stderr, "golden_test: FAIL %s: no vector for frame %s (0x%03lX)\n", g_path, frame_checks[i].name,
-                    (unsigned long)frame_checks[i].frame_id);
-            return 1;
-        }
-    }
-    bits_exact = g_phys_exact;
-    printf("golden_test: OK: %lu frame vectors over %d frames, %lu signals (raw exact; physical %lu bit-exact, "
-           "%lu within 1 ulp), %lu encodes, re-pack byte-exact; %lu E2E frames (CRC, counter, protect); "
-           "%lu range rejects; %lu checker traces, %lu steps; %lu self-test checks\n",
-           vectors, N_FRAMES, g_signals, bits_exact, g_phys_1ulp, g_encodes, g_e2e_frames, g_rejects, traces,
-           g_steps, g_selftests);
-    return 0;
-}
-"""
+def _golden_test_template() -> str:
+    """The C golden-test program with its @PLACEHOLDERS@ (tools/templates/golden_test.c.in)."""
+    return resources.files("ammr.tools").joinpath("templates/golden_test.c.in").read_text(encoding="utf-8")
 
 
 # ---------------------------------------------------------------------------------------------

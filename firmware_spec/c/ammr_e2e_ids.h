@@ -13,10 +13,10 @@
 
 /* CRC-8/SAE-J1850: polynomial, initial value, final XOR; CRC byte; alive counter. */
 #define AMMR_E2E_CRC_POLY (0x1Du)
-#define AMMR_E2E_CRC_INIT (0xFFu)
-#define AMMR_E2E_CRC_XOR_OUT (0xFFu)
+#define AMMR_E2E_CRC_INIT (0x00u)
+#define AMMR_E2E_CRC_XOR_OUT (0x00u)
 #define AMMR_E2E_CRC_BYTE (0u)
-#define AMMR_E2E_COUNTER_MODULUS (16u)
+#define AMMR_E2E_COUNTER_MODULUS (15u)
 /* Default largest accepted counter step (steps above 1 are OK_SOME_LOST). */
 #define AMMR_E2E_MAX_DELTA_COUNTER (2u)
 /* Consecutive frames that resynchronise after WRONG_SEQUENCE before OK. */
@@ -25,51 +25,96 @@
 /* The 15 protected frames: data ID (CRC input), receive timeout in ms (0: none),
    largest accepted counter step ([frames.*] e2e_max_delta_counter, else the default above). */
 #define AMMR_E2E_FRAME_COUNT (15u)
-#define AMMR_E2E_DATA_ID_E_STOP (0x0A00u)
+#define AMMR_E2E_DATA_ID_E_STOP (0x0A20u)
 #define AMMR_E2E_TIMEOUT_MS_E_STOP (0u)
-#define AMMR_E2E_MAX_DELTA_E_STOP (2u)
-#define AMMR_E2E_DATA_ID_MODE_REQUEST (0x0A01u)
+#define AMMR_E2E_MAX_DELTA_E_STOP (14u)
+#define AMMR_E2E_RESYNC_E_STOP (1u)
+#define AMMR_E2E_FRESH_PERIOD_MS_E_STOP (0u)
+#define AMMR_E2E_FRESH_TOL_MS_E_STOP (0u)
+#define AMMR_E2E_DATA_ID_MODE_REQUEST (0x0A21u)
 #define AMMR_E2E_TIMEOUT_MS_MODE_REQUEST (0u)
-#define AMMR_E2E_MAX_DELTA_MODE_REQUEST (2u)
-#define AMMR_E2E_DATA_ID_FAULT_CLEAR (0x0A02u)
+#define AMMR_E2E_MAX_DELTA_MODE_REQUEST (7u)
+#define AMMR_E2E_RESYNC_MODE_REQUEST (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_MODE_REQUEST (0u)
+#define AMMR_E2E_FRESH_TOL_MS_MODE_REQUEST (0u)
+#define AMMR_E2E_DATA_ID_FAULT_CLEAR (0x0A22u)
 #define AMMR_E2E_TIMEOUT_MS_FAULT_CLEAR (0u)
-#define AMMR_E2E_MAX_DELTA_FAULT_CLEAR (2u)
-#define AMMR_E2E_DATA_ID_WHEEL_COMMAND (0x0B20u)
+#define AMMR_E2E_MAX_DELTA_FAULT_CLEAR (7u)
+#define AMMR_E2E_RESYNC_FAULT_CLEAR (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_FAULT_CLEAR (0u)
+#define AMMR_E2E_FRESH_TOL_MS_FAULT_CLEAR (0u)
+#define AMMR_E2E_DATA_ID_WHEEL_COMMAND (0x0B70u)
 #define AMMR_E2E_TIMEOUT_MS_WHEEL_COMMAND (50u)
-#define AMMR_E2E_MAX_DELTA_WHEEL_COMMAND (2u)
-#define AMMR_E2E_DATA_ID_JOINT_COMMAND_1 (0x0B40u)
+#define AMMR_E2E_MAX_DELTA_WHEEL_COMMAND (5u)
+#define AMMR_E2E_RESYNC_WHEEL_COMMAND (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_WHEEL_COMMAND (10u)
+#define AMMR_E2E_FRESH_TOL_MS_WHEEL_COMMAND (4u)
+#define AMMR_E2E_DATA_ID_JOINT_COMMAND_1 (0x0B71u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_1 (50u)
-#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_1 (2u)
-#define AMMR_E2E_DATA_ID_JOINT_COMMAND_2 (0x0B41u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_1 (6u)
+#define AMMR_E2E_RESYNC_JOINT_COMMAND_1 (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_1 (8u)
+#define AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_1 (4u)
+#define AMMR_E2E_DATA_ID_JOINT_COMMAND_2 (0x0B72u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_2 (50u)
-#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_2 (2u)
-#define AMMR_E2E_DATA_ID_JOINT_COMMAND_3 (0x0B42u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_2 (6u)
+#define AMMR_E2E_RESYNC_JOINT_COMMAND_2 (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_2 (8u)
+#define AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_2 (4u)
+#define AMMR_E2E_DATA_ID_JOINT_COMMAND_3 (0x0B73u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_3 (50u)
-#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_3 (2u)
-#define AMMR_E2E_DATA_ID_JOINT_COMMAND_4 (0x0B43u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_3 (6u)
+#define AMMR_E2E_RESYNC_JOINT_COMMAND_3 (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_3 (8u)
+#define AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_3 (4u)
+#define AMMR_E2E_DATA_ID_JOINT_COMMAND_4 (0x0BA0u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_4 (50u)
-#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_4 (2u)
-#define AMMR_E2E_DATA_ID_JOINT_COMMAND_5 (0x0B44u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_4 (6u)
+#define AMMR_E2E_RESYNC_JOINT_COMMAND_4 (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_4 (8u)
+#define AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_4 (4u)
+#define AMMR_E2E_DATA_ID_JOINT_COMMAND_5 (0x0BA1u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_5 (50u)
-#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_5 (2u)
-#define AMMR_E2E_DATA_ID_JOINT_COMMAND_6 (0x0B45u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_5 (6u)
+#define AMMR_E2E_RESYNC_JOINT_COMMAND_5 (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_5 (8u)
+#define AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_5 (4u)
+#define AMMR_E2E_DATA_ID_JOINT_COMMAND_6 (0x0BA2u)
 #define AMMR_E2E_TIMEOUT_MS_JOINT_COMMAND_6 (50u)
-#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_6 (2u)
-#define AMMR_E2E_DATA_ID_ARM_SYNC (0x0B46u)
+#define AMMR_E2E_MAX_DELTA_JOINT_COMMAND_6 (6u)
+#define AMMR_E2E_RESYNC_JOINT_COMMAND_6 (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_6 (8u)
+#define AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_6 (4u)
+#define AMMR_E2E_DATA_ID_ARM_SYNC (0x0BA3u)
 #define AMMR_E2E_TIMEOUT_MS_ARM_SYNC (50u)
-#define AMMR_E2E_MAX_DELTA_ARM_SYNC (2u)
-#define AMMR_E2E_DATA_ID_HEARTBEAT_HOST (0x0C00u)
+#define AMMR_E2E_MAX_DELTA_ARM_SYNC (6u)
+#define AMMR_E2E_RESYNC_ARM_SYNC (0u)
+#define AMMR_E2E_FRESH_PERIOD_MS_ARM_SYNC (8u)
+#define AMMR_E2E_FRESH_TOL_MS_ARM_SYNC (4u)
+#define AMMR_E2E_DATA_ID_HEARTBEAT_HOST (0x0C0Cu)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_HOST (350u)
 #define AMMR_E2E_MAX_DELTA_HEARTBEAT_HOST (4u)
-#define AMMR_E2E_DATA_ID_HEARTBEAT_WHEEL (0x0C01u)
+#define AMMR_E2E_RESYNC_HEARTBEAT_HOST (1u)
+#define AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_HOST (0u)
+#define AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_HOST (0u)
+#define AMMR_E2E_DATA_ID_HEARTBEAT_WHEEL (0x0C0Du)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_WHEEL (350u)
 #define AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL (4u)
-#define AMMR_E2E_DATA_ID_HEARTBEAT_ARM (0x0C02u)
+#define AMMR_E2E_RESYNC_HEARTBEAT_WHEEL (1u)
+#define AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_WHEEL (0u)
+#define AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_WHEEL (0u)
+#define AMMR_E2E_DATA_ID_HEARTBEAT_ARM (0x0C0Eu)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_ARM (350u)
 #define AMMR_E2E_MAX_DELTA_HEARTBEAT_ARM (4u)
-#define AMMR_E2E_DATA_ID_HEARTBEAT_SENSOR (0x0C03u)
+#define AMMR_E2E_RESYNC_HEARTBEAT_ARM (1u)
+#define AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_ARM (0u)
+#define AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_ARM (0u)
+#define AMMR_E2E_DATA_ID_HEARTBEAT_SENSOR (0x0C0Fu)
 #define AMMR_E2E_TIMEOUT_MS_HEARTBEAT_SENSOR (350u)
 #define AMMR_E2E_MAX_DELTA_HEARTBEAT_SENSOR (4u)
+#define AMMR_E2E_RESYNC_HEARTBEAT_SENSOR (1u)
+#define AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_SENSOR (0u)
+#define AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_SENSOR (0u)
 
 /** The data ID of frame_id, or -1 if the frame is not E2E protected. */
 static inline int32_t ammr_e2e_data_id_of(uint32_t frame_id)
@@ -136,6 +181,75 @@ static inline int32_t ammr_e2e_max_delta_of(uint32_t frame_id)
     case 0x620u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_WHEEL;
     case 0x640u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_ARM;
     case 0x660u: return (int32_t)AMMR_E2E_MAX_DELTA_HEARTBEAT_SENSOR;
+    default: return -1;
+    }
+}
+
+/** 1 if a larger step resynchronises, 0 if it is a stale copy (a forward window), -1 if not protected. */
+static inline int32_t ammr_e2e_resync_of(uint32_t frame_id)
+{
+    switch (frame_id) {
+    case 0x000u: return (int32_t)AMMR_E2E_RESYNC_E_STOP;
+    case 0x100u: return (int32_t)AMMR_E2E_RESYNC_MODE_REQUEST;
+    case 0x101u: return (int32_t)AMMR_E2E_RESYNC_FAULT_CLEAR;
+    case 0x220u: return (int32_t)AMMR_E2E_RESYNC_WHEEL_COMMAND;
+    case 0x240u: return (int32_t)AMMR_E2E_RESYNC_JOINT_COMMAND_1;
+    case 0x241u: return (int32_t)AMMR_E2E_RESYNC_JOINT_COMMAND_2;
+    case 0x242u: return (int32_t)AMMR_E2E_RESYNC_JOINT_COMMAND_3;
+    case 0x243u: return (int32_t)AMMR_E2E_RESYNC_JOINT_COMMAND_4;
+    case 0x244u: return (int32_t)AMMR_E2E_RESYNC_JOINT_COMMAND_5;
+    case 0x245u: return (int32_t)AMMR_E2E_RESYNC_JOINT_COMMAND_6;
+    case 0x246u: return (int32_t)AMMR_E2E_RESYNC_ARM_SYNC;
+    case 0x600u: return (int32_t)AMMR_E2E_RESYNC_HEARTBEAT_HOST;
+    case 0x620u: return (int32_t)AMMR_E2E_RESYNC_HEARTBEAT_WHEEL;
+    case 0x640u: return (int32_t)AMMR_E2E_RESYNC_HEARTBEAT_ARM;
+    case 0x660u: return (int32_t)AMMR_E2E_RESYNC_HEARTBEAT_SENSOR;
+    default: return -1;
+    }
+}
+
+/** The freshness rule's period in ms (0: no rule), or -1 if not protected. */
+static inline int32_t ammr_e2e_fresh_period_ms_of(uint32_t frame_id)
+{
+    switch (frame_id) {
+    case 0x000u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_E_STOP;
+    case 0x100u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_MODE_REQUEST;
+    case 0x101u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_FAULT_CLEAR;
+    case 0x220u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_WHEEL_COMMAND;
+    case 0x240u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_1;
+    case 0x241u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_2;
+    case 0x242u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_3;
+    case 0x243u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_4;
+    case 0x244u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_5;
+    case 0x245u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_JOINT_COMMAND_6;
+    case 0x246u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_ARM_SYNC;
+    case 0x600u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_HOST;
+    case 0x620u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_WHEEL;
+    case 0x640u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_ARM;
+    case 0x660u: return (int32_t)AMMR_E2E_FRESH_PERIOD_MS_HEARTBEAT_SENSOR;
+    default: return -1;
+    }
+}
+
+/** The freshness rule's tolerance in ms, or -1 if not protected. */
+static inline int32_t ammr_e2e_fresh_tol_ms_of(uint32_t frame_id)
+{
+    switch (frame_id) {
+    case 0x000u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_E_STOP;
+    case 0x100u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_MODE_REQUEST;
+    case 0x101u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_FAULT_CLEAR;
+    case 0x220u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_WHEEL_COMMAND;
+    case 0x240u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_1;
+    case 0x241u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_2;
+    case 0x242u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_3;
+    case 0x243u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_4;
+    case 0x244u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_5;
+    case 0x245u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_JOINT_COMMAND_6;
+    case 0x246u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_ARM_SYNC;
+    case 0x600u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_HOST;
+    case 0x620u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_WHEEL;
+    case 0x640u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_ARM;
+    case 0x660u: return (int32_t)AMMR_E2E_FRESH_TOL_MS_HEARTBEAT_SENSOR;
     default: return -1;
     }
 }
