@@ -407,7 +407,8 @@ class ArmBoard(FirmwareNode):
             self._pend_t[j] = t_s
             self._pend_q[j] = msg.position_rad
             self._pend_v[j] = msg.velocity_ff_rad_s
-            self._pend_ctr[j] = self._jc_checkers[j].last_counter   # the counter of the frame just accepted
+            ctr = self._jc_checkers[j].last_counter   # the counter of the frame just accepted
+            self._pend_ctr[j] = -1 if ctr is None else ctr
 
     def _sync(self, msg: ArmSync, t_s: float) -> None:
         if not self._accepting("ArmSync", t_s):
