@@ -52,7 +52,7 @@ from ammr.errors import (
 from ammr.firmware_spec.spec import Spec
 from ammr.kinematics.arm import ArmKinematics
 from ammr.kinematics.mecanum import MecanumKinematics
-from ammr.kinematics.odometry import SampleClock, WheelOdometry
+from ammr.kinematics.odometry import OdometryFlag, SampleClock, WheelOdometry
 from ammr.kinematics.planar import IntegrationMethod, Twist2D, twist_world_to_body
 from ammr.kinematics.selection import IKStream, SelectionResult
 from ammr.protocol.codec import Codec
@@ -153,7 +153,9 @@ class BridgeCore:
         self.odometry = WheelOdometry(self.mecanum, counts_per_wheel_rev=robot.encoder.counts_per_wheel_rev,
                                       counter_modulus=1 << enc.payload_signals[0].length,
                                       method=self.options.odometry_method, nominal_period_s=enc.period_s,
-                                      max_wheel_speed_rad_s=2 * spec.wheel_limits.speed_max_rad_s)
+                                      max_wheel_speed_rad_s=2 * spec.wheel_limits.speed_max_rad_s,
+                                      # the board slews its drives at this: bounds a wheel's travel over a gap
+                                      max_wheel_accel_rad_s2=spec.wheel_limits.accel_max_rad_s2)
         self._bus = {name: spec.frame(name).bus[0] for name in spec.frames}
         self._hb_timeout_s = spec.frame(spec.nodes["host"].heartbeat).timeout_s
         up = spec.frame(spec.nodes["host"].heartbeat).signal("uptime_s")
@@ -226,28 +228,47 @@ class BridgeCore:
     # API: commands
     def set_twist(self, vx_m_s: float, vy_m_s: float, wz_rad_s: float, *, t_s: float, frame: str = "base_link") -> None:
         """Request a twist (m/s, m/s, rad/s) of ``base_link``, its components along ``frame``
-        ("base_link" or "odom"). Refused (InputError) if not finite or beyond ``[limits.base]``."""
+        ("base_link" or "odom"). Refused (InputError) if not finite or if a component is beyond
+        its ``[limits.base]`` limit in the frame it is given in.
+
+        The limits are the base's, per axis of ``base_link`` (behaviour.toml ``[limits.base]``).
+        An odom-frame twist is checked against them as given (what the caller can know), then
+        turned into ``base_link`` at the current heading; where that exceeds an axis limit (e.g.
+        (1.2, 1.2) m/s at 45 deg is 1.70 m/s along x) its linear part is scaled down to fit,
+        keeping the direction of travel, and ``SafetyFlag.TWIST_LIMITED`` says so. Refusing it
+        instead would make a valid request fail or pass with the robot's heading."""
         values = (vx_m_s, vy_m_s, wz_rad_s)
         names = ("vx_m_s", "vy_m_s", "wz_rad_s")
         for name, v in zip(names, values):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise InputError(f"twist {name} = {v!r}: must be a finite number", field=name, value=v)
-        if frame == "odom":
-            yaw = self.odometry.pose.yaw_rad
-            body = twist_world_to_body(Twist2D(*values), yaw)
-            values = (body.vx_m_s, body.vy_m_s, body.wz_rad_s)
-        elif frame != "base_link":
+        if frame not in ("odom", "base_link"):
             raise InputError(f"twist frame = {frame!r}: must be 'base_link' or 'odom'", field="frame", value=frame)
         lim = self.spec.base_limits
-        for name, v, vmax in zip(names, values, (lim.vx_max_m_s, lim.vy_max_m_s, lim.wz_max_rad_s)):
+        vmaxes = (lim.vx_max_m_s, lim.vy_max_m_s, lim.wz_max_rad_s)
+        for name, v, vmax in zip(names, values, vmaxes):
             if abs(v) > vmax + 1e-12:
-                raise InputError(f"twist {name} = {v!r} is beyond its limit +-{vmax} ([limits.base] in the spec)",
-                                 field=name, value=v)
+                raise InputError(f"twist {name} = {v!r} ({frame}) is beyond its limit +-{vmax} ([limits.base] in "
+                                 "the spec)", field=name, value=v)
+        t = self._time(t_s)
+        limited = False
+        if frame == "odom":
+            body = twist_world_to_body(Twist2D(*values), self.odometry.pose.yaw_rad)
+            vx, vy = body.vx_m_s, body.vy_m_s
+            k = min(1.0, lim.vx_max_m_s / abs(vx) if vx else 1.0, lim.vy_max_m_s / abs(vy) if vy else 1.0)
+            if k < 1.0:
+                vx, vy, limited = vx * k, vy * k, True
+            values = (vx, vy, body.wz_rad_s)
+        if limited and not self._flags & SafetyFlag.TWIST_LIMITED:
+            self._event(t, "twist_limited", f"odom twist ({values[0]:.3f}, {values[1]:.3f}) m/s in base_link "
+                                            "after scaling to [limits.base]")
+        self._flags = self._flags | SafetyFlag.TWIST_LIMITED if limited else self._flags & ~SafetyFlag.TWIST_LIMITED
         self._twist_req = (float(values[0]), float(values[1]), float(values[2]))
-        self._twist_req_t = self._time(t_s)
+        self._twist_req_t = t
 
     def stop(self, *, t_s: float) -> None:
         """Zero twist now (the ramp still applies)."""
+        self._flags &= ~SafetyFlag.TWIST_LIMITED
         self._twist_req = (0.0, 0.0, 0.0)
         self._twist_req_t = self._time(t_s)
 
@@ -540,6 +561,11 @@ class BridgeCore:
         except InputError:
             self._rx["decode_errors"] += 1
             return
+        if st.flags & (OdometryFlag.ALIAS_CORRECTED | OdometryFlag.ALIAS_AMBIGUOUS):
+            # Say so: a gap of lost encoder frames long enough for the 16-bit counters to wrap.
+            how = "ambiguous" if st.flags & OdometryFlag.ALIAS_AMBIGUOUS else "corrected"
+            self._event(t, "odometry_alias", f"{how}: {st.dt_s:.3f} s without encoder samples, "
+                                             f"increments {st.delta_counts}")
         self._emit("odometry", st)
 
     def _encoder_periods(self, counts: tuple[int, int, int, int], n_time: int) -> int:
@@ -626,7 +652,7 @@ class BridgeCore:
             if req != (0.0, 0.0, 0.0):
                 self._event(t, "twist_timeout", f"no twist for {t - self._twist_req_t:.3f} s")
             req = self._twist_req = (0.0, 0.0, 0.0)
-            flags |= SafetyFlag.TWIST_TIMEOUT
+            flags = (flags | SafetyFlag.TWIST_TIMEOUT) & ~SafetyFlag.TWIST_LIMITED
         # Wheel limit first, on the request: scale the whole twist (not single wheels) so the
         # robot keeps its direction of travel. The feasible twists form a convex set, so the
         # ramp below (a step toward a feasible target from a feasible command) stays feasible.
@@ -796,21 +822,41 @@ class BridgeCore:
 
 
 def _limited_step(q: float, v: float, target: float, vmax: float, amax: float, dt: float) -> tuple[float, float, bool]:
-    """One command-period step toward ``target`` with |v| <= vmax and |dv/dt| <= amax, braking in
-    time to stop at the target (no overshoot). Returns (q, v, limited)."""
-    err = target - q
-    # The speed from which we can still stop within |err|: v^2 = 2 a |err|, one step of margin.
-    v_stop = math.sqrt(2.0 * amax * abs(err)) if err else 0.0
-    v_want = math.copysign(min(vmax, v_stop, abs(err) / dt), err) if err else 0.0
-    dv = v_want - v
-    dv_max = amax * dt
-    limited = abs(dv) > dv_max + 1e-12 or abs(v_want) >= vmax - 1e-12
-    if dv > dv_max:
-        dv = dv_max
-    elif dv < -dv_max:
-        dv = -dv_max
-    v_new = v + dv
-    q_new = q + v_new * dt
-    if (target - q_new) * err < 0:   # would cross the target: land on it
-        q_new, v_new = target, 0.0
-    return q_new, v_new, limited and abs(err) > 1e-9
+    """One command-period step toward ``target`` with |v| <= vmax and |dv| <= amax dt per step,
+    braking on the discrete stopping curve so it lands on a still target exactly. Returns
+    (q, v, limited); the step is ``q_new - q = v_new dt`` always, so the command stream's first and
+    second differences (what the arm board checks, [faults.arm] velocity/acceleration_clamped) are
+    ``v`` and ``dv``, both within the limits whatever the targets do (a target that jumps, or two
+    stream poses in one period: it overshoots and comes back rather than stopping dead).
+
+    The curve (as the board's interpolator): braking from ``v1`` in steps of ``a dt`` covers
+    ``dt ((n+1) v1 - a dt n (n+1) / 2)``, so the largest ``v1`` that stops within ``d`` is
+    ``u(d) = d / ((n+1) dt) + a dt n / 2``, ``n = floor(sqrt(1/4 + 2 d / (a dt^2)) - 1/2)``. (The
+    continuous ``sqrt(2 a d)`` and "land, v = 0" it replaces needed up to 2x the limit.)"""
+    e = target - q
+    a_dt = amax * dt
+    if e == 0.0 and v == 0.0:
+        return q, 0.0, False
+    d = abs(e)
+    if d <= a_dt * dt:
+        vd, land = e / dt, True          # on the target in this step, if the velocity allows it
+    else:
+        n = math.floor(math.sqrt(0.25 + 2.0 * d / (a_dt * dt)) - 0.5)
+        vd, land = math.copysign(d / ((n + 1) * dt) + a_dt * n * 0.5, e), False
+    limited = False
+    if vd > vmax:
+        vd, land, limited = vmax, False, True
+    elif vd < -vmax:
+        vd, land, limited = -vmax, False, True
+    dv = vd - v
+    if dv > a_dt:
+        v += a_dt
+        limited = True
+    elif dv < -a_dt:
+        v -= a_dt
+        limited = True
+    else:
+        v = vd
+        if land:
+            return target, v, limited and d > 1e-9
+    return q + v * dt, v, limited and d > 1e-9

@@ -33,6 +33,8 @@ class SafetyFlag(enum.IntFlag):
     GCS_LOST = 1 << 10           # ground-station heartbeat lost (set by the MAVLink link)
     ARM_FEEDBACK_OUT_OF_RANGE = 1 << 11  # a measured joint angle has no JointCommand that holds it (outside
                                  # the joint limits / the command's range): the arm is not commanded
+    TWIST_LIMITED = 1 << 12      # an odom-frame twist, turned into base_link at this heading, exceeded a
+                                 # [limits.base] axis limit there: its linear part was scaled down to fit
 
 
 @dataclass(frozen=True, slots=True)

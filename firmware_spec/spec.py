@@ -254,6 +254,9 @@ class EStopSpec:
     release_frame: str
     release_requires_disabled: bool
     after_release: str
+    #: What the boards' command watchdogs do while the e-stop is latched: "suspended" (no
+    #: command_timeout trip; the clock restarts when commands may flow again) or "running".
+    watchdog_while_latched: str = "suspended"
 
 
 @dataclass(frozen=True, slots=True)
@@ -578,10 +581,12 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
             problems.append(f"{bsource}: faults.{group} assigns one bit to two faults")
         faults[group] = MappingProxyType(bits)
     es = top.table("estop")
-    es.unknown_keys(["latched", "frame", "action", "release_frame", "release_requires_disabled", "after_release"])
+    es.unknown_keys(["latched", "frame", "action", "release_frame", "release_requires_disabled", "after_release",
+                     "watchdog_while_latched"])
     estop = EStopSpec(es.bool("latched"), es.str("frame"), es.str("action", choices=FRAME_ACTIONS),
                       es.str("release_frame"), es.bool("release_requires_disabled", True),
-                      es.str("after_release", "pre_operational", choices=["pre_operational", "operational"]))
+                      es.str("after_release", "pre_operational", choices=["pre_operational", "operational"]),
+                      es.str("watchdog_while_latched", "suspended", choices=["suspended", "running"]))
 
     sensors = top.table("sensors")
     sensors.unknown_keys(["dose"])

@@ -9,6 +9,11 @@ integrates *position* increments, not sampled speeds: between two samples each w
 so a counter that wrapped once, a late sample or a missed sample (one larger delta) are all
 handled, as long as no wheel turns by M/2 counts or more between two *accepted* samples (then
 the increment aliases; ``max_wheel_speed_rad_s`` flags steps whose implied speed is implausible).
+A gap longer than that (lost encoder frames: at 1 m/s the default 16-bit counter covers 383 mm, so
+0.2 s of lost frames is enough) is unwrapped against the previous speed when
+``max_wheel_accel_rad_s2`` is given: of the increments ``delta_i + k M`` the one nearest
+``previous speed x dt`` is integrated (``ALIAS_CORRECTED`` when that is not the shortest way
+round), and ``ALIAS_AMBIGUOUS`` says when the acceleration bound ``a dt^2 / 2`` admits another.
 The increments map linearly onto a body displacement integral ``xi = (dx, dy, dyaw)`` (the
 mecanum least-squares fit); the pose update is
 
@@ -65,6 +70,14 @@ class OdometryFlag(enum.IntFlag):
     #: Some wheel's implied speed exceeded ``max_wheel_speed_rad_s``: the counter may have aliased
     #: (turned by half its range or more). The step was still integrated as decoded.
     SPEED_IMPLAUSIBLE = 4
+    #: A step over a gap: a wheel's shortest-way-round increment contradicted the speed before
+    #: the gap (the counter wrapped by half its range or more); the increment nearest the
+    #: prediction (previous speed x gap, within the acceleration bound) was integrated instead.
+    ALIAS_CORRECTED = 8
+    #: A step over a gap so long that more than one increment fits the acceleration bound: the
+    #: counter may have aliased and the count cannot tell; the increment nearest the prediction
+    #: was integrated (exact if the speed held), but the pose may be off by a counter range.
+    ALIAS_AMBIGUOUS = 16
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,7 +120,7 @@ class WheelOdometry:
     def __init__(self, kinematics: MecanumKinematics, *, counts_per_wheel_rev: float, counter_modulus: int,
                  method: IntegrationMethod = "exact", initial_pose: Pose2D | None = None,
                  nominal_period_s: float | None = None, gap_factor: float = 1.5,
-                 max_wheel_speed_rad_s: float | None = None) -> None:
+                 max_wheel_speed_rad_s: float | None = None, max_wheel_accel_rad_s2: float | None = None) -> None:
         if not isinstance(kinematics, MecanumKinematics):
             raise ConfigError(f"kinematics = {kinematics!r}: must be a MecanumKinematics", field="kinematics",
                               value=repr(kinematics))
@@ -125,6 +138,8 @@ class WheelOdometry:
             raise ConfigError(f"gap_factor = {gap_factor!r}: must be > 1", field="gap_factor", value=gap_factor)
         if max_wheel_speed_rad_s is not None:
             max_wheel_speed_rad_s = _positive(max_wheel_speed_rad_s, "max_wheel_speed_rad_s")
+        if max_wheel_accel_rad_s2 is not None:
+            max_wheel_accel_rad_s2 = _positive(max_wheel_accel_rad_s2, "max_wheel_accel_rad_s2")
         if initial_pose is None:
             initial_pose = Pose2D()
         if not isinstance(initial_pose, Pose2D):
@@ -138,6 +153,8 @@ class WheelOdometry:
         self.nominal_period_s = nominal_period_s
         self.gap_factor = gap_factor
         self.max_wheel_speed_rad_s = max_wheel_speed_rad_s
+        self.max_wheel_accel_rad_s2 = max_wheel_accel_rad_s2
+        self._rate: tuple[float, ...] | None = None     # counts/s per wheel over the previous step
         self._fit = [tuple(float(x) * self.rad_per_count for x in row) for row in kinematics.fit_matrix]
         self._slip = tuple(float(x) * kinematics.wheel_radius_m * self.rad_per_count for x in kinematics.slip_vector)
         self._initial_pose = initial_pose
@@ -171,6 +188,7 @@ class WheelOdometry:
         self._pose = self._initial_pose if pose is None else pose
         self._prev_counts = None
         self._prev_time = None
+        self._rate = None
         self._n = 0
         self._state = None
 
@@ -242,6 +260,11 @@ class WheelOdometry:
         m = self.counter_modulus
         half = m // 2
         d0, d1, d2, d3 = ((c - p + half) % m - half for c, p in zip(counts, prev))
+        flags = OdometryFlag.NONE
+        rate = self._rate
+        if (rate is not None and self.max_wheel_accel_rad_s2 is not None and self.nominal_period_s is not None
+                and dt > self.gap_factor * self.nominal_period_s):
+            (d0, d1, d2, d3), flags = self._unwrap((d0, d1, d2, d3), rate, dt)
         f0, f1, f2 = self._fit
         dx = f0[0] * d0 + f0[1] * d1 + f0[2] * d2 + f0[3] * d3
         dy = f1[0] * d0 + f1[1] * d1 + f1[2] * d2 + f1[3] * d3
@@ -249,7 +272,6 @@ class WheelOdometry:
         n = self._slip
         slip_m = n[0] * d0 + n[1] * d1 + n[2] * d2 + n[3] * d3
         pose = step_pose(self._pose, dx, dy, dyaw, self.method)
-        flags = OdometryFlag.NONE
         if self.nominal_period_s is not None and dt > self.gap_factor * self.nominal_period_s:
             flags |= OdometryFlag.GAP
         k = self.rad_per_count / dt
@@ -257,10 +279,31 @@ class WheelOdometry:
         if self.max_wheel_speed_rad_s is not None and max(abs(s) for s in speeds) > self.max_wheel_speed_rad_s:
             flags |= OdometryFlag.SPEED_IMPLAUSIBLE
         self._pose, self._prev_counts, self._prev_time = pose, counts, t
+        self._rate = (d0 / dt, d1 / dt, d2 / dt, d3 / dt)
         self._n += 1
         self._state = OdometryState(t, pose, Twist2D(dx / dt, dy / dt, dyaw / dt), slip_m / dt, speeds, dt,
                                     (d0, d1, d2, d3), self._n, flags)
         return self._state
+
+
+    def _unwrap(self, d: tuple[int, int, int, int], rate: tuple[float, ...], dt: float
+                ) -> tuple[tuple[int, int, int, int], OdometryFlag]:
+        """The increments over a gap of ``dt`` s, unwrapped against the previous speeds ``rate``
+        (counts/s): per wheel the ``d_i + k M`` nearest ``rate_i dt``; ambiguous when a neighbour
+        ``+-M`` is also within ``a dt^2 / 2`` (+1 count of resolution) of the prediction."""
+        m = self.counter_modulus
+        band = 0.5 * self.max_wheel_accel_rad_s2 * dt * dt / self.rad_per_count + 1.0
+        flags = OdometryFlag.NONE
+        out = []
+        for di, ri in zip(d, rate):
+            pred = ri * dt
+            c = di + m * round((pred - di) / m)
+            if c != di:
+                flags |= OdometryFlag.ALIAS_CORRECTED
+            if abs(c + m - pred) <= band or abs(c - m - pred) <= band:
+                flags |= OdometryFlag.ALIAS_AMBIGUOUS
+            out.append(c)
+        return (out[0], out[1], out[2], out[3]), flags
 
 
 class SampleClock:

@@ -514,8 +514,7 @@ class ArmBoard(FirmwareNode):
     # -- time -----------------------------------------------------------------------------------
     def on_time(self, t_s: float) -> None:
         super().on_time(t_s)
-        if (self.state is S.OPERATIONAL and not self.watchdog_tripped and not self.estop_latched
-                and t_s - self.last_sync_s > self.watchdog_s):
+        if self._watchdog_armed() and t_s - self.last_sync_s > self.watchdog_s:
             # B [frames.ArmSync] timeout_s -> [reactions.arm_watchdog] hold_position.
             self.watchdog_tripped = True
             self.log(t_s, "watchdog", f"no valid ArmSync for {t_s - self.last_sync_s:.3f} s")
@@ -524,9 +523,18 @@ class ArmBoard(FirmwareNode):
 
     def next_timer_s(self) -> float:
         t = super().next_timer_s()
-        if self.state is S.OPERATIONAL and not self.watchdog_tripped and not self.estop_latched:
+        if self._watchdog_armed():
             t = min(t, self.last_sync_s + self.watchdog_s + 1e-9)
         return t
+
+    def _watchdog_armed(self) -> bool:
+        # B [estop] watchdog_while_latched: "suspended" -> no trip while latched (as the wheel board).
+        return (self.state is S.OPERATIONAL and not self.watchdog_tripped
+                and (not self.estop_latched or self.spec.estop.watchdog_while_latched == "running"))
+
+    def on_estop_released(self, t_s: float) -> None:
+        if self.state is S.OPERATIONAL:
+            self.last_sync_s = t_s   # after_release = "operational": one timeout from the release
 
     def fatal_mask(self) -> int:
         # A joint that cannot follow its reference (following_error) or does not move at all

@@ -13,6 +13,7 @@ The node state machine is a table (as in h11): an event not allowed in the curre
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -88,13 +89,19 @@ class RxCounters:
 class FirmwareNode:
     """Base of the emulated boards. ``name`` is the spec node key ("wheel", "arm", "sensor")."""
 
+    #: How many events a node keeps (newest); see ``events`` / ``events_dropped``.
+    max_events = 4096
+
     def __init__(self, spec: Spec, name: str, *, t0_s: float = 0.0) -> None:
         self.spec = spec
         self.name = name
         self.node = spec.nodes[name]
         self.channels = self.node.buses
         self.rx = RxCounters()
-        self.events: list[NodeEvent] = []
+        # A ring: the newest max_events (a board's log, like its fixed RAM buffer); older ones are
+        # counted in events_dropped. Unbounded, a soak grew by 16-25 MB per simulated hour.
+        self.events: deque[NodeEvent] = deque(maxlen=self.max_events)
+        self.events_dropped = 0
         self.faults = 0
         self.estop_latched = False
         self.can_tx_errors = 0
@@ -315,7 +322,10 @@ class FirmwareNode:
             self.log(t_s, "fault_cleared", ",".join(names))
 
     def log(self, t_s: float, kind: str, detail: str = "") -> None:
-        self.events.append(NodeEvent(t_s, self.name, kind, detail))
+        ev = self.events
+        if len(ev) == ev.maxlen:
+            self.events_dropped += 1
+        ev.append(NodeEvent(t_s, self.name, kind, detail))
 
     # -- time -------------------------------------------------------------------------------
     def on_time(self, t_s: float) -> None:

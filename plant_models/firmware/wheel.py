@@ -11,7 +11,8 @@ Behaviour, each from the spec:
   command for the timeout -> setpoints ramp to zero at ``stop_decel_rad_s2``, fault
   ``command_timeout``, drive mode STOPPING; the next valid command clears the fault and resumes.
 - E-stop (``[estop]``), host heartbeat loss, disable and FAULT: ramp to zero at the stop
-  deceleration; drive mode ESTOP / DISABLED.
+  deceleration; drive mode ESTOP / DISABLED. While the e-stop is latched the command watchdog
+  is suspended (``[estop] watchdog_while_latched``), as on the arm board.
 - Wheels by name: the world numbers its wheels in ``robot.toml`` ``wheel_order``; each frame's
   ``*_fl``/``*_fr``/``*_rr``/``*_rl`` signal carries the wheel its name says (``Spec.wheel_fields``).
 - Feedback (``[frames.*] period_s``): WheelSpeeds (from encoder deltas over the period, as the
@@ -118,14 +119,23 @@ class WheelBoard(FirmwareNode):
     def on_estop(self, t_s: float) -> None:
         self._stop(t_s)
 
+    def on_estop_released(self, t_s: float) -> None:
+        if self.state == S.OPERATIONAL:
+            # after_release = "operational": the host has one timeout from the release to command.
+            self.last_cmd_s = t_s
+
+    def _watchdog_armed(self) -> bool:
+        # behaviour.toml [estop] watchdog_while_latched: "suspended" -> no trip while latched.
+        return (self.state == S.OPERATIONAL and not self.watchdog_tripped and self.last_cmd_s is not None
+                and (not self.estop_latched or self.spec.estop.watchdog_while_latched == "running"))
+
     def on_host_lost(self, t_s: float) -> None:
         self._stop(t_s)
 
     # -- time -----------------------------------------------------------------------------------
     def on_time(self, t_s: float) -> None:
         super().on_time(t_s)
-        if (self.state == S.OPERATIONAL and not self.watchdog_tripped and self.last_cmd_s is not None
-                and t_s - self.last_cmd_s > self.watchdog_s):
+        if self._watchdog_armed() and t_s - self.last_cmd_s > self.watchdog_s:
             self.watchdog_tripped = True
             self.set_fault("command_timeout", t_s)
             self.log(t_s, "watchdog", f"no valid WheelCommand for {t_s - self.last_cmd_s:.3f} s")
@@ -147,7 +157,7 @@ class WheelBoard(FirmwareNode):
 
     def next_timer_s(self) -> float:
         t = super().next_timer_s()
-        if self.state == S.OPERATIONAL and not self.watchdog_tripped and self.last_cmd_s is not None:
+        if self._watchdog_armed():
             t = min(t, self.last_cmd_s + self.watchdog_s + 1e-9)
         return t
 
