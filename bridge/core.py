@@ -95,7 +95,7 @@ __all__ = ["BridgeCore", "BridgeOptions", "TOPICS"]
 
 TOPICS = ("odometry", "joints", "imu", "dose", "node", "event")
 _STREAM_JITTER = 1.5   # tolerance of the pose stream's step check for a caller's timing jitter
-_MAX_PERIODS_FROM_COUNTS = 8   # longer silences: the encoder sample count is the time's (see _encoder_periods)
+_MAX_PERIODS_FROM_COUNTS = 8   # after a longer silence the frame is either the time's count or 1..8 late ones
 
 
 @dataclass(frozen=True, slots=True)
@@ -554,7 +554,7 @@ class BridgeCore:
         counts = self._encoder_counts(msg)
         try:
             n = self._enc_clock.periods(t)
-            if 2 <= n <= _MAX_PERIODS_FROM_COUNTS:
+            if n >= 2:
                 n = self._encoder_periods(counts, n)
             t_sample, periods = self._enc_clock.update(t, periods=n or None)
             st = self.odometry.update(t_sample, counts, dt_s=periods * self._enc_period_s if periods else None)
@@ -573,18 +573,26 @@ class BridgeCore:
         one covers. By time alone the next sample delivered late (a loop that woke late: the
         next frame then comes right behind it) and a later one after a lost frame look the same;
         the increments do not: the count k in 1..n_time whose per-period increments are nearest
-        the previous step's. A tie (standing still) keeps what the time says."""
+        the previous step's. A tie (standing still) keeps what the time says. Over a long gap the
+        counters may have wrapped (383 mm of travel on the default robot), so each candidate k is
+        judged on the increments unwrapped toward the previous rate times k (as the odometry
+        integrates them): a frame held back 0.45 s is one period, not 46 wrapped ones."""
         prev = self.odometry.state
         d = self.odometry.increments(counts)
         if prev is None or d is None or prev.dt_s <= 0.0:
             return n_time
         k_prev = prev.dt_s / self._enc_period_s
         rate = [x / k_prev for x in prev.delta_counts]
+        m = self.odometry.counter_modulus
 
         def misfit(k: int) -> float:
-            return max(abs(di / k - ri) for di, ri in zip(d, rate))
+            return max(abs((di + m * round((ri * k - di) / m)) / k - ri) for di, ri in zip(d, rate))
 
-        return min(range(n_time, 0, -1), key=misfit)   # min keeps the first of equals: the largest k
+        # The time's count, or a frame that is late by up to _MAX_PERIODS_FROM_COUNTS periods'
+        # worth of catching up (a longer silence is a loss, or one frame held back); min keeps
+        # the first of equals: the largest k.
+        candidates = (n_time, *range(min(n_time - 1, _MAX_PERIODS_FROM_COUNTS), 0, -1))
+        return min(candidates, key=misfit)
 
     def _on_joint_state(self, msg: JointState, t: float) -> None:
         j = msg.joint - 1
