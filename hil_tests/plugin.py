@@ -14,6 +14,12 @@
 Markers: ``truth`` (needs the plant's ground truth), ``faults`` (needs fault injection),
 ``lockstep_only`` (relies on simulated time).
 
+Deadlines: every HIL test gets ``--hil-timeout`` seconds of wall time (default 120, or
+``AMMR_HIL_TIMEOUT``; 0 = none) through pytest-timeout, unless it carries its own
+``@pytest.mark.timeout``: a broken target (a board that never answers, a bridge that never
+declares it lost) fails the test instead of hanging the suite. Without pytest-timeout installed
+the deadline is not enforced and the run says so.
+
 Loaded through the ``pytest11`` entry point, so ``pytest --pyargs ammr.hil_tests`` works from an
 installed package on the bench.
 """
@@ -35,6 +41,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="with an INTERFACE:CHANNEL target: 'none' (default: real boards on the bus) or 'process' "
                          "(start `ammr plant` on that bus for each test; ground truth and faults through its "
                          "control channel)")
+    group.addoption("--hil-timeout", type=float, default=float(os.environ.get("AMMR_HIL_TIMEOUT", "120")),
+                    help="wall-clock deadline of each HIL test in seconds (pytest-timeout; 0 = none; default 120)")
 
 
 def _check_target(target: str) -> None:
@@ -52,6 +60,26 @@ def pytest_configure(config: pytest.Config) -> None:
                  "faults: needs fault injection (emulated plant)",
                  "lockstep_only: relies on the simulated clock"):
         config.addinivalue_line("markers", line)
+
+
+def _is_hil_test(item: pytest.Item) -> bool:
+    mod = getattr(item, "module", None)
+    return mod is not None and (mod.__name__.startswith("ammr.hil_tests.") or mod.__name__.startswith("hil_tests."))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    deadline = config.getoption("--hil-timeout")
+    if not deadline or deadline <= 0:
+        return
+    if not config.pluginmanager.hasplugin("timeout"):
+        if any(_is_hil_test(i) for i in items):
+            config.issue_config_time_warning(pytest.PytestConfigWarning(
+                "pytest-timeout is not installed: the HIL tests run without a deadline (pip install pytest-timeout)"),
+                stacklevel=2)
+        return
+    for item in items:
+        if _is_hil_test(item) and item.get_closest_marker("timeout") is None:
+            item.add_marker(pytest.mark.timeout(deadline))
 
 
 def make_rig(target: str, plant: str = "none", **kwargs) -> Rig:
