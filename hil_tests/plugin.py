@@ -14,6 +14,9 @@
 Markers: ``truth`` (needs the plant's ground truth), ``faults`` (needs fault injection),
 ``lockstep_only`` (relies on simulated time).
 
+``AMMR_MUTANT=name`` applies one defect of :mod:`ammr.hil_tests.mutants` for the whole session
+(what ``ammr mutants`` does, one process per mutant).
+
 Deadlines: every HIL test gets ``--hil-timeout`` seconds of wall time (default 120, or
 ``AMMR_HIL_TIMEOUT``; 0 = none) through pytest-timeout, unless it carries its own
 ``@pytest.mark.timeout``: a broken target (a board that never answers, a bridge that never
@@ -56,6 +59,14 @@ def _check_target(target: str) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     _check_target(config.getoption("--hil-target"))
+    mutant = os.environ.get("AMMR_MUTANT")
+    if mutant:
+        # `ammr mutants`: one deliberate defect (hil_tests/mutants.py) for this whole session.
+        from ammr.hil_tests.mutants import by_name
+
+        cm = by_name(mutant).applied()
+        cm.__enter__()
+        config.add_cleanup(lambda: cm.__exit__(None, None, None))
     for line in ("truth: needs the emulated plant's ground truth",
                  "faults: needs fault injection (emulated plant)",
                  "lockstep_only: relies on the simulated clock"):

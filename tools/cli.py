@@ -17,7 +17,7 @@ from ammr.errors import AmmrError
 # Subcommand modules under ammr.tools, imported when the parser is built. Each defines
 # add_subparser(subparsers) and sets a `func(args) -> int` default on its parser; heavy
 # imports happen inside func, so `ammr --help` stays fast.
-SUBCOMMANDS = ("spec", "plant", "bridge", "demo", "log", "kernel")
+SUBCOMMANDS = ("spec", "plant", "bridge", "demo", "log", "kernel", "soak", "mutants")
 
 
 def build_parser() -> argparse.ArgumentParser:
