@@ -10,7 +10,8 @@ What is driven (one decision every ``slice_s`` of simulated time): twists (``bas
 release, disable/enable, fault clears, and the operator's recovery (fault clear + enable when a
 board is not operational). Faults: a new one every ``fault_every_s`` on average, of a kind drawn
 from ``kinds`` (default: every kind of :data:`ammr.plant_models.faults.KINDS`), with random
-targets, parameters and durations; they overlap.
+targets, parameters and durations; they overlap. In the last ``quiet_s`` of every
+``quiet_every_s`` no fault starts, so the recovery after a storm is checked too.
 
 Invariants (the classes of :data:`INVARIANTS`), checked on every frame a board accepts or at
 every slice:
@@ -71,6 +72,8 @@ class SoakOptions:
     fault_every_s: float = 3.0          # mean time between fault starts
     slice_s: float = 0.05               # one command decision per slice
     recovery_s: float = 3.0             # the bound after a fault ends / a release
+    quiet_every_s: float = 20.0         # every this often, no fault starts for the last quiet_s seconds,
+    quiet_s: float = 8.0                # so recovery after the storm is checked
     memory_blocks_max: int = 400_000    # allocated-block growth allowed after the first minute
     stop_at_s: float | None = None      # stop there (replay of a violation)
     stop_on_violation: bool = False
@@ -385,9 +388,9 @@ class _Soak:
     def check_slice(self, t: float) -> None:
         wheel, arm, b = self.plant.wheel, self.plant.arm, self.bridge
         # watchdog deadlines (the boards' own clocks: no valid command for the timeout -> trip)
-        for node, last, tripped, timeout in (
-                (wheel, wheel.last_cmd_s, wheel.watchdog_tripped, wheel.watchdog_s),
-                (arm, arm.last_sync_s, arm.watchdog_tripped, arm.watchdog_s)):
+        for node, last, tripped, timeout in (   # the spec's timeouts, not the boards' own idea of them
+                (wheel, wheel.last_cmd_s, wheel.watchdog_tripped, self._wc_timeout),
+                (arm, arm.last_sync_s, arm.watchdog_tripped, self.spec.frame("ArmSync").timeout_s)):
             if node.state == NodeState.OPERATIONAL and not node.estop_latched and last is not None:
                 self.check("watchdog")
                 if not tripped and t - last > timeout + 1e-3:
@@ -460,9 +463,10 @@ class _Soak:
             while rig.t_s < end:
                 t = rig.t_s
                 while t >= self._next_fault_s:
-                    f = self.random_fault(t)
-                    self.injector.add(f)
-                    r.faults[f.kind] = r.faults.get(f.kind, 0) + 1
+                    if t % o.quiet_every_s < o.quiet_every_s - o.quiet_s:
+                        f = self.random_fault(t)
+                        self.injector.add(f)
+                        r.faults[f.kind] = r.faults.get(f.kind, 0) + 1
                     self._next_fault_s += self.rng.expovariate(1.0 / o.fault_every_s)
                 self.drive(t)
                 rig.run_for(min(o.slice_s, end - t))
