@@ -31,17 +31,17 @@ def test_a_short_soak_holds_every_invariant_that_holds_on_this_branch(report):
 
 
 def test_a_violation_names_seed_time_and_a_replay_that_reproduces_it():
-    # a spec-breaking plant: the wheel board's watchdog never trips (a catalogued mutant)
+    # a spec-breaking plant: the wheel board's watchdog is twice the spec's (a catalogued mutant)
     from ammr.hil_tests.mutants import MUTANTS
 
     (m,) = [m for m in MUTANTS if m.name == "wheel_watchdog_2x"]
     with m.applied():
-        r = run_soak(SoakOptions(duration_s=20.0, seed=3, kinds=("drop",), fault_every_s=1.0))
+        opts = dict(duration_s=15.0, seed=2, kinds=("silence", "drop"), fault_every_s=0.5)
+        r = run_soak(SoakOptions(**opts))
         assert r.counts.get("watchdog"), "\n".join(r.lines())
         v = next(v for v in r.violations if v.kind == "watchdog")
-        assert "--seed 3" in v.replay and "--stop-at" in v.replay
-        again = run_soak(SoakOptions(duration_s=20.0, seed=3, kinds=("drop",), fault_every_s=1.0,
-                                     stop_at_s=v.t_s + 0.001))
+        assert "--seed 2" in v.replay and "--stop-at" in v.replay and "--faults silence,drop" in v.replay
+        again = run_soak(SoakOptions(**opts, stop_at_s=v.t_s + 0.001))
         assert next(x for x in again.violations if x.kind == "watchdog") == v      # deterministic
 
 
