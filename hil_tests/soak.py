@@ -405,7 +405,7 @@ class _Soak:
                 w = max(abs(x) for x in self.plant.world.wheels.speed_rad_s)
                 if w > 0.05:
                     self.violate("estop_stop", t, f"wheels at {w:.2f} rad/s {dt:.2f} s after the e-stop")
-            if 0.1 < dt and not self.faults_active():
+            if 0.1 < dt and self.t_release is None and not self.faults_active():   # until the release
                 self.check("estop_latch")
                 for n in (wheel, arm):
                     if n.state != NodeState.BOOT and not n.estop_latched and not getattr(n, "silenced", False):
