@@ -35,6 +35,8 @@ class SafetyFlag(enum.IntFlag):
                                  # the joint limits / the command's range): the arm is not commanded
     ESTOP_MISMATCH = 1 << 12     # the bridge has released its e-stop but a board's status still reports
                                  # its e-stop latched (release being retried, or given up: see events)
+    TWIST_LIMITED = 1 << 13      # an odom-frame twist, turned into base_link at this heading, exceeded a
+                                 # [limits.base] axis limit there: its linear part was scaled down to fit
 
 
 @dataclass(frozen=True, slots=True)
