@@ -12,7 +12,7 @@ from ammr.hil_tests.soak import INVARIANTS, SoakOptions, run_soak, replay_comman
 from ammr.errors import InputError
 from ammr.tools.cli import main
 
-KNOWN_FAILING = ("torn_set", "stale_command", "estop_latch", "estop_release")
+KNOWN_FAILING: tuple[str, ...] = ()
 
 
 @pytest.fixture(scope="module")
