@@ -201,6 +201,7 @@ class McapRecorder:
     def __init__(self, path_or_stream: str | os.PathLike | IO[bytes], spec: Spec | None = None, *,
                  t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
                  diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
+                 chunk_duration_s: float | None = 0.5, fsync: bool = False,
                  metadata: dict[str, str] | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
@@ -217,6 +218,17 @@ class McapRecorder:
             raise InputError(f"diagnostics_period_s = {diagnostics_period_s!r}: must be > 0",
                              field="diagnostics_period_s", value=diagnostics_period_s)
         self.diagnostics_period_s = float(diagnostics_period_s)
+        if chunk_duration_s is not None and not (isinstance(chunk_duration_s, (int, float))
+                                                 and not isinstance(chunk_duration_s, bool)
+                                                 and 0 < chunk_duration_s <= 60):
+            raise InputError(f"chunk_duration_s = {chunk_duration_s!r}: must be in (0, 60] s, or None (size only)",
+                             field="chunk_duration_s", value=chunk_duration_s)
+        self.chunk_duration_s = chunk_duration_s
+        self._chunk_ns = None if chunk_duration_s is None else round(chunk_duration_s * 1e9)
+        self._chunk_open_ns: int | None = None   # log time of the first message of the open chunk
+        self.fsync = bool(fsync)
+        #: Chunks closed on time (:meth:`flush`), and flushes to the file in all.
+        self.flushes = 0
         n = spec.robot.arm.n_joints
         names = tuple(joint_names) if joint_names is not None else joint_names_for(spec)
         if len(names) != n or not all(isinstance(s, str) and s for s in names):
@@ -279,6 +291,33 @@ class McapRecorder:
         }
         info.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, info)
+        self._stream.flush()          # the header and the metadata on disk before any message
+
+    def record_clock(self, t_s: float, unix_ns: int) -> None:
+        """The metadata record ``ammr.clock``: the runner time ``t_s`` was the wall-clock time
+        ``unix_ns`` (a real-time runner's clock starts after the recorder was built, so
+        ``t0_unix_ns`` is an estimate; this pins the runner's clock to the wall clock)."""
+        with self._lock:
+            if self.finished:
+                return
+            self._writer.add_metadata("ammr.clock", {"t_s": repr(float(t_s)), "unix_ns": str(int(unix_ns)),
+                                                     "runner_t0_unix_ns": str(int(unix_ns) - round(t_s * 1e9))})
+            self._stream.flush()
+
+    def record_bridge_options(self, core: Any) -> None:
+        """The metadata record ``ammr.bridge``: the options a replay needs to rebuild ``core``
+        (odometry method, IK weight, re-enable policy, its t0). Written when recording starts,
+        so a file cut short by a crash still replays as recorded."""
+        opts = getattr(core, "options", None)
+        if opts is None:
+            return
+        with self._lock:
+            if self.finished:
+                raise InputError("the recorder is finished: cannot add the bridge options", field="core", value=core)
+            self._writer.add_metadata("ammr.bridge", {
+                "odometry_method": str(opts.odometry_method), "ik_k1": repr(opts.ik_k1),
+                "auto_reenable": str(opts.auto_reenable), "t0_s": repr(getattr(core, "t0_s", 0.0))})
+            self._stream.flush()
 
     # -- channels -------------------------------------------------------------------------------
     def _register(self, topic: str, datatype: str, metadata: dict[str, str] | None = None) -> int:
@@ -320,6 +359,7 @@ class McapRecorder:
             seq = self._seq[topic] = (self._seq[topic] + 1) & 0xFFFFFFFF
             self._writer.add_message(self._channels[topic], ns, data, ns, seq)
             self.counts[topic] += 1
+            self._chunk_clock(ns)
 
     # -- add: raw frames ------------------------------------------------------------------------
     def record_frame(self, t_s: float, frame: Frame, direction: str | None = None) -> None:
@@ -345,6 +385,50 @@ class McapRecorder:
             self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
             self._writer.add_message(cid, ns, payload, ns, seq)
             self.counts[topic] += 1
+            self._chunk_clock(ns)
+
+    # -- loss on a crash, bounded by time -------------------------------------------------------
+    def _chunk_clock(self, ns: int) -> None:
+        """Under the lock, after a message at ``ns``: close the chunk once it spans
+        ``chunk_duration_s`` (mcap's writer closes it on size only, so on a quiet bus a chunk would
+        stay in memory for many seconds -- all of it lost on a crash)."""
+        t_open = self._chunk_open_ns
+        if t_open is None:
+            self._chunk_open_ns = ns
+        elif self._chunk_ns is not None and ns - t_open >= self._chunk_ns:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        self._writer.flush()          # the open chunk + its message indexes, then stream.flush()
+        if self.fsync:
+            try:
+                os.fsync(self._stream.fileno())
+            except (AttributeError, io.UnsupportedOperation):
+                pass                  # a stream without a file descriptor (BytesIO): nothing to sync
+        self._chunk_open_ns = None
+        self.flushes += 1
+
+    def flush(self) -> None:
+        """Close the open chunk and push everything to the file now (``os.fsync`` too with
+        ``fsync=True``). What a crash can lose is what came after the last flush."""
+        with self._lock:
+            if self.finished:
+                return
+            if self._chunk_open_ns is not None:
+                self._flush_locked()
+
+    def flush_due(self, t_s: float) -> bool:
+        """For a driver's idle moments (no message for a while): flush if the open chunk's first
+        message is ``chunk_duration_s`` older than the runner time ``t_s``. Returns whether it
+        flushed. Messages close chunks on their own times; this covers a bus gone quiet."""
+        if self._chunk_ns is None or self._chunk_open_ns is None:
+            return False
+        ns = self.ns(t_s)
+        with self._lock:
+            if self.finished or self._chunk_open_ns is None or ns - self._chunk_open_ns < self._chunk_ns:
+                return False
+            self._flush_locked()
+            return True
 
     def tap(self, sender: str, frame: Frame) -> None:
         """A runner tap (``LockstepRunner.taps``: ``tap(sender, frame)``): the frame at its own
@@ -450,12 +534,7 @@ class McapRecorder:
         if self._core is not None:
             raise InputError("the recorder is already attached to a bridge", field="core", value=core)
         self._core = core
-        opts = getattr(core, "options", None)
-        if opts is not None:
-            with self._lock:
-                self._writer.add_metadata("ammr.bridge", {
-                    "odometry_method": str(opts.odometry_method), "ik_k1": repr(opts.ik_k1),
-                    "auto_reenable": str(opts.auto_reenable), "t0_s": repr(getattr(core, "t0_s", 0.0))})
+        self.record_bridge_options(core)
 
         def guard(fn, tick: bool = True):
             def cb(value: Any) -> None:

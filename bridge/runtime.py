@@ -310,6 +310,12 @@ class _Recording:
                           ("dose", rec.record_dose), ("event", rec.record_event)):
             b.subscribe(topic, self._guard(fn))
 
+    def clock(self, t_s: float, unix_ns: int) -> None:
+        try:
+            self.recorder.record_clock(t_s, unix_ns)
+        except Exception as exc:  # noqa: BLE001 - a failing log must not stop the bridge
+            self.recorder.error = self.recorder.error or exc
+
     def start(self, name: str) -> None:
         self.thread = threading.Thread(target=self._run, name=f"ammr-{name}-recorder", daemon=True)
         self.thread.start()
@@ -342,6 +348,8 @@ class _Recording:
                     t, fr, direction = item
                     rec.record_frame(t, fr, direction)
                     self.frames += 1
+                else:
+                    rec.flush_due(self.bridge.t_s)   # a quiet bus: the chunk still closes on time
                 now = time.monotonic()
                 if now >= next_diag and self.bridge.running:
                     next_diag = now + period
@@ -736,6 +744,7 @@ class Bridge:
         if self._recording is not None:
             raise InputError("the bridge is already recording", field="record", value=str(path_or_stream))
         rec = McapRecorder(path_or_stream, self.spec, **recorder_options)
+        rec.record_bridge_options(self.core)      # at the start: a file cut short still replays
         self._recording = _Recording(self, rec)
         self._recording.subscribe()
         self._port.record(self._recording)
@@ -777,6 +786,8 @@ class Bridge:
                 self._unfreeze()
                 raise
             self._loop_ident = self.runner.call(threading.get_ident)
+            if self._recording is not None:
+                self._recording.clock(self.runner.t_s, time.time_ns())
             if self.rt_priority is not None:
                 self._rt_status = self.runner.call(self._set_rt_priority)
             if self._ground is not None:
