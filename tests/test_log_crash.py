@@ -142,3 +142,74 @@ def test_kill_9_of_the_recording_bridge_loses_at_most_one_second_and_the_file_re
         if traffic == "demo":
             res = replay(log)
             assert res.frames > 1000 and len(res.odometry) > 50
+
+
+# -- repair -------------------------------------------------------------------------------------
+def _crashed_copy(tmp_path, session_path, cut: int) -> "Path":
+    """The session file as a crash leaves it: no summary, cut ``cut`` bytes into the data."""
+    data = session_path.read_bytes()
+    out = tmp_path / f"cut-{cut}.mcap"
+    out.write_bytes(data[:cut])
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    from support_recording import record_session
+
+    return record_session(tmp_path_factory.mktemp("rep") / "session.mcap", chunk_duration_s=0.25)
+
+
+def test_repair_makes_a_crashed_file_that_every_reader_opens_with_all_it_held(recorded, tmp_path):
+    from mcap.reader import NonSeekingReader, make_reader
+    from mcap.stream_reader import StreamReader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from ammr.bridge.log_convert import repair
+
+    size = recorded.path.stat().st_size
+    rng = random.Random(3)
+    for cut in sorted(rng.randrange(2000, size - 200) for _ in range(3)):
+        crashed = _crashed_copy(tmp_path, recorded.path, cut)
+        with open(crashed, "rb") as f:
+            with pytest.raises(Exception):               # the reason for repair: no summary
+                make_reader(f).get_summary().statistics  # noqa: B018
+        with LogFile(crashed) as log:                      # ammr log reads it linearly
+            held = [(ch.topic, m.log_time, m.data) for _, ch, m, _ in log.messages(decode=False)]
+            meta = log.metadata
+        res = repair(crashed, tmp_path / f"fixed-{cut}.mcap")
+        assert not res.was_finished and res.messages == len(held) and res.error
+        with open(res.out, "rb") as f:
+            r = make_reader(f, decoder_factories=[DecoderFactory()])
+            summary = r.get_summary()
+            assert summary.statistics.message_count == len(held)
+            assert summary.chunk_indexes and all(ci.message_index_offsets for ci in summary.chunk_indexes)
+            got = [(ch.topic, m.log_time, m.data) for _, ch, m in r.iter_messages(log_time_order=False)]
+            assert got == held
+            assert {m.name: dict(m.metadata) for m in r.iter_metadata()} == meta
+            assert sum(1 for _ in r.iter_decoded_messages()) == len(held)
+        with open(res.out, "rb") as f:                    # the streaming readers, to the end
+            assert sum(1 for _ in NonSeekingReader(f).iter_messages()) == len(held)
+        with open(res.out, "rb") as f:
+            assert type(list(StreamReader(f).records)[-1]).__name__ == "Footer"
+
+
+def test_repair_cli_and_its_errors(recorded, tmp_path, capsys):
+    from ammr.tools.cli import main
+
+    crashed = _crashed_copy(tmp_path, recorded.path, recorded.path.stat().st_size // 2)
+    assert main(["log", "repair", str(crashed)]) == 0
+    out = capsys.readouterr().out
+    fixed = crashed.with_name(crashed.stem + ".repaired.mcap")
+    assert f"wrote {fixed}" in out and "read " in out
+    assert main(["log", "info", str(fixed)]) == 0
+    assert "unfinished" not in capsys.readouterr().out
+    assert main(["log", "replay", str(fixed)]) == 0     # the bridge options were at the start
+    assert main(["log", "repair", str(recorded.path), "-o", str(tmp_path / "copy.mcap")]) == 0
+    assert "finished already" in capsys.readouterr().out
+    (tmp_path / "junk.mcap").write_bytes(b"not mcap at all")
+    for argv, what in ((["log", "repair", str(tmp_path / "nope.mcap")], "no such file"),
+                       (["log", "repair", str(tmp_path / "junk.mcap")], "not an MCAP file"),
+                       (["log", "repair", str(crashed), "-o", str(crashed)], "must not overwrite")):
+        assert main(argv) == 1
+        assert what in capsys.readouterr().err

@@ -9,6 +9,7 @@
 - ``ammr log replay FILE``: the offline re-run of a session: the recorded raw rx frames go into a
   fresh :class:`~ammr.bridge.core.BridgeCore` at their recorded times; its odometry is compared
   with the recorded ``/odom``.
+- ``ammr log repair FILE [-o OUT]``: a finished, indexed copy of a log cut short by a crash.
 - ``ammr log plot FILE [--out PNG|CSV]``: the odometry path and the dose rate along it
   (matplotlib, the ``[plot]`` extra; without it, a CSV).
 
@@ -64,6 +65,15 @@ def add_subparser(sub) -> None:
                    help="largest position difference (m) still a match (default 1e-9)")
     add_spec_arguments(q)
     q.set_defaults(func=run_replay)
+
+    q = lsub.add_parser("repair", help="write a finished, indexed copy of a log that did not finish (a crash)",
+                        description="Read FILE as far as it goes (a crash leaves no summary and maybe a torn last "
+                                    "chunk) and write a finished, indexed copy that every MCAP reader opens: "
+                                    "schemas, channels, messages, metadata and attachments in file order, through "
+                                    "mcap's own writer. Exit 0; the source is never changed.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("-o", "--out", metavar="OUT", help="the copy (default: FILE's stem + .repaired.mcap)")
+    q.set_defaults(func=run_repair)
 
     q = lsub.add_parser("plot", help="odometry path and dose rate along it (PNG with matplotlib, else CSV)")
     q.add_argument("file", metavar="FILE", help="the MCAP log")
@@ -266,6 +276,22 @@ def run_replay(args: argparse.Namespace) -> int:
         print(format_replay(log, res, args.tolerance))
         log.warn_truncated()
     return 0 if replay_matches(res, args.tolerance) else 1
+
+
+# =============================================================================================
+# repair
+def run_repair(args: argparse.Namespace) -> int:
+    from ammr.bridge.log_convert import repair
+
+    res = repair(args.file, args.out)
+    if res.was_finished:
+        how = "it was finished already: copied"
+    else:
+        how = (f"read {res.readable_bytes} of {res.source_bytes} bytes"
+               + (f" (stopped at: {res.error})" if res.error and res.readable_bytes < res.source_bytes else ""))
+    print(f"wrote {res.out}: {res.messages} messages on {res.channels} channels, {res.schemas} schemas, "
+          f"{res.metadata} metadata, {res.attachments} attachments; {how}")
+    return 0
 
 
 # =============================================================================================
