@@ -201,7 +201,7 @@ class McapRecorder:
     def __init__(self, path_or_stream: str | os.PathLike | IO[bytes], spec: Spec | None = None, *,
                  t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
                  diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
-                 chunk_duration_s: float | None = 0.5, fsync: bool = False,
+                 chunk_duration_s: float | None = 0.25, fsync: bool = False,
                  metadata: dict[str, str] | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec

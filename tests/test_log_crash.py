@@ -120,7 +120,7 @@ def _serve_plant():
 
 @pytest.mark.parametrize("traffic", ["quiet", "demo"])
 def test_kill_9_of_the_recording_bridge_loses_at_most_one_second_and_the_file_replays(tmp_path, traffic):
-    # The margin: chunks close every 0.5 s of log time (or after 0.1 s idle), so ~0.6 s plus the
+    # The margin: chunks close every 0.25 s of log time (or after 0.1 s idle), so ~0.35 s plus the
     # recording thread's lag on a loaded machine; before, a quiet bus lost everything (1 MiB
     # chunks never filled) and the demo's traffic up to ~3.5 s.
     plant = None
