@@ -125,6 +125,7 @@ SENSOR_BITS = {
     "sensor": M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL,  # sensor board's IMU
     "gcs": M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER,              # the ground station link (manual control)
     "prearm": M.MAV_SYS_STATUS_PREARM_CHECK,                 # enable would be accepted
+    "logging": M.MAV_SYS_STATUS_LOGGING,                     # the session log (present while recording)
 }
 
 #: Fault bits that are reactions, not broken hardware: reported at INFO and they keep the
@@ -172,6 +173,7 @@ EVENT_TEXT: dict[str, tuple[int, str]] = {
     "fault_clear": (M.MAV_SEVERITY_INFO, "fault clear sent ({d})"),
     "gcs_lost": (M.MAV_SEVERITY_CRITICAL, "GCS lost, stopping: {d}"),
     "gcs_lost_cleared": (M.MAV_SEVERITY_NOTICE, "GCS link restored"),
+    "recording_failed": (M.MAV_SEVERITY_ERROR, "log stopped: {d}"),
 }
 
 _STATUSTEXT_LEN = 50
@@ -425,8 +427,10 @@ class GroundLink:
     the wall-clock time at ``t0_s``, required with signing (its timestamps are wall time)."""
 
     def __init__(self, core: Any, config: GroundLinkConfig | None = None, *, t0_s: float = 0.0,
-                 unix_time_s: float | None = None) -> None:
+                 unix_time_s: float | None = None, logging_health: Any = None) -> None:
         self.core = core
+        #: ``() -> None | bool``: no session log / it is writing / it failed (SYS_STATUS LOGGING).
+        self.logging_health = logging_health
         self.config = cfg = config if config is not None else GroundLinkConfig.from_spec(core.spec)
         self.spec = core.spec
         self.t0_s = float(t0_s)
@@ -876,6 +880,13 @@ class GroundLink:
             enabled |= b
         if self.gcs_link_up(t):
             health |= b
+        logging = self.logging_health() if self.logging_health is not None else None
+        if logging is not None:
+            b = SENSOR_BITS["logging"]
+            present |= b
+            enabled |= b
+            if logging:
+                health |= b
         b = SENSOR_BITS["prearm"]
         present |= b
         enabled |= b

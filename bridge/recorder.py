@@ -97,7 +97,7 @@ UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "w
 # rcl_interfaces/Log levels and diagnostic_msgs/DiagnosticStatus levels.
 _INFO, _WARN, _ERROR = 20, 30, 40
 _OK, _DWARN, _DERROR, _STALE = 0, 1, 2, 3
-_EVENT_LEVEL = {"estop": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "arm_stream_stopped": _WARN,
+_EVENT_LEVEL = {"estop": _ERROR, "recording_failed": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "arm_stream_stopped": _WARN,
                 "arm_held": _WARN, "twist_timeout": _WARN, "gcs_lost": _WARN}
 
 
@@ -508,6 +508,7 @@ class McapRecorder:
         """``/diagnostics`` from a bridge snapshot: one status for the bridge, one per board."""
         ns = self.ns(state.t_s)
         statuses = [_bridge_status(state)] + [_node_status(h) for h in state.nodes.values()]
+        statuses.append(self.diagnostic_status())
         c = _Cdr()
         c.header(ns, "")
         c.u32(len(statuses))
@@ -521,6 +522,25 @@ class McapRecorder:
                 c.string(k)
                 c.string(v)
         self._write("/diagnostics", ns, c.bytes())
+
+    def diagnostic_status(self) -> tuple[int, str, str, str, list[tuple[str, str]]]:
+        """The recorder's own diagnostic_msgs/DiagnosticStatus ``(level, name, message,
+        hardware_id, values)``, ``ammr/recorder``: OK while it writes, ERROR once a write failed
+        (a full disk: :attr:`error`) -- for any /diagnostics publisher (in the log itself it can
+        only ever say OK: after a failure nothing more reaches the file)."""
+        where = str(self.path) if self.path is not None else "<stream>"
+        err = self.error
+        if err is not None:
+            why = getattr(err, "strerror", None) or str(err) or type(err).__name__
+            level, msg = _DERROR, f"recording stopped: {why}"
+        elif self.finished:
+            level, msg = _OK, "finished"
+        else:
+            level, msg = _OK, "recording"
+        values = [("file", where), ("messages", str(sum(self.counts.values()))), ("flushes", str(self.flushes)),
+                  ("chunk_duration_s", "none" if self.chunk_duration_s is None else _fmt(self.chunk_duration_s)),
+                  ("error", "" if err is None else f"{type(err).__name__}: {err}")]
+        return level, "ammr/recorder", msg, "recorder", values
 
     # -- the bridge -----------------------------------------------------------------------------
     def attach(self, core: Any) -> McapRecorder:

@@ -295,6 +295,8 @@ class _Recording:
         self.q: queue.SimpleQueue[Any] = queue.SimpleQueue()
         self.thread: threading.Thread | None = None
         self.frames = 0
+        self.reported = False
+        self._fail_lock = threading.Lock()
 
     def rx(self, frame: Frame) -> None:
         self.q.put((frame.timestamp_s, frame, "rx"))
@@ -314,7 +316,25 @@ class _Recording:
         try:
             self.recorder.record_clock(t_s, unix_ns)
         except Exception as exc:  # noqa: BLE001 - a failing log must not stop the bridge
-            self.recorder.error = self.recorder.error or exc
+            self.fail(exc)
+
+    def fail(self, exc: BaseException) -> None:
+        """The recording stopped (the disk is full, say): keep the first error, and tell once --
+        a ``recording_failed`` event through the fan-out (the ground link makes it a STATUSTEXT),
+        an error in the log. The bridge carries on controlling the robot."""
+        rec = self.recorder
+        with self._fail_lock:
+            if rec.error is None:
+                rec.error = exc
+            if self.reported:
+                return
+            self.reported = True
+        err = rec.error
+        why = getattr(err, "strerror", None) or str(err) or type(err).__name__
+        where = rec.path.name if rec.path is not None else "stream"
+        ev = BridgeEvent(self.bridge.t_s, "recording_failed", f"{where}: {why}")
+        log.error("bridge: the session log stopped: %s (%s: %s)", ev.detail, type(err).__name__, err)
+        self.bridge._fanout.q.put(("event", ev))
 
     def start(self, name: str) -> None:
         self.thread = threading.Thread(target=self._run, name=f"ammr-{name}-recorder", daemon=True)
@@ -327,7 +347,7 @@ class _Recording:
             try:
                 fn(value)
             except Exception as exc:  # noqa: BLE001 - a failing log (disk full) must not stop the bridge
-                self.recorder.error = exc
+                self.fail(exc)
         return cb
 
     def _run(self) -> None:
@@ -342,6 +362,8 @@ class _Recording:
             if item is _STOP:
                 return
             if rec.error is not None or rec.finished:
+                if rec.error is not None and not self.reported:
+                    self.fail(rec.error)
                 continue
             try:
                 if item is not None:
@@ -354,8 +376,8 @@ class _Recording:
                 if now >= next_diag and self.bridge.running:
                     next_diag = now + period
                     rec.record_diagnostics(self.bridge.state())
-            except Exception as exc:  # noqa: BLE001
-                rec.error = exc
+            except Exception as exc:  # noqa: BLE001 - a failing log must not stop the bridge
+                self.fail(exc)
 
     def stop(self, timeout_s: float = 5.0) -> None:
         if self.thread is not None:
@@ -364,7 +386,7 @@ class _Recording:
         try:
             self.recorder.finish()
         except Exception as exc:  # noqa: BLE001 - reported through recorder.error
-            self.recorder.error = self.recorder.error or exc
+            self.fail(exc)
 
 
 # =============================================================================================
@@ -698,7 +720,8 @@ class Bridge:
         running = self.runner.running
         try:
             link = GroundLink(proxy, cfg, t0_s=0.0,   # the runner's t = 0, in wall-clock time:
-                              unix_time_s=(time.time() - self.runner.t_s) if cfg.signing_key is not None else None)
+                              unix_time_s=(time.time() - self.runner.t_s) if cfg.signing_key is not None else None,
+                              logging_health=self._logging_health)
         except BaseException:
             transport.close()
             raise
@@ -753,6 +776,11 @@ class Bridge:
     @property
     def recorder(self) -> Any:
         return self._recording.recorder if self._recording is not None else None
+
+    def _logging_health(self) -> bool | None:
+        """None: not recording; True: the log is being written; False: it failed (full disk)."""
+        rec = self._recording
+        return None if rec is None else rec.recorder.error is None
 
     def start(self) -> "Bridge":
         """Open the buses and run (background threads). Raises

@@ -183,7 +183,7 @@ def test_diagnostics_about_1_hz_with_every_node_and_the_bridge(session, decoded)
     assert max(b - a for a, b in itertools.pairwise(times)) <= 1.0 + 0.02
     last = diag[-1][3]
     names = [s.name for s in last.status]
-    assert names == ["ammr/bridge", "ammr/wheel", "ammr/arm", "ammr/sensor"]
+    assert names == ["ammr/bridge", "ammr/wheel", "ammr/arm", "ammr/sensor", "ammr/recorder"]
     assert all(s.level == 0 for s in last.status), [(s.name, s.level, s.message) for s in last.status]
     wheel = {kv.key: kv.value for kv in last.status[1].values}
     assert wheel["state"] == "operational" and wheel["alive"] == "true" and wheel["e2e_crc_errors"] == "0"

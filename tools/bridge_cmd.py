@@ -14,7 +14,9 @@ twist, refreshed so the twist timeout does not zero it (a jog for the bench; Ctr
 
 Runs until Ctrl-C or SIGTERM (or ``--duration``). Shutdown is the bridge's controlled stop: zero
 twist and an arm hold, a zero WheelCommand on the bus, ModeRequest disable, then the bus closes;
-exit 0. A live status line on stderr (node states and heartbeat ages, odometry pose, frames/s,
+exit 0 -- or 3 (:data:`EXIT_LOG_FAILED`) when ``--record`` was given and the log stopped early (a
+full disk: the bridge went on controlling the robot, told the ground station with a STATUSTEXT
+and the SYS_STATUS logging bit, and raised a ``recording_failed`` event). A live status line on stderr (node states and heartbeat ages, odometry pose, frames/s,
 E2E rejects, bus state and errors, safety flags, the ground link) is refreshed twice a second on
 a terminal, every 5 s otherwise. Bad options or configuration: one ``error: ...`` line, exit 1.
 """
@@ -29,6 +31,9 @@ from ammr.tools._args import nonneg_float as _nonneg_float
 from ammr.tools._args import StopOnSignals
 from ammr.tools._args import positive_int as _positive_int
 from ammr.tools.spec_cmd import add_spec_arguments
+
+#: Exit status when the session ran but its --record log stopped early (e.g. the disk filled up).
+EXIT_LOG_FAILED = 3
 
 
 def add_subparser(sub) -> None:
@@ -273,9 +278,10 @@ def run_bridge(args: argparse.Namespace) -> int:
     rec = bridge.recorder
     if rec is not None:
         if rec.error is not None:
-            print(f"ammr bridge: the log {args.record} stopped early: {rec.error}", file=sys.stderr, flush=True)
-        else:
-            print(f"ammr bridge: log {args.record} ({sum(rec.counts.values())} messages)", file=sys.stderr, flush=True)
+            print(f"ammr bridge: the log {args.record} stopped early: {rec.error} (what it holds: `ammr log repair "
+                  f"{args.record}`); exit {EXIT_LOG_FAILED}", file=sys.stderr, flush=True)
+            return EXIT_LOG_FAILED
+        print(f"ammr bridge: log {args.record} ({sum(rec.counts.values())} messages)", file=sys.stderr, flush=True)
     return 0
 
 
