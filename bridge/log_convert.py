@@ -167,3 +167,219 @@ def _chunk_records(chunk: Any) -> list[Any]:
     from mcap.stream_reader import breakup_chunk
 
     return list(breakup_chunk(chunk, validate_crc=True))
+
+
+# =============================================================================================
+# import: a foreign CAN capture -> the project's MCAP layout
+@dataclass
+class ImportResult:
+    source: Path
+    out: Path
+    format: str
+    frames: int = 0
+    rx: int = 0
+    tx: int = 0
+    skipped: int = 0                      # error frames, remote frames, CAN FD frames > 8 bytes
+    channels: dict = field(default_factory=dict)   # capture channel -> spec bus
+    counts: dict = field(default_factory=dict)     # the recorder's message counts per topic
+    t0_unix_ns: int = 0
+    duration_s: float = 0.0
+
+
+def _reader_kwargs(suffix: str) -> dict:
+    # ASC stores times relative to its "Begin Triggerblock" date; ask for absolute ones so the log
+    # keeps the capture's wall-clock time.
+    return {"relative_timestamp": False} if suffix == ".asc" else {}
+
+
+def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = None, *,
+                   channel_map: dict[str, str] | None = None, direction: str = "spec",
+                   derive: bool = True) -> ImportResult:
+    """Turn a CAN capture of another tool (candump ``-L`` ``.log``, ``.asc``, ``.blf``, ``.trc``,
+    ``.csv``: python-can's ``LogReader``) into the project's MCAP layout at ``out`` (default
+    ``<stem>.mcap`` beside it): every frame on ``/can/<bus>/rx|tx``, and -- with ``derive`` --
+    the topics a fresh :class:`~ammr.bridge.core.BridgeCore` derives from the rx frames, as
+    ``ammr log replay`` does (``/odom``, ``/tf``, ``/joint_states``, ``/imu``, ``/dose_rate``,
+    ``/diagnostics``, ``/events``).
+
+    Buses: a capture channel named like a spec bus keeps its name; a numbered one (ASC, BLF: 0 is
+    the first) is the spec's bus of that index; any other name (``vcan0``) takes the next spec
+    bus not yet used, in order of appearance. ``channel_map`` (``{"vcan0": "can0"}``) overrides.
+    ``direction``: "spec" (tx if the host sends that ID, as seen from the host) or "file" (the
+    capture's own rx/tx flag; candump -L and CSV carry none, python-can reads them as rx).
+    Times: ``t_s`` counts from the first frame; ``t0_unix_ns`` is that frame's time when it looks
+    like a UNIX time (after 2001; to the microsecond), else 0 (a capture with relative times)."""
+    import can
+
+    from ammr.bridge.recorder import McapRecorder
+
+    src = Path(src)
+    if not src.is_file():
+        raise InputError(f"{src}: no such file", field="FILE", value=str(src))
+    suffix = src.suffix.lower()
+    if suffix not in IMPORT_SUFFIXES:
+        raise InputError(f"{src}: unknown capture format {suffix or '(no suffix)'!r} (python-can reads "
+                         f"{', '.join(IMPORT_SUFFIXES)})", field="FILE", value=str(src))
+    if direction not in ("spec", "file"):
+        raise InputError(f"direction = {direction!r}: must be 'spec' or 'file'", field="direction", value=direction)
+    out = Path(out) if out is not None else src.with_suffix(".mcap")
+    if out.resolve() == src.resolve():
+        raise InputError(f"-o {out}: would overwrite the capture", field="out", value=str(out))
+    if spec is None:
+        from ammr.firmware_spec import default_spec
+
+        spec = default_spec()
+    buses = list(spec.nodes["host"].buses)
+    cmap: dict[Any, str] = {}
+    for k, v in (channel_map or {}).items():
+        if v not in spec.buses:
+            raise InputError(f"channel map {k}={v}: {v!r} is not a bus of the spec ({', '.join(spec.buses)})",
+                             field="channel_map", value=f"{k}={v}")
+        cmap[str(k)] = v
+    host_tx = frozenset(f.frame_id for f in spec.frames.values() if f.sender == "host")
+    res = ImportResult(src, out, suffix.lstrip("."))
+
+    def bus_of(ch: Any) -> str:
+        key = str(ch) if ch is not None else ""
+        b = cmap.get(key)
+        if b is not None:
+            return b
+        if key in spec.buses:
+            b = key
+        elif isinstance(ch, int) and 0 <= ch < len(buses):
+            b = buses[ch]
+        else:
+            free = [x for x in buses if x not in cmap.values()]
+            if not free:
+                raise InputError(f"{src}: capture channel {key or '(none)'!r} has no bus left in the spec (buses "
+                                 f"{', '.join(buses)}; mapped so far: {_fmt_map(cmap)}): give --map CH=BUS",
+                                 field="channel", value=key)
+            b = free[0]
+        cmap[key] = b
+        return b
+
+    try:
+        reader = can.LogReader(src, **_reader_kwargs(suffix))
+    except Exception as exc:  # noqa: BLE001 - python-can raises several kinds on a bad file
+        raise InputError(f"{src}: python-can cannot read it as {suffix}: {exc}", field="FILE", value=str(src)) from None
+    from ammr.protocol.frame import Frame
+
+    rec = core = None
+    first = None
+    t0_ns = 0
+    t_last = 0.0
+    try:
+        with reader:
+            for msg in reader:
+                if msg.is_error_frame or msg.is_remote_frame or len(msg.data) > 8:
+                    res.skipped += 1
+                    continue
+                ts = float(msg.timestamp)
+                # python-can hands times as float seconds: near a UNIX time (~1.8e9 s) a double
+                # resolves ~0.24 us, so digits below the microsecond are noise -- round to 1 us.
+                ns = round(ts * 1e6) * 1000 if ts >= 1e9 else round(ts * 1e9)
+                if first is None:
+                    first = ns
+                    t0_ns = ns if ts >= 1e9 else 0
+                    res.t0_unix_ns = t0_ns
+                    rec = McapRecorder(out, spec, t0_unix_ns=t0_ns, metadata={
+                        "imported_from": str(src), "import_format": res.format,
+                        "time": "t_s = capture time - the first frame's; log_time = t0_unix_ns + round(t_s * 1e9)"})
+                    if derive:
+                        from ammr.bridge.core import BridgeCore
+
+                        core = BridgeCore(spec)
+                        rec.attach(core)
+                t_s = (ns - t0_ns) / 1e9
+                bus = bus_of(msg.channel)
+                fid = msg.arbitration_id
+                if direction == "spec":
+                    d = "tx" if fid in host_tx else "rx"
+                else:
+                    d = "rx" if msg.is_rx else "tx"
+                frame = Frame(fid, bytes(msg.data), t_s, bus)
+                rec.record_frame(t_s, frame, d)
+                if d == "rx":
+                    res.rx += 1
+                    if core is not None:
+                        core.on_frame(frame)
+                else:
+                    res.tx += 1
+                res.frames += 1
+                t_last = t_s
+            if rec is not None and rec.error is not None:
+                raise rec.error
+    except InputError:
+        if rec is not None:
+            rec.finish()
+            out.unlink(missing_ok=True)
+        raise
+    except Exception as exc:  # noqa: BLE001 - a malformed line deep in the capture
+        if rec is not None:
+            rec.finish()
+            out.unlink(missing_ok=True)
+        raise InputError(f"{src}: python-can could not read it after {res.frames} frames: {type(exc).__name__}: "
+                         f"{exc}", field="FILE", value=str(src)) from None
+    if rec is None:
+        raise InputError(f"{src}: no CAN data frames in it", field="FILE", value=str(src))
+    rec.add_metadata("ammr.import", {
+            "source": str(src), "format": res.format, "frames": str(res.frames), "skipped": str(res.skipped),
+        "direction": direction, "channels": _fmt_map(cmap), "derived": str(bool(derive)).lower()})
+    rec.finish()
+    res.channels = dict(cmap)
+    res.counts = dict(rec.counts)
+    res.duration_s = t_last
+    return res
+
+
+def _fmt_map(m: dict) -> str:
+    return ",".join(f"{k}={v}" for k, v in m.items()) or "none"
+
+
+# =============================================================================================
+# export: the raw frames of a log -> a capture other tools read
+def export_can_log(src: str | Path, fmt: str, out: str | Path | None = None, *,
+                   directions: tuple[str, ...] = ("rx", "tx")) -> tuple[Path, int]:
+    """Write the raw CAN frames of the MCAP log ``src`` as a candump ``-L`` ``.log``, Vector
+    ``.asc`` or ``.blf`` (python-can's writers) to ``out`` (default ``<stem>.<fmt>``). Times are
+    the frames' UNIX times; tx frames are flagged Tx (candump: ``T``); the channel is the bus
+    name (candump) or its index in the spec's order (ASC/BLF number channels: python-can writes
+    index + 1). Returns ``(out, frames written)``."""
+    import can
+
+    from ammr.bridge.log_reader import LogFile, iter_can_frames
+
+    if fmt not in EXPORT_FORMATS:
+        raise InputError(f"--to {fmt!r}: must be one of {', '.join(EXPORT_FORMATS)}", field="to", value=fmt)
+    src = Path(src)
+    out = Path(out) if out is not None else src.with_suffix("." + fmt)
+    if out.suffix.lower() != "." + fmt:
+        raise InputError(f"-o {out}: a --to {fmt} file must end in .{fmt} (python-can picks the writer by suffix)",
+                         field="out", value=str(out))
+    n = 0
+    with LogFile(src) as log:
+        order: list[str] = []
+        meta_buses = log.metadata.get("ammr.recording", {}).get("buses", "")
+        order = [b for b in meta_buses.split(",") if b]
+        frames = iter_can_frames(log, [t for t in _can_topics(log) if t.rsplit("/", 1)[-1] in directions])
+        try:
+            writer = can.Logger(out)
+        except OSError as exc:
+            raise InputError(f"-o {out}: cannot write: {exc.strerror}", field="out", value=str(out)) from None
+        with writer:
+            for fr in frames:
+                if fr.bus not in order:
+                    order.append(fr.bus)
+                ch: Any = fr.bus if fmt == "log" else order.index(fr.bus)
+                writer.on_message_received(can.Message(
+                    timestamp=fr.log_time_ns / 1e9, arbitration_id=fr.arbitration_id, is_extended_id=fr.is_extended,
+                    data=fr.data, dlc=len(fr.data), is_rx=fr.direction == "rx", channel=ch))
+                n += 1
+        log.warn_truncated()
+    return out, n
+
+
+def _can_topics(log: Any) -> list[str]:
+    from ammr.bridge.log_reader import can_topics
+
+    return can_topics(log)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import struct
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
@@ -80,6 +81,7 @@ class LogFile:
                 self.summary = None
                 self.finished = False
             self.truncated_at: int | None = None
+            self._schemas: dict | None = None
             self.metadata = self._read_metadata()
         except BaseException:
             self._f.close()
@@ -172,6 +174,24 @@ class LogFile:
             ti.last_ns = msg.log_time if ti.last_ns is None else max(ti.last_ns, msg.log_time)
         return out
 
+    def schema_of(self, channel: Any) -> Any:
+        """The Schema record of ``channel``."""
+        if self.summary is not None:
+            return self.summary.schemas.get(channel.schema_id)
+        if self._schemas is None:
+            from mcap.records import Schema
+            from mcap.stream_reader import StreamReader
+
+            self._schemas = {}
+            self._f.seek(0)
+            try:
+                for rec in StreamReader(self._f).records:
+                    if isinstance(rec, Schema):
+                        self._schemas[rec.id] = rec
+            except Exception:  # noqa: BLE001, S110 - the unfinished end of the file
+                pass
+        return self._schemas.get(channel.schema_id)
+
     def check_topics(self, wanted: list[str] | None) -> list[str] | None:
         if not wanted:
             return None
@@ -219,6 +239,76 @@ def _is_can(topic: str, schema_name: str) -> bool:
 
 def _direction(topic: str) -> str:
     return topic.rsplit("/", 1)[-1]
+
+
+_CAN_HEAD = struct.Struct("<4siII")
+_CAN_TAIL = struct.Struct("<I???B8s")
+
+
+def parse_can_frame(data: bytes) -> tuple[str, int, bool, bool, bool, int, bytes]:
+    """A ``can_msgs/msg/Frame`` CDR payload -> ``(frame_id, id, is_rtr, is_extended, is_error,
+    dlc, data[:dlc])``. Written out by hand (two struct unpacks) rather than mcap_ros2's
+    interpreted decoder, which costs ~15x more per frame: replay, export and play read every frame
+    of a log. Raises ``ValueError`` on a payload that is not one (the caller falls back)."""
+    if len(data) < 28 or data[1] != 1:       # little-endian plain CDR only
+        raise ValueError("not a little-endian CDR can_msgs/Frame")
+    _, _, _, n = _CAN_HEAD.unpack_from(data, 0)
+    end = 16 + n
+    off = end + (-(end - 4) % 4)
+    fid, rtr, ext, err, dlc, payload = _CAN_TAIL.unpack_from(data, off)
+    if n == 0 or data[end - 1] != 0:
+        raise ValueError("bad frame_id string")
+    return data[16:end - 1].decode(), fid, rtr, ext, err, dlc, payload[:dlc]
+
+
+@dataclass(frozen=True, slots=True)
+class CanRecord:
+    """One raw frame of a log: ``t_s`` on the recording's clock, ``log_time_ns``, the bus
+    (``header.frame_id``, else the channel's ``bus`` metadata), rx/tx (the topic's last part)."""
+
+    t_s: float
+    log_time_ns: int
+    bus: str
+    direction: str
+    arbitration_id: int
+    data: bytes
+    is_extended: bool
+    is_remote: bool
+    is_error: bool
+    dlc: int
+
+
+def can_topics(log: "LogFile", direction: str | None = None) -> list[str]:
+    """The raw CAN topics of ``log`` (can_msgs/Frame), optionally only ``rx`` or ``tx``."""
+    return [t for t, ti in log.topics().items() if _is_can(t, ti.schema)
+            and (direction is None or _direction(t) == direction)]
+
+
+def iter_can_frames(log: "LogFile", topics: list[str] | None = None) -> Iterator[CanRecord]:
+    """Every raw CAN frame of ``topics`` (default: all CAN topics) in log-time order (file order
+    for an unfinished log)."""
+    if topics is None:
+        topics = can_topics(log)
+    if not topics:
+        return
+    if log.t0_ns is None:
+        log.t0_ns = log._first_ns()
+    t0 = log.t0_ns
+    fallback = None
+    for _, channel, message, _ in log.messages(topics, decode=False):
+        try:
+            bus, fid, rtr, ext, err, dlc, data = parse_can_frame(message.data)
+        except (ValueError, struct.error, UnicodeDecodeError):
+            if fallback is None:
+                from mcap_ros2.decoder import DecoderFactory
+
+                fallback = DecoderFactory()
+            schema = log.schema_of(channel)
+            d = fallback.decoder_for("cdr", schema)(message.data)
+            bus, fid, rtr, ext, err, dlc, data = (d.header.frame_id, d.id, d.is_rtr, d.is_extended, d.is_error,
+                                                  d.dlc, bytes(d.data)[: d.dlc])
+        yield CanRecord((message.log_time - t0) / 1e9, message.log_time, bus or channel.metadata.get("bus", "can0"),
+                        _direction(channel.topic), fid, bytes(data), ext, rtr, err, dlc)
 
 
 class CanDecoder:
@@ -324,9 +414,9 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
     if not rx_topics:
         raise InputError(f"{log.path}: no raw CAN rx topic (/can/<bus>/rx) to replay (topics: "
                          f"{', '.join(topics) or 'none'})", field="FILE", value=str(log.path))
-    for _, channel, message, decoded in log.messages(rx_topics):
-        bus = decoded.header.frame_id or channel.metadata.get("bus", "can0")
-        core.on_frame(Frame(decoded.id, bytes(decoded.data)[: decoded.dlc], log.t_s(message.log_time), bus))
+    on_frame = core.on_frame
+    for fr in iter_can_frames(log, rx_topics):
+        on_frame(Frame(fr.arbitration_id, fr.data, fr.t_s, fr.bus))
         res.frames += 1
     res.joints, res.imu, res.dose = counts["joints"], counts["imu"], counts["dose"]
     rx = core.state().rx

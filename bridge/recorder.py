@@ -293,6 +293,18 @@ class McapRecorder:
         self._writer.add_metadata(METADATA_NAME, info)
         self._stream.flush()          # the header and the metadata on disk before any message
 
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record (``name`` -> string pairs), written and flushed now."""
+        if not isinstance(name, str) or not name or not all(isinstance(k, str) and isinstance(v, str)
+                                                             for k, v in data.items()):
+            raise InputError(f"metadata {name!r}: a non-empty name and str -> str pairs", field="metadata", value=name)
+        with self._lock:
+            if self.finished:
+                raise InputError(f"the recorder is finished: cannot add metadata {name!r}", field="metadata",
+                                 value=name)
+            self._writer.add_metadata(name, dict(data))
+            self._stream.flush()
+
     def record_clock(self, t_s: float, unix_ns: int) -> None:
         """The metadata record ``ammr.clock``: the runner time ``t_s`` was the wall-clock time
         ``unix_ns`` (a real-time runner's clock starts after the recorder was built, so

@@ -10,6 +10,8 @@
   fresh :class:`~ammr.bridge.core.BridgeCore` at their recorded times; its odometry is compared
   with the recorded ``/odom``.
 - ``ammr log repair FILE [-o OUT]``: a finished, indexed copy of a log cut short by a crash.
+- ``ammr log import FILE`` / ``ammr log export FILE --to log|asc|blf``: CAN captures of other
+  tools in and out (python-can's readers and writers).
 - ``ammr log plot FILE [--out PNG|CSV]``: the odometry path and the dose rate along it
   (matplotlib, the ``[plot]`` extra; without it, a CSV).
 
@@ -32,6 +34,7 @@ from ammr.bridge.log_reader import (MCAP_MAGIC, NEAREST_COVERAGE, CanDecoder, Lo
                                     path_and_dose, replay, replay_matches, to_dict)
 from ammr.errors import InputError
 PLOT_EXTRA = "pip install 'ammr-hil[plot]'"
+EXPORT_FORMATS_CLI = ("log", "asc", "blf")    # ammr.bridge.log_convert.EXPORT_FORMATS
 
 
 def add_subparser(sub) -> None:
@@ -74,6 +77,32 @@ def add_subparser(sub) -> None:
     q.add_argument("file", metavar="FILE", help="the MCAP log")
     q.add_argument("-o", "--out", metavar="OUT", help="the copy (default: FILE's stem + .repaired.mcap)")
     q.set_defaults(func=run_repair)
+
+    q = lsub.add_parser("import", help="a CAN capture of another tool (candump .log, .asc, .blf, .trc, .csv) -> MCAP",
+                        description="Read a CAN capture with python-can (candump -L .log, Vector .asc/.blf, PCAN "
+                                    ".trc, python-can .csv) and write the project's MCAP layout: every frame on "
+                                    "/can/<bus>/rx|tx, and the topics a fresh bridge core derives from the rx frames "
+                                    "(as ammr log replay does), so the capture opens in Foxglove like a session log.")
+    q.add_argument("file", metavar="FILE", help="the capture")
+    q.add_argument("-o", "--out", metavar="OUT.mcap", help="the log (default: FILE with .mcap)")
+    q.add_argument("--map", metavar="CH=BUS", action="append", default=[],
+                   help="the capture's channel CH is the spec's bus BUS (repeatable; default: same name, a number "
+                        "is the spec's bus of that index, any other name the next free bus)")
+    q.add_argument("--direction", choices=("spec", "file"), default="spec",
+                   help="rx/tx: spec (tx if the host sends the ID; default) or file (the capture's own flag)")
+    q.add_argument("--raw-only", action="store_true", help="only the raw frames, no derived topics")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_import)
+
+    q = lsub.add_parser("export", help="the raw CAN frames of a log -> candump .log, .asc or .blf",
+                        description="Write the raw CAN frames of an MCAP log with python-can's writers: candump -L "
+                                    "(.log, channel = bus name, R/T flag), Vector ASC or BLF (channel = the bus's "
+                                    "index in the spec's order + 1, Rx/Tx).")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--to", choices=EXPORT_FORMATS_CLI, required=True, help="the format")
+    q.add_argument("-o", "--out", metavar="OUT", help="the file (default: FILE with the format's suffix)")
+    q.add_argument("--direction", choices=("both", "rx", "tx"), default="both", help="which frames (default both)")
+    q.set_defaults(func=run_export)
 
     q = lsub.add_parser("plot", help="odometry path and dose rate along it (PNG with matplotlib, else CSV)")
     q.add_argument("file", metavar="FILE", help="the MCAP log")
@@ -291,6 +320,40 @@ def run_repair(args: argparse.Namespace) -> int:
                + (f" (stopped at: {res.error})" if res.error and res.readable_bytes < res.source_bytes else ""))
     print(f"wrote {res.out}: {res.messages} messages on {res.channels} channels, {res.schemas} schemas, "
           f"{res.metadata} metadata, {res.attachments} attachments; {how}")
+    return 0
+
+
+# =============================================================================================
+# import / export
+def _parse_map(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        ch, sep, bus = item.partition("=")
+        if not sep or not ch or not bus:
+            raise InputError(f"--map {item!r}: expected CH=BUS (e.g. vcan0=can0)", field="map", value=item)
+        out[ch] = bus
+    return out
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from ammr.bridge.log_convert import import_can_log
+
+    res = import_can_log(args.file, args.out, _load_spec(args), channel_map=_parse_map(args.map),
+                         direction=args.direction, derive=not args.raw_only)
+    derived = {k: v for k, v in res.counts.items() if not k.startswith("/can/") and v}
+    print(f"wrote {res.out}: {res.frames} frames ({res.rx} rx, {res.tx} tx; {res.skipped} error/remote/FD frames "
+          f"skipped) over {res.duration_s:.3f} s from {res.format} {res.source}; channels "
+          + ", ".join(f"{k or '(none)'} -> {v}" for k, v in res.channels.items())
+          + ("; derived " + ", ".join(f"{k} {v}" for k, v in derived.items()) if derived else ""))
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from ammr.bridge.log_convert import export_can_log
+
+    dirs = ("rx", "tx") if args.direction == "both" else (args.direction,)
+    out, n = export_can_log(args.file, args.to, args.out, directions=dirs)
+    print(f"wrote {out}: {n} frames ({args.to})")
     return 0
 
 

@@ -1,0 +1,194 @@
+"""CAN captures of other tools in and out: ``ammr log import`` reads what python-can reads
+(candump -L .log, .asc, .blf, .trc, .csv) into the project's MCAP layout with the topics a fresh
+bridge core derives; ``ammr log export --to log|asc|blf`` writes the raw frames back out. Checked
+with python-can's own writers and readers, and with a capture in candump -L's text format."""
+
+from __future__ import annotations
+
+import math
+
+import can
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ammr.bridge.log_convert import export_can_log, import_can_log
+from ammr.bridge.log_reader import LogFile, iter_can_frames, parse_can_frame, replay
+from ammr.errors import InputError
+from support_recording import record_session
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    return record_session(tmp_path_factory.mktemp("ie") / "session.mcap", drive_s=1.0)
+
+
+@pytest.fixture(scope="module")
+def original(session):
+    with LogFile(session.path) as log:
+        frames = list(iter_can_frames(log))
+        res = replay(log)
+        odom = _odom(log)
+    return frames, res, odom
+
+
+def _odom(log) -> list[tuple[int, float, float]]:
+    return [(m.log_time, d.pose.pose.position.x, d.pose.pose.position.y) for _, _, m, d in log.messages(["/odom"])]
+
+
+def _key(fr, t0_ns: int):
+    return (fr.bus, fr.direction, fr.arbitration_id, fr.data, fr.log_time_ns - t0_ns)
+
+
+# -- the hand-written can_msgs/Frame parser ------------------------------------------------------
+@settings(max_examples=60)
+@given(channel=st.text(st.characters(min_codepoint=48, max_codepoint=122), min_size=1, max_size=11),
+       fid=st.integers(0, 0x1FFFFFFF), data=st.binary(max_size=8), sec=st.integers(0, 2**31 - 1),
+       nsec=st.integers(0, 999_999_999), flags=st.tuples(st.booleans(), st.booleans(), st.booleans()))
+def test_parse_can_frame_agrees_with_mcap_ros2s_encoder(channel, fid, data, sec, nsec, flags):
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from ammr.bridge.ros2_schemas import SCHEMAS
+
+    enc = serialize_dynamic("can_msgs/msg/Frame", SCHEMAS["can_msgs/msg/Frame"])["can_msgs/msg/Frame"]
+    rtr, ext, err = flags
+    payload = enc({"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": channel}, "id": fid,
+                   "is_rtr": rtr, "is_extended": ext, "is_error": err, "dlc": len(data),
+                   "data": list(data.ljust(8, b"\0"))})
+    assert parse_can_frame(payload) == (channel, fid, rtr, ext, err, len(data), data)
+
+
+# -- export: python-can reads what we write ------------------------------------------------------
+@pytest.mark.parametrize("fmt", ["log", "asc", "blf"])
+def test_export_writes_every_frame_that_python_can_reads_back(session, original, tmp_path, fmt):
+    frames, _, _ = original
+    out, n = export_can_log(session.path, fmt, tmp_path / f"x.{fmt}")
+    assert n == len(frames)
+    kw = {"relative_timestamp": False} if fmt == "asc" else {}
+    back = list(can.LogReader(out, **kw))
+    assert len(back) == n
+    t_first = frames[0].log_time_ns / 1e9
+    for fr, m in zip(frames, back):
+        assert (m.arbitration_id, bytes(m.data), m.is_rx) == (fr.arbitration_id, fr.data, fr.direction == "rx")
+        assert m.channel == ("can0" if fmt == "log" else 0)
+        if fmt == "asc":   # relative to the header's date, which keeps milliseconds
+            assert abs((m.timestamp - back[0].timestamp) - (fr.log_time_ns / 1e9 - t_first)) < 2e-6
+        else:
+            assert abs(m.timestamp - fr.log_time_ns / 1e9) < 2e-6
+
+
+@pytest.mark.parametrize("fmt", ["log", "asc", "blf"])
+def test_export_then_import_gives_back_the_frames_and_the_derived_topics(session, original, tmp_path, fmt):
+    frames, res, odom = original
+    out, _ = export_can_log(session.path, fmt, tmp_path / f"rt.{fmt}")
+    imp = import_can_log(out, tmp_path / f"rt-{fmt}.mcap")
+    assert imp.frames == len(frames) and imp.skipped == 0 and imp.channels[("can0" if fmt == "log" else "0")] == "can0"
+    with LogFile(imp.out) as log:
+        got = list(iter_can_frames(log))
+        odom2 = _odom(log)
+        assert log.metadata["ammr.import"]["format"] == fmt
+        assert log.metadata["ammr.bridge"]["odometry_method"] == "exact"
+    t0a, t0b = frames[0].log_time_ns, got[0].log_time_ns
+    assert [k[:4] for k in map(lambda f: _key(f, t0a), frames)] == [k[:4] for k in map(lambda f: _key(f, t0b), got)]
+    assert max(abs(_key(a, t0a)[4] - _key(b, t0b)[4]) for a, b in zip(frames, got)) <= 2_000   # ns
+    # The derived odometry is the bridge's on the same frames (times within 2 us of the original).
+    assert len(odom2) == len(odom) == len(res.odometry)
+    assert max(math.hypot(a[1] - b[1], a[2] - b[2]) for a, b in zip(odom, odom2)) < 1e-6
+
+
+# -- import: files written by python-can's own writers ------------------------------------------
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".trc", ".csv"])
+def test_import_reads_every_format_python_can_writes(session, original, tmp_path, suffix):
+    frames, res, odom = original
+    path = tmp_path / f"capture{suffix}"
+    with can.Logger(path) as w:
+        for fr in frames:
+            w.on_message_received(can.Message(timestamp=fr.log_time_ns / 1e9, arbitration_id=fr.arbitration_id,
+                                              is_extended_id=fr.is_extended, data=fr.data,
+                                              is_rx=fr.direction == "rx", channel=0 if suffix != ".log" else "vcan0"))
+    imp = import_can_log(path)
+    assert imp.out == path.with_suffix(".mcap")
+    assert imp.frames == len(frames) and (imp.rx, imp.tx) == (res.frames, len(frames) - res.frames)
+    with LogFile(imp.out) as log:
+        got = list(iter_can_frames(log))
+        odom2 = _odom(log)
+    assert {f.bus for f in got} == {"can0"}
+    assert [(f.direction, f.arbitration_id, f.data) for f in got] == [(f.direction, f.arbitration_id, f.data)
+                                                                        for f in frames]
+    assert len(odom2) == len(odom)
+    # TRC keeps 0.1 ms, CSV and the others microseconds: the paths agree to well under 0.1 mm.
+    assert max(math.hypot(a[1] - b[1], a[2] - b[2]) for a, b in zip(odom, odom2)) < 1e-4
+
+
+# -- a capture in candump -L's own format ----------------------------------------------------------
+def candump_l(frames, iface: str = "vcan0") -> str:
+    """What ``candump -L vcan0`` prints: ``(sec.usec) iface ID#HEX`` (3 hex digits for a base ID,
+    upper case, no direction flag)."""
+    return "".join(f"({fr.log_time_ns // 1000 // 1_000_000}.{fr.log_time_ns // 1000 % 1_000_000:06d}) {iface} "
+                   f"{fr.arbitration_id:03X}#{fr.data.hex().upper()}\n" for fr in frames)
+
+
+def test_a_candump_capture_imports_replays_and_exports(session, original, tmp_path, capsys):
+    from ammr.tools.cli import main
+
+    frames, res, odom = original
+    text = candump_l(frames)
+    assert text.splitlines()[0].startswith("(1700000000.") and " vcan0 " in text.splitlines()[0]
+    cap = tmp_path / "candump-2026-12-17_071500.log"
+    cap.write_text(text)
+    assert main(["log", "import", str(cap), "-o", str(tmp_path / "cap.mcap")]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(frames)} frames ({res.frames} rx" in out and "vcan0 -> can0" in out and "/odom" in out
+    assert main(["log", "replay", str(tmp_path / "cap.mcap")]) == 0      # its own derived /odom, stamp for stamp
+    assert "MATCH" in capsys.readouterr().out
+    with LogFile(tmp_path / "cap.mcap") as log:
+        assert len(_odom(log)) == len(odom)
+    assert main(["log", "export", str(tmp_path / "cap.mcap"), "--to", "log", "-o", str(tmp_path / "back.log"),
+                 "--direction", "rx"]) == 0
+    back = list(can.LogReader(tmp_path / "back.log"))
+    assert len(back) == res.frames and all(m.is_rx for m in back)
+
+
+def test_a_literal_candump_capture(tmp_path):
+    # Three lines as candump -L prints them on the robot: the wheel board's heartbeat, encoders
+    # and an unknown ID; -L has no direction, the spec decides (the host's own IDs would be tx).
+    from ammr.firmware_spec import default_spec
+
+    spec = default_spec()
+    hb = spec.frame("Heartbeat_Wheel").frame_id
+    cap = tmp_path / "three.log"
+    cap.write_text(f"(1797491000.000100) can0 {hb:03X}#0100000000000000\n"
+                   f"(1797491000.010100) can0 {hb:03X}#0100000000000000\n"
+                   "(1797491000.020000) can0 7F0#DEADBEEF\n")
+    imp = import_can_log(cap)
+    with LogFile(imp.out) as log:
+        got = list(iter_can_frames(log))
+    assert [(f.arbitration_id, f.data, f.direction, f.bus) for f in got] == [
+        (hb, bytes.fromhex("0100000000000000"), "rx", "can0"), (hb, bytes.fromhex("0100000000000000"), "rx", "can0"),
+        (0x7F0, bytes.fromhex("DEADBEEF"), "rx", "can0")]
+    assert imp.t0_unix_ns == 1797491000_000100_000 and [f.log_time_ns for f in got] == [
+        1797491000_000100_000, 1797491000_010100_000, 1797491000_020000_000]
+
+
+def test_bad_captures_and_options_are_clear_errors(session, tmp_path):
+    with pytest.raises(InputError, match="no such file"):
+        import_can_log(tmp_path / "none.log")
+    (tmp_path / "x.pcap").write_bytes(b"")
+    with pytest.raises(InputError, match="unknown capture format '.pcap'"):
+        import_can_log(tmp_path / "x.pcap")
+    (tmp_path / "empty.log").write_text("")
+    with pytest.raises(InputError, match="no CAN data frames"):
+        import_can_log(tmp_path / "empty.log")
+    (tmp_path / "bad.log").write_text("(1.0) can0 123#00\nthis is not candump\n")
+    with pytest.raises(InputError, match="could not read it after 1 frames"):
+        import_can_log(tmp_path / "bad.log")
+    assert not (tmp_path / "bad.mcap").exists()
+    (tmp_path / "two.log").write_text("(1797491000.0) can0 123#00\n(1797491000.1) can7 123#00\n")
+    with pytest.raises(InputError, match="'can7' has no bus left"):
+        import_can_log(tmp_path / "two.log")
+    with pytest.raises(InputError, match="not a bus of the spec"):
+        import_can_log(tmp_path / "two.log", channel_map={"can7": "can9"})
+    with pytest.raises(InputError, match="must be one of log, asc, blf"):
+        export_can_log(session.path, "trc")
+    with pytest.raises(InputError, match="must end in .asc"):
+        export_can_log(session.path, "asc", tmp_path / "x.log")
