@@ -12,6 +12,7 @@
 - ``ammr log repair FILE [-o OUT]``: a finished, indexed copy of a log cut short by a crash.
 - ``ammr log import FILE`` / ``ammr log export FILE --to log|asc|blf``: CAN captures of other
   tools in and out (python-can's readers and writers).
+- ``ammr log play FILE --interface I --channel C``: the frames onto a bus at their recorded timing.
 - ``ammr log plot FILE [--out PNG|CSV]``: the odometry path and the dose rate along it
   (matplotlib, the ``[plot]`` extra; without it, a CSV).
 
@@ -103,6 +104,27 @@ def add_subparser(sub) -> None:
     q.add_argument("-o", "--out", metavar="OUT", help="the file (default: FILE with the format's suffix)")
     q.add_argument("--direction", choices=("both", "rx", "tx"), default="both", help="which frames (default both)")
     q.set_defaults(func=run_export)
+
+    q = lsub.add_parser("play", help="the recorded frames onto a CAN bus at their recorded timing (like canplayer)",
+                        description="Send the raw CAN frames of a log onto a python-can bus at their recorded timing "
+                                    "(a speed factor, a time window, a filter by board or direction), like canplayer "
+                                    "and rosbag play: a field session drives a bench. Default: the boards' frames "
+                                    "(rx) only -- playing the host's commands too would fight a live bridge.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("-i", "--interface", metavar="NAME", help="python-can interface (default: python-can config)")
+    q.add_argument("-c", "--channel", metavar="CH", action="append",
+                   help="channel of each bus of the log, in the spec's order ('can0' or 'can0,can1')")
+    q.add_argument("-b", "--bitrate", metavar="BIT/S", type=int, help="bitrate passed to the interface")
+    q.add_argument("--speed", metavar="F", type=float, default=1.0, help="pace factor (2: twice as fast; default 1)")
+    q.add_argument("--start", metavar="S", type=float, help="from this recording time t_s (s; default: the start)")
+    q.add_argument("--end", metavar="S", type=float, help="up to this recording time t_s (s; default: the end)")
+    q.add_argument("--board", metavar="NODE", action="append",
+                   help="only frames sent by this node of the spec (wheel, arm, sensor, host; repeatable)")
+    q.add_argument("--direction", choices=("rx", "tx", "both"), default="rx",
+                   help="rx: the boards' frames (default), tx: the host's, both")
+    q.add_argument("--loop", metavar="N", type=_nonneg_int, default=1, help="play N times (0: until Ctrl-C)")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_play)
 
     q = lsub.add_parser("plot", help="odometry path and dose rate along it (PNG with matplotlib, else CSV)")
     q.add_argument("file", metavar="FILE", help="the MCAP log")
@@ -355,6 +377,51 @@ def run_export(args: argparse.Namespace) -> int:
     out, n = export_can_log(args.file, args.to, args.out, directions=dirs)
     print(f"wrote {out}: {n} frames ({args.to})")
     return 0
+
+
+# =============================================================================================
+# play
+def run_play(args: argparse.Namespace) -> int:
+    import itertools
+
+    from ammr.bridge.log_play import Player, schedule, select_frames
+    from ammr.bridge.log_reader import iter_can_frames
+    from ammr.runtime.canbus import close_bus
+    from ammr.runtime.transports import open_can_bus, resolve_host_buses
+    from ammr.tools._args import StopOnSignals
+    from ammr.tools.plant_cmd import split_channels
+
+    spec = _load_spec(args)
+    dirs = ("rx", "tx") if args.direction == "both" else (args.direction,)
+    with LogFile(args.file) as log:
+        frames = select_frames(iter_can_frames(log), spec, start_s=args.start, end_s=args.end, boards=args.board,
+                               directions=dirs)
+        log.warn_truncated()
+    plan = schedule(frames, args.speed)
+    if not plan:
+        raise InputError(f"{args.file}: no frame matches (window {args.start}..{args.end} s, boards "
+                         f"{args.board or 'all'}, direction {args.direction})", field="FILE", value=args.file)
+    cfgs = resolve_host_buses(spec, args.interface, split_channels(args.channel) or None, args.bitrate)
+    buses = {name: open_can_bus(cfg) for name, cfg in cfgs.items()}
+    total = plan[-1][0]
+    print(f"ammr log play: {len(plan)} frames over {total:.3f} s (speed {args.speed:g}) onto "
+          + ", ".join(f"{n}={c.describe()}" for n, c in cfgs.items()), flush=True)
+    sent = errors = late = 0
+    worst = 0.0
+    try:
+        player = Player(buses)
+        with StopOnSignals() as signals:
+            for _ in (itertools.count() if args.loop == 0 else range(args.loop)):
+                if signals.stop:
+                    break
+                st = player.play(plan, keep_lateness=False, stop=lambda: signals.stop)
+                sent, errors, late, worst = sent + st.sent, errors + st.errors, late + st.late, max(worst, st.max_late_s)
+    finally:
+        for b in buses.values():
+            close_bus(b)
+    print(f"ammr log play: sent {sent} frames, {errors} send errors, {late} more than 5 ms late (max "
+          f"{worst * 1e3:.1f} ms)", flush=True)
+    return 0 if errors == 0 else 1
 
 
 # =============================================================================================
