@@ -141,6 +141,13 @@ def _program(rig, mode: str, progress) -> DemoResult:
     phase("strafe: 0.5 m left, 0.5 m right")
     hold_twist((0.0, 0.25, 0.0), 2.0)
     hold_twist((0.0, -0.25, 0.0), 2.0)
+    # The radiation survey (plant_models/data/radiation_field.toml): past the drum at (1.5, 0.4)
+    # on both sides -- 0.4 m to its right going out along y = 0, 0.4 m to its left coming back
+    # along y = 0.8 -- so the log brackets the source (`ammr log survey` locates it).
+    phase("survey: 2 m out past the drum, 0.8 m left, 1.5 m back")
+    hold_twist((0.5, 0.0, 0.0), 4.0)
+    hold_twist((0.0, 0.25, 0.0), 3.2)
+    hold_twist((-0.5, 0.0, 0.0), 3.0)
     hold_twist((0.0, 0.0, 0.0), 0.8)
 
     phase("arm: Cartesian circle (r = 0.1 m, 4 s) through IK")

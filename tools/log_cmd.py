@@ -13,6 +13,7 @@
 - ``ammr log import FILE`` / ``ammr log export FILE --to log|asc|blf``: CAN captures of other
   tools in and out (python-can's readers and writers).
 - ``ammr log play FILE --interface I --channel C``: the frames onto a bus at their recorded timing.
+- ``ammr log survey FILE``: the radiation survey (map, sources with uncertainties, report files).
 - ``ammr log plot FILE [--out PNG|CSV]``: the odometry path and the dose rate along it
   (matplotlib, the ``[plot]`` extra; without it, a CSV).
 
@@ -125,6 +126,19 @@ def add_subparser(sub) -> None:
     q.add_argument("--loop", metavar="N", type=_nonneg_int, default=1, help="play N times (0: until Ctrl-C)")
     add_spec_arguments(q)
     q.set_defaults(func=run_play)
+
+    q = lsub.add_parser("survey", help="the radiation survey: dose-rate map, source position and strength",
+                        description="The radiation survey of a log: the dose readings at the detector's positions, "
+                                    "an interpolated dose-rate map, the source(s) located by a maximum-likelihood "
+                                    "fit (inverse square + background, Poisson counts) with uncertainties, invalid "
+                                    "readings (warming up, over range, fault) kept apart. Writes PREFIX.csv, "
+                                    "PREFIX.geojson and (with matplotlib) PREFIX.png. Needs scipy.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--out", metavar="PREFIX", help="report files' prefix (default: FILE without .mcap + .survey)")
+    q.add_argument("--max-sources", metavar="N", type=int, default=3, help="most sources to fit (default 3)")
+    q.add_argument("--no-png", action="store_true", help="no PNG even with matplotlib")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_survey)
 
     q = lsub.add_parser("plot", help="odometry path and dose rate along it (PNG with matplotlib, else CSV)")
     q.add_argument("file", metavar="FILE", help="the MCAP log")
@@ -422,6 +436,34 @@ def run_play(args: argparse.Namespace) -> int:
     print(f"ammr log play: sent {sent} frames, {errors} send errors, {late} more than 5 ms late (max "
           f"{worst * 1e3:.1f} ms)", flush=True)
     return 0 if errors == 0 else 1
+
+
+# =============================================================================================
+# survey
+def run_survey(args: argparse.Namespace) -> int:
+    import json
+
+    from ammr.bridge import survey
+
+    spec = _load_spec(args)
+    src = Path(args.file)
+    with LogFile(src) as log:
+        sv = survey.survey_log(log, spec, max_sources=args.max_sources)
+        log.warn_truncated()
+    prefix = Path(args.out) if args.out else src.with_name(src.stem + ".survey")
+    written = [prefix.with_name(prefix.name + ".csv"), prefix.with_name(prefix.name + ".geojson")]
+    survey.write_csv(sv, written[0], str(src))
+    written[1].write_text(json.dumps(survey.geojson(sv, str(src)), indent=1) + "\n")
+    if not args.no_png:
+        if _have_matplotlib():
+            written.append(prefix.with_name(prefix.name + ".png"))
+            survey.write_png(sv, written[-1], str(src))
+        else:
+            print(f"note: matplotlib is not installed ({PLOT_EXTRA} for the PNG): CSV and GeoJSON only",
+                  file=sys.stderr)
+    print(survey.format_survey(sv, str(src)))
+    print("  wrote " + ", ".join(map(str, written)))
+    return 0
 
 
 # =============================================================================================
