@@ -14,6 +14,7 @@ topic              type                                    from
 /dose_rate         ammr_msgs/msg/DoseRate                  every DoseRate reading (+ odometry position)
 /diagnostics       diagnostic_msgs/msg/DiagnosticArray     bridge + node health, ~1 Hz and on changes
 /events            rcl_interfaces/msg/Log                  every bridge event (enable, estop, node_lost…)
+/dose_markers      visualization_msgs/msg/MarkerArray      each dose reading as a coloured sphere (odom)
 =================  ======================================  ==========================================
 
 :class:`McapRecorder` is a sink, not a runtime: no thread, no clock (one ``time.time_ns()`` at
@@ -70,6 +71,7 @@ from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, J
 
 __all__ = [
     "EVENT_LOGGER",
+    "dose_color",
     "METADATA_NAME",
     "TOPICS",
     "UR_JOINT_NAMES",
@@ -87,6 +89,7 @@ TOPICS: dict[str, str] = {
     "/dose_rate": "ammr_msgs/msg/DoseRate",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     "/events": "rcl_interfaces/msg/Log",
+    "/dose_markers": "visualization_msgs/msg/MarkerArray",
 }
 CAN_TYPE = "can_msgs/msg/Frame"
 METADATA_NAME = "ammr.recording"
@@ -121,6 +124,7 @@ def joint_names_for(spec: Spec) -> tuple[str, ...]:
 # from the end of the 4-byte encapsulation header.
 _ENCAP = b"\x00\x01\x00\x00"
 _U32 = struct.Struct("<I")
+_I32 = struct.Struct("<i")
 _STAMP = struct.Struct("<iI")
 _ZEROS = bytes(64)
 
@@ -161,6 +165,14 @@ class _Cdr:
         """Consecutive float64 fields (or a fixed-size float64 array)."""
         self.align(8)
         self.b += struct.pack(f"<{len(values)}d", *values)
+
+    def i32(self, v: int) -> None:
+        self.align(4)
+        self.b += _I32.pack(v)
+
+    def f32(self, *values: float) -> None:
+        self.align(4)
+        self.b += struct.pack(f"<{len(values)}f", *values)
 
     def f64_seq(self, values: Sequence[float]) -> None:
         self.u32(len(values))
@@ -265,6 +277,9 @@ class McapRecorder:
         self._can_seq = 0
         self._next_diag_s = -math.inf
         self._core: Any = None
+        self._yaw_rad = 0.0                          # the latest odometry yaw (dose markers)
+        self._marker_id = 0
+        self._dose_xyz = tuple(spec.robot.dose.xyz_m)
         self.finished = False
         #: The first exception a subscribed callback hit (the recording stops; the bridge runs on).
         self.error: BaseException | None = None
@@ -461,6 +476,7 @@ class McapRecorder:
         """An :class:`~ammr.kinematics.odometry.OdometryState`: ``/odom`` and ``/tf``."""
         ns = self.ns(odom.time_s)
         p, tw = odom.pose, odom.twist
+        self._yaw_rad = p.yaw_rad
         qz, qw = math.sin(0.5 * p.yaw_rad), math.cos(0.5 * p.yaw_rad)
         parent, child = odom.frame_id, odom.child_frame_id
         c = _Cdr()
@@ -501,6 +517,40 @@ class McapRecorder:
         c.u8(int(dose.dose_status))
         c.f64(dose.integration_time_s, dose.position_odom_m[0], dose.position_odom_m[1], 0.0)
         self._write("/dose_rate", ns, c.bytes())
+        self.record_dose_marker(dose)
+
+    def record_dose_marker(self, dose: DoseSample) -> None:
+        """``/dose_markers``: the reading as a sphere at the detector in ``odom`` (robot.toml
+        ``[sensors.dose] xyz_m`` from base_link, with the latest odometry yaw), coloured by rate
+        on a log scale (:func:`dose_color`; grey for a reading that is not OK), one marker per
+        reading (``ns`` "dose", ``id`` its index, ``lifetime`` 0: it stays), so Foxglove's 3D
+        panel builds the survey map as the log plays."""
+        ns = self.ns(dose.t_s)
+        bx, by = dose.position_odom_m[0], dose.position_odom_m[1]
+        dx, dy, dz = self._dose_xyz
+        c, s = math.cos(self._yaw_rad), math.sin(self._yaw_rad)
+        ok = int(dose.dose_status) == 0
+        r, g, b, a = dose_color(dose.dose_rate_usv_h) if ok else (0.5, 0.5, 0.5, 0.6)
+        size = 0.08 if ok else 0.05
+        m = _Cdr()
+        m.u32(1)
+        m.header(ns, "odom")
+        m.string("dose")
+        m.i32(self._marker_id)
+        m.i32(2)                               # SPHERE
+        m.i32(0)                               # ADD
+        m.f64(bx + c * dx - s * dy, by + s * dx + c * dy, dz, 0.0, 0.0, 0.0, 1.0, size, size, size)
+        m.f32(r, g, b, a)
+        m.i32(0)                               # lifetime 0: forever
+        m.u32(0)
+        m.u8(0)                                # frame_locked
+        m.u32(0)                               # points
+        m.u32(0)                               # colors
+        m.string(f"{dose.dose_rate_usv_h:.3g} uSv/h")
+        m.string("")
+        m.u8(0)
+        self._marker_id += 1
+        self._write("/dose_markers", ns, m.bytes())
 
     def record_event(self, ev: BridgeEvent) -> None:
         """A bridge event as an rcl_interfaces/Log: ``name`` "ammr_bridge", ``msg``
@@ -618,6 +668,17 @@ class McapRecorder:
     def __repr__(self) -> str:
         where = str(self.path) if self.path is not None else "<stream>"
         return f"McapRecorder({where!r}, {sum(self.counts.values())} messages{', finished' if self.finished else ''})"
+
+
+def dose_color(rate_usv_h: float) -> tuple[float, float, float, float]:
+    """RGBA of a dose rate: hue from green (<= 0.1 uSv/h, natural background) through yellow
+    (~3) to red (>= 100 uSv/h), linear in log10(rate) -- three decades, the survey's range."""
+    import colorsys
+
+    t = (math.log10(max(rate_usv_h, 1e-9)) + 1.0) / 3.0
+    t = 0.0 if t < 0 else 1.0 if t > 1 else t
+    r, g, b = colorsys.hsv_to_rgb((1.0 - t) / 3.0, 1.0, 1.0)
+    return r, g, b, 1.0
 
 
 # =============================================================================================

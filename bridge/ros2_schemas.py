@@ -4,7 +4,7 @@ Foxglove, ``ros2 bag`` or any MCAP reader without ROS installed and without this
 :data:`DEFINITIONS` holds one ``.msg`` text per type, field for field as the ROS 2 packages
 define them (comments dropped, constants and default values kept): ``builtin_interfaces``,
 ``std_msgs``, ``geometry_msgs``, ``nav_msgs``, ``tf2_msgs``, ``sensor_msgs``,
-``diagnostic_msgs``, ``rcl_interfaces``, ``can_msgs`` (ros-industrial's, as ros2_socketcan
+``diagnostic_msgs``, ``rcl_interfaces``, ``visualization_msgs``, ``can_msgs`` (ros-industrial's, as ros2_socketcan
 publishes it) and one type of our own, ``ammr_msgs/msg/DoseRate`` (no standard message fits a
 dose-rate reading with its detector range, status and counting time).
 
@@ -31,6 +31,16 @@ uint32 nanosec
     "std_msgs/msg/Header": """\
 builtin_interfaces/Time stamp
 string frame_id
+""",
+    "builtin_interfaces/msg/Duration": """\
+int32 sec
+uint32 nanosec
+""",
+    "std_msgs/msg/ColorRGBA": """\
+float32 r
+float32 g
+float32 b
+float32 a
 """,
     "geometry_msgs/msg/Point": """\
 float64 x
@@ -140,6 +150,44 @@ bool is_error
 uint8 dlc
 uint8[8] data
 """,
+    # As ROS 2 Humble defines them (Iron and later append texture and mesh_file fields to Marker;
+    # a reader takes the definition from the file, so Foxglove reads either).
+    "visualization_msgs/msg/Marker": """\
+int32 ARROW=0
+int32 CUBE=1
+int32 SPHERE=2
+int32 CYLINDER=3
+int32 LINE_STRIP=4
+int32 LINE_LIST=5
+int32 CUBE_LIST=6
+int32 SPHERE_LIST=7
+int32 POINTS=8
+int32 TEXT_VIEW_FACING=9
+int32 MESH_RESOURCE=10
+int32 TRIANGLE_LIST=11
+int32 ADD=0
+int32 MODIFY=0
+int32 DELETE=2
+int32 DELETEALL=3
+std_msgs/Header header
+string ns
+int32 id
+int32 type
+int32 action
+geometry_msgs/Pose pose
+geometry_msgs/Vector3 scale
+std_msgs/ColorRGBA color
+builtin_interfaces/Duration lifetime
+bool frame_locked
+geometry_msgs/Point[] points
+std_msgs/ColorRGBA[] colors
+string text
+string mesh_resource
+bool mesh_use_embedded_materials
+""",
+    "visualization_msgs/msg/MarkerArray": """\
+Marker[] markers
+""",
     # Ours. The constants are the DBC's value tables of DoseRate.dose_range / dose_status
     # (tests/test_recorder.py checks that they agree with ammr.protocol.messages).
     "ammr_msgs/msg/DoseRate": """\
@@ -220,7 +268,7 @@ def full_text(datatype: str) -> str:
 #: The types the recorder writes.
 RECORDED_TYPES = ("can_msgs/msg/Frame", "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage",
                   "sensor_msgs/msg/JointState", "sensor_msgs/msg/Imu", "ammr_msgs/msg/DoseRate",
-                  "diagnostic_msgs/msg/DiagnosticArray", "rcl_interfaces/msg/Log")
+                  "diagnostic_msgs/msg/DiagnosticArray", "rcl_interfaces/msg/Log", "visualization_msgs/msg/MarkerArray")
 
 #: ``datatype -> complete ros2msg text`` for :data:`RECORDED_TYPES`.
 SCHEMAS: dict[str, str] = {t: full_text(t) for t in RECORDED_TYPES}

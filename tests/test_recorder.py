@@ -82,7 +82,8 @@ def test_timestamps_are_integer_ns_monotonic_per_topic_and_equal_to_the_header_s
         seqs = [m[2] for m in msgs]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), topic
         for lt, _, _, d, _ in msgs:
-            stamped = d.transforms[0].header if topic == "/tf" else d if topic == "/events" else d.header
+            stamped = (d.transforms[0].header if topic == "/tf" else d.markers[0].header
+                       if topic == "/dose_markers" else d if topic == "/events" else d.header)
             assert stamp_ns(stamped) == lt, topic
     can = [m[0] for m in decoded["/can/can0/rx"]]
     assert len(set(can)) == len(can)   # one bus: no two frames end at the same instant
@@ -338,3 +339,34 @@ def test_the_realtime_rig_reports_sniffed_frames_to_the_recorder(tmp_path):
         ids = Counter(i.decoded_message.id for i in make_reader(f, decoder_factories=[DecoderFactory()])
                       .iter_decoded_messages(topics=["/can/can0/tx"]))
     assert rig.spec.frame("Heartbeat_Host").frame_id in ids
+
+
+def test_dose_markers_are_spheres_at_the_detector_in_odom_coloured_by_rate(session, decoded):
+    from ammr.bridge.recorder import dose_color
+
+    doses, markers = decoded["/dose_rate"], decoded["/dose_markers"]
+    assert len(markers) == len(doses) > 0
+    odom = decoded["/odom"]
+    from ammr.firmware_spec import default_spec
+
+    dx, dy, dz = default_spec().robot.dose.xyz_m             # robot.toml [sensors.dose]
+    ids = []
+    for (lt, _, _, d, _), (mlt, _, _, ma, _) in zip(doses, markers):
+        assert lt == mlt and len(ma.markers) == 1
+        m = ma.markers[0]
+        assert (m.header.frame_id, m.ns, m.type, m.action, m.lifetime.sec, m.lifetime.nanosec) == ("odom", "dose", 2,
+                                                                                                   0, 0, 0)
+        ids.append(m.id)
+        prev = [o for o in odom if o[0] <= lt]
+        q = prev[-1][3].pose.pose.orientation if prev else None
+        yaw = 2 * math.atan2(q.z, q.w) if q is not None else 0.0
+        x = d.position.x + math.cos(yaw) * dx - math.sin(yaw) * dy
+        y = d.position.y + math.sin(yaw) * dx + math.cos(yaw) * dy
+        assert (m.pose.position.x, m.pose.position.y, m.pose.position.z) == pytest.approx((x, y, dz), abs=1e-9)
+        want = dose_color(d.dose_rate_usv_h) if d.status == 0 else (0.5, 0.5, 0.5, 0.6)
+        assert (m.color.r, m.color.g, m.color.b, m.color.a) == pytest.approx(want, abs=1e-6)
+    assert ids == list(range(len(ids)))
+    # The colour scale: green at background, red from 100 uSv/h, monotonic in between.
+    assert dose_color(0.05)[:3] == pytest.approx((0.0, 1.0, 0.0)) and dose_color(500)[:3] == pytest.approx((1, 0, 0))
+    hues = [__import__("colorsys").rgb_to_hsv(*dose_color(10 ** e)[:3])[0] for e in (-1, -0.5, 0, 0.5, 1, 1.5, 2)]
+    assert hues == sorted(hues, reverse=True)
