@@ -17,7 +17,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, NamedTuple, Self
 
 from ammr.errors import InputError
 
@@ -261,10 +261,10 @@ def parse_can_frame(data: bytes) -> tuple[str, int, bool, bool, bool, int, bytes
     return data[16:end - 1].decode(), fid, rtr, ext, err, dlc, payload[:dlc]
 
 
-@dataclass(frozen=True, slots=True)
-class CanRecord:
+class CanRecord(NamedTuple):
     """One raw frame of a log: ``t_s`` on the recording's clock, ``log_time_ns``, the bus
-    (``header.frame_id``, else the channel's ``bus`` metadata), rx/tx (the topic's last part)."""
+    (``header.frame_id``, else the channel's ``bus`` metadata), rx/tx (the topic's last part).
+    A named tuple: built in C, ~5x cheaper than a frozen dataclass, for every frame of a log."""
 
     t_s: float
     log_time_ns: int
@@ -284,6 +284,11 @@ def can_topics(log: "LogFile", direction: str | None = None) -> list[str]:
             and (direction is None or _direction(t) == direction)]
 
 
+_MSG_HEAD = struct.Struct("<HIQQ")
+_REC_HEAD = struct.Struct("<BQ")
+_CHUNK_HEAD = struct.Struct("<QQQII")
+
+
 def iter_can_frames(log: "LogFile", topics: list[str] | None = None) -> Iterator[CanRecord]:
     """Every raw CAN frame of ``topics`` (default: all CAN topics) in log-time order (file order
     for an unfinished log)."""
@@ -293,6 +298,154 @@ def iter_can_frames(log: "LogFile", topics: list[str] | None = None) -> Iterator
         return
     if log.t0_ns is None:
         log.t0_ns = log._first_ns()
+    fast = _fast_frames(log, topics)
+    if fast is not None:
+        yield from fast
+        return
+    yield from _frames_via_mcap(log, topics)
+
+
+def _fast_frames(log: "LogFile", topics: list[str]) -> Iterator[CanRecord] | None:
+    """The frames of a finished file through :func:`_fast_raw` (None: use mcap's reader)."""
+    raw = _fast_raw(log, topics, ("can_msgs/msg/Frame", "can_msgs/Frame"))
+    if raw is None:
+        return None
+    return _fast_can(log, raw)
+
+
+def _fast_can(log: "LogFile", raw: Iterator[tuple[Any, int, bytes]], make: Any = None) -> Iterator[Any]:
+    """CanRecords (or ``make(fid, data, t_s, bus)`` for each frame: replay builds its Frames
+    directly) from raw can_msgs/Frame payloads."""
+    t0 = log.t0_ns
+    names: dict[tuple[int, bytes], tuple[str, str]] = {}
+    head, tail = _CAN_HEAD.unpack_from, _CAN_TAIL.unpack_from
+    for ch, lt, data in raw:
+        sl = head(data, 0)[3]
+        e = 16 + sl
+        fid, rtr, ext, err, dlc, payload = tail(data, e + (-(e - 4) % 4))
+        key = (ch.id, data[16: e - 1])
+        nd = names.get(key)
+        if nd is None:
+            nd = names[key] = (key[1].decode() or ch.metadata.get("bus", "can0"), _direction(ch.topic))
+        if make is not None:
+            yield make(fid, payload[:dlc], (lt - t0) / 1e9, nd[0])
+        else:
+            yield CanRecord((lt - t0) / 1e9, lt, nd[0], nd[1], fid, payload[:dlc], ext, rtr, err, dlc)
+
+
+def _fast_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) -> Iterator[tuple[Any, int, bytes]] | None:
+    """``(channel, log_time, payload)`` of ``topics`` in log-time order, read chunk by chunk
+    with struct: replay, export and play read every frame, and mcap's reader builds a record
+    object for every message of every topic and merges chunks through a heap -- several times the
+    bridge core's own cost per frame. Chunks that overlap in time are merged (a stable sort: file
+    order among equal times, like mcap's reader). None when the file is not the simple case --
+    unfinished, unchunked, a compression or schema not listed -- and mcap's reader is used."""
+    sm = log.summary
+    if sm is None or not sm.chunk_indexes:
+        return None
+    want = {cid: ch for cid, ch in sm.channels.items() if ch.topic in topics}
+    if not want or any(getattr(sm.schemas.get(ch.schema_id), "name", "") not in schemas for ch in want.values()):
+        return None
+    chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    if any(c.compression not in ("", "zstd", "lz4") for c in chunks):
+        return None
+    return _fast_gen(log, chunks, want)
+
+
+def _fast_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, int, bytes]]:
+    import zlib
+
+    f = log._f
+    zd = None
+    mhead, u64 = _MSG_HEAD.unpack_from, struct.Struct("<Q").unpack_from
+    pending: list[tuple[int, Any, bytes]] = []
+    pending_end = -1
+    for ci in chunks:
+        if ci.message_index_offsets and not any(cid in ci.message_index_offsets for cid in want):
+            continue                      # no message of these topics in this chunk
+        if ci.message_start_time >= pending_end and pending:
+            pending.sort(key=_first)      # stable: file order among equal times, as mcap's reader
+            for lt, ch, data in pending:
+                yield ch, lt, data
+            pending = []
+        pending_end = max(pending_end, ci.message_end_time)
+        f.seek(ci.chunk_start_offset)
+        rec = f.read(ci.chunk_length)
+        _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(rec, 9)
+        comp = rec[9 + 32: 9 + 32 + clen].decode()   # after start, end, size (u64), crc, length (u32)
+        (rlen,) = u64(rec, 9 + 32 + clen)
+        body = rec[9 + 40 + clen: 9 + 40 + clen + rlen]
+        if comp == "zstd":
+            if zd is None:
+                import zstandard
+
+                zd = zstandard.ZstdDecompressor()
+            buf = zd.decompress(body, max_output_size=usize)
+        elif comp == "lz4":
+            import lz4.frame
+
+            buf = lz4.frame.decompress(body)
+        else:
+            buf = body
+        if crc and zlib.crc32(buf) != crc:
+            raise InputError(f"{log.path}: chunk at byte {ci.chunk_start_offset} fails its CRC", field="FILE",
+                             value=str(log.path))
+        off, n = 0, len(buf)
+        while off < n:
+            op = buf[off]
+            (ln,) = u64(buf, off + 1)
+            b0 = off + 9
+            off = b0 + ln
+            if op != 5:                   # a Message record
+                continue
+            cid, _seq, lt, _pt = mhead(buf, b0)
+            ch = want.get(cid)
+            if ch is not None:
+                pending.append((lt, ch, buf[b0 + 22: off]))
+    pending.sort(key=_first)
+    for lt, ch, data in pending:
+        yield ch, lt, data
+
+
+def _first(item: tuple) -> Any:
+    return item[0]
+
+
+_ODOM_POSE = struct.Struct("<7d")
+
+
+def _odom_poses(log: "LogFile") -> Iterator[tuple[int, float, float, float]]:
+    """``(log_time, x, y, yaw)`` of every ``/odom`` message (nav_msgs/Odometry): parsed by hand
+    from the fast path's payloads (header stamp, frame_id, child_frame_id, then the pose's 7
+    float64), else through mcap_ros2's decoder."""
+    raw = _fast_raw(log, ["/odom"], ("nav_msgs/msg/Odometry", "nav_msgs/Odometry"))
+    if raw is not None:
+        u32 = _U32.unpack_from
+        out = []
+        for _, lt, d in raw:
+            if d[1] != 1:             # not little-endian CDR: mcap_ros2 reads it
+                break
+            (n1,) = u32(d, 12)
+            o = 16 + n1
+            o += -(o - 4) % 4
+            (n2,) = u32(d, o)
+            o += 4 + n2
+            o += -(o - 4) % 8
+            px, py, _pz, _qx, _qy, qz, qw = _ODOM_POSE.unpack_from(d, o)
+            out.append((lt, px, py, 2.0 * math.atan2(qz, qw) if (qz or qw) else 0.0))
+        else:
+            yield from out
+            return
+    for _, _, message, dd in log.messages(["/odom"]):
+        p = dd.pose.pose
+        q = p.orientation
+        yield message.log_time, p.position.x, p.position.y, (2.0 * math.atan2(q.z, q.w) if (q.z or q.w) else 0.0)
+
+
+_U32 = struct.Struct("<I")
+
+
+def _frames_via_mcap(log: "LogFile", topics: list[str]) -> Iterator[CanRecord]:
     t0 = log.t0_ns
     fallback = None
     for _, channel, message, _ in log.messages(topics, decode=False):
@@ -415,20 +568,27 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
         raise InputError(f"{log.path}: no raw CAN rx topic (/can/<bus>/rx) to replay (topics: "
                          f"{', '.join(topics) or 'none'})", field="FILE", value=str(log.path))
     on_frame = core.on_frame
-    for fr in iter_can_frames(log, rx_topics):
-        on_frame(Frame(fr.arbitration_id, fr.data, fr.t_s, fr.bus))
-        res.frames += 1
+    n = 0
+    if log.t0_ns is None:
+        log.t0_ns = log._first_ns()
+    raw = _fast_raw(log, rx_topics, ("can_msgs/msg/Frame", "can_msgs/Frame"))
+    if raw is not None:               # the Frames straight from the payloads (the hot path)
+        for fr in _fast_can(log, raw, Frame):
+            on_frame(fr)
+            n += 1
+    else:
+        for fr in iter_can_frames(log, rx_topics):
+            on_frame(Frame(fr.arbitration_id, fr.data, fr.t_s, fr.bus))
+            n += 1
+    res.frames = n
     res.joints, res.imu, res.dose = counts["joints"], counts["imu"], counts["dose"]
     rx = core.state().rx
     res.rx = {f.name: getattr(rx, f.name) for f in fields(rx)}
 
     if "/odom" in topics:
         recorded: dict[int, tuple[float, float, float]] = {}
-        for _, _, message, d in log.messages(["/odom"]):
-            p = d.pose.pose
-            q = p.orientation
-            recorded[message.log_time] = (p.position.x, p.position.y,
-                                          2.0 * math.atan2(q.z, q.w) if (q.z or q.w) else 0.0)
+        for lt, x, y, yaw in _odom_poses(log):
+            recorded[lt] = (x, y, yaw)
         res.recorded = len(recorded)
         t0 = log.t0_ns if log.t0_ns is not None else 0
         lo, hi = (min(recorded), max(recorded)) if recorded else (0, -1)

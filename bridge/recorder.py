@@ -286,6 +286,7 @@ class McapRecorder:
 
         # -- start, register ----------------------------------------------------------------
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
+        self._bind_fast_add(chunk_size)
         self._writer.start(profile="ros2", library=f"ammr-hil {__version__} (ammr.bridge.recorder)")
         self._schema_ids = {name: self._writer.register_schema(name, "ros2msg", text.encode())
                             for name, text in SCHEMAS.items()}
@@ -384,7 +385,7 @@ class McapRecorder:
             if self.finished:
                 raise InputError(f"the recorder is finished: cannot add to {topic}", field="topic", value=topic)
             seq = self._seq[topic] = (self._seq[topic] + 1) & 0xFFFFFFFF
-            self._writer.add_message(self._channels[topic], ns, data, ns, seq)
+            self._add(self._channels[topic], ns, data, seq)
             self.counts[topic] += 1
             self._chunk_clock(ns)
 
@@ -410,9 +411,62 @@ class McapRecorder:
             sec, nsec = divmod(ns, 1_000_000_000)
             payload = pack(_ENCAP, sec, nsec, n, name, fid, False, fid > 0x7FF, False, len(data), bytes(data))
             self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
-            self._writer.add_message(cid, ns, payload, ns, seq)
+            self._add(cid, ns, payload, seq)
             self.counts[topic] += 1
             self._chunk_clock(ns)
+
+    # -- the per-message write ------------------------------------------------------------------
+    def _bind_fast_add(self, chunk_size: int) -> None:
+        """``self._add(channel_id, ns, data, sequence)``: what ``Writer.add_message`` does for a
+        chunked writer (statistics, the chunk's times and message index, the Message record,
+        the size check), in one struct pack and one buffer write instead of a Message object
+        and six small writes: at a saturated bus the recorder adds ~10,000 messages/s on the
+        bridge's recording thread, and mcap's per-message path was 75 % of its cost. It reaches
+        into the writer's private state (mcap >= 1.6, < 2, pinned); the output is byte for byte
+        the writer's own (tests/test_recorder.py), and any other mcap falls back to add_message."""
+        w = self._writer
+        try:
+            cb = w._Writer__chunk_builder                     # noqa: SLF001
+            stats = w._Writer__statistics                     # noqa: SLF001
+            finalize = w._Writer__finalize_chunk              # noqa: SLF001
+            buf_of = lambda: cb.record_writer._buffer        # noqa: E731, SLF001
+            buf_of()
+            from mcap.records import MessageIndex
+        except AttributeError:
+            add = w.add_message
+            self._add = lambda cid, ns, data, seq: add(cid, ns, data, ns, seq)
+            return
+        pack = struct.Struct("<BQHIQQ").pack
+        counts = stats.channel_message_counts
+        indices = cb.message_indices
+
+        def fast_add(cid: int, ns: int, data: bytes, seq: int) -> None:
+            if stats.message_count == 0:
+                stats.message_start_time = ns
+            elif ns < stats.message_start_time:
+                stats.message_start_time = ns
+            if ns > stats.message_end_time:
+                stats.message_end_time = ns
+            counts[cid] += 1
+            stats.message_count += 1
+            if cb.num_messages == 0:
+                cb.message_start_time = ns
+            elif ns < cb.message_start_time:
+                cb.message_start_time = ns
+            if ns > cb.message_end_time:
+                cb.message_end_time = ns
+            b = cb.record_writer._buffer                      # noqa: SLF001 - replaced at each chunk
+            idx = indices.get(cid)
+            if not idx:
+                idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            idx.records.append((ns, b.tell()))
+            cb.num_messages += 1
+            b.write(pack(5, 22 + len(data), cid, seq, ns, ns))
+            b.write(data)
+            if b.tell() > chunk_size:
+                finalize()
+
+        self._add = fast_add
 
     # -- loss on a crash, bounded by time -------------------------------------------------------
     def _chunk_clock(self, ns: int) -> None:

@@ -370,3 +370,25 @@ def test_dose_markers_are_spheres_at_the_detector_in_odom_coloured_by_rate(sessi
     assert dose_color(0.05)[:3] == pytest.approx((0.0, 1.0, 0.0)) and dose_color(500)[:3] == pytest.approx((1, 0, 0))
     hues = [__import__("colorsys").rgb_to_hsv(*dose_color(10 ** e)[:3])[0] for e in (-1, -0.5, 0, 0.5, 1, 1.5, 2)]
     assert hues == sorted(hues, reverse=True)
+
+
+def test_the_fast_message_path_writes_byte_for_byte_what_mcaps_add_message_writes(session, tmp_path):
+    # The recorder's own per-message path against mcap's Writer.add_message on the same messages:
+    # the files must be identical (chunks, indexes, statistics, summary).
+    from mcap.reader import make_reader as mr
+
+    with open(session.path, "rb") as f:
+        msgs = [(ch.topic, m.log_time, m.data, m.sequence) for _, ch, m in mr(f).iter_messages(log_time_order=False)]
+    files = []
+    for fast in (True, False):
+        buf = io.BytesIO()
+        rec = McapRecorder(buf, t0_unix_ns=0, chunk_size=4096, chunk_duration_s=None)
+        if not fast:
+            add = rec._writer.add_message
+            rec._add = lambda cid, ns, data, seq: add(cid, ns, data, ns, seq)
+        for topic, lt, data, seq in msgs:
+            with rec._lock:
+                rec._add(rec._channels[topic], lt, data, seq)
+        rec.finish()
+        files.append(buf.getvalue())
+    assert files[0] == files[1] and len(files[0]) > 10_000

@@ -1,0 +1,289 @@
+"""Field logs: what recording costs at a saturated bus, and how fast a log is replayed,
+imported and exported -- each against a baseline measured in the same run.
+
+(a) **Recording** a saturated 1 Mbit/s bus (~9,000 frames/s) plus the decoded topics: the
+    plant's traffic to and from the host, recorded in lockstep with every topic the bridge
+    derives, then time-compressed to ``--rate`` frames/s (the decoded topics come ``--rate /
+    2200`` times faster too, so the decoded share is conservative). Figures: CPU share of one core
+    (CPU s per s of bus time) and file size per hour. Baselines: mcap_ros2's writer (a dict per
+    message, its own CDR encoder) and mcap's plain ``Writer`` (one ``add_message`` per frame,
+    the payload pre-encoded, size-only 1 MiB zstd chunks) on the same messages.
+(b) **Offline replay** (``ammr.bridge.log_reader.replay``: read the file, parse the frames, run a
+    fresh core, compare with /odom) against the bridge core alone on the same frames in memory
+    (``BridgeCore.on_frame``): target >= 50 % of the core's speed. **Import** (candump -L .log ->
+    MCAP with the derived topics) and **export** (MCAP -> .log/.asc/.blf) in frames/s on the
+    same session.
+
+    python bench/logs.py [--seconds 6] [--rate 9000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from _util import machine, print_table  # noqa: E402
+
+
+def session(seconds: float, seed: int):
+    """Frames seen on the bus (t, sender, Frame) and the decoded samples [(t, topic, value)]."""
+    import math
+
+    from ammr.hil_tests.rig import LockstepRig
+
+    rig = LockstepRig(seed=seed)
+    samples = []
+    for topic in ("odometry", "joints", "imu", "dose", "event"):
+        rig.core.subscribe(topic, lambda v, topic=topic: samples.append((topic, v)))
+    rig.start()
+    q0 = (0.1, -1.2, 1.2, -1.57, -1.57, 0.2)
+    t0 = rig.t_s
+    while rig.t_s < t0 + seconds:
+        t = rig.t_s - t0
+        rig.command(rig.core.set_twist, 0.4 * math.cos(0.5 * t), 0.2, 0.3 * math.sin(0.3 * t))
+        rig.command(rig.core.set_joint_targets, (q0[0] + 0.3 * math.sin(t),) + q0[1:])
+        rig.run_for(0.02)
+    frames = [(s.t_s, s.sender, s.frame) for s in rig.frames]
+    return rig.spec, frames, samples, rig
+
+
+def _t(topic: str, v) -> float:
+    return v.time_s if topic == "odometry" else v.t_s
+
+
+def _scaled(v, topic: str, k: float):
+    if topic == "odometry":
+        return dataclasses.replace(v, time_s=v.time_s / k)
+    return dataclasses.replace(v, t_s=v.t_s / k)
+
+
+def bench_record(args, spec, frames, samples, rig) -> dict:
+    from mcap.writer import Writer
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    from ammr.bridge.recorder import McapRecorder
+    from ammr.bridge.ros2_schemas import SCHEMAS
+    from ammr.protocol.frame import Frame
+
+    span = frames[-1][0] - frames[0][0]
+    k = args.rate / (len(frames) / span)          # time compression to the wanted frame rate
+    items = [(t / k, 0, (sender, Frame(f.arbitration_id, f.data, t / k, f.channel))) for t, sender, f in frames]
+    items += [(_t(topic, v) / k, 1, (topic, _scaled(v, topic, k))) for topic, v in samples]
+    items.sort(key=lambda x: (x[0], x[1]))
+    bus_s = span / k
+    n_frames = len(frames)
+    n_dec = len(items) - n_frames
+    out = {"bus_s": bus_s, "frames": n_frames, "decoded": n_dec, "k": k}
+    st = rig.core.state()
+
+    def run_ours(path):
+        rec = McapRecorder(path, spec, t0_unix_ns=1_700_000_000_000_000_000)
+        fns = {"odometry": rec.record_odometry, "joints": rec.record_joints, "imu": rec.record_imu,
+               "dose": rec.record_dose, "event": rec.record_event}
+        next_diag = 0.0
+        tap = rec.tap
+        for t, kind, (a, b) in items:
+            if kind == 0:
+                tap(a, b)
+            else:
+                fns[a](b)
+                if t >= next_diag:
+                    rec.record_diagnostics(dataclasses.replace(st, t_s=t))
+                    next_diag = t + 1.0
+        rec.finish()
+        assert rec.error is None, rec.error
+        return sum(rec.counts.values())
+
+    # Payloads for the baselines: exactly the bytes our recorder wrote, read back from its file.
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "ours.mcap"
+        cpu = []
+        for _ in range(args.repeats):
+            t0 = time.process_time()
+            n_msgs = run_ours(p)
+            cpu.append(time.process_time() - t0)
+        out["ours_cpu_s"] = min(cpu)
+        out["ours_bytes"] = p.stat().st_size
+        out["messages"] = n_msgs
+        from mcap.reader import make_reader
+        from mcap_ros2.decoder import DecoderFactory
+
+        with open(p, "rb") as f:
+            r = make_reader(f, decoder_factories=[DecoderFactory()])
+            msgs = [(ch.topic, sch.name, m.log_time, m.data, dec) for sch, ch, m, dec
+                    in r.iter_decoded_messages(log_time_order=False)]
+
+        def plain(path):
+            with open(path, "wb") as f:
+                w = Writer(f)
+                w.start(profile="ros2")
+                sids = {name: w.register_schema(name, "ros2msg", text.encode()) for name, text in SCHEMAS.items()}
+                cids = {}
+                for topic, sname, lt, data, _ in msgs:
+                    cid = cids.get(topic)
+                    if cid is None:
+                        cid = cids[topic] = w.register_channel(topic, "cdr", sids[sname])
+                    w.add_message(cid, lt, data, lt)
+                w.finish()
+
+        def to_dict(obj):
+            slots = getattr(type(obj), "__slots__", None)
+            if slots and not isinstance(obj, (str, bytes)):
+                return {s: to_dict(getattr(obj, s)) for s in slots}
+            if isinstance(obj, list):
+                return [to_dict(x) for x in obj]
+            return obj
+
+        dicts = [(topic, sname, lt, to_dict(dec)) for topic, sname, lt, _, dec in msgs]
+
+        def ros2(path):
+            with open(path, "wb") as f:
+                w = Ros2Writer(f)
+                schemas = {name: w.register_msgdef(name, text) for name, text in SCHEMAS.items()}
+                for topic, sname, lt, dct in dicts:
+                    w.write_message(topic, schemas[sname], dct, log_time=lt, publish_time=lt)
+                w.finish()
+
+        for name, fn in (("plain", plain), ("ros2", ros2)):
+            q = Path(d) / f"{name}.mcap"
+            cpu = []
+            for _ in range(args.repeats):
+                t0 = time.process_time()
+                fn(q)
+                cpu.append(time.process_time() - t0)
+            out[f"{name}_cpu_s"] = min(cpu)
+            out[f"{name}_bytes"] = q.stat().st_size
+
+    return out
+
+
+def bench_replay(args, spec, frames) -> dict:
+    from ammr.bridge.core import BridgeCore
+    from ammr.bridge.log_convert import export_can_log, import_can_log
+    from ammr.bridge.log_reader import LogFile, iter_can_frames, replay
+    from ammr.bridge.recorder import McapRecorder
+
+    out = {}
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "session.mcap"
+        rec = McapRecorder(path, spec, t0_unix_ns=1_700_000_000_000_000_000)
+        core = BridgeCore(spec)
+        rec.attach(core)
+        rx = []
+        for t, sender, f in frames:
+            rec.tap(sender, f)
+            if sender != "host":
+                rx.append(f)
+                core.on_frame(f)
+        rec.finish()
+        n = len(rx)
+        out["rx"] = n
+        # the core alone, in memory (fresh cores built before timing)
+        best = []
+        for _ in range(args.repeats):
+            c = BridgeCore(spec)
+            of = c.on_frame
+            t0 = time.perf_counter()
+            for f in rx:
+                of(f)
+            best.append(time.perf_counter() - t0)
+        out["core_hz"] = n / min(best)
+        best = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            with LogFile(path) as log:
+                res = replay(log, spec)
+            best.append(time.perf_counter() - t0)
+            assert res.frames == n and res.compared == res.recorded > 0 and res.max_position_error_m == 0.0
+        out["replay_hz"] = n / min(best)
+        # the fixed part of a replay: a fresh core (its codec is compiled) and opening the file
+        fixed = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            BridgeCore(spec)
+            with LogFile(path) as log:
+                log.topics()
+            fixed.append(time.perf_counter() - t0)
+        out["replay_fixed_s"] = min(fixed)
+        out["replay_marginal_hz"] = n / max(1e-9, min(best) - min(fixed))
+        # reading the frames alone (file -> CanRecord), no core
+        best = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            with LogFile(path) as log:
+                m = sum(1 for _ in iter_can_frames(log, ["/can/can0/rx"]))
+            best.append(time.perf_counter() - t0)
+        out["read_hz"] = m / min(best)
+        nall = len(frames)
+        out["all"] = nall
+        for fmt in ("log", "asc", "blf"):
+            best = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                export_can_log(path, fmt, Path(d) / f"x.{fmt}")
+                best.append(time.perf_counter() - t0)
+            out[f"export_{fmt}_hz"] = nall / min(best)
+        best = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            import_can_log(Path(d) / "x.log", Path(d) / "imported.mcap", spec)
+            best.append(time.perf_counter() - t0)
+        out["import_hz"] = nall / min(best)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="lockstep session length (default 20)")
+    ap.add_argument("--rate", type=float, default=9000.0, help="bus frames/s to record at (default 9000)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+    print(f"bench/logs.py — {machine()}, load average {os.getloadavg()[0]:.1f}")
+    spec, frames, samples, rig = session(args.seconds, args.seed)
+    r = bench_record(args, spec, frames, samples, rig)
+    h = 3600.0 / r["bus_s"]
+    print(f"\n(a) recording: {r['frames']} frames + {r['decoded']} decoded samples in {r['bus_s']:.2f} s of bus time "
+          f"({r['frames'] / r['bus_s']:.0f} frames/s, the session {r['k']:.2f}x compressed); {r['messages']} messages "
+          f"written; CPU clock, best of {args.repeats}")
+    rows = [("writer", "CPU share of one core", "file size per hour", "vs target")]
+    rows.append(("McapRecorder (ours: hand CDR, zstd, 0.25 s chunks)", f"{100 * r['ours_cpu_s'] / r['bus_s']:.1f} %",
+                 f"{r['ours_bytes'] * h / 1e9:.3f} GB/h",
+                 f"{'met' if r['ours_cpu_s'] / r['bus_s'] <= 0.15 else 'NOT met'} (<= 15 %), "
+                 f"{'met' if r['ours_bytes'] * h / 1e9 <= 0.5 else 'NOT met'} (<= 0.5 GB/h)"))
+    rows.append(("baseline: mcap Writer, one add_message per message (payload given)",
+                 f"{100 * r['plain_cpu_s'] / r['bus_s']:.1f} %", f"{r['plain_bytes'] * h / 1e9:.3f} GB/h", ""))
+    rows.append(("baseline: mcap_ros2 Writer, a dict per message",
+                 f"{100 * r['ros2_cpu_s'] / r['bus_s']:.1f} %", f"{r['ros2_bytes'] * h / 1e9:.3f} GB/h", ""))
+    print_table(rows)
+    q = bench_replay(args, spec, frames)
+    print(f"\n(b) the session's {q['rx']} rx frames ({q['all']} in all), wall clock, best of {args.repeats}")
+    rows = [("", "frames/s", "vs the core alone")]
+    rows.append(("baseline: BridgeCore.on_frame on frames in memory", f"{q['core_hz']:,.0f}", "1.00"))
+    rows.append(("ammr log replay (read + parse + core + /odom check)", f"{q['replay_hz']:,.0f}",
+                 f"{q['replay_hz'] / q['core_hz']:.2f} ({'met' if q['replay_hz'] >= 0.5 * q['core_hz'] else 'NOT met'}: "
+                 ">= 0.50)"))
+    rows.append((f"  per frame, without the fixed {q['replay_fixed_s'] * 1e3:.0f} ms (a fresh core, the file opened)",
+                 f"{q['replay_marginal_hz']:,.0f}", f"{q['replay_marginal_hz'] / q['core_hz']:.2f}"))
+    rows.append(("  reading the frames alone (iter_can_frames)", f"{q['read_hz']:,.0f}",
+                 f"{q['read_hz'] / q['core_hz']:.2f}"))
+    rows.append(("ammr log import (candump .log -> MCAP + derived topics)", f"{q['import_hz']:,.0f}",
+                 f"{q['import_hz'] / q['core_hz']:.2f}"))
+    for fmt in ("log", "asc", "blf"):
+        rows.append((f"ammr log export --to {fmt}", f"{q[f'export_{fmt}_hz']:,.0f}",
+                     f"{q[f'export_{fmt}_hz'] / q['core_hz']:.2f}"))
+    print_table(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
