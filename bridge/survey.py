@@ -25,7 +25,8 @@ likelihood for Poisson counts (least squares on the deviance residuals, scipy's
 ``least_squares``), started from a grid search in which ``B`` and ``S`` are linear (solved in
 closed form for every candidate position). Sources are added one at a time while the Bayesian
 information criterion drops by more than :data:`BIC_GAIN`. The background is a level plus a
-gradient (:data:`NB`), which stands for sources too far from the path to be located. Uncertainty: the covariance from the Jacobian at the optimum, scaled by the
+gradient (:data:`NB`), which stands for sources too far from the path to be located.
+Uncertainty: the covariance from the Jacobian at the optimum, scaled by the
 reduced deviance when that exceeds 1 (model misfit widens it); reported as 1-sigma values and the
 radius of the 95 % position ellipse.
 

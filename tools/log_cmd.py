@@ -42,7 +42,8 @@ EXPORT_FORMATS_CLI = ("log", "asc", "blf")    # ammr.bridge.log_convert.EXPORT_F
 def add_subparser(sub) -> None:
     from ammr.tools.spec_cmd import add_spec_arguments
 
-    p = sub.add_parser("log", help="field-session logs (MCAP): info, decode, replay, survey, plot, repair, import, export, play",
+    p = sub.add_parser("log",
+                       help="field-session logs (MCAP): info, decode, replay, survey, plot, repair, import, export, play",
                        description="Read an MCAP log recorded by the bridge (ammr demo --record, the bridge "
                                    "runtime): summary, decoded messages, an offline re-run, a plot.")
     lsub = p.add_subparsers(dest="log_command", metavar="ACTION")
