@@ -14,6 +14,7 @@ topic              type                                    from
 /dose_rate         ammr_msgs/msg/DoseRate                  every DoseRate reading (+ odometry position)
 /diagnostics       diagnostic_msgs/msg/DiagnosticArray     bridge + node health, ~1 Hz and on changes
 /events            rcl_interfaces/msg/Log                  every bridge event (enable, estop, node_lost…)
+/dose_markers      visualization_msgs/msg/MarkerArray      each dose reading as a coloured sphere (odom)
 =================  ======================================  ==========================================
 
 :class:`McapRecorder` is a sink, not a runtime: no thread, no clock (one ``time.time_ns()`` at
@@ -70,6 +71,7 @@ from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, J
 
 __all__ = [
     "EVENT_LOGGER",
+    "dose_color",
     "METADATA_NAME",
     "TOPICS",
     "UR_JOINT_NAMES",
@@ -87,6 +89,7 @@ TOPICS: dict[str, str] = {
     "/dose_rate": "ammr_msgs/msg/DoseRate",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     "/events": "rcl_interfaces/msg/Log",
+    "/dose_markers": "visualization_msgs/msg/MarkerArray",
 }
 CAN_TYPE = "can_msgs/msg/Frame"
 METADATA_NAME = "ammr.recording"
@@ -97,7 +100,8 @@ UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "w
 # rcl_interfaces/Log levels and diagnostic_msgs/DiagnosticStatus levels.
 _INFO, _WARN, _ERROR = 20, 30, 40
 _OK, _DWARN, _DERROR, _STALE = 0, 1, 2, 3
-_EVENT_LEVEL = {"estop": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "arm_stream_stopped": _WARN,
+_EVENT_LEVEL = {"estop": _ERROR, "recording_failed": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN,
+                "arm_stream_stopped": _WARN,
                 "arm_held": _WARN, "twist_timeout": _WARN, "gcs_lost": _WARN}
 
 
@@ -121,6 +125,7 @@ def joint_names_for(spec: Spec) -> tuple[str, ...]:
 # from the end of the 4-byte encapsulation header.
 _ENCAP = b"\x00\x01\x00\x00"
 _U32 = struct.Struct("<I")
+_I32 = struct.Struct("<i")
 _STAMP = struct.Struct("<iI")
 _ZEROS = bytes(64)
 
@@ -162,6 +167,14 @@ class _Cdr:
         self.align(8)
         self.b += struct.pack(f"<{len(values)}d", *values)
 
+    def i32(self, v: int) -> None:
+        self.align(4)
+        self.b += _I32.pack(v)
+
+    def f32(self, *values: float) -> None:
+        self.align(4)
+        self.b += struct.pack(f"<{len(values)}f", *values)
+
     def f64_seq(self, values: Sequence[float]) -> None:
         self.u32(len(values))
         if values:
@@ -201,6 +214,7 @@ class McapRecorder:
     def __init__(self, path_or_stream: str | os.PathLike | IO[bytes], spec: Spec | None = None, *,
                  t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
                  diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
+                 chunk_duration_s: float | None = 0.25, fsync: bool = False,
                  metadata: dict[str, str] | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
@@ -217,6 +231,17 @@ class McapRecorder:
             raise InputError(f"diagnostics_period_s = {diagnostics_period_s!r}: must be > 0",
                              field="diagnostics_period_s", value=diagnostics_period_s)
         self.diagnostics_period_s = float(diagnostics_period_s)
+        if chunk_duration_s is not None and not (isinstance(chunk_duration_s, (int, float))
+                                                 and not isinstance(chunk_duration_s, bool)
+                                                 and 0 < chunk_duration_s <= 60):
+            raise InputError(f"chunk_duration_s = {chunk_duration_s!r}: must be in (0, 60] s, or None (size only)",
+                             field="chunk_duration_s", value=chunk_duration_s)
+        self.chunk_duration_s = chunk_duration_s
+        self._chunk_ns = None if chunk_duration_s is None else round(chunk_duration_s * 1e9)
+        self._chunk_open_ns: int | None = None   # log time of the first message of the open chunk
+        self.fsync = bool(fsync)
+        #: Chunks closed on time (:meth:`flush`), and flushes to the file in all.
+        self.flushes = 0
         n = spec.robot.arm.n_joints
         names = tuple(joint_names) if joint_names is not None else joint_names_for(spec)
         if len(names) != n or not all(isinstance(s, str) and s for s in names):
@@ -253,12 +278,16 @@ class McapRecorder:
         self._can_seq = 0
         self._next_diag_s = -math.inf
         self._core: Any = None
+        self._yaw_rad = 0.0                          # the latest odometry yaw (dose markers)
+        self._marker_id = 0
+        self._dose_xyz = tuple(spec.robot.dose.xyz_m)
         self.finished = False
         #: The first exception a subscribed callback hit (the recording stops; the bridge runs on).
         self.error: BaseException | None = None
 
         # -- start, register ----------------------------------------------------------------
         self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
+        self._bind_fast_add(chunk_size)
         self._writer.start(profile="ros2", library=f"ammr-hil {__version__} (ammr.bridge.recorder)")
         self._schema_ids = {name: self._writer.register_schema(name, "ros2msg", text.encode())
                             for name, text in SCHEMAS.items()}
@@ -279,6 +308,45 @@ class McapRecorder:
         }
         info.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, info)
+        self._stream.flush()          # the header and the metadata on disk before any message
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record (``name`` -> string pairs), written and flushed now."""
+        if not isinstance(name, str) or not name or not all(isinstance(k, str) and isinstance(v, str)
+                                                             for k, v in data.items()):
+            raise InputError(f"metadata {name!r}: a non-empty name and str -> str pairs", field="metadata", value=name)
+        with self._lock:
+            if self.finished:
+                raise InputError(f"the recorder is finished: cannot add metadata {name!r}", field="metadata",
+                                 value=name)
+            self._writer.add_metadata(name, dict(data))
+            self._stream.flush()
+
+    def record_clock(self, t_s: float, unix_ns: int) -> None:
+        """The metadata record ``ammr.clock``: the runner time ``t_s`` was the wall-clock time
+        ``unix_ns`` (a real-time runner's clock starts after the recorder was built, so
+        ``t0_unix_ns`` is an estimate; this pins the runner's clock to the wall clock)."""
+        with self._lock:
+            if self.finished:
+                return
+            self._writer.add_metadata("ammr.clock", {"t_s": repr(float(t_s)), "unix_ns": str(int(unix_ns)),
+                                                     "runner_t0_unix_ns": str(int(unix_ns) - round(t_s * 1e9))})
+            self._stream.flush()
+
+    def record_bridge_options(self, core: Any) -> None:
+        """The metadata record ``ammr.bridge``: the options a replay needs to rebuild ``core``
+        (odometry method, IK weight, re-enable policy, its t0). Written when recording starts,
+        so a file cut short by a crash still replays as recorded."""
+        opts = getattr(core, "options", None)
+        if opts is None:
+            return
+        with self._lock:
+            if self.finished:
+                raise InputError("the recorder is finished: cannot add the bridge options", field="core", value=core)
+            self._writer.add_metadata("ammr.bridge", {
+                "odometry_method": str(opts.odometry_method), "ik_k1": repr(opts.ik_k1),
+                "auto_reenable": str(opts.auto_reenable), "t0_s": repr(getattr(core, "t0_s", 0.0))})
+            self._stream.flush()
 
     # -- channels -------------------------------------------------------------------------------
     def _register(self, topic: str, datatype: str, metadata: dict[str, str] | None = None) -> int:
@@ -318,8 +386,9 @@ class McapRecorder:
             if self.finished:
                 raise InputError(f"the recorder is finished: cannot add to {topic}", field="topic", value=topic)
             seq = self._seq[topic] = (self._seq[topic] + 1) & 0xFFFFFFFF
-            self._writer.add_message(self._channels[topic], ns, data, ns, seq)
+            self._add(self._channels[topic], ns, data, seq)
             self.counts[topic] += 1
+            self._chunk_clock(ns)
 
     # -- add: raw frames ------------------------------------------------------------------------
     def record_frame(self, t_s: float, frame: Frame, direction: str | None = None) -> None:
@@ -343,8 +412,105 @@ class McapRecorder:
             sec, nsec = divmod(ns, 1_000_000_000)
             payload = pack(_ENCAP, sec, nsec, n, name, fid, False, fid > 0x7FF, False, len(data), bytes(data))
             self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
-            self._writer.add_message(cid, ns, payload, ns, seq)
+            self._add(cid, ns, payload, seq)
             self.counts[topic] += 1
+            self._chunk_clock(ns)
+
+    # -- the per-message write ------------------------------------------------------------------
+    def _bind_fast_add(self, chunk_size: int) -> None:
+        """``self._add(channel_id, ns, data, sequence)``: what ``Writer.add_message`` does for a
+        chunked writer (statistics, the chunk's times and message index, the Message record,
+        the size check), in one struct pack and one buffer write instead of a Message object
+        and six small writes: at a saturated bus the recorder adds ~10,000 messages/s on the
+        bridge's recording thread, and mcap's per-message path was 75 % of its cost. It reaches
+        into the writer's private state (mcap >= 1.6, < 2, pinned); the output is byte for byte
+        the writer's own (tests/test_recorder.py), and any other mcap falls back to add_message."""
+        w = self._writer
+        try:
+            cb = w._Writer__chunk_builder                     # noqa: SLF001
+            stats = w._Writer__statistics                     # noqa: SLF001
+            finalize = w._Writer__finalize_chunk              # noqa: SLF001
+            buf_of = lambda: cb.record_writer._buffer        # noqa: E731, SLF001
+            buf_of()
+            from mcap.records import MessageIndex
+        except AttributeError:
+            add = w.add_message
+            self._add = lambda cid, ns, data, seq: add(cid, ns, data, ns, seq)
+            return
+        pack = struct.Struct("<BQHIQQ").pack
+        counts = stats.channel_message_counts
+        indices = cb.message_indices
+
+        def fast_add(cid: int, ns: int, data: bytes, seq: int) -> None:
+            if stats.message_count == 0:
+                stats.message_start_time = ns
+            elif ns < stats.message_start_time:
+                stats.message_start_time = ns
+            if ns > stats.message_end_time:
+                stats.message_end_time = ns
+            counts[cid] += 1
+            stats.message_count += 1
+            if cb.num_messages == 0:
+                cb.message_start_time = ns
+            elif ns < cb.message_start_time:
+                cb.message_start_time = ns
+            if ns > cb.message_end_time:
+                cb.message_end_time = ns
+            b = cb.record_writer._buffer                      # noqa: SLF001 - replaced at each chunk
+            idx = indices.get(cid)
+            if not idx:
+                idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
+            idx.records.append((ns, b.tell()))
+            cb.num_messages += 1
+            b.write(pack(5, 22 + len(data), cid, seq, ns, ns))
+            b.write(data)
+            if b.tell() > chunk_size:
+                finalize()
+
+        self._add = fast_add
+
+    # -- loss on a crash, bounded by time -------------------------------------------------------
+    def _chunk_clock(self, ns: int) -> None:
+        """Under the lock, after a message at ``ns``: close the chunk once it spans
+        ``chunk_duration_s`` (mcap's writer closes it on size only, so on a quiet bus a chunk would
+        stay in memory for many seconds -- all of it lost on a crash)."""
+        t_open = self._chunk_open_ns
+        if t_open is None:
+            self._chunk_open_ns = ns
+        elif self._chunk_ns is not None and ns - t_open >= self._chunk_ns:
+            self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        self._writer.flush()          # the open chunk + its message indexes, then stream.flush()
+        if self.fsync:
+            try:
+                os.fsync(self._stream.fileno())
+            except (AttributeError, io.UnsupportedOperation):
+                pass                  # a stream without a file descriptor (BytesIO): nothing to sync
+        self._chunk_open_ns = None
+        self.flushes += 1
+
+    def flush(self) -> None:
+        """Close the open chunk and push everything to the file now (``os.fsync`` too with
+        ``fsync=True``). What a crash can lose is what came after the last flush."""
+        with self._lock:
+            if self.finished:
+                return
+            if self._chunk_open_ns is not None:
+                self._flush_locked()
+
+    def flush_due(self, t_s: float) -> bool:
+        """For a driver's idle moments (no message for a while): flush if the open chunk's first
+        message is ``chunk_duration_s`` older than the runner time ``t_s``. Returns whether it
+        flushed. Messages close chunks on their own times; this covers a bus gone quiet."""
+        if self._chunk_ns is None or self._chunk_open_ns is None:
+            return False
+        ns = self.ns(t_s)
+        with self._lock:
+            if self.finished or self._chunk_open_ns is None or ns - self._chunk_open_ns < self._chunk_ns:
+                return False
+            self._flush_locked()
+            return True
 
     def tap(self, sender: str, frame: Frame) -> None:
         """A runner tap (``LockstepRunner.taps``: ``tap(sender, frame)``): the frame at its own
@@ -365,6 +531,7 @@ class McapRecorder:
         """An :class:`~ammr.kinematics.odometry.OdometryState`: ``/odom`` and ``/tf``."""
         ns = self.ns(odom.time_s)
         p, tw = odom.pose, odom.twist
+        self._yaw_rad = p.yaw_rad
         qz, qw = math.sin(0.5 * p.yaw_rad), math.cos(0.5 * p.yaw_rad)
         parent, child = odom.frame_id, odom.child_frame_id
         c = _Cdr()
@@ -405,6 +572,40 @@ class McapRecorder:
         c.u8(int(dose.dose_status))
         c.f64(dose.integration_time_s, dose.position_odom_m[0], dose.position_odom_m[1], 0.0)
         self._write("/dose_rate", ns, c.bytes())
+        self.record_dose_marker(dose)
+
+    def record_dose_marker(self, dose: DoseSample) -> None:
+        """``/dose_markers``: the reading as a sphere at the detector in ``odom`` (robot.toml
+        ``[sensors.dose] xyz_m`` from base_link, with the latest odometry yaw), coloured by rate
+        on a log scale (:func:`dose_color`; grey for a reading that is not OK), one marker per
+        reading (``ns`` "dose", ``id`` its index, ``lifetime`` 0: it stays), so Foxglove's 3D
+        panel builds the survey map as the log plays."""
+        ns = self.ns(dose.t_s)
+        bx, by = dose.position_odom_m[0], dose.position_odom_m[1]
+        dx, dy, dz = self._dose_xyz
+        c, s = math.cos(self._yaw_rad), math.sin(self._yaw_rad)
+        ok = int(dose.dose_status) == 0
+        r, g, b, a = dose_color(dose.dose_rate_usv_h) if ok else (0.5, 0.5, 0.5, 0.6)
+        size = 0.08 if ok else 0.05
+        m = _Cdr()
+        m.u32(1)
+        m.header(ns, "odom")
+        m.string("dose")
+        m.i32(self._marker_id)
+        m.i32(2)                               # SPHERE
+        m.i32(0)                               # ADD
+        m.f64(bx + c * dx - s * dy, by + s * dx + c * dy, dz, 0.0, 0.0, 0.0, 1.0, size, size, size)
+        m.f32(r, g, b, a)
+        m.i32(0)                               # lifetime 0: forever
+        m.u32(0)
+        m.u8(0)                                # frame_locked
+        m.u32(0)                               # points
+        m.u32(0)                               # colors
+        m.string(f"{dose.dose_rate_usv_h:.3g} uSv/h")
+        m.string("")
+        m.u8(0)
+        self._marker_id += 1
+        self._write("/dose_markers", ns, m.bytes())
 
     def record_event(self, ev: BridgeEvent) -> None:
         """A bridge event as an rcl_interfaces/Log: ``name`` "ammr_bridge", ``msg``
@@ -424,6 +625,7 @@ class McapRecorder:
         """``/diagnostics`` from a bridge snapshot: one status for the bridge, one per board."""
         ns = self.ns(state.t_s)
         statuses = [_bridge_status(state)] + [_node_status(h) for h in state.nodes.values()]
+        statuses.append(self.diagnostic_status())
         c = _Cdr()
         c.header(ns, "")
         c.u32(len(statuses))
@@ -438,6 +640,25 @@ class McapRecorder:
                 c.string(v)
         self._write("/diagnostics", ns, c.bytes())
 
+    def diagnostic_status(self) -> tuple[int, str, str, str, list[tuple[str, str]]]:
+        """The recorder's own diagnostic_msgs/DiagnosticStatus ``(level, name, message,
+        hardware_id, values)``, ``ammr/recorder``: OK while it writes, ERROR once a write failed
+        (a full disk: :attr:`error`) -- for any /diagnostics publisher (in the log itself it can
+        only ever say OK: after a failure nothing more reaches the file)."""
+        where = str(self.path) if self.path is not None else "<stream>"
+        err = self.error
+        if err is not None:
+            why = getattr(err, "strerror", None) or str(err) or type(err).__name__
+            level, msg = _DERROR, f"recording stopped: {why}"
+        elif self.finished:
+            level, msg = _OK, "finished"
+        else:
+            level, msg = _OK, "recording"
+        values = [("file", where), ("messages", str(sum(self.counts.values()))), ("flushes", str(self.flushes)),
+                  ("chunk_duration_s", "none" if self.chunk_duration_s is None else _fmt(self.chunk_duration_s)),
+                  ("error", "" if err is None else f"{type(err).__name__}: {err}")]
+        return level, "ammr/recorder", msg, "recorder", values
+
     # -- the bridge -----------------------------------------------------------------------------
     def attach(self, core: Any) -> McapRecorder:
         """Subscribe to ``core``'s topics (a :class:`~ammr.bridge.core.BridgeCore`, not a
@@ -450,12 +671,7 @@ class McapRecorder:
         if self._core is not None:
             raise InputError("the recorder is already attached to a bridge", field="core", value=core)
         self._core = core
-        opts = getattr(core, "options", None)
-        if opts is not None:
-            with self._lock:
-                self._writer.add_metadata("ammr.bridge", {
-                    "odometry_method": str(opts.odometry_method), "ik_k1": repr(opts.ik_k1),
-                    "auto_reenable": str(opts.auto_reenable), "t0_s": repr(getattr(core, "t0_s", 0.0))})
+        self.record_bridge_options(core)
 
         def guard(fn, tick: bool = True):
             def cb(value: Any) -> None:
@@ -507,6 +723,17 @@ class McapRecorder:
     def __repr__(self) -> str:
         where = str(self.path) if self.path is not None else "<stream>"
         return f"McapRecorder({where!r}, {sum(self.counts.values())} messages{', finished' if self.finished else ''})"
+
+
+def dose_color(rate_usv_h: float) -> tuple[float, float, float, float]:
+    """RGBA of a dose rate: hue from green (<= 0.1 uSv/h, natural background) through yellow
+    (~3) to red (>= 100 uSv/h), linear in log10(rate) -- three decades, the survey's range."""
+    import colorsys
+
+    t = (math.log10(max(rate_usv_h, 1e-9)) + 1.0) / 3.0
+    t = 0.0 if t < 0 else 1.0 if t > 1 else t
+    r, g, b = colorsys.hsv_to_rgb((1.0 - t) / 3.0, 1.0, 1.0)
+    return r, g, b, 1.0
 
 
 # =============================================================================================

@@ -82,7 +82,8 @@ def test_timestamps_are_integer_ns_monotonic_per_topic_and_equal_to_the_header_s
         seqs = [m[2] for m in msgs]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), topic
         for lt, _, _, d, _ in msgs:
-            stamped = d.transforms[0].header if topic == "/tf" else d if topic == "/events" else d.header
+            stamped = (d.transforms[0].header if topic == "/tf" else d.markers[0].header
+                       if topic == "/dose_markers" else d if topic == "/events" else d.header)
             assert stamp_ns(stamped) == lt, topic
     can = [m[0] for m in decoded["/can/can0/rx"]]
     assert len(set(can)) == len(can)   # one bus: no two frames end at the same instant
@@ -183,7 +184,7 @@ def test_diagnostics_about_1_hz_with_every_node_and_the_bridge(session, decoded)
     assert max(b - a for a, b in itertools.pairwise(times)) <= 1.0 + 0.02
     last = diag[-1][3]
     names = [s.name for s in last.status]
-    assert names == ["ammr/bridge", "ammr/wheel", "ammr/arm", "ammr/sensor"]
+    assert names == ["ammr/bridge", "ammr/wheel", "ammr/arm", "ammr/sensor", "ammr/recorder"]
     assert all(s.level == 0 for s in last.status), [(s.name, s.level, s.message) for s in last.status]
     wheel = {kv.key: kv.value for kv in last.status[1].values}
     assert wheel["state"] == "operational" and wheel["alive"] == "true" and wheel["e2e_crc_errors"] == "0"
@@ -338,3 +339,56 @@ def test_the_realtime_rig_reports_sniffed_frames_to_the_recorder(tmp_path):
         ids = Counter(i.decoded_message.id for i in make_reader(f, decoder_factories=[DecoderFactory()])
                       .iter_decoded_messages(topics=["/can/can0/tx"]))
     assert rig.spec.frame("Heartbeat_Host").frame_id in ids
+
+
+def test_dose_markers_are_spheres_at_the_detector_in_odom_coloured_by_rate(session, decoded):
+    from ammr.bridge.recorder import dose_color
+
+    doses, markers = decoded["/dose_rate"], decoded["/dose_markers"]
+    assert len(markers) == len(doses) > 0
+    odom = decoded["/odom"]
+    from ammr.firmware_spec import default_spec
+
+    dx, dy, dz = default_spec().robot.dose.xyz_m             # robot.toml [sensors.dose]
+    ids = []
+    for (lt, _, _, d, _), (mlt, _, _, ma, _) in zip(doses, markers):
+        assert lt == mlt and len(ma.markers) == 1
+        m = ma.markers[0]
+        assert (m.header.frame_id, m.ns, m.type, m.action, m.lifetime.sec, m.lifetime.nanosec) == ("odom", "dose", 2,
+                                                                                                   0, 0, 0)
+        ids.append(m.id)
+        prev = [o for o in odom if o[0] <= lt]
+        q = prev[-1][3].pose.pose.orientation if prev else None
+        yaw = 2 * math.atan2(q.z, q.w) if q is not None else 0.0
+        x = d.position.x + math.cos(yaw) * dx - math.sin(yaw) * dy
+        y = d.position.y + math.sin(yaw) * dx + math.cos(yaw) * dy
+        assert (m.pose.position.x, m.pose.position.y, m.pose.position.z) == pytest.approx((x, y, dz), abs=1e-9)
+        want = dose_color(d.dose_rate_usv_h) if d.status == 0 else (0.5, 0.5, 0.5, 0.6)
+        assert (m.color.r, m.color.g, m.color.b, m.color.a) == pytest.approx(want, abs=1e-6)
+    assert ids == list(range(len(ids)))
+    # The colour scale: green at background, red from 100 uSv/h, monotonic in between.
+    assert dose_color(0.05)[:3] == pytest.approx((0.0, 1.0, 0.0)) and dose_color(500)[:3] == pytest.approx((1, 0, 0))
+    hues = [__import__("colorsys").rgb_to_hsv(*dose_color(10 ** e)[:3])[0] for e in (-1, -0.5, 0, 0.5, 1, 1.5, 2)]
+    assert hues == sorted(hues, reverse=True)
+
+
+def test_the_fast_message_path_writes_byte_for_byte_what_mcaps_add_message_writes(session, tmp_path):
+    # The recorder's own per-message path against mcap's Writer.add_message on the same messages:
+    # the files must be identical (chunks, indexes, statistics, summary).
+    from mcap.reader import make_reader as mr
+
+    with open(session.path, "rb") as f:
+        msgs = [(ch.topic, m.log_time, m.data, m.sequence) for _, ch, m in mr(f).iter_messages(log_time_order=False)]
+    files = []
+    for fast in (True, False):
+        buf = io.BytesIO()
+        rec = McapRecorder(buf, t0_unix_ns=0, chunk_size=4096, chunk_duration_s=None)
+        if not fast:
+            add = rec._writer.add_message
+            rec._add = lambda cid, ns, data, seq: add(cid, ns, data, ns, seq)
+        for topic, lt, data, seq in msgs:
+            with rec._lock:
+                rec._add(rec._channels[topic], lt, data, seq)
+        rec.finish()
+        files.append(buf.getvalue())
+    assert files[0] == files[1] and len(files[0]) > 10_000

@@ -9,6 +9,11 @@
 - ``ammr log replay FILE``: the offline re-run of a session: the recorded raw rx frames go into a
   fresh :class:`~ammr.bridge.core.BridgeCore` at their recorded times; its odometry is compared
   with the recorded ``/odom``.
+- ``ammr log repair FILE [-o OUT]``: a finished, indexed copy of a log cut short by a crash.
+- ``ammr log import FILE`` / ``ammr log export FILE --to log|asc|blf``: CAN captures of other
+  tools in and out (python-can's readers and writers).
+- ``ammr log play FILE --interface I --channel C``: the frames onto a bus at their recorded timing.
+- ``ammr log survey FILE``: the radiation survey (map, sources with uncertainties, report files).
 - ``ammr log plot FILE [--out PNG|CSV]``: the odometry path and the dose rate along it
   (matplotlib, the ``[plot]`` extra; without it, a CSV).
 
@@ -31,12 +36,14 @@ from ammr.bridge.log_reader import (MCAP_MAGIC, NEAREST_COVERAGE, CanDecoder, Lo
                                     path_and_dose, replay, replay_matches, to_dict)
 from ammr.errors import InputError
 PLOT_EXTRA = "pip install 'ammr-hil[plot]'"
+EXPORT_FORMATS_CLI = ("log", "asc", "blf")    # ammr.bridge.log_convert.EXPORT_FORMATS
 
 
 def add_subparser(sub) -> None:
     from ammr.tools.spec_cmd import add_spec_arguments
 
-    p = sub.add_parser("log", help="read a field-session log (MCAP): info, decode, replay, plot",
+    p = sub.add_parser("log",
+                       help="field-session logs (MCAP): info, decode, replay, survey, plot, repair, import, export, play",
                        description="Read an MCAP log recorded by the bridge (ammr demo --record, the bridge "
                                    "runtime): summary, decoded messages, an offline re-run, a plot.")
     lsub = p.add_subparsers(dest="log_command", metavar="ACTION")
@@ -64,6 +71,75 @@ def add_subparser(sub) -> None:
                    help="largest position difference (m) still a match (default 1e-9)")
     add_spec_arguments(q)
     q.set_defaults(func=run_replay)
+
+    q = lsub.add_parser("repair", help="write a finished, indexed copy of a log that did not finish (a crash)",
+                        description="Read FILE as far as it goes (a crash leaves no summary and maybe a torn last "
+                                    "chunk) and write a finished, indexed copy that every MCAP reader opens: "
+                                    "schemas, channels, messages, metadata and attachments in file order, through "
+                                    "mcap's own writer. Exit 0; the source is never changed.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("-o", "--out", metavar="OUT", help="the copy (default: FILE's stem + .repaired.mcap)")
+    q.set_defaults(func=run_repair)
+
+    q = lsub.add_parser("import", help="a CAN capture of another tool (candump .log, .asc, .blf, .trc, .csv) -> MCAP",
+                        description="Read a CAN capture with python-can (candump -L .log, Vector .asc/.blf, PCAN "
+                                    ".trc, python-can .csv) and write the project's MCAP layout: every frame on "
+                                    "/can/<bus>/rx|tx, and the topics a fresh bridge core derives from the rx frames "
+                                    "(as ammr log replay does), so the capture opens in Foxglove like a session log.")
+    q.add_argument("file", metavar="FILE", help="the capture")
+    q.add_argument("-o", "--out", metavar="OUT.mcap", help="the log (default: FILE with .mcap)")
+    q.add_argument("--map", metavar="CH=BUS", action="append", default=[],
+                   help="the capture's channel CH is the spec's bus BUS (repeatable; default: same name, a number "
+                        "is the spec's bus of that index, any other name the next free bus)")
+    q.add_argument("--direction", choices=("spec", "file"), default="spec",
+                   help="rx/tx: spec (tx if the host sends the ID; default) or file (the capture's own flag)")
+    q.add_argument("--raw-only", action="store_true", help="only the raw frames, no derived topics")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_import)
+
+    q = lsub.add_parser("export", help="the raw CAN frames of a log -> candump .log, .asc or .blf",
+                        description="Write the raw CAN frames of an MCAP log with python-can's writers: candump -L "
+                                    "(.log, channel = bus name, R/T flag), Vector ASC or BLF (channel = the bus's "
+                                    "index in the spec's order + 1, Rx/Tx).")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--to", choices=EXPORT_FORMATS_CLI, required=True, help="the format")
+    q.add_argument("-o", "--out", metavar="OUT", help="the file (default: FILE with the format's suffix)")
+    q.add_argument("--direction", choices=("both", "rx", "tx"), default="both", help="which frames (default both)")
+    q.set_defaults(func=run_export)
+
+    q = lsub.add_parser("play", help="the recorded frames onto a CAN bus at their recorded timing (like canplayer)",
+                        description="Send the raw CAN frames of a log onto a python-can bus at their recorded timing "
+                                    "(a speed factor, a time window, a filter by board or direction), like canplayer "
+                                    "and rosbag play: a field session drives a bench. Default: the boards' frames "
+                                    "(rx) only -- playing the host's commands too would fight a live bridge.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("-i", "--interface", metavar="NAME", help="python-can interface (default: python-can config)")
+    q.add_argument("-c", "--channel", metavar="CH", action="append",
+                   help="channel of each bus of the log, in the spec's order ('can0' or 'can0,can1')")
+    q.add_argument("-b", "--bitrate", metavar="BIT/S", type=int, help="bitrate passed to the interface")
+    q.add_argument("--speed", metavar="F", type=float, default=1.0, help="pace factor (2: twice as fast; default 1)")
+    q.add_argument("--start", metavar="S", type=float, help="from this recording time t_s (s; default: the start)")
+    q.add_argument("--end", metavar="S", type=float, help="up to this recording time t_s (s; default: the end)")
+    q.add_argument("--board", metavar="NODE", action="append",
+                   help="only frames sent by this node of the spec (wheel, arm, sensor, host; repeatable)")
+    q.add_argument("--direction", choices=("rx", "tx", "both"), default="rx",
+                   help="rx: the boards' frames (default), tx: the host's, both")
+    q.add_argument("--loop", metavar="N", type=_nonneg_int, default=1, help="play N times (0: until Ctrl-C)")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_play)
+
+    q = lsub.add_parser("survey", help="the radiation survey: dose-rate map, source position and strength",
+                        description="The radiation survey of a log: the dose readings at the detector's positions, "
+                                    "an interpolated dose-rate map, the source(s) located by a maximum-likelihood "
+                                    "fit (inverse square + background, Poisson counts) with uncertainties, invalid "
+                                    "readings (warming up, over range, fault) kept apart. Writes PREFIX.csv, "
+                                    "PREFIX.geojson and (with matplotlib) PREFIX.png. Needs scipy.")
+    q.add_argument("file", metavar="FILE", help="the MCAP log")
+    q.add_argument("--out", metavar="PREFIX", help="report files' prefix (default: FILE without .mcap + .survey)")
+    q.add_argument("--max-sources", metavar="N", type=int, default=3, help="most sources to fit (default 3)")
+    q.add_argument("--no-png", action="store_true", help="no PNG even with matplotlib")
+    add_spec_arguments(q)
+    q.set_defaults(func=run_survey)
 
     q = lsub.add_parser("plot", help="odometry path and dose rate along it (PNG with matplotlib, else CSV)")
     q.add_argument("file", metavar="FILE", help="the MCAP log")
@@ -266,6 +342,129 @@ def run_replay(args: argparse.Namespace) -> int:
         print(format_replay(log, res, args.tolerance))
         log.warn_truncated()
     return 0 if replay_matches(res, args.tolerance) else 1
+
+
+# =============================================================================================
+# repair
+def run_repair(args: argparse.Namespace) -> int:
+    from ammr.bridge.log_convert import repair
+
+    res = repair(args.file, args.out)
+    if res.was_finished:
+        how = "it was finished already: copied"
+    else:
+        how = (f"read {res.readable_bytes} of {res.source_bytes} bytes"
+               + (f" (stopped at: {res.error})" if res.error and res.readable_bytes < res.source_bytes else ""))
+    print(f"wrote {res.out}: {res.messages} messages on {res.channels} channels, {res.schemas} schemas, "
+          f"{res.metadata} metadata, {res.attachments} attachments; {how}")
+    return 0
+
+
+# =============================================================================================
+# import / export
+def _parse_map(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        ch, sep, bus = item.partition("=")
+        if not sep or not ch or not bus:
+            raise InputError(f"--map {item!r}: expected CH=BUS (e.g. vcan0=can0)", field="map", value=item)
+        out[ch] = bus
+    return out
+
+
+def run_import(args: argparse.Namespace) -> int:
+    from ammr.bridge.log_convert import import_can_log
+
+    res = import_can_log(args.file, args.out, _load_spec(args), channel_map=_parse_map(args.map),
+                         direction=args.direction, derive=not args.raw_only)
+    derived = {k: v for k, v in res.counts.items() if not k.startswith("/can/") and v}
+    print(f"wrote {res.out}: {res.frames} frames ({res.rx} rx, {res.tx} tx; {res.skipped} error/remote/FD frames "
+          f"skipped) over {res.duration_s:.3f} s from {res.format} {res.source}; channels "
+          + ", ".join(f"{k or '(none)'} -> {v}" for k, v in res.channels.items())
+          + ("; derived " + ", ".join(f"{k} {v}" for k, v in derived.items()) if derived else ""))
+    return 0
+
+
+def run_export(args: argparse.Namespace) -> int:
+    from ammr.bridge.log_convert import export_can_log
+
+    dirs = ("rx", "tx") if args.direction == "both" else (args.direction,)
+    out, n = export_can_log(args.file, args.to, args.out, directions=dirs)
+    print(f"wrote {out}: {n} frames ({args.to})")
+    return 0
+
+
+# =============================================================================================
+# play
+def run_play(args: argparse.Namespace) -> int:
+    import itertools
+
+    from ammr.bridge.log_play import Player, schedule, select_frames
+    from ammr.bridge.log_reader import iter_can_frames
+    from ammr.runtime.canbus import close_bus
+    from ammr.runtime.transports import open_can_bus, resolve_host_buses
+    from ammr.tools._args import StopOnSignals
+    from ammr.tools.plant_cmd import split_channels
+
+    spec = _load_spec(args)
+    dirs = ("rx", "tx") if args.direction == "both" else (args.direction,)
+    with LogFile(args.file) as log:
+        frames = select_frames(iter_can_frames(log), spec, start_s=args.start, end_s=args.end, boards=args.board,
+                               directions=dirs)
+        log.warn_truncated()
+    plan = schedule(frames, args.speed)
+    if not plan:
+        raise InputError(f"{args.file}: no frame matches (window {args.start}..{args.end} s, boards "
+                         f"{args.board or 'all'}, direction {args.direction})", field="FILE", value=args.file)
+    cfgs = resolve_host_buses(spec, args.interface, split_channels(args.channel) or None, args.bitrate)
+    buses = {name: open_can_bus(cfg) for name, cfg in cfgs.items()}
+    total = plan[-1][0]
+    print(f"ammr log play: {len(plan)} frames over {total:.3f} s (speed {args.speed:g}) onto "
+          + ", ".join(f"{n}={c.describe()}" for n, c in cfgs.items()), flush=True)
+    sent = errors = late = 0
+    worst = 0.0
+    try:
+        player = Player(buses)
+        with StopOnSignals() as signals:
+            for _ in (itertools.count() if args.loop == 0 else range(args.loop)):
+                if signals.stop:
+                    break
+                st = player.play(plan, keep_lateness=False, stop=lambda: signals.stop)
+                sent, errors, late, worst = sent + st.sent, errors + st.errors, late + st.late, max(worst, st.max_late_s)
+    finally:
+        for b in buses.values():
+            close_bus(b)
+    print(f"ammr log play: sent {sent} frames, {errors} send errors, {late} more than 5 ms late (max "
+          f"{worst * 1e3:.1f} ms)", flush=True)
+    return 0 if errors == 0 else 1
+
+
+# =============================================================================================
+# survey
+def run_survey(args: argparse.Namespace) -> int:
+    import json
+
+    from ammr.bridge import survey
+
+    spec = _load_spec(args)
+    src = Path(args.file)
+    with LogFile(src) as log:
+        sv = survey.survey_log(log, spec, max_sources=args.max_sources)
+        log.warn_truncated()
+    prefix = Path(args.out) if args.out else src.with_name(src.stem + ".survey")
+    written = [prefix.with_name(prefix.name + ".csv"), prefix.with_name(prefix.name + ".geojson")]
+    survey.write_csv(sv, written[0], str(src))
+    written[1].write_text(json.dumps(survey.geojson(sv, str(src)), indent=1) + "\n")
+    if not args.no_png:
+        if _have_matplotlib():
+            written.append(prefix.with_name(prefix.name + ".png"))
+            survey.write_png(sv, written[-1], str(src))
+        else:
+            print(f"note: matplotlib is not installed ({PLOT_EXTRA} for the PNG): CSV and GeoJSON only",
+                  file=sys.stderr)
+    print(survey.format_survey(sv, str(src)))
+    print("  wrote " + ", ".join(map(str, written)))
+    return 0
 
 
 # =============================================================================================
