@@ -14,7 +14,7 @@ from ammr.plant_models.firmware.base import FirmwareNode
 from ammr.plant_models.firmware.sensor import SensorBoard
 from ammr.plant_models.firmware.wheel import WheelBoard
 from ammr.plant_models.physics.drive import DriveModel
-from ammr.plant_models.physics.radiation import RadiationField
+from ammr.plant_models.physics.radiation import RadiationField, load_field
 from ammr.plant_models.physics.world import World
 
 __all__ = ["RobotPlant"]
@@ -32,7 +32,9 @@ class RobotPlant:
         self.world = World(spec.robot, counter_modulus=modulus, seed=seed, drive=drive, dt_max_s=dt_max_s, t0_s=t0_s)
         self.wheel = WheelBoard(spec, self.world, t0_s=t0_s)
         self.arm = ArmBoard(spec, self.world, t0_s=t0_s)
-        self.sensor = SensorBoard(spec, self.world, field=field, t0_s=t0_s)  # field: radiation field (None: default)
+        if not isinstance(field, RadiationField):
+            field = load_field(field)   # a path, or None for the shipped field: read here, not in the board
+        self.sensor = SensorBoard(spec, self.world, field=field, t0_s=t0_s)
         self.nodes: list[FirmwareNode] = [self.wheel, self.arm, self.sensor]
 
     # -- fault hooks (the explicit interface plant_models.faults drives) -----------------------

@@ -173,7 +173,7 @@ def test_ctrl_c_stops_the_bridge_cleanly_with_exit_0(capsys):
     (["--interface", "virtual", "--channel", "x", "--enable", "--twist", "nan,0,0"],
      r"^error: --twist nan,0,0: twist vx_m_s = nan: must be a finite number"),
     (["--interface", "virtual", "--channel", "x", "--enable", "--twist", "0,9,0"],
-     r"^error: --twist 0,9,0: twist vy_m_s = 9.0 is beyond its limit \+-1.5"),
+     r"^error: --twist 0,9,0: twist vy_m_s = 9.0 \(base_link\) is beyond its limit \+-1.5"),
     (["--interface", "virtual", "--channel", "x", "--mavlink", "udpin:nowhere"], r"^error: MAVLink address 'udpin:nowhere'"),
     (["--interface", "virtual", "--channel", "x", "--mavlink-key", "k"], r"^error: --mavlink-key only goes with"),
     (["--interface", "virtual", "--channel", "x", "--bus-option", "novalue"], r"^error: --bus-option 'novalue'"),

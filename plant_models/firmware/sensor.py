@@ -27,13 +27,12 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 
 from ammr.errors import ConfigError
 from ammr.firmware_spec.spec import SignalSpec, Spec
 from ammr.plant_models.firmware.base import FirmwareNode, NodeState, PeriodicTask
 from ammr.plant_models.physics.imu import ImuNoise, specific_force_body
-from ammr.plant_models.physics.radiation import DoseDetector, RadiationField, load_field
+from ammr.plant_models.physics.radiation import DoseDetector, RadiationField
 from ammr.plant_models.physics.world import World
 from ammr.protocol.messages import DoseRange, DoseRate, DoseStatus, ImuAccel, ImuGyro
 
@@ -82,12 +81,16 @@ def _quantiser(sig: SignalSpec):
 
 
 class SensorBoard(FirmwareNode):
-    """``field``: a :class:`RadiationField`, a path to a field TOML, or None for the shipped default."""
+    """``field``: the :class:`RadiationField` the detector sees (the plant loads it: :func:`load_field`)."""
 
-    def __init__(self, spec: Spec, world: World, *, field: RadiationField | str | Path | None = None,
+    def __init__(self, spec: Spec, world: World, *, field: RadiationField,
                  t0_s: float = 0.0) -> None:
         self.world = world
-        self.field = field if isinstance(field, RadiationField) else load_field(field)
+        if not isinstance(field, RadiationField):
+            # (a board loads no files: the plant, or whoever builds the board, reads the field)
+            raise ConfigError(f"SensorBoard: field = {field!r} must be a RadiationField (load it with load_field)",
+                              field="field", value=field)
+        self.field = field
         imu = spec.robot.imu
         gyro, accel = spec.frame("ImuGyro"), spec.frame("ImuAccel")
         if gyro.period_s != accel.period_s or gyro.period_s <= 0:
