@@ -24,7 +24,7 @@ def drive_through(rig, make_fault, speed_m_s=1.0, after_s=1.0):
     while rig.t_s < end:
         rig.run_for(0.05)
         rig.command(rig.bridge.set_twist, speed_m_s, 0.0, 0.0)
-    rig.command(rig.bridge.stop)
+    rig.command(rig.bridge.stop_base)
     rig.run_for(1.0)
     est, b = rig.bridge.state().odometry.pose, rig.world.base
     return math.hypot(est.x_m - b.x_m, est.y_m - b.y_m)

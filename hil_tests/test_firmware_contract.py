@@ -186,7 +186,7 @@ def test_odometry_on_an_arc_matches_the_ground_truth_to_a_millimetre(rig):
         rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.8)
         rig.run_for(0.05)
     for _ in range(20):
-        rig.command(rig.bridge.stop)
+        rig.command(rig.bridge.stop_base)
         rig.run_for(0.05)
     est, b = rig.bridge.state().odometry.pose, rig.world.base
     assert math.hypot(est.x_m - b.x_m, est.y_m - b.y_m) < 1e-3

@@ -97,6 +97,11 @@ def test_every_command_set_is_complete_and_synchronised(rig):
     for _, s in syncs:
         assert s.joint_mask == 0b111111
         assert by_set.get(s.set_id) == {1, 2, 3, 4, 5, 6}
+    # each set has its own set_id: it advances by one per ArmSync (the contract's sequence; the
+    # board's torn-set guard relies on it even where the alive counter also binds the set)
+    modulus = int(rig.spec.frame("ArmSync").signal("set_id").maximum) + 1
+    ids = [s.set_id for _, s in syncs]
+    assert len(ids) > 10 and all((b - a) % modulus == 1 for a, b in zip(ids, ids[1:])), ids[:20]
     # and the board applied them: its status reports the last set
     _, status = rig.expect("ArmStatus", timeout_s=0.2)
     assert status.sync_rejects == 0

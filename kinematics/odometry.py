@@ -292,7 +292,9 @@ class WheelOdometry:
         (counts/s): per wheel the ``d_i + k M`` nearest ``rate_i dt``; ambiguous when a neighbour
         ``+-M`` is also within ``a dt^2 / 2`` (+1 count of resolution) of the prediction."""
         m = self.counter_modulus
-        band = 0.5 * self.max_wheel_accel_rad_s2 * dt * dt / self.rad_per_count + 1.0
+        accel = self.max_wheel_accel_rad_s2
+        assert accel is not None      # (called only when it is given: see update)
+        band = 0.5 * accel * dt * dt / self.rad_per_count + 1.0
         flags = OdometryFlag.NONE
         out = []
         for di, ri in zip(d, rate):

@@ -46,7 +46,7 @@ def test_a_sample_of_mutants_is_killed_by_the_hil_suites():
     # Two mutants the suites let survive before issue 13, each against the test written to kill it.
     r = subprocess.run([sys.executable, "-m", "ammr", "mutants", "--no-baseline", "--only",
                         "set_id_constant,estop_self_release", "--timeout", "60",
-                        "--pytest-args", "-k 'misses_its_sync or stays_latched'"],
+                        "--pytest-args", "-k 'misses_its_sync or stays_latched or every_command_set_is_complete'"],
                        capture_output=True, text=True, timeout=600)
     assert "mutation score: 2/2 killed" in r.stdout, r.stdout + r.stderr
     assert r.returncode == 0

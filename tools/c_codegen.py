@@ -49,10 +49,10 @@ import re
 import sys
 import types
 from collections.abc import Callable
-from importlib import resources
 from typing import Any
 
 from ammr.errors import SpecError
+from ammr.resources import shipped
 from ammr.firmware_spec.spec import FrameSpec, SignalSpec, Spec
 
 __all__ = ["c_files", "cantools_sources", "e2e_ids_header", "range_header", "golden_vectors", "golden_test_source",
@@ -647,7 +647,7 @@ def golden_test_source(spec: Spec) -> str:
 
 def _golden_test_template() -> str:
     """The C golden-test program with its @PLACEHOLDERS@ (tools/templates/golden_test.c.in)."""
-    return resources.files("ammr.tools").joinpath("templates/golden_test.c.in").read_text(encoding="utf-8")
+    return shipped("ammr.tools", "templates", "golden_test.c.in").read_text(encoding="utf-8")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -140,10 +140,11 @@ class WheelBoard(FirmwareNode):
     # -- time -----------------------------------------------------------------------------------
     def on_time(self, t_s: float) -> None:
         super().on_time(t_s)
-        if self._watchdog_armed() and t_s - self.last_cmd_s > self.watchdog_s:
+        last = self.last_cmd_s
+        if self._watchdog_armed() and last is not None and t_s - last > self.watchdog_s:
             self.watchdog_tripped = True
             self.set_fault("command_timeout", t_s)
-            self.log(t_s, "watchdog", f"no valid WheelCommand for {t_s - self.last_cmd_s:.3f} s")
+            self.log(t_s, "watchdog", f"no valid WheelCommand for {t_s - last:.3f} s")
             self._stop(t_s)
         # Drive protection, evaluated whenever the board runs.
         cur = self.world.wheels.current_a
@@ -162,8 +163,9 @@ class WheelBoard(FirmwareNode):
 
     def next_timer_s(self) -> float:
         t = super().next_timer_s()
-        if self._watchdog_armed():
-            t = min(t, self.last_cmd_s + self.watchdog_s + 1e-9)
+        last = self.last_cmd_s
+        if self._watchdog_armed() and last is not None:
+            t = min(t, last + self.watchdog_s + 1e-9)
         return t
 
     def fatal_mask(self) -> int:
