@@ -281,20 +281,15 @@ class SocketcanFastIO:
         self._capture = sc.capture_message
         self._mmsg = _SendMmsg.get()
 
-    def send_many(self, msgs: list[can.Message]) -> int:
-        """Send ``msgs`` in order with one ``sendmmsg`` where libc has it; returns how many went.
+    def send_many_packed(self, frames: list[bytes]) -> int:
+        """Send the packed ``frames`` (:meth:`pack`) in order with one ``sendmmsg`` where libc has it; returns how many went.
 
-        Fewer than ``len(msgs)`` means the next one failed: the caller sends it (and the rest) one
+        Fewer than ``len(frames)`` means the next one failed: the caller sends it (and the rest) one
         by one, which raises for it as :meth:`send` does. Why by hand: Python's socket module has
         no ``sendmmsg``; a board's tick sends a burst (the joint set is 7 frames), and one system
         call per burst instead of per frame is what a user-mode kernel (a ptrace stop per call)
         needs to keep up with the bus.
         """
-        build = self._build
-        return self.send_many_packed([build(m) for m in msgs])
-
-    def send_many_packed(self, frames: list[bytes]) -> int:
-        """:meth:`send_many` for frames already packed (:meth:`pack`)."""
         mm = self._mmsg
         if mm is None or len(frames) < 2:
             for f in frames:
@@ -336,7 +331,7 @@ class SocketcanFastIO:
 
 
 class _SendMmsg:
-    """``sendmmsg(2)`` through ctypes, with preallocated message headers (see :meth:`SocketcanFastIO.send_many`)."""
+    """``sendmmsg(2)`` through ctypes, with preallocated message headers (see :meth:`SocketcanFastIO.send_many_packed`)."""
 
     MAX = 64
     _shared: "_SendMmsg | None | bool" = False

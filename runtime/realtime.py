@@ -657,7 +657,7 @@ class RealtimeRunner:
         t_adv = -math.inf
         kports = [p for p in ports.values() if p.cyclic_frames]
         inline = bool(self._inline)
-        batched = any(p.fast is not None and hasattr(p.fast, "send_many_packed") for p in ports.values())
+        batched = any(p.fast is not None for p in ports.values())
         items: list[Any] = []
         deferred: list[tuple[Future, bool, Any]] = []   # results of flush=True calls, handed back after the sends
         while not self._stopping:
@@ -942,7 +942,7 @@ class RealtimeRunner:
                                 _describe(exc))
         batch = self._batch
         fast = port.fast
-        if batch is not None and fast is not None and hasattr(fast, "send_many_packed") and port.bus is not None:
+        if batch is not None and fast is not None and port.bus is not None:
             # sent with the rest of this poll's burst, packed here (no can.Message on this path)
             batch.setdefault(port, []).append((fast.pack(fr.arbitration_id, fr.data), fr))
             return

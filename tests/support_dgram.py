@@ -74,7 +74,7 @@ class DgramFastIO:
         self._sock = bus.socket
         self._sock.setblocking(False)
 
-    short_by = 0   # a test sets it: send_many takes that many frames fewer (a full queue mid-burst)
+    short_by = 0   # a test sets it: send_many_packed takes that many frames fewer (a full queue mid-burst)
     bursts: list[int] = []
 
     def send(self, msg: can.Message) -> None:
