@@ -279,7 +279,9 @@ class SocketcanFastIO:
         self._sock.setblocking(False)   # python-can selects before every recvmsg/send: still correct
         self._build = sc.build_can_frame
         self._capture = sc.capture_message
-        self._mmsg = _SendMmsg.get()
+        # Its own buffers: two runners in one process (plant and bridge) send from two threads, and
+        # ctypes lets go of the GIL around each call, so a shared buffer mixes their frames.
+        self._mmsg = _SendMmsg.new()
 
     def send_many_packed(self, frames: list[bytes]) -> int:
         """Send the packed ``frames`` (:meth:`pack`) in order with one ``sendmmsg`` where libc has it; returns how many went.
@@ -334,7 +336,7 @@ class _SendMmsg:
     """``sendmmsg(2)`` through ctypes, with preallocated message headers (see :meth:`SocketcanFastIO.send_many_packed`)."""
 
     MAX = 64
-    _shared: "_SendMmsg | None | bool" = False
+    _libc_has_it: bool | None = None
 
     def __init__(self) -> None:
         import ctypes
@@ -368,13 +370,18 @@ class _SendMmsg:
             self._hdr[i].msg_hdr.msg_iovlen = 1
 
     @classmethod
-    def get(cls) -> "_SendMmsg | None":
-        if cls._shared is False:
-            try:
-                cls._shared = cls()
-            except (OSError, AttributeError):   # no sendmmsg in this libc: one send per frame
-                cls._shared = None
-        return cls._shared  # type: ignore[return-value]
+    def new(cls) -> "_SendMmsg | None":
+        """A sender with buffers of its own (one per socket: see :class:`SocketcanFastIO`), or None
+        where libc has no ``sendmmsg`` (then one send per frame)."""
+        if cls._libc_has_it is False:
+            return None
+        try:
+            made = cls()
+        except (OSError, AttributeError):
+            cls._libc_has_it = False
+            return None
+        cls._libc_has_it = True
+        return made
 
     def send(self, fd: int, frames: list[bytes]) -> int:
         """Send ``frames`` (packed CAN frames) on ``fd``; returns how many the kernel took (0 on an error)."""

@@ -104,7 +104,7 @@ def test_sendmmsg_sends_a_burst_in_order_with_one_call():
 
     from ammr.runtime.canbus import _SendMmsg
 
-    mm = _SendMmsg.get()
+    mm = _SendMmsg.new()
     if mm is None:
         pytest.skip("this libc has no sendmmsg")
     a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
@@ -133,6 +133,67 @@ def test_sendmmsg_sends_a_burst_in_order_with_one_call():
         assert mm.send(c.fileno(), [b"x" * 16, b"y" * 16]) == 0     # the first fails: nothing sent, caller retries one by one
     finally:
         c.close()
+
+
+def test_two_fast_paths_sending_from_two_threads_never_mix_their_frames():
+    """The plant and the bridge in one process: two runners, two loop threads, each bus with its
+    own SocketcanFastIO. ctypes lets go of the GIL around the copy and the sendmmsg call, so a
+    buffer shared between them sent one thread's frames on the other's socket (seen in CI as boards
+    that never got the enable). Each fast path must own its buffers."""
+    import socket
+    import threading
+    import types
+
+    from ammr.runtime.canbus import SocketcanFastIO, _SendMmsg
+
+    if _SendMmsg.new() is None:
+        pytest.skip("this libc has no sendmmsg")
+    pairs = [socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET) for _ in range(2)]
+    fasts = [SocketcanFastIO(types.SimpleNamespace(socket=tx, channel=f"c{i}")) for i, (tx, _) in enumerate(pairs)]
+    for _, rx in pairs:
+        rx.setblocking(False)
+    got: list[list[bytes]] = [[], []]
+    bursts = 400
+
+    def sender(i: int) -> None:
+        fast = fasts[i]
+        for k in range(bursts):
+            frames = [fast.pack(0x100 + i, bytes([i, k % 256, j]) * 2) for j in range(7)]
+            sent = 0
+            while sent < len(frames):
+                sent += fast.send_many_packed(frames[sent:])
+                if sent < len(frames):       # the peer's queue is full: let the reader catch up
+                    time.sleep(0.0005)
+
+    def reader(i: int, stop: threading.Event) -> None:
+        rx = pairs[i][1]
+        while True:
+            try:
+                got[i].append(rx.recv(64))
+            except BlockingIOError:
+                if stop.is_set():
+                    return
+                time.sleep(0.0002)
+
+    stop = threading.Event()
+    readers = [threading.Thread(target=reader, args=(i, stop)) for i in range(2)]
+    senders = [threading.Thread(target=sender, args=(i,)) for i in range(2)]
+    for t in readers + senders:
+        t.start()
+    for t in senders:
+        t.join(30)
+    time.sleep(0.1)
+    stop.set()
+    for t in readers:
+        t.join(5)
+    for tx, rx in pairs:
+        tx.close()
+        rx.close()
+    for i in range(2):
+        ids = {int.from_bytes(f[:4], "little") for f in got[i]}
+        assert ids == {0x100 + i}, (i, sorted(ids))
+        assert len(got[i]) == bursts * 7
+        assert all(f[8] == i for f in got[i])      # the payload is this sender's too
 
 
 def test_a_polled_burst_goes_out_as_one_batch_and_a_short_batch_is_finished_frame_by_frame():
