@@ -42,6 +42,30 @@ def _listen(bus: can.BusABC, seconds: float, ids: set[int]) -> list[tuple[float,
     return out
 
 
+def _offer_for(cyc, listener: can.BusABC, data: bytes | None, seconds: float) -> list[can.Message]:
+    """Be the core for ``seconds``: offer ``data`` (None: nothing) on the frame's schedule, as the
+    bridge core's poll does (fixed due times, not "a period after the last offer", which drifts
+    by the loop's latency every time), tick the renewals, and return the WheelCommands the
+    listener got -- everything queued by the end, not only what a busy loop found time to read."""
+    got: list[can.Message] = []
+    t0 = time.monotonic()
+    t_end, due = t0 + seconds, t0
+    while (now := time.monotonic()) < t_end:
+        if data is not None and now >= due:
+            cyc.offer(WHEEL.frame_id, data, now)
+            due += WHEEL.period_s
+            if due <= now:      # (behind: the next due time after now, no burst -- like clock.Ticker)
+                due += WHEEL.period_s * (int((now - due) / WHEEL.period_s) + 1)
+        cyc.tick(now)
+        m = listener.recv(max(0.0, min(due, t_end) - time.monotonic()) if data is not None else 0.005)
+        if m is not None and m.arbitration_id == WHEEL.frame_id:
+            got.append(m)
+    while (m := listener.recv(0)) is not None:
+        if m.arbitration_id == WHEEL.frame_id:
+            got.append(m)
+    return got
+
+
 def _ring(spec_frame, speed: float) -> list[bytes]:
     from ammr.bridge.runtime import kernel_cyclic_frames
 
@@ -64,21 +88,12 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
         from ammr.bridge.runtime import kernel_cyclic_frames
 
         spec_cf = kernel_cyclic_frames(SPEC)["can0"][WHEEL.frame_id]
-        cf = replace(spec_cf, count=2, ring=lambda data: _ring(WHEEL, 1.0))
+        cf = replace(spec_cf, ring=lambda data: _ring(WHEEL, 1.0))
         cyc = KernelCyclicTx(sender, {WHEEL.frame_id: cf})
-        cyc.offer(WHEEL.frame_id, _ring(WHEEL, 1.0)[0])
-        seen = []
-        t_end = time.monotonic() + 1.0
-        t_offer = time.monotonic()
-        while time.monotonic() < t_end:
-            if time.monotonic() - t_offer >= WHEEL.period_s:   # the core polls it every period
-                cyc.offer(WHEEL.frame_id, _ring(WHEEL, 1.0)[0])
-                t_offer = time.monotonic()
-            cyc.tick()
-            m = listener.recv(0.002)
-            if m is not None and m.arbitration_id == WHEEL.frame_id:
-                seen.append((m.timestamp, bytes(m.data)))
-        assert len(seen) >= 45, len(seen)          # ~100 at 10 ms; a loaded user-mode kernel misses renewals
+        seen = [(m.timestamp, bytes(m.data)) for m in _offer_for(cyc, listener, _ring(WHEEL, 1.0)[0], 1.0)]
+        # ~100 at 10 ms; a user-mode kernel's timer fires late when the host is busy (one
+        # virtual CPU): at least 45, and never a lapse while the core offers on time
+        assert len(seen) >= 45 and cyc.lapses == 0, (len(seen), cyc.lapses, cyc.stats())
         counters = [d[1] & 0x0F for _, d in seen]
         assert {(b - a) % MOD for a, b in zip(counters, counters[1:])} == {1}   # never repeats, never jumps
         ring = _ring(WHEEL, 1.0)
@@ -87,17 +102,7 @@ def test_the_kernel_sends_the_ring_counter_by_counter_while_renewed():
         new = _ring(WHEEL, -2.0)
         cyc.frames[WHEEL.frame_id] = replace(cf, ring=lambda data: new)
         last = counters[-1]
-        cyc.offer(WHEEL.frame_id, new[0])
-        after = []
-        t_end = time.monotonic() + 0.3
-        while time.monotonic() < t_end:
-            if time.monotonic() - t_offer >= WHEEL.period_s:
-                cyc.offer(WHEEL.frame_id, new[0])
-                t_offer = time.monotonic()
-            cyc.tick()
-            m = listener.recv(0.002)
-            if m is not None and m.arbitration_id == WHEEL.frame_id:
-                after.append(bytes(m.data))
+        after = [bytes(m.data) for m in _offer_for(cyc, listener, new[0], 0.3)]
         assert after and after[-1] == new[after[-1][1] & 0x0F]
         c2 = [last] + [d[1] & 0x0F for d in after]
         assert all((b - a) % MOD in (1, 2) for a, b in zip(c2, c2[1:]))
@@ -202,23 +207,14 @@ def test_the_kernel_falls_silent_when_the_core_stops_sending_and_resumes_when_it
     cyc = KernelCyclicTx(sender, {WHEEL.frame_id: cf})
     try:
         def run(seconds: float, offering: bool) -> list[float]:
-            got, t_end, t_offer = [], time.monotonic() + seconds, -1.0
-            while time.monotonic() < t_end:
-                if offering and time.monotonic() - t_offer >= WHEEL.period_s:
-                    cyc.offer(WHEEL.frame_id, data)
-                    t_offer = time.monotonic()
-                cyc.tick()
-                m = listener.recv(0.002)
-                if m is not None and m.arbitration_id == WHEEL.frame_id:
-                    got.append(time.monotonic())
-            return got
+            return [m.timestamp for m in _offer_for(cyc, listener, data if offering else None, seconds)]
 
         assert len(run(0.5, offering=True)) >= 25
-        t_stop = time.monotonic()
+        t_stop_wall = time.time()     # (frame timestamps are the kernel's, in wall-clock time)
         after = run(0.5, offering=False)
         # renewals stop a count after the last offer; then at most count frames (+1 in flight)
         assert len(after) <= 2 * cf.count + 2, len(after)
-        assert not after or after[-1] - t_stop <= 2 * cf.count * WHEEL.period_s + 0.05
+        assert not after or after[-1] - t_stop_wall <= 2 * cf.count * WHEEL.period_s + 0.05
         assert cyc.lapses == 1
         assert len(run(0.4, offering=True)) >= 15       # the same command again: the cycle restarts
     finally:

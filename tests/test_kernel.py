@@ -19,7 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from ammr.tools.kernel import GUEST_MARKER, KernelError, find_kernel, host_has_socketcan, run_in_kernel
+from ammr.tools.kernel import (GUEST_MARKER, KernelError, find_kernel, host_has_socketcan, last_rt_priority,
+                               run_in_kernel)
 
 ROOT = Path(__file__).resolve().parent.parent
 IN_GUEST = os.environ.get(GUEST_MARKER) == "1"
@@ -133,7 +134,14 @@ SUITES = {
 # they run in a KVM guest where the machine has /dev/kvm (AMMR_KERNEL=kvm), see ammr.tools.kernel.
 _HIL_IN_UML = os.environ.get("AMMR_HIL_IN_UML") == "1"
 
+# The real-time tests run the kernel under SCHED_FIFO where this process may (root in CI): the
+# guest's one virtual CPU is then not stalled by whatever else the host runs (ammr.tools.kernel).
+# Measured with four busy processes on the kernel's host CPU: the SocketCAN suite took 98 s
+# with 2 timing failures at normal priority, 54 s with none at FIFO 20.
+_RT_PRIORITY = 20
 
+
+@pytest.mark.timeout(1500)   # (two kernel runs of up to 600 s each: the suite and its rerun)
 @pytest.mark.parametrize("suite", [s for s in SUITES if s != "hil-on-vcan0" or _HIL_IN_UML])
 def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     """Run a suite in user-mode Linux; every test must pass there (a skip is a failure)."""
@@ -145,7 +153,8 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit}",
            *SUITES[suite]]
     env = {**os.environ, "AMMR_REQUIRE_SOCKETCAN": "1"}
-    rc = run_in_kernel(cmd, cwd=ROOT, env=env, stdout=out, stderr=out, timeout_s=600)
+    rc = run_in_kernel(cmd, cwd=ROOT, env=env, stdout=out, stderr=out, timeout_s=600, rt_priority=_RT_PRIORITY)
+    rt = last_rt_priority()
     text = out.getvalue().decode("utf-8", "replace")
     assert junit.exists(), f"the suite did not run in the kernel (exit {rc}):\n{text[-4000:]}"
     counts, bad = _junit_counts(junit)
@@ -161,7 +170,8 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
         out2 = io.BytesIO()
         cmd2 = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit2}",
                 *failed]
-        rc2 = run_in_kernel(cmd2, cwd=ROOT, env=env, stdout=out2, stderr=out2, timeout_s=600)
+        rc2 = run_in_kernel(cmd2, cwd=ROOT, env=env, stdout=out2, stderr=out2, timeout_s=600,
+                            rt_priority=_RT_PRIORITY)
         if junit2.exists():
             c2, bad2 = _junit_counts(junit2)
             if rc2 == 0 and not bad2 and c2["tests"] == len(failed):
@@ -172,8 +182,32 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
                 text += out2.getvalue().decode("utf-8", "replace")
     passed = counts["tests"] - counts["failures"] - counts["errors"] - counts["skipped"]
     summary = (f"{suite}: {passed + len(flaky)} passed ({len(flaky)} of them on a rerun), "
-               f"{counts['failures'] + counts['errors'] - len(flaky)} failed, {counts['skipped']} skipped (exit {rc})")
+               f"{counts['failures'] + counts['errors'] - len(flaky)} failed, {counts['skipped']} skipped (exit {rc}; "
+               f"{'SCHED_FIFO ' + str(rt) if rt else 'normal scheduling: SCHED_FIFO was refused'})")
     lines.append(summary)
     lines += [f"  flaky (passed on the rerun): {f}" for f in flaky]
     lines += [f"  {b}" for b in bad]
     assert rc == 0 and not bad, f"{summary}\n" + "\n".join(bad) + f"\n{text[-6000:]}"
+
+
+@pytest.mark.parametrize("prio", [0, 100, -5])
+def test_a_real_time_priority_out_of_range_is_refused(prio):
+    with pytest.raises(KernelError, match="rt_priority"):
+        run_in_kernel(["true"], rt_priority=prio)
+
+
+def test_the_kernel_runs_under_sched_fifo_where_allowed_and_says_so_where_not():
+    _kernel_or_skip()
+    p = subprocess.run([sys.executable, "-m", "ammr", "kernel", "run", "--rt", "10", "--vcan", "", "--", "true"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except PermissionError:
+        allowed = False
+    else:
+        allowed = True
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    assert ("was refused" in p.stderr) is (not allowed), p.stderr
+    if allowed:
+        assert last_rt_priority() is None     # (this process ran no kernel; the CLI child did)

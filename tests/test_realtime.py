@@ -137,6 +137,8 @@ def check_plant_and_host(plant_bus, host_bus, min_rate_fraction: float = 0.7, **
         assert wait_for(lambda: hrun.t_s > boot + 0.1, 5.0)
         hrun.call(host.enable)
         assert wait_for(lambda: hrun.call(lambda: host.received.get(Heartbeat)) is not None, 2.0)
+        # (enabled when every board says so: on a slow kernel that takes longer than the 0.2 s below)
+        wait_for(lambda: prun.call(lambda: all(n.state == NodeState.OPERATIONAL for n in plant.nodes)), 5.0)
         t_enable = hrun.t_s
         time.sleep(1.05)
         log = hrun.call(lambda: list(host.rx_log))

@@ -53,7 +53,7 @@ def test_plant_and_host_on_vcan0():
 
 def test_plant_process_on_vcan0(plant_process):  # the fixture from conftest
     plant = plant_process("--interface", "socketcan", "--channel", "vcan0", "--status", "lines")
-    plant.wait_for_line(re.compile(r"bus can0 on socketcan:vcan0"), 20.0)
+    plant.wait_for_line(re.compile(r"bus can0 on socketcan:vcan0"), 60.0)   # (an import takes ~4 s in user-mode Linux)
     client = open_bus(VCAN)
     try:
         drive_plant_from_a_client(client)

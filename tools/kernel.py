@@ -46,7 +46,7 @@ from typing import IO
 from ammr.errors import AmmrError
 
 __all__ = ["KernelError", "KernelInfo", "find_kernel", "run_in_kernel", "host_has_socketcan", "CAN_MODULES",
-           "GUEST_MARKER"]
+           "GUEST_MARKER", "last_rt_priority"]
 
 #: The CAN stack's modules, in load order (``can-dev`` before the drivers that need it).
 CAN_MODULES = (
@@ -218,12 +218,24 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
                   timeout_s: float | None = None, cwd: str | os.PathLike[str] | None = None,
                   env: Mapping[str, str] | None = None, stdout: IO[bytes] | None = None,
                   stderr: IO[bytes] | None = None, kernel: str | os.PathLike[str] | None = None,
-                  keep_run_dir: bool = False) -> int:
+                  keep_run_dir: bool = False, rt_priority: int | None = None) -> int:
     """Boot the user-mode kernel, run ``command`` in it (see the module docstring) and return
     its exit status. Output is streamed to ``stdout``/``stderr`` (binary streams; default this
     process's). ``timeout_s``: the whole run, boot included (the kernel is killed then and
     :class:`KernelError` raised). ``env``: the guest's environment (default this process's).
+
+    ``rt_priority`` (1-99): run the kernel's host processes under ``SCHED_FIFO`` at that
+    priority where this process may (root or CAP_SYS_NICE; otherwise it runs as usual, and
+    :func:`last_rt_priority` says so). Why: the guest has one virtual CPU and its timers are the
+    host's signals; on a busy host every time slice another process takes is a stall of the whole
+    guest (measured: wake-up overshoot p50 2.6 ms -> 0.25 ms under host load). The guest idles in
+    host sleeps, and the host's real-time throttling (``sched_rt_runtime_us``) keeps a share of
+    the CPU for everything else.
     """
+    global _last_rt
+    if rt_priority is not None and not 1 <= rt_priority <= 99:
+        raise KernelError(f"rt_priority {rt_priority!r} is out of range: SCHED_FIFO priorities are 1..99",
+                          field="rt_priority", value=rt_priority)
     if not command:
         raise KernelError("no command to run in the kernel", field="command", value=list(command))
     for ifname in vcan:
@@ -231,6 +243,7 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
             raise KernelError(f"vcan interface name {ifname!r} is not a valid interface name", field="vcan",
                               value=ifname)
     info = find_kernel(kernel)
+    _precompile_checkout()
     out = stdout if stdout is not None else sys.stdout.buffer
     err = stderr if stderr is not None else sys.stderr.buffer
     environ = dict(os.environ if env is None else env)
@@ -253,9 +266,18 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
     # UML keeps its memory in a file under TMPDIR and its control socket under ~/.uml.
     uml_env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "HOME": str(run_dir),
                "TMPDIR": "/dev/shm" if os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()}
+    _last_rt = None
+    if rt_priority is not None:
+        try:   # probed in a child, so that a refusal is reported instead of failing the kernel's start
+            probe = subprocess.run(["/bin/true"], preexec_fn=lambda: _set_fifo(rt_priority), check=False)
+            _last_rt = rt_priority if probe.returncode == 0 else None
+        except (OSError, subprocess.SubprocessError, AttributeError):
+            _last_rt = None
+    fifo = _last_rt
     try:
         proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=console, stderr=subprocess.STDOUT,
-                                env=uml_env, start_new_session=True)
+                                env=uml_env, start_new_session=True,
+                                preexec_fn=(lambda: _set_fifo(fifo)) if fifo is not None else None)
     except OSError as exc:
         console.close()
         raise KernelError(f"cannot start {info.binary}: {exc}", field="kernel", value=str(info.binary)) from exc
@@ -295,6 +317,43 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
     finally:
         if not keep_run_dir:
             shutil.rmtree(run_dir, ignore_errors=True)
+
+
+_last_rt: int | None = None
+
+
+def _precompile_checkout() -> None:
+    """Byte-compile this checkout's sources on the host before the guest imports them.
+
+    Why: an editable install leaves the project's modules uncompiled, and where
+    PYTHONDONTWRITEBYTECODE is set (containers, CI images) no process ever writes their
+    ``.pyc``; every Python process in the guest then compiles ~190 modules from source, where
+    each of its file system calls is a ptrace round trip (measured: ``ammr plant`` ready in
+    4.7 s -> 3.8 s). Compiling here takes a fraction of a second and nothing once up to date;
+    the files go where Python looks anyway (``__pycache__``, ignored by git).
+    """
+    import compileall
+    import re
+
+    import ammr
+
+    root = Path(ammr.__file__).resolve().parent.parent
+    if not (root / "pyproject.toml").is_file():     # an installed wheel: pip compiled it already
+        return
+    skip = re.compile(r"[/\\](\.venv[^/\\]*|\.git|build|dist|out|node_modules)([/\\]|$)")
+    try:
+        compileall.compile_dir(str(root), quiet=2, rx=skip, workers=1)
+    except OSError:      # a read-only checkout: the guest compiles as before
+        pass
+
+
+def last_rt_priority() -> int | None:
+    """The SCHED_FIFO priority the last :func:`run_in_kernel` ran at (None: normal scheduling)."""
+    return _last_rt
+
+
+def _set_fifo(priority: int) -> None:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 def _kill(proc: subprocess.Popen) -> None:

@@ -32,6 +32,10 @@ def add_subparser(sub) -> None:
                    help="kill the kernel after S seconds (an error)")
     r.add_argument("--kernel", default=None, metavar="PATH", help="the UML binary (default: linux.uml, or $AMMR_UML)")
     r.add_argument("--keep", action="store_true", help="keep the run folder (init script, console log)")
+    r.add_argument("--rt", type=int, default=None, metavar="PRIO",
+                   help="run the kernel under SCHED_FIFO at priority PRIO (1-99; needs root or CAP_SYS_NICE): "
+                        "its one virtual CPU is not stalled by other work on the host (real-time tests on a "
+                        "busy machine)")
     r.add_argument("cmd", nargs=argparse.REMAINDER, metavar="-- CMD", help="the command and its arguments")
     r.set_defaults(func=run)
     c = ksub.add_parser("check", help="say whether the kernel and its CAN modules are installed")
@@ -41,7 +45,7 @@ def add_subparser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ammr.errors import InputError
-    from ammr.tools.kernel import run_in_kernel
+    from ammr.tools.kernel import last_rt_priority, run_in_kernel
 
     cmd = list(args.cmd)
     if cmd and cmd[0] == "--":
@@ -49,8 +53,12 @@ def run(args: argparse.Namespace) -> int:
     if not cmd:
         raise InputError("ammr kernel run: no command given (ammr kernel run -- CMD ARGS...)", field="cmd", value=cmd)
     vcan = [v.strip() for v in args.vcan.split(",") if v.strip()]
-    return run_in_kernel(cmd, vcan=vcan, mem=args.mem, timeout_s=args.timeout, kernel=args.kernel,
-                         keep_run_dir=args.keep)
+    rc = run_in_kernel(cmd, vcan=vcan, mem=args.mem, timeout_s=args.timeout, kernel=args.kernel,
+                       keep_run_dir=args.keep, rt_priority=args.rt)
+    if args.rt is not None and last_rt_priority() is None:
+        print(f"ammr kernel: SCHED_FIFO {args.rt} was refused (needs root or CAP_SYS_NICE); "
+              "the kernel ran with normal scheduling", file=sys.stderr)
+    return rc
 
 
 def check(args: argparse.Namespace) -> int:
