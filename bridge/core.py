@@ -167,6 +167,8 @@ class BridgeCore:
                                       max_wheel_accel_rad_s2=spec.wheel_limits.accel_max_rad_s2)
         self._bus = {name: spec.frame(name).bus[0] for name in spec.frames}
         self._hb_timeout_s = spec.frame(spec.nodes["host"].heartbeat).timeout_s
+        # a status that arrives this long after an e-stop frame was sent says what the board made of it
+        self._status_grace_s = 0.05
         up = spec.frame(spec.nodes["host"].heartbeat).signal("uptime_s")
         self._uptime_wrap_s = (up.raw_max + 1) * up.scale   # the uptime signal's range
         self._periods = {
@@ -191,6 +193,12 @@ class BridgeCore:
         self.enabled = False
         self.estop_latched = False
         self._release: dict[str, Any] | None = None   # an e-stop release awaiting the boards' confirmation
+        self._engage: dict[str, Any] | None = None    # an e-stop in force: when it was last sent, to whom again
+        # Boards that were off the bus around the last release (they missed it): it is sent to
+        # each again, addressed to it, when it is back -- also to a board that reports no
+        # e-stop state (the sensor), which the status-based confirmation cannot see.
+        self._missed_release: set[str] = set()
+        self._t_release = -math.inf
         self._flags = SafetyFlag.DISABLED
         self._twist_req = (0.0, 0.0, 0.0)          # body frame, validated
         self._twist_req_t = -math.inf
@@ -375,11 +383,51 @@ class BridgeCore:
         if not self.estop_latched:
             self._event(t, "estop", f"{EstopSource(source).name.lower()} {why}".strip())
         self.estop_latched = True
+        self._missed_release.clear()
         self._flags |= SafetyFlag.ESTOP
         self._twist_req = self._twist_cmd = (0.0, 0.0, 0.0)
+        self._send_estop(EstopSource(source))
+        self._engage = {"t0": t, "sent": t, "next": t + ESTOP_RELEASE_RETRY_S, "source": EstopSource(source),
+                        "reasserts": 0, "why": ""}
+
+    def _send_estop(self, source: EstopSource) -> None:
         # [frames.EStop] repeat: the event frame goes out this many times (new counter each time).
         for _ in range(self.spec.frame("EStop").repeat):
-            self._queue(EStop(1, EstopSource(source)))
+            self._queue(EStop(1, source))
+
+    def _reassert_estop(self, t: float, why: str) -> None:
+        """Send the e-stop again: a board reports it unlatched (rebooted, or every copy lost)."""
+        eng = self._engage
+        assert eng is not None
+        self._send_estop(eng["source"])
+        eng["sent"], eng["next"] = t, t + ESTOP_RELEASE_RETRY_S
+        eng["reasserts"] += 1
+        self._flags |= SafetyFlag.ESTOP_MISMATCH
+        if why != eng["why"]:      # a board that stays unlatched is reported once, retried always
+            eng["why"] = why
+            self._event(t, "estop_reassert", why)
+
+    def _check_engaged(self, t: float) -> None:
+        """While the e-stop is in force, every board must report it latched in a status received
+        after the last e-stop frame went out. One that reports otherwise (it rebooted, which clears
+        its latch) or reports nothing (every copy was lost, or its status is) gets the e-stop
+        again, every ESTOP_RELEASE_RETRY_S until it agrees; ESTOP_MISMATCH says so meanwhile. A
+        board off the bus is retried too: the frames cost nothing, and it latches when it is back."""
+        eng = self._engage
+        if eng is None or not self.estop_latched:
+            return
+        grace = self._status_grace_s
+        unlatched = [name for name in ("wheel", "arm")
+                     if (n := self._nodes.get(name)) is not None
+                     and (n.status_t_s <= eng["sent"] + grace or not n.faults & (1 << self.spec.faults[name]["estop"]))]
+        if not unlatched:
+            if eng["why"] and self._release is None:
+                self._flags &= ~SafetyFlag.ESTOP_MISMATCH
+                self._event(t, "estop_confirmed", f"after {eng['reasserts']} re-assertion(s)")
+                eng["why"] = ""
+            return
+        if t >= eng["next"]:
+            self._reassert_estop(t, f"{', '.join(unlatched)} not confirmed latched")
 
     def clear_estop(self, *, t_s: float) -> None:
         """Release the e-stop: disable first ([estop] release_requires_disabled), then FaultClear
@@ -388,6 +436,9 @@ class BridgeCore:
         self.disable(t_s=t)
         self._queue(FaultClear(TargetNode.ALL, 1, 0))
         self.estop_latched = False
+        self._engage = None
+        self._t_release = t
+        self._missed_release = {n.name for n in self._nodes.values() if not n.alive}
         self._flags &= ~SafetyFlag.ESTOP
         self._event(t, "estop_cleared")
         # Confirmed by the boards' own status (their e-stop fault bit), retried until then: a
@@ -396,13 +447,16 @@ class BridgeCore:
 
     def _boards_latched(self, since_s: float) -> list[str]:
         """Boards whose latest status (received after ``since_s``) reports the e-stop latched,
-        and alive boards with no status since then (not yet confirmed)."""
+        and boards with no status since then (not yet confirmed) -- a lost one included: a board
+        that was off the bus (bus-off, unplugged) when the release went out missed it, and is
+        still latched when it comes back."""
         out = []
         for name in ("wheel", "arm"):
             n = self._nodes.get(name)
-            if n is None or not n.alive:
+            if n is None:
                 continue
-            if n.status_t_s <= since_s or n.faults & (1 << self.spec.faults[name]["estop"]):
+            if (not n.alive or n.status_t_s <= since_s
+                    or n.faults & (1 << self.spec.faults[name]["estop"])):
                 out.append(name)
         return out
 
@@ -420,10 +474,13 @@ class BridgeCore:
         if t < rel["next"]:
             return
         self._flags |= SafetyFlag.ESTOP_MISMATCH
+        if not any(self._nodes[name].alive for name in latched):
+            rel["next"] = t + ESTOP_RELEASE_RETRY_S   # off the bus: retried when one is back (no try counted)
+            return
         if rel["tries"] >= ESTOP_RELEASE_TRIES:
             if not rel.get("gave_up"):
                 rel["gave_up"] = True
-                self._event(t, "estop_release_failed", f"{', '.join(latched)} still report the e-stop latched after "
+                self._event(t, "estop_release_failed", f"{', '.join(latched)} not confirmed released after "
                             f"{rel['tries']} attempts over {t - rel['t0']:.2f} s")
             rel["next"] = t + ESTOP_RELEASE_RETRY_S   # keep watching: the flag clears when they agree
             return
@@ -431,7 +488,7 @@ class BridgeCore:
         rel["next"] = t + ESTOP_RELEASE_RETRY_S
         self._queue(ModeRequest(TargetNode.ALL, RequestedMode.DISABLE))
         self._queue(FaultClear(TargetNode.ALL, 1, 0))
-        self._event(t, "estop_release_retry", f"attempt {rel['tries']}: {', '.join(latched)} still latched")
+        self._event(t, "estop_release_retry", f"attempt {rel['tries']}: {', '.join(latched)} not confirmed released")
 
     def clear_faults(self, *, t_s: float, mask: int | None = None, node: TargetNode = TargetNode.ALL) -> None:
         t = self._time(t_s)
@@ -518,6 +575,7 @@ class BridgeCore:
         out: list[Frame] = []
         self._check_nodes(t_s)
         self._check_release(t_s)
+        self._check_engaged(t_s)
         for msg, bus in self._outbox:
             out.extend(self._frames(msg, t_s, bus))
         self._outbox.clear()
@@ -588,8 +646,17 @@ class BridgeCore:
             self._flags &= ~self._lost_flag(n.name)
             self._event(t, "node_alive", f"{n.name} {msg.node_state.name.lower()}")
             self._emit("node", n.name)
+            if n.name in self._missed_release:
+                self._missed_release.discard(n.name)
+                if not self.estop_latched:   # the operator's release, to the board that missed it
+                    self._queue(ModeRequest(TargetNode(n.node_id), RequestedMode.DISABLE))
+                    self._queue(FaultClear(TargetNode(n.node_id), 1, 0))
+                    self._event(t, "estop_release_resent", n.name)
         if rebooted:
             self._event(t, "node_rebooted", n.name)
+            if self.estop_latched and self._engage is not None:
+                # a reboot clears a board's latch ([estop]): the e-stop in force goes to it again now
+                self._reassert_estop(t, f"{n.name} rebooted during the e-stop")
             if n.name == "wheel":
                 self.odometry.reset(self.odometry.pose)  # its counters restarted: keep the pose, new reference
                 self._enc_clock.reset()                  # and its sample timer
@@ -808,6 +875,8 @@ class BridgeCore:
                 n.lost_count += 1
                 self._flags |= self._lost_flag(n.name)
                 self._event(t, "node_lost", f"{n.name}: no valid heartbeat for {t - n.last_hb_s:.3f} s")
+                if not self.estop_latched and t - self._t_release <= self._hb_timeout_s + 0.1:
+                    self._missed_release.add(n.name)   # it may have been off the bus when the release went out
                 if n.name == "arm":
                     self._ik = None
                     self._q_cmd = None   # re-synchronise to the measured joints when it returns

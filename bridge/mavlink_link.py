@@ -166,6 +166,8 @@ EVENT_TEXT: dict[str, tuple[int, str]] = {
     "node_lost": (M.MAV_SEVERITY_CRITICAL, "board lost: {d}"),
     "node_alive": (M.MAV_SEVERITY_INFO, "board up: {d}"),
     "node_rebooted": (M.MAV_SEVERITY_WARNING, "board rebooted: {d}"),
+    "estop_reassert": (M.MAV_SEVERITY_CRITICAL, "E-STOP sent again: {d}"),
+    "estop_release_resent": (M.MAV_SEVERITY_NOTICE, "e-stop release sent again to {d} (it missed it)"),
     "reenable": (M.MAV_SEVERITY_NOTICE, "re-enabling board {d}"),
     "twist_timeout": (M.MAV_SEVERITY_WARNING, "twist timeout, stopping: {d}"),
     "arm_stream_stopped": (M.MAV_SEVERITY_ERROR, "arm stream stopped: {d}"),

@@ -100,7 +100,7 @@ UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "w
 # rcl_interfaces/Log levels and diagnostic_msgs/DiagnosticStatus levels.
 _INFO, _WARN, _ERROR = 20, 30, 40
 _OK, _DWARN, _DERROR, _STALE = 0, 1, 2, 3
-_EVENT_LEVEL = {"estop": _ERROR, "recording_failed": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN,
+_EVENT_LEVEL = {"estop": _ERROR, "recording_failed": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "estop_reassert": _ERROR,
                 "arm_stream_stopped": _WARN,
                 "arm_held": _WARN, "twist_timeout": _WARN, "gcs_lost": _WARN}
 

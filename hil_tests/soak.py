@@ -25,7 +25,10 @@ every slice:
   timeout (+1 ms) of the last valid command.
 - ``estop_stop``: after an e-stop every wheel is still within the stop time (watchdog timeout +
   ramp at ``stop_decel_rad_s2`` + 0.1 s).
-- ``estop_latch``: every board that is up and reachable latches an e-stop within 0.1 s.
+- ``estop_latch``: every board that is up and reachable latches an e-stop within 0.1 s; one that
+  could not get it (a fault ended meanwhile, or it rebooted, which clears its latch) within
+  ``LATCH_AFTER_FAULT_S`` of being reachable again (the bridge re-sends the e-stop until every
+  board's status confirms it: ``bridge.core.ESTOP_RELEASE_RETRY_S`` plus a status period).
 - ``estop_release``: a release (clear_estop, then enable) with no fault active brings every board
   back to OPERATIONAL within ``recovery_s``, and the bridge never believes it released boards
   that stay latched.
@@ -62,6 +65,12 @@ _FRAME_TARGETS = ("WheelCommand", "JointCommand", "JointCommand_1", "JointComman
                   "JointState", "Heartbeat", "Heartbeat_Wheel", "Heartbeat_Arm", "ImuGyro", "DoseRate")
 _E2E_TARGETS = ("WheelCommand", "ArmSync", "JointCommand_2", "Heartbeat_Host")
 _Q_HOME = (0.0, -1.2, 1.2, -1.57, -1.57, 0.0)
+
+
+#: How soon a board that missed the e-stop (a fault, a reboot) must have it once reachable: the
+#: bridge's re-assertion period (bridge.core.ESTOP_RELEASE_RETRY_S, 0.25 s), a status period
+#: (0.1 s) to notice, and 0.15 s of margin.
+LATCH_AFTER_FAULT_S = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -405,10 +414,13 @@ class _Soak:
                 w = max(abs(x) for x in self.plant.world.wheels.speed_rad_s)
                 if w > 0.05:
                     self.violate("estop_stop", t, f"wheels at {w:.2f} rad/s {dt:.2f} s after the e-stop")
-            if 0.1 < dt and self.t_release is None and not self.faults_active():   # until the release
+            if (0.1 < dt and self.t_release is None and not self.faults_active()   # until the release
+                    and t - self.t_last_fault_end > LATCH_AFTER_FAULT_S):
                 self.check("estop_latch")
                 for n in (wheel, arm):
-                    if n.state != NodeState.BOOT and not n.estop_latched and not getattr(n, "silenced", False):
+                    booted_s = t - n.boot_t_s - n.node.boot_time_s
+                    if (n.state != NodeState.BOOT and not n.estop_latched and not getattr(n, "silenced", False)
+                            and booted_s > LATCH_AFTER_FAULT_S):
                         self.violate("estop_latch", t, f"{n.name} not latched {dt:.2f} s after the e-stop")
                         break
         # release: boards back within the bound after clear_estop + enable

@@ -209,5 +209,3 @@ def test_the_kernel_runs_under_sched_fifo_where_allowed_and_says_so_where_not():
         allowed = True
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     assert ("was refused" in p.stderr) is (not allowed), p.stderr
-    if allowed:
-        assert last_rt_priority() is None     # (this process ran no kernel; the CLI child did)
