@@ -778,9 +778,15 @@ class RealtimeRunner:
                 if batched:
                     self._flush_batch()
             for port in kports:
-                kc = port.kcyc
-                if kc is not None:
-                    kc.tick()
+                if port.kcyc is not None:
+                    with port.lock:    # (see _send: the bus may be swapped by its reader thread)
+                        kc = port.kcyc
+                        if kc is not None:
+                            try:
+                                kc.tick()
+                            except (OSError, can.CanError) as exc:
+                                port.kcyc_errors += 1
+                                port.last_error = f"broadcast manager: {_describe(exc)}"
             if self._inline:
                 for port in self._inline:
                     if port.inline and port.reopen_requested:
@@ -930,16 +936,21 @@ class RealtimeRunner:
                     self.internal_frames += 1
         kcyc = port.kcyc
         if kcyc is not None and fr.arbitration_id in kcyc.ids:
-            try:
-                kcyc.offer(fr.arbitration_id, fr.data)   # the kernel sends it, at its period
-                port.tx_frames += 1
-                return
-            except OSError as exc:   # the BCM refused: this frame goes out from the loop
-                port.kcyc_errors += 1
-                port.last_error = f"broadcast manager: {_describe(exc)}"
-                if port.kcyc_errors == 1:
-                    log.warning("bus %s: broadcast manager failed (%s); sending from the loop", port.name,
-                                _describe(exc))
+            # Under the port's lock: a reader thread reopening the bus closes its BCM socket
+            # (set_bus), and an offer on the closed socket raised EBADF out of the loop.
+            with port.lock:
+                kcyc = port.kcyc
+                if kcyc is not None:
+                    try:
+                        kcyc.offer(fr.arbitration_id, fr.data)   # the kernel sends it, at its period
+                        port.tx_frames += 1
+                        return
+                    except (OSError, can.CanError) as exc:   # the BCM refused: this frame goes out from the loop
+                        port.kcyc_errors += 1
+                        port.last_error = f"broadcast manager: {_describe(exc)}"
+                        if port.kcyc_errors == 1:
+                            log.warning("bus %s: broadcast manager failed (%s); sending from the loop", port.name,
+                                        _describe(exc))
         batch = self._batch
         fast = port.fast
         if batch is not None and fast is not None and port.bus is not None:
