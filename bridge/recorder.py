@@ -15,7 +15,16 @@ topic              type                                    from
 /diagnostics       diagnostic_msgs/msg/DiagnosticArray     bridge + node health, ~1 Hz and on changes
 /events            rcl_interfaces/msg/Log                  every bridge event (enable, estop, node_lost…)
 /dose_markers      visualization_msgs/msg/MarkerArray      each dose reading as a coloured sphere (odom)
+/robot_description std_msgs/msg/String                     the URDF from robot.toml, once at the start
+/tf_static         tf2_msgs/msg/TFMessage                  the URDF's fixed joints, once at the start
 =================  ======================================  ==========================================
+
+The robot in 3D: ``/robot_description`` carries :func:`ammr.kinematics.urdf.spec_urdf` (also an
+attachment ``robot.urdf``), ``/tf_static`` its fixed joints (mount, sensors, flange, tool), and
+``/tf`` besides ``odom -> base_link`` the movable joints' transforms (arm and wheels, at most
+``joint_tf_rate_hz``), what robot_state_publisher would have put in a ROS bag: a viewer that
+reads only TF (Foxglove's 3D panel) shows the arm and the turning wheels. ``/joint_states``
+holds the arm's joints and then the four wheels (their angles from the decoded encoder counts).
 
 :class:`McapRecorder` is a sink, not a runtime: no thread, no clock (one ``time.time_ns()`` at
 construction when ``t0_unix_ns`` is not given). Whoever drives the bridge feeds it —
@@ -90,6 +99,8 @@ TOPICS: dict[str, str] = {
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
     "/events": "rcl_interfaces/msg/Log",
     "/dose_markers": "visualization_msgs/msg/MarkerArray",
+    "/robot_description": "std_msgs/msg/String",
+    "/tf_static": "tf2_msgs/msg/TFMessage",
 }
 CAN_TYPE = "can_msgs/msg/Frame"
 METADATA_NAME = "ammr.recording"
@@ -215,7 +226,7 @@ class McapRecorder:
                  t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
                  diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
                  chunk_duration_s: float | None = 0.25, fsync: bool = False,
-                 metadata: dict[str, str] | None = None) -> None:
+                 metadata: dict[str, str] | None = None, joint_tf_rate_hz: float = 20.0) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
@@ -308,6 +319,7 @@ class McapRecorder:
         }
         info.update(metadata or {})
         self._writer.add_metadata(METADATA_NAME, info)
+        self._init_robot(spec, joint_tf_rate_hz)
         self._stream.flush()          # the header and the metadata on disk before any message
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -545,16 +557,72 @@ class McapRecorder:
         c.string(child)
         c.f64(p.x_m, p.y_m, 0.0, 0.0, 0.0, qz, qw)
         self._write("/tf", ns, c.bytes())
+        k = self._rad_per_count        # the wheels turn as the encoders counted
+        self._wheel_rad = [a + d * k for a, d in zip(self._wheel_rad, odom.delta_counts)]
+        self._wheel_rad_s = tuple(odom.wheel_speeds_rad_s)
 
     def record_joints(self, js: JointStates) -> None:
+        """``/joint_states`` (the arm, then the wheels at their latest angles) and, at most every
+        ``1 / joint_tf_rate_hz``, the movable joints' transforms on ``/tf``."""
         ns = self.ns(js.t_s)
         c = _Cdr()
         c.header(ns, "")
-        c.string_seq(self.joint_names)
-        c.f64_seq(js.position_rad)
-        c.f64_seq(js.velocity_rad_s)
-        c.f64_seq(js.current_a)
+        c.string_seq(self._js_names)
+        c.f64_seq(tuple(js.position_rad) + tuple(self._wheel_rad))
+        c.f64_seq(tuple(js.velocity_rad_s) + tuple(self._wheel_rad_s))
+        c.f64_seq(tuple(js.current_a) + (math.nan,) * len(self._wheel_rad))
         self._write("/joint_states", ns, c.bytes())
+        if ns >= self._next_joint_tf_ns:
+            self._next_joint_tf_ns = ns + self._joint_tf_period_ns
+            self._record_joint_tf(ns, js.position_rad)
+
+    # -- the robot in 3D ------------------------------------------------------------------------
+    def _init_robot(self, spec: Spec, joint_tf_rate_hz: float) -> None:
+        from ammr.kinematics.urdf import spec_urdf, urdf_joints, wheel_joint_names
+
+        if not (isinstance(joint_tf_rate_hz, (int, float)) and not isinstance(joint_tf_rate_hz, bool)
+                and joint_tf_rate_hz > 0):
+            raise InputError(f"joint_tf_rate_hz = {joint_tf_rate_hz!r}: must be > 0", field="joint_tf_rate_hz",
+                             value=joint_tf_rate_hz)
+        urdf = spec_urdf(spec)
+        joints = urdf_joints(urdf)
+        wheels = wheel_joint_names(spec.robot)
+        self._wheel_rad = [0.0] * len(wheels)
+        self._wheel_rad_s: tuple[float, ...] = (0.0,) * len(wheels)
+        self._rad_per_count = spec.robot.encoder.rad_per_count
+        self._js_names = tuple(self.joint_names) + tuple(wheels)
+        movable = [j for j in joints if j.movable]
+        # the arm's URDF joints in DH order, the wheels' in wheel_order: by position, so a
+        # joint_names= override of the arm's names keeps its transforms
+        self._arm_tf_joints = [j for j in movable if j.name not in wheels]
+        self._wheel_tf_joints = [next(j for j in movable if j.name == w) for w in wheels]
+        self._joint_tf_period_ns = round(1e9 / joint_tf_rate_hz)
+        self._next_joint_tf_ns = 0
+        ns = self.ns(0.0)
+        c = _Cdr()
+        c.string(urdf)                      # std_msgs/String: no header
+        self._write("/robot_description", ns, c.bytes())
+        fixed = [j for j in joints if not j.movable]
+        self._write("/tf_static", ns, self._tf_message(ns, [(j.parent, j.child, j.origin) for j in fixed]))
+        self._writer.add_attachment(create_time=self.t0_unix_ns, log_time=ns, name="robot.urdf",
+                                    media_type="application/xml", data=urdf.encode())
+
+    @staticmethod
+    def _tf_message(ns: int, transforms: Sequence[tuple[str, str, Any]]) -> bytes:
+        from ammr.bridge.ros_interface import quaternion_from_matrix
+
+        c = _Cdr()
+        c.u32(len(transforms))
+        for parent, child, T in transforms:
+            c.header(ns, parent)
+            c.string(child)
+            c.f64(float(T[0, 3]), float(T[1, 3]), float(T[2, 3]), *quaternion_from_matrix(T[:3, :3]))
+        return c.bytes()
+
+    def _record_joint_tf(self, ns: int, arm_q: Sequence[float]) -> None:
+        tfs = [(j.parent, j.child, j.transform(q)) for j, q in zip(self._arm_tf_joints, arm_q)]
+        tfs += [(j.parent, j.child, j.transform(a)) for j, a in zip(self._wheel_tf_joints, self._wheel_rad)]
+        self._write("/tf", ns, self._tf_message(ns, tfs))
 
     def record_imu(self, imu: ImuSample) -> None:
         ns = self.ns(imu.t_s)

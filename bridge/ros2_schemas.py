@@ -32,6 +32,9 @@ uint32 nanosec
 builtin_interfaces/Time stamp
 string frame_id
 """,
+    "std_msgs/msg/String": """\
+string data
+""",
     "builtin_interfaces/msg/Duration": """\
 int32 sec
 uint32 nanosec
@@ -266,7 +269,7 @@ def full_text(datatype: str) -> str:
 
 
 #: The types the recorder writes.
-RECORDED_TYPES = ("can_msgs/msg/Frame", "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage",
+RECORDED_TYPES = ("can_msgs/msg/Frame", "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage", "std_msgs/msg/String",
                   "sensor_msgs/msg/JointState", "sensor_msgs/msg/Imu", "ammr_msgs/msg/DoseRate",
                   "diagnostic_msgs/msg/DiagnosticArray", "rcl_interfaces/msg/Log", "visualization_msgs/msg/MarkerArray")
 

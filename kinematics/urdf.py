@@ -35,13 +35,16 @@ from __future__ import annotations
 import math
 import xml.etree.ElementTree as ET
 from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
 
 from ammr.errors import InputError
 from ammr.firmware_spec.robot import ArmSpec, MecanumGeometry, RobotSpec
 
 __all__ = ["BASE_LINK", "ODOM_FRAME", "ARM_BASE_LINK", "FLANGE_LINK", "TOOL_FRAME", "IMU_FRAME", "DOSE_FRAME",
            "UR_JOINT_NAMES", "UR_LINK_NAMES", "arm_joint_names", "arm_link_names", "wheel_joint_names",
-           "wheel_link_names", "robot_urdf", "spec_urdf"]
+           "wheel_link_names", "robot_urdf", "spec_urdf", "UrdfJoint", "urdf_joints"]
 
 BASE_LINK = "base_link"
 ODOM_FRAME = "odom"
@@ -221,3 +224,70 @@ def spec_urdf(spec) -> str:
     """:func:`robot_urdf` of a whole :class:`~ammr.firmware_spec.spec.Spec`: robot.toml's
     geometry with behaviour.toml's joint velocity limits. What the ROS node and the logs publish."""
     return robot_urdf(spec.robot, joint_velocity_max_rad_s=spec.joint_limits.velocity_max_rad_s)
+
+
+# =============================================================================================
+# The joint tree, read back from URDF text: what robot_state_publisher computes, for writers
+# that have no ROS (the MCAP recorder's /tf_static and joint /tf).
+@dataclass(frozen=True, slots=True)
+class UrdfJoint:
+    """One ``<joint>``: ``T_parent_child(q) = origin * R(axis, q)`` (revolute/continuous) or
+    ``origin`` (fixed). ``origin`` is a 4x4 homogeneous matrix (URDF ``rpy``: ``Rz Ry Rx``)."""
+
+    name: str
+    kind: str
+    parent: str
+    child: str
+    origin: np.ndarray
+    axis: tuple[float, float, float]
+
+    @property
+    def movable(self) -> bool:
+        return self.kind in ("revolute", "continuous")
+
+    def transform(self, q_rad: float = 0.0) -> np.ndarray:
+        """``T_parent_child`` at joint angle ``q_rad`` (ignored for a fixed joint)."""
+        if not self.movable:
+            return self.origin
+        x, y, z = self.axis
+        c, s = math.cos(q_rad), math.sin(q_rad)
+        C = 1.0 - c
+        R = np.array([[c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+                      [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+                      [z * x * C - y * s, z * y * C + x * s, c + z * z * C]])
+        T = np.eye(4)
+        T[:3, :3] = R
+        return self.origin @ T
+
+
+def _rpy_matrix(r: float, p: float, y: float) -> np.ndarray:
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def urdf_joints(text: str) -> tuple[UrdfJoint, ...]:
+    """The joints of a URDF, in document order (the generator writes parents first)."""
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise InputError(f"the URDF does not parse: {exc}", field="urdf", value=text[:80]) from None
+    out = []
+    for j in root.iter("joint"):
+        o = j.find("origin")
+        xyz = [float(v) for v in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
+        rpy = [float(v) for v in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
+        T = np.eye(4)
+        T[:3, :3] = _rpy_matrix(*rpy)
+        T[:3, 3] = xyz
+        a = j.find("axis")
+        axis = tuple(float(v) for v in (a.get("xyz", "1 0 0") if a is not None else "1 0 0").split())
+        n = math.sqrt(sum(v * v for v in axis)) or 1.0
+        parent, child = j.find("parent"), j.find("child")
+        if parent is None or child is None:
+            raise InputError(f"URDF joint {j.get('name')!r} has no parent or child link", field="urdf",
+                             value=j.get("name"))
+        out.append(UrdfJoint(j.get("name", ""), j.get("type", "fixed"), parent.get("link", ""), child.get("link", ""),
+                             T, (axis[0] / n, axis[1] / n, axis[2] / n)))
+    return tuple(out)

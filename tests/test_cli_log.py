@@ -73,7 +73,7 @@ def test_decode_judges_e2e_like_a_listener_and_still_shows_the_values(tmp_path, 
         rec.record_frame(0.3, Frame(arb, data[:-1] + bytes([data[-1] ^ 0xFF])))   # corrupt
         rec.record_frame(0.4, Frame(0x7FF, b"\x00"))                       # not in the spec
     rc, out, _ = run(capsys, "decode", path)
-    lines = out.splitlines()
+    lines = [ln for ln in out.splitlines() if "/can/" in ln]    # (the robot description and static TF aside)
     assert rc == 0 and len(lines) == 4
     assert "Heartbeat(node=1, node_state=OPERATIONAL" in lines[0] and "rejected" not in lines[0]
     assert "Heartbeat(node=1" in lines[1] and "rejected: SequenceError" in lines[1]

@@ -28,7 +28,8 @@ def _newest_and_all(path, tmp_path) -> tuple[list[int], LogFile]:
     snap = tmp_path / f"snap-{random.randrange(1 << 30)}.mcap"
     shutil.copyfile(path, snap)            # the file as a crash at this moment leaves it
     log = LogFile(snap)
-    times = [m.log_time for _, _, m, _ in log.messages(decode=False)]
+    # (the CAN frames this test sends; the recorder's own start -- robot description, static TF -- aside)
+    times = [m.log_time for _, ch, m, _ in log.messages(decode=False) if ch.topic.startswith("/can/")]
     return times, log
 
 

@@ -81,8 +81,10 @@ def test_timestamps_are_integer_ns_monotonic_per_topic_and_equal_to_the_header_s
         assert all(lt == pt for lt, pt, *_ in msgs), topic
         seqs = [m[2] for m in msgs]
         assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs), topic
+        if topic == "/robot_description":      # std_msgs/String: no header
+            continue
         for lt, _, _, d, _ in msgs:
-            stamped = (d.transforms[0].header if topic == "/tf" else d.markers[0].header
+            stamped = (d.transforms[0].header if topic in ("/tf", "/tf_static") else d.markers[0].header
                        if topic == "/dose_markers" else d if topic == "/events" else d.header)
             assert stamp_ns(stamped) == lt, topic
     can = [m[0] for m in decoded["/can/can0/rx"]]
@@ -121,14 +123,16 @@ def test_frames_of_several_buses_share_one_sequence_and_data_is_padded_to_8(tmp_
     buf.seek(0)
     reader = make_reader(buf, decoder_factories=[DecoderFactory()])
     got = [(i.channel.topic, i.message.sequence, i.decoded_message.dlc, bytes(i.decoded_message.data),
-            i.decoded_message.is_extended) for i in reader.iter_decoded_messages(log_time_order=False)]
+            i.decoded_message.is_extended) for i in reader.iter_decoded_messages(log_time_order=False)
+           if i.channel.topic.startswith("/can/")]
     assert got == [("/can/can0/rx", 1, 2, b"\x01\x02" + bytes(6), False), ("/can/can1/tx", 2, 8, bytes(8), False),
                    ("/can/can0/rx", 3, 0, bytes(8), True)]
 
 
 # -- decoded topics --------------------------------------------------------------------------
 def test_odometry_round_trips_exactly_as_odom_and_tf(session, decoded):
-    odom, tf = decoded["/odom"], decoded["/tf"]
+    odom = decoded["/odom"]
+    tf = [m for m in decoded["/tf"] if m[3].transforms[0].child_frame_id == "base_link"]   # (the joints' aside)
     assert len(odom) == len(tf) == len(session.odometry) > 100
     for st, (lt, _, _, d, _), (lt2, _, _, t, _) in zip(session.odometry, odom, tf):
         assert lt == lt2 == ns(st.time_s)
@@ -149,9 +153,11 @@ def test_odometry_round_trips_exactly_as_odom_and_tf(session, decoded):
 
 
 def test_joint_states_imu_and_dose_carry_the_bridge_samples(session, decoded):
-    assert [(m[0], tuple(m[3].position), tuple(m[3].velocity), tuple(m[3].effort)) for m in decoded["/joint_states"]] \
+    n = len(UR_JOINT_NAMES)     # the arm's joints, then the wheels (tests/test_log_3d.py)
+    assert [(m[0], tuple(m[3].position[:n]), tuple(m[3].velocity[:n]), tuple(m[3].effort[:n]))
+            for m in decoded["/joint_states"]] \
         == [(ns(j.t_s), j.position_rad, j.velocity_rad_s, j.current_a) for j in session.joints]
-    assert all(m[3].name == list(UR_JOINT_NAMES) for m in decoded["/joint_states"])
+    assert all(m[3].name[:n] == list(UR_JOINT_NAMES) for m in decoded["/joint_states"])
     imu = decoded["/imu"]
     assert len(imu) == len(session.imu) > 50
     for (lt, _, _, d, _), s in zip(imu, session.imu):
@@ -303,13 +309,17 @@ def test_a_failing_disk_stops_the_recording_not_the_bridge():
     from ammr.hil_tests.rig import LockstepRig
 
     class FailingStream(io.BytesIO):
+        limit = math.inf
+
         def write(self, b):
-            if self.tell() > 4096:
+            if self.tell() > self.limit:
                 raise OSError(28, "No space left on device")
             return super().write(b)
 
     rig = LockstepRig()
-    rec = McapRecorder(FailingStream(), rig.spec, t0_unix_ns=0, chunk_size=1024)
+    stream = FailingStream()
+    rec = McapRecorder(stream, rig.spec, t0_unix_ns=0, chunk_size=1024)
+    stream.limit = stream.tell() + 4096       # the disk fills up after the start
     rec.attach(rig.core)
     rig.on_frame_seen(lambda s: rec.tap(s.sender, s.frame))
     rig.start()                           # would raise if the recorder's failure escaped
