@@ -21,6 +21,10 @@ every slice:
   that sync (same set instance: the positions of one poll of the bridge).
 - ``stale_command``: a WheelCommand or an applied joint set that the board obeys was sent at most
   its frame's ``timeout_s`` ago, and is byte for byte one the host sent (``corrupt_command``).
+  One case is the spec's declared residual (behaviour.toml ``[e2e]``), counted in the figure
+  ``stale_uniform_delay`` instead: a ``delay`` fault that holds *every* WheelCommand longer than
+  its timeout (the watchdog trips, the first held frame resumes it: a stream delayed as a whole
+  is indistinguishable from a host that hung, without a shared clock).
 - ``watchdog``: an OPERATIONAL board that is not e-stopped trips its command watchdog within its
   timeout (+1 ms) of the last valid command.
 - ``estop_stop``: after an e-stop every wheel is still within the stop time (watchdog timeout +
@@ -264,8 +268,14 @@ class _Soak:
                     self.violate("corrupt_command", t, f"WheelCommand {frame.data.hex()} obeyed: speeds the host "
                                                        "never sent")
                 elif t - sent > self._wc_timeout:
-                    self.violate("stale_command", t, f"WheelCommand sent {t - sent:.3f} s earlier obeyed "
-                                                     f"(timeout {self._wc_timeout} s)")
+                    if self._uniformly_delayed(t, t - sent):
+                        # behaviour.toml [e2e] "Residual": a whole stream held longer than its
+                        # timeout is undetectable without a shared clock -- counted, not a violation
+                        f = self.report.figures
+                        f["stale_uniform_delay"] = f.get("stale_uniform_delay", 0) + 1
+                    else:
+                        self.violate("stale_command", t, f"WheelCommand sent {t - sent:.3f} s earlier obeyed "
+                                                         f"(timeout {self._wc_timeout} s)")
 
         def arm_rx(frame):
             a_on_frame(frame)
@@ -295,6 +305,18 @@ class _Soak:
 
         wheel.on_frame = wheel_rx
         arm.on_frame = arm_rx
+
+    def _uniformly_delayed(self, t: float, age_s: float) -> bool:
+        """A ``delay`` fault holds every WheelCommand (no probability) for longer than its timeout,
+        and this frame's age is that delay (within a period): the spec's declared residual."""
+        period = self.spec.frame("WheelCommand").period_s
+        for f in self.injector.faults:
+            if (f.kind == "delay" and f.target in ("WheelCommand", "host") and not f.probability
+                    and f.delay_s is not None and f.delay_s > self._wc_timeout
+                    and f.at_s <= t <= f.at_s + (f.duration_s or 0.0) + f.delay_s + period
+                    and abs(age_s - f.delay_s) <= period):
+                return True
+        return False
 
     # -- faults ---------------------------------------------------------------------------------
     def random_fault(self, t: float) -> Fault:
