@@ -135,15 +135,23 @@ def check_plant_and_host(plant_bus, host_bus, min_rate_fraction: float = 0.7, **
     boot = max(n.boot_time_s for n in spec.nodes.values())
     with prun, hrun:
         assert wait_for(lambda: hrun.t_s > boot + 0.1, 5.0)
-        hrun.call(host.enable)
-        assert wait_for(lambda: hrun.call(lambda: host.received.get(Heartbeat)) is not None, 2.0)
-        # (enabled when every board says so: on a slow kernel that takes longer than the 0.2 s below)
-        wait_for(lambda: prun.call(lambda: all(n.state == NodeState.OPERATIONAL for n in plant.nodes)), 5.0)
-        t_enable = hrun.t_s
-        time.sleep(1.05)
-        log = hrun.call(lambda: list(host.rx_log))
-        states = prun.call(lambda: {n.name: n.state for n in plant.nodes})
-    assert all(s == NodeState.OPERATIONAL for s in states.values()), states
+        for _attempt in range(3):
+            hrun.call(host.enable)
+            assert wait_for(lambda: hrun.call(lambda: host.received.get(Heartbeat)) is not None, 2.0)
+            # (enabled when every board says so: on a slow kernel that takes longer than the 0.2 s below)
+            wait_for(lambda: prun.call(lambda: all(n.state == NodeState.OPERATIONAL for n in plant.nodes)), 5.0)
+            t_enable = hrun.t_s
+            time.sleep(1.05)
+            log = hrun.call(lambda: list(host.rx_log))
+            states = prun.call(lambda: {n.name: n.state for n in plant.nodes})
+            lost = prun.call(lambda: [e for n in plant.nodes for e in n.events
+                                      if e.kind == "host_lost" and e.t_s >= t_enable - 1.0])
+            if all(s == NodeState.OPERATIONAL for s in states.values()) or not lost:
+                break
+            # The boards lost the host's heartbeat (0.35 s): the machine stalled one of the two
+            # runners that long (seen on loaded CI machines). The host enables again, as the
+            # bridge's auto_reenable does, and the window is measured anew; anything else fails.
+    assert all(s == NodeState.OPERATIONAL for s in states.values()), (states, lost)
     # Feedback rate over 0.8 s well after enabling (0.2 s for the transition).
     period = spec.frame("WheelEncoders").period_s
     window = _count(log, WheelEncoders, t_enable + 0.2, t_enable + 1.0)

@@ -144,6 +144,8 @@ def test_two_fast_paths_sending_from_two_threads_never_mix_their_frames():
     import threading
     import types
 
+    import can
+
     from ammr.runtime.canbus import SocketcanFastIO, _SendMmsg
 
     if _SendMmsg.new() is None:
@@ -161,7 +163,10 @@ def test_two_fast_paths_sending_from_two_threads_never_mix_their_frames():
             frames = [fast.pack(0x100 + i, bytes([i, k % 256, j]) * 2) for j in range(7)]
             sent = 0
             while sent < len(frames):
-                sent += fast.send_many_packed(frames[sent:])
+                try:
+                    sent += fast.send_many_packed(frames[sent:])
+                except can.CanOperationError:   # one frame left and the queue full (EAGAIN): not sent
+                    pass
                 if sent < len(frames):       # the peer's queue is full: let the reader catch up
                     time.sleep(0.0005)
 
