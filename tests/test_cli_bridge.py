@@ -145,6 +145,7 @@ def test_bridge_without_enable_never_enables(capsys):
 
 
 def test_ctrl_c_stops_the_bridge_cleanly_with_exit_0(capsys):
+    before = signal.getsignal(signal.SIGINT)   # (SIG_IGN where the suite runs as a background job)
     ch = f"ammr-cli-bridge-{next(_counter)}"
     timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
     with _plant_runner(ch):
@@ -159,7 +160,7 @@ def test_ctrl_c_stops_the_bridge_cleanly_with_exit_0(capsys):
     out, err = capsys.readouterr()
     assert rc == 0 and elapsed < 8.0, err
     assert "stopped after" in err and "Traceback" not in err
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # handlers restored
+    assert signal.getsignal(signal.SIGINT) is before   # handlers restored
 
 
 @pytest.mark.parametrize("argv, message", [

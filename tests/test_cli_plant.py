@@ -270,6 +270,7 @@ def test_plant_process_over_python_can_remote(plant_process):
 
 def test_ctrl_c_stops_the_plant_cleanly_with_exit_0(capsys):
     """SIGINT (Ctrl-C) in the process running ``ammr plant``: a clean stop, exit 0, no traceback."""
+    before = signal.getsignal(signal.SIGINT)   # (SIG_IGN where the suite runs as a background job)
     timer = threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGINT))
     timer.start()
     try:
@@ -282,7 +283,7 @@ def test_ctrl_c_stops_the_plant_cleanly_with_exit_0(capsys):
     out, err = capsys.readouterr()
     assert rc == 0 and elapsed < 5.0, err
     assert URL_RE.search(out) and "stopped after" in err and "Traceback" not in err
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # handlers restored
+    assert signal.getsignal(signal.SIGINT) is before   # handlers restored
 
 
 def test_plant_process_bad_flag_exits_non_zero(plant_process):
