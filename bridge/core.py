@@ -167,8 +167,10 @@ class BridgeCore:
                                       max_wheel_accel_rad_s2=spec.wheel_limits.accel_max_rad_s2)
         self._bus = {name: spec.frame(name).bus[0] for name in spec.frames}
         self._hb_timeout_s = spec.frame(spec.nodes["host"].heartbeat).timeout_s
-        # a status that arrives this long after an e-stop frame was sent says what the board made of it
-        self._status_grace_s = 0.05
+        # a status that arrives half a status period after an e-stop frame was sent was made
+        # after the board had it (behaviour.toml [frames.WheelStatus] / [frames.ArmStatus] period_s)
+        self._status_grace_s = 0.5 * min(spec.frame(f).period_s for f in ("WheelStatus", "ArmStatus"))
+        self._hb_period_s = spec.frame(spec.nodes["host"].heartbeat).period_s
         up = spec.frame(spec.nodes["host"].heartbeat).signal("uptime_s")
         self._uptime_wrap_s = (up.raw_max + 1) * up.scale   # the uptime signal's range
         self._periods = {
@@ -875,7 +877,8 @@ class BridgeCore:
                 n.lost_count += 1
                 self._flags |= self._lost_flag(n.name)
                 self._event(t, "node_lost", f"{n.name}: no valid heartbeat for {t - n.last_hb_s:.3f} s")
-                if not self.estop_latched and t - self._t_release <= self._hb_timeout_s + 0.1:
+                # (lost up to a heartbeat timeout, plus one heartbeat, before the bridge noticed)
+                if not self.estop_latched and t - self._t_release <= self._hb_timeout_s + self._hb_period_s:
                     self._missed_release.add(n.name)   # it may have been off the bus when the release went out
                 if n.name == "arm":
                     self._ik = None

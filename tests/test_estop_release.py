@@ -10,24 +10,17 @@ from __future__ import annotations
 
 import pytest
 
-from ammr.bridge.core import ESTOP_RELEASE_TRIES, BridgeCore
+from ammr.bridge.core import ESTOP_RELEASE_TRIES
 from ammr.bridge.state import SafetyFlag
 from ammr.firmware_spec import default_spec
-from ammr.plant_models.faults import FaultInjector, parse_fault
-from ammr.plant_models.plant import RobotPlant
-from ammr.runtime.lockstep import LockstepRunner
 
 SPEC = default_spec()
 
 
 def _rig(*faults: str):
-    plant = RobotPlant(SPEC)
-    core = BridgeCore(SPEC)
-    runner = LockstepRunner(SPEC, [core, *plant.nodes], advance=plant.advance)
-    FaultInjector(plant, [parse_fault(f) for f in faults]).attach(runner)
-    runner.run_until(0.7)
-    core.enable(t_s=0.7)
-    runner.run_until(1.0)
+    from test_estop_engage import _rig as enabled_rig   # plant + core in lockstep, enabled at 0.7 s
+
+    plant, core, runner = enabled_rig(*faults)
     core.estop(t_s=1.0)
     runner.run_until(1.5)
     assert plant.wheel.estop_latched and plant.arm.estop_latched
