@@ -21,10 +21,14 @@ every slice:
   that sync (same set instance: the positions of one poll of the bridge).
 - ``stale_command``: a WheelCommand or an applied joint set that the board obeys was sent at most
   its frame's ``timeout_s`` ago, and is byte for byte one the host sent (``corrupt_command``).
-  One case is the spec's declared residual (behaviour.toml ``[e2e]``), counted in the figure
-  ``stale_uniform_delay`` instead: a ``delay`` fault that holds *every* WheelCommand longer than
-  its timeout (the watchdog trips, the first held frame resumes it: a stream delayed as a whole
-  is indistinguishable from a host that hung, without a shared clock).
+  A frame the fault injector held (delay, duplicate) is as old as its own send time says; any
+  other, as old as the newest send of the same payload (a lower bound: the bytes recur every
+  counter wrap while the speeds stay). The spec's two declared residuals (behaviour.toml
+  ``[e2e]``) are counted in figures instead: ``stale_uniform_delay``, a ``delay`` fault that
+  holds *every* WheelCommand longer than its timeout, its held frames included while they still
+  arrive after it ended (a stream delayed as a whole is indistinguishable from a host that hung,
+  without a shared clock); ``stale_wrap_residual``, a copy as old as whole counter wraps that
+  arrived within the freshness tolerance before the genuine frame.
 - ``watchdog``: an OPERATIONAL board that is not e-stopped trips its command watchdog within its
   timeout (+1 ms) of the last valid command.
 - ``estop_stop``: after an e-stop every wheel is still within the stop time (watchdog timeout +
@@ -168,6 +172,10 @@ class _Soak:
         self._jc_timeout = self.spec.frame("JointCommand_1").timeout_s
         self._sent_wc: dict[bytes, float] = {}       # WheelCommand payload -> latest send time
         self._sent_wc_q: deque[tuple[float, bytes]] = deque()
+        # WheelCommand payload -> (release time, send time) of the last copy the injector held: a
+        # held copy's true age. The payload alone gives only a lower bound on it (the same bytes
+        # recur every 16 periods while the speeds stay the same).
+        self._held_wc: dict[bytes, tuple[float, float]] = {}
         self._sets: dict[int, deque[tuple[float, dict[int, float]]]] = {}   # set_id -> recent instances
         self.t_estop: float | None = None
         self.t_release: float | None = None
@@ -181,6 +189,7 @@ class _Soak:
         self._hook_host()
         self._hook_boards()
         self.injector = rig.inject()                 # armed, empty: faults are added as we go
+        self._hook_held()
         self._next_fault_s = self.rng.expovariate(1.0 / o.fault_every_s) + 2.0
         self._mem_base: int | None = None
 
@@ -247,6 +256,31 @@ class _Soak:
         # counter's place): the rest is the payload.
         return bytes((data[1] & 0xF0,)) + bytes(data[2:])
 
+    def _hook_held(self) -> None:
+        inj, held = self.injector, self._held_wc
+        release = inj.release
+        wc_id = self.spec.frame("WheelCommand").frame_id
+
+        def spy(t_s: float):
+            out = release(t_s)
+            for _, fr in out:
+                if fr.arbitration_id == wc_id:
+                    held[fr.data] = (t_s, fr.timestamp_s)   # a held frame keeps its queueing time
+            if len(held) > 256:                           # bounded: only the last release matters
+                for k in [k for k, (tr, _) in held.items() if tr < t_s - 1.0]:
+                    del held[k]
+            return out
+
+        inj.release = spy  # type: ignore[method-assign]
+
+    def _wc_age(self, t: float, data: bytes, lower_bound_s: float) -> float:
+        """The true age of an obeyed WheelCommand: its send time if the injector just released
+        it (held by a delay or a duplicate), else the lower bound from its payload."""
+        rel = self._held_wc.get(data)
+        if rel is not None and 0.0 <= t - rel[0] < self.spec.frame("WheelCommand").period_s:
+            return max(t - rel[1], lower_bound_s)
+        return lower_bound_s
+
     # -- what the boards obey -------------------------------------------------------------------
     def _hook_boards(self) -> None:
         wheel, arm = self.plant.wheel, self.plant.arm
@@ -267,14 +301,18 @@ class _Soak:
                 if sent is None:
                     self.violate("corrupt_command", t, f"WheelCommand {frame.data.hex()} obeyed: speeds the host "
                                                        "never sent")
-                elif t - sent > self._wc_timeout:
-                    if self._uniformly_delayed(t, t - sent):
+                elif (age := self._wc_age(t, frame.data, t - sent)) > self._wc_timeout:
+                    f = self.report.figures
+                    if self._uniformly_delayed(t, age):
                         # behaviour.toml [e2e] "Residual": a whole stream held longer than its
                         # timeout is undetectable without a shared clock -- counted, not a violation
-                        f = self.report.figures
                         f["stale_uniform_delay"] = f.get("stale_uniform_delay", 0) + 1
+                    elif self._wrap_residual(age):
+                        # the other declared residual: a copy as old as whole counter wraps,
+                        # arriving within the freshness tolerance before the genuine frame
+                        f["stale_wrap_residual"] = f.get("stale_wrap_residual", 0) + 1
                     else:
-                        self.violate("stale_command", t, f"WheelCommand sent {t - sent:.3f} s earlier obeyed "
+                        self.violate("stale_command", t, f"WheelCommand sent {age:.3f} s earlier obeyed "
                                                          f"(timeout {self._wc_timeout} s)")
 
         def arm_rx(frame):
@@ -317,6 +355,14 @@ class _Soak:
                     and abs(age_s - f.delay_s) <= period):
                 return True
         return False
+
+    def _wrap_residual(self, age_s: float) -> bool:
+        """This age is a whole number of the WheelCommand counter's wraps, up to the board's
+        freshness tolerance less (behaviour.toml [e2e] "Residual"), within 1 ms of transmission."""
+        ck = self.plant.wheel.codec.checkers["WheelCommand"]
+        wrap = ck.modulus * ck.period_s
+        k = round(age_s / wrap)
+        return k >= 1 and k * wrap - ck.tolerance_s - 1e-3 <= age_s <= k * wrap + 1e-3
 
     # -- faults ---------------------------------------------------------------------------------
     def random_fault(self, t: float) -> Fault:

@@ -118,6 +118,34 @@ def test_a_joint_command_that_misses_its_sync_makes_the_board_reject_the_set(rig
     assert len({m.applied_set_id for _, m in inside[1:]}) == 1          # nothing applied meanwhile
 
 
+@pytest.mark.parametrize("missing_joint", [1, 3, 6])
+def test_a_set_without_one_joint_is_never_applied_however_long_that_joint_is_missing(rig, missing_joint):
+    # One JointCommand is lost for longer than the alive counter's and set_id's wraps (a board
+    # that matched a left-over target by counter or set_id alone would complete a set with it
+    # every 15 or 16 sets) while the other joints are commanded to move: no set may be applied,
+    # so no joint moves and sync_torn stays set.
+    settle(rig, Q_START)
+    period = rig.spec.frame("ArmSync").period_s
+    rig.inject(Fault("drop", f"JointCommand_{missing_joint}", at_s=rig.t_s, duration_s=0.6))
+    rig.run_for(2 * period)
+    t0, q0 = rig.t_s, rig.true_joint_positions()
+    (_, before), = rig.messages_of("ArmStatus", t0 - 0.15)[-1:]
+    q = [a + (0.3 if j + 1 != missing_joint else 0.0) for j, a in enumerate(Q_START)]
+    rig.command(rig.bridge.set_joint_targets, tuple(q))
+    moved = 0.0
+    while rig.t_s - t0 < 0.5:                            # 62 sets: 4 counter wraps
+        rig.run_for(period)
+        moved = max(moved, max(abs(a - b) for a, b in zip(rig.true_joint_positions(), q0)))
+    inside = [(t, m) for t, m in rig.messages_of("ArmStatus", t0 + 0.05) if t < t0 + 0.5]
+    assert inside
+    assert moved < 1e-3, f"joints moved {moved:.4f} rad while JointCommand_{missing_joint} was missing"
+    assert {m.applied_set_id for _, m in inside} == {before.applied_set_id}, "a set was applied meanwhile"
+    assert all(m.faults & arm_fault(rig, "sync_torn") for _, m in inside)
+    # and once the joint is back, the sets are applied again and the arm gets there
+    rig.wait_for(lambda: max(abs(a - b) for a, b in zip(rig.true_joint_positions(), q)) < 1e-2, 4.0,
+                 "arm at the target once every joint is commanded again")
+
+
 def test_a_latched_estop_stays_latched_on_every_board(rig):
     rig.command(rig.bridge.estop)
     rig.run_for(3.0)

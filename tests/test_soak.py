@@ -57,3 +57,45 @@ def test_the_cli_runs_a_soak_and_reports(capsys):
     out = capsys.readouterr().out
     assert "soak: seed 1" in out and "watchdog" in out
     assert rc == 0, out
+
+
+def _soak_with(faults, *, seconds=3.0, seed=11):
+    """A soak of ``seconds`` with only ``faults`` (no random ones): the soak and its report."""
+    from ammr.hil_tests.soak import _Soak
+
+    s = _Soak(SoakOptions(duration_s=seconds, seed=seed, fault_every_s=1e9), None)
+    for f in faults:
+        s.injector.add(f)
+    return s, s.run()
+
+
+@pytest.mark.parametrize("delay_s", [0.06, 0.1, 0.146, 0.172, 0.25, 0.31])
+def test_a_whole_stream_delayed_beyond_its_timeout_is_the_declared_residual_not_a_violation(delay_s):
+    # behaviour.toml [e2e]: a uniformly delayed stream is undetectable without a shared clock. Its
+    # held frames keep arriving after the fault ends, interleaved with fresh ones: those are as
+    # old as the delay too (the soak takes a held frame's age from the injector, not from the
+    # newest payload with the same bytes, which recurs every counter wrap).
+    from ammr.plant_models.faults import Fault
+
+    _, r = _soak_with([Fault("delay", "WheelCommand", at_s=1.0, duration_s=0.6, delay_s=delay_s)])
+    assert not r.counts.get("stale_command"), "\n".join(r.lines())
+    assert r.figures.get("stale_uniform_delay", 0) > 0, "\n".join(r.lines())
+
+
+def test_a_stale_copy_the_board_obeys_is_judged_by_its_true_age():
+    # A board that ignores the alive counter (a catalogued mutant) obeys copies delayed by 163 ms:
+    # their payload recurs 150 ms after them, so only the held frame's own send time shows how old
+    # it is. Every violation must report that age, not a lower bound of a few ms.
+    import re
+
+    from ammr.hil_tests.mutants import by_name
+    from ammr.plant_models.faults import Fault
+
+    dup = Fault("duplicate", "WheelCommand", at_s=1.0, duration_s=1.0, copies=1, delay_s=0.163)
+    with by_name("board_ignores_alive_counter").applied():
+        s, r = _soak_with([dup])
+    ages = [float(re.search(r"sent (\d+\.\d+) s earlier", v.detail).group(1))
+            for v in r.violations if v.kind == "stale_command"]
+    # every copy was obeyed (the mutant takes them all), so every copy is a violation
+    assert r.counts.get("stale_command", 0) == s.injector.affected(dup) > 50, "\n".join(r.lines())
+    assert ages and all(0.162 <= a <= 0.175 for a in ages), ages
