@@ -42,8 +42,8 @@ t0_unix_ns + round(t_s * 1e9)`` integer nanoseconds. The metadata record ``ammr.
 keeps ``t0_unix_ns`` (and the spec, the joint names), so a reader recovers ``t_s``.
 
 Names and conventions (REP-103/105): ``odom`` -> ``base_link``; the twist of ``/odom`` is the
-body twist, in ``base_link``; the yaw is a quaternion about z. ``/imu`` is in ``base_link`` (the
-sensor board's axes are base_link's, robot.toml ``[sensors.imu]``), without orientation
+body twist, in ``base_link``; the yaw is a quaternion about z. ``/imu`` is in ``imu_link`` (at robot.toml
+``[sensors.imu]``, axes along base_link's; the ROS node's frame too), without orientation
 (``orientation_covariance[0] = -1``, as sensor_msgs/Imu says). ``/joint_states`` names the joints
 as Universal Robots' ROS packages do (``shoulder_pan_joint`` … ``wrist_3_joint``) when the arm
 is a 6-joint UR model in robot.toml, else ``joint_1`` … ``joint_n`` (``joint_names=`` overrides);
@@ -57,7 +57,6 @@ schema per message: the CAN topics carry ~2000 frames/s and run on the bridge lo
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import math
 import os
@@ -76,7 +75,9 @@ from ammr.firmware_spec.spec import Spec
 from ammr.protocol.frame import Frame
 
 from ammr.bridge.ros2_schemas import SCHEMAS
-from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, JointStates, NodeHealth, SafetyFlag
+from ammr.bridge.diagnostics import ERROR, OK, STALE, WARN, bridge_status, fmt_number, node_status
+from ammr.kinematics.urdf import IMU_FRAME
+from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, JointStates
 
 __all__ = [
     "EVENT_LOGGER",
@@ -110,7 +111,7 @@ UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "w
 
 # rcl_interfaces/Log levels and diagnostic_msgs/DiagnosticStatus levels.
 _INFO, _WARN, _ERROR = 20, 30, 40
-_OK, _DWARN, _DERROR, _STALE = 0, 1, 2, 3
+_OK, _DWARN, _DERROR, _STALE = OK, WARN, ERROR, STALE   # diagnostic_msgs levels
 _EVENT_LEVEL = {"estop": _ERROR, "recording_failed": _ERROR, "node_lost": _WARN, "node_rebooted": _WARN, "estop_reassert": _ERROR,
                 "arm_stream_stopped": _WARN,
                 "arm_held": _WARN, "twist_timeout": _WARN, "gcs_lost": _WARN}
@@ -201,7 +202,7 @@ class _Cdr:
 
 
 _COV36 = (0.0,) * 36
-_IMU_COV = ((-1.0,) + (0.0,) * 8, (0.0,) * 9, (0.0,) * 9)
+_IMU_COV = ((-1.0,) + (0.0,) * 8, (0.0,) * 9, (0.0,) * 9)   # no orientation; variances per spec (__init__)
 
 
 def _can_struct(channel: str) -> struct.Struct:
@@ -232,6 +233,12 @@ class McapRecorder:
 
             spec = default_spec()
         self.spec = spec
+        # /imu's covariances: the same as the ROS node's (robot.toml's noise densities)
+        from ammr.bridge.ros_interface import imu_variances
+
+        gyro_var, accel_var = imu_variances(spec)
+        self._imu_cov = (_IMU_COV[0], tuple(gyro_var if i in (0, 4, 8) else 0.0 for i in range(9)),
+                         tuple(accel_var if i in (0, 4, 8) else 0.0 for i in range(9)))
         if t0_unix_ns is None:
             t0_unix_ns = time.time_ns()
         if isinstance(t0_unix_ns, bool) or not isinstance(t0_unix_ns, int) or t0_unix_ns < 0:
@@ -627,8 +634,9 @@ class McapRecorder:
     def record_imu(self, imu: ImuSample) -> None:
         ns = self.ns(imu.t_s)
         c = _Cdr()
-        c.header(ns, "base_link")
-        c.f64(0.0, 0.0, 0.0, 0.0, *_IMU_COV[0], *imu.gyro_rad_s, *_IMU_COV[1], *imu.accel_m_s2, *_IMU_COV[2])
+        c.header(ns, IMU_FRAME)
+        cov = self._imu_cov
+        c.f64(0.0, 0.0, 0.0, 0.0, *cov[0], *imu.gyro_rad_s, *cov[1], *imu.accel_m_s2, *cov[2])
         self._write("/imu", ns, c.bytes())
 
     def record_dose(self, dose: DoseSample) -> None:
@@ -692,7 +700,7 @@ class McapRecorder:
     def record_diagnostics(self, state: BridgeState) -> None:
         """``/diagnostics`` from a bridge snapshot: one status for the bridge, one per board."""
         ns = self.ns(state.t_s)
-        statuses = [_bridge_status(state)] + [_node_status(h) for h in state.nodes.values()]
+        statuses = [bridge_status(state)] + [node_status(h) for h in state.nodes.values()]
         statuses.append(self.diagnostic_status())
         c = _Cdr()
         c.header(ns, "")
@@ -723,7 +731,7 @@ class McapRecorder:
         else:
             level, msg = _OK, "recording"
         values = [("file", where), ("messages", str(sum(self.counts.values()))), ("flushes", str(self.flushes)),
-                  ("chunk_duration_s", "none" if self.chunk_duration_s is None else _fmt(self.chunk_duration_s)),
+                  ("chunk_duration_s", "none" if self.chunk_duration_s is None else fmt_number(self.chunk_duration_s)),
                   ("error", "" if err is None else f"{type(err).__name__}: {err}")]
         return level, "ammr/recorder", msg, "recorder", values
 
@@ -804,61 +812,3 @@ def dose_color(rate_usv_h: float) -> tuple[float, float, float, float]:
     return r, g, b, 1.0
 
 
-# =============================================================================================
-# /diagnostics content
-def _fmt(x: float) -> str:
-    return "inf" if x == math.inf else f"{x:.6g}"
-
-
-def _node_status(h: NodeHealth) -> tuple[int, str, str, str, list[tuple[str, str]]]:
-    state = h.state.name.lower() if h.state is not None else "unknown"
-    if h.heartbeats == 0:
-        level, msg = _STALE, "no heartbeat yet"
-    elif not h.alive:
-        level, msg = _DERROR, f"heartbeat lost ({_fmt(h.heartbeat_age_s)} s)"
-    elif h.state is not None and h.state.name == "FAULT":
-        level, msg = _DERROR, "fault" + (f": {', '.join(h.fault_names)}" if h.fault_names else "")
-    elif h.faults:
-        level, msg = _DWARN, "faults: " + (", ".join(h.fault_names) or f"0x{h.faults:04X}")
-    elif h.state is not None and h.state.name != "OPERATIONAL":
-        level, msg = _DWARN, state
-    else:
-        level, msg = _OK, state
-    values = [("state", state), ("alive", str(h.alive).lower()), ("heartbeat_age_s", _fmt(h.heartbeat_age_s)),
-              ("uptime_s", _fmt(h.uptime_s)), ("heartbeats", str(h.heartbeats)), ("lost_count", str(h.lost_count)),
-              ("faults", f"0x{h.faults:04X}"), ("fault_names", ",".join(h.fault_names)),
-              ("mode", "" if h.mode is None else str(h.mode)),
-              ("e2e_repeated", str(h.e2e_repeated)), ("e2e_wrong_sequence", str(h.e2e_wrong_sequence)),
-              ("e2e_crc_errors", str(h.e2e_crc_errors)),
-              ("board_e2e_crc_errors", str(h.board_e2e_crc_errors)),
-              ("board_e2e_seq_errors", str(h.board_e2e_seq_errors)),
-              ("can_tx_errors", str(h.can_tx_errors)), ("can_rx_errors", str(h.can_rx_errors))]
-    return level, f"ammr/{h.name}", msg, f"{h.name} (node {h.node_id})", values
-
-
-_BRIDGE_WARN = (SafetyFlag.WHEEL_NODE_LOST | SafetyFlag.ARM_NODE_LOST | SafetyFlag.SENSOR_NODE_LOST
-                | SafetyFlag.ARM_STREAM_STOPPED | SafetyFlag.GCS_LOST | SafetyFlag.ARM_FEEDBACK_OUT_OF_RANGE)
-
-
-def _bridge_status(st: BridgeState) -> tuple[int, str, str, str, list[tuple[str, str]]]:
-    flags = st.flags
-    names = [f.name.lower() for f in SafetyFlag if f and f in flags]
-    if flags & SafetyFlag.ESTOP:
-        level = _DERROR
-    elif flags & _BRIDGE_WARN:
-        level = _DWARN
-    else:
-        level = _OK
-    shown = [n for n in names if n != "disabled"]
-    msg = ("enabled" if st.enabled else "disabled") + (f"; {', '.join(shown)}" if shown else "")
-    rx = st.rx
-    values = [("enabled", str(st.enabled).lower()), ("flags", ",".join(names)), ("flags_raw", str(int(flags))),
-              ("tx_frames", str(st.tx_frames))]
-    values += [(f"rx_{f.name}", str(getattr(rx, f.name))) for f in dataclasses.fields(rx)]
-    if st.bus_voltage_v is not None:
-        values.append(("bus_voltage_v", _fmt(st.bus_voltage_v)))
-    if st.base is not None:
-        values.append(("twist_commanded", ",".join(_fmt(v) for v in st.base.twist_commanded)))
-    if st.arm is not None:
-        values.append(("arm_stream", st.arm.mode + (f" ({st.arm.reason})" if st.arm.reason else "")))
-    return level, "ammr/bridge", msg, "host", values

@@ -29,6 +29,7 @@ from ammr.kinematics.odometry import OdometryState
 from ammr.kinematics.urdf import (BASE_LINK, DOSE_FRAME, IMU_FRAME, ODOM_FRAME, arm_joint_names, spec_urdf,
                                   wheel_joint_names)
 
+from ammr.bridge.diagnostics import bridge_status, node_status
 from ammr.bridge.state import BridgeState, JointStates, SafetyFlag
 
 __all__ = ["PUBLISHED", "SUBSCRIBED", "SERVICES", "RosConfig", "RateGate", "WheelAngles", "JointStateBuilder",
@@ -247,9 +248,7 @@ def diagnostic_statuses(state: BridgeState, extra: Sequence[tuple[int, str, str,
                         ) -> list[tuple[int, str, str, str, list[tuple[str, str]]]]:
     """``(level, name, message, hardware_id, [(key, value)])`` per status: the bridge's and each
     board's, exactly what the MCAP logs' ``/diagnostics`` carries, plus ``extra`` (the node's own)."""
-    from ammr.bridge.recorder import _bridge_status, _node_status   # the logs' content, one definition
-
-    return [_bridge_status(state)] + [_node_status(h) for h in state.nodes.values()] + list(extra)
+    return [bridge_status(state)] + [node_status(h) for h in state.nodes.values()] + list(extra)
 
 
 # =============================================================================================

@@ -160,11 +160,20 @@ def test_joint_states_imu_and_dose_carry_the_bridge_samples(session, decoded):
     assert all(m[3].name[:n] == list(UR_JOINT_NAMES) for m in decoded["/joint_states"])
     imu = decoded["/imu"]
     assert len(imu) == len(session.imu) > 50
+    from ammr.bridge.ros_interface import imu_variances
+
+    from ammr.firmware_spec import default_spec
+
+    gyro_var, accel_var = imu_variances(default_spec())
+    assert gyro_var > 0 and accel_var > 0
     for (lt, _, _, d, _), s in zip(imu, session.imu):
-        assert lt == ns(s.t_s) and d.header.frame_id == "base_link"
+        assert lt == ns(s.t_s) and d.header.frame_id == "imu_link"      # the ROS node's frame (on /tf_static)
         assert (d.angular_velocity.x, d.angular_velocity.y, d.angular_velocity.z) == s.gyro_rad_s
         assert (d.linear_acceleration.x, d.linear_acceleration.y, d.linear_acceleration.z) == s.accel_m_s2
         assert d.orientation_covariance[0] == -1.0   # no orientation estimate (sensor_msgs/Imu)
+        # the ROS node's variances (robot.toml's noise densities), on the diagonal
+        assert list(d.angular_velocity_covariance) == [gyro_var if i in (0, 4, 8) else 0.0 for i in range(9)]
+        assert list(d.linear_acceleration_covariance) == [accel_var if i in (0, 4, 8) else 0.0 for i in range(9)]
     dose = decoded["/dose_rate"]
     assert len(dose) == len(session.dose) >= 3
     for (lt, _, _, d, _), s in zip(dose, session.dose):
