@@ -21,7 +21,7 @@ from ammr.kinematics.urdf import arm_joint_names, wheel_joint_names
 from ammr.bridge.core import BridgeCore
 from ammr.bridge.recorder import TOPICS as LOG_TOPICS
 from ammr.bridge.ros2_schemas import DEFINITIONS
-from ammr.bridge.ros_interface import (DOSE_RATE_MSG, PUBLISHED, CartesianPlan, JointStateBuilder, JointTrajectoryPlan,
+from ammr.bridge.ros_interface import (DOSE_RATE_MSG, PUBLISHED, SUBSCRIBED, CartesianPlan, JointStateBuilder, JointTrajectoryPlan,
                                        RateGate, RosConfig, WheelAngles, _rotation, _rotvec, diagnostic_statuses,
                                        imu_variances, matrix_from_pose, quaternion_from_matrix, quaternion_from_yaw)
 
@@ -199,3 +199,23 @@ def test_ammr_ros_without_rospy_says_what_to_install(capsys):
     assert main(["ros", "--interface", "virtual", "--channel", "can0"]) == 1
     err = capsys.readouterr().err
     assert "ammr ros needs rospy" in err and "python3-rospy" in err and "--system-site-packages" in err
+
+
+def _doc_topics(path: str) -> dict[str, str]:
+    """``topic -> type`` from the topic tables of a doc (rows ``| `/topic` | type | ... |``)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / path).read_text(encoding="utf-8")
+    return {m[1]: m[2] for m in re.finditer(r"^\| `(/[^`<>]+)` \| `?([A-Za-z0-9_/]+)`? \|", text, re.M)}
+
+
+def test_the_docs_name_the_topics_and_types_the_node_and_the_logs_use():
+    ros_doc, log_doc = _doc_topics("docs/ros.md"), _doc_topics("docs/logging.md")
+    for topic, kind in {**PUBLISHED, **SUBSCRIBED}.items():
+        assert ros_doc.get(topic) == kind, (topic, ros_doc.get(topic), kind)
+    for topic, kind in LOG_TOPICS.items():
+        assert log_doc.get(topic) == kind, (topic, log_doc.get(topic), kind)
+    # a topic both carry is documented with the same type in both (ROS 1 vs ROS 2 spelling aside)
+    for topic in set(PUBLISHED) & set(LOG_TOPICS):
+        assert ros_doc[topic] == log_doc[topic].replace("/msg/", "/"), topic
