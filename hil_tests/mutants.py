@@ -223,6 +223,18 @@ def _estop_sent_once(s):
     _wrap(s, BridgeCore, "estop", make)
 
 
+def _estop_never_reasserted(s):
+    from ammr.bridge.core import BridgeCore
+
+    def make(orig):
+        def reassert(self, t, why):
+            eng = self._engage
+            eng["next"] = t + 0.25                   # it notices, as before, but sends nothing
+        return reassert
+
+    _wrap(s, BridgeCore, "_reassert_estop", make)
+
+
 def _arm_accel_flag_off(s):
     from ammr.plant_models.firmware.arm import ArmBoard
 
@@ -269,6 +281,8 @@ MUTANTS: tuple[Mutant, ...] = (
            _board_ignores_alive_counter),
     Mutant("arm_applies_torn_sets", "sets", "the arm board applies a sync with targets of other sets",
            _arm_applies_torn_sets),
+    Mutant("estop_never_reasserted", "latching", "the bridge never re-sends an e-stop in force to a board that "
+           "reports it unlatched (rebooted, or every copy lost)", _estop_never_reasserted),
     Mutant("estop_sent_once", "e2e", "the bridge sends one EStop frame, not [frames.EStop] repeat",
            _estop_sent_once),
     Mutant("wheel_watchdog_unarmed_on_enable", "timing", "the wheel watchdog is not armed by an enable "

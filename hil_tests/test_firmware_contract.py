@@ -172,6 +172,45 @@ def test_one_lost_estop_frame_still_stops_and_latches_every_board(rig):
     assert rig.t_s - t0 < 0.06
 
 
+def _estop_bit(rig, board):
+    return WheelFault.ESTOP if board == "wheel" else arm_fault(rig, "estop")
+
+
+def _latched_throughout(rig, board, since_s):
+    """Every status of ``board`` since ``since_s`` reports the e-stop, and there are some."""
+    status = "WheelStatus" if board == "wheel" else "ArmStatus"
+    seen = rig.messages_of(status, since_s)
+    assert seen, f"no {status} since {since_s:.3f} s"
+    bad = [round(t, 3) for t, m in seen if not m.faults & _estop_bit(rig, board)]
+    assert not bad, f"{board} reported the e-stop unlatched at {bad[:5]} s (the e-stop is in force)"
+
+
+@pytest.mark.parametrize("board", ["wheel", "arm"])
+def test_a_board_that_reboots_during_an_estop_is_latched_again(rig, board):
+    # A reboot clears a board's latch ([estop]); the e-stop in force must reach it again once it
+    # is back: within the bridge's retry period and a status period of its first heartbeat.
+    rig.command(rig.bridge.estop)
+    rig.run_for(0.3)
+    rig.inject(f"reset:{board}@{rig.t_s:.6f}")
+    t0 = rig.t_s
+    boot_s = rig.spec.nodes[board].boot_time_s
+    rig.run_for(boot_s + 1.0)
+    assert any(e.kind == "node_rebooted" and e.detail == board for e in rig.bridge.events), "the board did not reboot"
+    _latched_throughout(rig, board, t0 + boot_s + 0.5)
+    assert getattr(rig.plant, board).estop_latched
+
+
+def test_an_estop_whose_every_copy_is_lost_still_latches_every_board(rig):
+    n = rig.spec.frame("EStop").repeat
+    rig.inject(Fault("drop", "EStop", at_s=rig.t_s, frames=n))      # every copy of this e-stop
+    t0 = rig.t_s
+    rig.command(rig.bridge.estop)
+    rig.run_for(0.6)
+    for board in ("wheel", "arm"):
+        _latched_throughout(rig, board, t0 + 0.5)
+    assert rig.plant.wheel.estop_latched and rig.plant.arm.estop_latched
+
+
 def test_repeated_command_frames_are_rejected_and_counted_by_the_board(rig):
     rig.command(rig.bridge.set_twist, 0.2, 0.0, 0.0)
     rig.run_for(0.3)
