@@ -1,7 +1,7 @@
 """Every generated file in the tree equals a fresh regeneration from the spec.
 
 The registry (``ammr.tools.codegen.generated_files``) holds ``protocol/messages.py`` and the C
-side under ``firmware_spec/c/`` (cantools' ``ammr.c``/``ammr.h``, ``ammr_e2e_ids.h``,
+side under ``firmware_spec/c/`` (cantools' ``ammr.c``/``ammr.h``, ``ammr_e2e_ids.h``, ``ammr_range.h``,
 ``golden_test.c``, ``golden_vectors.txt``). A change to the DBC, ``behaviour.toml``, the
 generators or the Python codec without ``ammr spec --generate`` fails here.
 """
@@ -13,7 +13,7 @@ import difflib
 import pytest
 
 from ammr.firmware_spec import default_spec
-from ammr.tools.codegen import generated_files, repo_root, stale_files
+from ammr.tools.codegen import GENERATED_MARK, generated_files, repo_root, stale_files
 
 FIX = "run `ammr spec --generate` and commit the result"
 FILES = sorted(generated_files(default_spec()))
@@ -50,3 +50,29 @@ def test_generation_is_deterministic() -> None:
 
 def test_stale_files_reports_nothing() -> None:
     assert stale_files(default_spec()) == [], FIX
+
+
+@pytest.mark.parametrize("rel", FILES)
+def test_generated_file_says_so_on_its_first_line(rel: str) -> None:
+    first = generated_files(default_spec())[rel]().split("\n", 1)[0]
+    assert GENERATED_MARK in first, f"{rel} starts with {first!r}: every generated file's first line is the mark"
+
+
+def test_no_hand_written_file_carries_the_mark() -> None:
+    """The mark means "regenerated, edits are lost": only the registry's files may carry it."""
+    root = repo_root()
+    marked = set()
+    for d in ("protocol", "firmware_spec", "kinematics", "runtime", "plant_models", "bridge", "hil_tests", "tools"):
+        for p in (root / d).rglob("*"):
+            if p.is_file() and p.suffix in (".py", ".c", ".h", ".txt") and "__pycache__" not in p.parts:
+                head = p.read_text(encoding="utf-8", errors="replace").split("\n", 1)[0]
+                if GENERATED_MARK in head:
+                    marked.add(p.relative_to(root).as_posix())
+    assert marked == set(FILES)
+
+
+def test_gitattributes_marks_exactly_the_generated_files() -> None:
+    lines = (repo_root() / ".gitattributes").read_text(encoding="utf-8").splitlines()
+    listed = sorted(ln.split()[0] for ln in lines if ln.strip() and not ln.startswith("#")
+                    and "linguist-generated=true" in ln.split()[1:])
+    assert listed == FILES, "update .gitattributes to the list of ammr.tools.codegen.generated_files"
