@@ -89,7 +89,7 @@ from ammr.protocol.messages import EstopSource, TargetNode
 from ammr.bridge.core import TOPICS as CORE_TOPICS
 from ammr.bridge.core import BridgeCore, BridgeOptions
 from ammr.bridge.state import BridgeEvent, BridgeState, SafetyFlag
-from ammr.runtime.transports import transport_factory
+from ammr.runtime.transports import can_bus_factory
 
 __all__ = ["Bridge", "BridgeStatus", "CoreFacade", "ShutdownReport", "Subscription", "TOPICS",
            "DEFAULT_SWITCH_INTERVAL_S", "DEFAULT_SPIN_S"]
@@ -567,7 +567,7 @@ class Bridge:
     """The bridge core on real buses, in real time (see the module docstring).
 
     ``buses``: the host's spec bus name -> a :class:`BusConfig` (opened and reopened through
-    :func:`~ammr.runtime.transports.transport_factory`), an opened :class:`can.BusABC` or a
+    :func:`~ammr.runtime.transports.can_bus_factory`), an opened :class:`can.BusABC` or a
     zero-argument factory; for a one-bus spec a single source is enough. ``None``: python-can's
     configuration (``CAN_INTERFACE``/``CAN_CHANNEL``, its config file) for a one-bus spec.
     :meth:`from_config` resolves interface/channel/bitrate the way ``can.Bus()`` does.
@@ -690,7 +690,7 @@ class Bridge:
         for n, src in items.items():
             if isinstance(src, BusConfig):
                 self.bus_configs[n] = src
-                out[n] = transport_factory(src)
+                out[n] = can_bus_factory(src)
             elif isinstance(src, can.BusABC) or callable(src):
                 cfg = getattr(src, "config", None)
                 if isinstance(cfg, BusConfig):

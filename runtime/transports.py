@@ -1,6 +1,7 @@
 """The CAN transports of the plant and the bridge alike: python-can buses from configuration,
-with a faster slcan reader. ``open_can_bus`` / ``transport_factory`` are the one way either
-opens a bus (the plant's ``ammr plant`` and the bridge open slcan the same way).
+with a faster slcan reader. ``open_can_bus`` / ``can_bus_factory`` (over the one registry of
+openers, :data:`OPENERS`) are the one way either opens a bus (the plant's ``ammr plant`` and the
+bridge open slcan the same way).
 
 Every transport is a python-can :class:`can.BusABC`, opened from a resolved
 :class:`~ammr.runtime.canbus.BusConfig` (python-can's own conventions: the given
@@ -27,7 +28,7 @@ numeric and boolean ones it knows (``tty_baudrate``, ``sleep_after_open``, ``tim
 ``rtscts``, ``listen_only``). ``sleep_after_open`` (python-can's default: 2 s, for adapters that
 reset when the port opens) also applies to each reopen after an unplug.
 
-:func:`transport_factory` gives the zero-argument callable the realtime runner opens and
+:func:`can_bus_factory` gives the zero-argument callable the realtime runner opens and
 reopens the bus with; failures are :class:`~ammr.errors.TransportError` with the cause.
 """
 
@@ -49,7 +50,7 @@ from can.interfaces.slcan import slcanBus
 from ammr.errors import ConfigError, TransportError
 from ammr.runtime.canbus import BusConfig, bus_factory, open_bus, resolve_bus_config
 
-__all__ = ["SlcanBus", "open_can_bus", "transport_factory", "resolve_host_buses", "is_glob"]
+__all__ = ["SlcanBus", "OPENERS", "open_can_bus", "can_bus_factory", "resolve_host_buses", "is_glob"]
 
 log = logging.getLogger(__name__)
 
@@ -222,12 +223,8 @@ class SlcanBus(slcanBus):
         super().flush()
 
 
-def open_can_bus(config: BusConfig) -> can.BusABC:
-    """Open ``config`` (already resolved). ``slcan`` -> :class:`SlcanBus` (unless the options
-    say ``reader="bytewise"``); every other interface through python-can unchanged. Raises
-    :class:`~ammr.errors.TransportError` with the cause."""
-    if config.interface != "slcan":
-        return open_bus(config)
+def _open_slcan(config: BusConfig) -> can.BusABC:
+    """``slcan`` -> :class:`SlcanBus` (python-can's class as it is with ``reader="bytewise"``)."""
     opts = dict(config.options)
     reader = str(opts.pop("reader", "chunked")).lower()
     if reader not in ("chunked", "bytewise"):
@@ -249,8 +246,24 @@ def open_can_bus(config: BusConfig) -> can.BusABC:
                              field="channel", value=config.channel) from exc
 
 
-def transport_factory(config: BusConfig) -> Callable[[], can.BusABC]:
-    """A callable that opens ``config`` anew each time (the realtime runner reopens with it)."""
+#: The one registry of openers: interface -> how this project opens it instead of python-can's
+#: ``can.Bus``. The plant (``ammr plant``), the bridge and the tools all open through
+#: :func:`open_can_bus`, so an adapter with its own opener is one entry here.
+OPENERS: dict[str, Callable[[BusConfig], can.BusABC]] = {"slcan": _open_slcan}
+
+
+def open_can_bus(config: BusConfig) -> can.BusABC:
+    """Open ``config`` (already resolved) with its interface's entry in :data:`OPENERS`
+    (``slcan`` -> :class:`SlcanBus`), every other interface through python-can unchanged
+    (:func:`~ammr.runtime.canbus.open_bus`). Raises :class:`~ammr.errors.TransportError` with
+    the cause."""
+    opener = OPENERS.get(config.interface)
+    return open_bus(config) if opener is None else opener(config)
+
+
+def can_bus_factory(config: BusConfig) -> Callable[[], can.BusABC]:
+    """A callable that opens ``config`` with :func:`open_can_bus` anew each time (the realtime
+    runner reopens with it)."""
     return bus_factory(config, open_can_bus)
 
 

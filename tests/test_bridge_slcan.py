@@ -150,6 +150,25 @@ def test_slcan_config_errors_name_the_option(tmp_path):
         open_can_bus(slcan_config(str(tmp_path / "ttyNONE-*")))
 
 
+def test_the_bridge_and_the_plant_open_buses_through_one_registry(monkeypatch):
+    """``OPENERS`` is the one place an interface gets its own opener: an entry there is what
+    ``open_can_bus`` and ``can_bus_factory`` use, and the bridge and ``ammr plant`` open with them."""
+    import inspect
+
+    from ammr.bridge import runtime as bridge_runtime
+    from ammr.runtime import transports
+    from ammr.tools import plant_cmd
+
+    assert transports.OPENERS["slcan"] is transports._open_slcan
+    opened = []
+    monkeypatch.setitem(transports.OPENERS, "fake", lambda cfg: opened.append(cfg) or "bus")
+    cfg = BusConfig("fake", "x0", None, {})
+    assert transports.open_can_bus(cfg) == "bus" and transports.can_bus_factory(cfg)() == "bus"
+    assert opened == [cfg, cfg]
+    assert bridge_runtime.can_bus_factory is transports.can_bus_factory
+    assert "can_bus_factory(cfg)" in inspect.getsource(plant_cmd)
+
+
 # -- the bridge on slcan against the plant --------------------------------------------------------
 
 def _plant_on(adapter: PtyAdapter):

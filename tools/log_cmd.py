@@ -471,7 +471,7 @@ def run_survey(args: argparse.Namespace) -> int:
 # plot
 
 
-def write_csv(out: Path, path: list, dose: list, source: Path) -> None:
+def write_plot_csv(out: Path, path: list, dose: list, source: Path) -> None:
     import csv
 
     with open(out, "w", newline="") as f:
@@ -484,7 +484,7 @@ def write_csv(out: Path, path: list, dose: list, source: Path) -> None:
             w.writerow(["dose", repr(t), repr(x), repr(y), "", repr(rate), rng, status])
 
 
-def write_png(out: Path, path: list, dose: list, source: Path) -> None:
+def write_plot_png(out: Path, path: list, dose: list, source: Path) -> None:
     from matplotlib.figure import Figure  # no pyplot: no GUI backend, no global state
 
     fig = Figure(figsize=(12, 5.5), layout="constrained")
@@ -527,16 +527,16 @@ def run_plot(args: argparse.Namespace) -> int:
         log.warn_truncated()
     out = Path(args.out) if args.out else None
     if out is not None and out.suffix.lower() == ".csv":
-        write_csv(out, path, dose, src)
+        write_plot_csv(out, path, dose, src)
     elif _have_matplotlib():
         out = out or src.with_suffix(".png")
-        write_png(out, path, dose, src)
+        write_plot_png(out, path, dose, src)
     elif out is not None:
         raise InputError(f"writing {out} needs matplotlib, which is not installed: {PLOT_EXTRA} "
                          f"(or --out {out.with_suffix('.csv')} for a CSV)", field="out", value=str(out))
     else:
         out = src.with_suffix(".csv")
         print(f"note: matplotlib is not installed ({PLOT_EXTRA} for a PNG): writing a CSV", file=sys.stderr)
-        write_csv(out, path, dose, src)
+        write_plot_csv(out, path, dose, src)
     print(f"wrote {out} ({len(path)} odometry samples, {len(dose)} dose readings)")
     return 0

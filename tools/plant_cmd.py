@@ -235,7 +235,7 @@ def run_plant(args: argparse.Namespace) -> int:
     from ammr.firmware_spec import load_spec
     from ammr.plant_models.plant import RobotPlant
     from ammr.runtime.canbus import bus_factory, serve_remote
-    from ammr.runtime.transports import transport_factory   # slcan opened as the bridge opens it
+    from ammr.runtime.transports import can_bus_factory   # slcan opened as the bridge opens it
     from ammr.runtime.realtime import RealtimeRunner
 
     if not logging.getLogger().handlers:
@@ -299,7 +299,7 @@ def run_plant(args: argparse.Namespace) -> int:
                              f"(join with interface=remote, channel={srv.url})")
         else:
             for name, cfg in cfgs.items():
-                buses[name] = transport_factory(cfg)
+                buses[name] = can_bus_factory(cfg)
                 lines.append(f"ammr plant: bus {name} on {cfg.describe()}")
 
         sender_of = {f.frame_id: f.sender for f in spec.frames.values()}.get
