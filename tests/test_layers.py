@@ -176,12 +176,40 @@ def test_a_width_literal_is_caught(source):
     assert not width_literals("s = (s + 1) % self._set_id_modulus\nc = min(n, cap)\nk = i % 3\n", "x.py")
 
 
+LAYER_FOLDERS = ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests", "tools")
+
+
 def test_the_readme_lists_the_layers_the_folders_have():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    for layer in ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests",
-                  "tools"):
+    for layer in LAYER_FOLDERS:
         assert (ROOT / layer).is_dir(), layer
         assert f"`{layer}/`" in readme, f"README does not list {layer}/"
+    # and the other way round: every top-level package is a layer this test ranks, and setup.py
+    # installs exactly these (a new folder is listed, ranked and installed, or it is not a layer)
+    packages = {d.name for d in ROOT.iterdir() if (d / "__init__.py").is_file()} - {"ammr"}
+    assert packages == set(LAYER_FOLDERS) == {k for k in RANK if (ROOT / k).is_dir()}
+    import re
+
+    setup = (ROOT / "setup.py").read_text(encoding="utf-8")
+    m = re.search(r"^LAYERS = \((.*?)\)$", setup, re.M)
+    assert m and tuple(re.findall(r'"(\w+)"', m.group(1))) == LAYER_FOLDERS, "setup.py LAYERS differs"
+    # in the README's order, which is the stack's order, bottom up
+    order = [readme.index(f"`{layer}/`") for layer in LAYER_FOLDERS]
+    assert order == sorted(order), "the README lists the layers out of the stack's order"
+
+
+#: What the kinematics stand on (issue 12: "depending only on the robot description and errors").
+KINEMATICS_MAY_IMPORT = ("ammr.errors", "ammr.firmware_spec.robot", "ammr.kinematics")
+
+
+def test_the_kinematics_depend_only_on_the_robot_description_and_the_errors():
+    bad = []
+    for f in sorted((ROOT / "kinematics").rglob("*.py")):
+        for line, mod in imports_of(f.read_text(encoding="utf-8")):
+            if layer_of_module(mod) is not None and not any(mod == m or mod.startswith(m + ".")
+                                                            for m in KINEMATICS_MAY_IMPORT):
+                bad.append(f"{f.relative_to(ROOT)}:{line}: imports {mod}")
+    assert not bad, "\n".join(bad)
 
 
 @pytest.mark.parametrize("layer, source, expect", [
