@@ -235,3 +235,28 @@ def test_allowed_imports_pass():
     ok = "from ammr.errors import InputError\nfrom ammr.protocol.codec import Codec\nimport math\n"
     assert not violations("bridge", ok, "x.py", core=True)
     assert not violations("kinematics", "from ammr.firmware_spec.robot import MecanumGeometry\n", "x.py", core=True)
+
+
+def test_every_shipped_data_file_is_packaged():
+    """Every non-Python file in a layer folder (the spec, the C side and its template, the plant's
+    data) matches setup.py's package_data, so an installed (non-editable) ``ammr`` reads it with
+    ``ammr.resources`` as the checkout does."""
+    import fnmatch
+    import subprocess
+
+    setup = ast.parse((ROOT / "setup.py").read_text(encoding="utf-8"))
+    call = next(n for n in ast.walk(setup) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup")
+    data = ast.literal_eval(next(k.value for k in call.keywords if k.arg == "package_data"))
+    tracked = subprocess.run(["git", "ls-files", *LAYER_FOLDERS], cwd=ROOT, capture_output=True, text=True)
+    if tracked.returncode != 0:
+        pytest.skip("not a git checkout")
+    missing = []
+    for rel in tracked.stdout.split():
+        if rel.endswith(".py"):
+            continue
+        layer, inner = rel.split("/", 1)
+        parts = inner.split("/")   # setuptools globs per path component ("*" never crosses a "/")
+        if not any(len(pat.split("/")) == len(parts) and all(map(fnmatch.fnmatchcase, parts, pat.split("/")))
+                   for pat in data.get(f"ammr.{layer}", ())):
+            missing.append(rel)
+    assert not missing, f"not in setup.py package_data: {missing}"
