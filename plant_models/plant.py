@@ -1,7 +1,9 @@
 """The emulated robot: the world's physics and one firmware model per board, assembled from the spec.
 
 ``RobotPlant(spec)`` gives the boards as endpoints (``plant.nodes``) and the physics as
-``plant.advance(t_s)``; a runner drives both. The plant is pure: seeded, no clock, no I/O.
+``plant.advance(t_s)``; a runner drives both. The plant is pure: seeded, no clock, no I/O once
+built (the constructor reads the shipped radiation field when given no field, as ``default_spec()``
+reads the shipped spec; :func:`load_field` is that loader, here and not in the physics core).
 """
 
 from __future__ import annotations
@@ -14,10 +16,18 @@ from ammr.plant_models.firmware.base import FirmwareNode
 from ammr.plant_models.firmware.sensor import SensorBoard
 from ammr.plant_models.firmware.wheel import WheelBoard
 from ammr.plant_models.physics.drive import DriveModel
-from ammr.plant_models.physics.radiation import RadiationField, load_field
+from ammr.plant_models.physics.radiation import DEFAULT_FIELD, RadiationField, parse_field
 from ammr.plant_models.physics.world import World
+from ammr.resources import read_toml
 
-__all__ = ["RobotPlant"]
+__all__ = ["RobotPlant", "load_field"]
+
+
+def load_field(path: str | Path | None = None) -> RadiationField:
+    """The radiation field in ``path`` (TOML, :mod:`ammr.plant_models.physics.radiation`'s schema),
+    or the shipped default (``plant_models/data/radiation_field.toml``)."""
+    data, source = read_toml(path, "ammr.plant_models", "data", DEFAULT_FIELD, what="radiation field")
+    return parse_field(data, source)
 
 
 class RobotPlant:

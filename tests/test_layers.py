@@ -26,6 +26,8 @@ CORES = ("protocol/*.py", "kinematics/*.py", "plant_models/firmware/*.py", "plan
          "bridge/core.py", "bridge/state.py", "runtime/lockstep.py", "runtime/bus.py")
 IMPURE = {"threading", "socket", "select", "selectors", "subprocess", "asyncio", "queue", "multiprocessing",
           "can", "serial", "time", "signal", "ctypes", "urllib", "http"}
+#: Project modules a core may not import either: the loader of files (a core is given its data).
+IMPURE_PROJECT = {"ammr.resources"}
 
 
 def _layer_of_file(path: Path, root: Path = ROOT) -> str:
@@ -68,7 +70,9 @@ def violations(path_layer: str, source: str, where: str, *, core: bool = False) 
     mine = RANK[path_layer]
     for line, mod in imports_of(source):
         target = layer_of_module(mod)
-        if target is not None:
+        if core and (mod in IMPURE_PROJECT or mod.startswith(tuple(m + "." for m in IMPURE_PROJECT))):
+            bad.append(f"{where}:{line}: a core imports {mod} (a core reads no files: it is given its data)")
+        elif target is not None:
             if target != path_layer and RANK[target] >= mine:
                 kind = "sideways" if RANK[target] == mine else "upward"
                 bad.append(f"{where}:{line}: {kind} import of {mod} ({path_layer} may import only layers below it)")
@@ -113,6 +117,7 @@ def test_every_import_points_down_the_layers_and_the_cores_are_pure():
     ("bridge/evil.py", "def f():\n    import ammr.plant_models.plant\n", "bridge/evil.py:2: sideways import"),
     ("kinematics/evil.py", "import time\n", "kinematics/evil.py:1: a core imports time"),
     ("plant_models/physics/evil.py", "from socket import socket\n", "a core imports socket"),
+    ("plant_models/firmware/evil.py", "from ammr.resources import read_toml\n", "a core imports ammr.resources"),
 ])
 def test_the_checker_flags_a_wrong_module_written_into_a_copy_of_the_tree(tree_copy, where, source, expect):
     # The real check, run over a copy of the project's layer folders with one deliberately wrong

@@ -22,10 +22,9 @@ from ammr.plant_models.physics.radiation import (
     DoseDetector,
     PointSource,
     RadiationField,
-    load_field,
     parse_field,
 )
-from ammr.plant_models.plant import RobotPlant
+from ammr.plant_models.plant import RobotPlant, load_field
 from ammr.runtime.lockstep import LockstepRunner
 from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.messages import (

@@ -22,7 +22,7 @@ def _spec_toml(p):
 
 
 def _field(p):
-    from ammr.plant_models.physics.radiation import load_field
+    from ammr.plant_models.plant import load_field
 
     return load_field(p)
 

@@ -265,7 +265,7 @@ def run_plant(args: argparse.Namespace) -> int:
     if files["field"] is not None:
         if "field" not in plant_params:  # pragma: no cover - the radiation field lands with the sensor board
             raise ConfigError("--field: this plant has no radiation field model", field="field", value=files["field"])
-        from ammr.plant_models.physics.radiation import load_field
+        from ammr.plant_models.plant import load_field
 
         plant_kwargs["field"] = load_field(files["field"])
     schedule = None

@@ -81,14 +81,14 @@ def _quantiser(sig: SignalSpec):
 
 
 class SensorBoard(FirmwareNode):
-    """``field``: the :class:`RadiationField` the detector sees (the plant loads it: :func:`load_field`)."""
+    """``field``: the :class:`RadiationField` the detector sees (the plant loads it: :func:`ammr.plant_models.plant.load_field`)."""
 
     def __init__(self, spec: Spec, world: World, *, field: RadiationField,
                  t0_s: float = 0.0) -> None:
         self.world = world
         if not isinstance(field, RadiationField):
             # (a board loads no files: the plant, or whoever builds the board, reads the field)
-            raise ConfigError(f"SensorBoard: field = {field!r} must be a RadiationField (load it with load_field)",
+            raise ConfigError(f"SensorBoard: field = {field!r} must be a RadiationField (load it with ammr.plant_models.plant.load_field)",
                               field="field", value=field)
         self.field = field
         imu = spec.robot.imu

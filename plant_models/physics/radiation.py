@@ -10,7 +10,9 @@ Point sources plus a uniform background. Source ``i`` at ``s_i`` (``odom``, m) w
 Inverse square in free air (no attenuation, no build-up, no shielding); ``d_min``
 (``min_distance_m``) stands for the finite size of source and detector and removes the
 singularity at the source. The field is data (TOML, schema below); the default is
-``plant_models/data/radiation_field.toml``, a user's file comes through :func:`load_field`.
+``plant_models/data/radiation_field.toml``; :func:`parse_field` builds the field from parsed TOML
+and :func:`ammr.plant_models.plant.load_field` reads a user's file or the shipped one (this
+module is a core: it reads no files).
 
 Schema (``schema = "ammr-radiation-field/1"``)::
 
@@ -38,16 +40,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ammr.errors import ConfigError
 from ammr.firmware_spec._fields import Table
-from ammr.resources import read_toml
 
-__all__ = ["PointSource", "RadiationField", "DoseDetector", "load_field", "parse_field", "FIELD_SCHEMA",
-           "DEFAULT_FIELD"]
+__all__ = ["PointSource", "RadiationField", "DoseDetector", "parse_field", "FIELD_SCHEMA", "DEFAULT_FIELD"]
 
 FIELD_SCHEMA = "ammr-radiation-field/1"
 DEFAULT_FIELD = "radiation_field.toml"   # in ammr.plant_models's data/ folder
@@ -116,12 +115,6 @@ def parse_field(data: dict, source: str) -> RadiationField:
     return RadiationField(background_usv_h=top.float("background_usv_h", min=0.0), sources=tuple(sources),
                           min_distance_m=top.float("min_distance_m", positive=True), name=top.str("name", "field"),
                           source=source)
-
-
-def load_field(path: str | Path | None = None) -> RadiationField:
-    """The field in ``path`` (TOML), or the shipped default (``plant_models/data/radiation_field.toml``)."""
-    data, source = read_toml(path, "ammr.plant_models", "data", DEFAULT_FIELD, what="radiation field")
-    return parse_field(data, source)
 
 
 class DoseDetector:
