@@ -8,6 +8,7 @@ import math
 
 import pytest
 
+from ammr.bridge.log_reader import LogFile, replay, to_dict
 from ammr.bridge.recorder import McapRecorder
 from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
@@ -83,8 +84,8 @@ def test_decode_judges_e2e_like_a_listener_and_still_shows_the_values(tmp_path, 
 
 # -- replay ----------------------------------------------------------------------------------
 def test_replay_reproduces_the_recorded_odometry_exactly(session, capsys):
-    with log_cmd.LogFile(session.path) as log:
-        res = log_cmd.replay(log)
+    with LogFile(session.path) as log:
+        res = replay(log)
     assert res.frames == session.counts["/can/can0/rx"]
     assert res.recorded == res.compared == len(res.odometry) == len(session.odometry)
     assert res.unmatched == 0 and res.max_position_error_m <= 1e-9 and res.max_yaw_error_rad < 1e-12
@@ -124,8 +125,8 @@ def test_replay_of_frames_stamped_by_a_sniffer_pairs_samples_by_nearest_time(ses
                 rec.record_frame(s.t_s + 0.00031, s.frame, "rx")   # a sniffer sees them a little later
         for st in session.odometry:
             rec.record_odometry(st)
-    with log_cmd.LogFile(path) as log:
-        res = log_cmd.replay(log)
+    with LogFile(path) as log:
+        res = replay(log)
     assert res.compared == 0 and res.nearest == res.recorded == len(session.odometry)
     assert res.nearest_max_position_error_m == 0.0 and 0.0003 < res.nearest_max_dt_s < 0.0004
     rc, out, _ = run(capsys, "replay", path)
@@ -223,7 +224,7 @@ def test_to_dict_turns_decoded_messages_into_plain_data():
 
     m = Msg()
     m.a, m.b = [1.5, math.inf], b"\x01\x02"
-    assert log_cmd.to_dict(m) == {"a": [1.5, math.inf], "b": [1, 2]}
+    assert to_dict(m) == {"a": [1.5, math.inf], "b": [1, 2]}
 
 
 def test_demo_record_writes_a_log_that_replays(tmp_path, capsys, monkeypatch):
