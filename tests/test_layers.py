@@ -26,6 +26,8 @@ CORES = ("protocol/*.py", "kinematics/*.py", "plant_models/firmware/*.py", "plan
          "bridge/core.py", "bridge/state.py", "runtime/lockstep.py", "runtime/bus.py")
 IMPURE = {"threading", "socket", "select", "selectors", "subprocess", "asyncio", "queue", "multiprocessing",
           "can", "serial", "time", "signal", "ctypes", "urllib", "http"}
+#: Project modules a core may not import either: the loader of files (a core is given its data).
+IMPURE_PROJECT = {"ammr.resources"}
 
 
 def _layer_of_file(path: Path, root: Path = ROOT) -> str:
@@ -68,7 +70,9 @@ def violations(path_layer: str, source: str, where: str, *, core: bool = False) 
     mine = RANK[path_layer]
     for line, mod in imports_of(source):
         target = layer_of_module(mod)
-        if target is not None:
+        if core and (mod in IMPURE_PROJECT or mod.startswith(tuple(m + "." for m in IMPURE_PROJECT))):
+            bad.append(f"{where}:{line}: a core imports {mod} (a core reads no files: it is given its data)")
+        elif target is not None:
             if target != path_layer and RANK[target] >= mine:
                 kind = "sideways" if RANK[target] == mine else "upward"
                 bad.append(f"{where}:{line}: {kind} import of {mod} ({path_layer} may import only layers below it)")
@@ -113,6 +117,7 @@ def test_every_import_points_down_the_layers_and_the_cores_are_pure():
     ("bridge/evil.py", "def f():\n    import ammr.plant_models.plant\n", "bridge/evil.py:2: sideways import"),
     ("kinematics/evil.py", "import time\n", "kinematics/evil.py:1: a core imports time"),
     ("plant_models/physics/evil.py", "from socket import socket\n", "a core imports socket"),
+    ("plant_models/firmware/evil.py", "from ammr.resources import read_toml\n", "a core imports ammr.resources"),
 ])
 def test_the_checker_flags_a_wrong_module_written_into_a_copy_of_the_tree(tree_copy, where, source, expect):
     # The real check, run over a copy of the project's layer folders with one deliberately wrong
@@ -176,12 +181,40 @@ def test_a_width_literal_is_caught(source):
     assert not width_literals("s = (s + 1) % self._set_id_modulus\nc = min(n, cap)\nk = i % 3\n", "x.py")
 
 
+LAYER_FOLDERS = ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests", "tools")
+
+
 def test_the_readme_lists_the_layers_the_folders_have():
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    for layer in ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests",
-                  "tools"):
+    for layer in LAYER_FOLDERS:
         assert (ROOT / layer).is_dir(), layer
         assert f"`{layer}/`" in readme, f"README does not list {layer}/"
+    # and the other way round: every top-level package is a layer this test ranks, and setup.py
+    # installs exactly these (a new folder is listed, ranked and installed, or it is not a layer)
+    packages = {d.name for d in ROOT.iterdir() if (d / "__init__.py").is_file()} - {"ammr"}
+    assert packages == set(LAYER_FOLDERS) == {k for k in RANK if (ROOT / k).is_dir()}
+    import re
+
+    setup = (ROOT / "setup.py").read_text(encoding="utf-8")
+    m = re.search(r"^LAYERS = \((.*?)\)$", setup, re.M)
+    assert m and tuple(re.findall(r'"(\w+)"', m.group(1))) == LAYER_FOLDERS, "setup.py LAYERS differs"
+    # in the README's order, which is the stack's order, bottom up
+    order = [readme.index(f"`{layer}/`") for layer in LAYER_FOLDERS]
+    assert order == sorted(order), "the README lists the layers out of the stack's order"
+
+
+#: What the kinematics stand on (issue 12: "depending only on the robot description and errors").
+KINEMATICS_MAY_IMPORT = ("ammr.errors", "ammr.firmware_spec.robot", "ammr.kinematics")
+
+
+def test_the_kinematics_depend_only_on_the_robot_description_and_the_errors():
+    bad = []
+    for f in sorted((ROOT / "kinematics").rglob("*.py")):
+        for line, mod in imports_of(f.read_text(encoding="utf-8")):
+            if layer_of_module(mod) is not None and not any(mod == m or mod.startswith(m + ".")
+                                                            for m in KINEMATICS_MAY_IMPORT):
+                bad.append(f"{f.relative_to(ROOT)}:{line}: imports {mod}")
+    assert not bad, "\n".join(bad)
 
 
 @pytest.mark.parametrize("layer, source, expect", [
@@ -207,3 +240,28 @@ def test_allowed_imports_pass():
     ok = "from ammr.errors import InputError\nfrom ammr.protocol.codec import Codec\nimport math\n"
     assert not violations("bridge", ok, "x.py", core=True)
     assert not violations("kinematics", "from ammr.firmware_spec.robot import MecanumGeometry\n", "x.py", core=True)
+
+
+def test_every_shipped_data_file_is_packaged():
+    """Every non-Python file in a layer folder (the spec, the C side and its template, the plant's
+    data) matches setup.py's package_data, so an installed (non-editable) ``ammr`` reads it with
+    ``ammr.resources`` as the checkout does."""
+    import fnmatch
+    import subprocess
+
+    setup = ast.parse((ROOT / "setup.py").read_text(encoding="utf-8"))
+    call = next(n for n in ast.walk(setup) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup")
+    data = ast.literal_eval(next(k.value for k in call.keywords if k.arg == "package_data"))
+    tracked = subprocess.run(["git", "ls-files", *LAYER_FOLDERS], cwd=ROOT, capture_output=True, text=True)
+    if tracked.returncode != 0:
+        pytest.skip("not a git checkout")
+    missing = []
+    for rel in tracked.stdout.split():
+        if rel.endswith(".py"):
+            continue
+        layer, inner = rel.split("/", 1)
+        parts = inner.split("/")   # setuptools globs per path component ("*" never crosses a "/")
+        if not any(len(pat.split("/")) == len(parts) and all(map(fnmatch.fnmatchcase, parts, pat.split("/")))
+                   for pat in data.get(f"ammr.{layer}", ())):
+            missing.append(rel)
+    assert not missing, f"not in setup.py package_data: {missing}"

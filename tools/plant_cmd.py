@@ -235,7 +235,7 @@ def run_plant(args: argparse.Namespace) -> int:
     from ammr.firmware_spec import load_spec
     from ammr.plant_models.plant import RobotPlant
     from ammr.runtime.canbus import bus_factory, serve_remote
-    from ammr.runtime.transports import transport_factory   # slcan opened as the bridge opens it
+    from ammr.runtime.transports import can_bus_factory   # slcan opened as the bridge opens it
     from ammr.runtime.realtime import RealtimeRunner
 
     if not logging.getLogger().handlers:
@@ -265,7 +265,7 @@ def run_plant(args: argparse.Namespace) -> int:
     if files["field"] is not None:
         if "field" not in plant_params:  # pragma: no cover - the radiation field lands with the sensor board
             raise ConfigError("--field: this plant has no radiation field model", field="field", value=files["field"])
-        from ammr.plant_models.physics.radiation import load_field
+        from ammr.plant_models.plant import load_field
 
         plant_kwargs["field"] = load_field(files["field"])
     schedule = None
@@ -299,7 +299,7 @@ def run_plant(args: argparse.Namespace) -> int:
                              f"(join with interface=remote, channel={srv.url})")
         else:
             for name, cfg in cfgs.items():
-                buses[name] = transport_factory(cfg)
+                buses[name] = can_bus_factory(cfg)
                 lines.append(f"ammr plant: bus {name} on {cfg.describe()}")
 
         sender_of = {f.frame_id: f.sender for f in spec.frames.values()}.get
