@@ -7,12 +7,13 @@
 - ``ammr.c`` (cantools) + ``ammr_e2e.c`` (hand-written) + ``golden_test.c`` compile with
   ``gcc -std=c99 -Wall -Wextra -Werror`` (at -O0, -O2, and -O2 with the bitwise CRC) and the
   program agrees with every vector and checker trace; a corrupted file makes it fail.
-Skipped only when gcc is absent (CI has gcc).
+Skipped only when gcc is absent outside CI; in CI (`CI` set) a missing gcc fails.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import re
 import shutil
 import subprocess
@@ -211,6 +212,8 @@ def test_checker_traces_cover_every_status() -> None:
 @pytest.fixture(scope="module")
 def gcc() -> str:
     path = shutil.which("gcc")
+    if path is None and os.environ.get("CI"):
+        pytest.fail("gcc not found on PATH in CI: .ci/run installs it; the C cross-check must run there")
     if path is None:
         pytest.skip("gcc not found on PATH: the C cross-check of firmware_spec/c/ needs gcc (CI installs it)")
     return path
