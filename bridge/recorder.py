@@ -68,15 +68,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any, Self
 
-from mcap.writer import CompressionType, Writer
-
 from ammr import __version__
 from ammr.errors import InputError
 from ammr.firmware_spec.spec import Spec
 from ammr.protocol.frame import Frame
 
+from ammr.bridge.mcap_writer import ChunkWriter
 from ammr.bridge.ros2_schemas import SCHEMAS
 from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, JointStates, NodeHealth, SafetyFlag
+
+#: The zstd level of the chunks (zstandard's default, as mcap's writer; bench/logs.py measures
+#: the others: higher levels save ~1-3 % of the file for 2-5x the compression time).
+ZSTD_LEVEL = 3
 
 __all__ = [
     "EVENT_LOGGER",
@@ -200,15 +203,66 @@ class _Cdr:
         return bytes(self.b)
 
 
-_COV36 = (0.0,) * 36
-_IMU_COV = ((-1.0,) + (0.0,) * 8, (0.0,) * 9, (0.0,) * 9)
 
 
-def _can_struct(channel: str) -> struct.Struct:
-    """can_msgs/Frame with header.frame_id = channel: one pack per frame."""
-    n = len(channel.encode()) + 1
-    pad = -(12 + n) % 4
-    return struct.Struct(f"<4siII{n}s{pad}xI???B8s")
+class _Layout:
+    """A CDR message of fixed shape as one ``struct`` format (the same alignment rules as
+    :class:`_Cdr`): the per-message encoders of the frequent topics are one ``pack`` each, their
+    strings (frame ids, joint names) and zero covariances laid out once."""
+
+    def __init__(self) -> None:
+        self.parts = ["<4s"]
+        self.off = 0
+
+    def _align(self, n: int) -> None:
+        pad = -self.off % n
+        if pad:
+            self.parts.append(f"{pad}x")
+            self.off += pad
+
+    def u32(self) -> None:
+        self._align(4)
+        self.parts.append("I")
+        self.off += 4
+
+    def stamp(self) -> None:
+        self._align(4)
+        self.parts.append("iI")
+        self.off += 8
+
+    def string(self, s: str) -> None:
+        """Takes two arguments: ``len(s) + 1`` and the encoded string."""
+        self.u32()
+        n = len(s.encode()) + 1
+        self.parts.append(f"{n}s")
+        self.off += n
+
+    def f64(self, k: int) -> None:
+        self._align(8)
+        self.parts.append(f"{k}d")
+        self.off += 8 * k
+
+    def zeros64(self, k: int) -> None:
+        """``k`` float64 zeros (no arguments)."""
+        self._align(8)
+        self.parts.append(f"{8 * k}x")
+        self.off += 8 * k
+
+    def struct(self) -> struct.Struct:
+        return struct.Struct("".join(self.parts))
+
+
+def _str_args(s: str) -> tuple[int, bytes]:
+    b = s.encode()
+    return len(b) + 1, b
+
+
+def _quat_mul(a: Sequence[float], b: Sequence[float]) -> tuple[float, float, float, float]:
+    """Hamilton product of ``(x, y, z, w)`` quaternions: the rotation ``R(a) @ R(b)``."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
 
 
 # =============================================================================================
@@ -226,7 +280,8 @@ class McapRecorder:
                  t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
                  diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
                  chunk_duration_s: float | None = 0.25, fsync: bool = False,
-                 metadata: dict[str, str] | None = None, joint_tf_rate_hz: float = 20.0) -> None:
+                 metadata: dict[str, str] | None = None, joint_tf_rate_hz: float = 20.0,
+                 zstd_level: int = ZSTD_LEVEL) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
@@ -260,10 +315,17 @@ class McapRecorder:
                              value=joint_names)
         self.joint_names = names
         try:
-            comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+            comp = {"zstd": "zstd", "lz4": "lz4", "none": ""}[compression]
         except KeyError:
             raise InputError(f"compression = {compression!r}: must be 'zstd', 'lz4' or 'none'", field="compression",
                              value=compression) from None
+        if isinstance(zstd_level, bool) or not isinstance(zstd_level, int) or not 1 <= zstd_level <= 22:
+            raise InputError(f"zstd_level = {zstd_level!r}: must be an integer in [1, 22]", field="zstd_level",
+                             value=zstd_level)
+        if isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1:
+            raise InputError(f"chunk_size = {chunk_size!r}: must be a positive number of bytes", field="chunk_size",
+                             value=chunk_size)
+        self._chunk_size = chunk_size
 
         self.path: Path | None = None
         if isinstance(path_or_stream, (str, os.PathLike)):
@@ -285,7 +347,7 @@ class McapRecorder:
         self.counts: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._can: dict[tuple[str, str], tuple[int, Any, str, bytes, int]] = {}
+        self._can: dict[tuple[str, str], tuple[int, int, str]] = {}   # (bus, direction) -> (cid, size, topic)
         self._can_seq = 0
         self._next_diag_s = -math.inf
         self._core: Any = None
@@ -297,8 +359,11 @@ class McapRecorder:
         self.error: BaseException | None = None
 
         # -- start, register ----------------------------------------------------------------
-        self._writer = Writer(self._stream, chunk_size=chunk_size, compression=comp)
-        self._bind_fast_add(chunk_size)
+        self._writer = ChunkWriter(self._stream, compression=comp, zstd_level=zstd_level)
+        self._pending = self._writer.pending        # the open chunk (replaced when it closes)
+        self._deadline_ns = math.inf                 # when the open chunk closes on time
+        self._t0_ns = t0_unix_ns
+        self._init_encoders()
         self._writer.start(profile="ros2", library=f"ammr-hil {__version__} (ammr.bridge.recorder)")
         self._schema_ids = {name: self._writer.register_schema(name, "ros2msg", text.encode())
                             for name, text in SCHEMAS.items()}
@@ -368,7 +433,7 @@ class McapRecorder:
         self._seq[topic] = 0
         return cid
 
-    def _can_channel(self, channel: str, direction: str) -> tuple[int, Any, str, bytes, int]:
+    def _can_channel(self, channel: str, direction: str) -> tuple[int, int, str]:
         key = (channel, direction)
         entry = self._can.get(key)
         if entry is None:
@@ -378,8 +443,8 @@ class McapRecorder:
             if bus is not None:
                 meta["bitrate"] = str(bus.bitrate)
             cid = self._register(topic, CAN_TYPE, meta)
-            name = channel.encode()
-            entry = self._can[key] = (cid, _can_struct(channel).pack, topic, name, len(name) + 1)
+            size = self._writer.can_channel(cid, channel)
+            entry = self._can[key] = (cid, size, topic)
         return entry
 
     # -- time -----------------------------------------------------------------------------------
@@ -398,9 +463,14 @@ class McapRecorder:
             if self.finished:
                 raise InputError(f"the recorder is finished: cannot add to {topic}", field="topic", value=topic)
             seq = self._seq[topic] = (self._seq[topic] + 1) & 0xFFFFFFFF
-            self._add(self._channels[topic], ns, data, seq)
+            self._pending.append((self._channels[topic], seq, ns, data, None))
+            w = self._writer
+            w.pending_bytes += 31 + len(data)
             self.counts[topic] += 1
-            self._chunk_clock(ns)
+            if ns >= self._deadline_ns or w.pending_bytes > self._chunk_size:
+                self._chunk_due(ns)
+            elif self._chunk_open_ns is None:
+                self._open_chunk(ns)
 
     # -- add: raw frames ------------------------------------------------------------------------
     def record_frame(self, t_s: float, frame: Frame, direction: str | None = None) -> None:
@@ -413,93 +483,60 @@ class McapRecorder:
             direction = "tx" if frame.arbitration_id in self._host_tx else "rx"
         elif direction not in ("rx", "tx"):
             raise InputError(f"direction = {direction!r}: must be 'rx' or 'tx'", field="direction", value=direction)
-        ns = self.ns(t_s)
-        fid = frame.arbitration_id
-        data = frame.data
+        try:
+            ns = self._t0_ns + round(t_s * 1e9)
+        except (TypeError, ValueError, OverflowError):
+            ns = self.ns(t_s)                  # raises the InputError naming t_s
+        if ns < 0 or type(t_s) is bool:
+            ns = self.ns(t_s)
         with self._lock:
             if self.finished:
                 raise InputError("the recorder is finished: cannot add a frame", field="frame", value=frame)
-            cid, pack, topic, name, n = (self._can.get((frame.channel, direction))
-                                         or self._can_channel(frame.channel, direction))
-            sec, nsec = divmod(ns, 1_000_000_000)
-            payload = pack(_ENCAP, sec, nsec, n, name, fid, False, fid > 0x7FF, False, len(data), bytes(data))
+            cid, size, topic = (self._can.get((frame.channel, direction))
+                                or self._can_channel(frame.channel, direction))
             self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
-            self._add(cid, ns, payload, seq)
+            self._pending.append((cid, seq, ns, frame.arbitration_id, frame.data))
+            w = self._writer
+            w.pending_bytes += size
             self.counts[topic] += 1
-            self._chunk_clock(ns)
-
-    # -- the per-message write ------------------------------------------------------------------
-    def _bind_fast_add(self, chunk_size: int) -> None:
-        """``self._add(channel_id, ns, data, sequence)``: what ``Writer.add_message`` does for a
-        chunked writer (statistics, the chunk's times and message index, the Message record,
-        the size check), in one struct pack and one buffer write instead of a Message object
-        and six small writes: at a saturated bus the recorder adds ~10,000 messages/s on the
-        bridge's recording thread, and mcap's per-message path was 75 % of its cost. It reaches
-        into the writer's private state (mcap >= 1.6, < 2, pinned); the output is byte for byte
-        the writer's own (tests/test_recorder.py), and any other mcap falls back to add_message."""
-        w = self._writer
-        try:
-            cb = w._Writer__chunk_builder                     # noqa: SLF001
-            stats = w._Writer__statistics                     # noqa: SLF001
-            finalize = w._Writer__finalize_chunk              # noqa: SLF001
-            buf_of = lambda: cb.record_writer._buffer        # noqa: E731, SLF001
-            buf_of()
-            from mcap.records import MessageIndex
-        except AttributeError:
-            add = w.add_message
-            self._add = lambda cid, ns, data, seq: add(cid, ns, data, ns, seq)
-            return
-        pack = struct.Struct("<BQHIQQ").pack
-        counts = stats.channel_message_counts
-        indices = cb.message_indices
-
-        def fast_add(cid: int, ns: int, data: bytes, seq: int) -> None:
-            if stats.message_count == 0:
-                stats.message_start_time = ns
-            elif ns < stats.message_start_time:
-                stats.message_start_time = ns
-            if ns > stats.message_end_time:
-                stats.message_end_time = ns
-            counts[cid] += 1
-            stats.message_count += 1
-            if cb.num_messages == 0:
-                cb.message_start_time = ns
-            elif ns < cb.message_start_time:
-                cb.message_start_time = ns
-            if ns > cb.message_end_time:
-                cb.message_end_time = ns
-            b = cb.record_writer._buffer                      # noqa: SLF001 - replaced at each chunk
-            idx = indices.get(cid)
-            if not idx:
-                idx = indices[cid] = MessageIndex(channel_id=cid, records=[])
-            idx.records.append((ns, b.tell()))
-            cb.num_messages += 1
-            b.write(pack(5, 22 + len(data), cid, seq, ns, ns))
-            b.write(data)
-            if b.tell() > chunk_size:
-                finalize()
-
-        self._add = fast_add
+            if ns >= self._deadline_ns or w.pending_bytes > self._chunk_size:
+                self._chunk_due(ns)
+            elif self._chunk_open_ns is None:
+                self._open_chunk(ns)
 
     # -- loss on a crash, bounded by time -------------------------------------------------------
-    def _chunk_clock(self, ns: int) -> None:
-        """Under the lock, after a message at ``ns``: close the chunk once it spans
-        ``chunk_duration_s`` (mcap's writer closes it on size only, so on a quiet bus a chunk would
-        stay in memory for many seconds -- all of it lost on a crash)."""
-        t_open = self._chunk_open_ns
-        if t_open is None:
-            self._chunk_open_ns = ns
-        elif self._chunk_ns is not None and ns - t_open >= self._chunk_ns:
+    def _open_chunk(self, ns: int) -> None:
+        """Under the lock: the first message of a chunk came at ``ns``."""
+        self._chunk_open_ns = ns
+        if self._chunk_ns is not None:
+            self._deadline_ns = ns + self._chunk_ns
+
+    def _chunk_due(self, ns: int) -> None:
+        """Under the lock, after a message at ``ns`` that reached the open chunk's deadline
+        (``chunk_duration_s`` after its first message: on a quiet bus a size-only chunk would
+        stay in memory for many seconds -- all of it lost on a crash) or its size limit."""
+        if self._chunk_open_ns is None:          # the message opened it (and already fills it)
+            self._open_chunk(ns)
+        if self._chunk_ns is not None and ns - self._chunk_open_ns >= self._chunk_ns:
             self._flush_locked()
+        elif self._writer.pending_bytes > self._chunk_size:
+            self._close_chunk()
+            self._stream.flush()
+
+    def _close_chunk(self) -> None:
+        self._writer.close_chunk()
+        self._pending = self._writer.pending
+        self._chunk_open_ns = None
+        self._deadline_ns = math.inf
 
     def _flush_locked(self) -> None:
-        self._writer.flush()          # the open chunk + its message indexes, then stream.flush()
+        self._close_chunk()           # the open chunk + its message indexes
+        self._stream.flush()
         if self.fsync:
             try:
                 os.fsync(self._stream.fileno())
             except (AttributeError, io.UnsupportedOperation):
                 pass                  # a stream without a file descriptor (BytesIO): nothing to sync
-        self._chunk_open_ns = None
         self.flushes += 1
 
     def flush(self) -> None:
@@ -545,33 +582,94 @@ class McapRecorder:
         p, tw = odom.pose, odom.twist
         self._yaw_rad = p.yaw_rad
         qz, qw = math.sin(0.5 * p.yaw_rad), math.cos(0.5 * p.yaw_rad)
-        parent, child = odom.frame_id, odom.child_frame_id
-        c = _Cdr()
-        c.header(ns, parent)
-        c.string(child)
-        c.f64(p.x_m, p.y_m, 0.0, 0.0, 0.0, qz, qw, *_COV36, tw.vx_m_s, tw.vy_m_s, 0.0, 0.0, 0.0, tw.wz_rad_s, *_COV36)
-        self._write("/odom", ns, c.bytes())
-        c = _Cdr()
-        c.u32(1)
-        c.header(ns, parent)
-        c.string(child)
-        c.f64(p.x_m, p.y_m, 0.0, 0.0, 0.0, qz, qw)
-        self._write("/tf", ns, c.bytes())
+        key = (odom.frame_id, odom.child_frame_id)
+        enc = self._odom_enc.get(key)
+        if enc is None:
+            enc = self._odom_encoders(*key)
+        odom_pack, tf_pack, names = enc
+        sec, nsec = divmod(ns, 1_000_000_000)
+        x, y = p.x_m, p.y_m
+        self._write("/odom", ns, odom_pack(_ENCAP, sec, nsec, *names, x, y, 0.0, 0.0, 0.0, qz, qw,
+                                           tw.vx_m_s, tw.vy_m_s, 0.0, 0.0, 0.0, tw.wz_rad_s))
+        self._write("/tf", ns, tf_pack(_ENCAP, 1, sec, nsec, *names, x, y, 0.0, 0.0, 0.0, qz, qw))
         k = self._rad_per_count        # the wheels turn as the encoders counted
         self._wheel_rad = [a + d * k for a, d in zip(self._wheel_rad, odom.delta_counts)]
         self._wheel_rad_s = tuple(odom.wheel_speeds_rad_s)
+
+    def _init_encoders(self) -> None:
+        self._odom_enc: dict[tuple[str, str], tuple[Any, Any, tuple]] = {}
+        lay = _Layout()
+        lay.stamp()
+        lay.string("base_link")
+        lay.zeros64(4)                 # no orientation ...
+        lay.f64(1)                     # ... orientation_covariance[0] = -1
+        lay.zeros64(8)
+        lay.f64(3)
+        lay.zeros64(9)
+        lay.f64(3)
+        lay.zeros64(9)
+        self._imu_pack = lay.struct().pack
+        self._imu_frame = _str_args("base_link")
+
+    def _odom_encoders(self, parent: str, child: str) -> tuple[Any, Any, tuple]:
+        """nav_msgs/Odometry and the one-transform tf2_msgs/TFMessage for these frame ids."""
+        lay = _Layout()
+        lay.stamp()
+        lay.string(parent)
+        lay.string(child)
+        lay.f64(7)
+        lay.zeros64(36)
+        lay.f64(6)
+        lay.zeros64(36)
+        tf = _Layout()
+        tf.u32()
+        tf.stamp()
+        tf.string(parent)
+        tf.string(child)
+        tf.f64(7)
+        enc = self._odom_enc[(parent, child)] = (lay.struct().pack, tf.struct().pack,
+                                                 _str_args(parent) + _str_args(child))
+        return enc
+
+    def _init_joint_encoders(self) -> None:
+        """/joint_states (its names fixed) and the joints' /tf message, as one pack each."""
+        n = len(self._js_names)
+        lay = _Layout()
+        lay.stamp()
+        lay.string("")
+        lay.u32()
+        for name in self._js_names:
+            lay.string(name)
+        for _ in range(3):
+            lay.u32()
+            lay.f64(n)
+        self._js_pack = lay.struct().pack
+        self._js_const = _str_args("") + (n,) + tuple(a for name in self._js_names for a in _str_args(name))
+        joints = self._arm_tf_joints + self._wheel_tf_joints
+        tf = _Layout()
+        tf.u32()
+        for j in joints:
+            tf.stamp()
+            tf.string(j.parent)
+            tf.string(j.child)
+            tf.f64(7)
+        self._jtf_pack = tf.struct().pack
+        from ammr.bridge.ros_interface import quaternion_from_matrix
+
+        # T(q) = origin @ R(axis, q): the origin's translation, the origin's rotation * the axis turn
+        self._jtf = [(_str_args(j.parent) + _str_args(j.child), tuple(float(v) for v in j.origin[:3, 3]),
+                      tuple(float(v) for v in quaternion_from_matrix(j.origin[:3, :3])), tuple(j.axis))
+                     for j in joints]
 
     def record_joints(self, js: JointStates) -> None:
         """``/joint_states`` (the arm, then the wheels at their latest angles) and, at most every
         ``1 / joint_tf_rate_hz``, the movable joints' transforms on ``/tf``."""
         ns = self.ns(js.t_s)
-        c = _Cdr()
-        c.header(ns, "")
-        c.string_seq(self._js_names)
-        c.f64_seq(tuple(js.position_rad) + tuple(self._wheel_rad))
-        c.f64_seq(tuple(js.velocity_rad_s) + tuple(self._wheel_rad_s))
-        c.f64_seq(tuple(js.current_a) + (math.nan,) * len(self._wheel_rad))
-        self._write("/joint_states", ns, c.bytes())
+        n = len(self._js_names)
+        sec, nsec = divmod(ns, 1_000_000_000)
+        self._write("/joint_states", ns, self._js_pack(
+            _ENCAP, sec, nsec, *self._js_const, n, *js.position_rad, *self._wheel_rad, n, *js.velocity_rad_s,
+            *self._wheel_rad_s, n, *js.current_a, *((math.nan,) * len(self._wheel_rad))))
         if ns >= self._next_joint_tf_ns:
             self._next_joint_tf_ns = ns + self._joint_tf_period_ns
             self._record_joint_tf(ns, js.position_rad)
@@ -598,6 +696,7 @@ class McapRecorder:
         self._wheel_tf_joints = [next(j for j in movable if j.name == w) for w in wheels]
         self._joint_tf_period_ns = round(1e9 / joint_tf_rate_hz)
         self._next_joint_tf_ns = 0
+        self._init_joint_encoders()
         ns = self.ns(0.0)
         c = _Cdr()
         c.string(urdf)                      # std_msgs/String: no header
@@ -620,16 +719,23 @@ class McapRecorder:
         return c.bytes()
 
     def _record_joint_tf(self, ns: int, arm_q: Sequence[float]) -> None:
-        tfs = [(j.parent, j.child, j.transform(q)) for j, q in zip(self._arm_tf_joints, arm_q)]
-        tfs += [(j.parent, j.child, j.transform(a)) for j, a in zip(self._wheel_tf_joints, self._wheel_rad)]
-        self._write("/tf", ns, self._tf_message(ns, tfs))
+        sec, nsec = divmod(ns, 1_000_000_000)
+        args: list[Any] = [_ENCAP, len(self._jtf)]
+        sin, cos = math.sin, math.cos
+        for (names, xyz, q0, (ax, ay, az)), q in zip(self._jtf, (*arm_q, *self._wheel_rad), strict=True):
+            h = 0.5 * q
+            sh = sin(h)
+            x, y, z, w = _quat_mul(q0, (ax * sh, ay * sh, az * sh, cos(h)))
+            if w < 0.0:
+                x, y, z, w = -x, -y, -z, -w
+            args += (sec, nsec, *names, *xyz, x, y, z, w)
+        self._write("/tf", ns, self._jtf_pack(*args))
 
     def record_imu(self, imu: ImuSample) -> None:
         ns = self.ns(imu.t_s)
-        c = _Cdr()
-        c.header(ns, "base_link")
-        c.f64(0.0, 0.0, 0.0, 0.0, *_IMU_COV[0], *imu.gyro_rad_s, *_IMU_COV[1], *imu.accel_m_s2, *_IMU_COV[2])
-        self._write("/imu", ns, c.bytes())
+        sec, nsec = divmod(ns, 1_000_000_000)
+        self._write("/imu", ns, self._imu_pack(_ENCAP, sec, nsec, *self._imu_frame, -1.0, *imu.gyro_rad_s,
+                                               *imu.accel_m_s2))
 
     def record_dose(self, dose: DoseSample) -> None:
         ns = self.ns(dose.t_s)
@@ -776,6 +882,7 @@ class McapRecorder:
             self.finished = True
             try:
                 self._writer.finish()
+                self._pending = self._writer.pending
             finally:
                 if self._owns:
                     self._stream.close()

@@ -382,23 +382,65 @@ def test_dose_markers_are_spheres_at_the_detector_in_odom_coloured_by_rate(sessi
     assert hues == sorted(hues, reverse=True)
 
 
-def test_the_fast_message_path_writes_byte_for_byte_what_mcaps_add_message_writes(session, tmp_path):
-    # The recorder's own per-message path against mcap's Writer.add_message on the same messages:
-    # the files must be identical (chunks, indexes, statistics, summary).
+def test_the_chunk_writer_writes_what_mcaps_writer_writes_with_every_index_right(session, tmp_path):
+    # The recorder builds each chunk in bulk (bridge/mcap_writer.py). The same messages through
+    # mcap's own Writer: the same messages come back, in file order and in log-time order, and
+    # every index of our file is right -- each message index entry points at a Message record of
+    # its channel with its log time (what Foxglove's indexed reader follows), the chunk indexes
+    # match the chunks, the statistics match the messages, the CRCs check.
+    import struct
+
+    import zstandard
     from mcap.reader import make_reader as mr
+    from mcap.writer import Writer
 
     with open(session.path, "rb") as f:
-        msgs = [(ch.topic, m.log_time, m.data, m.sequence) for _, ch, m in mr(f).iter_messages(log_time_order=False)]
-    files = []
-    for fast in (True, False):
+        r = mr(f, validate_crcs=True)
+        summary = r.get_summary()
+        ours = [(ch.topic, m.log_time, m.publish_time, m.sequence, m.data) for _, ch, m in r.iter_messages(
+            log_time_order=False)]
+        ours_sorted = [(ch.topic, m.log_time, m.sequence) for _, ch, m in r.iter_messages(log_time_order=True)]
         buf = io.BytesIO()
-        rec = McapRecorder(buf, t0_unix_ns=0, chunk_size=4096, chunk_duration_s=None)
-        if not fast:
-            add = rec._writer.add_message
-            rec._add = lambda cid, ns, data, seq: add(cid, ns, data, ns, seq)
-        for topic, lt, data, seq in msgs:
-            with rec._lock:
-                rec._add(rec._channels[topic], lt, data, seq)
-        rec.finish()
-        files.append(buf.getvalue())
-    assert files[0] == files[1] and len(files[0]) > 10_000
+        w = Writer(buf)
+        w.start(profile="ros2")
+        sids = {s.id: w.register_schema(s.name, s.encoding, s.data) for s in summary.schemas.values()}
+        cids = {c.topic: w.register_channel(c.topic, c.message_encoding, sids[c.schema_id], c.metadata)
+                for c in summary.channels.values()}
+        for topic, lt, pt, seq, data in ours:
+            w.add_message(cids[topic], lt, data, pt, seq)
+        w.finish()
+        buf.seek(0)
+        r2 = mr(buf, validate_crcs=True)
+        theirs = [(ch.topic, m.log_time, m.publish_time, m.sequence, m.data) for _, ch, m in r2.iter_messages(
+            log_time_order=False)]
+        assert ours == theirs and len(ours) > 1000
+        assert ours_sorted == [(ch.topic, m.log_time, m.sequence) for _, ch, m in r2.iter_messages()]
+        st, st2 = summary.statistics, r2.get_summary().statistics
+        for k in ("message_count", "schema_count", "channel_count", "message_start_time", "message_end_time"):
+            assert getattr(st, k) == getattr(st2, k), k
+        assert (st.metadata_count, st.attachment_count) == (len(list(r.iter_metadata())), 1)
+        assert dict(st.channel_message_counts) == {c: n for c, n in st2.channel_message_counts.items() if n}
+        assert st.chunk_count == len(summary.chunk_indexes)
+        # every index entry of every chunk, read the way an indexed reader reads it
+        f.seek(0)
+        raw = f.read()
+        n_entries = 0
+        for ci in summary.chunk_indexes:
+            op, _, t0, t1, usize, _crc = struct.unpack_from("<BQQQQI", raw, ci.chunk_start_offset)
+            assert (op, t0, t1, usize) == (6, ci.message_start_time, ci.message_end_time, ci.uncompressed_size)
+            (clen,) = struct.unpack_from("<I", raw, ci.chunk_start_offset + 37)
+            comp = raw[ci.chunk_start_offset + 41: ci.chunk_start_offset + 41 + clen].decode()
+            body = raw[ci.chunk_start_offset + 49 + clen: ci.chunk_start_offset + ci.chunk_length]
+            assert comp == ci.compression == "zstd" and len(body) == ci.compressed_size
+            records = zstandard.ZstdDecompressor().decompress(body, max_output_size=usize)
+            assert ci.message_index_length > 0
+            for cid, off in ci.message_index_offsets.items():
+                op, _, c, nbytes = struct.unpack_from("<BQHI", raw, off)
+                assert op == 7 and c == cid
+                for k in range(nbytes // 16):
+                    lt, moff = struct.unpack_from("<QQ", raw, off + 15 + 16 * k)
+                    assert ci.message_start_time <= lt <= ci.message_end_time
+                    mop, _, mc, _, mlt = struct.unpack_from("<BQHIQ", records, moff)
+                    assert (mop, mc, mlt) == (5, cid, lt)
+                    n_entries += 1
+        assert n_entries == st.message_count
