@@ -16,10 +16,10 @@ written to the data section when registered (mcap's writer puts them in the next
 file cut short before its first chunk still names its channels; the zstd level is a parameter
 (mcap's: zstandard's default, 3).
 
-Messages: the caller appends ``(cid, seq, ns, payload, None)`` to :attr:`ChunkWriter.pending`
+Messages: the caller appends ``(cid, seq, ns, 0, payload)`` to :attr:`ChunkWriter.pending`
 for an encoded payload, ``(cid, seq, ns, arbitration_id, data)`` for a ``can_msgs/msg/Frame`` on
 a channel declared with :meth:`~ChunkWriter.can_channel` (its CDR payload is packed at chunk
-close: one structured array per channel), and adds the record's size to ``pending_bytes``.
+close: one structured array per channel); the caller decides when the chunk closes.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections import defaultdict
+from operator import itemgetter
 from typing import IO, Any
 
 import numpy as np
@@ -69,6 +70,16 @@ def can_dtype(frame_id: bytes) -> np.dtype:
                      ("id", "<u4"), ("rtr", "u1"), ("ext", "u1"), ("err", "u1"), ("dlc", "u1"), ("data", "S8")])
 
 
+def _gather(values: tuple, idx: np.ndarray) -> tuple:
+    """``values[i] for i in idx`` as a tuple (``operator.itemgetter``: no Python loop)."""
+    k = len(idx)
+    if k == 0:
+        return ()
+    if k == 1:
+        return (values[int(idx[0])],)
+    return itemgetter(*idx.tolist())(values)
+
+
 class ChunkWriter:
     """See the module docstring. ``compression``: "zstd", "lz4" or "" (none). Not thread-safe:
     the caller serialises (the recorder holds its lock)."""
@@ -103,11 +114,9 @@ class ChunkWriter:
         self.end_ns = 0
         self.metadata_count = 0
         self.attachment_count = 0
-        #: The open chunk: one tuple per message, in arrival order -- (cid, seq, ns, payload, None)
+        #: The open chunk: one tuple per message, in arrival order -- (cid, seq, ns, 0, payload)
         #: or, for a CAN channel, (cid, seq, ns, arbitration_id, data).
         self.pending: list[tuple] = []
-        #: Bytes of the open chunk's records so far (the size limit).
-        self.pending_bytes = 0
 
     # -- the data section ---------------------------------------------------------------------
     def _put(self) -> None:
@@ -167,56 +176,33 @@ class ChunkWriter:
         if not rows:
             return False
         self.pending = []
-        self.pending_bytes = 0
         n = len(rows)
-        cols = list(zip(*rows, strict=True))             # cid, seq, ns, then payload or (fid, data)
+        cols = list(zip(*rows, strict=True))             # cid, seq, ns, fid (0), data (payload)
         cid = np.fromiter(cols[0], np.uint16, n)
+        seq = np.fromiter(cols[1], np.uint32, n)
         ns = np.fromiter(cols[2], np.uint64, n)
+        c4 = cols[4]
         is_can = np.zeros(n, bool)
         for c in self._can:
             is_can |= cid == c
-        size = np.empty(n, np.uint64)
         can_idx = np.flatnonzero(is_can)
         other_idx = np.flatnonzero(~is_can)
-        for c, (dt, _) in self._can.items():
-            size[cid == c] = dt.itemsize
-        c3 = cols[3]
-        payloads = [c3[i] for i in other_idx.tolist()]
-        plen = np.fromiter(map(len, payloads), np.uint64, len(payloads))
-        size[other_idx] = plen + _MSG_HEAD
-        end = np.cumsum(size)
-        offset = end - size
-        total = int(end[-1])
-        buf = np.empty(total, np.uint8)
-        # the encoded payloads: their record heads, then the payload bytes, scattered in place
-        if len(other_idx):
-            head = np.zeros(len(other_idx), np.dtype([("op", "u1"), ("len", "<u8"), ("cid", "<u2"), ("seq", "<u4"),
-                                                       ("lt", "<u8"), ("pt", "<u8")]))
-            head["op"] = Opcode.MESSAGE
-            head["len"] = plen + (_MSG_HEAD - 9)
-            head["cid"] = cid[other_idx]
-            head["seq"] = np.fromiter((cols[1][i] for i in other_idx.tolist()), np.uint32, len(other_idx))
-            head["lt"] = head["pt"] = ns[other_idx]
-            o = offset[other_idx].astype(np.int64)
-            buf[(o[:, None] + np.arange(_MSG_HEAD)).ravel()] = head.view(np.uint8)
-            blob = np.frombuffer(b"".join(payloads), np.uint8)
-            if len(blob):
-                starts = np.cumsum(plen) - plen
-                buf[np.repeat(o + _MSG_HEAD - starts.astype(np.int64), plen.astype(np.int64))
-                    + np.arange(len(blob))] = blob
-        # the CAN frames: one structured array per channel
+        size = np.empty(n, np.uint64)
+        # the CAN frames: one structured array per channel, its records in arrival order
+        blocks: dict[int, tuple[memoryview, int]] = {}
+        rank = np.zeros(n, np.int64)                  # a CAN frame's place in its channel's block
         if len(can_idx):
+            fids = np.fromiter(cols[3], np.uint32, n)
             for c, (dt, name) in self._can.items():
                 sel = can_idx[cid[can_idx] == c]
                 if not len(sel):
                     continue
-                sl = sel.tolist()
-                m = len(sl)
+                m = len(sel)
                 a = np.zeros(m, dt)
                 a["op"] = Opcode.MESSAGE
                 a["len"] = dt.itemsize - 9
                 a["cid"] = c
-                a["seq"] = np.fromiter((cols[1][i] for i in sl), np.uint32, m)
+                a["seq"] = seq[sel]
                 t = ns[sel]
                 a["lt"] = t
                 a["pt"] = t
@@ -225,18 +211,53 @@ class ChunkWriter:
                 a["nsec"] = t % 1_000_000_000
                 a["slen"] = len(name) + 1
                 a["name"] = name
-                fid = np.fromiter((cols[3][i] for i in sl), np.uint32, m)
+                fid = fids[sel]
                 a["id"] = fid
                 a["ext"] = fid > 0x7FF
-                datas = [cols[4][i] for i in sl]
+                datas = _gather(c4, sel)
                 a["dlc"] = np.fromiter(map(len, datas), np.uint8, m)
                 try:
                     a["data"] = datas
                 except (TypeError, ValueError):       # bytearray / memoryview payloads
                     a["data"] = [bytes(x) for x in datas]
-                o = offset[sel].astype(np.int64)
-                buf[(o[:, None] + np.arange(dt.itemsize)).ravel()] = a.view(np.uint8)
-        data = buf.tobytes()
+                size[sel] = dt.itemsize
+                rank[sel] = np.arange(m)
+                blocks[c] = (memoryview(a.tobytes()), dt.itemsize)
+        # the encoded payloads: a record head each
+        payloads = _gather(c4, other_idx)
+        plen = np.fromiter(map(len, payloads), np.uint64, len(payloads))
+        size[other_idx] = plen + _MSG_HEAD
+        heads = None
+        if len(other_idx):
+            head = np.zeros(len(other_idx), np.dtype([("op", "u1"), ("len", "<u8"), ("cid", "<u2"), ("seq", "<u4"),
+                                                       ("lt", "<u8"), ("pt", "<u8")]))
+            head["op"] = Opcode.MESSAGE
+            head["len"] = plen + (_MSG_HEAD - 9)
+            head["cid"] = cid[other_idx]
+            head["seq"] = seq[other_idx]
+            head["lt"] = head["pt"] = ns[other_idx]
+            heads = memoryview(head.tobytes())
+            rank[other_idx] = np.arange(len(other_idx))
+        end = np.cumsum(size)
+        offset = end - size
+        total = int(end[-1])
+        # the chunk in arrival order: runs of consecutive frames of one CAN channel are slices of
+        # its block; each encoded message is its head and its payload
+        brk = np.ones(n, bool)
+        brk[1:] = (cid[1:] != cid[:-1]) | ~is_can[1:] | ~is_can[:-1]
+        starts = np.flatnonzero(brk).tolist()
+        pieces: list[Any] = []
+        put = pieces.append
+        cl, rl, cn = cid.tolist(), rank.tolist(), is_can.tolist()
+        for s0, s1 in zip(starts, starts[1:] + [n], strict=True):
+            r = rl[s0]
+            if cn[s0]:
+                mv, sz = blocks[cl[s0]]
+                put(mv[r * sz: (r + s1 - s0) * sz])
+            else:
+                put(heads[r * _MSG_HEAD: (r + 1) * _MSG_HEAD])
+                put(payloads[r])
+        data = b"".join(pieces)
         t_start, t_end = int(ns.min()), int(ns.max())
         crc = zlib.crc32(data)
         comp = self._compress(data) if self._compress is not None else data

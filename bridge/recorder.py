@@ -344,7 +344,7 @@ class McapRecorder:
             self._owns = False
         self._lock = threading.Lock()
         self._host_tx = frozenset(f.frame_id for f in spec.frames.values() if f.sender == "host")
-        self.counts: dict[str, int] = {}
+        self._topic_of: dict[int, str] = {}         # channel id -> topic
         self._seq: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._can: dict[tuple[str, str], tuple[int, int, str]] = {}   # (bus, direction) -> (cid, size, topic)
@@ -361,6 +361,7 @@ class McapRecorder:
         # -- start, register ----------------------------------------------------------------
         self._writer = ChunkWriter(self._stream, compression=comp, zstd_level=zstd_level)
         self._pending = self._writer.pending        # the open chunk (replaced when it closes)
+        self._pending_bytes = 0                      # the size of its records
         self._deadline_ns = math.inf                 # when the open chunk closes on time
         self._t0_ns = t0_unix_ns
         self._init_encoders()
@@ -386,6 +387,15 @@ class McapRecorder:
         self._writer.add_metadata(METADATA_NAME, info)
         self._init_robot(spec, joint_tf_rate_hz)
         self._stream.flush()          # the header and the metadata on disk before any message
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Messages recorded so far, per topic (in the file or in the open chunk)."""
+        n = {self._topic_of[c]: k for c, k in self._writer.channel_counts.items()}
+        for row in tuple(self._pending):      # the open chunk: a few thousand rows at most
+            t = self._topic_of[row[0]]
+            n[t] = n.get(t, 0) + 1
+        return {t: n.get(t, 0) for t in self._topic_of.values()}
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record (``name`` -> string pairs), written and flushed now."""
@@ -429,7 +439,7 @@ class McapRecorder:
     def _register(self, topic: str, datatype: str, metadata: dict[str, str] | None = None) -> int:
         cid = self._writer.register_channel(topic, "cdr", self._schema_ids[datatype], metadata or {})
         self._channels[topic] = cid
-        self.counts[topic] = 0
+        self._topic_of[cid] = topic
         self._seq[topic] = 0
         return cid
 
@@ -463,11 +473,9 @@ class McapRecorder:
             if self.finished:
                 raise InputError(f"the recorder is finished: cannot add to {topic}", field="topic", value=topic)
             seq = self._seq[topic] = (self._seq[topic] + 1) & 0xFFFFFFFF
-            self._pending.append((self._channels[topic], seq, ns, data, None))
-            w = self._writer
-            w.pending_bytes += 31 + len(data)
-            self.counts[topic] += 1
-            if ns >= self._deadline_ns or w.pending_bytes > self._chunk_size:
+            self._pending.append((self._channels[topic], seq, ns, 0, data))
+            self._pending_bytes += 31 + len(data)
+            if ns >= self._deadline_ns or self._pending_bytes > self._chunk_size:
                 self._chunk_due(ns)
             elif self._chunk_open_ns is None:
                 self._open_chunk(ns)
@@ -492,14 +500,12 @@ class McapRecorder:
         with self._lock:
             if self.finished:
                 raise InputError("the recorder is finished: cannot add a frame", field="frame", value=frame)
-            cid, size, topic = (self._can.get((frame.channel, direction))
-                                or self._can_channel(frame.channel, direction))
+            cid, size, _ = (self._can.get((frame.channel, direction))
+                            or self._can_channel(frame.channel, direction))
             self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
             self._pending.append((cid, seq, ns, frame.arbitration_id, frame.data))
-            w = self._writer
-            w.pending_bytes += size
-            self.counts[topic] += 1
-            if ns >= self._deadline_ns or w.pending_bytes > self._chunk_size:
+            self._pending_bytes += size
+            if ns >= self._deadline_ns or self._pending_bytes > self._chunk_size:
                 self._chunk_due(ns)
             elif self._chunk_open_ns is None:
                 self._open_chunk(ns)
@@ -519,13 +525,14 @@ class McapRecorder:
             self._open_chunk(ns)
         if self._chunk_ns is not None and ns - self._chunk_open_ns >= self._chunk_ns:
             self._flush_locked()
-        elif self._writer.pending_bytes > self._chunk_size:
+        elif self._pending_bytes > self._chunk_size:
             self._close_chunk()
             self._stream.flush()
 
     def _close_chunk(self) -> None:
         self._writer.close_chunk()
         self._pending = self._writer.pending
+        self._pending_bytes = 0
         self._chunk_open_ns = None
         self._deadline_ns = math.inf
 
