@@ -85,8 +85,9 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
     out = {"bus_s": bus_s, "frames": n_frames, "decoded": n_dec, "k": k}
     st = rig.core.state()
 
-    def run_ours(path):
-        rec = McapRecorder(path, spec, t0_unix_ns=1_700_000_000_000_000_000)
+    def run_ours(path, level=None):
+        kw = {} if level is None else {"zstd_level": level}
+        rec = McapRecorder(path, spec, t0_unix_ns=1_700_000_000_000_000_000, **kw)
         fns = {"odometry": rec.record_odometry, "joints": rec.record_joints, "imu": rec.record_imu,
                "dose": rec.record_dose, "event": rec.record_event}
         next_diag = 0.0
@@ -116,6 +117,23 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
         out["messages"] = n_msgs
         from mcap.reader import make_reader
         from mcap_ros2.decoder import DecoderFactory
+
+        # where the bytes go: compressed chunks, message indexes (16 bytes per message, not
+        # compressed: Foxglove's indexed reader finds every message through them), the rest
+        with open(p, "rb") as f:
+            sm = make_reader(f).get_summary()
+        out["chunk_bytes"] = sum(c.compressed_size for c in sm.chunk_indexes)
+        out["chunk_raw_bytes"] = sum(c.uncompressed_size for c in sm.chunk_indexes)
+        out["index_bytes"] = sum(c.message_index_length for c in sm.chunk_indexes)
+        out["levels"] = {}
+        for level in args.levels:
+            q = Path(d) / f"ours-{level}.mcap"
+            cpu = []
+            for _ in range(args.repeats):
+                t0 = time.process_time()
+                run_ours(q, level)
+                cpu.append(time.process_time() - t0)
+            out["levels"][level] = (min(cpu), q.stat().st_size)
 
         with open(p, "rb") as f:
             r = make_reader(f, decoder_factories=[DecoderFactory()])
@@ -192,51 +210,51 @@ def bench_replay(args, spec, frames) -> dict:
         for _ in range(args.repeats):
             c = BridgeCore(spec)
             of = c.on_frame
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             for f in rx:
                 of(f)
-            best.append(time.perf_counter() - t0)
+            best.append(time.process_time() - t0)
         out["core_hz"] = n / min(best)
         best = []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             with LogFile(path) as log:
                 res = replay(log, spec)
-            best.append(time.perf_counter() - t0)
+            best.append(time.process_time() - t0)
             assert res.frames == n and res.compared == res.recorded > 0 and res.max_position_error_m == 0.0
         out["replay_hz"] = n / min(best)
         # the fixed part of a replay: a fresh core (its codec is compiled) and opening the file
         fixed = []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             BridgeCore(spec)
             with LogFile(path) as log:
                 log.topics()
-            fixed.append(time.perf_counter() - t0)
+            fixed.append(time.process_time() - t0)
         out["replay_fixed_s"] = min(fixed)
         out["replay_marginal_hz"] = n / max(1e-9, min(best) - min(fixed))
         # reading the frames alone (file -> CanRecord), no core
         best = []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             with LogFile(path) as log:
                 m = sum(1 for _ in iter_can_frames(log, ["/can/can0/rx"]))
-            best.append(time.perf_counter() - t0)
+            best.append(time.process_time() - t0)
         out["read_hz"] = m / min(best)
         nall = len(frames)
         out["all"] = nall
         for fmt in ("log", "asc", "blf"):
             best = []
             for _ in range(args.repeats):
-                t0 = time.perf_counter()
+                t0 = time.process_time()
                 export_can_log(path, fmt, Path(d) / f"x.{fmt}")
-                best.append(time.perf_counter() - t0)
+                best.append(time.process_time() - t0)
             out[f"export_{fmt}_hz"] = nall / min(best)
         best = []
         for _ in range(args.repeats):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             import_can_log(Path(d) / "x.log", Path(d) / "imported.mcap", spec)
-            best.append(time.perf_counter() - t0)
+            best.append(time.process_time() - t0)
         out["import_hz"] = nall / min(best)
     return out
 
@@ -247,7 +265,9 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=9000.0, help="bus frames/s to record at (default 9000)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--levels", default="1,9", help="other zstd levels to record at (default 1,9; '' for none)")
     args = ap.parse_args(argv)
+    args.levels = [int(x) for x in args.levels.split(",") if x.strip()]
     print(f"bench/logs.py — {machine()}, load average {os.getloadavg()[0]:.1f}")
     spec, frames, samples, rig = session(args.seconds, args.seed)
     r = bench_record(args, spec, frames, samples, rig)
@@ -256,17 +276,30 @@ def main(argv=None) -> int:
           f"({r['frames'] / r['bus_s']:.0f} frames/s, the session {r['k']:.2f}x compressed); {r['messages']} messages "
           f"written; CPU clock, best of {args.repeats}")
     rows = [("writer", "CPU share of one core", "file size per hour", "vs target")]
-    rows.append(("McapRecorder (ours: hand CDR, zstd, 0.25 s chunks)", f"{100 * r['ours_cpu_s'] / r['bus_s']:.1f} %",
-                 f"{r['ours_bytes'] * h / 1e9:.3f} GB/h",
+    from ammr.bridge.recorder import ZSTD_LEVEL
+
+    rows.append((f"McapRecorder (ours: hand CDR, chunks built at close, zstd {ZSTD_LEVEL}, 0.25 s chunks)",
+                 f"{100 * r['ours_cpu_s'] / r['bus_s']:.1f} %", f"{r['ours_bytes'] * h / 1e9:.3f} GB/h",
                  f"{'met' if r['ours_cpu_s'] / r['bus_s'] <= 0.15 else 'NOT met'} (<= 15 %), "
                  f"{'met' if r['ours_bytes'] * h / 1e9 <= 0.5 else 'NOT met'} (<= 0.5 GB/h)"))
+    for level, (cpu_s, nbytes) in r["levels"].items():
+        rows.append((f"  the same at zstd level {level}", f"{100 * cpu_s / r['bus_s']:.1f} %",
+                     f"{nbytes * h / 1e9:.3f} GB/h", ""))
     rows.append(("baseline: mcap Writer, one add_message per message (payload given)",
                  f"{100 * r['plain_cpu_s'] / r['bus_s']:.1f} %", f"{r['plain_bytes'] * h / 1e9:.3f} GB/h", ""))
     rows.append(("baseline: mcap_ros2 Writer, a dict per message",
                  f"{100 * r['ros2_cpu_s'] / r['bus_s']:.1f} %", f"{r['ros2_bytes'] * h / 1e9:.3f} GB/h", ""))
     print_table(rows)
+    nf = r["frames"]
+    print(f"    vs mcap's plain Writer: {r['ours_cpu_s'] / r['plain_cpu_s']:.2f}x its CPU time, "
+          f"{r['ours_bytes'] / r['plain_bytes']:.2f}x its size")
+    print(f"    where the bytes of ours go, per CAN frame ({r['messages'] / nf:.2f} messages per frame): compressed "
+          f"chunks {r['chunk_bytes'] / nf:.1f} B (from {r['chunk_raw_bytes'] / nf:.1f} B of records), message "
+          f"indexes {r['index_bytes'] / nf:.1f} B (16 B per message, uncompressed: "
+          f"{r['index_bytes'] * h / 1e9:.3f} GB/h alone), the rest "
+          f"{(r['ours_bytes'] - r['chunk_bytes'] - r['index_bytes']) / nf:.1f} B")
     q = bench_replay(args, spec, frames)
-    print(f"\n(b) the session's {q['rx']} rx frames ({q['all']} in all), wall clock, best of {args.repeats}")
+    print(f"\n(b) the session's {q['rx']} rx frames ({q['all']} in all), CPU clock, best of {args.repeats}")
     rows = [("", "frames/s", "vs the core alone")]
     rows.append(("baseline: BridgeCore.on_frame on frames in memory", f"{q['core_hz']:,.0f}", "1.00"))
     rows.append(("ammr log replay (read + parse + core + /odom check)", f"{q['replay_hz']:,.0f}",

@@ -494,7 +494,26 @@ class CanDecoder:
             return f"{head} [{len(data)}] {data.hex(' ')}  rejected: {type(exc).__name__}: {exc}"
 
 
-def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None) -> Iterator[str]:
+#: ``ammr log decode``: strings longer than this (the URDF on /robot_description) are cut short.
+MAX_STRING = 120
+
+
+def abbreviate(obj: Any, max_chars: int) -> Any:
+    """``obj`` (plain dicts, lists, values) with every string longer than ``max_chars`` cut to
+    its first ``max_chars`` characters and a note of its full length."""
+    if isinstance(obj, str):
+        return obj if len(obj) <= max_chars else f"{obj[:max_chars]}... ({len(obj)} chars in all)"
+    if isinstance(obj, dict):
+        return {k: abbreviate(v, max_chars) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [abbreviate(v, max_chars) for v in obj]
+    return obj
+
+
+def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None, *,
+                       max_string: int | None = None) -> Iterator[str]:
+    """One line per message (see ``ammr log decode``). ``max_string``: cut longer strings (None:
+    print them whole)."""
     decoders: dict[str, CanDecoder] = {}
     for schema, channel, message, decoded in log.messages(topics):
         t = log.t_s(message.log_time)
@@ -506,7 +525,10 @@ def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None) -> I
             data = bytes(decoded.data)[: decoded.dlc]
             yield f"{t:12.6f}  {topic}  {dec.line(decoded.id, data, t)}"
         elif decoded is not None:
-            yield f"{t:12.6f}  {topic}  {json.dumps(to_dict(decoded), separators=(', ', ': '))}"
+            d = to_dict(decoded)
+            if max_string is not None:
+                d = abbreviate(d, max_string)
+            yield f"{t:12.6f}  {topic}  {json.dumps(d, separators=(', ', ': '))}"
         else:
             yield f"{t:12.6f}  {topic}  ({len(message.data)} bytes, schema {schema.name if schema else 'none'}: " \
                   "not decodable)"

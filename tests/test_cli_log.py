@@ -61,6 +61,20 @@ def test_decode_prints_typed_can_messages_and_topic_dicts_one_per_line(session, 
     assert len(out.splitlines()) == sum(session.counts.values())
 
 
+def test_decode_cuts_long_strings_short_unless_full(session, capsys):
+    # /robot_description is the whole URDF: one line of ~10 kB unless asked for
+    from ammr.bridge.log_reader import MAX_STRING
+
+    rc, out, _ = run(capsys, "decode", session.path, "--topic", "/robot_description")
+    (line,) = out.splitlines()
+    data = json.loads(line.split("  /robot_description  ", 1)[1])["data"]
+    assert rc == 0 and data.startswith("<?xml") and data.endswith(" chars in all)") and len(data) < MAX_STRING + 40
+    n = int(data.rsplit("(", 1)[1].split()[0])
+    rc, out, _ = run(capsys, "decode", session.path, "--topic", "/robot_description", "--full")
+    full = json.loads(out.splitlines()[0].split("  /robot_description  ", 1)[1])["data"]
+    assert len(full) == n > 1000 and full.startswith(data[:MAX_STRING]) and full.rstrip().endswith("</robot>")
+
+
 def test_decode_judges_e2e_like_a_listener_and_still_shows_the_values(tmp_path, capsys, spec):
     from ammr.protocol.messages import Heartbeat, NodeState
 

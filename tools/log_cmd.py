@@ -3,9 +3,10 @@
 
 - ``ammr log info FILE``: topics, message counts and rates, schemas, time span, metadata (like
   ``mcap info``).
-- ``ammr log decode FILE [--topic T] [--limit N]``: one line per message; CAN frames decoded with
-  the spec's codec into typed messages (E2E judged per topic, as a listener on the bus would),
-  the other topics printed as JSON dicts.
+- ``ammr log decode FILE [--topic T] [--limit N] [--full]``: one line per message; CAN frames
+  decoded with the spec's codec into typed messages (E2E judged per topic, as a listener on the
+  bus would), the other topics printed as JSON dicts, long strings (the URDF) cut short unless
+  ``--full``.
 - ``ammr log replay FILE``: the offline re-run of a session: the recorded raw rx frames go into a
   fresh :class:`~ammr.bridge.core.BridgeCore` at their recorded times; its odometry is compared
   with the recorded ``/odom``.
@@ -32,7 +33,7 @@ from pathlib import Path
 # The library (reader, decoder, replay) lives beside the writer, in ammr.bridge.log_reader; the
 # names stay importable from here for the CLI's users.
 from ammr.bridge.log_reader import (MCAP_MAGIC, NEAREST_COVERAGE, CanDecoder, LogFile,  # noqa: F401
-                                    ReplayResult, TopicInfo, _format_message, iter_decoded_lines,
+                                    MAX_STRING, ReplayResult, TopicInfo, _format_message, iter_decoded_lines,
                                     path_and_dose, replay, replay_matches, to_dict)
 from ammr.errors import InputError
 PLOT_EXTRA = "pip install 'ammr-hil[plot]'"
@@ -58,6 +59,9 @@ def add_subparser(sub) -> None:
     q.add_argument("--topic", metavar="T", action="append",
                    help="only this topic (repeatable; default: all)")
     q.add_argument("--limit", metavar="N", type=_nonneg_int, help="print at most N messages")
+    q.add_argument("--full", action="store_true",
+                   help=f"print long strings whole (default: cut after {MAX_STRING} characters, e.g. the URDF "
+                        "on /robot_description)")
     add_spec_arguments(q)
     q.set_defaults(func=run_decode)
 
@@ -280,7 +284,7 @@ def run_decode(args: argparse.Namespace) -> int:
         n = 0
         out = sys.stdout
         if args.limit != 0:
-            for line in iter_decoded_lines(log, spec, topics):
+            for line in iter_decoded_lines(log, spec, topics, max_string=None if args.full else MAX_STRING):
                 out.write(line + "\n")
                 n += 1
                 if args.limit is not None and n >= args.limit:
