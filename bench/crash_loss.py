@@ -90,6 +90,26 @@ while True:
 """
 
 
+# A saturated bus at the recorder: neither python-can-remote (~3,000 frames/s between processes)
+# nor the in-process virtual bus above (0.4-5.2 k/s: every frame is delivered to every bus
+# instance and read by the bridge's reader thread, in Python, on a loaded 2-core box) carries
+# 9,000 frames/s here. What a kill loses depends on the recording path, so this one feeds that
+# path at the saturated rate: the same Bridge with the plant on a virtual bus (the demo's
+# traffic, ~2,200 frames/s, recorded as ammr bridge --record records it), and a flood thread
+# that hands ``--flood`` more frames/s, stamped with the runner's clock, to the recording queue
+# the bridge's receive path feeds (``_Recording.rx``: what the port calls for every frame the core
+# receives). The queue, the recording thread, the chunks and the disk see a saturated bus.
+RECORDER_FLOOD = SATURATED.replace(
+    "    bus = can.Bus(interface=\"virtual\", channel=name)\n", "    from ammr.protocol.frame import Frame\n"
+).replace(
+    "    msg = can.Message(arbitration_id=0x7F0, data=bytes(8), is_extended_id=False)\n",
+    "    rec = bridge._recording\n    data = bytes(8)\n"
+).replace(
+    "        bus.send(msg); n += 1\n", "        rec.rx(Frame(0x7F0, data, bridge.t_s, \"can0\")); n += 1\n"
+)
+assert RECORDER_FLOOD != SATURATED and "bus.send" not in RECORDER_FLOOD.split("def flood")[1]
+
+
 def _ammr(*args: str) -> list[str]:
     return [sys.executable, "-m", "ammr.tools.cli", *args]
 
@@ -116,8 +136,9 @@ def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, ru
     path = workdir / f"crash-{mode}-{rng.randrange(1 << 30)}.mcap"
     procs: list[subprocess.Popen] = []
     try:
-        if mode == "saturated":
-            bridge = subprocess.Popen([sys.executable, "-c", SATURATED, str(path), str(flood_hz)],
+        if mode in ("saturated", "recorder-flood"):
+            script = SATURATED if mode == "saturated" else RECORDER_FLOOD
+            bridge = subprocess.Popen([sys.executable, "-c", script, str(path), str(flood_hz)],
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         elif mode == "quiet":
             bus = ["--interface", "virtual", "--channel", f"q{os.getpid()}"]
@@ -131,7 +152,7 @@ def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, ru
             if mode == "remote-flood":
                 procs.append(subprocess.Popen([sys.executable, "-c", FLOOD, url, str(flood_hz)],
                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        if mode != "saturated":
+        if mode not in ("saturated", "recorder-flood"):
             extra = [] if mode == "quiet" else ["--enable", "--twist", "0.2,0,0.1"]
             bridge = subprocess.Popen(_ammr("bridge", *bus, "--record", str(path), "--status", "off", *extra),
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -172,7 +193,8 @@ def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, ru
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--kills", type=int, default=5, help="kills per mode (default 5)")
-    ap.add_argument("--modes", default="demo,saturated,quiet", help="comma-separated: demo, saturated, quiet, remote-flood")
+    ap.add_argument("--modes", default="demo,recorder-flood,saturated,quiet",
+                    help="comma-separated: demo, recorder-flood, saturated, quiet, remote-flood")
     ap.add_argument("--flood", type=float, default=6800.0,
                     help="frames/s the flood adds to the plant's ~2,200 (default 6800: ~9,000 in all)")
     ap.add_argument("--seed", type=int, default=1)
@@ -186,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         for mode in args.modes.split(","):
             rows = [crash_once(mode, rng, Path(d), args.flood, (lo, hi)) for _ in range(args.kills)]
             for r in rows:
-                print(f"  {mode:<9} loss {r['loss_s']:6.3f} s  {r['messages']:7d} msgs ({r['rx_hz']:5.0f} rx frames/s) "
+                print(f"  {mode:<14} loss {r['loss_s']:6.3f} s  {r['messages']:7d} msgs ({r['rx_hz']:5.0f} rx frames/s) "
                       f"{r['bytes'] / 1024:8.1f} KiB  replay metadata {'yes' if r['replays'] else 'NO'}")
             losses = [r["loss_s"] for r in rows]
             worst = max(worst, *losses)

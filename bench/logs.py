@@ -205,42 +205,36 @@ def bench_replay(args, spec, frames) -> dict:
         rec.finish()
         n = len(rx)
         out["rx"] = n
-        # the core alone, in memory (fresh cores built before timing)
-        best = []
+        # interleaved rounds (a busy spell of the machine hits every figure alike): the core alone
+        # in memory (a fresh core per pass), a replay, its fixed part (a fresh core -- its codec
+        # is compiled -- and the file opened), reading the frames alone (file -> CanRecord)
+        best = {"core": [], "replay": [], "fixed": [], "read": []}
         for _ in range(args.repeats):
             c = BridgeCore(spec)
             of = c.on_frame
             t0 = time.process_time()
             for f in rx:
                 of(f)
-            best.append(time.process_time() - t0)
-        out["core_hz"] = n / min(best)
-        best = []
-        for _ in range(args.repeats):
+            best["core"].append(time.process_time() - t0)
             t0 = time.process_time()
             with LogFile(path) as log:
                 res = replay(log, spec)
-            best.append(time.process_time() - t0)
+            best["replay"].append(time.process_time() - t0)
             assert res.frames == n and res.compared == res.recorded > 0 and res.max_position_error_m == 0.0
-        out["replay_hz"] = n / min(best)
-        # the fixed part of a replay: a fresh core (its codec is compiled) and opening the file
-        fixed = []
-        for _ in range(args.repeats):
             t0 = time.process_time()
             BridgeCore(spec)
             with LogFile(path) as log:
                 log.topics()
-            fixed.append(time.process_time() - t0)
-        out["replay_fixed_s"] = min(fixed)
-        out["replay_marginal_hz"] = n / max(1e-9, min(best) - min(fixed))
-        # reading the frames alone (file -> CanRecord), no core
-        best = []
-        for _ in range(args.repeats):
+            best["fixed"].append(time.process_time() - t0)
             t0 = time.process_time()
             with LogFile(path) as log:
                 m = sum(1 for _ in iter_can_frames(log, ["/can/can0/rx"]))
-            best.append(time.process_time() - t0)
-        out["read_hz"] = m / min(best)
+            best["read"].append(time.process_time() - t0)
+        out["core_hz"] = n / min(best["core"])
+        out["replay_hz"] = n / min(best["replay"])
+        out["replay_fixed_s"] = min(best["fixed"])
+        out["replay_marginal_hz"] = n / max(1e-9, min(best["replay"]) - min(best["fixed"]))
+        out["read_hz"] = m / min(best["read"])
         nall = len(frames)
         out["all"] = nall
         for fmt in ("log", "asc", "blf"):

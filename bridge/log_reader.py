@@ -19,6 +19,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, NamedTuple, Self
 
+import numpy as np
+
 from ammr.errors import InputError
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -306,11 +308,171 @@ def iter_can_frames(log: "LogFile", topics: list[str] | None = None) -> Iterator
 
 
 def _fast_frames(log: "LogFile", topics: list[str]) -> Iterator[CanRecord] | None:
-    """The frames of a finished file through :func:`_fast_raw` (None: use mcap's reader)."""
+    """The frames of a finished file through :func:`_can_batches` (else :func:`_fast_raw`;
+    None: use mcap's reader)."""
+    batches = _can_batches(log, topics)
+    if batches is not None:
+        return _records_of(log, batches)
     raw = _fast_raw(log, topics, ("can_msgs/msg/Frame", "can_msgs/Frame"))
     if raw is None:
         return None
     return _fast_can(log, raw)
+
+
+def _records_of(log: "LogFile", batches: Iterator[tuple]) -> Iterator[CanRecord]:
+    t0 = log.t0_ns
+    for lt, fid, dlc, data, rtr, ext, err, bus, direction in batches:
+        ts = ((lt.astype(np.int64) - t0) / 1e9).tolist()
+        for t, ln, i, n, d, r, x, e, b, dr in zip(ts, lt.tolist(), fid, dlc, data, rtr, ext, err, bus, direction,
+                                                  strict=True):
+            yield CanRecord(t, ln, b, dr, i, d if n == 8 else d[:n], x, r, e, n)
+
+
+_CAN_SCHEMAS = ("can_msgs/msg/Frame", "can_msgs/Frame")
+
+
+def _can_batches(log: "LogFile", topics: list[str]) -> Iterator[tuple] | None:
+    """The can_msgs/Frame messages of ``topics`` in log-time order, in batches (a chunk, or chunks
+    that overlap in time), parsed with numpy through the message indexes: replay reads every rx
+    frame, and a Python loop over every record of every chunk (:func:`_fast_gen`) cost more than
+    the bridge core itself. Each batch: ``(log_time array, id, dlc, data (8 bytes), is_rtr,
+    is_extended, is_error, bus, direction)`` lists. A chunk whose records are not the simple
+    layout (a frame_id of another length, big-endian CDR) is parsed record by record instead.
+    None when the file has no message indexes or is not the simple case of :func:`_fast_raw`."""
+    sm = log.summary
+    if sm is None or not sm.chunk_indexes:
+        return None
+    want = {cid: ch for cid, ch in sm.channels.items() if ch.topic in topics}
+    if not want or any(getattr(sm.schemas.get(ch.schema_id), "name", "") not in _CAN_SCHEMAS for ch in want.values()):
+        return None
+    chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    if any(c.compression not in ("", "zstd", "lz4") or not c.message_index_offsets for c in chunks):
+        return None
+    return _can_batch_gen(log, chunks, want)
+
+
+def _gather(b: np.ndarray, offs: np.ndarray, width: int, dtype: str) -> np.ndarray:
+    """The ``width``-byte little-endian values at byte offsets ``offs`` of ``b``."""
+    return b[offs[:, None] + np.arange(width)].view(dtype).ravel()
+
+
+def _chunk_records(log: "LogFile", ci: Any, zd: Any) -> bytes:
+    f = log._f
+    f.seek(ci.chunk_start_offset)
+    rec = f.read(ci.chunk_length)
+    _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(rec, 9)
+    comp = rec[9 + 32: 9 + 32 + clen].decode()
+    (rlen,) = struct.unpack_from("<Q", rec, 9 + 32 + clen)
+    body = rec[9 + 40 + clen: 9 + 40 + clen + rlen]
+    if comp == "zstd":
+        buf = zd().decompress(body, max_output_size=usize)
+    elif comp == "lz4":
+        import lz4.frame
+
+        buf = lz4.frame.decompress(body)
+    else:
+        buf = body
+    if crc:
+        import zlib
+
+        if zlib.crc32(buf) != crc:
+            raise InputError(f"{log.path}: chunk at byte {ci.chunk_start_offset} fails its CRC", field="FILE",
+                             value=str(log.path))
+    return buf
+
+
+def _can_batch_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple]:
+    f = log._f
+    dec: list[Any] = []
+
+    def zd() -> Any:
+        if not dec:
+            import zstandard
+
+            dec.append(zstandard.ZstdDecompressor())
+        return dec[0]
+
+    group: list[tuple] = []
+    group_end = -1
+    for ci in chunks:
+        cids = [c for c in want if c in ci.message_index_offsets]
+        if not cids:
+            continue
+        if group and ci.message_start_time >= group_end:
+            yield _merge(group)
+            group = []
+        group_end = max(group_end, ci.message_end_time)
+        buf = _chunk_records(log, ci, zd)
+        b = np.frombuffer(buf, np.uint8)
+        for cid in cids:
+            f.seek(ci.message_index_offsets[cid])
+            head = f.read(15)
+            op, _, c, nbytes = struct.unpack("<BQHI", head)
+            if op != 7 or c != cid:
+                raise InputError(f"{log.path}: bad message index at byte {ci.message_index_offsets[cid]}",
+                                 field="FILE", value=str(log.path))
+            e = np.frombuffer(f.read(nbytes), np.dtype([("t", "<u8"), ("o", "<u8")]))
+            ch = want[cid]
+            group.append(_parse_can(log, b, buf, e, ch, ci.chunk_start_offset))
+    if group:
+        yield _merge(group)
+
+
+def _parse_can(log: "LogFile", b: np.ndarray, buf: bytes, e: np.ndarray, ch: Any, chunk_off: int) -> tuple:
+    """One channel's frames of one chunk: ``(lt, pos, id, dlc, data, rtr, ext, err, bus, direction)``."""
+    lt = e["t"].copy()
+    o = e["o"].astype(np.int64)
+    n = len(o)
+    pos = (chunk_off, o)
+    direction = _direction(ch.topic)
+    ok = n > 0 and int(o.max()) + 31 + 28 <= len(buf)
+    if ok:
+        p = o + 31                                     # the payloads
+        sl = _gather(b, p + 12, 4, "<u4")             # frame_id length (with its NUL)
+        k = int(sl[0])
+        ok = (bool((b[o] == 5).all()) and bool((_gather(b, o + 9, 2, "<u2") == ch.id).all())
+              and bool((_gather(b, o + 15, 8, "<u8") == lt).all()) and bool((b[p + 1] == 1).all())
+              and bool((sl == k).all()) and k > 0 and int(o.max()) + 31 + 16 + k + 3 + 16 <= len(buf))
+    if ok:
+        tail = 16 + k + (-(16 + k - 4) % 4)           # id, is_rtr, is_extended, is_error, dlc, data[8]
+        name = buf[int(p[0]) + 16: int(p[0]) + 16 + k]
+        ok = name.endswith(b"\0") and bool((b[p + 16 + k - 1] == 0).all())
+        if ok:
+            same = b[p[:, None] + 16 + np.arange(k)]
+            ok = bool((same == np.frombuffer(name, np.uint8)).all())
+    if ok:
+        t = p + tail
+        bus = name[:-1].decode() or ch.metadata.get("bus", "can0")
+        data = b[t[:, None] + 8 + np.arange(8)].view("V8").ravel().tolist()
+        return (lt, pos, _gather(b, t, 4, "<u4").tolist(), b[t + 7].tolist(), data, b[t + 4].astype(bool).tolist(),
+                b[t + 5].astype(bool).tolist(), b[t + 6].astype(bool).tolist(), [bus] * n, [direction] * n)
+    # not the simple layout: record by record
+    cols: list[list] = [[] for _ in range(8)]
+    for off in o.tolist():
+        bus_, fid, rtr, ext, err, dlc, d = parse_can_frame(buf[off + 31: off + 9 + int.from_bytes(
+            buf[off + 1: off + 9], "little")])
+        for col, v in zip(cols, (fid, dlc, d.ljust(8, b"\0"), rtr, ext, err,
+                                 bus_ or ch.metadata.get("bus", "can0"), direction), strict=True):
+            col.append(v)
+    return (lt, pos, *cols)
+
+
+def _merge(group: list[tuple]) -> tuple:
+    """Batches of one or more chunks that overlap in time, in log-time order (ties: file order,
+    as mcap's reader)."""
+    if len(group) == 1 and len(group[0][0]) and bool((np.diff(group[0][0].astype(np.int64)) >= 0).all()):
+        lt, _, *rest = group[0]
+        return (lt, *rest)
+    lt = np.concatenate([g[0] for g in group])
+    chunk = np.concatenate([np.full(len(g[0]), g[1][0], np.int64) for g in group])
+    moff = np.concatenate([g[1][1] for g in group])
+    order = np.lexsort((moff, chunk, lt))
+    ol = order.tolist()
+    out = [lt[order]]
+    for k in range(2, 10):
+        col = [x for g in group for x in g[k]]
+        out.append([col[i] for i in ol])
+    return tuple(out)
 
 
 def _fast_can(log: "LogFile", raw: Iterator[tuple[Any, int, bytes]], make: Any = None) -> Iterator[Any]:
@@ -411,6 +573,70 @@ def _first(item: tuple) -> Any:
     return item[0]
 
 
+def _indexed_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) -> Iterator[tuple[Any, int, bytes]] | None:
+    """:func:`_fast_raw` through the message indexes: only the records of ``topics`` are touched
+    (/odom is ~4 % of a log's messages). None when the file has no message indexes (or is not
+    the simple case)."""
+    sm = log.summary
+    if sm is None or not sm.chunk_indexes:
+        return None
+    want = {cid: ch for cid, ch in sm.channels.items() if ch.topic in topics}
+    if not want or any(getattr(sm.schemas.get(ch.schema_id), "name", "") not in schemas for ch in want.values()):
+        return None
+    chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    if any(c.compression not in ("", "zstd", "lz4") or not c.message_index_offsets for c in chunks):
+        return None
+    return _indexed_gen(log, chunks, want)
+
+
+def _indexed_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, int, bytes]]:
+    f = log._f
+    dec: list[Any] = []
+
+    def zd() -> Any:
+        if not dec:
+            import zstandard
+
+            dec.append(zstandard.ZstdDecompressor())
+        return dec[0]
+
+    pending: list[tuple[int, int, int, Any, bytes]] = []
+    pending_end = -1
+    u64 = struct.Struct("<Q").unpack_from
+    for ci in chunks:
+        cids = [c for c in want if c in ci.message_index_offsets]
+        if not cids:
+            continue
+        if pending and ci.message_start_time >= pending_end:
+            pending.sort(key=_order)
+            for lt, _, _, ch, data in pending:
+                yield ch, lt, data
+            pending = []
+        pending_end = max(pending_end, ci.message_end_time)
+        buf = _chunk_records(log, ci, zd)
+        for cid in cids:
+            f.seek(ci.message_index_offsets[cid])
+            op, _, c, nbytes = struct.unpack("<BQHI", f.read(15))
+            if op != 7 or c != cid:
+                raise InputError(f"{log.path}: bad message index at byte {ci.message_index_offsets[cid]}",
+                                 field="FILE", value=str(log.path))
+            e = np.frombuffer(f.read(nbytes), np.dtype([("t", "<u8"), ("o", "<u8")]))
+            ch = want[cid]
+            for lt, off in zip(e["t"].tolist(), e["o"].tolist(), strict=True):
+                (ln,) = u64(buf, off + 1)
+                if buf[off] != 5:
+                    raise InputError(f"{log.path}: a message index entry of chunk {ci.chunk_start_offset} points "
+                                     "at no message", field="FILE", value=str(log.path))
+                pending.append((lt, ci.chunk_start_offset, off, ch, buf[off + 31: off + 9 + ln]))
+    pending.sort(key=_order)
+    for lt, _, _, ch, data in pending:
+        yield ch, lt, data
+
+
+def _order(item: tuple) -> Any:
+    return item[0], item[1], item[2]
+
+
 _ODOM_POSE = struct.Struct("<7d")
 
 
@@ -418,7 +644,8 @@ def _odom_poses(log: "LogFile") -> Iterator[tuple[int, float, float, float]]:
     """``(log_time, x, y, yaw)`` of every ``/odom`` message (nav_msgs/Odometry): parsed by hand
     from the fast path's payloads (header stamp, frame_id, child_frame_id, then the pose's 7
     float64), else through mcap_ros2's decoder."""
-    raw = _fast_raw(log, ["/odom"], ("nav_msgs/msg/Odometry", "nav_msgs/Odometry"))
+    raw = (_indexed_raw(log, ["/odom"], ("nav_msgs/msg/Odometry", "nav_msgs/Odometry"))
+           or _fast_raw(log, ["/odom"], ("nav_msgs/msg/Odometry", "nav_msgs/Odometry")))
     if raw is not None:
         u32 = _U32.unpack_from
         out = []
@@ -593,8 +820,16 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
     n = 0
     if log.t0_ns is None:
         log.t0_ns = log._first_ns()
-    raw = _fast_raw(log, rx_topics, ("can_msgs/msg/Frame", "can_msgs/Frame"))
-    if raw is not None:               # the Frames straight from the payloads (the hot path)
+    batches = _can_batches(log, rx_topics)
+    raw = _fast_raw(log, rx_topics, ("can_msgs/msg/Frame", "can_msgs/Frame")) if batches is None else None
+    if batches is not None:           # the Frames straight from numpy batches (the hot path)
+        t0 = log.t0_ns
+        for lt, fid, dlc, data, _, _, _, bus, _ in batches:
+            ts = ((lt.astype(np.int64) - t0) / 1e9).tolist()
+            for i, d, k, t, b in zip(fid, data, dlc, ts, bus, strict=True):
+                on_frame(Frame(i, d if k == 8 else d[:k], t, b))
+            n += len(ts)
+    elif raw is not None:             # the Frames straight from the payloads
         for fr in _fast_can(log, raw, Frame):
             on_frame(fr)
             n += 1

@@ -444,3 +444,30 @@ def test_the_chunk_writer_writes_what_mcaps_writer_writes_with_every_index_right
                     assert (mop, mc, mlt) == (5, cid, lt)
                     n_entries += 1
         assert n_entries == st.message_count
+
+
+def test_the_numpy_frame_reader_reads_what_mcaps_reader_reads(tmp_path):
+    # ammr.bridge.log_reader reads CAN frames in numpy batches through the message indexes; mcap's
+    # reader on the same file, for frames of two buses whose names differ in length, extended
+    # IDs, short payloads, equal stamps, several chunks and a chunk with the decoded topics.
+    import random
+
+    from ammr.bridge.log_reader import LogFile, _can_batches, _frames_via_mcap, iter_can_frames
+
+    rng = random.Random(3)
+    path = tmp_path / "two.mcap"
+    rec = McapRecorder(path, t0_unix_ns=5, chunk_size=2048)
+    t = 0.0
+    for k in range(3000):
+        t += rng.choice([0.0, 1e-6, 1.7e-4])
+        bus = rng.choice(["can0", "vcan10"])
+        fid = rng.choice([0x100, 0x7FF, 0x18FF0001])
+        rec.record_frame(t, Frame(fid, bytes(rng.randrange(256) for _ in range(rng.randrange(9))), t, bus),
+                         rng.choice([None, "rx", "tx"]))
+    rec.finish()
+    with LogFile(path) as log:
+        assert _can_batches(log, list(log.topics())) is None        # not only CAN topics: not this path
+        assert _can_batches(log, [t for t in log.topics() if t.startswith("/can/")]) is not None
+        fast = list(iter_can_frames(log))
+        slow = list(_frames_via_mcap(log, [t for t in log.topics() if t.startswith("/can/")]))
+    assert len(fast) == 3000 and fast == slow
