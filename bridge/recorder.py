@@ -391,7 +391,8 @@ class McapRecorder:
     @property
     def counts(self) -> dict[str, int]:
         """Messages recorded so far, per topic (in the file or in the open chunk)."""
-        n = {self._topic_of[c]: k for c, k in self._writer.channel_counts.items()}
+        # copies made in C (atomic under the GIL): another thread may be adding or closing a chunk
+        n = {self._topic_of[c]: k for c, k in dict(self._writer.channel_counts).items()}
         for row in tuple(self._pending):      # the open chunk: a few thousand rows at most
             t = self._topic_of[row[0]]
             n[t] = n.get(t, 0) + 1
