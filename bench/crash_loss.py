@@ -2,8 +2,9 @@
 of the session before the kill is missing from the file.
 
 Each run starts the emulated plant (``ammr plant --serve``, the demo's traffic: ~2,200
-frames/s) -- and for the saturated bus a flood process on the same served bus topping it up to
-``--flood`` frames/s -- then ``ammr bridge --interface remote ... --record FILE --enable
+frames/s) -- and for "remote-flood" a flood process on the same served bus topping it up to
+``--flood`` frames/s; "saturated" and "recorder-flood" run in one process, see SATURATED and
+RECORDER_FLOOD -- then ``ammr bridge --interface remote ... --record FILE --enable
 --twist``, waits a random time, sends SIGKILL and reads the file as a crashed file is read (mcap's
 streaming reader, up to where it breaks off).
 
@@ -12,7 +13,7 @@ runner time, put on the wall clock with the ``ammr.clock`` record the bridge wri
 runner runs). Also checked: the file still replays (``ammr.bridge`` metadata present)
 and its CAN frames decode.
 
-    python bench/crash_loss.py                      # 5 kills at demo traffic, 5 saturated, 5 quiet
+    python bench/crash_loss.py                      # 5 kills each: demo, recorder-flood, saturated, quiet
     python bench/crash_loss.py --kills 2 --modes demo
 """
 
