@@ -50,9 +50,12 @@ is a 6-joint UR model in robot.toml, else ``joint_1`` … ``joint_n`` (``joint_n
 ``effort`` carries the joint motor current in A (the boards report no torque). All covariances
 are zero (unknown).
 
-The CDR encoders are written out here (a struct pack per frame) rather than interpreted from the
-schema per message: the CAN topics carry ~2000 frames/s and run on the bridge loop's thread.
-``tests/test_recorder.py`` checks every one against mcap_ros2's reference decoder and encoder.
+The CDR encoders are written out here rather than interpreted from the schema per message: a
+saturated bus is ~9,000 frames/s, recorded on the bridge's recording thread. The frequent
+topics (/odom, /tf, /imu, /joint_states) are one ``struct`` pack each, their layout computed
+once (:class:`_Layout`); the raw frames are packed in bulk when their chunk closes
+(:mod:`ammr.bridge.mcap_writer`, which writes the file). ``tests/test_recorder.py`` checks every
+encoder against mcap_ros2's reference decoder and encoder.
 """
 
 from __future__ import annotations
