@@ -507,7 +507,10 @@ class McapRecorder:
             cid, size, _ = (self._can.get((frame.channel, direction))
                             or self._can_channel(frame.channel, direction))
             self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
-            self._pending.append((cid, seq, ns, frame.arbitration_id, frame.data))
+            data = frame.data
+            if data.__class__ is not bytes:      # a bytearray (python-can's) is copied now, as it was
+                data = bytes(data)
+            self._pending.append((cid, seq, ns, frame.arbitration_id, data))
             self._pending_bytes += size
             if ns >= self._deadline_ns or self._pending_bytes > self._chunk_size:
                 self._chunk_due(ns)
