@@ -192,6 +192,53 @@ def _reader_kwargs(suffix: str) -> dict:
     return {"relative_timestamp": False} if suffix == ".asc" else {}
 
 
+#: One classic data frame of candump -L: ``(secs) channel ID#HEX`` (optionally `` R``/`` T``).
+_CANDUMP_HEX = frozenset("0123456789abcdefABCDEF")
+
+
+def _candump_records(path: Path) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
+    """``(timestamp_s, channel, can_id, data, is_rx)`` per frame of a candump ``-L`` file, exactly
+    as python-can's ``CanutilsLogReader`` reads it; ``data`` None for a frame the import skips
+    (error, remote, CAN FD beyond 8 bytes).
+
+    Why not ``can.LogReader`` alone: it builds a ``can.Message`` and parses the data byte by byte,
+    ~12 us a line here -- more than the bridge core spends on the frame. The plain line (a classic
+    data frame, the bulk of any capture) is split here (``bytes.fromhex``); every other line (FD,
+    remote, error frames, anything unusual) goes to python-can's own reader, one line at a time,
+    so what is read is what python-can reads (tests/test_log_import_export.py compares both)."""
+    import io
+
+    from can.io.canutils import CanutilsLogReader
+
+    hexdigits = _CANDUMP_HEX
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for line in f:
+            parts = line.split()
+            if not parts:
+                continue
+            if len(parts) == 3 or (len(parts) == 4 and parts[3].lower() in ("r", "t")):
+                ts, ch, frame = parts[0], parts[1], parts[2]
+                cid, sep, data = frame.partition("#")
+                if (sep and ts[:1] == "(" and ts[-1:] == ")" and len(data) <= 16 and not len(data) & 1
+                        and (len(cid) == 3 or (len(cid) == 8 and cid[0] in "01"))
+                        and hexdigits.issuperset(cid) and hexdigits.issuperset(data)):
+                    # a standard (3 digits) or extended (8, no error flag) ID with whole data bytes
+                    yield (float(ts[1:-1]), int(ch) if ch.isdigit() else ch, int(cid, 16), bytes.fromhex(data),
+                           len(parts) == 3 or parts[3].lower() == "r")
+                    continue
+            for msg in CanutilsLogReader(io.StringIO(line)):
+                bad = msg.is_error_frame or msg.is_remote_frame or len(msg.data) > 8
+                yield (float(msg.timestamp), msg.channel, msg.arbitration_id, None if bad else bytes(msg.data),
+                       bool(msg.is_rx))
+
+
+def _python_can_records(reader: Any) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
+    """The same records from any python-can reader (``data`` None: a frame the import skips)."""
+    for msg in reader:
+        bad = msg.is_error_frame or msg.is_remote_frame or len(msg.data) > 8
+        yield float(msg.timestamp), msg.channel, msg.arbitration_id, None if bad else bytes(msg.data), bool(msg.is_rx)
+
+
 def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = None, *,
                    channel_map: dict[str, str] | None = None, direction: str = "spec",
                    derive: bool = True) -> ImportResult:
@@ -258,8 +305,15 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
         cmap[key] = b
         return b
 
+    import contextlib
+
     try:
-        reader = can.LogReader(src, **_reader_kwargs(suffix))
+        if suffix == ".log":
+            reader: Any = contextlib.nullcontext()
+            records = _candump_records(src)
+        else:
+            reader = can.LogReader(src, **_reader_kwargs(suffix))
+            records = _python_can_records(reader)
     except Exception as exc:  # noqa: BLE001 - python-can raises several kinds on a bad file
         raise InputError(f"{src}: python-can cannot read it as {suffix}: {exc}", field="FILE", value=str(src)) from None
     from ammr.protocol.frame import Frame
@@ -268,13 +322,15 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     first = None
     t0_ns = 0
     t_last = 0.0
+    bus_cache: dict[Any, str] = {}
+    n_rx = n_tx = 0
     try:
         with reader:
-            for msg in reader:
-                if msg.is_error_frame or msg.is_remote_frame or len(msg.data) > 8:
+            record = on_frame = None
+            for ts, ch, fid, data, is_rx in records:
+                if data is None:
                     res.skipped += 1
                     continue
-                ts = float(msg.timestamp)
                 # python-can hands times as float seconds: near a UNIX time (~1.8e9 s) a double
                 # resolves ~0.24 us, so digits below the microsecond are noise -- round to 1 us.
                 ns = round(ts * 1e6) * 1000 if ts >= 1e9 else round(ts * 1e9)
@@ -285,28 +341,31 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
                     rec = McapRecorder(out, spec, t0_unix_ns=t0_ns, metadata={
                         "imported_from": str(src), "import_format": res.format,
                         "time": "t_s = capture time - the first frame's; log_time = t0_unix_ns + round(t_s * 1e9)"})
+                    record = rec.record_frame
                     if derive:
                         from ammr.bridge.core import BridgeCore
 
                         core = BridgeCore(spec)
                         rec.attach(core)
+                        on_frame = core.on_frame
                 t_s = (ns - t0_ns) / 1e9
-                bus = bus_of(msg.channel)
-                fid = msg.arbitration_id
+                bus = bus_cache.get(ch)
+                if bus is None:
+                    bus = bus_cache[ch] = bus_of(ch)
                 if direction == "spec":
                     d = "tx" if fid in host_tx else "rx"
                 else:
-                    d = "rx" if msg.is_rx else "tx"
-                frame = Frame(fid, bytes(msg.data), t_s, bus)
-                rec.record_frame(t_s, frame, d)
+                    d = "rx" if is_rx else "tx"
+                frame = Frame(fid, data, t_s, bus)
+                record(t_s, frame, d)  # type: ignore[misc]
                 if d == "rx":
-                    res.rx += 1
-                    if core is not None:
-                        core.on_frame(frame)
+                    n_rx += 1
+                    if on_frame is not None:
+                        on_frame(frame)
                 else:
-                    res.tx += 1
-                res.frames += 1
+                    n_tx += 1
                 t_last = t_s
+            res.rx, res.tx, res.frames = n_rx, n_tx, n_rx + n_tx
             if rec is not None and rec.error is not None:
                 raise rec.error
     except InputError:
@@ -318,7 +377,7 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
         if rec is not None:
             rec.finish()
             out.unlink(missing_ok=True)
-        raise InputError(f"{src}: python-can could not read it after {res.frames} frames: {type(exc).__name__}: "
+        raise InputError(f"{src}: python-can could not read it after {n_rx + n_tx} frames: {type(exc).__name__}: "
                          f"{exc}", field="FILE", value=str(src)) from None
     if rec is None:
         raise InputError(f"{src}: no CAN data frames in it", field="FILE", value=str(src))

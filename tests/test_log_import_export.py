@@ -192,3 +192,47 @@ def test_bad_captures_and_options_are_clear_errors(session, tmp_path):
         export_can_log(session.path, "trc")
     with pytest.raises(InputError, match="must end in .asc"):
         export_can_log(session.path, "asc", tmp_path / "x.log")
+
+
+def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path):
+    # The plain lines are split by hand (speed), every other one goes to python-can's reader: a
+    # seeded mix of every line shape candump -L and python-can's writer produce must give the
+    # same frames (time, channel, ID, data or skipped, direction) either way.
+    import random
+
+    from ammr.bridge.log_convert import _candump_records, _python_can_records
+
+    rng = random.Random(5)
+    lines = []
+    for i in range(3000):
+        t = f"({1797491000 + i // 100}.{rng.randrange(10**6):06d})"
+        ch = rng.choice(["vcan0", "can1", "0", "3"])
+        kind = rng.randrange(10)
+        n = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(n)).hex()
+        data = data.upper() if rng.random() < 0.3 else data
+        if kind < 4:
+            frame = f"{rng.randrange(0x800):03X}#{data}"
+        elif kind == 4:
+            frame = f"{rng.randrange(0x20000000):08X}#{data}"
+        elif kind == 5:
+            frame = f"{rng.randrange(0x800):03X}#R" + rng.choice(["", str(rng.randrange(9))])
+        elif kind == 6:
+            frame = f"{rng.randrange(0x800):03X}##{rng.randrange(4)}" + bytes(rng.randrange(256) for _ in
+                                                                           range(rng.choice([8, 12, 64]))).hex()
+        elif kind == 7:
+            frame = f"{0x20000000 | rng.choice([0x80, 0x04, 0x80 | 0x10]):08X}#{'00' * 8}"   # error frames
+        elif kind == 8:
+            frame = f"{rng.randrange(0x800):03X}#{data}{rng.choice(['', 'A'])}"            # odd digits too
+        else:
+            frame = f"{rng.randrange(0x800):X}#{data}"                                    # short ID
+        tail = rng.choice(["", "", " R", " T", " r"])
+        lines.append(f"{t} {ch} {frame}{tail}\n" + ("\n" if rng.random() < 0.02 else ""))
+    cap = tmp_path / "mix.log"
+    cap.write_text("".join(lines))
+    with can.LogReader(cap) as reader:
+        want = list(_python_can_records(reader))
+    got = list(_candump_records(cap))
+    assert len(got) == len(want) == 3000
+    assert got == want
+    assert sum(1 for r in got if r[3] is None) > 300      # and the shapes the import skips were there
