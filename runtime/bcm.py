@@ -92,6 +92,7 @@ class DeadMansCyclicTask:
         self._task = CyclicSendTask(bcm_socket, frame_id, msgs, self.period_s, (self.count + 0.5) * self.period_s)
         self._packed = self._pack(msgs)   # the frames as the kernel wants them, for every renewal
         self.started_at = self.renewed_at = time.monotonic()
+        self._running = True    # started (STARTTIMER) at renewed_at; False after a failed renewal
         self.renewals = self.restarts = self.updates = 0
 
     def update(self, frames: Sequence[bytes]) -> None:
@@ -137,7 +138,15 @@ class DeadMansCyclicTask:
         # A running cycle has count > 0 (the timer re-arms itself while it does); a plain renewal
         # would not wake a stopped one. (If the last frame goes between this read and the
         # renewal, the next renewal finds the cycle stopped and restarts it.)
-        left = self.remaining()
+        # No need to ask the kernel when the last renewal (or start) was less than count - 1.5
+        # periods ago: it left the operation with count frames, the first going out at most one
+        # period later and one per period after that, so at least one is still due -- the cycle
+        # runs. (Two system calls saved per renewal: a ptrace round trip each in a user-mode kernel.)
+        if self._running and now - self.renewed_at <= (self.count - 1.5) * self.period_s:
+            left: int | None = 1
+        else:
+            left = self.remaining()
+        self._running = False    # until this renewal has gone through
         if not left:
             task._tx_setup(task.messages, raise_if_task_exists=False)   # STARTTIMER: one frame at once
             self.restarts += 1
@@ -149,6 +158,7 @@ class DeadMansCyclicTask:
             send_bcm(task.bcm_socket, header + self._packed)   # (packed once per ring, not per renewal)
             self.renewals += 1
         self.renewed_at = now
+        self._running = True
 
     def stop(self) -> None:
         self._task.stop()

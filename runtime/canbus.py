@@ -258,12 +258,16 @@ class SocketcanFastIO:
     - ``send(msg)``: one ``send`` on the raw socket. The kernel does not block a CAN raw socket
       whose queue is full, it returns ENOBUFS: that is raised (``can.CanOperationError``), as
       python-can raises it after its own zero-timeout wait.
-    - ``drain(first, limit)``: the frames already queued on the socket after ``first`` (which the
-      caller got from a blocking ``recv``): the socket is non-blocking, so each is one
-      ``recvmsg`` and the burst ends on EAGAIN.
+    - ``drain(limit)``: the frames already queued on the socket (it is non-blocking): up to 64 in
+      one ``recvmmsg(MSG_DONTWAIT)`` where libc has it (:class:`_RecvMmsg`), as light
+      :class:`RxFrame` records (no ``can.Message``, no timestamp: the runner stamps a burst with its
+      own clock); else one ``recvmsg`` each through python-can's ``capture_message`` until EAGAIN.
+      Why: a burst of the boards' frames (the arm's six joint states, the joint set) was six or
+      seven system calls and one more for the EAGAIN; in a user-mode kernel each is a ptrace round
+      trip (~45 us measured), which is most of what a frame costs there.
     """
 
-    __slots__ = ("bus", "_sock", "_build", "_capture", "_mmsg")
+    __slots__ = ("bus", "_sock", "_build", "_capture", "_mmsg", "_rmmsg")
 
     # struct can_frame for a standard-ID data frame of up to 8 bytes: can_id, len, __pad, __res0,
     # len8_dlc, data[8]. python-can's build_can_frame (used for everything else) finds the length
@@ -282,6 +286,7 @@ class SocketcanFastIO:
         # Its own buffers: two runners in one process (plant and bridge) send from two threads, and
         # ctypes lets go of the GIL around each call, so a shared buffer mixes their frames.
         self._mmsg = _SendMmsg.new()
+        self._rmmsg = _RecvMmsg.new()
 
     def send_many_packed(self, frames: list[bytes]) -> int:
         """Send the packed ``frames`` (:meth:`pack`) in order with one ``sendmmsg`` where libc has it; returns how many went.
@@ -315,8 +320,11 @@ class SocketcanFastIO:
         except OSError as exc:
             raise can.CanOperationError(f"Failed to transmit: {exc.strerror}", exc.errno) from exc
 
-    def drain(self, limit: int) -> list[can.Message]:
-        out: list[can.Message] = []
+    def drain(self, limit: int) -> list[Any]:
+        rm = self._rmmsg
+        if rm is not None:
+            return rm.recv(self._sock.fileno(), limit)
+        out: list[Any] = []
         capture, sock, channel = self._capture, self._sock, self.bus.channel
         for _ in range(limit):
             try:
@@ -399,6 +407,114 @@ class _SendMmsg:
             if n < len(chunk):
                 return done
         return done
+
+
+class RxFrame:
+    """A received frame, as light as the runner needs it (the attributes of ``can.Message`` that
+    :meth:`RealtimeRunner._accept <ammr.runtime.realtime.RealtimeRunner>` and
+    :class:`EchoFilter` read): ``is_rx`` is python-can's (False when the kernel set MSG_DONTROUTE,
+    i.e. the frame was created on this host)."""
+
+    __slots__ = ("arbitration_id", "data", "is_rx", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd")
+
+    def __init__(self, can_id: int, data: bytes, is_rx: bool, is_fd: bool) -> None:
+        self.arbitration_id = can_id & 0x1FFFFFFF if can_id & 0x80000000 else can_id & 0x7FF
+        self.data = data
+        self.is_rx = is_rx
+        self.is_extended_id = bool(can_id & 0x80000000)     # CAN_EFF_FLAG
+        self.is_remote_frame = bool(can_id & 0x40000000)    # CAN_RTR_FLAG
+        self.is_error_frame = bool(can_id & 0x20000000)     # CAN_ERR_FLAG
+        self.is_fd = is_fd
+
+
+class _RecvMmsg:
+    """``recvmmsg(2)`` with ``MSG_DONTWAIT`` through ctypes, preallocated headers and frame buffers
+    (see :meth:`SocketcanFastIO.drain`). No control buffer: the kernel's receive timestamp
+    (python-can asks for SO_TIMESTAMPNS) is dropped (MSG_CTRUNC), the runner stamps with its clock."""
+
+    MAX = 64
+    _SLOT = 72   # CANFD_MTU
+    _libc_has_it: bool | None = None
+    _HEAD = struct.Struct("=IB")
+
+    def __init__(self) -> None:
+        import ctypes
+
+        class IoVec(ctypes.Structure):
+            _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+        class MsgHdr(ctypes.Structure):
+            _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
+                        ("msg_iov", ctypes.POINTER(IoVec)), ("msg_iovlen", ctypes.c_size_t),
+                        ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                        ("msg_flags", ctypes.c_int)]
+
+        class MMsgHdr(ctypes.Structure):
+            _fields_ = [("msg_hdr", MsgHdr), ("msg_len", ctypes.c_uint)]
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.recvmmsg
+        fn.argtypes = (ctypes.c_int, ctypes.POINTER(MMsgHdr), ctypes.c_uint, ctypes.c_int, ctypes.c_void_p)
+        fn.restype = ctypes.c_int
+        self._fn = fn
+        self._ctypes = ctypes
+        self._buf = ctypes.create_string_buffer(self._SLOT * self.MAX)
+        self._iov = (IoVec * self.MAX)()
+        self._hdr = (MMsgHdr * self.MAX)()
+        base = ctypes.addressof(self._buf)
+        for i in range(self.MAX):
+            self._iov[i].iov_base = base + i * self._SLOT
+            self._iov[i].iov_len = self._SLOT
+            self._hdr[i].msg_hdr.msg_iov = ctypes.pointer(self._iov[i])
+            self._hdr[i].msg_hdr.msg_iovlen = 1
+        # msg_len and msg_flags of every header, read straight from the array's memory
+        self._hview = memoryview(self._hdr).cast("B")
+        self._hsize = ctypes.sizeof(MMsgHdr)
+        self._off_len = MMsgHdr.msg_len.offset
+        self._off_flags = MMsgHdr.msg_hdr.offset + MsgHdr.msg_flags.offset
+        self._u32 = struct.Struct("=I")
+        self._i32 = struct.Struct("=i")
+
+    @classmethod
+    def new(cls) -> "_RecvMmsg | None":
+        """A receiver with buffers of its own, or None where libc has no ``recvmmsg``."""
+        if cls._libc_has_it is False:
+            return None
+        try:
+            made = cls()
+        except (OSError, AttributeError, TypeError, ValueError):
+            cls._libc_has_it = False
+            return None
+        cls._libc_has_it = True
+        return made
+
+    def recv(self, fd: int, limit: int) -> list[RxFrame]:
+        """The frames queued on ``fd`` (at most ``limit``, one system call per 64): ``[]`` when none.
+        Raises ``can.CanOperationError`` for any error but EAGAIN."""
+        out: list[RxFrame] = []
+        buf, hv, hs = self._buf, self._hview, self._hsize
+        ol, of, u32, i32, head = self._off_len, self._off_flags, self._u32.unpack_from, self._i32.unpack_from, \
+            self._HEAD.unpack_from
+        raw = memoryview(buf).cast("B")
+        while limit > 0:
+            want = min(limit, self.MAX)
+            n = self._fn(fd, self._hdr, want, socket.MSG_DONTWAIT, None)
+            if n < 0:
+                err = self._ctypes.get_errno()
+                if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    break
+                raise can.CanOperationError(f"Error receiving: {os.strerror(err)}", err)
+            for i in range(n):
+                size = u32(hv, i * hs + ol)[0]
+                flags = i32(hv, i * hs + of)[0]
+                at = i * self._SLOT
+                can_id, length = head(raw, at)
+                out.append(RxFrame(can_id, bytes(raw[at + 8:at + 8 + min(length, 64)]), not flags & socket.MSG_DONTROUTE,
+                                   size == self._SLOT))
+            limit -= n
+            if n < want:
+                break
+        return out
 
 
 def fast_io(bus: can.BusABC) -> SocketcanFastIO | None:

@@ -324,6 +324,8 @@ class RealtimeRunner:
         self._inline: list[_Port] = []
         self._batch: dict[_Port, list[tuple[can.Message, Frame]]] | None = None   # a poll's frames per bus
         self._clock = clock
+        self._mono = clock is time.monotonic   # our time + _t0 is time.monotonic (the BCM's clock)
+        self._t_wait: float | None = None      # the inline wait's last clock read (see _loop)
         self._advance = advance
         self.spin_s = float(spin_s)
         self.switch_interval_s = switch_interval_s
@@ -673,6 +675,7 @@ class RealtimeRunner:
             target = w if t_end is None or w <= t_end else t_end
             now = clock() - t0
             scheduled = target > now
+            self._t_wait = None
             if scheduled or inline:   # inline: the sockets are read here even when the loop is behind
                 item = self._wait(target, now)
                 if item is not None:
@@ -686,7 +689,9 @@ class RealtimeRunner:
                     items.extend(item)
                 else:
                     items.append(item)
-            t = clock() - t0
+            # inline: the clock the wait read last (after its select: the frames' stamp) is now --
+            # one clock read per iteration fewer (a system call where there is no vDSO)
+            t = self._t_wait if self._t_wait is not None else clock() - t0
             if t < self._t_last:
                 t = self._t_last
             if scheduled and w <= t and w == target:
@@ -783,7 +788,7 @@ class RealtimeRunner:
                         kc = port.kcyc
                         if kc is not None:
                             try:
-                                kc.tick()
+                                kc.tick(t + t0 if self._mono else None)
                             except (OSError, can.CanError) as exc:
                                 port.kcyc_errors += 1
                                 port.last_error = f"broadcast manager: {_describe(exc)}"
@@ -853,6 +858,8 @@ class RealtimeRunner:
             except (OSError, ValueError):   # a socket closed under us: hand its bus to a thread, look again
                 ready = []
                 self._inline_health()
+            now = clock() - t0    # (one clock read per select: the frames' stamp, and the loop's time)
+            self._t_wait = now
             if ready:
                 frames: list[Frame] = []
                 for sock in ready:
@@ -865,14 +872,13 @@ class RealtimeRunner:
                         continue
                     for port in self._inline:
                         if port.inline and port.fast is not None and port.fast._sock is sock:
-                            self._read_inline(port, frames)
+                            self._read_inline(port, frames, now)
                 if frames:
                     return frames
             elif self._stopping:
                 return None
-            now = clock() - t0
 
-    def _read_inline(self, port: _Port, out: list[Frame]) -> None:
+    def _read_inline(self, port: _Port, out: list[Frame], t: float) -> None:
         """The queued frames of an inline bus into ``out``; a failure hands the bus to a reader thread."""
         fast = port.fast
         assert fast is not None
@@ -887,7 +893,6 @@ class RealtimeRunner:
             return
         if not msgs:
             return
-        t = self._clock() - self._t0   # type: ignore[operator]
         if port.state != "open":
             port.state = "open"
             self._transition(port, "up", port.info)
@@ -941,8 +946,8 @@ class RealtimeRunner:
             with port.lock:
                 kcyc = port.kcyc
                 if kcyc is not None:
-                    try:
-                        kcyc.offer(fr.arbitration_id, fr.data)   # the kernel sends it, at its period
+                    try:   # (the broadcast manager counts in time.monotonic: our clock, if it is that)
+                        kcyc.offer(fr.arbitration_id, fr.data, t + self._t0 if self._mono else None)
                         port.tx_frames += 1
                         return
                     except (OSError, can.CanError) as exc:   # the BCM refused: this frame goes out from the loop
