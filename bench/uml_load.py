@@ -85,6 +85,7 @@ def main() -> None:
     ap.add_argument("--together", type=float, default=12.0, help="seconds of plant + bridge (sampled)")
     ap.add_argument("--startup", type=float, default=6.0, help="seconds given each process to start")
     ap.add_argument("--reader", default=None, choices=("loop", "thread"), help="passed to both processes")
+    ap.add_argument("--bridge-args", default="", help="more options for ammr bridge (one string)")
     args = ap.parse_args()
     extra = ["--reader", args.reader] if args.reader else []
     py = sys.executable
@@ -105,7 +106,7 @@ def main() -> None:
         dur = args.startup + args.together + 12
         bridge = subprocess.Popen([py, "-m", "ammr", "bridge", "-i", "socketcan", "-c", args.channel, "--enable",
                                    "--twist", "0.2,0,0", "--duration", str(dur), "--status", "lines",
-                                   "--status-interval", "2", *extra],
+                                   "--status-interval", "2", *extra, *args.bridge_args.split()],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         bl = _Lines(bridge.stderr)
         bl.start()

@@ -574,7 +574,8 @@ class Bridge:
 
     Tuning (defaults measured by ``bench/bridge.py``): ``switch_interval_s``, ``spin_s``,
     ``rt_priority``, ``gc_freeze`` (see the module docstring); ``inline_rx`` (None: a socketcan bus is
-    read by the loop thread itself, False: by a reader thread; see :class:`RealtimeRunner`);
+    read by the loop thread itself, False: by a reader thread; see :class:`RealtimeRunner`), with
+    ``rx_coalesce_s`` (None: the runner's default);
     ``backoff_s`` (reopen backoff, initial and max);
     ``state_max_age_s``; ``fanout_max``; ``stop_timeout_s`` (upper bound of the controlled stop);
     ``call_timeout_s`` (an API call that has not run by then raises).
@@ -590,7 +591,7 @@ class Bridge:
                  recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
                  stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",
                  filters: Sequence[Any] = (), gc_freeze: bool = True, kernel_cyclic: bool = True,
-                 inline_rx: bool | None = None) -> None:
+                 inline_rx: bool | None = None, rx_coalesce_s: float | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
@@ -619,7 +620,7 @@ class Bridge:
         self.runner = RealtimeRunner([self._port], sources, switch_interval_s=switch_interval_s, spin_s=spin_s,
                                      backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
                                      sender_of=lambda i: sender_of.get(i, ""), wake_window=2048,
-                                     kernel_cyclic=cyclic, inline_rx=inline_rx)
+                                     kernel_cyclic=cyclic, inline_rx=inline_rx, rx_coalesce_s=rx_coalesce_s)
         self.name = name
         self.gc_freeze = bool(gc_freeze)
         self.switch_interval_s = switch_interval_s

@@ -192,7 +192,11 @@ class RealtimeRig(Rig):
             self._threads.append(th)
 
     def _sniff(self) -> None:
+        from ammr.runtime.canbus import receive_burst
+
         bus = self._sniffer
+        if receive_burst(bus, 0) is not None:
+            return self._sniff_batched(bus)
         while not self._stop.is_set():
             try:
                 msg = bus.recv(0.05)
@@ -206,6 +210,51 @@ class RealtimeRig(Rig):
             self.frames.append(seen)
             for cb in self._seen_callbacks:
                 cb(seen)
+
+    #: How often the SocketCAN sniffer reads what the kernel queued for it (seconds).
+    SNIFF_INTERVAL_S = 0.01
+
+    def _sniff_batched(self, bus: can.BusABC) -> None:
+        """The sniffer on SocketCAN: every ``SNIFF_INTERVAL_S`` all queued frames in one ``recvmmsg``,
+        each stamped with the kernel's receive time converted to the rig's clock.
+
+        Why: a listener that wakes for every frame is a second thread taking the GIL from the
+        bridge's loop ~2,200 times a second, and a thread switch per wakeup -- in the project's
+        user-mode kernel (one CPU, ~0.5 ms per thread round trip) more than the CPU has. The
+        kernel's stamp is the frame's time on the bus however late it is read, so the frames' times
+        (what the suites assert on) are not the sniffer's latency; what a wait for a frame sees is
+        at most one interval late."""
+        import socket
+
+        from ammr.runtime.canbus import receive_burst
+
+        # Room for a second of the bus (2,200 frames/s, ~1 KiB of kernel memory each) should the
+        # sniffer be held up: a frame dropped by a full queue would look like one the bus never had.
+        for opt in (33, socket.SO_RCVBUF):   # SO_RCVBUFFORCE (root: past rmem_max), else what is allowed
+            try:
+                bus.socket.setsockopt(socket.SOL_SOCKET, opt, 4 << 20)
+                break
+            except OSError:
+                continue
+        while not self._stop.wait(self.SNIFF_INTERVAL_S):
+            try:
+                got = receive_burst(bus)
+            except Exception:  # a bench bus that went away: the suite will fail on its own terms
+                continue
+            if not got:
+                continue
+            t_now = self.runner.t_s
+            shift = t_now - time.time()     # CLOCK_REALTIME -> the rig's clock, read now
+            for m in got:
+                if m.is_extended_id or m.is_error_frame or m.is_remote_frame:
+                    continue
+                t = m.timestamp + shift if m.timestamp is not None else t_now
+                if t > t_now:
+                    t = t_now
+                seen = SeenFrame(t, "?", Frame(m.arbitration_id, m.data, t, "can0"))
+                self.frames.append(seen)
+                for cb in self._seen_callbacks:
+                    cb(seen)
 
     # -- Rig ------------------------------------------------------------------------------------
     @property

@@ -286,7 +286,7 @@ class SocketcanFastIO:
         # Its own buffers: two runners in one process (plant and bridge) send from two threads, and
         # ctypes lets go of the GIL around each call, so a shared buffer mixes their frames.
         self._mmsg = _SendMmsg.new()
-        self._rmmsg = _RecvMmsg.new()
+        self._rmmsg = _RecvMmsg.new(timestamps=True)   # the kernel's receive time of each frame
 
     def send_many_packed(self, frames: list[bytes]) -> int:
         """Send the packed ``frames`` (:meth:`pack`) in order with one ``sendmmsg`` where libc has it; returns how many went.
@@ -415,9 +415,11 @@ class RxFrame:
     :class:`EchoFilter` read): ``is_rx`` is python-can's (False when the kernel set MSG_DONTROUTE,
     i.e. the frame was created on this host)."""
 
-    __slots__ = ("arbitration_id", "data", "is_rx", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd")
+    __slots__ = ("arbitration_id", "data", "is_rx", "is_extended_id", "is_remote_frame", "is_error_frame", "is_fd",
+                 "timestamp")
 
-    def __init__(self, can_id: int, data: bytes, is_rx: bool, is_fd: bool) -> None:
+    def __init__(self, can_id: int, data: bytes, is_rx: bool, is_fd: bool, timestamp: float | None = None) -> None:
+        self.timestamp = timestamp     # the kernel's receive time (CLOCK_REALTIME, s), if asked for
         self.arbitration_id = can_id & 0x1FFFFFFF if can_id & 0x80000000 else can_id & 0x7FF
         self.data = data
         self.is_rx = is_rx
@@ -429,15 +431,17 @@ class RxFrame:
 
 class _RecvMmsg:
     """``recvmmsg(2)`` with ``MSG_DONTWAIT`` through ctypes, preallocated headers and frame buffers
-    (see :meth:`SocketcanFastIO.drain`). No control buffer: the kernel's receive timestamp
-    (python-can asks for SO_TIMESTAMPNS) is dropped (MSG_CTRUNC), the runner stamps with its clock."""
+    (see :meth:`SocketcanFastIO.drain`). Without ``timestamps`` there is no control buffer: the
+    kernel's receive timestamp (python-can asks for SO_TIMESTAMPNS) is dropped (MSG_CTRUNC) and the
+    runner stamps a burst with its clock; with it, each :class:`RxFrame` carries the kernel's
+    receive time (``timestamp``, CLOCK_REALTIME seconds; None if the socket does not send one)."""
 
     MAX = 64
     _SLOT = 72   # CANFD_MTU
     _libc_has_it: bool | None = None
     _HEAD = struct.Struct("=IB")
 
-    def __init__(self) -> None:
+    def __init__(self, timestamps: bool = False) -> None:
         import ctypes
 
         class IoVec(ctypes.Structure):
@@ -474,15 +478,29 @@ class _RecvMmsg:
         self._off_flags = MMsgHdr.msg_hdr.offset + MsgHdr.msg_flags.offset
         self._u32 = struct.Struct("=I")
         self._i32 = struct.Struct("=i")
+        self._cspace = 0
+        if timestamps:   # one SCM_TIMESTAMPNS control message per frame: struct timespec (two longs)
+            self._cspace = socket.CMSG_SPACE(16)
+            self._cbuf = ctypes.create_string_buffer(self._cspace * self.MAX)
+            cbase = ctypes.addressof(self._cbuf)
+            for i in range(self.MAX):
+                self._hdr[i].msg_hdr.msg_control = cbase + i * self._cspace
+            self._off_clen = MMsgHdr.msg_hdr.offset + MsgHdr.msg_controllen.offset
+            for i in range(self.MAX):
+                self._hdr[i].msg_hdr.msg_controllen = self._cspace
+            self._size_t = struct.Struct("@N")
+            self._cmsg = struct.Struct("@Nii")      # struct cmsghdr: len, level, type
+            self._ts = struct.Struct("@ll")         # struct timespec
+            self._cdata = socket.CMSG_LEN(0)
 
     @classmethod
-    def new(cls) -> "_RecvMmsg | None":
+    def new(cls, timestamps: bool = False) -> "_RecvMmsg | None":
         """A receiver with buffers of its own, or None where libc has no ``recvmmsg``."""
         if cls._libc_has_it is False:
             return None
         try:
-            made = cls()
-        except (OSError, AttributeError, TypeError, ValueError):
+            made = cls(timestamps)
+        except (OSError, AttributeError, TypeError, ValueError, struct.error):
             cls._libc_has_it = False
             return None
         cls._libc_has_it = True
@@ -496,6 +514,11 @@ class _RecvMmsg:
         ol, of, u32, i32, head = self._off_len, self._off_flags, self._u32.unpack_from, self._i32.unpack_from, \
             self._HEAD.unpack_from
         raw = memoryview(buf).cast("B")
+        cspace = self._cspace
+        if cspace:
+            craw = memoryview(self._cbuf).cast("B")
+            oc, put_size, get_size, cmsg, ts, cdata = (self._off_clen, self._size_t.pack_into, self._size_t.unpack_from,
+                                                       self._cmsg.unpack_from, self._ts.unpack_from, self._cdata)
         while limit > 0:
             want = min(limit, self.MAX)
             n = self._fn(fd, self._hdr, want, socket.MSG_DONTWAIT, None)
@@ -509,12 +532,41 @@ class _RecvMmsg:
                 flags = i32(hv, i * hs + of)[0]
                 at = i * self._SLOT
                 can_id, length = head(raw, at)
+                stamp = None
+                if cspace:
+                    if get_size(hv, i * hs + oc)[0] >= cdata + 16:
+                        _, level, kind = cmsg(craw, i * cspace)
+                        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                            sec, nsec = ts(craw, i * cspace + cdata)
+                            stamp = sec + nsec * 1e-9
+                    put_size(hv, i * hs + oc, cspace)   # the kernel wrote back what it used: room again
                 out.append(RxFrame(can_id, bytes(raw[at + 8:at + 8 + min(length, 64)]), not flags & socket.MSG_DONTROUTE,
-                                   size == self._SLOT))
+                                   size == self._SLOT, stamp))
             limit -= n
             if n < want:
                 break
         return out
+
+
+_SO_TIMESTAMPNS = 35   # asm-generic/socket.h (SCM_TIMESTAMPNS has the same value)
+
+
+def receive_burst(bus: can.BusABC, limit: int = 4096, timestamps: bool = True) -> list[RxFrame] | None:
+    """A listener's read of a python-can socketcan ``bus``: every frame queued on its socket now, in
+    as few ``recvmmsg`` calls as it takes, each with the kernel's receive time (``RxFrame.timestamp``,
+    CLOCK_REALTIME) -- or None if ``bus`` has no such fast path (not socketcan, no recvmmsg). The
+    socket is made non-blocking. For a sniffer that reads a busy bus in batches: its stamps are the
+    frames' times on the bus, however late it reads them."""
+    rm = getattr(bus, "_ammr_rmmsg", None)
+    if rm is None:
+        if type(bus).__name__ != "SocketcanBus" or getattr(bus, "socket", None) is None:
+            return None
+        rm = _RecvMmsg.new(timestamps)
+        if rm is None:
+            return None
+        bus.socket.setblocking(False)
+        bus._ammr_rmmsg = rm    # type: ignore[attr-defined]
+    return rm.recv(bus.socket.fileno(), limit)
 
 
 def fast_io(bus: can.BusABC) -> SocketcanFastIO | None:

@@ -113,11 +113,11 @@ from typing import Any, TypeVar
 import can
 
 from ammr.errors import InputError, TransportError
-from ammr.runtime.canbus import EchoFilter, SocketcanFastIO, close_bus, echo_mode, fast_io
+from ammr.runtime.canbus import EchoFilter, RxFrame, SocketcanFastIO, close_bus, echo_mode, fast_io
 from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
-__all__ = ["RealtimeRunner", "RunnerStats", "RealtimeBusStats", "BusOrFactory"]
+__all__ = ["RealtimeRunner", "RunnerStats", "RealtimeBusStats", "BusOrFactory", "DEFAULT_RX_COALESCE_S"]
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +126,11 @@ BusOrFactory = can.BusABC | Callable[[], can.BusABC]
 T = TypeVar("T")
 
 _STOP = object()
+
+#: Inline reception (socketcan): within this long of its next wakeup the loop does not wake for a
+#: frame; it reads what came when it wakes (see :meth:`RealtimeRunner._wait_inline`). The most a
+#: frame's handling is delayed; its time is the kernel's receive stamp all the same.
+DEFAULT_RX_COALESCE_S = 0.004
 
 
 class _Job:
@@ -278,6 +283,9 @@ class RealtimeRunner:
     ``tx_error_limit`` (consecutive send failures that take a bus down), ``send_timeout_s``
     (passed to ``bus.send``), ``wake_window`` (wakeups kept for the lateness statistics).
 
+    ``rx_coalesce_s`` (inline reception only; None: :data:`DEFAULT_RX_COALESCE_S`, 0: wake for
+    every frame): see :meth:`_wait_inline`.
+
     Reception: ``inline_rx`` None (auto) or True reads every bus that ``fast_io_of(bus)`` gives a
     fast path for (python-can socketcan: :func:`ammr.runtime.canbus.fast_io`) in the loop thread
     itself, with ``select`` (see :meth:`_wait_inline`); other buses, and all with
@@ -296,7 +304,8 @@ class RealtimeRunner:
                  send_timeout_s: float | None = 0.005, wake_window: int = 2048, name: str = "realtime",
                  filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None,
                  kernel_cyclic: Mapping[str, Mapping[int, Any]] | None = None,
-                 inline_rx: bool | None = None, fast_io_of: Callable[[can.BusABC], Any] = fast_io) -> None:
+                 inline_rx: bool | None = None, fast_io_of: Callable[[can.BusABC], Any] = fast_io,
+                 rx_coalesce_s: float | None = None) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
         if switch_interval_s is not None and not (isinstance(switch_interval_s, (int, float))
@@ -326,6 +335,14 @@ class RealtimeRunner:
         self._clock = clock
         self._mono = clock is time.monotonic   # our time + _t0 is time.monotonic (the BCM's clock)
         self._t_wait: float | None = None      # the inline wait's last clock read (see _loop)
+        self._rt_shift = 0.0                   # our clock - CLOCK_REALTIME (kernel receive stamps -> our time)
+        self._rt_shift_at = -math.inf
+        if rx_coalesce_s is None:
+            rx_coalesce_s = DEFAULT_RX_COALESCE_S
+        if not (isinstance(rx_coalesce_s, (int, float)) and math.isfinite(rx_coalesce_s) and rx_coalesce_s >= 0):
+            raise InputError(f"rx_coalesce_s = {rx_coalesce_s!r} must be a finite number of seconds >= 0",
+                             field="rx_coalesce_s", value=rx_coalesce_s)
+        self.rx_coalesce_s = float(rx_coalesce_s)
         self._advance = advance
         self.spin_s = float(spin_s)
         self.switch_interval_s = switch_interval_s
@@ -832,6 +849,15 @@ class RealtimeRunner:
         """Inline reception: ``select`` on the buses' sockets and the wake socket until
         ``deadline``; returns the frames read (a list), or None (a job was queued, or the time came).
 
+        Within ``rx_coalesce_s`` of the deadline the sockets are not selected on: the loop sleeps
+        until the deadline (or a job) and then reads everything queued, each frame with the
+        kernel's receive time (:class:`~ammr.runtime.canbus.RxFrame` ``timestamp``, on this
+        runner's clock), so what the endpoints see is the same frames at the same times, handled
+        before the poll that is due -- only later in wall time, by at most ``rx_coalesce_s``. Why:
+        every wakeup is a context switch, which in a user-mode kernel costs ~0.5 ms; the boards'
+        bursts come every few ms, so waking for each doubled the bridge's wakeups (measured: 628
+        -> 298 a second, bench/README.md). A job is handed over after the frames queued before it.
+
         Why: a reader thread per bus hands every burst to the loop thread -- a thread switch and
         a GIL handover per burst, plus the queue's timed waits. Where a switch is cheap that is
         noise; on one CPU, and above all in a user-mode kernel (~0.5 ms per thread round trip,
@@ -844,24 +870,44 @@ class RealtimeRunner:
         first = True
         while True:
             if not q.empty():
-                return q.get_nowait()
+                # A job (an API call, a control request) runs after the frames already queued on the
+                # sockets: they are read now and handed over first. Without this a job arriving
+                # while the loop is behind went ahead of them, and the poll that follows it judged
+                # timeouts (a board's command watchdog, a node's heartbeat) on frames left unread.
+                item = q.get_nowait()
+                frames: list[Any] = []
+                now = clock() - t0
+                self._t_wait = now
+                for port in self._inline:
+                    if port.inline and port.fast is not None:
+                        self._read_inline(port, frames, now)
+                if frames:
+                    frames.append(item)
+                    return frames
+                return item
             remaining = deadline - now
             if remaining <= 0 and not first:
                 return None
             first = False   # (one non-blocking look at the sockets even when the deadline has passed)
             socks = [p.fast._sock for p in self._inline if p.inline and p.fast is not None]   # type: ignore[union-attr]
+            # Within rx_coalesce_s of the deadline the loop does not wake for frames: it reads them
+            # when it wakes for the deadline (or a job), stamped with the kernel's receive times.
+            deaf = 0.0 < remaining <= self.rx_coalesce_s
             # until spin_s before the deadline: sleep in select; in the last spin_s (more than one
             # CPU only), poll it -- the same busy wait as the threaded mode's
             timeout = remaining - spin
             try:
-                ready = select.select(socks + [wake], [], [], min(timeout, self.max_wait_s) if timeout > 0 else 0.0)[0]
+                ready = select.select([wake] if deaf else socks + [wake], [], [],
+                                      min(timeout, self.max_wait_s) if timeout > 0 else 0.0)[0]
             except (OSError, ValueError):   # a socket closed under us: hand its bus to a thread, look again
                 ready = []
                 self._inline_health()
             now = clock() - t0    # (one clock read per select: the frames' stamp, and the loop's time)
             self._t_wait = now
+            if deaf and (now >= deadline or ready):
+                ready = ready + socks    # (each read is one recvmmsg; none queued: EAGAIN)
             if ready:
-                frames: list[Frame] = []
+                frames = []
                 for sock in ready:
                     if sock is wake:
                         try:
@@ -896,6 +942,27 @@ class RealtimeRunner:
         if port.state != "open":
             port.state = "open"
             self._transition(port, "up", port.info)
+        if self._mono:
+            # The kernel's receive time of each frame (CLOCK_REALTIME) on our clock: when the frame
+            # reached the bus, however late the loop reads it (rx_coalesce_s, or a busy loop). The
+            # offset between the two clocks is re-read every half second; a stamp is never later
+            # than now (and the loop raises one earlier than its previous call, as for any frame).
+            if t - self._rt_shift_at > 0.5:
+                self._rt_shift = (self._clock() - self._t0) - time.time()   # type: ignore[operator]
+                self._rt_shift_at = t
+            shift = self._rt_shift
+            for m in msgs:
+                ts = m.timestamp if m.__class__ is RxFrame else None
+                if ts is not None:
+                    ts += shift
+                    if ts > t:
+                        ts = t
+                else:
+                    ts = t
+                fr = self._accept(port, m, ts)
+                if fr is not None:
+                    out.append(fr)
+            return
         for m in msgs:
             fr = self._accept(port, m, t)
             if fr is not None:

@@ -73,6 +73,28 @@ def add_reader_option(group: argparse._ArgumentGroup) -> None:
                             "switch per burst), or a reader thread (the mode of every other interface)")
 
 
+def add_rx_coalesce_option(group: argparse._ArgumentGroup) -> None:
+    """``--rx-coalesce S``: the runner's ``rx_coalesce_s`` (socketcan read by the loop)."""
+    from ammr.runtime.realtime import DEFAULT_RX_COALESCE_S
+
+    group.add_argument("--rx-coalesce", type=_seconds, default=None, metavar="S",
+                       help="with --reader loop: within S seconds of its next deadline the loop does not wake for a "
+                            f"frame, it reads them at the deadline with the kernel's receive times (default "
+                            f"{DEFAULT_RX_COALESCE_S:g}; 0: wake for every frame)")
+
+
+def _seconds(text: str) -> float:
+    import math
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number of seconds >= 0")
+    return v
+
+
 def inline_rx(args: argparse.Namespace) -> bool | None:
     """The runner's ``inline_rx`` for ``--reader``."""
     return None if getattr(args, "reader", "loop") == "loop" else False

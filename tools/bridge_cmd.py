@@ -29,7 +29,7 @@ import sys
 
 from ammr.tools._args import nonneg_float as _nonneg_float
 from ammr.tools._args import StopOnSignals
-from ammr.tools._args import add_reader_option, inline_rx
+from ammr.tools._args import add_reader_option, add_rx_coalesce_option, inline_rx
 from ammr.tools._args import positive_int as _positive_int
 from ammr.tools.spec_cmd import add_spec_arguments
 
@@ -93,6 +93,7 @@ def add_subparser(sub) -> None:
     tune.add_argument("--rt-priority", metavar="N", type=int,
                       help="put the loop thread in SCHED_FIFO with priority N (1..99; needs CAP_SYS_NICE)")
     add_reader_option(tune)
+    add_rx_coalesce_option(tune)
     p.set_defaults(func=run_bridge)
 
 
@@ -234,7 +235,7 @@ def run_bridge(args: argparse.Namespace) -> int:
     cfgs = host_bus_configs(args, spec)
     si = DEFAULT_SWITCH_INTERVAL_S if args.switch_interval is None else (args.switch_interval or None)
     bridge = Bridge(cfgs, spec=spec, switch_interval_s=si, rt_priority=args.rt_priority,
-                    inline_rx=inline_rx(args))
+                    inline_rx=inline_rx(args), rx_coalesce_s=args.rx_coalesce)
     if twist is not None:
         # The core's own checks (finite, within [limits.base]) before anything runs.
         try:

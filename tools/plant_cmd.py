@@ -20,7 +20,7 @@ import sys
 
 from ammr.tools._args import nonneg_float as _nonneg_float
 from ammr.tools._args import StopOnSignals
-from ammr.tools._args import add_reader_option, inline_rx
+from ammr.tools._args import add_reader_option, add_rx_coalesce_option, inline_rx
 from ammr.tools._args import positive_int as _positive_int
 from ammr.tools.spec_cmd import add_spec_arguments
 
@@ -72,6 +72,7 @@ def add_subparser(sub) -> None:
                      help="live status on stderr: auto (refreshed line on a terminal, else a line every 5 s), tty, "
                           "lines, off")
     add_reader_option(run)
+    add_rx_coalesce_option(run)
     p.set_defaults(func=run_plant)
 
 
@@ -304,7 +305,8 @@ def run_plant(args: argparse.Namespace) -> int:
 
         sender_of = {f.frame_id: f.sender for f in spec.frames.values()}.get
         runner = RealtimeRunner(plant.nodes, buses, advance=plant.advance, name="plant",
-                                sender_of=lambda i: sender_of(i, ""), inline_rx=inline_rx(args))
+                                sender_of=lambda i: sender_of(i, ""), inline_rx=inline_rx(args),
+                                rx_coalesce_s=args.rx_coalesce)
         injector = None
         events: queue.SimpleQueue = queue.SimpleQueue()
         if schedule is not None or args.control:
