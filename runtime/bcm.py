@@ -128,8 +128,8 @@ class DeadMansCyclicTask:
         head = BcmMsgHead.from_buffer_copy(reply[:size])
         return int(head.count) if head.opcode == _TX_STATUS else None
 
-    def renew(self, now: float | None = None) -> None:
-        """Give the kernel ``count`` more frames; restart the cycle if it has ended."""
+    def renew(self, now: float | None = None, force_restart: bool = False) -> None:
+        """Give the kernel ``count`` more frames; restart the cycle if it has ended (or ``force_restart``)."""
         from can.interfaces.socketcan import constants
         from can.interfaces.socketcan.socketcan import build_bcm_header, send_bcm
 
@@ -138,18 +138,20 @@ class DeadMansCyclicTask:
         # A running cycle has count > 0 (the timer re-arms itself while it does); a plain renewal
         # would not wake a stopped one. (If the last frame goes between this read and the
         # renewal, the next renewal finds the cycle stopped and restarts it.)
-        # No need to ask the kernel when the last renewal (or start) was less than count - 1.5
+        # No need to ask the kernel when the last renewal (or start) was less than count - 2
         # periods ago: it left the operation with count frames, the first going out at most one
-        # period later and one per period after that, so at least one is still due -- the cycle
-        # runs. (Two system calls saved per renewal: a ptrace round trip each in a user-mode kernel.)
-        if self._running and now - self.renewed_at <= (self.count - 1.5) * self.period_s:
+        # period later and one per period after that, so at least two are still due -- the cycle
+        # runs, with a period to spare for a ``now`` read before this iteration's work. (Two
+        # system calls saved per renewal: a ptrace round trip each in a user-mode kernel.)
+        if self._running and now - self.renewed_at <= (self.count - 2) * self.period_s:
             left: int | None = 1
         else:
             left = self.remaining()
         self._running = False    # until this renewal has gone through
-        if not left:
+        if not left or force_restart:
             task._tx_setup(task.messages, raise_if_task_exists=False)   # STARTTIMER: one frame at once
             self.restarts += 1
+            self.started_at = now
         else:
             sec = int(self.period_s)
             usec = int(round((self.period_s - sec) * 1e6))
@@ -184,6 +186,8 @@ class KernelCyclicTx:
         self._next_renew = math.inf
         self._offered: dict[int, float] = {}    # ID -> when the core last produced it
         self._lapsed: set[int] = set()          # IDs the core stopped producing: no more renewals
+        self._seen: dict[int, float] = {}       # ID -> when its last frame from the kernel was seen (seen())
+        self.stalls = 0
         self.lapses = 0
         self.errors = 0
         self.last_error = ""
@@ -221,6 +225,26 @@ class KernelCyclicTx:
             self._last[frame_id] = key
             self._next_renew = min(self._next_renew, self._due(frame_id))
 
+    def seen(self, frame_id: int, t: float) -> None:
+        """One of our frames, sent by the kernel, seen on the bus at ``t`` (our raw socket's loopback)."""
+        self._seen[frame_id] = t
+
+    def _stalled(self, fid: int, task: DeadMansCyclicTask, now: float) -> bool:
+        """True if the kernel has sent no frame of ``fid`` for 2.5 periods although the cycle runs.
+
+        Why: the kernel's count cannot tell. A renewal (SETTIMER) that lands just after the cycle
+        sent its last frame sets the count again but does not start the stopped timer; from then on
+        TX_READ reports a full count, every renewal is another SETTIMER, and nothing is sent --
+        the base's watchdog trips while the bridge believes it commands it (seen in the HIL suites
+        in the user-mode kernel, where the loop is often late). What goes out on the bus is the
+        only proof; it is checked once this socket has seen the ID at all (a filter that hides our
+        frames must not make every tick a restart)."""
+        last = self._seen.get(fid)
+        if last is None:
+            return False
+        limit = 2.5 * task.period_s
+        return now - last > limit and now - task.started_at > limit and now - task.renewed_at < limit
+
     def _due(self, frame_id: int) -> float:
         t = self._tasks[frame_id]
         return t.renewed_at + t.count * t.period_s / 3.0
@@ -235,18 +259,22 @@ class KernelCyclicTx:
             for fid, task in self._tasks.items():
                 if fid in self._lapsed:
                     continue
-                if now >= self._due(fid):
+                stalled = self._stalled(fid, task, now)
+                if now >= self._due(fid) or stalled:
                     if now - self._offered.get(fid, -math.inf) > task.count * task.period_s:
                         self._lapsed.add(fid)     # the core no longer sends it: let the kernel's count run out
                         self.lapses += 1
                         continue
                     try:
-                        task.renew(now)
+                        task.renew(now, force_restart=stalled)
+                        if stalled:
+                            self.stalls += 1
                     except OSError as exc:
                         self.errors += 1
                         self.last_error = f"renew 0x{fid:03X}: {exc}"
                 nxt = min(nxt, self._due(fid))
-            self._next_renew = nxt
+            # (the stall check needs a look every period even when no renewal is due)
+            self._next_renew = min(nxt, now + min(t.period_s for t in self._tasks.values())) if self._seen else nxt
 
     def stats(self) -> dict[int, tuple[int, int, int]]:
         """ID -> (updates, renewals, restarts)."""

@@ -1177,6 +1177,9 @@ class RealtimeRunner:
             # Sent for us by the kernel (the broadcast manager) and looped back to this
             # socket: our own frame, stamped when it went out -- not a peer's.
             port.own_frames += 1
+            kc = port.kcyc
+            if kc is not None:
+                kc.seen(fid, t + self._t0 if self._mono else time.monotonic())   # (the BCM's clock)
             return None
         if port.echo.is_echo(msg):
             port.rx_ignored += 1
