@@ -58,7 +58,12 @@ def test_a_cartesian_circle_is_followed_by_the_real_joints(rig):
         rig.command(rig.bridge.stream_pose, circle(T0, 0.10, 4.0, t))
         rig.run_for(period)
         if t > 0.5:  # after the start transient: tool position error against the pose just sent
-            err = np.linalg.norm(true_tool_pose(rig)[:3, 3] - circle(T0, 0.10, 4.0, rig.t_s - t0)[:3, 3])
+            t_a = rig.t_s - t0
+            p = true_tool_pose(rig)[:3, 3]
+            t_b = rig.t_s - t0
+            # The joints were sampled at some instant of [t_a, t_b] (in real time, a request to the
+            # plant's process and back; in lockstep t_a == t_b): the tool's target at that instant.
+            err = min(np.linalg.norm(p - circle(T0, 0.10, 4.0, tau)[:3, 3]) for tau in np.linspace(t_a, t_b, 9))
             errors.append(err)
     # The tool moves at 0.157 m/s; the servos lag by about 1/bandwidth (robot.toml [arm.servo])
     # plus one command period, i.e. ~ v * (1/40 + 0.008) = 5 mm.

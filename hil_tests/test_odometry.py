@@ -15,11 +15,15 @@ pytestmark = pytest.mark.truth
 
 
 def drive(rig, twist, duration_s, frame="base_link"):
-    """Hold a twist (refreshed every 50 ms, as a teleop node would) for ``duration_s``."""
+    """Hold a twist (refreshed every 50 ms, as a teleop node would) for ``duration_s``; returns
+    the times of the refreshes."""
     end = rig.t_s + duration_s
+    sent = []
     while rig.t_s < end - 1e-9:
+        sent.append(rig.t_s)
         rig.command(rig.bridge.set_twist, *twist, frame=frame)
         rig.run_for(min(0.05, end - rig.t_s))
+    return sent
 
 
 def pose_error(rig):
@@ -50,10 +54,18 @@ def test_square_and_strafe_odometry_matches_ground_truth(rig):
 def test_odom_frame_twist_moves_the_robot_along_odom_axes(rig):
     drive(rig, (0.0, 0.0, math.pi / 2), 1.0)  # face +y
     x0, y0 = rig.world.base.x_m, rig.world.base.y_m
-    drive(rig, (0.4, 0.0, 0.0), 2.0, frame="odom")  # +x of odom: a sideways move for the robot
+    sent = drive(rig, (0.4, 0.0, 0.0), 2.0, frame="odom")  # +x of odom: a sideways move for the robot
     drive(rig, (0.0, 0.0, 0.0), 1.0)
     dx, dy = rig.world.base.x_m - x0, rig.world.base.y_m - y0
-    assert dx > 0.5 and abs(dy) < 0.02 * dx, (dx, dy)
+    # The robot is still turning when the odom-frame twist starts (the yaw ramps down), and the
+    # bridge turns an odom twist into base_link at the yaw of the call: between two refreshes the
+    # heading drifts, so the sideways error grows with the refresh interval -- as the duration-
+    # weighted mean interval, sum(dt^2) / sum(dt) (1.87 % at exactly 50 ms in lockstep). In real
+    # time the test thread's sleeps overshoot (tens of ms in the user-mode kernel), so the bound
+    # scales with the intervals actually achieved; in lockstep the factor is 1.
+    dts = [b - a for a, b in zip(sent, sent[1:])]
+    scale = max(1.0, sum(d * d for d in dts) / sum(dts) / 0.05) if dts else 1.0
+    assert dx > 0.5 and abs(dy) < 0.02 * scale * dx, (dx, dy, scale)
 
 
 @pytest.mark.lockstep_only  # needs a twist held exactly constant between samples
