@@ -53,11 +53,16 @@ def test_a_cartesian_circle_is_followed_by_the_real_joints(rig):
     errors = []
     period = rig.spec.frame("ArmSync").period_s
     t0 = rig.t_s
+    n = 0
+    # In real time the plant's truth is a request to its process (milliseconds in the user-mode
+    # kernel): asked for every period, it slowed the stream it measures below the spec's rate.
+    every = 1 if rig.deterministic else 4
     while rig.t_s - t0 < 4.0:
         t = rig.t_s - t0
         rig.command(rig.bridge.stream_pose, circle(T0, 0.10, 4.0, t))
         rig.run_for(period)
-        if t > 0.5:  # after the start transient: tool position error against the pose just sent
+        n += 1
+        if t > 0.5 and n % every == 0:  # after the start transient: tool position error against the pose just sent
             t_a = rig.t_s - t0
             p = true_tool_pose(rig)[:3, 3]
             t_b = rig.t_s - t0
@@ -133,10 +138,14 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
     jl = rig.spec.joint_limits
     period = rig.spec.frame("ArmSync").period_s
     for j in range(1, 7):
-        before = [m.position_rad for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 3 * period)
-                  if _ < t_flip]
+        before = [(t, m.position_rad) for t, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 0.2)
+                  if t < t_flip]
         cmds = [m.position_rad for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip)]
-        v = abs(before[-1] - before[-2]) / period          # how fast the stream was moving this joint
+        # how fast the stream was moving this joint: the step between its last two sets before
+        # the refusal, per period (a set's step is what the stream's limiter bounds; in real time
+        # a late loop may have sent the last two more than three periods before t_flip)
+        (_, qa), (_, qb) = before[-2], before[-1]
+        v = abs(qb - qa) / period
         brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + v * period + 1e-6
         assert max(abs(q - q_before[j - 1]) for q in cmds) <= brake, f"q{j} moved after the refusal"
         assert cmds[-1] == cmds[-2], f"q{j} has not come to rest"

@@ -119,6 +119,9 @@ def _failed_ids(path: Path) -> list[str]:
     return out
 
 
+#: What a rerun of a suite's failed tests (node ids) needs besides them.
+RERUN_OPTIONS = {"socketcan-tests": [], "hil-on-vcan0": ["--hil-target", "socketcan:vcan0", "--hil-plant", "process"]}
+
 SUITES = {
     # every socketcan-marked test of tests/
     "socketcan-tests": ["-m", "socketcan", "tests"],
@@ -129,10 +132,11 @@ SUITES = {
 }
 
 
-# The HIL suites on vcan0 need the plant (2,200 frames/s) and the bridge in real time: user-mode
-# Linux's one virtual CPU, with a ptrace round trip per system call, carries ~800 frames/s, so
-# they run in a KVM guest where the machine has /dev/kvm (AMMR_KERNEL=kvm), see ammr.tools.kernel.
-_HIL_IN_UML = os.environ.get("AMMR_HIL_IN_UML") == "1"
+# The HIL suites on vcan0 need the plant (1,212 frames/s out, ~985 in) and the bridge in real time
+# on user-mode Linux's one virtual CPU, where a system call is a ptrace round trip (~45 us) and a
+# context switch ~0.5 ms. They fit since the runner reads a burst per recvmmsg, does not wake for
+# frames within rx_coalesce_s of a deadline (kernel receive stamps keep their times), and the
+# rig's sniffer reads in 10 ms batches (bench/README.md: the figures before and after).
 
 # The real-time tests run the kernel under SCHED_FIFO where this process may (root in CI): the
 # guest's one virtual CPU is then not stalled by whatever else the host runs (ammr.tools.kernel).
@@ -142,7 +146,7 @@ _RT_PRIORITY = 20
 
 
 @pytest.mark.timeout(1500)   # (two kernel runs of up to 600 s each: the suite and its rerun)
-@pytest.mark.parametrize("suite", [s for s in SUITES if s != "hil-on-vcan0" or _HIL_IN_UML])
+@pytest.mark.parametrize("suite", list(SUITES))
 def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     """Run a suite in user-mode Linux; every test must pass there (a skip is a failure)."""
     if host_has_socketcan("vcan0") is None:
@@ -162,14 +166,14 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     lines = request.config.__dict__.setdefault("_ammr_kernel_summary", [])
     failed = _failed_ids(junit)
     flaky: list[str] = []
-    if suite == "socketcan-tests" and failed and counts["skipped"] == 0 and len(failed) <= 3:
-        # The real-time tests share the kernel's one virtual CPU (a system call ~28 us there): a
+    if failed and counts["skipped"] == 0 and len(failed) <= 3:
+        # The real-time tests share the kernel's one virtual CPU (a system call ~45 us there): a
         # timing miss on a loaded machine is retried once, in a fresh kernel, and reported as
         # flaky; a second failure, a skip, or more than three failures fail the suite.
         junit2 = tmp_path / "junit-rerun.xml"
         out2 = io.BytesIO()
         cmd2 = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit2}",
-                *failed]
+                *RERUN_OPTIONS[suite], *failed]
         rc2 = run_in_kernel(cmd2, cwd=ROOT, env=env, stdout=out2, stderr=out2, timeout_s=600,
                             rt_priority=_RT_PRIORITY)
         if junit2.exists():
