@@ -29,7 +29,11 @@ extends its ``CyclicSendTask`` with the two things a robot needs:
 
 If the loop was late by more than ``count`` periods the cycle has already ended (``TX_READ``
 reports a count of 0); the next renewal restarts it (``STARTTIMER``: the frame goes out at once
-and the phase restarts).
+and the phase restarts). A renewal that lands just after the last frame is worse: it sets the
+count but the stopped timer stays stopped, and ``TX_READ`` reports a full count from then on. So
+the count is not trusted alone: the runner reports every frame of ours the kernel sent as it comes
+back on the raw socket (:meth:`KernelCyclicTx.seen`), and an ID not seen for 2.5 periods while
+it is being renewed is restarted (:meth:`KernelCyclicTx._stalled`).
 
 Limits: one BCM operation per CAN ID (python-can's tasks are single-ID). The arm's joint set
 (JointCommand_1..6 + ArmSync) is several IDs that must go out in order and change together, so

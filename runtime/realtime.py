@@ -19,8 +19,11 @@ Threading model
   advanced to its time; before the due endpoints are polled, to the poll time.
 - **Inline reception** (socketcan, the default there): the loop thread itself waits in ``select`` on
   the bus sockets and a wake socket (jobs from :meth:`RealtimeRunner.call` write to it) until
-  the next wakeup, and reads each burst off the non-blocking socket
+  the next wakeup, and reads each burst off the non-blocking socket in one ``recvmmsg``
   (:class:`~ammr.runtime.canbus.SocketcanFastIO`): no reader thread, no thread switch per burst.
+  Each frame's ``timestamp_s`` is then the kernel's receive time on the runner's clock, and
+  within ``rx_coalesce_s`` of the next wakeup the loop does not wake for frames at all (it reads
+  them when it wakes; see :meth:`RealtimeRunner._wait_inline`).
   A bus that fails is handed to a reader thread, which reopens it as below and keeps it.
   ``inline_rx=False`` gives every bus a reader thread.
 - **Sending** happens on the loop thread: each polled frame goes to the bus named by

@@ -221,3 +221,4 @@ def test_the_kernel_falls_silent_when_the_core_stops_sending_and_resumes_when_it
         cyc.close()
         close_bus(sender)
         close_bus(listener)
+

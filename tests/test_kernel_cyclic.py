@@ -39,3 +39,25 @@ def test_every_ring_is_its_own_frame_counter_by_counter(spec):
                 other = samples[fid]()
                 if other != msg:
                     assert cf.command(enc.encode(other)[1]) != cf.command(data)
+
+
+def test_a_cycle_the_kernel_stopped_sending_counts_as_stalled_only_while_it_is_renewed():
+    """The kernel's count cannot tell a stopped timer (a renewal after the last frame sets the count
+    but not the timer): what comes back on the bus can. No frame for 2.5 periods while renewing ->
+    stalled; never before the ID was seen at all, nor right after a (re)start."""
+    import types
+
+    from ammr.runtime.bcm import KernelCyclicTx
+
+    kc = KernelCyclicTx.__new__(KernelCyclicTx)
+    kc._seen = {}
+    task = types.SimpleNamespace(period_s=0.01, started_at=0.0, renewed_at=0.0)
+    assert not kc._stalled(0x220, task, 1.0)           # never seen: a filter may hide our frames
+    kc.seen(0x220, 1.00)
+    task.renewed_at = 1.02
+    assert not kc._stalled(0x220, task, 1.02)          # 20 ms: two periods, not yet
+    assert kc._stalled(0x220, task, 1.03)              # 30 ms without a frame while renewing
+    task.started_at = 1.025
+    assert not kc._stalled(0x220, task, 1.03)          # just restarted: its first frame is due
+    task.started_at, task.renewed_at = 0.0, 0.9
+    assert not kc._stalled(0x220, task, 1.03)          # not renewed lately: TX_READ decides (count 0)

@@ -249,3 +249,68 @@ def test_the_fast_packer_equals_python_cans_for_every_standard_frame():
         assert io.pack(fid, data) == build_can_frame(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
     # beyond the classic layout it is python-can's own packing
     assert io.pack(0x1234567, b"\x01") == build_can_frame(can.Message(arbitration_id=0x1234567, data=b"\x01"))
+
+
+def test_a_job_runs_after_the_frames_queued_before_it():
+    """A job (an API call, a control request) must see the frames that were already on the socket
+    when it ran: a poll after it judges watchdogs and timeouts on them. With rx_coalesce_s longer
+    than the wait the loop never wakes for the frames themselves, so only the job can bring them in."""
+    import can
+
+    class Slow:
+        name, channels = "slow", ("can0",)
+
+        def __init__(self):
+            self.got = []
+            self.due = 0.5
+
+        def next_wakeup_s(self):
+            return self.due
+
+        def poll(self, t_s):
+            self.due = t_s + 0.5
+            return []
+
+        def on_frame(self, frame):
+            self.got.append(frame)
+
+    bus, peer = dgram_pair()
+    ep = Slow()
+    run = RealtimeRunner([ep], {"can0": bus}, name="jf", fast_io_of=dgram_fast_io, rx_coalesce_s=1.0)
+    with run:
+        time.sleep(0.1)
+        for i in range(5):
+            peer.send(can.Message(arbitration_id=0x100 + i, data=b"x", is_extended_id=False))
+        time.sleep(0.05)
+        seen = run.call(lambda: [f.arbitration_id for f in ep.got])
+    peer.shutdown()
+    assert seen == [0x100 + i for i in range(5)]
+
+
+def test_recvmmsg_reads_a_burst_with_the_kernels_receive_times():
+    import socket
+    import types
+
+    from ammr.runtime.canbus import SocketcanFastIO, _RecvMmsg
+
+    if _RecvMmsg.new() is None:
+        pytest.skip("this libc has no recvmmsg")
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    b.setsockopt(socket.SOL_SOCKET, 35, 1)    # SO_TIMESTAMPNS, as python-can sets it on a CAN socket
+    rx = SocketcanFastIO(types.SimpleNamespace(socket=b, channel="x"))
+    tx = SocketcanFastIO(types.SimpleNamespace(socket=a, channel="y"))
+    try:
+        assert rx.drain(64) == []
+        for k in range(2):     # twice: the control buffers are given their room again after a read
+            t0 = time.time()
+            for i in range(70):   # more than one recvmmsg's 64
+                a.send(tx.pack(0x100 + i, bytes([i]) * (i % 9)))
+            got = rx.drain(1000)
+            t1 = time.time()
+            assert [(m.arbitration_id, m.data) for m in got] == [(0x100 + i, bytes([i]) * (i % 9)) for i in range(70)]
+            assert all(m.is_rx and not m.is_extended_id and not m.is_fd for m in got)
+            assert all(t0 - 0.01 <= m.timestamp <= t1 + 0.01 for m in got), (t0, got[0].timestamp, t1)
+            assert [m.timestamp for m in got] == sorted(m.timestamp for m in got)
+    finally:
+        a.close()
+        b.close()
