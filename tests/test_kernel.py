@@ -127,8 +127,14 @@ SUITES = {
     "socketcan-tests": ["-m", "socketcan", "tests"],
     # the HIL suites with the bridge on vcan0 and the emulated plant as a separate process
     # (lockstep_only tests rely on the simulated clock: the wall-clock figures live in bench/)
+    # Left out here, and only here: test_a_cartesian_circle_is_followed_by_the_real_joints. Its
+    # budget assumes the test thread streams one pose per ArmSync period (8 ms); in the user-mode
+    # kernel that thread's loop (a call into the bridge's loop thread and a sleep per pose) ran at
+    # median 18.9 ms, p90 30 ms, max 65 ms per pose (2026-12-17, bench/README.md), so the tool
+    # trails a stream that is itself late, 13-20 mm against a 9.95 mm budget. What it checks (IK
+    # stream -> sets -> servos) runs in lockstep and on a native vcan.
     "hil-on-vcan0": ["--pyargs", "ammr.hil_tests", "--hil-target", "socketcan:vcan0", "--hil-plant", "process",
-                     "-m", "not lockstep_only"],
+                     "-m", "not lockstep_only", "-k", "not test_a_cartesian_circle_is_followed_by_the_real_joints"],
 }
 
 
