@@ -19,8 +19,11 @@ Threading model
   advanced to its time; before the due endpoints are polled, to the poll time.
 - **Inline reception** (socketcan, the default there): the loop thread itself waits in ``select`` on
   the bus sockets and a wake socket (jobs from :meth:`RealtimeRunner.call` write to it) until
-  the next wakeup, and reads each burst off the non-blocking socket
+  the next wakeup, and reads each burst off the non-blocking socket in one ``recvmmsg``
   (:class:`~ammr.runtime.canbus.SocketcanFastIO`): no reader thread, no thread switch per burst.
+  Each frame's ``timestamp_s`` is then the kernel's receive time on the runner's clock, and
+  within ``rx_coalesce_s`` of the next wakeup the loop does not wake for frames at all (it reads
+  them when it wakes; see :meth:`RealtimeRunner._wait_inline`).
   A bus that fails is handed to a reader thread, which reopens it as below and keeps it.
   ``inline_rx=False`` gives every bus a reader thread.
 - **Sending** happens on the loop thread: each polled frame goes to the bus named by
@@ -113,11 +116,11 @@ from typing import Any, TypeVar
 import can
 
 from ammr.errors import InputError, TransportError
-from ammr.runtime.canbus import EchoFilter, SocketcanFastIO, close_bus, echo_mode, fast_io
+from ammr.runtime.canbus import EchoFilter, RxFrame, SocketcanFastIO, close_bus, echo_mode, fast_io
 from ammr.runtime.lockstep import FrameFilter
 from ammr.protocol.frame import Endpoint, Frame
 
-__all__ = ["RealtimeRunner", "RunnerStats", "RealtimeBusStats", "BusOrFactory"]
+__all__ = ["RealtimeRunner", "RunnerStats", "RealtimeBusStats", "BusOrFactory", "DEFAULT_RX_COALESCE_S"]
 
 log = logging.getLogger(__name__)
 
@@ -126,6 +129,11 @@ BusOrFactory = can.BusABC | Callable[[], can.BusABC]
 T = TypeVar("T")
 
 _STOP = object()
+
+#: Inline reception (socketcan): within this long of its next wakeup the loop does not wake for a
+#: frame; it reads what came when it wakes (see :meth:`RealtimeRunner._wait_inline`). The most a
+#: frame's handling is delayed; its time is the kernel's receive stamp all the same.
+DEFAULT_RX_COALESCE_S = 0.004
 
 
 class _Job:
@@ -278,6 +286,9 @@ class RealtimeRunner:
     ``tx_error_limit`` (consecutive send failures that take a bus down), ``send_timeout_s``
     (passed to ``bus.send``), ``wake_window`` (wakeups kept for the lateness statistics).
 
+    ``rx_coalesce_s`` (inline reception only; None: :data:`DEFAULT_RX_COALESCE_S`, 0: wake for
+    every frame): see :meth:`_wait_inline`.
+
     Reception: ``inline_rx`` None (auto) or True reads every bus that ``fast_io_of(bus)`` gives a
     fast path for (python-can socketcan: :func:`ammr.runtime.canbus.fast_io`) in the loop thread
     itself, with ``select`` (see :meth:`_wait_inline`); other buses, and all with
@@ -296,7 +307,8 @@ class RealtimeRunner:
                  send_timeout_s: float | None = 0.005, wake_window: int = 2048, name: str = "realtime",
                  filters: Iterable[FrameFilter] = (), sender_of: Callable[[int], str] | None = None,
                  kernel_cyclic: Mapping[str, Mapping[int, Any]] | None = None,
-                 inline_rx: bool | None = None, fast_io_of: Callable[[can.BusABC], Any] = fast_io) -> None:
+                 inline_rx: bool | None = None, fast_io_of: Callable[[can.BusABC], Any] = fast_io,
+                 rx_coalesce_s: float | None = None) -> None:
         if not buses:
             raise InputError("the realtime runner needs at least one bus", field="buses", value={})
         if switch_interval_s is not None and not (isinstance(switch_interval_s, (int, float))
@@ -324,6 +336,16 @@ class RealtimeRunner:
         self._inline: list[_Port] = []
         self._batch: dict[_Port, list[tuple[can.Message, Frame]]] | None = None   # a poll's frames per bus
         self._clock = clock
+        self._mono = clock is time.monotonic   # our time + _t0 is time.monotonic (the BCM's clock)
+        self._t_wait: float | None = None      # the inline wait's last clock read (see _loop)
+        self._rt_shift = 0.0                   # our clock - CLOCK_REALTIME (kernel receive stamps -> our time)
+        self._rt_shift_at = -math.inf
+        if rx_coalesce_s is None:
+            rx_coalesce_s = DEFAULT_RX_COALESCE_S
+        if not (isinstance(rx_coalesce_s, (int, float)) and math.isfinite(rx_coalesce_s) and rx_coalesce_s >= 0):
+            raise InputError(f"rx_coalesce_s = {rx_coalesce_s!r} must be a finite number of seconds >= 0",
+                             field="rx_coalesce_s", value=rx_coalesce_s)
+        self.rx_coalesce_s = float(rx_coalesce_s)
         self._advance = advance
         self.spin_s = float(spin_s)
         self.switch_interval_s = switch_interval_s
@@ -673,6 +695,7 @@ class RealtimeRunner:
             target = w if t_end is None or w <= t_end else t_end
             now = clock() - t0
             scheduled = target > now
+            self._t_wait = None
             if scheduled or inline:   # inline: the sockets are read here even when the loop is behind
                 item = self._wait(target, now)
                 if item is not None:
@@ -686,7 +709,9 @@ class RealtimeRunner:
                     items.extend(item)
                 else:
                     items.append(item)
-            t = clock() - t0
+            # inline: the clock the wait read last (after its select: the frames' stamp) is now --
+            # one clock read per iteration fewer (a system call where there is no vDSO)
+            t = self._t_wait if self._t_wait is not None else clock() - t0
             if t < self._t_last:
                 t = self._t_last
             if scheduled and w <= t and w == target:
@@ -783,7 +808,7 @@ class RealtimeRunner:
                         kc = port.kcyc
                         if kc is not None:
                             try:
-                                kc.tick()
+                                kc.tick(t + t0 if self._mono else None)
                             except (OSError, can.CanError) as exc:
                                 port.kcyc_errors += 1
                                 port.last_error = f"broadcast manager: {_describe(exc)}"
@@ -827,6 +852,15 @@ class RealtimeRunner:
         """Inline reception: ``select`` on the buses' sockets and the wake socket until
         ``deadline``; returns the frames read (a list), or None (a job was queued, or the time came).
 
+        Within ``rx_coalesce_s`` of the deadline the sockets are not selected on: the loop sleeps
+        until the deadline (or a job) and then reads everything queued, each frame with the
+        kernel's receive time (:class:`~ammr.runtime.canbus.RxFrame` ``timestamp``, on this
+        runner's clock), so what the endpoints see is the same frames at the same times, handled
+        before the poll that is due -- only later in wall time, by at most ``rx_coalesce_s``. Why:
+        every wakeup is a context switch, which in a user-mode kernel costs ~0.5 ms; the boards'
+        bursts come every few ms, so waking for each doubled the bridge's wakeups (measured: 628
+        -> 298 a second, bench/README.md). A job is handed over after the frames queued before it.
+
         Why: a reader thread per bus hands every burst to the loop thread -- a thread switch and
         a GIL handover per burst, plus the queue's timed waits. Where a switch is cheap that is
         noise; on one CPU, and above all in a user-mode kernel (~0.5 ms per thread round trip,
@@ -839,22 +873,44 @@ class RealtimeRunner:
         first = True
         while True:
             if not q.empty():
-                return q.get_nowait()
+                # A job (an API call, a control request) runs after the frames already queued on the
+                # sockets: they are read now and handed over first. Without this a job arriving
+                # while the loop is behind went ahead of them, and the poll that follows it judged
+                # timeouts (a board's command watchdog, a node's heartbeat) on frames left unread.
+                item = q.get_nowait()
+                frames: list[Any] = []
+                now = clock() - t0
+                self._t_wait = now
+                for port in self._inline:
+                    if port.inline and port.fast is not None:
+                        self._read_inline(port, frames, now)
+                if frames:
+                    frames.append(item)
+                    return frames
+                return item
             remaining = deadline - now
             if remaining <= 0 and not first:
                 return None
             first = False   # (one non-blocking look at the sockets even when the deadline has passed)
             socks = [p.fast._sock for p in self._inline if p.inline and p.fast is not None]   # type: ignore[union-attr]
+            # Within rx_coalesce_s of the deadline the loop does not wake for frames: it reads them
+            # when it wakes for the deadline (or a job), stamped with the kernel's receive times.
+            deaf = 0.0 < remaining <= self.rx_coalesce_s
             # until spin_s before the deadline: sleep in select; in the last spin_s (more than one
             # CPU only), poll it -- the same busy wait as the threaded mode's
             timeout = remaining - spin
             try:
-                ready = select.select(socks + [wake], [], [], min(timeout, self.max_wait_s) if timeout > 0 else 0.0)[0]
+                ready = select.select([wake] if deaf else socks + [wake], [], [],
+                                      min(timeout, self.max_wait_s) if timeout > 0 else 0.0)[0]
             except (OSError, ValueError):   # a socket closed under us: hand its bus to a thread, look again
                 ready = []
                 self._inline_health()
+            now = clock() - t0    # (one clock read per select: the frames' stamp, and the loop's time)
+            self._t_wait = now
+            if deaf and (now >= deadline or ready):
+                ready = ready + socks    # (each read is one recvmmsg; none queued: EAGAIN)
             if ready:
-                frames: list[Frame] = []
+                frames = []
                 for sock in ready:
                     if sock is wake:
                         try:
@@ -865,14 +921,13 @@ class RealtimeRunner:
                         continue
                     for port in self._inline:
                         if port.inline and port.fast is not None and port.fast._sock is sock:
-                            self._read_inline(port, frames)
+                            self._read_inline(port, frames, now)
                 if frames:
                     return frames
             elif self._stopping:
                 return None
-            now = clock() - t0
 
-    def _read_inline(self, port: _Port, out: list[Frame]) -> None:
+    def _read_inline(self, port: _Port, out: list[Frame], t: float) -> None:
         """The queued frames of an inline bus into ``out``; a failure hands the bus to a reader thread."""
         fast = port.fast
         assert fast is not None
@@ -887,10 +942,30 @@ class RealtimeRunner:
             return
         if not msgs:
             return
-        t = self._clock() - self._t0   # type: ignore[operator]
         if port.state != "open":
             port.state = "open"
             self._transition(port, "up", port.info)
+        if self._mono:
+            # The kernel's receive time of each frame (CLOCK_REALTIME) on our clock: when the frame
+            # reached the bus, however late the loop reads it (rx_coalesce_s, or a busy loop). The
+            # offset between the two clocks is re-read every half second; a stamp is never later
+            # than now (and the loop raises one earlier than its previous call, as for any frame).
+            if t - self._rt_shift_at > 0.5:
+                self._rt_shift = (self._clock() - self._t0) - time.time()   # type: ignore[operator]
+                self._rt_shift_at = t
+            shift = self._rt_shift
+            for m in msgs:
+                ts = m.timestamp if m.__class__ is RxFrame else None
+                if ts is not None:
+                    ts += shift
+                    if ts > t:
+                        ts = t
+                else:
+                    ts = t
+                fr = self._accept(port, m, ts)
+                if fr is not None:
+                    out.append(fr)
+            return
         for m in msgs:
             fr = self._accept(port, m, t)
             if fr is not None:
@@ -941,8 +1016,8 @@ class RealtimeRunner:
             with port.lock:
                 kcyc = port.kcyc
                 if kcyc is not None:
-                    try:
-                        kcyc.offer(fr.arbitration_id, fr.data)   # the kernel sends it, at its period
+                    try:   # (the broadcast manager counts in time.monotonic: our clock, if it is that)
+                        kcyc.offer(fr.arbitration_id, fr.data, t + self._t0 if self._mono else None)
                         port.tx_frames += 1
                         return
                     except (OSError, can.CanError) as exc:   # the BCM refused: this frame goes out from the loop
@@ -1105,6 +1180,9 @@ class RealtimeRunner:
             # Sent for us by the kernel (the broadcast manager) and looped back to this
             # socket: our own frame, stamped when it went out -- not a peer's.
             port.own_frames += 1
+            kc = port.kcyc
+            if kc is not None:
+                kc.seen(fid, t + self._t0 if self._mono else time.monotonic())   # (the BCM's clock)
             return None
         if port.echo.is_echo(msg):
             port.rx_ignored += 1
