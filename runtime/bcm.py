@@ -64,7 +64,7 @@ def bcm_available(bus: can.BusABC) -> bool:
 @dataclass(frozen=True, slots=True)
 class CyclicFrame:
     """A frame the kernel sends for us: its ``period_s``, the ``count`` of frames the kernel may
-    send without a renewal, ``ring(data) -> [16 x bytes]``, the frames of one command (the data
+    send without a renewal, ``ring(data) -> [counter_modulus (15) x bytes]``, the frames of one command (the data
     of the frame the core polled) with their alive counters 0..n-1 and CRCs filled, and
     ``command(data)``, what the frame says without its E2E fields (equal commands: no update)."""
 
