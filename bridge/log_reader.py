@@ -339,16 +339,8 @@ def _can_batches(log: "LogFile", topics: list[str]) -> Iterator[tuple] | None:
     is_extended, is_error, bus, direction)`` lists. A chunk whose records are not the simple
     layout (a frame_id of another length, big-endian CDR) is parsed record by record instead.
     None when the file has no message indexes or is not the simple case of :func:`_fast_raw`."""
-    sm = log.summary
-    if sm is None or not sm.chunk_indexes:
-        return None
-    want = {cid: ch for cid, ch in sm.channels.items() if ch.topic in topics}
-    if not want or any(getattr(sm.schemas.get(ch.schema_id), "name", "") not in _CAN_SCHEMAS for ch in want.values()):
-        return None
-    chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
-    if any(c.compression not in ("", "zstd", "lz4") or not c.message_index_offsets for c in chunks):
-        return None
-    return _can_batch_gen(log, chunks, want)
+    found = _indexed_chunks(log, topics, _CAN_SCHEMAS)
+    return None if found is None else _can_batch_gen(log, *found)
 
 
 def _gather(b: np.ndarray, offs: np.ndarray, width: int, dtype: str) -> np.ndarray:
@@ -577,6 +569,14 @@ def _indexed_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) ->
     """:func:`_fast_raw` through the message indexes: only the records of ``topics`` are touched
     (/odom is ~4 % of a log's messages). None when the file has no message indexes (or is not
     the simple case)."""
+    found = _indexed_chunks(log, topics, schemas)
+    return None if found is None else _indexed_gen(log, *found)
+
+
+def _indexed_chunks(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) -> tuple[list, dict] | None:
+    """The chunks in file order and the wanted channels ``{id: channel}`` of ``topics``, where
+    every chunk can be read through its message indexes and every wanted channel has one of
+    ``schemas``; None otherwise (the caller reads the file record by record)."""
     sm = log.summary
     if sm is None or not sm.chunk_indexes:
         return None
@@ -586,7 +586,7 @@ def _indexed_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) ->
     chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
     if any(c.compression not in ("", "zstd", "lz4") or not c.message_index_offsets for c in chunks):
         return None
-    return _indexed_gen(log, chunks, want)
+    return chunks, want
 
 
 def _indexed_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, int, bytes]]:

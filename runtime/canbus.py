@@ -21,7 +21,7 @@ plant, the bridge and the tools honour python-can's conventions the same way:
 from __future__ import annotations
 
 import errno
-
+import functools
 import ipaddress
 import itertools
 import logging
@@ -340,6 +340,27 @@ class SocketcanFastIO:
         return out
 
 
+@functools.cache
+def _mmsg_types() -> tuple[type, type, type]:
+    """ctypes' ``struct iovec``, ``struct msghdr`` and ``struct mmsghdr`` (sendmmsg/recvmmsg);
+    the types are shared, every user keeps its own buffers."""
+    import ctypes
+
+    class IoVec(ctypes.Structure):
+        _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+    class MsgHdr(ctypes.Structure):
+        _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
+                    ("msg_iov", ctypes.POINTER(IoVec)), ("msg_iovlen", ctypes.c_size_t),
+                    ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
+                    ("msg_flags", ctypes.c_int)]
+
+    class MMsgHdr(ctypes.Structure):
+        _fields_ = [("msg_hdr", MsgHdr), ("msg_len", ctypes.c_uint)]
+
+    return IoVec, MsgHdr, MMsgHdr
+
+
 class _SendMmsg:
     """``sendmmsg(2)`` through ctypes, with preallocated message headers (see :meth:`SocketcanFastIO.send_many_packed`)."""
 
@@ -349,17 +370,7 @@ class _SendMmsg:
     def __init__(self) -> None:
         import ctypes
 
-        class IoVec(ctypes.Structure):
-            _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
-
-        class MsgHdr(ctypes.Structure):
-            _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
-                        ("msg_iov", ctypes.POINTER(IoVec)), ("msg_iovlen", ctypes.c_size_t),
-                        ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
-                        ("msg_flags", ctypes.c_int)]
-
-        class MMsgHdr(ctypes.Structure):
-            _fields_ = [("msg_hdr", MsgHdr), ("msg_len", ctypes.c_uint)]
+        IoVec, MsgHdr, MMsgHdr = _mmsg_types()
 
         libc = ctypes.CDLL(None, use_errno=True)
         fn = libc.sendmmsg
@@ -444,17 +455,7 @@ class _RecvMmsg:
     def __init__(self, timestamps: bool = False) -> None:
         import ctypes
 
-        class IoVec(ctypes.Structure):
-            _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
-
-        class MsgHdr(ctypes.Structure):
-            _fields_ = [("msg_name", ctypes.c_void_p), ("msg_namelen", ctypes.c_uint32),
-                        ("msg_iov", ctypes.POINTER(IoVec)), ("msg_iovlen", ctypes.c_size_t),
-                        ("msg_control", ctypes.c_void_p), ("msg_controllen", ctypes.c_size_t),
-                        ("msg_flags", ctypes.c_int)]
-
-        class MMsgHdr(ctypes.Structure):
-            _fields_ = [("msg_hdr", MsgHdr), ("msg_len", ctypes.c_uint)]
+        IoVec, MsgHdr, MMsgHdr = _mmsg_types()
 
         libc = ctypes.CDLL(None, use_errno=True)
         fn = libc.recvmmsg
