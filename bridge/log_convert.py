@@ -10,6 +10,7 @@ read is what python-can reads.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -192,7 +193,7 @@ def _reader_kwargs(suffix: str) -> dict:
     return {"relative_timestamp": False} if suffix == ".asc" else {}
 
 
-#: One classic data frame of candump -L: ``(secs) channel ID#HEX`` (optionally `` R``/`` T``).
+#: The digits of an ID or data field in a candump -L line (``(secs) channel ID#HEX``, optionally `` R``/`` T``).
 _CANDUMP_HEX = frozenset("0123456789abcdefABCDEF")
 
 
@@ -304,8 +305,6 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
             b = free[0]
         cmap[key] = b
         return b
-
-    import contextlib
 
     try:
         if suffix == ".log":

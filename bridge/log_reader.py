@@ -14,7 +14,7 @@ import json
 import math
 import struct
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, NamedTuple, Self
@@ -339,13 +339,27 @@ def _can_batches(log: "LogFile", topics: list[str]) -> Iterator[tuple] | None:
     is_extended, is_error, bus, direction)`` lists. A chunk whose records are not the simple
     layout (a frame_id of another length, big-endian CDR) is parsed record by record instead.
     None when the file has no message indexes or is not the simple case of :func:`_fast_raw`."""
-    found = _indexed_chunks(log, topics, _CAN_SCHEMAS)
+    found = _readable_chunks(log, topics, _CAN_SCHEMAS)
     return None if found is None else _can_batch_gen(log, *found)
 
 
 def _gather(b: np.ndarray, offs: np.ndarray, width: int, dtype: str) -> np.ndarray:
     """The ``width``-byte little-endian values at byte offsets ``offs`` of ``b``."""
     return b[offs[:, None] + np.arange(width)].view(dtype).ravel()
+
+
+def _lazy_zstd() -> Callable[[], Any]:
+    """A zstd decompressor made on first use (a file without zstd chunks never imports it)."""
+    dec: list[Any] = []
+
+    def zd() -> Any:
+        if not dec:
+            import zstandard
+
+            dec.append(zstandard.ZstdDecompressor())
+        return dec[0]
+
+    return zd
 
 
 def _chunk_records(log: "LogFile", ci: Any, zd: Any) -> bytes:
@@ -375,15 +389,7 @@ def _chunk_records(log: "LogFile", ci: Any, zd: Any) -> bytes:
 
 def _can_batch_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple]:
     f = log._f
-    dec: list[Any] = []
-
-    def zd() -> Any:
-        if not dec:
-            import zstandard
-
-            dec.append(zstandard.ZstdDecompressor())
-        return dec[0]
-
+    zd = _lazy_zstd()
     group: list[tuple] = []
     group_end = -1
     for ci in chunks:
@@ -494,16 +500,8 @@ def _fast_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) -> It
     bridge core's own cost per frame. Chunks that overlap in time are merged (a stable sort: file
     order among equal times, like mcap's reader). None when the file is not the simple case --
     unfinished, unchunked, a compression or schema not listed -- and mcap's reader is used."""
-    sm = log.summary
-    if sm is None or not sm.chunk_indexes:
-        return None
-    want = {cid: ch for cid, ch in sm.channels.items() if ch.topic in topics}
-    if not want or any(getattr(sm.schemas.get(ch.schema_id), "name", "") not in schemas for ch in want.values()):
-        return None
-    chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
-    if any(c.compression not in ("", "zstd", "lz4") for c in chunks):
-        return None
-    return _fast_gen(log, chunks, want)
+    found = _readable_chunks(log, topics, schemas, indexed=False)
+    return None if found is None else _fast_gen(log, *found)
 
 
 def _fast_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, int, bytes]]:
@@ -569,14 +567,15 @@ def _indexed_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) ->
     """:func:`_fast_raw` through the message indexes: only the records of ``topics`` are touched
     (/odom is ~4 % of a log's messages). None when the file has no message indexes (or is not
     the simple case)."""
-    found = _indexed_chunks(log, topics, schemas)
+    found = _readable_chunks(log, topics, schemas)
     return None if found is None else _indexed_gen(log, *found)
 
 
-def _indexed_chunks(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) -> tuple[list, dict] | None:
+def _readable_chunks(log: "LogFile", topics: list[str], schemas: tuple[str, ...], *,
+                     indexed: bool = True) -> tuple[list, dict] | None:
     """The chunks in file order and the wanted channels ``{id: channel}`` of ``topics``, where
-    every chunk can be read through its message indexes and every wanted channel has one of
-    ``schemas``; None otherwise (the caller reads the file record by record)."""
+    every chunk has a compression we read (and, if ``indexed``, message indexes) and every wanted
+    channel has one of ``schemas``; None otherwise (the caller falls back to mcap's reader)."""
     sm = log.summary
     if sm is None or not sm.chunk_indexes:
         return None
@@ -584,22 +583,14 @@ def _indexed_chunks(log: "LogFile", topics: list[str], schemas: tuple[str, ...])
     if not want or any(getattr(sm.schemas.get(ch.schema_id), "name", "") not in schemas for ch in want.values()):
         return None
     chunks = sorted(sm.chunk_indexes, key=lambda c: c.chunk_start_offset)
-    if any(c.compression not in ("", "zstd", "lz4") or not c.message_index_offsets for c in chunks):
+    if any(c.compression not in ("", "zstd", "lz4") or (indexed and not c.message_index_offsets) for c in chunks):
         return None
     return chunks, want
 
 
 def _indexed_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, int, bytes]]:
     f = log._f
-    dec: list[Any] = []
-
-    def zd() -> Any:
-        if not dec:
-            import zstandard
-
-            dec.append(zstandard.ZstdDecompressor())
-        return dec[0]
-
+    zd = _lazy_zstd()
     pending: list[tuple[int, int, int, Any, bytes]] = []
     pending_end = -1
     u64 = struct.Struct("<Q").unpack_from

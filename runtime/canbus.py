@@ -361,6 +361,24 @@ def _mmsg_types() -> tuple[type, type, type]:
     return IoVec, MsgHdr, MMsgHdr
 
 
+def _mmsg_slots(count: int, slot: int) -> tuple[Any, Any, Any]:
+    """``count`` message headers, each with one iovec over its own ``slot`` bytes of one buffer
+    (``iov_len`` = the slot; a sender sets it per frame): ``(buffer, iovecs, headers)``."""
+    import ctypes
+
+    IoVec, _, MMsgHdr = _mmsg_types()
+    buf = ctypes.create_string_buffer(slot * count)
+    iov = (IoVec * count)()
+    hdr = (MMsgHdr * count)()
+    base = ctypes.addressof(buf)
+    for i in range(count):
+        iov[i].iov_base = base + i * slot
+        iov[i].iov_len = slot
+        hdr[i].msg_hdr.msg_iov = ctypes.pointer(iov[i])
+        hdr[i].msg_hdr.msg_iovlen = 1
+    return buf, iov, hdr
+
+
 class _SendMmsg:
     """``sendmmsg(2)`` through ctypes, with preallocated message headers (see :meth:`SocketcanFastIO.send_many_packed`)."""
 
@@ -370,7 +388,7 @@ class _SendMmsg:
     def __init__(self) -> None:
         import ctypes
 
-        IoVec, MsgHdr, MMsgHdr = _mmsg_types()
+        _, _, MMsgHdr = _mmsg_types()
 
         libc = ctypes.CDLL(None, use_errno=True)
         fn = libc.sendmmsg
@@ -379,14 +397,7 @@ class _SendMmsg:
         self._fn = fn
         self._ctypes = ctypes
         self._slot = 72   # CANFD_MTU: room for a CAN FD frame too
-        self._buf = ctypes.create_string_buffer(self._slot * self.MAX)
-        self._iov = (IoVec * self.MAX)()
-        self._hdr = (MMsgHdr * self.MAX)()
-        base = ctypes.addressof(self._buf)
-        for i in range(self.MAX):
-            self._iov[i].iov_base = base + i * self._slot
-            self._hdr[i].msg_hdr.msg_iov = ctypes.pointer(self._iov[i])
-            self._hdr[i].msg_hdr.msg_iovlen = 1
+        self._buf, self._iov, self._hdr = _mmsg_slots(self.MAX, self._slot)
 
     @classmethod
     def new(cls) -> "_SendMmsg | None":
@@ -455,7 +466,7 @@ class _RecvMmsg:
     def __init__(self, timestamps: bool = False) -> None:
         import ctypes
 
-        IoVec, MsgHdr, MMsgHdr = _mmsg_types()
+        _, MsgHdr, MMsgHdr = _mmsg_types()
 
         libc = ctypes.CDLL(None, use_errno=True)
         fn = libc.recvmmsg
@@ -463,15 +474,7 @@ class _RecvMmsg:
         fn.restype = ctypes.c_int
         self._fn = fn
         self._ctypes = ctypes
-        self._buf = ctypes.create_string_buffer(self._SLOT * self.MAX)
-        self._iov = (IoVec * self.MAX)()
-        self._hdr = (MMsgHdr * self.MAX)()
-        base = ctypes.addressof(self._buf)
-        for i in range(self.MAX):
-            self._iov[i].iov_base = base + i * self._SLOT
-            self._iov[i].iov_len = self._SLOT
-            self._hdr[i].msg_hdr.msg_iov = ctypes.pointer(self._iov[i])
-            self._hdr[i].msg_hdr.msg_iovlen = 1
+        self._buf, self._iov, self._hdr = _mmsg_slots(self.MAX, self._SLOT)
         # msg_len and msg_flags of every header, read straight from the array's memory
         self._hview = memoryview(self._hdr).cast("B")
         self._hsize = ctypes.sizeof(MMsgHdr)
