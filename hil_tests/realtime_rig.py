@@ -295,6 +295,10 @@ class RealtimeRig(Rig):
         late = self.runner.stats.wake_late_p99_s
         return None if late != late else late  # NaN before the first wakeup
 
+    def wake_lateness_max_s(self) -> float | None:
+        late = self.runner.stats.wake_late_max_s
+        return None if late != late else late
+
     def close(self) -> None:
         self._stop.set()
         for th in self._threads:

@@ -166,6 +166,10 @@ class Rig:
         """p99 lateness of the bridge loop's scheduled wakeups (real time only)."""
         return None
 
+    def wake_lateness_max_s(self) -> float | None:
+        """The latest of the bridge loop's scheduled wakeups so far (real time only)."""
+        return None
+
     def close(self) -> None:
         pass
 

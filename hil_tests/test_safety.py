@@ -113,9 +113,16 @@ def test_a_silent_wheel_board_is_lost_the_base_goes_safe_and_comes_back(rig):
     t0 = rig.t_s
     rig.inject(f"silence:wheel@{t0:.6f}+0.6")
     hb = spec.frame("Heartbeat_Wheel")
-    t_lost = rig.wait_for(lambda: rig.bridge.flags & SafetyFlag.WHEEL_NODE_LOST, 1.0, "wheel board lost")
-    # Lost within the heartbeat timeout after its last heartbeat (at most one period before t0).
-    assert t_lost - t0 <= hb.timeout_s + 0.002
+    rig.wait_for(lambda: rig.bridge.flags & SafetyFlag.WHEEL_NODE_LOST, 1.0, "wheel board lost")
+    # Judged by the bridge's own decision (its event's time), not by when this thread saw the flag:
+    # in real time that thread polls behind the loop (8-15 ms in user-mode Linux, 2026-12-18).
+    (lost,) = [e for e in rig.bridge.events if e.kind == "node_lost" and e.t_s >= t0]
+    assert lost.detail.startswith("wheel:")
+    # Lost one heartbeat timeout after the last heartbeat on the bus (at most a period before t0),
+    # never earlier, and later only by how late the OS woke the loop (real time; 0 in lockstep).
+    t_last_hb = [s.t_s for s in rig.frames_of("Heartbeat_Wheel") if s.t_s < lost.t_s][-1]
+    assert t_last_hb >= t0 - hb.period_s - 0.002
+    assert hb.timeout_s <= lost.t_s - t_last_hb <= hb.timeout_s + 0.002 + (rig.wake_lateness_max_s() or 0.0)
     # Safe state: the bridge stops commanding the base, so the board's own watchdog stops it
     # (its timeout, the stop ramp and the drive's tail of 8 time constants).
     w0 = 0.4 / spec.robot.base.wheel_radius_m
