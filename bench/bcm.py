@@ -171,7 +171,7 @@ def main() -> int:
     def run_loop(kernel: bool):
         def start():
             ep = _WheelSender(spec)
-            cyc = kernel_cyclic_frames(spec, ("WheelCommand",)) if kernel else None
+            cyc = kernel_cyclic_frames(spec, ("WheelCommand",), sets=()) if kernel else None
             r = RealtimeRunner([ep], {"can0": bus_factory(vcan)}, switch_interval_s=0.0002,
                                kernel_cyclic=cyc, name="bench")
             r.start()

@@ -110,14 +110,87 @@ _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_p
 # Kernel-timed cyclic transmission (SocketCAN)
 
 #: The host's periodic frames the kernel's broadcast manager sends on SocketCAN: single-ID frames
-#: whose every value stands alone. The arm's joint set (JointCommand_1..6 + ArmSync) spans seven
-#: IDs that must go out in order and change together: it stays on the loop (bcm.py says why).
+#: whose every value stands alone, and the arm's joint set (JointCommand_1..6 + ArmSync: seven IDs
+#: that go out in order and change together, one operation of its own: bcm.py says how).
 KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
+#: The sets: opt-in (``Bridge(kernel_arm_set=True)``). Measured in the user-mode kernel with the
+#: plant on the same virtual CPU (2026-12-18): 1-2 of ~97 updates of a moving arm came back too
+#: late to be sure of their slot, so the set was spoiled and rejected whole by the board (never
+#: applied torn) -- a rejected set the loop's one-burst sendmmsg never causes. Until that is
+#: judged on the robot's kernel, the loop sends the set by default.
+KERNEL_CYCLIC_SETS: tuple[tuple[str, ...], ...] = (
+    ("JointCommand_1", "JointCommand_2", "JointCommand_3", "JointCommand_4", "JointCommand_5", "JointCommand_6",
+     "ArmSync"),)
 
 
-def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES) -> dict[str, dict[int, Any]]:
-    """Bus name -> frame ID -> :class:`~ammr.runtime.bcm.CyclicFrame` for ``names``:
-    the ring of counter_modulus frames (alive counter 0..14, CRC) is built with the spec's codec, and the
+def _dead_mans_count(f: Any) -> int:
+    """Frames (sets) the kernel may send unrenewed: the receivers' timeout in periods less one,
+    at least 2, so a hung loop's last frame still leaves the watchdog its whole timeout."""
+    if f.timeout_s <= 0:
+        raise ConfigError(f"{f.name}: the kernel's cycle is bounded by the receivers' timeout, and it has none",
+                          field="timeout_s", value=f.timeout_s)
+    return max(2, int(f.timeout_s / f.period_s + 1e-9) - 1)
+
+
+def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
+    """The :class:`~ammr.runtime.bcm.CyclicSet` of the arm's joint set ``names`` (members, then the sync)."""
+    from ammr.runtime.bcm import CyclicSet
+    from ammr.protocol.messages import ArmSync, JointCommand
+
+    frames = [spec.frame(n) for n in names]
+    sync = frames[-1]
+    for f in frames:
+        if f.period_s <= 0 or not f.has_e2e or f.period_s != sync.period_s or f.bus != sync.bus:
+            raise ConfigError(f"{f.name}: a set the kernel sends needs periodic E2E frames of one period on one bus",
+                              field="frame", value=f.name)
+    modulus = spec.e2e.counter_modulus
+    sid = frames[0].signal("set_id")
+    sid_modulus = sid.raw_max - sid.raw_min + 1
+    pos = frames[0].signal("position_rad")
+    period_s = sync.period_s
+    count = _dead_mans_count(sync)
+    ids = tuple(f.frame_id for f in frames)
+    names_ = [f.name for f in frames]
+
+    def command(datas: Sequence[bytes]) -> Any:
+        codec.reset_e2e(names_)          # each frame judged alone: the sequence is the ring's
+        msgs = [codec.decode(i, d) for i, d in zip(ids, datas)]
+        # the set without its set id (the ring numbers the sets itself)
+        return tuple((m.position_rad, m.velocity_ff_rad_s) for m in msgs[:-1]) + (msgs[-1].joint_mask,)
+
+    def label(datas: Sequence[bytes]) -> tuple[int, int]:
+        codec.reset_e2e([sync.name])
+        # E2E Profile 1: the counter at bits 8..11 (the spec checks it)
+        return datas[-1][1] & 0x0F, codec.decode(sync.frame_id, datas[-1]).set_id
+
+    def poisoned(data: bytes) -> bytes:
+        codec.reset_e2e([sync.name])
+        msg = codec.decode(sync.frame_id, data)
+        # half the id space away: no target of this set, nor of a set pending within its life
+        return codec.encode(ArmSync((msg.set_id + sid_modulus // 2) % sid_modulus, msg.joint_mask),
+                            counter=data[1] & 0x0F)[1]
+
+    def ring(datas: Sequence[bytes], labels: Sequence[tuple[int, int]], live: int) -> list[bytes]:
+        key = command(datas)
+        out: list[bytes] = []
+        for k, (ctr, set_id) in enumerate(labels):
+            # After the core's set: its own tangent, period by period, for at most the dead
+            # man's count (what a loop late by a period or two would have sent, near enough).
+            ahead = min((k - live) % modulus, count) * period_s
+            for jn, (q, v) in enumerate(key[:-1]):
+                q = min(pos.maximum, max(pos.minimum, q + v * ahead))
+                out.append(codec.encode(JointCommand(jn + 1, set_id, q, v), counter=ctr)[1])
+            out.append(codec.encode(ArmSync(set_id, key[-1]), counter=ctr)[1])
+        return out
+
+    return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label)
+
+
+def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES,
+                         sets: Sequence[Sequence[str]] = KERNEL_CYCLIC_SETS) -> dict[str, dict[int, Any]]:
+    """Bus name -> frame ID -> :class:`~ammr.runtime.bcm.CyclicFrame` for ``names`` (and
+    :class:`~ammr.runtime.bcm.CyclicSet` for ``sets``, under the ID of its sync): the ring of
+    counter_modulus frames (alive counter 0..14, CRC) is built with the spec's codec, and the
     kernel may send ``count`` frames unrenewed: the receivers' timeout in periods less one, at
     least 2 (see :mod:`ammr.runtime.bcm`)."""
     from ammr.runtime.bcm import CyclicFrame
@@ -125,6 +198,12 @@ def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES
 
     codec = Codec(spec)
     out: dict[str, dict[int, Any]] = {}
+    for members in sets:
+        if not all(n in spec.frames for n in members):
+            continue            # (a spec without an arm: no set)
+        cs = _kernel_cyclic_set(spec, codec, members)
+        for bus in spec.frame(members[-1]).bus:
+            out.setdefault(bus, {})[cs.frame_id] = cs
     for name in names:
         f = spec.frame(name)
         if f.period_s <= 0 or not f.has_e2e:
@@ -140,12 +219,7 @@ def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES
             msg = command(data)       # (bound now: this frame's decoder, not the loop's last)
             return [codec.encode(msg, counter=i)[1] for i in range(modulus)]
 
-        if f.timeout_s <= 0:
-            raise ConfigError(f"{name}: the kernel's cycle is bounded by the receivers' timeout, and it has none",
-                              field="timeout_s", value=f.timeout_s)
-        # As many frames as fit in the receivers' timeout less one period (so a hung loop's last
-        # frame still leaves the watchdog its whole timeout before the next would be due).
-        count = max(2, int(f.timeout_s / f.period_s + 1e-9) - 1)
+        count = _dead_mans_count(f)
         for bus in f.bus:
             out.setdefault(bus, {})[f.frame_id] = CyclicFrame(f.frame_id, f.period_s, count, ring, command)
     return out
@@ -591,6 +665,7 @@ class Bridge:
                  recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
                  stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",
                  filters: Sequence[Any] = (), gc_freeze: bool = True, kernel_cyclic: bool = True,
+                 kernel_arm_set: bool = False,
                  inline_rx: bool | None = None, rx_coalesce_s: float | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
@@ -616,7 +691,10 @@ class Bridge:
         # wake_window: the lateness statistics sort this many samples on each stats() call, in C,
         # holding the GIL -- 20,000 (the runner's default) cost ~3 ms, a live status line's worth
         # of delay for the loop; 2,048 (~9 s of wakeups) cost ~0.2 ms.
-        cyclic = {b: fr for b, fr in kernel_cyclic_frames(spec).items() if b in sources} if kernel_cyclic else None
+        # The arm's joint set on the kernel's timer is opt-in for now (KERNEL_CYCLIC_SETS says why).
+        sets = KERNEL_CYCLIC_SETS if kernel_arm_set else ()
+        cyclic = ({b: fr for b, fr in kernel_cyclic_frames(spec, sets=sets).items() if b in sources}
+                  if kernel_cyclic else None)
         self.runner = RealtimeRunner([self._port], sources, switch_interval_s=switch_interval_s, spin_s=spin_s,
                                      backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
                                      sender_of=lambda i: sender_of.get(i, ""), wake_window=2048,

@@ -116,13 +116,16 @@ def test_a_silent_wheel_board_is_lost_the_base_goes_safe_and_comes_back(rig):
     rig.wait_for(lambda: rig.bridge.flags & SafetyFlag.WHEEL_NODE_LOST, 1.0, "wheel board lost")
     # Judged by the bridge's own decision (its event's time), not by when this thread saw the flag:
     # in real time that thread polls behind the loop (8-15 ms in user-mode Linux, 2026-12-18).
-    (lost,) = [e for e in rig.bridge.events if e.kind == "node_lost" and e.t_s >= t0]
-    assert lost.detail.startswith("wheel:")
+    events = [(e.t_s, e.detail) for e in rig.bridge.events if e.kind == "node_lost" and e.t_s >= t0]
+    assert len(events) == 1 and events[0][1].startswith("wheel:"), events
+    t_ev = events[0][0]
     # Lost one heartbeat timeout after the last heartbeat on the bus (at most a period before t0),
     # never earlier, and later only by how late the OS woke the loop (real time; 0 in lockstep).
-    t_last_hb = [s.t_s for s in rig.frames_of("Heartbeat_Wheel") if s.t_s < lost.t_s][-1]
-    assert t_last_hb >= t0 - hb.period_s - 0.002
-    assert hb.timeout_s <= lost.t_s - t_last_hb <= hb.timeout_s + 0.002 + (rig.wake_lateness_max_s() or 0.0)
+    hbs = [s.t_s for s in rig.frames_of("Heartbeat_Wheel", since_s=t0 - 1.0) if s.t_s < t_ev]
+    late_s = rig.wake_lateness_max_s() or 0.0
+    why = f"t0 {t0:.4f}, lost at {t_ev:.4f}, heartbeats seen {[round(t, 4) for t in hbs[-4:]]}, wake late <= {late_s:.4f}"
+    assert hbs and hbs[-1] >= t0 - hb.period_s - 0.002, why
+    assert hb.timeout_s <= t_ev - hbs[-1] <= hb.timeout_s + 0.002 + late_s, why
     # Safe state: the bridge stops commanding the base, so the board's own watchdog stops it
     # (its timeout, the stop ramp and the drive's tail of 8 time constants).
     w0 = 0.4 / spec.robot.base.wheel_radius_m

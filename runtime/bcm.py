@@ -35,9 +35,9 @@ the count is not trusted alone: the runner reports every frame of ours the kerne
 back on the raw socket (:meth:`KernelCyclicTx.seen`), and an ID not seen for 2.5 periods while
 it is being renewed is restarted (:meth:`KernelCyclicTx._stalled`).
 
-Limits: one BCM operation per CAN ID (python-can's tasks are single-ID). The arm's joint set
-(JointCommand_1..6 + ArmSync) is several IDs that must go out in order and change together, so
-it stays on the user-space loop (see the module docstring of the bridge runtime).
+The arm's joint set (JointCommand_1..6 + ArmSync) is seven IDs that must go out in order and
+change together: python-can's tasks are single-ID, so it is one BCM operation of its own
+(:class:`KernelCyclicSetTask`: 7 x 15 frames, paced at period / 7, never torn).
 """
 
 from __future__ import annotations
@@ -47,10 +47,11 @@ import threading
 import time
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
-__all__ = ["CyclicFrame", "DeadMansCyclicTask", "KernelCyclicTx", "bcm_available"]
+__all__ = ["CyclicFrame", "CyclicSet", "DeadMansCyclicTask", "KernelCyclicSetTask", "KernelCyclicTx", "bcm_available"]
 
 
 _TX_STATUS = 8   # linux/can/bcm.h: the reply to TX_READ (python-can's constants stop at the requests)
@@ -91,6 +92,7 @@ class DeadMansCyclicTask:
             raise ValueError("count must be >= 2: with STARTTIMER the kernel sends the first frame at once and "
                              "counts it, so a count of 1 would never start the timer")
         self.count = int(count)
+        self.span_s = self.count * self.period_s   # what the kernel sends unrenewed, in time
         msgs = [can.Message(arbitration_id=frame_id, data=d, is_extended_id=False) for d in frames]
         # duration = (count + 1/2) periods: python-can's int(duration / period) is then exactly count.
         self._task = CyclicSendTask(bcm_socket, frame_id, msgs, self.period_s, (self.count + 0.5) * self.period_s)
@@ -182,9 +184,14 @@ class KernelCyclicTx:
         from can.interfaces.socketcan.socketcan import create_bcm_socket
 
         self.frames = dict(frames)
-        self.ids = frozenset(self.frames)
+        # a set's members (all but its sync) -> the set's ID; their frames are offered with it
+        self._member = {m: f.frame_id for f in self.frames.values() if isinstance(f, CyclicSet)
+                        for m in f.frame_ids[:-1]}
+        self.ids = frozenset(self.frames) | frozenset(self._member)
+        self._pending: dict[int, dict[int, bytes]] = {}
+        self.partial_sets = 0
         self._socket = create_bcm_socket(bus.channel)
-        self._tasks: dict[int, DeadMansCyclicTask] = {}
+        self._tasks: dict[int, Any] = {}   # ID -> DeadMansCyclicTask | KernelCyclicSetTask
         self._last: dict[int, bytes] = {}
         self._lock = threading.Lock()
         self._next_renew = math.inf
@@ -207,7 +214,14 @@ class KernelCyclicTx:
         hung -- never a stale command repeated by a timer that nobody means any more.
         """
         now = time.monotonic() if now is None else now
+        set_id = self._member.get(frame_id)
+        if set_id is not None:   # a member of a set: held until the set's sync (the core polls a set whole)
+            self._pending.setdefault(set_id, {})[frame_id] = bytes(data)
+            return
         spec = self.frames[frame_id]
+        if isinstance(spec, CyclicSet):
+            self._offer_set(spec, bytes(data), now)
+            return
         key = spec.command(bytes(data))
         with self._lock:
             self._offered[frame_id] = now
@@ -229,9 +243,39 @@ class KernelCyclicTx:
             self._last[frame_id] = key
             self._next_renew = min(self._next_renew, self._due(frame_id))
 
-    def seen(self, frame_id: int, t: float) -> None:
+    def _offer_set(self, spec: CyclicSet, data: bytes, now: float) -> None:
+        fid = spec.frame_id
+        got = self._pending.pop(fid, {})
+        got[fid] = data
+        if len(got) != len(spec.frame_ids):
+            self.partial_sets += 1     # not a whole set: nothing the kernel could send without tearing it
+            return
+        datas = [got[i] for i in spec.frame_ids]
+        key = spec.command(datas)
+        with self._lock:
+            self._offered[fid] = now
+            task = self._tasks.get(fid)
+            lapsed = fid in self._lapsed
+            self._lapsed.discard(fid)
+            if task is None:
+                self._tasks[fid] = KernelCyclicSetTask(self._socket, spec, datas, now)
+            elif self._last.get(fid) != key:
+                task.command_changed(datas, now, check_running=lapsed)
+            elif lapsed:
+                task.renew(now)          # restarts the cycle if it has run out meanwhile
+            else:
+                return
+            self._last[fid] = key
+            self._next_renew = min(self._next_renew, self._due(fid))
+
+    def seen(self, frame_id: int, t: float, data: bytes | None = None) -> None:
         """One of our frames, sent by the kernel, seen on the bus at ``t`` (our raw socket's loopback)."""
-        self._seen[frame_id] = t
+        key = self._member.get(frame_id, frame_id)
+        self._seen[key] = t
+        if data is not None and key in self._tasks:
+            task = self._tasks[key]
+            if isinstance(task, KernelCyclicSetTask):
+                task.seen(frame_id, data, t)
 
     def _stalled(self, fid: int, task: DeadMansCyclicTask, now: float) -> bool:
         """True if the kernel has sent no frame of ``fid`` for 2.5 periods although the cycle runs.
@@ -251,7 +295,7 @@ class KernelCyclicTx:
 
     def _due(self, frame_id: int) -> float:
         t = self._tasks[frame_id]
-        return t.renewed_at + t.count * t.period_s / 3.0
+        return t.renewed_at + t.span_s / 3.0
 
     def tick(self, now: float | None = None) -> None:
         """Renew every task due (a third of its count used up). Cheap when nothing is due."""
@@ -265,7 +309,7 @@ class KernelCyclicTx:
                     continue
                 stalled = self._stalled(fid, task, now)
                 if now >= self._due(fid) or stalled:
-                    if now - self._offered.get(fid, -math.inf) > task.count * task.period_s:
+                    if now - self._offered.get(fid, -math.inf) > task.span_s:
                         self._lapsed.add(fid)     # the core no longer sends it: let the kernel's count run out
                         self.lapses += 1
                         continue
@@ -297,3 +341,254 @@ class KernelCyclicTx:
                 self._socket.close()
             except OSError:
                 pass
+
+
+# =============================================================================================
+# A set of several IDs in one operation (the arm's joint set)
+
+@dataclass(frozen=True, slots=True)
+class CyclicSet:
+    """Frames of several IDs that go out in order and change together: the arm's joint set
+    (JointCommand_1..6 + ArmSync). ``frame_ids`` in sending order (the last, the set's sync, names
+    the kernel's operation); ``period_s`` of the set (each ID once per period); ``count`` sets the
+    kernel may send unrenewed; ``slots`` sets in the ring (the alive counter's modulus, 15);
+    ``set_id_modulus`` (16).
+
+    ``ring(datas, labels, live) -> [slots x len(frame_ids) bytes]``: the ring of the set the core
+    polled (``datas``, one payload per ID); slot ``k`` carries ``labels[k] = (alive counter,
+    set id)`` in all its frames; slot ``live`` is the core's set, the others what the core would
+    send next (see :class:`KernelCyclicSetTask`). ``poisoned(data)``: a sync's payload with a set
+    id no pending target of its set can have (the board rejects that set whole). ``command(datas)``:
+    the set without its E2E fields and set id (equal commands: no update). ``label(datas)``: the
+    polled set's (alive counter, set id)."""
+
+    frame_ids: tuple[int, ...]
+    period_s: float
+    count: int
+    slots: int
+    set_id_modulus: int
+    ring: Callable[[Sequence[bytes], Sequence[tuple[int, int]], int], Sequence[bytes]]
+    poisoned: Callable[[bytes], bytes]
+    command: Callable[[Sequence[bytes]], Hashable]
+    label: Callable[[Sequence[bytes]], tuple[int, int]]
+
+    @property
+    def frame_id(self) -> int:
+        return self.frame_ids[-1]
+
+
+class KernelCyclicSetTask:
+    """One BCM operation that sends a :class:`CyclicSet`'s ring, one frame every ``period / n``.
+
+    Why one operation: the kernel sends the frames of one operation in turn from one array, so the
+    seven IDs keep their order and their phase, and one ``TX_SETUP`` replaces them all (python-can's
+    tasks are single-ID: this one writes the BCM header with python-can's helpers). The frames of a
+    set are paced over the period (1.14 ms apart for seven at 8 ms) instead of a burst: the set
+    reaches the board up to a period later than from the loop, the price of a kernel timer.
+
+    The ring keeps the contract's sequence: each set's alive counter and set id one more than the
+    last (the counter by its place in the 15-slot array; the set ids re-anchored at every write
+    from the set the kernel is sending, so the wrap of 16 ids sits behind it, out of its reach
+    within a renewal).
+
+    **Never applied torn.** Linux copies a new array into a running operation frame by frame, its
+    timer free to fire in between (before 6.15 without a lock), so an update could send the first
+    frames of a set from the old array and the rest from the new one. So:
+
+    - *Keep what may be in flight.* The runner reports our frames as the kernel sends them
+      (:meth:`seen`, kernel stamps); the kernel sends frame ``i + k`` no sooner than ``k`` frame
+      intervals after frame ``i`` (it re-arms from *now*, so it is only ever late). An update puts
+      the core's set in the first slot that cannot start before the update lands (``margin_s``
+      after the call) and keeps the old bytes of every frame before it: a set in progress is
+      finished as it was.
+    - *Check, and spoil what may be torn.* If the call returned after the live slot's first frame
+      could have gone out and that slot's frames changed, that set may be mixed: its sync (sent six intervals later) is rewritten
+      at once with a set id none of its targets has, so the board rejects the set whole (counted,
+      ``sync_torn``) instead of applying a mix. (Counted in ``spoiled``; ``late_spoils`` if even
+      that rewrite came too late to be sure.)
+
+    The slots after the core's set carry its own extrapolation (the position advanced by the
+    velocity feed-forward per period, the same feed-forward, for at most ``count`` periods): a
+    loop late by a period or two leaves the arm on its tangent instead of stepping back, and a hung
+    loop's cycle ends after ``count`` sets as the wheels' does (the dead man's handle, module
+    docstring).
+    """
+
+    #: how much sooner than its loopback stamp says a frame may have left (a real bus stamps the
+    #: echo after transmission: a frame's time on the wire at 500 kbit/s, with margin)
+    stamp_slack_s = 0.0003
+
+    def __init__(self, bcm_socket, spec: CyclicSet, datas: Sequence[bytes], now: float,
+                 margin_s: float | None = None) -> None:
+        self.spec = spec
+        self.frame_id = spec.frame_id
+        self.n = len(spec.frame_ids)
+        self.size = self.n * spec.slots
+        if self.size > 256:
+            raise ValueError(f"{self.size} frames in one BCM operation: the kernel takes at most 256")
+        self.period_s = float(spec.period_s)
+        # the kernel's interval, rounded up to its microseconds: never sooner than the schedule
+        self._ival_us = math.ceil(self.period_s / self.n * 1e6 - 1e-6)
+        self.ival_s = self._ival_us * 1e-6
+        self.count = max(2, int(spec.count)) * self.n     # in frames
+        self.span_s = self.count * self.ival_s
+        self.margin_s = self.ival_s if margin_s is None else float(margin_s)
+        self._sock = bcm_socket
+        self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
+        self._frames: list[bytes] = []
+        self._labels: list[tuple[int, int]] = []
+        self._index: dict[tuple[int, bytes], int] = {}
+        self._datas: tuple[bytes, ...] = ()
+        self._start(datas, now, spec.label(datas))
+
+    # -- the kernel's operation ----------------------------------------------------------------
+    def _send(self, flags: int, frames: Sequence[bytes]) -> float:
+        """TX_SETUP of the whole array; returns when the call came back (time.monotonic)."""
+        import struct
+
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import build_bcm_header, send_bcm
+
+        ids, n = self.spec.frame_ids, self.n
+        head = build_bcm_header(constants.CAN_BCM_TX_SETUP, flags, self.count if flags & constants.SETTIMER else 0,
+                                0, self._ival_us, 0, 0, self.frame_id, len(frames))
+        # struct can_frame: can_id, len, 3 pad bytes, 8 data bytes (python-can's CAN_FRAME_HEADER_STRUCT)
+        body = b"".join(struct.pack("=IB3x8s", ids[i % n], len(d), d) for i, d in enumerate(frames))
+        send_bcm(self._sock, head + body)
+        return time.monotonic()
+
+    def _set(self, frames: list[bytes], labels: list[tuple[int, int]]) -> None:
+        self._frames, self._labels = frames, labels
+        ids, n = self.spec.frame_ids, self.n
+        self._index = {(ids[i % n], d): i for i, d in enumerate(frames)}
+
+    def _labels_from(self, slot: int, label: tuple[int, int]) -> list[tuple[int, int]]:
+        """Slot ``slot`` gets ``label``; each slot after it (around the ring) one more of each."""
+        L, m = self.spec.slots, self.spec.set_id_modulus
+        out = [(0, 0)] * L
+        for k in range(L):
+            out[(slot + k) % L] = ((label[0] + k) % L, (label[1] + k) % m)
+        return out
+
+    def _start(self, datas: Sequence[bytes], now: float, label: tuple[int, int]) -> None:
+        """(Re)start at the array's first frame (TX_RESET_MULTI_IDX), the core's set in slot 0 with ``label``."""
+        from can.interfaces.socketcan import constants
+
+        self._datas = tuple(bytes(d) for d in datas)
+        labels = self._labels_from(0, label)
+        self._set(list(self.spec.ring(self._datas, labels, 0)), labels)
+        self._send(constants.SETTIMER | constants.STARTTIMER | constants.TX_RESET_MULTI_IDX, self._frames)
+        self._last_idx, self._last_t = -1, now - self.ival_s   # frame 0 goes out now
+        self.started_at = self.renewed_at = now
+
+    def seen(self, frame_id: int, data: bytes, t: float) -> bool:
+        """One of our frames seen on the bus at ``t`` (kernel stamp): the kernel's position. False
+        if it is not in the current array (an earlier one's)."""
+        i = self._index.get((frame_id, bytes(data)))
+        if i is None:
+            return False
+        if t >= self._last_t:
+            self._last_idx, self._last_t = i, t
+        return True
+
+    def _due_s(self, j: int) -> float:
+        """The soonest frame ``j`` (unwrapped index after the last seen) can go out."""
+        return self._last_t + (j - self._last_idx) * self.ival_s - self.stamp_slack_s
+
+    # -- what the loop calls --------------------------------------------------------------------
+    def command_changed(self, datas: Sequence[bytes], now: float, check_running: bool = False) -> None:
+        """A new command, placed in the first slot certainly not started (``check_running``:
+        after a lapse, restart the cycle if the kernel has ended it)."""
+        self._datas = tuple(bytes(d) for d in datas)
+        self.updates += 1
+        if check_running and not self.remaining():
+            self._restart(now)
+            return
+        self._write(now)
+
+    def _write(self, now: float) -> None:
+        from can.interfaces.socketcan import constants
+
+        n, L = self.n, self.spec.slots
+        last = self._last_idx
+        # The first frame the kernel cannot send before this call lands, and the slot it opens:
+        # from the clock read now (the loop's ``now`` is its iteration's, ms old on a busy host).
+        t_call = max(now, time.monotonic())
+        j = last + 1
+        while self._due_s(j) < t_call + self.margin_s:
+            j += 1
+        live_abs = -(-j // n)
+        cur = max(last, 0) // n % L                   # the slot the kernel is in (or starts with)
+        labels = self._labels_from(cur, self._labels[cur]) if self._labels else self._labels_from(0, (0, 0))
+        for _attempt in range(3):
+            ring = list(self.spec.ring(self._datas, labels, live_abs % L))
+            # (building the ring takes a while on a busy host: still in time for that slot?)
+            if time.monotonic() + self.margin_s / 4 < self._due_s(live_abs * n) or _attempt == 2:
+                break
+            live_abs += 1
+        old = self._frames
+        for k in range(last + 1, live_abs * n):        # maybe in flight: as they were
+            i = k % self.size
+            if ring[i] != old[i]:
+                ring[i] = old[i]
+                self.kept += 1
+        self._set(ring, labels)
+        t_back = self._send(constants.SETTIMER, ring)  # the array and a fresh count, the timer's phase kept
+        self.renewed_at = now
+        first = live_abs * n
+        if t_back >= self._due_s(first) and any(ring[k % self.size] != old[k % self.size] for k in range(first, first + n)):
+            # The live set's first frames may have gone out from the old array: spoil its sync.
+            sync = first + n - 1
+            ring[sync % self.size] = self.spec.poisoned(ring[sync % self.size])
+            self._set(ring, labels)
+            self.spoiled += 1
+            if self._send(0, ring) >= self._due_s(sync):
+                self.late_spoils += 1
+
+    def _restart(self, now: float) -> None:
+        # Continue the sequence after the last set the kernel sent (the board's E2E counters and
+        # the set ids), with the core's set first.
+        if self._last_idx >= 0 and self._labels:
+            c, sid = self._labels[self._last_idx // self.n]
+            label = ((c + 1) % self.spec.slots, (sid + 1) % self.spec.set_id_modulus)
+        else:
+            label = self.spec.label(self._datas)
+        self._start(self._datas, now, label)
+        self.restarts += 1
+
+    def remaining(self) -> int | None:
+        """Frames the kernel may still send (TX_READ), None if unknown."""
+        import ctypes
+        import socket as _socket
+
+        from can.interfaces.socketcan import constants
+        from can.interfaces.socketcan.socketcan import BcmMsgHead, build_bcm_header
+
+        self._sock.send(build_bcm_header(constants.CAN_BCM_TX_READ, 0, 0, 0, 0, 0, 0, self.frame_id, 0))
+        try:
+            reply = self._sock.recv(4096, _socket.MSG_DONTWAIT)
+        except BlockingIOError:  # pragma: no cover
+            return None
+        size = ctypes.sizeof(BcmMsgHead)
+        if len(reply) < size:  # pragma: no cover
+            return None
+        head = BcmMsgHead.from_buffer_copy(reply[:size])
+        return int(head.count) if head.opcode == _TX_STATUS else None
+
+    def renew(self, now: float, force_restart: bool = False) -> None:
+        """``count`` more frames (the array rewritten: the set ids re-anchored, kept frames
+        replaced); restart where the sequence left off if the cycle has ended."""
+        if not force_restart and now - self.renewed_at <= (self.count - 2) * self.ival_s:
+            left: int | None = 1      # (as DeadMansCyclicTask.renew: two frames certainly still due)
+        else:
+            left = None if force_restart else self.remaining()
+        if not left:
+            self._restart(now)
+            return
+        self._write(now)
+        self.renewals += 1
+
+    def stop(self) -> None:
+        from can.interfaces.socketcan.socketcan import build_bcm_tx_delete_header, send_bcm
+
+        send_bcm(self._sock, build_bcm_tx_delete_header(self.frame_id, 0))

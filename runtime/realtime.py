@@ -1182,7 +1182,8 @@ class RealtimeRunner:
             port.own_frames += 1
             kc = port.kcyc
             if kc is not None:
-                kc.seen(fid, t + self._t0 if self._mono else time.monotonic())   # (the BCM's clock)
+                # (the BCM's clock; the data place a set's frame in its ring)
+                kc.seen(fid, t + self._t0 if self._mono else time.monotonic(), bytes(msg.data))
             return None
         if port.echo.is_echo(msg):
             port.rx_ignored += 1

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import random
 
+import pytest
+
 from ammr.bridge.runtime import kernel_cyclic_frames
 from ammr.protocol.codec import Codec
 from ammr.protocol.messages import Heartbeat, NodeState, WheelCommand
@@ -14,7 +16,7 @@ from ammr.protocol.messages import Heartbeat, NodeState, WheelCommand
 
 def test_every_ring_is_its_own_frame_counter_by_counter(spec):
     rng = random.Random(5)
-    cyc = kernel_cyclic_frames(spec)
+    cyc = kernel_cyclic_frames(spec, sets=())
     enc = Codec(spec)
     samples = {spec.frame("WheelCommand").frame_id: lambda: WheelCommand(*(round(rng.uniform(-30, 30), 2)
                                                                                for _ in range(4))),
@@ -50,7 +52,7 @@ def test_a_cycle_the_kernel_stopped_sending_counts_as_stalled_only_while_it_is_r
     from ammr.runtime.bcm import KernelCyclicTx
 
     kc = KernelCyclicTx.__new__(KernelCyclicTx)
-    kc._seen = {}
+    kc._seen, kc._member, kc._tasks = {}, {}, {}
     task = types.SimpleNamespace(period_s=0.01, started_at=0.0, renewed_at=0.0)
     assert not kc._stalled(0x220, task, 1.0)           # never seen: a filter may hide our frames
     kc.seen(0x220, 1.00)
@@ -61,3 +63,47 @@ def test_a_cycle_the_kernel_stopped_sending_counts_as_stalled_only_while_it_is_r
     assert not kc._stalled(0x220, task, 1.03)          # just restarted: its first frame is due
     task.started_at, task.renewed_at = 0.0, 0.9
     assert not kc._stalled(0x220, task, 1.03)          # not renewed lately: TX_READ decides (count 0)
+
+
+def test_the_joint_set_ring_is_the_contract_sequence_with_the_core_set_live_and_its_tangent_after(spec):
+    """The arm's set ring (one BCM operation): every slot's seven frames decode in order for a
+    receiver with the board's E2E checks, carry one (counter, set id) label, each one more than
+    the last; the live slot is the core's set; the slots after it advance the positions along
+    the feed-forward, at most ``count`` periods; a spoiled sync matches no target of its set."""
+    from ammr.protocol.messages import ArmSync, JointCommand
+
+    rng = random.Random(7)
+    sync = spec.frame("ArmSync")
+    cs = kernel_cyclic_frames(spec)["can0"][sync.frame_id]
+    ids = [spec.frame(f"JointCommand_{j}").frame_id for j in range(1, 7)] + [sync.frame_id]
+    assert list(cs.frame_ids) == ids and cs.slots == spec.e2e.counter_modulus
+    assert cs.count * cs.period_s <= sync.timeout_s - sync.period_s + 1e-9
+    enc = Codec(spec)
+    for _ in range(30):
+        q = [round(rng.uniform(-3, 3), 3) for _ in range(6)]
+        v = [round(rng.uniform(-2, 2), 2) for _ in range(6)]
+        c0, sid0, live = rng.randrange(15), rng.randrange(16), rng.randrange(15)
+        datas = [enc.encode(JointCommand(j + 1, sid0, q[j], v[j]), counter=c0)[1] for j in range(6)]
+        datas.append(enc.encode(ArmSync(sid0, 63), counter=c0)[1])
+        assert cs.label(datas) == (c0, sid0)
+        labels = [((c0 + k) % 15, (sid0 + k) % 16) for k in range(15)]
+        ring = cs.ring(datas, labels, live)
+        assert len(ring) == 7 * 15
+        board = Codec(spec)
+        order = [(live + k) % 15 for k in range(15)]        # as the kernel sends it from the live slot
+        for k in order:
+            msgs = [board.decode(ids[i], ring[7 * k + i]) for i in range(7)]
+            ctr, set_id = labels[k]
+            assert all(ring[7 * k + i][1] & 0x0F == ctr for i in range(7))
+            assert {m.set_id for m in msgs} == {set_id} and msgs[-1].joint_mask == 63
+            ahead = min((k - live) % 15, cs.count) * cs.period_s
+            for j, m in enumerate(msgs[:-1]):
+                assert m.velocity_ff_rad_s == pytest.approx(v[j], abs=1e-3)
+                assert m.position_rad == pytest.approx(max(-6.3, min(6.3, q[j] + v[j] * ahead)), abs=1e-3)
+        spoiled = board.decode(sync.frame_id, cs.poisoned(ring[7 * live + 6]))
+        assert spoiled.set_id != labels[live][1]
+        assert all((spoiled.set_id - labels[(live - d) % 15][1]) % 16 != 0 for d in range(7))
+        # the command key: the positions and feed-forwards, not the labels
+        relabelled = [enc.encode(JointCommand(j + 1, (sid0 + 3) % 16, q[j], v[j]), counter=(c0 + 5) % 15)[1]
+                      for j in range(6)] + [enc.encode(ArmSync((sid0 + 3) % 16, 63), counter=(c0 + 5) % 15)[1]]
+        assert cs.command(relabelled) == cs.command(datas)

@@ -1,0 +1,240 @@
+"""The arm's joint set (JointCommand_1..6 + ArmSync) sent by the kernel's broadcast manager.
+
+On a kernel with AF_CAN and vcan0 (the project's user-mode kernel in CI): one BCM operation sends
+the set's ring, a frame every period / 7, in order; every set carries one alive counter and one
+set id in its seven frames, each ID's counter advances by one per set; a command that changes
+every period (a moving arm) is never applied torn -- a listener that judges the sets as the arm
+board does (plant_models/firmware/arm.py) finds every applied set's seven frames from one command
+of the core; a stopped or killed sender ends the cycle within the board's command timeout.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import can
+import pytest
+
+from ammr.firmware_spec import default_spec
+from ammr.runtime.canbus import BusConfig, close_bus, open_bus
+
+pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
+
+SPEC = default_spec()
+SYNC = SPEC.frame("ArmSync")
+NAMES = [f"JointCommand_{j}" for j in range(1, 7)] + ["ArmSync"]
+IDS = [SPEC.frame(n).frame_id for n in NAMES]
+MOD = SPEC.e2e.counter_modulus
+VCAN = BusConfig("socketcan", "vcan0")
+
+
+def _set_frames(codec, i: int, set_id: int, counter: int) -> list[bytes]:
+    """Command ``i`` as the core polls it: the velocity feed-forward names the command (the
+    ring's extrapolation keeps it), the positions move with ``i``."""
+    from ammr.protocol.messages import ArmSync, JointCommand
+
+    v = 0.1 + 0.001 * (i % 900)
+    out = [codec.encode(JointCommand(j, set_id, 0.1 * j + 0.004 * i, v), counter=counter)[1] for j in range(1, 7)]
+    return out + [codec.encode(ArmSync(set_id, 63), counter=counter)[1]]
+
+
+class BoardView:
+    """The arm board's rules for sets, on the frames a listener sees: a sync applies the targets
+    of its joints iff each has one pending with the sync's set id and alive counter."""
+
+    def __init__(self) -> None:
+        from ammr.protocol.codec import Codec
+
+        self.codec = Codec(SPEC)
+        self.pending: dict[int, tuple[int, int, float]] = {}
+        self.applied: list[tuple[float, ...]] = []     # the feed-forwards of each applied set
+        self.rejected = 0
+        self.order_errors = 0
+        self.counters: dict[int, list[int]] = {i: [] for i in IDS}
+        self._last_id: int | None = None
+        self.sync_ids: list[int] = []
+
+    def feed(self, fid: int, data: bytes) -> None:
+        self.codec.reset_e2e(NAMES)
+        msg = self.codec.decode(fid, data)
+        ctr = data[1] & 0x0F
+        self.counters[fid].append(ctr)
+        if self._last_id is not None and IDS.index(fid) != (IDS.index(self._last_id) + 1) % len(IDS):
+            self.order_errors += 1
+        self._last_id = fid
+        if fid != SYNC.frame_id:
+            self.pending[msg.joint] = (msg.set_id, ctr, msg.velocity_ff_rad_s)
+            return
+        got = [self.pending.get(j) for j in range(1, 7)]
+        if all(g is not None and g[0] == msg.set_id and g[1] == ctr for g in got):
+            self.applied.append(tuple(g[2] for g in got))   # type: ignore[index]
+        else:
+            self.rejected += 1
+        self.sync_ids.append(msg.set_id)
+        self.pending = {j: p for j, p in self.pending.items() if p[0] != msg.set_id}
+
+
+def _drive(cyc, listener: can.BusABC, seconds: float, moving: bool, view: BoardView, first: int = 0) -> int:
+    """Be the core: a set every period (a new command each time if ``moving``), renewals; the
+    listener's frames into ``view``. Returns the next command number."""
+    from ammr.protocol.codec import Codec
+
+    codec = Codec(SPEC)
+    i, sid, ctr = first, 0, 0
+    t_end = time.monotonic() + seconds
+    due = time.monotonic()
+    while (now := time.monotonic()) < t_end:
+        if now >= due:
+            frames = _set_frames(codec, i, sid, ctr)
+            for fid, data in zip(IDS, frames):
+                cyc.offer(fid, data, now)
+            i += 1 if moving else 0
+            sid, ctr = (sid + 1) % 16, (ctr + 1) % MOD
+            due += SYNC.period_s
+            if due <= now:
+                due += SYNC.period_s * (int((now - due) / SYNC.period_s) + 1)
+        cyc.tick(now)
+        m = listener.recv(max(0.0, min(due, t_end) - time.monotonic()))
+        while m is not None:
+            if m.arbitration_id in IDS:
+                cyc.seen(m.arbitration_id, m.timestamp - time.time() + time.monotonic(), bytes(m.data))
+                view.feed(m.arbitration_id, bytes(m.data))
+            m = listener.recv(0)
+    return i
+
+
+def _ring_of(spec):
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    return kernel_cyclic_frames(spec)["can0"][SYNC.frame_id]
+
+
+def test_the_kernel_sends_the_joint_set_in_order_and_never_applies_one_torn():
+    from ammr.runtime.bcm import KernelCyclicTx
+
+    sender, listener = open_bus(VCAN), open_bus(VCAN)
+    cs = _ring_of(SPEC)
+    cyc = KernelCyclicTx(sender, {SYNC.frame_id: cs})
+    view = BoardView()
+    try:
+        # An arm that moves: a new command every period for 1.5 s, then one that holds.
+        n = _drive(cyc, listener, 1.5, True, view)
+        _drive(cyc, listener, 0.5, False, view, first=n)
+        task_stats = cyc.stats()[SYNC.frame_id]
+        task = cyc._tasks[SYNC.frame_id]
+        spoiled, restarts = task.spoiled, task.restarts
+        print(f"sets {len(view.applied)} applied, {view.rejected} rejected; task {task_stats}, spoiled {spoiled}, "
+              f"kept {task.kept}, stalls {cyc.stalls}, lapses {cyc.lapses}")
+    finally:
+        cyc.close()
+        close_bus(sender)
+        close_bus(listener)
+    sets = len(view.applied) + view.rejected
+    # ~250 sets at 8 ms; a user-mode kernel's timers fire late when the host is busy
+    assert sets >= 100, (sets, task_stats)
+    # JC1..JC6, ArmSync, JC1, ... always (a restart begins at JC1: it may cut a set short)
+    assert view.order_errors <= restarts, (view.order_errors, restarts, cyc.stalls, task_stats)
+    # Every applied set is one command of the core: its seven frames carry one feed-forward.
+    assert all(len(set(v)) == 1 for v in view.applied), [v for v in view.applied if len(set(v)) > 1][:3]
+    # The moving arm's commands do get through (each set of a command later than the last).
+    commands = [round((v[0] - 0.1) / 0.001) for v in view.applied]
+    assert len(set(commands)) >= 50 and commands == sorted(commands), commands[:40]
+    # Each ID's alive counter advances by one per set, or skips no more than the profile allows.
+    for fid, ctrs in view.counters.items():
+        steps = {(b - a) % MOD for a, b in zip(ctrs, ctrs[1:])}
+        assert steps <= set(range(1, SPEC.frame(NAMES[IDS.index(fid)]).e2e_max_delta + 1)), (hex(fid), steps)
+    # The contract's sequence: each sync's set id one more than the last, but where the task
+    # spoiled a set (an update that may have landed late: rejected whole, never applied torn).
+    steps = [(b - a) % 16 for a, b in zip(view.sync_ids, view.sync_ids[1:])]
+    assert sum(s != 1 for s in steps) <= 2 * (spoiled + restarts), (steps, spoiled, restarts)
+    assert view.rejected <= spoiled and spoiled <= max(2, sets // 20), (view.rejected, spoiled, sets, task_stats)
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    from ammr.firmware_spec import default_spec
+    from ammr.runtime.bcm import KernelCyclicTx
+    from ammr.runtime.canbus import BusConfig, open_bus
+    from ammr.bridge.runtime import kernel_cyclic_frames
+    from ammr.protocol.codec import Codec
+    from ammr.protocol.messages import ArmSync, JointCommand
+    spec = default_spec()
+    sync = spec.frame("ArmSync")
+    cs = kernel_cyclic_frames(spec)["can0"][sync.frame_id]
+    codec = Codec(spec)
+    bus = open_bus(BusConfig("socketcan", "vcan0"))
+    cyc = KernelCyclicTx(bus, {sync.frame_id: cs})
+    print("driving", cs.count, flush=True)
+    i = 0
+    t_offer = -1.0
+    while True:                      # the bridge's loop: a moving arm's set every period, renewals
+        if time.monotonic() - t_offer >= sync.period_s:
+            t_offer = time.monotonic()
+            for fid, data in zip(cs.frame_ids, [codec.encode(JointCommand(j, i % 16, 0.001 * i, 0.1), counter=i % 15)[1]
+                                               for j in range(1, 7)] + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]):
+                cyc.offer(fid, data, t_offer)
+            i += 1
+        cyc.tick()
+        time.sleep(0.001)
+""")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGSTOP, signal.SIGKILL], ids=["SIGSTOP", "SIGKILL"])
+def test_a_stopped_or_killed_sender_does_not_keep_the_arm_moving(sig, tmp_path):
+    """SIGSTOP: at most ``count`` more sets (the arm board's watchdog still fires within two of
+    its timeouts of the stop); SIGKILL: none once the process is gone (the socket closes, the
+    operation with it)."""
+    listener = open_bus(VCAN)
+    script = tmp_path / "sender.py"
+    script.write_text(CHILD)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        word, count = proc.stdout.readline().split()
+        assert word == "driving"
+        count = int(count)
+        assert count * SYNC.period_s <= SYNC.timeout_s - SYNC.period_s + 1e-9
+        t_end = time.monotonic() + 0.5
+        syncs = 0
+        while time.monotonic() < t_end:
+            m = listener.recv(0.05)
+            syncs += m is not None and m.arbitration_id == SYNC.frame_id
+        assert syncs >= 20                               # it is sending
+        while listener.recv(0) is not None:
+            pass
+        t_sig = time.time()
+        os.kill(proc.pid, sig)
+        if sig == signal.SIGKILL:
+            proc.wait(10)      # (the kernel closes the sockets as the process dies: from then on, nothing)
+            t_sig = time.time()
+        after = []
+        t_end = time.monotonic() + 0.6
+        while time.monotonic() < t_end:
+            m = listener.recv(0.05)
+            if m is not None and m.arbitration_id == SYNC.frame_id and m.timestamp >= t_sig:
+                after.append(m.timestamp)
+        limit = 1 if sig == signal.SIGKILL else count + 1   # (+1: a frame in flight at the signal)
+        assert len(after) <= limit, (sig, [round(t - t_sig, 4) for t in after])
+        t_last = after[-1] if after else t_sig
+        assert t_last + SYNC.timeout_s - t_sig <= SYNC.timeout_s * 2 + 0.01
+    finally:
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        proc.stdout.close()
+        close_bus(listener)
+
+
+def test_the_bridge_hands_the_joint_set_to_the_kernel():
+    from ammr.bridge.runtime import Bridge
+
+    with Bridge.from_config("socketcan", "vcan0") as bridge:      # by default: the loop sends the set
+        st = bridge.status().buses["can0"]
+        assert not any(f"0x{i:03X}" in st.kernel_cyclic for i in IDS), st.kernel_cyclic
+    with Bridge.from_config("socketcan", "vcan0", kernel_arm_set=True) as bridge:
+        st = bridge.status().buses["can0"]
+        assert all(f"0x{i:03X}" in st.kernel_cyclic for i in IDS), st.kernel_cyclic
