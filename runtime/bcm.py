@@ -180,7 +180,7 @@ class KernelCyclicTx:
     nothing. :meth:`tick` (every loop iteration) renews what is due. Thread-safe (one lock).
     """
 
-    def __init__(self, bus: can.BusABC, frames: Mapping[int, CyclicFrame]) -> None:
+    def __init__(self, bus: can.BusABC, frames: Mapping[int, "CyclicFrame | CyclicSet"]) -> None:
         from can.interfaces.socketcan.socketcan import create_bcm_socket
 
         self.frames = dict(frames)
@@ -192,7 +192,7 @@ class KernelCyclicTx:
         self.partial_sets = 0
         self._socket = create_bcm_socket(bus.channel)
         self._tasks: dict[int, Any] = {}   # ID -> DeadMansCyclicTask | KernelCyclicSetTask
-        self._last: dict[int, bytes] = {}
+        self._last: dict[int, Hashable] = {}   # ID -> the command its ring carries
         self._lock = threading.Lock()
         self._next_renew = math.inf
         self._offered: dict[int, float] = {}    # ID -> when the core last produced it
