@@ -189,6 +189,7 @@ class KernelCyclicTx:
                         for m in f.frame_ids[:-1]}
         self.ids = frozenset(self.frames) | frozenset(self._member)
         self._pending: dict[int, dict[int, bytes]] = {}
+        self._unsent: list[tuple[int, bytes]] = []
         self.partial_sets = 0
         self._socket = create_bcm_socket(bus.channel)
         self._tasks: dict[int, Any] = {}   # ID -> DeadMansCyclicTask | KernelCyclicSetTask
@@ -252,6 +253,19 @@ class KernelCyclicTx:
             return
         datas = [got[i] for i in spec.frame_ids]
         key = spec.command(datas)
+        try:
+            self._offer_set_locked(spec, fid, datas, key, now)
+        except (OSError, can.CanError):
+            # the kernel refused: the loop sends this set itself, members first (take_unsent)
+            self._unsent = [(i, d) for i, d in zip(spec.frame_ids[:-1], datas[:-1])]
+            raise
+
+    def take_unsent(self) -> list[tuple[int, bytes]]:
+        """The members of a set whose offer raised (the caller sends them, then the sync)."""
+        out, self._unsent = self._unsent, []
+        return out
+
+    def _offer_set_locked(self, spec: CyclicSet, fid: int, datas: list[bytes], key: Hashable, now: float) -> None:
         with self._lock:
             self._offered[fid] = now
             task = self._tasks.get(fid)

@@ -1010,6 +1010,7 @@ class RealtimeRunner:
                     ep.on_frame(local)
                     self.internal_frames += 1
         kcyc = port.kcyc
+        unsent: list[tuple[int, bytes]] = []
         if kcyc is not None and fr.arbitration_id in kcyc.ids:
             # Under the port's lock: a reader thread reopening the bus closes its BCM socket
             # (set_bus), and an offer on the closed socket raised EBADF out of the loop.
@@ -1026,6 +1027,9 @@ class RealtimeRunner:
                         if port.kcyc_errors == 1:
                             log.warning("bus %s: broadcast manager failed (%s); sending from the loop", port.name,
                                         _describe(exc))
+                        unsent = kcyc.take_unsent()   # (a set's members, held for its sync)
+            for fid, data in unsent:
+                self._send_msg(port, Frame(fid, data, fr.timestamp_s, fr.channel))
         batch = self._batch
         fast = port.fast
         if batch is not None and fast is not None and port.bus is not None:

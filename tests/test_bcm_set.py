@@ -20,15 +20,12 @@ import time
 import can
 import pytest
 
-from ammr.firmware_spec import default_spec
 from ammr.runtime.canbus import BusConfig, close_bus, open_bus
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
-SPEC = default_spec()
-SYNC = SPEC.frame("ArmSync")
-NAMES = [f"JointCommand_{j}" for j in range(1, 7)] + ["ArmSync"]
-IDS = [SPEC.frame(n).frame_id for n in NAMES]
+from support_sets import IDS, NAMES, SPEC, SYNC, BoardView
+
 MOD = SPEC.e2e.counter_modulus
 VCAN = BusConfig("socketcan", "vcan0")
 
@@ -41,42 +38,6 @@ def _set_frames(codec, i: int, set_id: int, counter: int) -> list[bytes]:
     v = 0.1 + 0.001 * (i % 900)
     out = [codec.encode(JointCommand(j, set_id, 0.1 * j + 0.004 * i, v), counter=counter)[1] for j in range(1, 7)]
     return out + [codec.encode(ArmSync(set_id, 63), counter=counter)[1]]
-
-
-class BoardView:
-    """The arm board's rules for sets, on the frames a listener sees: a sync applies the targets
-    of its joints iff each has one pending with the sync's set id and alive counter."""
-
-    def __init__(self) -> None:
-        from ammr.protocol.codec import Codec
-
-        self.codec = Codec(SPEC)
-        self.pending: dict[int, tuple[int, int, float]] = {}
-        self.applied: list[tuple[float, ...]] = []     # the feed-forwards of each applied set
-        self.rejected = 0
-        self.order_errors = 0
-        self.counters: dict[int, list[int]] = {i: [] for i in IDS}
-        self._last_id: int | None = None
-        self.sync_ids: list[int] = []
-
-    def feed(self, fid: int, data: bytes) -> None:
-        self.codec.reset_e2e(NAMES)
-        msg = self.codec.decode(fid, data)
-        ctr = data[1] & 0x0F
-        self.counters[fid].append(ctr)
-        if self._last_id is not None and IDS.index(fid) != (IDS.index(self._last_id) + 1) % len(IDS):
-            self.order_errors += 1
-        self._last_id = fid
-        if fid != SYNC.frame_id:
-            self.pending[msg.joint] = (msg.set_id, ctr, msg.velocity_ff_rad_s)
-            return
-        got = [self.pending.get(j) for j in range(1, 7)]
-        if all(g is not None and g[0] == msg.set_id and g[1] == ctr for g in got):
-            self.applied.append(tuple(g[2] for g in got))   # type: ignore[index]
-        else:
-            self.rejected += 1
-        self.sync_ids.append(msg.set_id)
-        self.pending = {j: p for j, p in self.pending.items() if p[0] != msg.set_id}
 
 
 def _drive(cyc, listener: can.BusABC, seconds: float, moving: bool, view: BoardView, first: int = 0) -> int:
@@ -157,8 +118,7 @@ def test_the_kernel_sends_the_joint_set_in_order_and_never_applies_one_torn():
 
 CHILD = textwrap.dedent("""
     import sys, time
-    from ammr.firmware_spec import default_spec
-    from ammr.runtime.bcm import KernelCyclicTx
+        from ammr.runtime.bcm import KernelCyclicTx
     from ammr.runtime.canbus import BusConfig, open_bus
     from ammr.bridge.runtime import kernel_cyclic_frames
     from ammr.protocol.codec import Codec

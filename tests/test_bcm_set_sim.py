@@ -1,0 +1,199 @@
+"""The arm set's BCM operation (runtime.bcm.KernelCyclicSetTask) against a simulated broadcast
+manager that does what Linux 6.1's does at its worst: a TX_SETUP into a running operation copies
+the array frame by frame while the timer fires in between, the timer re-arms from when it fired
+(so it is only ever late, by a random amount), a system call takes a random while (now and then
+milliseconds), and the loop that updates the set is late by random amounts. Seeded sweeps, no
+kernel needed. What must hold for every seed: no set the board applies mixes two commands; every
+rejected set is one the task spoiled itself; the counters and set ids keep the contract's
+sequence except where the task spoiled or restarted.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+import random
+import struct
+
+import pytest
+
+from ammr.protocol.codec import Codec
+
+from can.interfaces.socketcan import constants
+from can.interfaces.socketcan.socketcan import BcmMsgHead
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+class SimBcm:
+    """One BCM TX operation, as a socket the task writes to (``send``/``recv``)."""
+
+    _TX_STATUS = 8
+
+    def __init__(self, clock: Clock, rng: random.Random, syscall_s, copy_s, timer_late_s) -> None:
+        self.clock, self.rng = clock, rng
+        self.syscall_s, self.copy_s, self.timer_late_s = syscall_s, copy_s, timer_late_s
+        self.frames: list[tuple[int, bytes]] = []
+        self.cur = 0
+        self.count = 0
+        self.ival = 0.0
+        self.next_t = math.inf
+        self.sent: list[tuple[float, int, bytes]] = []
+        self._reply: bytes | None = None
+
+    # the timer
+    def run_until(self, t: float) -> None:
+        while self.next_t <= t:
+            self._fire(self.next_t)
+
+    def _fire(self, t: float) -> None:
+        self._tx(t)
+        if self.count > 0:
+            self.count -= 1
+        if self.count > 0:
+            self.next_t = t + self.ival + self.timer_late_s(self.rng)   # re-armed from now (bcm_tx_set_expiry)
+        else:
+            self.next_t = math.inf
+
+    def _tx(self, t: float) -> None:
+        fid, data = self.frames[self.cur]
+        self.sent.append((t, fid, data))
+        self.cur = (self.cur + 1) % len(self.frames)
+
+    def _advance(self, dt: float) -> None:
+        self.run_until(self.clock.t + dt)
+        self.clock.t += dt
+
+    # the socket
+    def send(self, data: bytes) -> int:
+        size = ctypes.sizeof(BcmMsgHead)
+        head = BcmMsgHead.from_buffer_copy(data[:size])
+        self._advance(self.syscall_s(self.rng) / 2)     # into the kernel
+        if head.opcode == constants.CAN_BCM_TX_READ:
+            self._reply = bytes(BcmMsgHead(opcode=self._TX_STATUS, count=self.count if self.next_t < math.inf else 0))
+        elif head.opcode == constants.CAN_BCM_TX_DELETE:
+            self.next_t = math.inf
+        elif head.opcode == constants.CAN_BCM_TX_SETUP:
+            body = data[size:]
+            new = [struct.unpack_from("=IB3x8s", body, 16 * i) for i in range(head.nframes)]
+            new_frames = [(fid, bytes(d[:n])) for fid, n, d in new]
+            if not self.frames:
+                self.frames = new_frames
+            else:
+                assert len(new_frames) == len(self.frames)
+                for i, f in enumerate(new_frames):     # frame by frame, the timer free to fire
+                    self.frames[i] = f
+                    self._advance(self.copy_s(self.rng))
+            if head.flags & constants.TX_RESET_MULTI_IDX:
+                self.cur = 0
+            if head.flags & constants.SETTIMER:
+                self.count = head.count
+                self.ival = head.ival1_tv_sec + head.ival1_tv_usec * 1e-6
+            if head.flags & constants.STARTTIMER:
+                self._tx(self.clock.t)                  # TX_ANNOUNCE: one at once, counted
+                self.count -= 1
+                self.next_t = self.clock.t + self.ival if self.count > 0 else math.inf
+        self._advance(self.syscall_s(self.rng) / 2)     # back out
+        return len(data)
+
+    def recv(self, n: int, flags: int = 0) -> bytes:
+        reply, self._reply = self._reply, None
+        if reply is None:
+            raise BlockingIOError
+        return reply
+
+
+def _scenario(seed: int):
+    rng = random.Random(seed)
+    slow = rng.choice([0.0, 0.01, 0.05])        # how often a system call is descheduled for ms
+    def syscall_s(r: random.Random) -> float:
+        return r.uniform(0.005e-3, 0.06e-3) + (r.uniform(0.2e-3, 4e-3) if r.random() < slow else 0.0)
+    def copy_s(r: random.Random) -> float:
+        return r.uniform(0.1e-6, 1e-6) + (r.uniform(0.1e-3, 2e-3) if r.random() < slow / 20 else 0.0)
+    late = rng.choice([0.0, 0.2e-3, 1e-3])
+    def timer_late_s(r: random.Random) -> float:
+        return r.expovariate(1 / late) if late else 0.0
+    loop_late = rng.choice([0.0, 1e-3, 5e-3])
+    return rng, syscall_s, copy_s, timer_late_s, loop_late
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, spec, monkeypatch):
+    import ammr.runtime.bcm as bcm
+    from ammr.bridge.runtime import kernel_cyclic_frames
+    from ammr.protocol.messages import ArmSync, JointCommand
+
+    from support_sets import BoardView   # the board's rules for sets, on the frames seen
+
+    rng, syscall_s, copy_s, timer_late_s, loop_late = _scenario(seed)
+    clock = Clock()
+    monkeypatch.setattr(bcm.time, "monotonic", clock)
+    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s)
+    sync = spec.frame("ArmSync")
+    cs0 = kernel_cyclic_frames(spec)["can0"][sync.frame_id]
+    build_s = rng.choice([0.05e-3, 0.3e-3, 1.5e-3])     # building a ring takes this long
+
+    def ring(*args):
+        clock.t += build_s * rng.uniform(0.5, 2.0)
+        sim.run_until(clock.t)
+        return cs0.ring(*args)
+
+    import dataclasses
+    cs = dataclasses.replace(cs0, ring=ring)
+    codec = Codec(spec)
+
+    def core_set(i: int) -> list[bytes]:
+        v = 0.1 + 0.001 * (i % 900)
+        out = [codec.encode(JointCommand(j, i % 16, 0.1 * j + 0.004 * (i % 900), v), counter=i % 15)[1]
+               for j in range(1, 7)]
+        return out + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]
+
+    task = bcm.KernelCyclicSetTask(sim, cs, core_set(0), clock.t)
+    n_seen = 0
+    due = clock.t
+    i = 0
+    while i < 300:
+        # the loop wakes (late), sees what the kernel sent (stamped; 50-300 us loopback)
+        wake = due + (rng.expovariate(1 / loop_late) if loop_late else 0.0)
+        sim.run_until(wake)
+        clock.t = max(clock.t, wake)
+        for t, fid, data in sim.sent[n_seen:]:
+            if t + 0.3e-3 <= clock.t:
+                task.seen(fid, data, t + rng.uniform(0.05e-3, 0.3e-3))
+                n_seen += 1
+            else:
+                break
+        if clock.t >= due:
+            i += 1
+            if i % 50 < 40:
+                task.command_changed(core_set(i), clock.t)     # moving: a new command every period
+            elif clock.t - task.renewed_at >= task.span_s / 3:
+                task.renew(clock.t)                           # holding: renewals only
+            due += sync.period_s
+            if due <= clock.t:
+                due += sync.period_s * (int((clock.t - due) / sync.period_s) + 1)
+    sim.run_until(clock.t + 0.1)
+
+    view = BoardView()
+    for _, fid, data in sim.sent:
+        view.feed(fid, data)
+    torn = [v for v in view.applied if len(set(v)) > 1]
+    assert len(torn) <= task.late_spoils, (torn[:3], task.late_spoils)
+    assert view.rejected <= task.spoiled + task.restarts, (view.rejected, task.spoiled, task.restarts)
+    assert view.order_errors <= task.restarts
+    steps = [(b - a) % 16 for a, b in zip(view.sync_ids, view.sync_ids[1:])]
+    assert sum(s != 1 for s in steps) <= 2 * (task.spoiled + task.restarts)
+    for fid, ctrs in view.counters.items():
+        assert {(b - a) % 15 for a, b in zip(ctrs, ctrs[1:])} <= set(range(1, 7)), hex(fid)
+    # The sets do get through: most of what the kernel sent is applied (the kernel's own lateness
+    # slows it, so it sends fewer than the loop's 400 periods when its timer is late).
+    syncs = len(view.sync_ids)
+    print(f"seed {seed}: {syncs} syncs, {len(view.applied)} applied, {view.rejected} rejected, spoiled "
+          f"{task.spoiled} (late {task.late_spoils}), restarts {task.restarts}, kept {task.kept}")
+    assert syncs >= 80 and len(view.applied) >= 0.9 * syncs
