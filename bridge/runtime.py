@@ -174,11 +174,14 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
         key = command(datas)
         out: list[bytes] = []
         for k, (ctr, set_id) in enumerate(labels):
-            # After the core's set: its own tangent, period by period, for at most the dead
-            # man's count (what a loop late by a period or two would have sent, near enough).
-            ahead = min((k - live) % modulus, count) * period_s
+            # After the core's set: what the arm board does itself when the syncs stop (its goal
+            # extrapolated one period along the feed-forward, then still): the target one period
+            # ahead, no feed-forward. So a late or hung loop's kernel never takes the arm further
+            # than the loop path would (a refused stream brakes from where it was, hil_tests).
+            held = (k - live) % modulus != 0
             for jn, (q, v) in enumerate(key[:-1]):
-                q = min(pos.maximum, max(pos.minimum, q + v * ahead))
+                if held:
+                    q, v = min(pos.maximum, max(pos.minimum, q + v * period_s)), 0.0
                 out.append(codec.encode(JointCommand(jn + 1, set_id, q, v), counter=ctr)[1])
             out.append(codec.encode(ArmSync(set_id, key[-1]), counter=ctr)[1])
         return out

@@ -44,6 +44,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="with an INTERFACE:CHANNEL target: 'none' (default: real boards on the bus) or 'process' "
                          "(start `ammr plant` on that bus for each test; ground truth and faults through its "
                          "control channel)")
+    group.addoption("--hil-kernel-arm-set", action="store_true",
+                    default=os.environ.get("AMMR_HIL_KERNEL_ARM_SET", "") not in ("", "0"),
+                    help="on a SocketCAN target: the bridge hands the arm's joint set to the kernel's broadcast "
+                         "manager too (Bridge(kernel_arm_set=True); off by default, see bridge/runtime.py)")
     group.addoption("--hil-timeout", type=float, default=float(os.environ.get("AMMR_HIL_TIMEOUT", "120")),
                     help="wall-clock deadline of each HIL test in seconds (pytest-timeout; 0 = none; default 120)")
 
@@ -93,7 +97,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.timeout(deadline))
 
 
-def make_rig(target: str, plant: str = "none", **kwargs) -> Rig:
+def make_rig(target: str, plant: str = "none", kernel_arm_set: bool = False, **kwargs) -> Rig:
     if target == "lockstep":
         return LockstepRig(**kwargs)
     from ammr.hil_tests.realtime_rig import RealtimeRig
@@ -103,7 +107,8 @@ def make_rig(target: str, plant: str = "none", **kwargs) -> Rig:
     _check_target(target)
     interface, _, channel = target.partition(":")
     kwargs.pop("plant_kwargs", None)    # a plant in another process has its own defaults
-    return RealtimeRig.on_bus(interface, channel, plant=None if plant == "none" else plant, **kwargs)
+    return RealtimeRig.on_bus(interface, channel, plant=None if plant == "none" else plant,
+                              kernel_arm_set=kernel_arm_set, **kwargs)
 
 
 @pytest.fixture
@@ -120,7 +125,8 @@ def rig_factory(request: pytest.FixtureRequest, hil_target: str):
         node = request.node
         if node.get_closest_marker("lockstep_only") and hil_target != "lockstep":
             pytest.skip(f"relies on the simulated clock; target is {hil_target}")
-        r = make_rig(hil_target, request.config.getoption("--hil-plant"), **kwargs)
+        r = make_rig(hil_target, request.config.getoption("--hil-plant"),
+                     kernel_arm_set=request.config.getoption("--hil-kernel-arm-set"), **kwargs)
         if node.get_closest_marker("truth") and not r.has_truth:
             r.close()
             pytest.skip(f"needs the plant's ground truth; target {hil_target} has real boards")

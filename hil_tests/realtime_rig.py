@@ -163,14 +163,15 @@ class RealtimeRig(Rig):
 
     @classmethod
     def on_bus(cls, interface: str, channel: str, spec: Spec | None = None, *, options: BridgeOptions | None = None,
-               plant: str | None = None, seed: int = 0, **_: Any) -> "RealtimeRig":
+               plant: str | None = None, seed: int = 0, kernel_arm_set: bool = False, **_: Any) -> "RealtimeRig":
         from ammr.runtime.canbus import resolve_bus_config
         from ammr.runtime.transports import open_can_bus
 
         config = resolve_bus_config(interface, channel)
         proc = PlantProcess(interface, channel, seed=seed) if plant == "process" else None
         try:
-            rig = cls(spec, config, options=options, sniffer_bus=open_can_bus(config), plant_process=proc)
+            rig = cls(spec, config, options=options, sniffer_bus=open_can_bus(config), plant_process=proc,
+                      kernel_arm_set=kernel_arm_set)
         except BaseException:
             if proc is not None:
                 proc.close()
@@ -298,6 +299,9 @@ class RealtimeRig(Rig):
     def wake_lateness_max_s(self) -> float | None:
         late = self.runner.stats.wake_late_max_s
         return None if late != late else late
+
+    def kernel_spoiled_sets(self) -> int:
+        return sum(b.kernel_spoiled_sets for b in self.runner.stats.buses.values())
 
     def close(self) -> None:
         self._stop.set()

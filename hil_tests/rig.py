@@ -170,6 +170,11 @@ class Rig:
         """The latest of the bridge loop's scheduled wakeups so far (real time only)."""
         return None
 
+    def kernel_spoiled_sets(self) -> int:
+        """Joint sets the kernel's broadcast manager sent with a spoiled sync (SocketCAN with
+        ``--hil-kernel-arm-set`` only; the board rejects each whole)."""
+        return 0
+
     def close(self) -> None:
         pass
 

@@ -111,10 +111,14 @@ def test_every_command_set_is_complete_and_synchronised(rig):
     # board's torn-set guard relies on it even where the alive counter also binds the set)
     modulus = int(rig.spec.frame("ArmSync").signal("set_id").maximum) + 1
     ids = [s.set_id for _, s in syncs]
-    assert len(ids) > 10 and all((b - a) % modulus == 1 for a, b in zip(ids, ids[1:])), ids[:20]
-    # and the board applied them: its status reports the last set
+    # (a set the kernel's broadcast manager sent with a spoiled sync -- an update that may have
+    # landed late, runtime/bcm.py -- has a foreign set id: two breaks each; none on the loop)
+    spoiled = rig.kernel_spoiled_sets()
+    breaks = sum((b - a) % modulus != 1 for a, b in zip(ids, ids[1:]))
+    assert len(ids) > 10 and breaks <= 2 * spoiled, (ids[:20], spoiled)
+    # and the board applied them (but the spoiled ones): its status reports the last set
     _, status = rig.expect("ArmStatus", timeout_s=0.2)
-    assert status.sync_rejects == 0
+    assert status.sync_rejects <= spoiled
 
 
 def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):

@@ -19,15 +19,17 @@ def wheel_speeds(msg):
 
 def test_twist_timeout_zeroes_the_command_and_a_fresh_twist_resumes(rig):
     spec = rig.spec
+    t_set = rig.t_s       # (read before the call: the twist is stamped with the time it was asked at)
     rig.command(rig.bridge.set_twist, 0.5, 0.0, 0.0)
-    t_set = rig.t_s
     t_zero, _ = rig.expect("WheelCommand", where=lambda m: max(map(abs, wheel_speeds(m))) == 0.0
                            and rig.t_s > t_set + 0.1, timeout_s=2.0)
     timeout = spec.base_limits.twist_timeout_s
-    # After the timeout the ramp brings the twist to zero at [limits.base] accel_max_m_s2.
+    # After the timeout the ramp brings the twist to zero at [limits.base] accel_max_m_s2; in
+    # real time the loop's tick that sends it may be as late as the OS woke it (0 in lockstep).
     ramp = 0.5 / spec.base_limits.accel_max_m_s2
     period = spec.frame("WheelCommand").period_s
-    assert timeout <= t_zero - t_set <= timeout + ramp + 2 * period
+    late_s = rig.wake_lateness_max_s() or 0.0
+    assert timeout <= t_zero - t_set <= timeout + ramp + 2 * period + late_s, (t_zero - t_set, late_s)
     assert rig.bridge.flags & SafetyFlag.TWIST_TIMEOUT
     rig.command(rig.bridge.set_twist, 0.2, 0.0, 0.0)
     rig.expect("WheelCommand", where=lambda m: m.speed_fl_rad_s > 0.1, timeout_s=1.0)

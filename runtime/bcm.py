@@ -338,6 +338,10 @@ class KernelCyclicTx:
             # (the stall check needs a look every period even when no renewal is due)
             self._next_renew = min(nxt, now + min(t.period_s for t in self._tasks.values())) if self._seen else nxt
 
+    def spoiled_sets(self) -> int:
+        """Joint sets sent with a spoiled sync (:class:`KernelCyclicSetTask`): the board rejects them."""
+        return sum(getattr(t, "spoiled", 0) for t in list(self._tasks.values()))
+
     def stats(self) -> dict[int, tuple[int, int, int]]:
         """ID -> (updates, renewals, restarts)."""
         with self._lock:
@@ -421,11 +425,10 @@ class KernelCyclicSetTask:
       ``sync_torn``) instead of applying a mix. (Counted in ``spoiled``; ``late_spoils`` if even
       that rewrite came too late to be sure.)
 
-    The slots after the core's set carry its own extrapolation (the position advanced by the
-    velocity feed-forward per period, the same feed-forward, for at most ``count`` periods): a
-    loop late by a period or two leaves the arm on its tangent instead of stepping back, and a hung
-    loop's cycle ends after ``count`` sets as the wheels' does (the dead man's handle, module
-    docstring).
+    The other slots hold what the arm board does itself when the syncs stop: the target one
+    period along the feed-forward, then still (no feed-forward). A loop late by a period leaves the
+    arm where the loop path would have; a hung loop's cycle ends after ``count`` sets as the
+    wheels' does (the dead man's handle, module docstring), the arm held meanwhile.
     """
 
     #: how much sooner than its loopback stamp says a frame may have left (a real bus stamps the

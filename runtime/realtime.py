@@ -166,6 +166,7 @@ class RealtimeBusStats:
     own_frames: int = 0  # our frames sent by the kernel (BCM), seen on the bus
     kernel_cyclic: str = ""   # "" (the loop sends every frame) or the IDs the kernel sends
     reader: str = ""     # "loop": read by the loop thread itself (select); "thread": a reader thread
+    kernel_spoiled_sets: int = 0   # joint sets the kernel sent with a spoiled sync (runtime.bcm: rejected whole)
 
 
 @dataclass(frozen=True, slots=True)
@@ -223,12 +224,14 @@ class _Port:
         self.cyclic_frames: Mapping[int, Any] = {}   # ID -> CyclicFrame: sent by the kernel where it can
         self.kcyc: Any = None                        # the KernelCyclicTx of the open bus, if any
         self.kcyc_errors = 0
+        self.spoiled_before = 0                      # spoiled sets counted by the kcyc of earlier opens
         self.fast: SocketcanFastIO | Any = None     # one syscall per frame where python-can takes three
         self.inline = False     # read by the loop thread (select), not by a reader thread
 
     def set_bus(self, bus: can.BusABC | None) -> None:
         """Swap the bus (hold ``lock``); the echo policy and the kernel's cyclic frames follow it."""
         if self.kcyc is not None:
+            self.spoiled_before += self.kcyc.spoiled_sets()
             self.kcyc.close()    # its BCM operations end with it; the next offer starts them anew
             self.kcyc = None
             self.own_ids = frozenset()
@@ -255,7 +258,8 @@ class _Port:
                         self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
                         self.last_error, self.info, self.own_frames,
                         ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)),
-                        "" if self.state == "closed" else ("loop" if self.inline else "thread"))
+                        "" if self.state == "closed" else ("loop" if self.inline else "thread"),
+                        self.spoiled_before + (self.kcyc.spoiled_sets() if self.kcyc is not None else 0))
 
 
 def _single_cpu() -> bool:

@@ -20,8 +20,8 @@ class BoardView:
         from ammr.protocol.codec import Codec
 
         self.codec = Codec(SPEC)
-        self.pending: dict[int, tuple[int, int, float]] = {}
-        self.applied: list[tuple[float, ...]] = []     # the feed-forwards of each applied set
+        self.pending: dict[int, tuple[int, int, tuple[float, float]]] = {}
+        self.applied: list[tuple[tuple[float, float], ...]] = []   # (feed-forward, position - 0.1 j) per joint
         self.rejected = 0
         self.order_errors = 0
         self.counters: dict[int, list[int]] = {i: [] for i in IDS}
@@ -37,7 +37,10 @@ class BoardView:
             self.order_errors += 1
         self._last_id = fid
         if fid != SYNC.frame_id:
-            self.pending[msg.joint] = (msg.set_id, ctr, msg.velocity_ff_rad_s)
+            # what names the command a target came from: its feed-forward and its position less
+            # the joint's offset (the tests' commands put joint j at 0.1 j + a common value)
+            self.pending[msg.joint] = (msg.set_id, ctr, (msg.velocity_ff_rad_s,
+                                                         round(msg.position_rad - 0.1 * msg.joint, 5)))
             return
         got = [self.pending.get(j) for j in range(1, 7)]
         if all(g is not None and g[0] == msg.set_id and g[1] == ctr for g in got):
@@ -46,3 +49,8 @@ class BoardView:
             self.rejected += 1
         self.sync_ids.append(msg.set_id)
         self.pending = {j: p for j, p in self.pending.items() if p[0] != msg.set_id}
+
+
+def torn(applied: list[tuple[tuple[float, float], ...]]) -> list[tuple[tuple[float, float], ...]]:
+    """The applied sets whose targets came from more than one command."""
+    return [a for a in applied if len({v for v, _ in a}) > 1 or max(r for _, r in a) - min(r for _, r in a) > 1e-5]

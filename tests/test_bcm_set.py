@@ -24,7 +24,7 @@ from ammr.runtime.canbus import BusConfig, close_bus, open_bus
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
-from support_sets import IDS, NAMES, SPEC, SYNC, BoardView
+from support_sets import IDS, NAMES, SPEC, SYNC, BoardView, torn
 
 MOD = SPEC.e2e.counter_modulus
 VCAN = BusConfig("socketcan", "vcan0")
@@ -101,9 +101,9 @@ def test_the_kernel_sends_the_joint_set_in_order_and_never_applies_one_torn():
     # JC1..JC6, ArmSync, JC1, ... always (a restart begins at JC1: it may cut a set short)
     assert view.order_errors <= restarts, (view.order_errors, restarts, cyc.stalls, task_stats)
     # Every applied set is one command of the core: its seven frames carry one feed-forward.
-    assert all(len(set(v)) == 1 for v in view.applied), [v for v in view.applied if len(set(v)) > 1][:3]
+    assert not torn(view.applied), torn(view.applied)[:3]
     # The moving arm's commands do get through (each set of a command later than the last).
-    commands = [round((v[0] - 0.1) / 0.001) for v in view.applied]
+    commands = [round((a[0][0] - 0.1) / 0.001) for a in view.applied if a[0][0] != 0.0]
     assert len(set(commands)) >= 50 and commands == sorted(commands), commands[:40]
     # Each ID's alive counter advances by one per set, or skips no more than the profile allows.
     for fid, ctrs in view.counters.items():

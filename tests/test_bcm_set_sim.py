@@ -129,7 +129,7 @@ def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, s
     from ammr.bridge.runtime import kernel_cyclic_frames
     from ammr.protocol.messages import ArmSync, JointCommand
 
-    from support_sets import BoardView   # the board's rules for sets, on the frames seen
+    from support_sets import BoardView, torn as torn_sets   # the board's rules for sets, on the frames seen
 
     rng, syscall_s, copy_s, timer_late_s, loop_late = _scenario(seed)
     clock = Clock()
@@ -183,7 +183,7 @@ def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, s
     view = BoardView()
     for _, fid, data in sim.sent:
         view.feed(fid, data)
-    torn = [v for v in view.applied if len(set(v)) > 1]
+    torn = torn_sets(view.applied)
     assert len(torn) <= task.late_spoils, (torn[:3], task.late_spoils)
     assert view.rejected <= task.spoiled + task.restarts, (view.rejected, task.spoiled, task.restarts)
     assert view.order_errors <= task.restarts

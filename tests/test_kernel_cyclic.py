@@ -68,8 +68,8 @@ def test_a_cycle_the_kernel_stopped_sending_counts_as_stalled_only_while_it_is_r
 def test_the_joint_set_ring_is_the_contract_sequence_with_the_core_set_live_and_its_tangent_after(spec):
     """The arm's set ring (one BCM operation): every slot's seven frames decode in order for a
     receiver with the board's E2E checks, carry one (counter, set id) label, each one more than
-    the last; the live slot is the core's set; the slots after it advance the positions along
-    the feed-forward, at most ``count`` periods; a spoiled sync matches no target of its set."""
+    the last; the live slot is the core's set; the others hold what the board would extrapolate
+    to in one period, with no feed-forward; a spoiled sync matches no target of its set."""
     from ammr.protocol.messages import ArmSync, JointCommand
 
     rng = random.Random(7)
@@ -96,9 +96,10 @@ def test_the_joint_set_ring_is_the_contract_sequence_with_the_core_set_live_and_
             ctr, set_id = labels[k]
             assert all(ring[7 * k + i][1] & 0x0F == ctr for i in range(7))
             assert {m.set_id for m in msgs} == {set_id} and msgs[-1].joint_mask == 63
-            ahead = min((k - live) % 15, cs.count) * cs.period_s
+            held = k != live
             for j, m in enumerate(msgs[:-1]):
-                assert m.velocity_ff_rad_s == pytest.approx(v[j], abs=1e-3)
+                assert m.velocity_ff_rad_s == pytest.approx(0.0 if held else v[j], abs=1e-3)
+                ahead = cs.period_s if held else 0.0
                 assert m.position_rad == pytest.approx(max(-6.3, min(6.3, q[j] + v[j] * ahead)), abs=1e-3)
         spoiled = board.decode(sync.frame_id, cs.poisoned(ring[7 * live + 6]))
         assert spoiled.set_id != labels[live][1]
