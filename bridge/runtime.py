@@ -113,11 +113,15 @@ _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_p
 #: whose every value stands alone, and the arm's joint set (JointCommand_1..6 + ArmSync: seven IDs
 #: that go out in order and change together, one operation of its own: bcm.py says how).
 KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
-#: The sets: opt-in (``Bridge(kernel_arm_set=True)``). Measured in the user-mode kernel with the
-#: plant on the same virtual CPU (2026-12-18): 1-2 of ~97 updates of a moving arm came back too
-#: late to be sure of their slot, so the set was spoiled and rejected whole by the board (never
-#: applied torn) -- a rejected set the loop's one-burst sendmmsg never causes. Until that is
-#: judged on the robot's kernel, the loop sends the set by default.
+#: The sets: opt-in (``Bridge(kernel_arm_set=True)``, the HIL suites' ``--hil-kernel-arm-set``).
+#: Measured in the user-mode kernel with the plant on the same virtual CPU (2026-12-17): 1-2 of
+#: ~97 updates of a moving arm came back too late to be sure of their slot, so the set was spoiled
+#: and rejected whole by the board (never applied torn), which the loop's one-burst sendmmsg never
+#: causes; and the loop there is often late by periods, so the kernel sends held sets meanwhile
+#: and the next set of a moving stream steps k periods at once (the HIL suites' "never jumps"
+#: test, q4 27 mrad in one set; the branch-flip test reads the stream's speed from held sets). On
+#: the loop the core catches up set by set. A kernel timer pays off for a constant command, not
+#: for a stream the loop must recompute every period anyway: the loop sends the set by default.
 KERNEL_CYCLIC_SETS: tuple[tuple[str, ...], ...] = (
     ("JointCommand_1", "JointCommand_2", "JointCommand_3", "JointCommand_4", "JointCommand_5", "JointCommand_6",
      "ArmSync"),)

@@ -118,7 +118,8 @@ def test_the_kernel_sends_the_joint_set_in_order_and_never_applies_one_torn():
 
 CHILD = textwrap.dedent("""
     import sys, time
-        from ammr.runtime.bcm import KernelCyclicTx
+    from ammr.firmware_spec import default_spec
+    from ammr.runtime.bcm import KernelCyclicTx
     from ammr.runtime.canbus import BusConfig, open_bus
     from ammr.bridge.runtime import kernel_cyclic_frames
     from ammr.protocol.codec import Codec
