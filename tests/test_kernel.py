@@ -127,7 +127,6 @@ UML_UNRELIABLE = ("test_a_cartesian_circle_is_followed_by_the_real_joints",
                   "test_a_stuck_encoder_shows_in_the_slip_residual",
                   "test_odom_frame_twist_moves_the_robot_along_odom_axes",
                   "test_a_board_that_reboots_is_re_enabled_and_odometry_keeps_its_pose",
-                  "test_twist_timeout_zeroes_the_command_and_a_fresh_twist_resumes",
                   "test_joystick_drives_the_plant_and_the_robot_stops_when_the_gcs_heartbeat_stops")
 
 SUITES = {
@@ -142,13 +141,14 @@ SUITES = {
     # trails a stream that is itself late, 13-20 mm against a 9.95 mm budget. What it checks (IK
     # stream -> sets -> servos) runs in lockstep and on a native vcan.
     #
-    # Also left out here: five tests whose wall-clock figures the kernel's one virtual CPU does not
+    # Also left out here: four tests whose wall-clock figures the kernel's one virtual CPU does not
     # hold reliably. Of five in-kernel runs of the suite on 2026-12-17 three passed 18/18 and two
     # failed 3 and 4 tests, on a quiet host: the stuck encoder's slip residual (0.225 and 0.300
     # against 0.25 +- 0.0125, twice, once on the rerun too), the odom-frame twist's sideways drift
     # (3.0 % and 2.1 % against the 2 % bound scaled by the achieved refresh), the re-enabled board's
-    # odometry (22 mm against 20 mm), the twist timeout (1.035 s against 1.02 s) and the joystick's
-    # stop after the GCS heartbeat is lost (9 of 10 frames; 2.27-2.53 s against 2.25 s earlier).
+    # odometry (22 mm against 20 mm) and the joystick's stop after the GCS heartbeat is lost (9 of
+    # 10 frames; 2.27-2.53 s against 2.25 s earlier). (The twist timeout, 1.035 s against 1.02 s
+    # then, is back: its bound now adds the loop's measured wake lateness, as a lost board's does.)
     # Each runs in lockstep in the host suite and on a native vcan; here they would make CI a coin
     # toss (issue 8 note).
     "hil-on-vcan0": ["--pyargs", "ammr.hil_tests", "--hil-target", "socketcan:vcan0", "--hil-plant", "process",
