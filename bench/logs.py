@@ -85,14 +85,15 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
     out = {"bus_s": bus_s, "frames": n_frames, "decoded": n_dec, "k": k}
     st = rig.core.state()
 
-    def run_ours(path, level=None):
+    def run_ours(path, level=None, layout="frames", feed=items):
         kw = {} if level is None else {"zstd_level": level}
+        kw["can_layout"] = layout
         rec = McapRecorder(path, spec, t0_unix_ns=1_700_000_000_000_000_000, **kw)
         fns = {"odometry": rec.record_odometry, "joints": rec.record_joints, "imu": rec.record_imu,
                "dose": rec.record_dose, "event": rec.record_event}
         next_diag = 0.0
         tap = rec.tap
-        for t, kind, (a, b) in items:
+        for t, kind, (a, b) in feed:
             if kind == 0:
                 tap(a, b)
             else:
@@ -125,6 +126,24 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
         out["chunk_bytes"] = sum(c.compressed_size for c in sm.chunk_indexes)
         out["chunk_raw_bytes"] = sum(c.uncompressed_size for c in sm.chunk_indexes)
         out["index_bytes"] = sum(c.message_index_length for c in sm.chunk_indexes)
+        # the raw frames batched (can_layout="batch"): the same session, the same run
+        qb = Path(d) / "ours-batch.mcap"
+        cpu = []
+        for _ in range(args.repeats):
+            t0 = time.process_time()
+            out["batch_messages"] = run_ours(qb, layout="batch")
+            cpu.append(time.process_time() - t0)
+        out["batch_cpu_s"] = min(cpu)
+        out["batch_bytes"] = qb.stat().st_size
+        with open(qb, "rb") as f:
+            sm = make_reader(f).get_summary()
+        out["batch_chunk_bytes"] = sum(c.compressed_size for c in sm.chunk_indexes)
+        out["batch_chunk_raw_bytes"] = sum(c.uncompressed_size for c in sm.chunk_indexes)
+        out["batch_index_bytes"] = sum(c.message_index_length for c in sm.chunk_indexes)
+        # the decoded topics alone (no raw frames), for the split of the batched file's size
+        qd = Path(d) / "ours-decoded.mcap"
+        run_ours(qd, feed=[x for x in items if x[1] == 1])
+        out["decoded_bytes"] = qd.stat().st_size
         out["levels"] = {}
         for level in args.levels:
             q = Path(d) / f"ours-{level}.mcap"
@@ -276,6 +295,10 @@ def main(argv=None) -> int:
                  f"{100 * r['ours_cpu_s'] / r['bus_s']:.1f} %", f"{r['ours_bytes'] * h / 1e9:.3f} GB/h",
                  f"{'met' if r['ours_cpu_s'] / r['bus_s'] <= 0.15 else 'NOT met'} (<= 15 %), "
                  f"{'met' if r['ours_bytes'] * h / 1e9 <= 0.5 else 'NOT met'} (<= 0.5 GB/h)"))
+    rows.append(("McapRecorder, can_layout=\"batch\" (one CanFrameBatch per bus, direction and chunk)",
+                 f"{100 * r['batch_cpu_s'] / r['bus_s']:.1f} %", f"{r['batch_bytes'] * h / 1e9:.3f} GB/h",
+                 f"{'met' if r['batch_cpu_s'] / r['bus_s'] <= 0.15 else 'NOT met'} (<= 15 %), "
+                 f"{'met' if r['batch_bytes'] * h / 1e9 <= 0.5 else 'NOT met'} (<= 0.5 GB/h)"))
     for level, (cpu_s, nbytes) in r["levels"].items():
         rows.append((f"  the same at zstd level {level}", f"{100 * cpu_s / r['bus_s']:.1f} %",
                      f"{nbytes * h / 1e9:.3f} GB/h", ""))
@@ -292,6 +315,14 @@ def main(argv=None) -> int:
           f"indexes {r['index_bytes'] / nf:.1f} B (16 B per message, uncompressed: "
           f"{r['index_bytes'] * h / 1e9:.3f} GB/h alone), the rest "
           f"{(r['ours_bytes'] - r['chunk_bytes'] - r['index_bytes']) / nf:.1f} B")
+    print(f"    batch layout: {r['batch_cpu_s'] / r['plain_cpu_s']:.2f}x the plain Writer's CPU time, "
+          f"{r['batch_bytes'] / r['plain_bytes']:.2f}x its size ({r['batch_bytes'] / r['ours_bytes']:.2f}x the frames "
+          f"layout's); {r['batch_messages']} messages; per CAN frame: compressed chunks "
+          f"{r['batch_chunk_bytes'] / nf:.1f} B (from {r['batch_chunk_raw_bytes'] / nf:.1f} B), message indexes "
+          f"{r['batch_index_bytes'] / nf:.1f} B, the rest "
+          f"{(r['batch_bytes'] - r['batch_chunk_bytes'] - r['batch_index_bytes']) / nf:.1f} B; the decoded topics "
+          f"alone (no raw frames) {r['decoded_bytes'] * h / 1e9:.3f} GB/h, so the batched frames "
+          f"{(r['batch_bytes'] - r['decoded_bytes']) / nf:.1f} B per frame")
     q = bench_replay(args, spec, frames)
     print(f"\n(b) the session's {q['rx']} rx frames ({q['all']} in all), CPU clock, best of {args.repeats}")
     rows = [("", "frames/s", "vs the core alone")]

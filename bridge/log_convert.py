@@ -242,7 +242,7 @@ def _python_can_records(reader: Any) -> Iterator[tuple[float, Any, int, bytes | 
 
 def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = None, *,
                    channel_map: dict[str, str] | None = None, direction: str = "spec",
-                   derive: bool = True) -> ImportResult:
+                   derive: bool = True, can_layout: str = "frames") -> ImportResult:
     """Turn a CAN capture of another tool (candump ``-L`` ``.log``, ``.asc``, ``.blf``, ``.trc``,
     ``.csv``: python-can's ``LogReader``) into the project's MCAP layout at ``out`` (default
     ``<stem>.mcap`` beside it): every frame on ``/can/<bus>/rx|tx``, and -- with ``derive`` --
@@ -255,7 +255,8 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     bus not yet used, in order of appearance. ``channel_map`` (``{"vcan0": "can0"}``) overrides.
     ``direction``: "spec" (tx if the host sends that ID, as seen from the host) or "file" (the
     capture's own rx/tx flag; candump -L and CSV carry none, python-can reads them as rx).
-    Times: ``t_s`` counts from the first frame; ``t0_unix_ns`` is that frame's time when it looks
+    ``can_layout``: the raw frames one can_msgs/Frame each ("frames") or batched ("batch"), as
+    :class:`~ammr.bridge.recorder.McapRecorder`'s. Times: ``t_s`` counts from the first frame; ``t0_unix_ns`` is that frame's time when it looks
     like a UNIX time (after 2001; to the microsecond), else 0 (a capture with relative times)."""
     import can
 
@@ -268,6 +269,11 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     if suffix not in IMPORT_SUFFIXES:
         raise InputError(f"{src}: unknown capture format {suffix or '(no suffix)'!r} (python-can reads "
                          f"{', '.join(IMPORT_SUFFIXES)})", field="FILE", value=str(src))
+    from ammr.bridge.recorder import CAN_LAYOUTS
+
+    if can_layout not in CAN_LAYOUTS:
+        raise InputError(f"can_layout = {can_layout!r}: must be one of {', '.join(CAN_LAYOUTS)}", field="can_layout",
+                         value=can_layout)
     if direction not in ("spec", "file"):
         raise InputError(f"direction = {direction!r}: must be 'spec' or 'file'", field="direction", value=direction)
     out = Path(out) if out is not None else src.with_suffix(".mcap")
@@ -337,7 +343,7 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
                     first = ns
                     t0_ns = ns if ts >= 1e9 else 0
                     res.t0_unix_ns = t0_ns
-                    rec = McapRecorder(out, spec, t0_unix_ns=t0_ns, metadata={
+                    rec = McapRecorder(out, spec, t0_unix_ns=t0_ns, can_layout=can_layout, metadata={
                         "imported_from": str(src), "import_format": res.format,
                         "time": "t_s = capture time - the first frame's; log_time = t0_unix_ns + round(t_s * 1e9)"})
                     record = rec.record_frame
@@ -405,7 +411,7 @@ def export_can_log(src: str | Path, fmt: str, out: str | Path | None = None, *,
     index + 1). Returns ``(out, frames written)``."""
     import can
 
-    from ammr.bridge.log_reader import LogFile, iter_can_frames
+    from ammr.bridge.log_reader import LogFile, can_topics, iter_can_frames
 
     if fmt not in EXPORT_FORMATS:
         raise InputError(f"--to {fmt!r}: must be one of {', '.join(EXPORT_FORMATS)}", field="to", value=fmt)
@@ -419,7 +425,7 @@ def export_can_log(src: str | Path, fmt: str, out: str | Path | None = None, *,
         order: list[str] = []
         meta_buses = log.metadata.get("ammr.recording", {}).get("buses", "")
         order = [b for b in meta_buses.split(",") if b]
-        frames = iter_can_frames(log, [t for t in _can_topics(log) if t.rsplit("/", 1)[-1] in directions])
+        frames = iter_can_frames(log, [t for d in directions for t in can_topics(log, d)])
         try:
             writer = can.Logger(out)
         except OSError as exc:
@@ -436,8 +442,3 @@ def export_can_log(src: str | Path, fmt: str, out: str | Path | None = None, *,
         log.warn_truncated()
     return out, n
 
-
-def _can_topics(log: Any) -> list[str]:
-    from ammr.bridge.log_reader import can_topics
-
-    return can_topics(log)

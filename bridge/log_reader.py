@@ -236,13 +236,23 @@ def to_dict(obj: Any) -> Any:
 
 
 def _is_can(topic: str, schema_name: str) -> bool:
-    return schema_name in ("can_msgs/msg/Frame", "can_msgs/Frame")
+    """A raw-frame topic of either layout: can_msgs/Frame (one frame per message) or
+    ammr_msgs/CanFrameBatch (the recorder's ``can_layout="batch"``)."""
+    return schema_name in _CAN_SCHEMAS or schema_name in _BATCH_SCHEMAS
+
+
+def _is_batch(schema_name: str) -> bool:
+    return schema_name in _BATCH_SCHEMAS
 
 
 def _direction(topic: str) -> str:
-    return topic.rsplit("/", 1)[-1]
+    """rx/tx of ``/can/<bus>/rx`` or ``/can/<bus>/rx/batch``."""
+    parts = topic.rsplit("/", 2)
+    return parts[-2] if parts[-1] == "batch" and len(parts) == 3 else parts[-1]
 
 
+_CAN_SCHEMAS = ("can_msgs/msg/Frame", "can_msgs/Frame")
+_BATCH_SCHEMAS = ("ammr_msgs/msg/CanFrameBatch", "ammr_msgs/CanFrameBatch")
 _CAN_HEAD = struct.Struct("<4siII")
 _CAN_TAIL = struct.Struct("<I???B8s")
 
@@ -281,7 +291,8 @@ class CanRecord(NamedTuple):
 
 
 def can_topics(log: "LogFile", direction: str | None = None) -> list[str]:
-    """The raw CAN topics of ``log`` (can_msgs/Frame), optionally only ``rx`` or ``tx``."""
+    """The raw CAN topics of ``log`` (can_msgs/Frame or ammr_msgs/CanFrameBatch), optionally
+    only ``rx`` or ``tx``."""
     return [t for t, ti in log.topics().items() if _is_can(t, ti.schema)
             and (direction is None or _direction(t) == direction)]
 
@@ -292,19 +303,167 @@ _CHUNK_HEAD = struct.Struct("<QQQII")
 
 
 def iter_can_frames(log: "LogFile", topics: list[str] | None = None) -> Iterator[CanRecord]:
-    """Every raw CAN frame of ``topics`` (default: all CAN topics) in log-time order (file order
-    for an unfinished log)."""
+    """Every raw CAN frame of ``topics`` (default: all CAN topics, of either layout: one
+    can_msgs/Frame per frame or ammr_msgs/CanFrameBatch) in log-time order (file order for an
+    unfinished log)."""
     if topics is None:
         topics = can_topics(log)
     if not topics:
         return
     if log.t0_ns is None:
         log.t0_ns = log._first_ns()
+    frames, batched = _split_layouts(log, topics)
+    if batched:
+        got = _records_of(log, _batch_groups(log, batched))
+        if not frames:
+            yield from got
+            return
+        import heapq
+
+        yield from heapq.merge(iter_can_frames(log, frames), got, key=_log_time)
+        return
     fast = _fast_frames(log, topics)
     if fast is not None:
         yield from fast
         return
     yield from _frames_via_mcap(log, topics)
+
+
+def _log_time(r: CanRecord) -> int:
+    return r.log_time_ns
+
+
+def _split_layouts(log: "LogFile", topics: list[str]) -> tuple[list[str], list[str]]:
+    """``topics`` as (one frame per message, batches)."""
+    info = log.topics()
+    batched = [t for t in topics if t in info and _is_batch(info[t].schema)]
+    return [t for t in topics if t not in batched], batched
+
+
+def _can_groups(log: "LogFile", topics: list[str]) -> Iterator[tuple] | None:
+    """The frames of ``topics`` in log-time order as numpy-made batches (:func:`_can_batches`'s
+    tuples) when they are all of one layout and the fast path reads them; else None."""
+    frames, batched = _split_layouts(log, topics)
+    if batched and not frames:
+        return _batch_groups(log, batched)
+    if frames and not batched:
+        return _can_batches(log, frames)
+    return None
+
+
+def parse_can_batch(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                          np.ndarray, np.ndarray]:
+    """An ``ammr_msgs/msg/CanFrameBatch`` CDR payload -> ``(stamp_ns, frame_id, times_ns (int64,
+    stamp + cumulative dt_ns), id, dlc, data (n x 8 uint8), is_rtr, is_extended, is_error)``
+    with numpy (mcap_ros2's interpreted decoder reads the arrays element by element). Raises
+    ``ValueError`` on a payload that is not one in little-endian CDR (the caller falls back)."""
+    if len(data) < 48 or data[1] != 1:
+        raise ValueError("not a little-endian CDR CanFrameBatch")
+    sec, nsec, k = struct.unpack_from("<iII", data, 4)
+    end = 16 + k
+    if k == 0 or end > len(data) or data[end - 1] != 0:
+        raise ValueError("bad frame_id string")
+    name = data[16:end - 1].decode()
+    o = end
+    out = []
+    n = None
+    for dtype, per in (("<u4", 1), ("<u4", 1), ("u1", 1), ("u1", 8), ("u1", 1), ("u1", 1), ("u1", 1)):
+        o += -o % 4                     # (the 4-byte encapsulation header keeps CDR's alignment)
+        (m,) = _U32.unpack_from(data, o)
+        o += 4
+        if n is None:
+            n = m
+        if m != n * per:
+            raise ValueError(f"array of {m} elements for {n} frames")
+        width = np.dtype(dtype).itemsize
+        if o + m * width > len(data):
+            raise ValueError("cut short")
+        out.append(np.frombuffer(data, dtype, m, o))
+        o += m * width
+    dt, fid, dlc, d, rtr, ext, err = out
+    stamp = sec * 1_000_000_000 + nsec
+    times = stamp + np.cumsum(dt, dtype=np.int64)
+    return stamp, name, times, fid, dlc, d.reshape(-1, 8), rtr != 0, ext != 0, err != 0
+
+
+def _batch_arrays(log: "LogFile", channel: Any, message: Any, fallback: list) -> tuple:
+    """One batch message -> ``(times, id, dlc, data, rtr, ext, err, bus)``."""
+    try:
+        _, name, *arrays = parse_can_batch(message.data)
+    except (ValueError, struct.error, UnicodeDecodeError):
+        if not fallback:
+            from mcap_ros2.decoder import DecoderFactory
+
+            fallback.append(DecoderFactory())
+        try:
+            d = fallback[0].decoder_for("cdr", log.schema_of(channel))(message.data)
+            n = len(d.dt_ns)
+            data = np.frombuffer(bytes(d.data), np.uint8)
+            if not (len(d.id) == len(d.dlc) == len(d.is_rtr) == len(d.is_extended) == len(d.is_error) == n
+                    and len(data) == 8 * n):
+                raise ValueError(f"arrays of {len(d.dt_ns)}, {len(d.id)}, {len(d.dlc)}, {len(data)} (data) elements")
+        except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
+            raise InputError(f"{log.path}: a {channel.topic} message at log time {message.log_time} is not a "
+                             f"CanFrameBatch of 8 data bytes per frame ({exc})", field="FILE",
+                             value=str(log.path)) from None
+        stamp = d.header.stamp.sec * 1_000_000_000 + d.header.stamp.nanosec
+        name = d.header.frame_id
+        arrays = [stamp + np.cumsum(np.array(d.dt_ns, np.int64)), np.array(d.id, np.uint32),
+                  np.array(d.dlc, np.uint8), data.reshape(-1, 8), np.array(d.is_rtr, bool),
+                  np.array(d.is_extended, bool), np.array(d.is_error, bool)]
+    return (*arrays, name or channel.metadata.get("bus", "can0"))
+
+
+def _batch_groups(log: "LogFile", topics: list[str]) -> Iterator[tuple]:
+    """The frames of the CanFrameBatch topics ``topics`` in log-time order, in :func:`_can_batches`'s
+    tuples: the batches (a few per second: mcap's reader, finished or not) expanded with numpy,
+    those that overlap in time merged frame by frame (a stable sort: ties keep the batches' order)."""
+    group: list[tuple] = []
+    group_end = -1
+    fallback: list = []
+    for _, channel, message, _ in log.messages(topics, decode=False):
+        arrays = _batch_arrays(log, channel, message, fallback)
+        if not len(arrays[0]):
+            continue
+        if group and int(arrays[0][0]) >= group_end:
+            yield _merge_batch_group(group)
+            group = []
+        group_end = max(group_end, int(arrays[0].max()))
+        group.append((*arrays, _direction(channel.topic)))
+    if group:
+        yield _merge_batch_group(group)
+
+
+def _merge_batch_group(group: list[tuple]) -> tuple:
+    if len(group) == 1:
+        times, fid, dlc, data, rtr, ext, err, bus, direction = group[0]
+        order = None if bool((np.diff(times) >= 0).all()) else np.argsort(times, kind="stable")
+        n = len(times)
+        buses, dirs = [bus] * n, [direction] * n
+    else:
+        cols = [np.concatenate([g[k] for g in group]) for k in range(7)]
+        times, fid, dlc, data, rtr, ext, err = cols
+        buses = [g[7] for g in group for _ in range(len(g[0]))]
+        dirs = [g[8] for g in group for _ in range(len(g[0]))]
+        order = np.argsort(times, kind="stable")
+    if order is not None:
+        times, fid, dlc, data, rtr, ext, err = (a[order] for a in (times, fid, dlc, data, rtr, ext, err))
+        ol = order.tolist()
+        buses, dirs = [buses[i] for i in ol], [dirs[i] for i in ol]
+    data = np.ascontiguousarray(data).view("V8").ravel().tolist()
+    return (times.astype(np.uint64), fid.tolist(), dlc.tolist(), data, rtr.tolist(), ext.tolist(), err.tolist(),
+            buses, dirs)
+
+
+def batch_frame_counts(log: "LogFile") -> dict[str, int]:
+    """Frames per CanFrameBatch topic (each batch's count read from its payload)."""
+    topics = [t for t, ti in log.topics().items() if _is_batch(ti.schema)]
+    out = dict.fromkeys(topics, 0)
+    if topics:
+        fallback: list = []
+        for _, channel, message, _ in log.messages(topics, decode=False):
+            out[channel.topic] += len(_batch_arrays(log, channel, message, fallback)[0])
+    return out
 
 
 def _fast_frames(log: "LogFile", topics: list[str]) -> Iterator[CanRecord] | None:
@@ -326,9 +485,6 @@ def _records_of(log: "LogFile", batches: Iterator[tuple]) -> Iterator[CanRecord]
         for t, ln, i, n, d, r, x, e, b, dr in zip(ts, lt.tolist(), fid, dlc, data, rtr, ext, err, bus, direction,
                                                   strict=True):
             yield CanRecord(t, ln, b, dr, i, d if n == 8 else d[:n], x, r, e, n)
-
-
-_CAN_SCHEMAS = ("can_msgs/msg/Frame", "can_msgs/Frame")
 
 
 def _can_batches(log: "LogFile", topics: list[str]) -> Iterator[tuple] | None:
@@ -730,13 +886,36 @@ def abbreviate(obj: Any, max_chars: int) -> Any:
 
 def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None, *,
                        max_string: int | None = None) -> Iterator[str]:
-    """One line per message (see ``ammr log decode``). ``max_string``: cut longer strings (None:
-    print them whole)."""
+    """One line per message (see ``ammr log decode``); a CanFrameBatch (``can_layout="batch"``)
+    gives one line per frame, at the frame's own time among the other messages. ``max_string``:
+    cut longer strings (None: print them whole)."""
+    import heapq
+
     decoders: dict[str, CanDecoder] = {}
+    waiting: list[tuple[int, int, str, int, bytes]] = []   # batched frames not printed yet (a heap)
+    k = 0
+    fallback: list = []
+
+    def frame_line(ns: int, topic: str, fid: int, data: bytes) -> str:
+        t = log.t_s(ns)
+        dec = decoders.get(topic)
+        if dec is None:
+            dec = decoders[topic] = CanDecoder(spec)
+        return f"{t:12.6f}  {topic}  {dec.line(fid, data, t)}"
+
     for schema, channel, message, decoded in log.messages(topics):
+        # a batch's frames span its chunk: each is printed once no later message is earlier
+        while waiting and waiting[0][0] <= message.log_time:
+            ns, _, wt, fid, data = heapq.heappop(waiting)
+            yield frame_line(ns, wt, fid, data)
         t = log.t_s(message.log_time)
         topic = channel.topic
-        if schema is not None and _is_can(topic, schema.name) and decoded is not None:
+        if schema is not None and _is_batch(schema.name):
+            times, fid, dlc, data, *_ = _batch_arrays(log, channel, message, fallback)
+            for ns, i, n, d in zip(times.tolist(), fid.tolist(), dlc.tolist(), data, strict=True):
+                heapq.heappush(waiting, (ns, k, topic, i, d[:n].tobytes()))
+                k += 1
+        elif schema is not None and _is_can(topic, schema.name) and decoded is not None:
             dec = decoders.get(topic)
             if dec is None:
                 dec = decoders[topic] = CanDecoder(spec)
@@ -750,6 +929,9 @@ def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None, *,
         else:
             yield f"{t:12.6f}  {topic}  ({len(message.data)} bytes, schema {schema.name if schema else 'none'}: " \
                   "not decodable)"
+    while waiting:
+        ns, _, wt, fid, data = heapq.heappop(waiting)
+        yield frame_line(ns, wt, fid, data)
 
 
 @dataclass
@@ -811,8 +993,9 @@ def replay(log: LogFile, spec=None) -> ReplayResult:
     n = 0
     if log.t0_ns is None:
         log.t0_ns = log._first_ns()
-    batches = _can_batches(log, rx_topics)
-    raw = _fast_raw(log, rx_topics, ("can_msgs/msg/Frame", "can_msgs/Frame")) if batches is None else None
+    batches = _can_groups(log, rx_topics)
+    raw = (_fast_raw(log, rx_topics, _CAN_SCHEMAS) if batches is None and not _split_layouts(log, rx_topics)[1]
+           else None)
     if batches is not None:           # the Frames straight from numpy batches (the hot path)
         t0 = log.t0_ns
         for lt, fid, dlc, data, _, _, _, bus, _ in batches:

@@ -2,7 +2,14 @@
 Foxglove, ``ros2 bag`` and any MCAP reader open it without ROS and without this project.
 
 Every raw CAN frame is logged (``/can/<bus>/rx`` and ``/can/<bus>/tx``, ``can_msgs/msg/Frame``)
-beside the topics the bridge decodes from them:
+beside the topics the bridge decodes from them. Or, with ``can_layout="batch"``, the raw frames
+batched: one ``ammr_msgs/msg/CanFrameBatch`` message per bus, direction and chunk on
+``/can/<bus>/rx/batch`` and ``/can/<bus>/tx/batch`` (parallel arrays: the time after the
+previous frame in integer ns, id, dlc, 8 data bytes, flags; the batch closes with its chunk,
+so the 0.25 s crash-loss bound holds). One message per frame costs at least the 16-byte MCAP
+message index entry per frame (a saturated bus: 9,000 frames/s, 0.52 GB/h for the index alone);
+a batch costs one entry per 0.25 s. The price: a viewer shows a batch, not one can_msgs/Frame
+per frame (``ammr log`` reads both layouts alike; bench/README.md "Field logs" has the sizes).
 
 =================  ======================================  ==========================================
 topic              type                                    from
@@ -93,6 +100,9 @@ __all__ = [
     "UR_JOINT_NAMES",
     "McapRecorder",
     "can_topic",
+    "can_batch_topic",
+    "CAN_BATCH_TYPE",
+    "CAN_LAYOUTS",
     "joint_names_for",
 ]
 
@@ -110,6 +120,9 @@ TOPICS: dict[str, str] = {
     "/tf_static": "tf2_msgs/msg/TFMessage",
 }
 CAN_TYPE = "can_msgs/msg/Frame"
+CAN_BATCH_TYPE = "ammr_msgs/msg/CanFrameBatch"
+#: The raw-frame layouts (``McapRecorder(can_layout=...)``).
+CAN_LAYOUTS = ("frames", "batch")
 METADATA_NAME = "ammr.recording"
 EVENT_LOGGER = "ammr_bridge"          # rcl_interfaces/Log.name of the bridge events
 UR_JOINT_NAMES = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint",
@@ -126,6 +139,38 @@ _EVENT_LEVEL = {"estop": _ERROR, "recording_failed": _ERROR, "node_lost": _WARN,
 def can_topic(channel: str, direction: str) -> str:
     """``/can/<channel>/rx`` or ``/can/<channel>/tx``."""
     return f"/can/{channel}/{direction}"
+
+
+def can_batch_topic(channel: str, direction: str) -> str:
+    """``/can/<channel>/rx/batch`` or ``/can/<channel>/tx/batch`` (``can_layout="batch"``)."""
+    return f"/can/{channel}/{direction}/batch"
+
+
+_U32_MAX = 0xFFFFFFFF
+
+
+def encode_can_batch(bus: bytes, times: Sequence[int], ids: Sequence[int], datas: Sequence[bytes]) -> bytes:
+    """The CDR payload of an ``ammr_msgs/msg/CanFrameBatch``: ``bus`` (header.frame_id, utf-8),
+    the frames' receive times (UNIX ns, non-decreasing, consecutive ones < 2**32 ns apart: the
+    recorder starts a new batch otherwise), their ids and data (at most 8 bytes each)."""
+    import numpy as np
+
+    n = len(times)
+    t = np.array(times, np.int64)
+    dt = np.zeros(n, "<u4")
+    dt[1:] = np.diff(t)
+    fid = np.array(ids, "<u4")
+    dlc = np.fromiter(map(len, datas), np.uint8, n)
+    data = np.array(datas, "S8").tobytes()
+    ext = (fid > 0x7FF).astype(np.uint8).tobytes()
+    zeros = bytes(n)
+    sec, nsec = divmod(int(times[0]), 1_000_000_000)
+    k = len(bus) + 1
+    count = _U32.pack(n)
+    pad = _ZEROS[:-n % 4]
+    return b"".join((_ENCAP, _STAMP.pack(sec, nsec), _U32.pack(k), bus, b"\0", _ZEROS[:-(8 + 4 + k) % 4],
+                     count, dt.tobytes(), count, fid.tobytes(), count, dlc.tobytes(), pad, _U32.pack(8 * n), data,
+                     count, zeros, pad, count, ext, pad, count, zeros))
 
 
 def joint_names_for(spec: Spec) -> tuple[str, ...]:
@@ -278,6 +323,9 @@ class McapRecorder:
     (buses, frame senders, joint count; the embedded default if None). ``t0_unix_ns``: the UNIX
     time in ns of ``t_s = 0`` on the runner's clock (default: now). ``diagnostics_period_s``:
     the ``/diagnostics`` rate when attached. ``compression``: "zstd", "lz4" or "none".
+    ``can_layout``: "frames" (default: one can_msgs/Frame per frame on ``/can/<bus>/rx|tx``) or
+    "batch" (one ammr_msgs/CanFrameBatch per bus, direction and chunk on
+    ``/can/<bus>/rx|tx/batch``; see the module docstring).
     """
 
     def __init__(self, path_or_stream: str | os.PathLike | IO[bytes], spec: Spec | None = None, *,
@@ -285,12 +333,18 @@ class McapRecorder:
                  diagnostics_period_s: float = 1.0, compression: str = "zstd", chunk_size: int = 1 << 20,
                  chunk_duration_s: float | None = 0.25, fsync: bool = False,
                  metadata: dict[str, str] | None = None, joint_tf_rate_hz: float = 20.0,
-                 zstd_level: int = ZSTD_LEVEL) -> None:
+                 zstd_level: int = ZSTD_LEVEL, can_layout: str = "frames") -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
 
             spec = default_spec()
         self.spec = spec
+        if can_layout not in CAN_LAYOUTS:
+            raise InputError(f"can_layout = {can_layout!r}: must be 'frames' (one can_msgs/Frame per frame) or "
+                             "'batch' (one ammr_msgs/CanFrameBatch per bus, direction and chunk)",
+                             field="can_layout", value=can_layout)
+        self.can_layout = can_layout
+        self._batch = can_layout == "batch"
         if t0_unix_ns is None:
             t0_unix_ns = time.time_ns()
         if isinstance(t0_unix_ns, bool) or not isinstance(t0_unix_ns, int) or t0_unix_ns < 0:
@@ -353,6 +407,10 @@ class McapRecorder:
         self._channels: dict[str, int] = {}
         self._can: dict[tuple[str, str], tuple[int, int, str]] = {}   # (bus, direction) -> (cid, size, topic)
         self._can_seq = 0
+        #: can_layout "batch": the open chunk's batch per (bus, direction):
+        #: [cid, last ns, row in the open chunk, frame_id bytes, times, ids, datas]
+        self._batches: dict[tuple[str, str], list] = {}
+        self._frames_done = 0                         # raw frames in closed chunks
         self._next_diag_s = -math.inf
         self._core: Any = None
         self._yaw_rad = 0.0                          # the latest odometry yaw (dose markers)
@@ -370,8 +428,9 @@ class McapRecorder:
         self._t0_ns = t0_unix_ns
         self._init_encoders()
         self._writer.start(profile="ros2", library=f"ammr-hil {__version__} (ammr.bridge.recorder)")
+        unused = CAN_TYPE if self._batch else CAN_BATCH_TYPE   # the other layout's schema
         self._schema_ids = {name: self._writer.register_schema(name, "ros2msg", text.encode())
-                            for name, text in SCHEMAS.items()}
+                            for name, text in SCHEMAS.items() if name != unused}
         for bus in spec.buses:
             for direction in ("rx", "tx"):
                 self._can_channel(bus, direction)
@@ -385,6 +444,7 @@ class McapRecorder:
             "joint_names": ",".join(names),
             "buses": ",".join(spec.buses),
             "spec_sources": ";".join(f"{k}={v}" for k, v in spec.sources.items()),
+            "can_layout": can_layout,
             "time": "log_time = header.stamp = t0_unix_ns + round(t_s * 1e9); t_s on the bridge runner's clock",
         }
         info.update(metadata or {})
@@ -401,6 +461,13 @@ class McapRecorder:
             t = self._topic_of[row[0]]
             n[t] = n.get(t, 0) + 1
         return {t: n.get(t, 0) for t in self._topic_of.values()}
+
+    @property
+    def can_frames(self) -> int:
+        """Raw CAN frames recorded so far, in either layout (in the file or in the open chunk)."""
+        if not self._batch:
+            return sum(v for t, v in self.counts.items() if t.startswith("/can/"))
+        return self._frames_done + sum(len(b[4]) for b in tuple(self._batches.values()))
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record (``name`` -> string pairs), written and flushed now."""
@@ -452,13 +519,19 @@ class McapRecorder:
         key = (channel, direction)
         entry = self._can.get(key)
         if entry is None:
-            topic = can_topic(channel, direction)
             bus = self.spec.buses.get(channel)
             meta = {"bus": channel, "direction": direction, "seen_from": "host"}
             if bus is not None:
                 meta["bitrate"] = str(bus.bitrate)
-            cid = self._register(topic, CAN_TYPE, meta)
-            size = self._writer.can_channel(cid, channel)
+            if self._batch:
+                topic = can_batch_topic(channel, direction)
+                meta["layout"] = "batch"
+                cid = self._register(topic, CAN_BATCH_TYPE, meta)
+                size = 17                    # a frame's bytes in a batch: dt, id, dlc, data
+            else:
+                topic = can_topic(channel, direction)
+                cid = self._register(topic, CAN_TYPE, meta)
+                size = self._writer.can_channel(cid, channel)
             entry = self._can[key] = (cid, size, topic)
         return entry
 
@@ -507,16 +580,51 @@ class McapRecorder:
                 raise InputError("the recorder is finished: cannot add a frame", field="frame", value=frame)
             cid, size, _ = (self._can.get((frame.channel, direction))
                             or self._can_channel(frame.channel, direction))
-            self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
             data = frame.data
             if data.__class__ is not bytes:      # a bytearray (python-can's) is copied now, as it was
                 data = bytes(data)
-            self._pending.append((cid, seq, ns, frame.arbitration_id, data))
+            if self._batch:
+                b = self._batches.get((frame.channel, direction))
+                if b is None or ns < b[1] or ns - b[1] > _U32_MAX:
+                    b = self._open_batch(frame.channel, direction, cid, ns)
+                b[1] = ns
+                b[4].append(ns)
+                b[5].append(frame.arbitration_id)
+                b[6].append(data)
+            else:
+                self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
+                self._pending.append((cid, seq, ns, frame.arbitration_id, data))
             self._pending_bytes += size
             if ns >= self._deadline_ns or self._pending_bytes > self._chunk_size:
                 self._chunk_due(ns)
             elif self._chunk_open_ns is None:
                 self._open_chunk(ns)
+
+    def _open_batch(self, channel: str, direction: str, cid: int, ns: int) -> list:
+        """Under the lock: a new batch for (channel, direction) whose first frame came at ``ns``:
+        its message takes its place in the open chunk now (log-time order in the chunk), its
+        payload is encoded when the chunk closes (:meth:`_seal_batches`). A batch also ends
+        early when the time steps back or by 2**32 ns or more (dt_ns is unsigned 32-bit)."""
+        old = self._batches.get((channel, direction))
+        if old is not None:
+            self._seal(old)
+        self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
+        b = [cid, ns, len(self._pending), channel.encode(), [], [], []]
+        self._pending.append((cid, seq, ns, 0, None))
+        self._pending_bytes += 80
+        self._batches[(channel, direction)] = b
+        return b
+
+    def _seal(self, b: list) -> None:
+        row = self._pending[b[2]]
+        self._pending[b[2]] = (row[0], row[1], row[2], 0, encode_can_batch(b[3], b[4], b[5], b[6]))
+        self._frames_done += len(b[4])
+
+    def _seal_batches(self) -> None:
+        """Under the lock, before the open chunk is written: every open batch's payload."""
+        for b in self._batches.values():
+            self._seal(b)
+        self._batches.clear()
 
     # -- loss on a crash, bounded by time -------------------------------------------------------
     def _open_chunk(self, ns: int) -> None:
@@ -538,6 +646,8 @@ class McapRecorder:
             self._stream.flush()
 
     def _close_chunk(self) -> None:
+        if self._batches:
+            self._seal_batches()
         self._writer.close_chunk()
         self._pending = self._writer.pending
         self._pending_bytes = 0
@@ -900,6 +1010,8 @@ class McapRecorder:
                 return
             self.finished = True
             try:
+                if self._batches:
+                    self._seal_batches()
                 self._writer.finish()
                 self._pending = self._writer.pending
             finally:

@@ -5,8 +5,10 @@ Foxglove, ``ros2 bag`` or any MCAP reader without ROS installed and without this
 define them (comments dropped, constants and default values kept): ``builtin_interfaces``,
 ``std_msgs``, ``geometry_msgs``, ``nav_msgs``, ``tf2_msgs``, ``sensor_msgs``,
 ``diagnostic_msgs``, ``rcl_interfaces``, ``visualization_msgs``, ``can_msgs`` (ros-industrial's, as ros2_socketcan
-publishes it) and one type of our own, ``ammr_msgs/msg/DoseRate`` (no standard message fits a
-dose-rate reading with its detector range, status and counting time).
+publishes it) and two types of our own, ``ammr_msgs/msg/DoseRate`` (no standard message fits a
+dose-rate reading with its detector range, status and counting time) and
+``ammr_msgs/msg/CanFrameBatch`` (the raw frames of a chunk as parallel arrays: the recorder's
+``can_layout="batch"``).
 
 :func:`full_text` concatenates a type with every type it depends on, in the form the MCAP
 ``ros2msg`` schema encoding requires (and that rosbag2's MCAP plugin writes): the top-level
@@ -193,6 +195,22 @@ Marker[] markers
 """,
     # Ours. The constants are the DBC's value tables of DoseRate.dose_range / dose_status
     # (tests/test_recorder.py checks that they agree with ammr.protocol.messages).
+    "ammr_msgs/msg/CanFrameBatch": """\
+# Raw CAN frames of one bus and one direction, in the order they were seen (the recorder's
+# can_layout="batch": one message per bus, direction and chunk instead of one can_msgs/Frame per
+# frame). header.stamp: the first frame's receive time; header.frame_id: the bus. Frame i was
+# received at header.stamp + dt_ns[0] + ... + dt_ns[i] (dt_ns[0] = 0): integer nanoseconds,
+# exact. Its id, flags and dlc are the i-th elements, its bytes data[8*i : 8*i + dlc[i]] (8
+# bytes per frame, zero padded, as can_msgs/Frame's uint8[8]).
+std_msgs/Header header
+uint32[] dt_ns                    # receive time after the previous frame's, ns
+uint32[] id                       # arbitration id (29 bits when is_extended)
+uint8[] dlc                       # data length, 0..8
+uint8[] data                      # 8 bytes per frame
+bool[] is_rtr
+bool[] is_extended
+bool[] is_error
+""",
     "ammr_msgs/msg/DoseRate": """\
 # One reading of the dose-rate sensor (DBC frame DoseRate) and where the base was when it
 # arrived. header.stamp: reception time; header.frame_id: the frame of position (odom).
@@ -271,7 +289,8 @@ def full_text(datatype: str) -> str:
 #: The types the recorder writes.
 RECORDED_TYPES = ("can_msgs/msg/Frame", "nav_msgs/msg/Odometry", "tf2_msgs/msg/TFMessage", "std_msgs/msg/String",
                   "sensor_msgs/msg/JointState", "sensor_msgs/msg/Imu", "ammr_msgs/msg/DoseRate",
-                  "diagnostic_msgs/msg/DiagnosticArray", "rcl_interfaces/msg/Log", "visualization_msgs/msg/MarkerArray")
+                  "diagnostic_msgs/msg/DiagnosticArray", "rcl_interfaces/msg/Log", "visualization_msgs/msg/MarkerArray",
+                  "ammr_msgs/msg/CanFrameBatch")
 
 #: ``datatype -> complete ros2msg text`` for :data:`RECORDED_TYPES`.
 SCHEMAS: dict[str, str] = {t: full_text(t) for t in RECORDED_TYPES}

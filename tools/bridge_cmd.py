@@ -82,6 +82,9 @@ def add_subparser(sub) -> None:
     run.add_argument("--record", metavar="FILE.mcap",
                      help="log the session: every CAN frame received and sent, and the decoded topics (ROS 2 "
                           "schemas; opens in Foxglove; `ammr log info/decode/replay/plot FILE`)")
+    from ammr.tools.log_cmd import add_can_layout_option
+
+    add_can_layout_option(run)
     run.add_argument("--status", choices=("auto", "tty", "lines", "off"), default="auto",
                      help="live status on stderr: auto (refreshed line on a terminal, else a line every 5 s), tty, "
                           "lines, off")
@@ -247,7 +250,7 @@ def run_bridge(args: argparse.Namespace) -> int:
         bridge.add_ground_link(args.mavlink, key_file=args.mavlink_key)
     if args.record:
         try:
-            bridge.record(args.record)
+            bridge.record(args.record, can_layout=args.can_layout)
         except OSError as exc:
             raise ConfigError(f"--record {args.record}: cannot write: {exc.strerror or exc}", field="record",
                               value=args.record) from None

@@ -29,6 +29,9 @@ def add_subparser(sub) -> None:
     p.add_argument("--record", metavar="FILE.mcap",
                    help="record the session (raw CAN frames + decoded ROS 2 topics) into an MCAP log; "
                         "read it with `ammr log` or Foxglove")
+    from ammr.tools.log_cmd import add_can_layout_option
+
+    add_can_layout_option(p)
     p.set_defaults(func=run)
 
 
@@ -64,11 +67,12 @@ class DemoResult:
     mode: str = ""
     record_path: str = ""                         # --record: the MCAP log
     record_counts: dict = field(default_factory=dict)
+    record_frames: int = 0                        # raw CAN frames in it (either layout)
 
 
 def run(args: argparse.Namespace) -> int:
     res = run_demo(lockstep=args.lockstep, seed=args.seed, progress=None if args.quiet else _progress,
-                   record=args.record)
+                   record=args.record, can_layout=args.can_layout)
     print(format_summary(res))
     return 0 if res.odom_error_m < 0.05 and res.arm_samples > 0 else 1
 
@@ -77,7 +81,8 @@ def _progress(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: str | None = None) -> DemoResult:
+def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: str | None = None,
+             can_layout: str = "frames") -> DemoResult:
     from ammr.hil_tests.rig import LockstepRig
 
     if lockstep:
@@ -92,7 +97,8 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: st
             from ammr.bridge.recorder import McapRecorder
 
             # t0: the wall time of the bridge runner's t_s = 0.
-            rec = McapRecorder(record, rig.spec, t0_unix_ns=time.time_ns() - round(rig.t_s * 1e9))
+            rec = McapRecorder(record, rig.spec, t0_unix_ns=time.time_ns() - round(rig.t_s * 1e9),
+                               can_layout=can_layout)
             rec.attach(rig.core)
             rig.on_frame_seen(lambda seen: rec.tap(seen.sender, seen.frame))
         res = _program(rig, "lockstep (simulated bus and clock)" if lockstep else
@@ -104,7 +110,7 @@ def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: st
     if rec is not None:
         if rec.error is not None:
             raise rec.error
-        res.record_path, res.record_counts = str(rec.path), dict(rec.counts)
+        res.record_path, res.record_counts, res.record_frames = str(rec.path), dict(rec.counts), rec.can_frames
     return res
 
 
@@ -229,7 +235,7 @@ def format_summary(r: DemoResult) -> str:
         lines.append(f"  bridge loop wake lateness p99: {r.wake_late_p99_ms:.3f} ms")
     lines.append("  boards: " + ", ".join(f"{n} {s}" for n, s in r.node_states.items()) + f"; bridge flags: {r.flags}")
     if r.record_path:
-        frames = sum(v for k, v in r.record_counts.items() if k.startswith("/can/"))
-        lines.append(f"  log: {r.record_path} ({sum(r.record_counts.values())} messages, {frames} of them raw CAN "
-                     f"frames): `ammr log info {r.record_path}`, or open it in Foxglove")
+        batched = any(k.endswith("/batch") for k in r.record_counts)
+        lines.append(f"  log: {r.record_path} ({sum(r.record_counts.values())} messages; {r.record_frames} raw CAN "
+                     f"frames{', batched' if batched else ''}): `ammr log info {r.record_path}`, or open it in Foxglove")
     return "\n".join(lines)

@@ -98,6 +98,7 @@ def add_subparser(sub) -> None:
     q.add_argument("--direction", choices=("spec", "file"), default="spec",
                    help="rx/tx: spec (tx if the host sends the ID; default) or file (the capture's own flag)")
     q.add_argument("--raw-only", action="store_true", help="only the raw frames, no derived topics")
+    add_can_layout_option(q)
     add_spec_arguments(q)
     q.set_defaults(func=run_import)
 
@@ -151,6 +152,15 @@ def add_subparser(sub) -> None:
                    help="output file: .png/.svg/.pdf (needs matplotlib: the [plot] extra) or .csv "
                         "(default: FILE with .png, or .csv without matplotlib)")
     q.set_defaults(func=run_plot)
+
+
+def add_can_layout_option(p) -> None:
+    """``--can-layout frames|batch``: the raw frames in the MCAP log (McapRecorder's can_layout)."""
+    p.add_argument("--can-layout", choices=("frames", "batch"), default="frames",
+                   help="raw CAN frames in the log: frames (one can_msgs/Frame per frame on /can/<bus>/rx|tx; "
+                        "default) or batch (one ammr_msgs/CanFrameBatch per bus, direction and 0.25 s chunk on "
+                        "/can/<bus>/rx|tx/batch: ~1/2 the file at a saturated bus; every `ammr log` command reads "
+                        "both)")
 
 
 def _pipe_safe(fn):
@@ -238,9 +248,14 @@ def format_info(log: LogFile) -> str:
         lines.append("compression: " + ", ".join(f"{k}: {v} chunk{'s' if v != 1 else ''}" for k, v in comp.items()))
     width = max((len(t) for t in topics), default=5)
     lines.append(f"channels:    {len(topics)}")
+    from ammr.bridge.log_reader import batch_frame_counts
+
+    batched = batch_frame_counts(log)      # can_layout "batch": the frames in the batches
     for t in topics.values():
         rate = f"{t.count / dur:9.2f} Hz" if dur > 0 else " " * 12
-        lines.append(f"  {t.topic:<{width}}  {t.count:8d} msgs {rate}  : {t.schema} [{t.encoding}]")
+        n = batched.get(t.topic)
+        frames = "" if n is None else f"  ({n} frames" + (f", {n / dur:.2f}/s)" if dur > 0 else ")")
+        lines.append(f"  {t.topic:<{width}}  {t.count:8d} msgs {rate}  : {t.schema} [{t.encoding}]{frames}")
     schemas = sorted({(t.schema, t.encoding) for t in topics.values()})
     lines.append(f"schemas:     {len(schemas)}")
     for name, enc in schemas:
@@ -380,7 +395,7 @@ def run_import(args: argparse.Namespace) -> int:
     from ammr.bridge.log_convert import import_can_log
 
     res = import_can_log(args.file, args.out, _load_spec(args), channel_map=_parse_map(args.map),
-                         direction=args.direction, derive=not args.raw_only)
+                         direction=args.direction, derive=not args.raw_only, can_layout=args.can_layout)
     derived = {k: v for k, v in res.counts.items() if not k.startswith("/can/") and v}
     print(f"wrote {res.out}: {res.frames} frames ({res.rx} rx, {res.tx} tx; {res.skipped} error/remote/FD frames "
           f"skipped) over {res.duration_s:.3f} s from {res.format} {res.source}; channels "
