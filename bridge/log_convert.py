@@ -260,8 +260,11 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     like a UNIX time (after 2001; to the microsecond), else 0 (a capture with relative times)."""
     import can
 
-    from ammr.bridge.recorder import McapRecorder
+    from ammr.bridge.recorder import CAN_LAYOUTS, McapRecorder
 
+    if can_layout not in CAN_LAYOUTS:
+        raise InputError(f"can_layout = {can_layout!r}: must be one of {', '.join(CAN_LAYOUTS)}", field="can_layout",
+                         value=can_layout)
     src = Path(src)
     if not src.is_file():
         raise InputError(f"{src}: no such file", field="FILE", value=str(src))
@@ -269,11 +272,6 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     if suffix not in IMPORT_SUFFIXES:
         raise InputError(f"{src}: unknown capture format {suffix or '(no suffix)'!r} (python-can reads "
                          f"{', '.join(IMPORT_SUFFIXES)})", field="FILE", value=str(src))
-    from ammr.bridge.recorder import CAN_LAYOUTS
-
-    if can_layout not in CAN_LAYOUTS:
-        raise InputError(f"can_layout = {can_layout!r}: must be one of {', '.join(CAN_LAYOUTS)}", field="can_layout",
-                         value=can_layout)
     if direction not in ("spec", "file"):
         raise InputError(f"direction = {direction!r}: must be 'spec' or 'file'", field="direction", value=direction)
     out = Path(out) if out is not None else src.with_suffix(".mcap")
