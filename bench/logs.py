@@ -66,6 +66,12 @@ def _scaled(v, topic: str, k: float):
     return dataclasses.replace(v, t_s=v.t_s / k)
 
 
+def _shifted(v, topic: str, dt: float):
+    if topic == "odometry":
+        return dataclasses.replace(v, time_s=v.time_s + dt)
+    return dataclasses.replace(v, t_s=v.t_s + dt)
+
+
 def bench_record(args, spec, frames, samples, rig) -> dict:
     from mcap.writer import Writer
     from mcap_ros2.writer import Writer as Ros2Writer
@@ -83,6 +89,14 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
     n_frames = len(frames)
     n_dec = len(items) - n_frames
     out = {"bus_s": bus_s, "frames": n_frames, "decoded": n_dec, "k": k}
+    # The decoded topics at the session's own rate instead (not k times faster): those of the
+    # session's first bus_s seconds, moved onto the compressed frames' span (a size figure only).
+    first = frames[0][0]
+    shift = first / k - first
+    own_rate = [x for x in items if x[1] == 0]
+    own_rate += [(_t(topic, v) + shift, 1, (topic, _shifted(v, topic, shift))) for topic, v in samples
+                 if first <= _t(topic, v) <= first + bus_s]
+    own_rate.sort(key=lambda x: (x[0], x[1]))
     st = rig.core.state()
 
     def run_ours(path, level=None, layout="frames", feed=items):
@@ -144,6 +158,13 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
         qd = Path(d) / "ours-decoded.mcap"
         run_ours(qd, feed=[x for x in items if x[1] == 1])
         out["decoded_bytes"] = qd.stat().st_size
+        for layout in ("frames", "batch"):
+            qo = Path(d) / f"ours-own-rate-{layout}.mcap"
+            run_ours(qo, layout=layout, feed=own_rate)
+            out[f"own_rate_{layout}_bytes"] = qo.stat().st_size
+        run_ours(qd, feed=[x for x in own_rate if x[1] == 1])
+        out["own_rate_decoded_bytes"] = qd.stat().st_size
+        out["own_rate_decoded"] = sum(1 for x in own_rate if x[1] == 1)
         out["levels"] = {}
         for level in args.levels:
             q = Path(d) / f"ours-{level}.mcap"
@@ -213,21 +234,26 @@ def bench_replay(args, spec, frames) -> dict:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "session.mcap"
         rec = McapRecorder(path, spec, t0_unix_ns=1_700_000_000_000_000_000)
+        bpath = Path(d) / "session-batch.mcap"         # the same session, can_layout="batch"
+        brec = McapRecorder(bpath, spec, t0_unix_ns=1_700_000_000_000_000_000, can_layout="batch")
         core = BridgeCore(spec)
         rec.attach(core)
+        brec.attach(core)
         rx = []
         for t, sender, f in frames:
             rec.tap(sender, f)
+            brec.tap(sender, f)
             if sender != "host":
                 rx.append(f)
                 core.on_frame(f)
         rec.finish()
+        brec.finish()
         n = len(rx)
         out["rx"] = n
         # interleaved rounds (a busy spell of the machine hits every figure alike): the core alone
         # in memory (a fresh core per pass), a replay, its fixed part (a fresh core -- its codec
         # is compiled -- and the file opened), reading the frames alone (file -> CanRecord)
-        best = {"core": [], "replay": [], "fixed": [], "read": []}
+        best = {"core": [], "replay": [], "fixed": [], "read": [], "replay_batch": [], "read_batch": []}
         for _ in range(args.repeats):
             c = BridgeCore(spec)
             of = c.on_frame
@@ -249,11 +275,23 @@ def bench_replay(args, spec, frames) -> dict:
             with LogFile(path) as log:
                 m = sum(1 for _ in iter_can_frames(log, ["/can/can0/rx"]))
             best["read"].append(time.process_time() - t0)
+            t0 = time.process_time()
+            with LogFile(bpath) as log:
+                bres = replay(log, spec)
+            best["replay_batch"].append(time.process_time() - t0)
+            assert bres.frames == n and bres.odometry == res.odometry and bres.max_position_error_m == 0.0
+            t0 = time.process_time()
+            with LogFile(bpath) as log:
+                mb = sum(1 for _ in iter_can_frames(log, ["/can/can0/rx/batch"]))
+            best["read_batch"].append(time.process_time() - t0)
+            assert mb == m
         out["core_hz"] = n / min(best["core"])
         out["replay_hz"] = n / min(best["replay"])
         out["replay_fixed_s"] = min(best["fixed"])
         out["replay_marginal_hz"] = n / max(1e-9, min(best["replay"]) - min(best["fixed"]))
         out["read_hz"] = m / min(best["read"])
+        out["replay_batch_hz"] = n / min(best["replay_batch"])
+        out["read_batch_hz"] = m / min(best["read_batch"])
         nall = len(frames)
         out["all"] = nall
         for fmt in ("log", "asc", "blf"):
@@ -323,6 +361,11 @@ def main(argv=None) -> int:
           f"{(r['batch_bytes'] - r['batch_chunk_bytes'] - r['batch_index_bytes']) / nf:.1f} B; the decoded topics "
           f"alone (no raw frames) {r['decoded_bytes'] * h / 1e9:.3f} GB/h, so the batched frames "
           f"{(r['batch_bytes'] - r['decoded_bytes']) / nf:.1f} B per frame")
+    print(f"    the decoded topics at the session's own rate ({r['own_rate_decoded']} samples in the "
+          f"{r['bus_s']:.2f} s, not {r['k']:.2f}x faster; size only, one run): frames layout "
+          f"{r['own_rate_frames_bytes'] * h / 1e9:.3f} GB/h, batch layout {r['own_rate_batch_bytes'] * h / 1e9:.3f} GB/h "
+          f"({'met' if r['own_rate_batch_bytes'] * h / 1e9 <= 0.5 else 'NOT met'}: <= 0.5 GB/h); the decoded topics "
+          f"alone {r['own_rate_decoded_bytes'] * h / 1e9:.3f} GB/h")
     q = bench_replay(args, spec, frames)
     print(f"\n(b) the session's {q['rx']} rx frames ({q['all']} in all), CPU clock, best of {args.repeats}")
     rows = [("", "frames/s", "vs the core alone")]
@@ -334,6 +377,10 @@ def main(argv=None) -> int:
                  f"{q['replay_marginal_hz']:,.0f}", f"{q['replay_marginal_hz'] / q['core_hz']:.2f}"))
     rows.append(("  reading the frames alone (iter_can_frames)", f"{q['read_hz']:,.0f}",
                  f"{q['read_hz'] / q['core_hz']:.2f}"))
+    rows.append(("ammr log replay, can_layout=\"batch\" log of the same session", f"{q['replay_batch_hz']:,.0f}",
+                 f"{q['replay_batch_hz'] / q['core_hz']:.2f}"))
+    rows.append(("  reading the frames alone, batch layout", f"{q['read_batch_hz']:,.0f}",
+                 f"{q['read_batch_hz'] / q['core_hz']:.2f}"))
     rows.append(("ammr log import (candump .log -> MCAP + derived topics)", f"{q['import_hz']:,.0f}",
                  f"{q['import_hz'] / q['core_hz']:.2f}"))
     for fmt in ("log", "asc", "blf"):

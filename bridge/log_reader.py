@@ -386,24 +386,24 @@ def parse_can_batch(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray, np.n
     return stamp, name, times, fid, dlc, d.reshape(-1, 8), rtr != 0, ext != 0, err != 0
 
 
-def _batch_arrays(log: "LogFile", channel: Any, message: Any, fallback: list) -> tuple:
+def _batch_arrays(log: "LogFile", channel: Any, log_time: int, payload: bytes, fallback: list) -> tuple:
     """One batch message -> ``(times, id, dlc, data, rtr, ext, err, bus)``."""
     try:
-        _, name, *arrays = parse_can_batch(message.data)
+        _, name, *arrays = parse_can_batch(payload)
     except (ValueError, struct.error, UnicodeDecodeError):
         if not fallback:
             from mcap_ros2.decoder import DecoderFactory
 
             fallback.append(DecoderFactory())
         try:
-            d = fallback[0].decoder_for("cdr", log.schema_of(channel))(message.data)
+            d = fallback[0].decoder_for("cdr", log.schema_of(channel))(payload)
             n = len(d.dt_ns)
             data = np.frombuffer(bytes(d.data), np.uint8)
             if not (len(d.id) == len(d.dlc) == len(d.is_rtr) == len(d.is_extended) == len(d.is_error) == n
                     and len(data) == 8 * n):
                 raise ValueError(f"arrays of {len(d.dt_ns)}, {len(d.id)}, {len(d.dlc)}, {len(data)} (data) elements")
         except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
-            raise InputError(f"{log.path}: a {channel.topic} message at log time {message.log_time} is not a "
+            raise InputError(f"{log.path}: a {channel.topic} message at log time {log_time} is not a "
                              f"CanFrameBatch of 8 data bytes per frame ({exc})", field="FILE",
                              value=str(log.path)) from None
         stamp = d.header.stamp.sec * 1_000_000_000 + d.header.stamp.nanosec
@@ -416,13 +416,14 @@ def _batch_arrays(log: "LogFile", channel: Any, message: Any, fallback: list) ->
 
 def _batch_groups(log: "LogFile", topics: list[str]) -> Iterator[tuple]:
     """The frames of the CanFrameBatch topics ``topics`` in log-time order, in :func:`_can_batches`'s
-    tuples: the batches (a few per second: mcap's reader, finished or not) expanded with numpy,
-    those that overlap in time merged frame by frame (a stable sort: ties keep the batches' order)."""
+    tuples: the batches (through the message indexes, else mcap's reader: an unfinished file)
+    expanded with numpy, those that overlap in time merged frame by frame (a stable sort: ties
+    keep the batches' order)."""
     group: list[tuple] = []
     group_end = -1
     fallback: list = []
-    for _, channel, message, _ in log.messages(topics, decode=False):
-        arrays = _batch_arrays(log, channel, message, fallback)
+    for channel, log_time, payload in _batch_messages(log, topics):
+        arrays = _batch_arrays(log, channel, log_time, payload, fallback)
         if not len(arrays[0]):
             continue
         if group and int(arrays[0][0]) >= group_end:
@@ -432,6 +433,14 @@ def _batch_groups(log: "LogFile", topics: list[str]) -> Iterator[tuple]:
         group.append((*arrays, _direction(channel.topic)))
     if group:
         yield _merge_batch_group(group)
+
+
+def _batch_messages(log: "LogFile", topics: list[str]) -> Iterator[tuple[Any, int, bytes]]:
+    """``(channel, log_time, payload)`` of the batch topics ``topics`` in log-time order."""
+    raw = _indexed_raw(log, topics, _BATCH_SCHEMAS)
+    if raw is not None:
+        return raw
+    return ((ch, m.log_time, m.data) for _, ch, m, _ in log.messages(topics, decode=False))
 
 
 def _merge_batch_group(group: list[tuple]) -> tuple:
@@ -461,8 +470,8 @@ def batch_frame_counts(log: "LogFile") -> dict[str, int]:
     out = dict.fromkeys(topics, 0)
     if topics:
         fallback: list = []
-        for _, channel, message, _ in log.messages(topics, decode=False):
-            out[channel.topic] += len(_batch_arrays(log, channel, message, fallback)[0])
+        for channel, log_time, payload in _batch_messages(log, topics):
+            out[channel.topic] += len(_batch_arrays(log, channel, log_time, payload, fallback)[0])
     return out
 
 
@@ -911,7 +920,7 @@ def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None, *,
         t = log.t_s(message.log_time)
         topic = channel.topic
         if schema is not None and _is_batch(schema.name):
-            times, fid, dlc, data, *_ = _batch_arrays(log, channel, message, fallback)
+            times, fid, dlc, data, *_ = _batch_arrays(log, channel, message.log_time, message.data, fallback)
             for ns, i, n, d in zip(times.tolist(), fid.tolist(), dlc.tolist(), data, strict=True):
                 heapq.heappush(waiting, (ns, k, topic, i, d[:n].tobytes()))
                 k += 1
