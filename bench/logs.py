@@ -7,12 +7,16 @@ imported and exported -- each against a baseline measured in the same run.
     2200`` times faster too, so the decoded share is conservative). Figures: CPU share of one core
     (CPU s per s of bus time) and file size per hour. Baselines: mcap_ros2's writer (a dict per
     message, its own CDR encoder) and mcap's plain ``Writer`` (one ``add_message`` per frame,
-    the payload pre-encoded, size-only 1 MiB zstd chunks) on the same messages.
+    the payload pre-encoded, size-only 1 MiB zstd chunks) on the same messages. Beside ours
+    (one can_msgs/Frame per frame), the same session with ``can_layout="batch"`` (one
+    ammr_msgs/CanFrameBatch per bus, direction and chunk), the decoded topics recorded alone (the
+    split of the size), and, as a size figure, both layouts with the decoded topics at the
+    session's own rate instead of ``k`` times faster.
 (b) **Offline replay** (``ammr.bridge.log_reader.replay``: read the file, parse the frames, run a
     fresh core, compare with /odom) against the bridge core alone on the same frames in memory
     (``BridgeCore.on_frame``): target >= 50 % of the core's speed. **Import** (candump -L .log ->
     MCAP with the derived topics) and **export** (MCAP -> .log/.asc/.blf) in frames/s on the
-    same session.
+    same session; replay and reading of the batched log of the same session too.
 
     python bench/logs.py [--seconds 6] [--rate 9000] [--repeats 3]
 """

@@ -5,6 +5,11 @@ writer; ``ammr log`` (tools/log_cmd.py) is its command line.
 
 A log that did not finish (the robot lost power) has no summary: the reader then reads it
 linearly as far as it goes and says so.
+
+Raw frames come in either of the recorder's layouts: one ``can_msgs/msg/Frame`` per frame
+(``/can/<bus>/rx|tx``) or ``ammr_msgs/msg/CanFrameBatch`` (``/can/<bus>/rx|tx/batch``, the
+recorder's ``can_layout="batch"``); :func:`iter_can_frames`, :func:`replay` and
+:func:`iter_decoded_lines` give the same frames from both.
 """
 
 from __future__ import annotations

@@ -302,3 +302,18 @@ def test_import_and_demo_take_can_layout_batch(both, tmp_path, capsys, monkeypat
         assert res.compared == res.recorded > 0 and res.max_position_error_m == 0.0
     shutil.rmtree(tmp_path, ignore_errors=True)
 
+
+
+@pytest.mark.usefixtures("no_leaks", "no_can_environment")
+def test_ammr_bridge_records_batches_with_can_layout_batch(tmp_path, capsys):
+    import random
+
+    path = tmp_path / "bridge.mcap"
+    assert main(["bridge", "--interface", "virtual", "--channel", f"batch-{random.randrange(1 << 30)}", "--record",
+                 str(path), "--can-layout", "batch", "--duration", "0.3", "--status", "off"]) == 0
+    err = capsys.readouterr().err
+    assert "raw CAN frames, batched)" in err
+    with LogFile(path) as log:
+        assert can_topics(log) == ["/can/can0/rx/batch", "/can/can0/tx/batch"]
+        assert log.metadata["ammr.recording"]["can_layout"] == "batch" and "ammr.bridge" in log.metadata
+        assert any(r.direction == "tx" for r in iter_can_frames(log))

@@ -288,7 +288,8 @@ def run_bridge(args: argparse.Namespace) -> int:
             print(f"ammr bridge: the log {args.record} stopped early: {rec.error} (what it holds: `ammr log repair "
                   f"{args.record}`); exit {EXIT_LOG_FAILED}", file=sys.stderr, flush=True)
             return EXIT_LOG_FAILED
-        print(f"ammr bridge: log {args.record} ({sum(rec.counts.values())} messages)", file=sys.stderr, flush=True)
+        print(f"ammr bridge: log {args.record} ({sum(rec.counts.values())} messages, {rec.can_frames} raw CAN frames"
+              f"{', batched' if rec.can_layout == 'batch' else ''})", file=sys.stderr, flush=True)
     return 0
 
 
