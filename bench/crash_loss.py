@@ -15,6 +15,7 @@ and its CAN frames decode.
 
     python bench/crash_loss.py                      # 5 kills each: demo, recorder-flood, saturated, quiet
     python bench/crash_loss.py --kills 2 --modes demo
+    python bench/crash_loss.py --can-layout batch   # the raw frames batched (loss: the newest frame)
 """
 
 from __future__ import annotations
@@ -57,14 +58,14 @@ from ammr.bridge.runtime import Bridge
 from ammr.firmware_spec import default_spec
 from ammr.plant_models.plant import RobotPlant
 from ammr.runtime.realtime import RealtimeRunner
-path, rate = sys.argv[1], float(sys.argv[2])
+path, rate, layout = sys.argv[1], float(sys.argv[2]), sys.argv[3]
 spec = default_spec()
 name = "crash-saturated"
 plant = RobotPlant(spec, seed=0)
 prun = RealtimeRunner(plant.nodes, {"can0": lambda: can.Bus(interface="virtual", channel=name)},
                       advance=plant.advance, name="plant")
 bridge = Bridge(lambda: can.Bus(interface="virtual", channel=name), spec=spec)
-bridge.record(path)
+bridge.record(path, can_layout=layout)
 prun.start(); bridge.start()
 def flood():
     bus = can.Bus(interface="virtual", channel=name)
@@ -128,18 +129,19 @@ def _read_line(proc: subprocess.Popen, prefix: str, timeout_s: float) -> str:
     raise RuntimeError(f"no {prefix!r} from {proc.args!r} within {timeout_s} s")
 
 
-def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, run_s: tuple[float, float]) -> dict:
+def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, run_s: tuple[float, float],
+               layout: str = "frames") -> dict:
     """One kill. ``mode``: "quiet" (``ammr bridge`` alone on a virtual bus: its own ~10 frames/s),
     "demo" (``ammr bridge`` + ``ammr plant --serve``), "remote-flood" (the same + a flood process
     on the served bus: what python-can-remote carries) or "saturated" (see SATURATED)."""
-    from ammr.bridge.log_reader import LogFile
+    from ammr.bridge.log_reader import LogFile, iter_can_frames
 
     path = workdir / f"crash-{mode}-{rng.randrange(1 << 30)}.mcap"
     procs: list[subprocess.Popen] = []
     try:
         if mode in ("saturated", "recorder-flood"):
             script = SATURATED if mode == "saturated" else RECORDER_FLOOD
-            bridge = subprocess.Popen([sys.executable, "-c", script, str(path), str(flood_hz)],
+            bridge = subprocess.Popen([sys.executable, "-c", script, str(path), str(flood_hz), layout],
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         elif mode == "quiet":
             bus = ["--interface", "virtual", "--channel", f"q{os.getpid()}"]
@@ -155,7 +157,8 @@ def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, ru
                                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         if mode not in ("saturated", "recorder-flood"):
             extra = [] if mode == "quiet" else ["--enable", "--twist", "0.2,0,0.1"]
-            bridge = subprocess.Popen(_ammr("bridge", *bus, "--record", str(path), "--status", "off", *extra),
+            bridge = subprocess.Popen(_ammr("bridge", *bus, "--record", str(path), "--can-layout", layout, "--status",
+                                            "off", *extra),
                                       stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         procs.append(bridge)
         _read_line(bridge, "ammr bridge: running", 30)
@@ -178,6 +181,13 @@ def crash_once(mode: str, rng: random.Random, workdir: Path, flood_hz: float, ru
                 rx += 1
                 rx_times.append(msg.log_time)
             last = msg.log_time if last is None else max(last, msg.log_time)
+        if layout == "batch":             # a batch's log time is its first frame's: count the frames
+            rx = 0
+            for fr in iter_can_frames(log):
+                last = fr.log_time_ns if last is None else max(last, fr.log_time_ns)
+                if fr.direction == "rx":
+                    rx += 1
+                    rx_times.append(fr.log_time_ns)
         # The bus rate the bridge saw: rx frames in the last 2 s of the file.
         rate = sum(1 for t in rx_times if t > last - 2_000_000_000) / 2.0 if rx_times else 0.0
         replays = "ammr.bridge" in log.metadata
@@ -200,14 +210,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="frames/s the flood adds to the plant's ~2,200 (default 6800: ~9,000 in all)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--run", default="3,8", help="random time before the kill, MIN,MAX seconds (default 3,8)")
+    ap.add_argument("--can-layout", choices=("frames", "batch"), default="frames",
+                    help="the recorder's raw-frame layout (default frames)")
     args = ap.parse_args(argv)
     rng = random.Random(args.seed)
     lo, hi = (float(x) for x in args.run.split(","))
-    print(f"ammr bridge --record, kill -9 after U({lo:g}, {hi:g}) s; loss = kill time - newest message's time")
+    print(f"ammr bridge --record --can-layout {args.can_layout}, kill -9 after U({lo:g}, {hi:g}) s; loss = kill time - "
+          "newest message's (batched: frame's) time")
     worst = 0.0
     with tempfile.TemporaryDirectory() as d:
         for mode in args.modes.split(","):
-            rows = [crash_once(mode, rng, Path(d), args.flood, (lo, hi)) for _ in range(args.kills)]
+            rows = [crash_once(mode, rng, Path(d), args.flood, (lo, hi), args.can_layout) for _ in range(args.kills)]
             for r in rows:
                 print(f"  {mode:<14} loss {r['loss_s']:6.3f} s  {r['messages']:7d} msgs ({r['rx_hz']:5.0f} rx frames/s) "
                       f"{r['bytes'] / 1024:8.1f} KiB  replay metadata {'yes' if r['replays'] else 'NO'}")
