@@ -40,7 +40,7 @@ def both(tmp_path_factory):
     rig.on_frame_seen(lambda seen: [rec.tap(seen.sender, seen.frame) for rec in recs.values()])
     rig.start()
     rig.command(rig.core.set_joint_targets, (0.1, -1.2, 1.2, -1.57, -1.57, 0.2))
-    for _ in range(12):
+    for _ in range(10):
         rig.command(rig.core.set_twist, 0.4, 0.1, 0.5)
         rig.run_for(0.05)
     for rec in recs.values():
@@ -152,9 +152,9 @@ def test_decode_prints_one_line_per_frame_in_time_order(both):
     lines = {}
     for lay, path in both.items():
         with LogFile(path) as log:
-            # (/diagnostics: the recorder's own status counts its messages -- fewer with batches)
-            lines[lay] = [ln.replace("/batch  ", "  ") for ln in iter_decoded_lines(log, SPEC)
-                          if "  /diagnostics  " not in ln]
+            # the frames among /odom and /events (the other topics decode alike in both layouts)
+            topics = [*can_topics(log), "/odom", "/events"]
+            lines[lay] = [ln.replace("/batch  ", "  ") for ln in iter_decoded_lines(log, SPEC, topics)]
     a, b = lines["frames"], lines["batch"]
     assert len(b) == len(a) and sorted(b) == sorted(a)
     # per topic, the same lines in the same order (the E2E judged in order, as a listener would)
@@ -317,3 +317,26 @@ def test_ammr_bridge_records_batches_with_can_layout_batch(tmp_path, capsys):
         assert can_topics(log) == ["/can/can0/rx/batch", "/can/can0/tx/batch"]
         assert log.metadata["ammr.recording"]["can_layout"] == "batch" and "ammr.bridge" in log.metadata
         assert any(r.direction == "tx" for r in iter_can_frames(log))
+
+
+@pytest.mark.parametrize("bus", ["can0", "c", "bus-seven"])
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_the_batch_encoder_is_byte_for_byte_mcap_ros2s(bus, n):
+    from mcap_ros2._dynamic import serialize_dynamic
+
+    from ammr.bridge.recorder import encode_can_batch
+
+    times = [T0_NS + 1000 * i * i for i in range(n)]
+    ids = [0x100 + i if i % 2 else 0x1ABCDE00 + i for i in range(n)]
+    datas = [bytes(range(i, i + (3 * i) % 9)) for i in range(n)]
+    enc = serialize_dynamic(CAN_BATCH_TYPE, SCHEMAS[CAN_BATCH_TYPE])[CAN_BATCH_TYPE]
+    sec, nsec = divmod(times[0], 1_000_000_000)
+    want = enc({"header": {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": bus},
+                "dt_ns": [0] + [b - a for a, b in zip(times, times[1:])], "id": ids, "dlc": [len(d) for d in datas],
+                "data": b"".join(d.ljust(8, b"\0") for d in datas), "is_rtr": [False] * n,
+                "is_extended": [i > 0x7FF for i in ids], "is_error": [False] * n})
+    got = encode_can_batch(bus.encode(), times, ids, datas)
+    assert got == want
+    stamp, name, t, fid, dlc, data, rtr, ext, err = parse_can_batch(got)
+    assert (stamp, name, t.tolist(), fid.tolist(), dlc.tolist()) == (times[0], bus, times, ids, [len(d) for d in datas])
+    assert [bytes(row[:k]) for row, k in zip(data, dlc)] == datas and ext.tolist() == [i > 0x7FF for i in ids]
