@@ -367,7 +367,8 @@ def main(argv=None) -> int:
           f"{(r['batch_bytes'] - r['decoded_bytes']) / nf:.1f} B per frame")
     print(f"    the decoded topics at the session's own rate ({r['own_rate_decoded']} samples in the "
           f"{r['bus_s']:.2f} s, not {r['k']:.2f}x faster; size only, one run): frames layout "
-          f"{r['own_rate_frames_bytes'] * h / 1e9:.3f} GB/h, batch layout {r['own_rate_batch_bytes'] * h / 1e9:.3f} GB/h "
+          f"{r['own_rate_frames_bytes'] * h / 1e9:.3f} GB/h, batch layout "
+          f"{r['own_rate_batch_bytes'] * h / 1e9:.3f} GB/h "
           f"({'met' if r['own_rate_batch_bytes'] * h / 1e9 <= 0.5 else 'NOT met'}: <= 0.5 GB/h); the decoded topics "
           f"alone {r['own_rate_decoded_bytes'] * h / 1e9:.3f} GB/h")
     q = bench_replay(args, spec, frames)

@@ -256,8 +256,9 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     ``direction``: "spec" (tx if the host sends that ID, as seen from the host) or "file" (the
     capture's own rx/tx flag; candump -L and CSV carry none, python-can reads them as rx).
     ``can_layout``: the raw frames one can_msgs/Frame each ("frames") or batched ("batch"), as
-    :class:`~ammr.bridge.recorder.McapRecorder`'s. Times: ``t_s`` counts from the first frame; ``t0_unix_ns`` is that frame's time when it looks
-    like a UNIX time (after 2001; to the microsecond), else 0 (a capture with relative times)."""
+    :class:`~ammr.bridge.recorder.McapRecorder`'s. Times: ``t_s`` counts from the first frame;
+    ``t0_unix_ns`` is that frame's time when it looks like a UNIX time (after 2001; to the
+    microsecond), else 0 (a capture with relative times)."""
     import can
 
     from ammr.bridge.recorder import CAN_LAYOUTS, McapRecorder

@@ -62,7 +62,8 @@ saturated bus is ~9,000 frames/s, recorded on the bridge's recording thread. The
 topics (/odom, /tf, /imu, /joint_states) are one ``struct`` pack each, their layout computed
 once (:class:`_Layout`); the raw frames are packed in bulk when their chunk closes
 (:mod:`ammr.bridge.mcap_writer`, which writes the file). ``tests/test_recorder.py`` checks every
-encoder against mcap_ros2's reference decoder and encoder.
+encoder against mcap_ros2's reference decoder and encoder (the batch encoder:
+``tests/test_log_batch.py``).
 """
 
 from __future__ import annotations
@@ -101,6 +102,7 @@ __all__ = [
     "McapRecorder",
     "can_topic",
     "can_batch_topic",
+    "encode_can_batch",
     "CAN_BATCH_TYPE",
     "CAN_LAYOUTS",
     "joint_names_for",

@@ -237,5 +237,6 @@ def format_summary(r: DemoResult) -> str:
     if r.record_path:
         batched = any(k.endswith("/batch") for k in r.record_counts)
         lines.append(f"  log: {r.record_path} ({sum(r.record_counts.values())} messages; {r.record_frames} raw CAN "
-                     f"frames{', batched' if batched else ''}): `ammr log info {r.record_path}`, or open it in Foxglove")
+                     f"frames{', batched' if batched else ''}): `ammr log info {r.record_path}`, or open it in "
+                     "Foxglove")
     return "\n".join(lines)
