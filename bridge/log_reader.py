@@ -89,6 +89,7 @@ class LogFile:
                 self.finished = False
             self.truncated_at: int | None = None
             self._schemas: dict | None = None
+            self._topics: dict[str, TopicInfo] | None = None
             self.metadata = self._read_metadata()
         except BaseException:
             self._f.close()
@@ -159,7 +160,13 @@ class LogFile:
                 yield schema, channel, message, None
 
     def topics(self) -> dict[str, TopicInfo]:
-        """Every channel with its schema and message count (and first/last log time)."""
+        """Every channel with its schema and message count (and first/last log time). Counted
+        once per open file (an unfinished one is read to its end for it)."""
+        if self._topics is None:
+            self._topics = self._count_topics()
+        return dict(self._topics)
+
+    def _count_topics(self) -> dict[str, TopicInfo]:
         out: dict[str, TopicInfo] = {}
         if self.summary is not None:
             stats = self.summary.statistics
