@@ -131,16 +131,3 @@ def ammr_process():
 def plant_process(ammr_process):
     """``plant_process(*args)`` -> ``ammr plant *args`` as a child process."""
     return lambda *args: ammr_process("plant", *args)
-
-
-def pytest_collection_finish(session):
-    """The in-kernel suites start in the background now, beside the host tests
-    (tests/test_kernel.py start_early): not for a session that may stop early (-x, --maxfail) or
-    only collects."""
-    opt = session.config.option
-    if opt.maxfail or getattr(opt, "collectonly", False):
-        return
-    for item in session.items:
-        if getattr(item, "originalname", "") == "test_socketcan_suites_in_kernel":
-            item.module.start_early(session.items)
-            break

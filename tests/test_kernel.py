@@ -14,9 +14,7 @@ import io
 import os
 import subprocess
 import sys
-import tempfile
 import xml.etree.ElementTree as ET
-from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -171,51 +169,21 @@ SUITES = {
 _RT_PRIORITY = 20
 
 
-def _run_suite(suite: str, workdir: Path) -> tuple[int, str, Path, int | None]:
-    """One suite in a fresh kernel: (exit status, output, its junit file, the SCHED_FIFO priority)."""
-    junit = workdir / f"junit-{suite}.xml"
-    out = io.BytesIO()
-    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit}",
-           *SUITES[suite]]
-    env = {**os.environ, "AMMR_REQUIRE_SOCKETCAN": "1"}
-    rc = run_in_kernel(cmd, cwd=ROOT, env=env, stdout=out, stderr=out, timeout_s=600, rt_priority=_RT_PRIORITY)
-    return rc, out.getvalue().decode("utf-8", "replace"), junit, last_rt_priority()
-
-
-#: suite -> the background run started when the session's tests were collected (start_early)
-_EARLY: dict[str, Future] = {}
-
-
-def start_early(items: list[pytest.Item]) -> None:
-    """Start the selected kernel suites in the background, one after the other, while the host
-    tests run (tests/conftest.py calls this once collection is done).
-
-    Why: the two suites take ~3 minutes of one CPU in the user-mode kernel (under SCHED_FIFO: it
-    holds one core while it runs), and the host suite spends most of its time on one core; run
-    side by side they overlap instead of adding up. The tests below wait for these runs."""
-    wanted = [s for s in SUITES if any(i.nodeid.endswith(f"test_socketcan_suites_in_kernel[{s}]") for i in items)]
-    if not wanted or IN_GUEST or host_has_socketcan("vcan0") is None:
-        return
-    try:
-        find_kernel()
-    except KernelError:
-        return
-    workdir = Path(tempfile.mkdtemp(prefix="ammr-kernel-suites-"))
-    pool = ThreadPoolExecutor(1, thread_name_prefix="kernel-suites")
-    for s in wanted:
-        _EARLY[s] = pool.submit(_run_suite, s, workdir)
-    pool.shutdown(wait=False)
-
-
-@pytest.mark.timeout(1800)   # (a background run and a rerun of up to 600 s each, and the wait for the other suite)
+@pytest.mark.timeout(1500)   # (two kernel runs of up to 600 s each: the suite and its rerun)
 @pytest.mark.parametrize("suite", list(SUITES))
 def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     """Run a suite in user-mode Linux; every test must pass there (a skip is a failure)."""
     if host_has_socketcan("vcan0") is None:
         pytest.skip("this kernel has AF_CAN and vcan0: the SocketCAN tests ran directly")
     _kernel_or_skip()
-    early = _EARLY.pop(suite, None)
-    rc, text, junit, rt = early.result() if early is not None else _run_suite(suite, tmp_path)
+    junit = tmp_path / "junit.xml"
+    out = io.BytesIO()
+    cmd = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit}",
+           *SUITES[suite]]
+    env = {**os.environ, "AMMR_REQUIRE_SOCKETCAN": "1"}
+    rc = run_in_kernel(cmd, cwd=ROOT, env=env, stdout=out, stderr=out, timeout_s=600, rt_priority=_RT_PRIORITY)
+    rt = last_rt_priority()
+    text = out.getvalue().decode("utf-8", "replace")
     assert junit.exists(), f"the suite did not run in the kernel (exit {rc}):\n{text[-4000:]}"
     counts, bad = _junit_counts(junit)
     assert counts["tests"] > 0, f"no test ran in the kernel:\n{text[-4000:]}"
@@ -228,7 +196,6 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
         # flaky; a second failure, a skip, or more than three failures fail the suite.
         junit2 = tmp_path / "junit-rerun.xml"
         out2 = io.BytesIO()
-        env = {**os.environ, "AMMR_REQUIRE_SOCKETCAN": "1"}
         cmd2 = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-rfEs", f"--junitxml={junit2}",
                 *RERUN_OPTIONS[suite], *failed]
         rc2 = run_in_kernel(cmd2, cwd=ROOT, env=env, stdout=out2, stderr=out2, timeout_s=600,

@@ -232,6 +232,7 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
     host sleeps, and the host's real-time throttling (``sched_rt_runtime_us``) keeps a share of
     the CPU for everything else.
     """
+    global _last_rt
     if rt_priority is not None and not 1 <= rt_priority <= 99:
         raise KernelError(f"rt_priority {rt_priority!r} is out of range: SCHED_FIFO priorities are 1..99",
                           field="rt_priority", value=rt_priority)
@@ -265,14 +266,14 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
     # UML keeps its memory in a file under TMPDIR and its control socket under ~/.uml.
     uml_env = {"PATH": os.environ.get("PATH", "/usr/bin:/bin"), "HOME": str(run_dir),
                "TMPDIR": "/dev/shm" if os.access("/dev/shm", os.W_OK) else tempfile.gettempdir()}
-    fifo: int | None = None
+    _last_rt = None
     if rt_priority is not None:
         try:   # probed in a child, so that a refusal is reported instead of failing the kernel's start
             probe = subprocess.run(["/bin/true"], preexec_fn=lambda: _set_fifo(rt_priority), check=False)
-            fifo = rt_priority if probe.returncode == 0 else None
+            _last_rt = rt_priority if probe.returncode == 0 else None
         except (OSError, subprocess.SubprocessError, AttributeError):
-            fifo = None
-    _last_rt.value = fifo
+            _last_rt = None
+    fifo = _last_rt
     try:
         proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=console, stderr=subprocess.STDOUT,
                                 env=uml_env, start_new_session=True,
@@ -318,7 +319,7 @@ def run_in_kernel(command: Sequence[str], *, vcan: Sequence[str] = ("vcan0", "vc
             shutil.rmtree(run_dir, ignore_errors=True)
 
 
-_last_rt = threading.local()   # per thread: a suite run in the background beside other kernel runs
+_last_rt: int | None = None
 
 
 def _precompile_checkout() -> None:
@@ -347,8 +348,8 @@ def _precompile_checkout() -> None:
 
 
 def last_rt_priority() -> int | None:
-    """The SCHED_FIFO priority the last :func:`run_in_kernel` of this thread ran at (None: normal scheduling)."""
-    return getattr(_last_rt, "value", None)
+    """The SCHED_FIFO priority the last :func:`run_in_kernel` ran at (None: normal scheduling)."""
+    return _last_rt
 
 
 def _set_fifo(priority: int) -> None:
