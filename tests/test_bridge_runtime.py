@@ -587,8 +587,9 @@ def test_a_recorded_session_replays_stamp_for_stamp(tmp_path):
             bridge.record(tmp_path / "other.mcap")
         with bridge:
             start_and_enable(bridge)
-            end = time.monotonic() + 1.0
-            while time.monotonic() < end:
+            # a second of driving, longer on a loaded machine: until the log has 80 odometry samples
+            t0 = time.monotonic()
+            while time.monotonic() < t0 + 1.0 or (rec.counts.get("/odom", 0) < 80 and time.monotonic() < t0 + 10.0):
                 bridge.set_twist(0.3, 0.0, 0.2)
                 time.sleep(0.05)
     assert rec.finished and rec.error is None
