@@ -57,6 +57,26 @@ __all__ = ["CyclicFrame", "CyclicSet", "DeadMansCyclicTask", "KernelCyclicSetTas
 _TX_STATUS = 8   # linux/can/bcm.h: the reply to TX_READ (python-can's constants stop at the requests)
 
 
+def _tx_read(sock, frame_id: int) -> int | None:
+    """``TX_READ`` of the operation of ``frame_id``: the frames it may still send, None if unknown."""
+    import ctypes
+    import socket as _socket
+
+    from can.interfaces.socketcan import constants
+    from can.interfaces.socketcan.socketcan import BcmMsgHead, build_bcm_header
+
+    sock.send(build_bcm_header(constants.CAN_BCM_TX_READ, 0, 0, 0, 0, 0, 0, frame_id, 0))
+    try:   # the kernel queues the TX_STATUS reply before send() returns
+        reply = sock.recv(4096, _socket.MSG_DONTWAIT)
+    except BlockingIOError:  # pragma: no cover
+        return None
+    size = ctypes.sizeof(BcmMsgHead)
+    if len(reply) < size:  # pragma: no cover
+        return None
+    head = BcmMsgHead.from_buffer_copy(reply[:size])
+    return int(head.count) if head.opcode == _TX_STATUS else None
+
+
 def bcm_available(bus: can.BusABC) -> bool:
     """True if ``bus`` is python-can's socketcan bus (the BCM is its kernel's)."""
     return type(bus).__name__ == "SocketcanBus"
@@ -116,23 +136,7 @@ class DeadMansCyclicTask:
 
     def remaining(self) -> int | None:
         """Frames the kernel may still send (``TX_READ``: the operation's count), None if unknown."""
-        import ctypes
-        import socket as _socket
-
-        from can.interfaces.socketcan import constants
-        from can.interfaces.socketcan.socketcan import BcmMsgHead, build_bcm_header
-
-        sock = self._task.bcm_socket
-        sock.send(build_bcm_header(constants.CAN_BCM_TX_READ, 0, 0, 0, 0, 0, 0, self.frame_id, 0))
-        try:   # the kernel queues the TX_STATUS reply before send() returns
-            reply = sock.recv(4096, _socket.MSG_DONTWAIT)
-        except BlockingIOError:  # pragma: no cover
-            return None
-        size = ctypes.sizeof(BcmMsgHead)
-        if len(reply) < size:  # pragma: no cover
-            return None
-        head = BcmMsgHead.from_buffer_copy(reply[:size])
-        return int(head.count) if head.opcode == _TX_STATUS else None
+        return _tx_read(self._task.bcm_socket, self.frame_id)
 
     def renew(self, now: float | None = None, force_restart: bool = False) -> None:
         """Give the kernel ``count`` more frames; restart the cycle if it has ended (or ``force_restart``)."""
@@ -575,22 +579,7 @@ class KernelCyclicSetTask:
 
     def remaining(self) -> int | None:
         """Frames the kernel may still send (TX_READ), None if unknown."""
-        import ctypes
-        import socket as _socket
-
-        from can.interfaces.socketcan import constants
-        from can.interfaces.socketcan.socketcan import BcmMsgHead, build_bcm_header
-
-        self._sock.send(build_bcm_header(constants.CAN_BCM_TX_READ, 0, 0, 0, 0, 0, 0, self.frame_id, 0))
-        try:
-            reply = self._sock.recv(4096, _socket.MSG_DONTWAIT)
-        except BlockingIOError:  # pragma: no cover
-            return None
-        size = ctypes.sizeof(BcmMsgHead)
-        if len(reply) < size:  # pragma: no cover
-            return None
-        head = BcmMsgHead.from_buffer_copy(reply[:size])
-        return int(head.count) if head.opcode == _TX_STATUS else None
+        return _tx_read(self._sock, self.frame_id)
 
     def renew(self, now: float, force_restart: bool = False) -> None:
         """``count`` more frames (the array rewritten: the set ids re-anchored, kept frames
