@@ -311,6 +311,12 @@ def bench_replay(args, spec, frames) -> dict:
             import_can_log(Path(d) / "x.log", Path(d) / "imported.mcap", spec)
             best.append(time.process_time() - t0)
         out["import_hz"] = nall / min(best)
+        best = []
+        for _ in range(args.repeats):
+            t0 = time.process_time()
+            import_can_log(Path(d) / "x.log", Path(d) / "imported-batch.mcap", spec, can_layout="batch")
+            best.append(time.process_time() - t0)
+        out["import_batch_hz"] = nall / min(best)
     return out
 
 
@@ -388,6 +394,8 @@ def main(argv=None) -> int:
                  f"{q['read_batch_hz'] / q['core_hz']:.2f}"))
     rows.append(("ammr log import (candump .log -> MCAP + derived topics)", f"{q['import_hz']:,.0f}",
                  f"{q['import_hz'] / q['core_hz']:.2f}"))
+    rows.append(("ammr log import --can-layout batch", f"{q['import_batch_hz']:,.0f}",
+                 f"{q['import_batch_hz'] / q['core_hz']:.2f}"))
     for fmt in ("log", "asc", "blf"):
         rows.append((f"ammr log export --to {fmt}", f"{q[f'export_{fmt}_hz']:,.0f}",
                      f"{q[f'export_{fmt}_hz'] / q['core_hz']:.2f}"))
