@@ -414,7 +414,7 @@ class KernelCyclicSetTask:
     within a renewal).
 
     **Never applied torn.** Linux copies a new array into a running operation frame by frame, its
-    timer free to fire in between (before 6.15 without a lock), so an update could send the first
+    timer free to fire in between (Linux 6.1, the kernel here, takes no lock for it), so an update could send the first
     frames of a set from the old array and the rest from the new one. So:
 
     - *Keep what may be in flight.* The runner reports our frames as the kernel sends them
