@@ -414,8 +414,8 @@ class KernelCyclicSetTask:
     within a renewal).
 
     **Never applied torn.** Linux copies a new array into a running operation frame by frame, its
-    timer free to fire in between (Linux 6.1, the kernel here, takes no lock for it), so an update could send the first
-    frames of a set from the old array and the rest from the new one. So:
+    timer free to fire in between (Linux 6.1, the kernel here, takes no lock for it), so an update
+    could send the first frames of a set from the old array and the rest from the new one. So:
 
     - *Keep what may be in flight.* The runner reports our frames as the kernel sends them
       (:meth:`seen`, kernel stamps); the kernel sends frame ``i + k`` no sooner than ``k`` frame
