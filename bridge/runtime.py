@@ -122,9 +122,18 @@ KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
 #: test, q4 27 mrad in one set; the branch-flip test reads the stream's speed from held sets). On
 #: the loop the core catches up set by set. A kernel timer pays off for a constant command, not
 #: for a stream the loop must recompute every period anyway: the loop sends the set by default.
-KERNEL_CYCLIC_SETS: tuple[tuple[str, ...], ...] = (
-    ("JointCommand_1", "JointCommand_2", "JointCommand_3", "JointCommand_4", "JointCommand_5", "JointCommand_6",
-     "ArmSync"),)
+#: Each set as (the family of its members, its sync): the members are the spec's frames of that
+#: family in index order (one JointCommand per joint of robot.toml's arm), then the sync.
+KERNEL_CYCLIC_SETS: tuple[tuple[str, str], ...] = (("JointCommand", "ArmSync"),)
+
+
+def _set_members(spec: Spec, family: str, sync: str) -> list[str] | None:
+    """The frame names of a set: ``family``'s frames by index, then ``sync`` (None: not in the spec)."""
+    members = sorted((f for f in spec.frames.values() if f.family == family and f.index is not None),
+                     key=lambda f: f.index)   # type: ignore[arg-type, return-value]
+    if not members or sync not in spec.frames:
+        return None
+    return [f.name for f in members] + [sync]
 
 
 def _dead_mans_count(f: Any) -> int:
@@ -148,6 +157,8 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
             raise ConfigError(f"{f.name}: a set the kernel sends needs periodic E2E frames of one period on one bus",
                               field="frame", value=f.name)
     modulus = spec.e2e.counter_modulus
+    ctr_sig = sync.signal("counter")     # the E2E alive counter's place (the spec checks it is bits 8..11)
+    ctr_byte, ctr_shift, ctr_mask = ctr_sig.start // 8, ctr_sig.start % 8, (1 << ctr_sig.length) - 1
     sid = frames[0].signal("set_id")
     sid_modulus = sid.raw_max - sid.raw_min + 1
     pos = frames[0].signal("position_rad")
@@ -162,17 +173,19 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
         # the set without its set id (the ring numbers the sets itself)
         return tuple((m.position_rad, m.velocity_ff_rad_s) for m in msgs[:-1]) + (msgs[-1].joint_mask,)
 
+    def counter(data: bytes) -> int:
+        return data[ctr_byte] >> ctr_shift & ctr_mask
+
     def label(datas: Sequence[bytes]) -> tuple[int, int]:
         codec.reset_e2e([sync.name])
-        # E2E Profile 1: the counter at bits 8..11 (the spec checks it)
-        return datas[-1][1] & 0x0F, codec.decode(sync.frame_id, datas[-1]).set_id
+        return counter(datas[-1]), codec.decode(sync.frame_id, datas[-1]).set_id
 
     def poisoned(data: bytes) -> bytes:
         codec.reset_e2e([sync.name])
         msg = codec.decode(sync.frame_id, data)
         # half the id space away: no target of this set, nor of a set pending within its life
         return codec.encode(ArmSync((msg.set_id + sid_modulus // 2) % sid_modulus, msg.joint_mask),
-                            counter=data[1] & 0x0F)[1]
+                            counter=counter(data))[1]
 
     def ring(datas: Sequence[bytes], labels: Sequence[tuple[int, int]], live: int) -> list[bytes]:
         key = command(datas)
@@ -182,7 +195,7 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
             # extrapolated one period along the feed-forward, then still): the target one period
             # ahead, no feed-forward. So a late or hung loop's kernel never takes the arm further
             # than the loop path would (a refused stream brakes from where it was, hil_tests).
-            held = (k - live) % modulus != 0
+            held = k != live
             for jn, (q, v) in enumerate(key[:-1]):
                 if held:
                     q, v = min(pos.maximum, max(pos.minimum, q + v * period_s)), 0.0
@@ -194,7 +207,7 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
 
 
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES,
-                         sets: Sequence[Sequence[str]] = KERNEL_CYCLIC_SETS) -> dict[str, dict[int, Any]]:
+                         sets: Sequence[tuple[str, str]] = KERNEL_CYCLIC_SETS) -> dict[str, dict[int, Any]]:
     """Bus name -> frame ID -> :class:`~ammr.runtime.bcm.CyclicFrame` for ``names`` (and
     :class:`~ammr.runtime.bcm.CyclicSet` for ``sets``, under the ID of its sync): the ring of
     counter_modulus frames (alive counter 0..14, CRC) is built with the spec's codec, and the
@@ -205,8 +218,9 @@ def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES
 
     codec = Codec(spec)
     out: dict[str, dict[int, Any]] = {}
-    for members in sets:
-        if not all(n in spec.frames for n in members):
+    for family, sync_name in sets:
+        members = _set_members(spec, family, sync_name)
+        if members is None:
             continue            # (a spec without an arm: no set)
         cs = _kernel_cyclic_set(spec, codec, members)
         for bus in spec.frame(members[-1]).bus:
