@@ -203,7 +203,10 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
             out.append(codec.encode(ArmSync(set_id, key[-1]), counter=ctr)[1])
         return out
 
-    return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label)
+    from ammr.firmware_spec.spec import frame_bits_worst_case
+
+    wire_s = max(frame_bits_worst_case(8) / spec.buses[b].bitrate for b in sync.bus)
+    return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s)
 
 
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES,

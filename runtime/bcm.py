@@ -382,7 +382,8 @@ class CyclicSet:
     send next (see :class:`KernelCyclicSetTask`). ``poisoned(data)``: a sync's payload with a set
     id no pending target of its set can have (the board rejects that set whole). ``command(datas)``:
     the set without its E2E fields and set id (equal commands: no update). ``label(datas)``: the
-    polled set's (alive counter, set id)."""
+    polled set's (alive counter, set id). ``frame_wire_s``: one longest frame's time on the wire.
+    """
 
     frame_ids: tuple[int, ...]
     period_s: float
@@ -393,6 +394,7 @@ class CyclicSet:
     poisoned: Callable[[bytes], bytes]
     command: Callable[[Sequence[bytes]], Hashable]
     label: Callable[[Sequence[bytes]], tuple[int, int]]
+    frame_wire_s: float = 0.0     # one longest frame's time on the wire at the bus's bitrate
 
     @property
     def frame_id(self) -> int:
@@ -435,10 +437,6 @@ class KernelCyclicSetTask:
     wheels' does (the dead man's handle, module docstring), the arm held meanwhile.
     """
 
-    #: how much sooner than its loopback stamp says a frame may have left (a real bus stamps the
-    #: echo after transmission: a frame's time on the wire at 500 kbit/s, with margin)
-    stamp_slack_s = 0.0003
-
     def __init__(self, bcm_socket, spec: CyclicSet, datas: Sequence[bytes], now: float,
                  margin_s: float | None = None) -> None:
         self.spec = spec
@@ -451,9 +449,14 @@ class KernelCyclicSetTask:
         # the kernel's interval, rounded up to its microseconds: never sooner than the schedule
         self._ival_us = math.ceil(self.period_s / self.n * 1e6 - 1e-6)
         self.ival_s = self._ival_us * 1e-6
-        self.count = max(2, int(spec.count)) * self.n     # in frames
+        self.count = spec.count * self.n     # in frames
         self.span_s = self.count * self.ival_s
         self.margin_s = self.ival_s if margin_s is None else float(margin_s)
+        # How much sooner than its loopback stamp a frame may have left: a real bus stamps the echo
+        # once the frame is on the wire (vcan at once). One longest frame at the bus's bitrate;
+        # a frame that also waited behind others for the bus is stamped later still, which this
+        # does not cover -- the spoil check then catches fewer late updates (opt-in: bridge/runtime.py).
+        self.stamp_slack_s = float(spec.frame_wire_s)
         self._sock = bcm_socket
         self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
         self._frames: list[bytes] = []
@@ -465,16 +468,15 @@ class KernelCyclicSetTask:
     # -- the kernel's operation ----------------------------------------------------------------
     def _send(self, flags: int, frames: Sequence[bytes]) -> float:
         """TX_SETUP of the whole array; returns when the call came back (time.monotonic)."""
-        import struct
-
         from can.interfaces.socketcan import constants
         from can.interfaces.socketcan.socketcan import build_bcm_header, send_bcm
+
+        from ammr.runtime.canbus import pack_classic_frame
 
         ids, n = self.spec.frame_ids, self.n
         head = build_bcm_header(constants.CAN_BCM_TX_SETUP, flags, self.count if flags & constants.SETTIMER else 0,
                                 0, self._ival_us, 0, 0, self.frame_id, len(frames))
-        # struct can_frame: can_id, len, 3 pad bytes, 8 data bytes (python-can's CAN_FRAME_HEADER_STRUCT)
-        body = b"".join(struct.pack("=IB3x8s", ids[i % n], len(d), d) for i, d in enumerate(frames))
+        body = b"".join(pack_classic_frame(ids[i % n], d) for i, d in enumerate(frames))
         send_bcm(self._sock, head + body)
         return time.monotonic()
 

@@ -245,6 +245,18 @@ def echo_mode(bus: can.BusABC, options: Mapping[str, Any] | None = None) -> str:
     return "is_rx" if kind == "VirtualBus" else "match"
 
 
+#: struct can_frame for a standard-ID data frame of up to 8 bytes: can_id, len, __pad, __res0,
+#: len8_dlc, data[8] (python-can's layout). python-can's build_can_frame finds the length code by
+#: scanning the CAN FD DLC table with a generator per frame: a few microseconds per frame.
+_CLASSIC_FRAME = struct.Struct("=IBBBB8s")
+
+
+def pack_classic_frame(frame_id: int, data: bytes) -> bytes:
+    """A standard-ID data frame of at most 8 bytes as ``struct can_frame`` (raw and BCM sockets)."""
+    n = len(data)
+    return _CLASSIC_FRAME.pack(frame_id, n, 0, 0, n, data)
+
+
 class SocketcanFastIO:
     """One system call per frame on a python-can socketcan bus, where ``send``/``recv`` take three.
 
@@ -268,12 +280,6 @@ class SocketcanFastIO:
     """
 
     __slots__ = ("bus", "_sock", "_build", "_capture", "_mmsg", "_rmmsg")
-
-    # struct can_frame for a standard-ID data frame of up to 8 bytes: can_id, len, __pad, __res0,
-    # len8_dlc, data[8]. python-can's build_can_frame (used for everything else) finds the length
-    # code by scanning the CAN FD DLC table with a generator per frame: a few microseconds that
-    # the loop pays for every frame of the bus.
-    _CLASSIC = struct.Struct("=IBBBB8s")
 
     def __init__(self, bus: can.BusABC) -> None:
         from can.interfaces.socketcan import socketcan as sc
@@ -309,10 +315,9 @@ class SocketcanFastIO:
 
     def pack(self, frame_id: int, data: bytes) -> bytes:
         """A standard-ID data frame as ``struct can_frame`` (python-can's layout, without its DLC scan)."""
-        n = len(data)
-        if n > 8 or frame_id > 0x7FF:
+        if len(data) > 8 or frame_id > 0x7FF:
             return self._build(can.Message(arbitration_id=frame_id, data=data, is_extended_id=frame_id > 0x7FF))
-        return self._CLASSIC.pack(frame_id, n, 0, 0, n, data)
+        return pack_classic_frame(frame_id, data)
 
     def send_packed(self, frame: bytes) -> None:
         try:
