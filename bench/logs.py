@@ -139,11 +139,7 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
 
         # where the bytes go: compressed chunks, message indexes (16 bytes per message, not
         # compressed: Foxglove's indexed reader finds every message through them), the rest
-        with open(p, "rb") as f:
-            sm = make_reader(f).get_summary()
-        out["chunk_bytes"] = sum(c.compressed_size for c in sm.chunk_indexes)
-        out["chunk_raw_bytes"] = sum(c.uncompressed_size for c in sm.chunk_indexes)
-        out["index_bytes"] = sum(c.message_index_length for c in sm.chunk_indexes)
+        out.update(_bytes_split(p, ""))
         # the raw frames batched (can_layout="batch"): the same session, the same run
         qb = Path(d) / "ours-batch.mcap"
         cpu = []
@@ -153,11 +149,7 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
             cpu.append(time.process_time() - t0)
         out["batch_cpu_s"] = min(cpu)
         out["batch_bytes"] = qb.stat().st_size
-        with open(qb, "rb") as f:
-            sm = make_reader(f).get_summary()
-        out["batch_chunk_bytes"] = sum(c.compressed_size for c in sm.chunk_indexes)
-        out["batch_chunk_raw_bytes"] = sum(c.uncompressed_size for c in sm.chunk_indexes)
-        out["batch_index_bytes"] = sum(c.message_index_length for c in sm.chunk_indexes)
+        out.update(_bytes_split(qb, "batch_"))
         # the decoded topics alone (no raw frames), for the split of the batched file's size
         qd = Path(d) / "ours-decoded.mcap"
         run_ours(qd, feed=[x for x in items if x[1] == 1])
@@ -226,6 +218,17 @@ def bench_record(args, spec, frames, samples, rig) -> dict:
             out[f"{name}_bytes"] = q.stat().st_size
 
     return out
+
+
+def _bytes_split(path: Path, prefix: str) -> dict:
+    """Where a file's bytes go: compressed chunks, their records uncompressed, message indexes."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        sm = make_reader(f).get_summary()
+    return {f"{prefix}chunk_bytes": sum(c.compressed_size for c in sm.chunk_indexes),
+            f"{prefix}chunk_raw_bytes": sum(c.uncompressed_size for c in sm.chunk_indexes),
+            f"{prefix}index_bytes": sum(c.message_index_length for c in sm.chunk_indexes)}
 
 
 def bench_replay(args, spec, frames) -> dict:

@@ -117,7 +117,7 @@ def test_a_silent_wheel_board_is_lost_the_base_goes_safe_and_comes_back(rig):
     hb = spec.frame("Heartbeat_Wheel")
     rig.wait_for(lambda: rig.bridge.flags & SafetyFlag.WHEEL_NODE_LOST, 1.0, "wheel board lost")
     # Judged by the bridge's own decision (its event's time), not by when this thread saw the flag:
-    # in real time that thread polls behind the loop (8-15 ms in user-mode Linux, 2026-12-18).
+    # in real time that thread polls behind the loop (8-15 ms in user-mode Linux, 2026-12-17).
     events = [(e.t_s, e.detail) for e in rig.bridge.events if e.kind == "node_lost" and e.t_s >= t0]
     assert len(events) == 1 and events[0][1].startswith("wheel:"), events
     t_ev = events[0][0]
