@@ -109,6 +109,9 @@ def main() -> int:
     ap.add_argument("--busy", type=int, default=1, help="CPU-bound Python threads in the sender's process")
     ap.add_argument("--hogs", type=int, default=1, help="CPU-bound processes beside it")
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                    help="also run the loop and kernel phases with the runner's loop thread in SCHED_FIFO N "
+                         "(as `ammr bridge --rt-priority N`)")
     args = ap.parse_args()
 
     import can
@@ -168,25 +171,33 @@ def main() -> int:
         results.setdefault(name, []).extend(errs)
         results.setdefault(f"reference (during {name})", []).extend(ref_late)
 
-    def run_loop(kernel: bool):
+    def fifo(prio: int) -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))   # the calling (loop) thread only
+
+    def run_loop(kernel: bool, rt_priority: int | None = None):
         def start():
             ep = _WheelSender(spec)
             cyc = kernel_cyclic_frames(spec, ("WheelCommand",), sets=()) if kernel else None
             r = RealtimeRunner([ep], {"can0": bus_factory(vcan)}, switch_interval_s=0.0002,
                                kernel_cyclic=cyc, name="bench")
             r.start()
+            if rt_priority is not None:
+                r.call(lambda: fifo(rt_priority))     # the same call Bridge(rt_priority=N) makes
             return r
         return start
 
-    restarts = [0, 0]
+    restarts: dict[str, list[int]] = {}    # phase -> [restarts, renewals]
 
-    def stop_kernel(r) -> None:
-        k = r._ports["can0"].kcyc
-        if k is not None:
-            for _, (_, renewals, rs) in k.stats().items():
-                restarts[0] += rs
-                restarts[1] += renewals
-        r.stop()
+    def stop_kernel(name: str):
+        def stop(r) -> None:
+            k = r._ports["can0"].kcyc
+            if k is not None:
+                acc = restarts.setdefault(name, [0, 0])
+                for _, (_, renewals, rs) in k.stats().items():
+                    acc[0] += rs
+                    acc[1] += renewals
+            r.stop()
+        return stop
 
     def start_periodic():
         from ammr.protocol.codec import Codec
@@ -209,15 +220,21 @@ def main() -> int:
           f"{args.rounds} round(s) x {args.seconds:g} s per phase\n")
     for _ in range(args.rounds):
         measure("loop (user space, the bridge without BCM)", run_loop(False), lambda r: r.stop())
-        measure("kernel (BCM ring + dead man's handle)", run_loop(True), stop_kernel)
+        measure("kernel (BCM ring + dead man's handle)", run_loop(True), stop_kernel("kernel"))
+        if args.rt_priority is not None:
+            measure(f"loop, loop thread SCHED_FIFO {args.rt_priority}", run_loop(False, args.rt_priority),
+                    lambda r: r.stop())
+            measure(f"kernel, loop thread SCHED_FIFO {args.rt_priority}", run_loop(True, args.rt_priority),
+                    stop_kernel(f"kernel, SCHED_FIFO {args.rt_priority}"))
         measure("baseline: python-can send_periodic (BCM)", start_periodic, stop_periodic)
     rows = [("sender", "p99 |dt-T| ms", "max ms", "frames")]
     for name, errs in results.items():
         p99, mx, n = _stats(errs)
         rows.append((name, f"{p99 * 1e3:.3f}", f"{mx * 1e3:.3f}", str(n)))
     print_table(rows)
-    print(f"\nkernel phase: {restarts[1]} renewals, {restarts[0]} restarts (a restart: the loop was later "
-          "than the dead man's count, the cycle had stopped)")
+    for name, (rs, renewals) in restarts.items():
+        print(f"\n{name} phases: {renewals} renewals, {rs} restarts (a restart: the loop was later "
+              "than the dead man's count, the cycle had stopped)")
     return 0
 
 
