@@ -271,9 +271,14 @@ class KernelCyclicTx:
 
     def _offer_set_locked(self, spec: CyclicSet, fid: int, datas: list[bytes], key: Hashable, now: float) -> None:
         with self._lock:
-            self._offered[fid] = now
             task = self._tasks.get(fid)
-            lapsed = fid in self._lapsed
+            # Lapsed: the core stopped offering it (tick), or the loop itself was away longer than
+            # the dead man's count -- then the cycle may have ended, and a plain update (SETTIMER)
+            # would not restart its timer: ask the kernel first (command_changed's check).
+            # (The bound is renew's: count - 2 intervals after a write at least two frames are still due.)
+            lapsed = fid in self._lapsed or (task is not None
+                                             and now - task.renewed_at > (task.count - 2) * task.ival_s)
+            self._offered[fid] = now
             self._lapsed.discard(fid)
             if task is None:
                 self._tasks[fid] = KernelCyclicSetTask(self._socket, spec, datas, now)
@@ -502,6 +507,9 @@ class KernelCyclicSetTask:
         self._set(list(self.spec.ring(self._datas, labels, 0)), labels)
         self._send(constants.SETTIMER | constants.STARTTIMER | constants.TX_RESET_MULTI_IDX, self._frames)
         self._last_idx, self._last_t = -1, now - self.ival_s   # frame 0 goes out now
+        # Frames counted from this start (absolute, not wrapped): the last one seen, and the
+        # furthest the operation can have sent by now, whatever has been seen of it.
+        self._last_abs, self._reach_abs = -1, self.count - 1
         self.started_at = self.renewed_at = now
 
     def seen(self, frame_id: int, data: bytes, t: float) -> bool:
@@ -511,6 +519,7 @@ class KernelCyclicSetTask:
         if i is None:
             return False
         if t >= self._last_t:
+            self._last_abs += (i - self._last_idx) % self.size   # (seen in order: never a lap behind)
             self._last_idx, self._last_t = i, t
         return True
 
@@ -558,6 +567,14 @@ class KernelCyclicSetTask:
         self._set(ring, labels)
         t_back = self._send(constants.SETTIMER, ring)  # the array and a fresh count, the timer's phase kept
         self.renewed_at = now
+        # The kernel's next frame when the call landed is at most the first one not due by then
+        # (it is only ever late; the margin as for the live slot, for stamps later than the wire),
+        # and at most one past the old count's reach (a cycle that has ended does not move); the
+        # fresh count runs from there.
+        k = last + 1
+        while self._due_s(k) < t_back + self.margin_s:
+            k += 1
+        self._reach_abs = min(self._last_abs + k - last, self._reach_abs + 1) + self.count - 1
         first = live_abs * n
         if t_back >= self._due_s(first) and any(ring[k % self.size] != old[k % self.size] for k in range(first, first + n)):
             # The live set's first frames may have gone out from the old array: spoil its sync.
@@ -569,10 +586,15 @@ class KernelCyclicSetTask:
                 self.late_spoils += 1
 
     def _restart(self, now: float) -> None:
-        # Continue the sequence after the last set the kernel sent (the board's E2E counters and
-        # the set ids), with the core's set first.
-        if self._last_idx >= 0 and self._labels:
-            c, sid = self._labels[self._last_idx // self.n]
+        # Continue the sequence after the last set the kernel can have sent (the board's E2E
+        # counters and the set ids), with the core's set first. Not after the last one *seen*:
+        # our frames' loopback may still be unread when the loop comes back late (a reader
+        # thread behind, a burst longer than one read), and a label seen-plus-one would then
+        # repeat the counters of sets already sent, which the board rejects as a sequence error.
+        # The bound skips at most the sets between the last write and its landing (its count
+        # already bounds a stalled cycle's), within the profile's max delta (behaviour.toml).
+        if self._labels:
+            c, sid = self._labels[self._reach_abs % self.size // self.n]
             label = ((c + 1) % self.spec.slots, (sid + 1) % self.spec.set_id_modulus)
         else:
             label = self.spec.label(self._datas)

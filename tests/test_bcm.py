@@ -10,10 +10,7 @@ renewal count, the wheel board's watchdog fires within its deadline and the whee
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
 import textwrap
 import time
 
@@ -21,7 +18,9 @@ import can
 import pytest
 
 from ammr.firmware_spec import default_spec
-from ammr.runtime.canbus import BusConfig, close_bus, open_bus
+from ammr.runtime.canbus import close_bus, open_bus
+
+from support_bcm import VCAN, check_signal_ends_the_cycle, listen as _listen
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
@@ -29,17 +28,6 @@ SPEC = default_spec()
 WHEEL = SPEC.frame("WheelCommand")
 HB = SPEC.frame("Heartbeat_Host")
 MOD = SPEC.e2e.counter_modulus   # E2E Profile 1: counters 0..14
-VCAN = BusConfig("socketcan", "vcan0")
-
-
-def _listen(bus: can.BusABC, seconds: float, ids: set[int]) -> list[tuple[float, int, bytes]]:
-    out = []
-    t_end = time.monotonic() + seconds
-    while time.monotonic() < t_end:
-        m = bus.recv(0.05)
-        if m is not None and m.arbitration_id in ids:
-            out.append((m.timestamp, m.arbitration_id, bytes(m.data)))
-    return out
 
 
 def _offer_for(cyc, listener: can.BusABC, data: bytes | None, seconds: float) -> list[can.Message]:
@@ -163,35 +151,7 @@ CHILD = textwrap.dedent("""
 def test_a_stopped_or_killed_sender_does_not_keep_the_robot_moving(sig, tmp_path):
     """The kernel keeps sending while the process renews; SIGSTOP: at most ``count`` frames more
     (within the wheel board's 50 ms watchdog), SIGKILL: none (the socket is closed)."""
-    listener = open_bus(VCAN)
-    script = tmp_path / "sender.py"
-    script.write_text(CHILD)
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
-    try:
-        word, count = proc.stdout.readline().split()
-        assert word == "driving"
-        count = int(count)
-        assert count * WHEEL.period_s <= WHEEL.timeout_s - WHEEL.period_s + 1e-9
-        assert len(_listen(listener, 0.5, {WHEEL.frame_id})) >= 20      # it is sending
-        while listener.recv(0) is not None:
-            pass
-        t_sig = time.time()
-        os.kill(proc.pid, sig)
-        after = [t for t, _, _ in _listen(listener, 0.6, {WHEEL.frame_id}) if t >= t_sig]
-        # (a frame already queued when the signal landed may be stamped just after it)
-        limit = 1 if sig == signal.SIGKILL else count + 1
-        assert len(after) <= limit, (sig, [round(t - t_sig, 4) for t in after])
-        if after:
-            assert after[-1] - t_sig <= limit * WHEEL.period_s + 0.01
-        # The wheel board's watchdog fires timeout_s after the last frame: within its deadline.
-        t_last = after[-1] if after else t_sig
-        assert t_last + WHEEL.timeout_s - t_sig <= WHEEL.timeout_s * 2 + 0.01
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-        proc.stdout.close()
-        close_bus(listener)
+    check_signal_ends_the_cycle(CHILD, tmp_path, sig, WHEEL)
 
 
 def test_the_kernel_falls_silent_when_the_core_stops_sending_and_resumes_when_it_starts_again():

@@ -10,24 +10,21 @@ of the core; a stopped or killed sender ends the cycle within the board's comman
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
 import textwrap
 import time
 
 import can
 import pytest
 
-from ammr.runtime.canbus import BusConfig, close_bus, open_bus
+from ammr.runtime.canbus import close_bus, open_bus
 
 pytestmark = [pytest.mark.socketcan, pytest.mark.usefixtures("no_leaks")]
 
+from support_bcm import VCAN, check_signal_ends_the_cycle
 from support_sets import IDS, NAMES, SPEC, SYNC, BoardView, torn
 
 MOD = SPEC.e2e.counter_modulus
-VCAN = BusConfig("socketcan", "vcan0")
 
 
 def _set_frames(codec, i: int, set_id: int, counter: int) -> list[bytes]:
@@ -49,7 +46,15 @@ def _drive(cyc, listener: can.BusABC, seconds: float, moving: bool, view: BoardV
     i, sid, ctr = first, 0, 0
     t_end = time.monotonic() + seconds
     due = time.monotonic()
+    def read(m) -> None:
+        while m is not None:
+            if m.arbitration_id in IDS:
+                cyc.seen(m.arbitration_id, m.timestamp - time.time() + time.monotonic(), bytes(m.data))
+                view.feed(m.arbitration_id, bytes(m.data))
+            m = listener.recv(0)
+
     while (now := time.monotonic()) < t_end:
+        read(listener.recv(0))     # the runner's order: what is on the socket first, then the core, then the tick
         if now >= due:
             frames = _set_frames(codec, i, sid, ctr)
             for fid, data in zip(IDS, frames):
@@ -60,12 +65,7 @@ def _drive(cyc, listener: can.BusABC, seconds: float, moving: bool, view: BoardV
             if due <= now:
                 due += SYNC.period_s * (int((now - due) / SYNC.period_s) + 1)
         cyc.tick(now)
-        m = listener.recv(max(0.0, min(due, t_end) - time.monotonic()))
-        while m is not None:
-            if m.arbitration_id in IDS:
-                cyc.seen(m.arbitration_id, m.timestamp - time.time() + time.monotonic(), bytes(m.data))
-                view.feed(m.arbitration_id, bytes(m.data))
-            m = listener.recv(0)
+        read(listener.recv(max(0.0, min(due, t_end) - time.monotonic())))
     return i
 
 
@@ -150,44 +150,7 @@ def test_a_stopped_or_killed_sender_does_not_keep_the_arm_moving(sig, tmp_path):
     """SIGSTOP: at most ``count`` more sets (the arm board's watchdog still fires within two of
     its timeouts of the stop); SIGKILL: none once the process is gone (the socket closes, the
     operation with it)."""
-    listener = open_bus(VCAN)
-    script = tmp_path / "sender.py"
-    script.write_text(CHILD)
-    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
-    try:
-        word, count = proc.stdout.readline().split()
-        assert word == "driving"
-        count = int(count)
-        assert count * SYNC.period_s <= SYNC.timeout_s - SYNC.period_s + 1e-9
-        t_end = time.monotonic() + 0.5
-        syncs = 0
-        while time.monotonic() < t_end:
-            m = listener.recv(0.05)
-            syncs += m is not None and m.arbitration_id == SYNC.frame_id
-        assert syncs >= 20                               # it is sending
-        while listener.recv(0) is not None:
-            pass
-        t_sig = time.time()
-        os.kill(proc.pid, sig)
-        if sig == signal.SIGKILL:
-            proc.wait(10)      # (the kernel closes the sockets as the process dies: from then on, nothing)
-            t_sig = time.time()
-        after = []
-        t_end = time.monotonic() + 0.6
-        while time.monotonic() < t_end:
-            m = listener.recv(0.05)
-            if m is not None and m.arbitration_id == SYNC.frame_id and m.timestamp >= t_sig:
-                after.append(m.timestamp)
-        limit = 1 if sig == signal.SIGKILL else count + 1   # (+1: a frame in flight at the signal)
-        assert len(after) <= limit, (sig, [round(t - t_sig, 4) for t in after])
-        t_last = after[-1] if after else t_sig
-        assert t_last + SYNC.timeout_s - t_sig <= SYNC.timeout_s * 2 + 0.01
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGKILL)
-        proc.wait(10)
-        proc.stdout.close()
-        close_bus(listener)
+    check_signal_ends_the_cycle(CHILD, tmp_path, sig, SYNC)
 
 
 def test_the_bridge_hands_the_joint_set_to_the_kernel():

@@ -10,6 +10,7 @@ sequence except where the task spoiled or restarted.
 
 from __future__ import annotations
 
+import bisect
 import ctypes
 import math
 import random
@@ -197,3 +198,98 @@ def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, s
     print(f"seed {seed}: {syncs} syncs, {len(view.applied)} applied, {view.rejected} rejected, spoiled "
           f"{task.spoiled} (late {task.late_spoils}), restarts {task.restarts}, kept {task.kept}")
     assert syncs >= 80 and len(view.applied) >= 0.9 * syncs
+
+
+class _Bus:
+    channel = "vcan0"
+
+
+@pytest.mark.parametrize("order", ["reads-first", "tick-first"])
+@pytest.mark.parametrize("seed", range(8))
+def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(seed, order, spec, monkeypatch):
+    """The whole kernel side (runtime.bcm.KernelCyclicTx: offers, ticks, the stall rule) against
+    the simulated manager, with a loop that now and then stalls past the dead man's count (the
+    cycle ends) and comes back with the loopback of what the kernel sent not all read: the newest
+    frames it has read are up to a few ms old (a reader thread behind, a burst longer than one
+    read). ``reads-first`` is the runner's order (the sockets read, then the core polled, then
+    the tick); ``tick-first`` decides before reading anything of the stall, so the stall rule
+    also fires on a cycle that was running. What must hold: no set applied torn, no alive
+    counter ever repeated or stepping back (the board rejects those as sequence errors); in the
+    runner's order every step within the profile's max delta; deciding blind, at most one
+    sequence error per restart on the stall rule (the board loses that set and resynchronises)."""
+    import can.interfaces.socketcan.socketcan as sc
+
+    import ammr.runtime.bcm as bcm
+    from ammr.bridge.runtime import kernel_cyclic_frames
+    from ammr.protocol.messages import ArmSync, JointCommand
+
+    from support_sets import IDS, NAMES, BoardView, torn as torn_sets
+
+    rng, syscall_s, copy_s, timer_late_s, _ = _scenario(1000 + seed)
+    clock = Clock()
+    monkeypatch.setattr(bcm.time, "monotonic", clock)
+    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s)
+    monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
+    sync = spec.frame("ArmSync")
+    cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec)["can0"][sync.frame_id]})
+    codec = Codec(spec)
+    stall_p = rng.choice([1 / 40, 1 / 15])
+    lag_max_s = rng.choice([0.3e-3, 2e-3, 6e-3])   # how old the newest loopback the loop has read may be
+
+    n_seen, due, i = 0, clock.t, 0
+    stalls = 0
+    returns: list[float] = []
+
+    def read(horizon: float) -> None:   # the loopback of what the kernel sent until ``horizon``
+        nonlocal n_seen
+        while n_seen < len(sim.sent) and sim.sent[n_seen][0] + 0.3e-3 <= horizon:
+            t, fid, data = sim.sent[n_seen]
+            cyc.seen(fid, t + rng.uniform(0.05e-3, 0.3e-3), data)
+            n_seen += 1
+    while i < 400:
+        wake = due + (rng.uniform(0.045, 0.15) if rng.random() < stall_p else rng.expovariate(1 / 0.5e-3))
+        stalls += wake - due > 0.04
+        if wake - due > 0.06:
+            returns.append(wake)     # away longer than the count (and any lateness of the kernel's)
+        sim.run_until(wake)
+        clock.t = max(clock.t, wake)
+        if order == "reads-first":
+            read(clock.t - rng.uniform(0.3e-3, lag_max_s))
+        if clock.t >= due:
+            i += 1
+            v = 0.1 + 0.001 * (i % 900)
+            frames = [codec.encode(JointCommand(j, i % 16, 0.1 * j + 0.004 * (i % 900), v), counter=i % 15)[1]
+                      for j in range(1, 7)] + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]
+            for fid, data in zip(IDS, frames):       # the core's set, every period (a moving arm)
+                cyc.offer(fid, data, clock.t)
+            due += sync.period_s
+            if due <= clock.t:
+                due += sync.period_s * (int((clock.t - due) / sync.period_s) + 1)
+        cyc.tick(clock.t)
+        if order == "tick-first":
+            read(clock.t - rng.uniform(0.3e-3, lag_max_s))
+    sim.run_until(clock.t + 0.1)
+    task = cyc._tasks[sync.frame_id]
+
+    view = BoardView()
+    for _, fid, data in sim.sent:
+        view.feed(fid, data)
+    summary = (f"seed {seed}: {stalls} loop stalls, {task.restarts} restarts ({cyc.stalls} on the stall rule), "
+               f"{len(view.sync_ids)} syncs, {len(view.applied)} applied, {view.rejected} rejected, "
+               f"spoiled {task.spoiled}")
+    print(summary)
+    assert stalls >= 3 and task.restarts >= 1, summary          # the case under test happened
+    mod = spec.e2e.counter_modulus
+    for fid, ctrs in view.counters.items():
+        max_delta = spec.frame(NAMES[IDS.index(fid)]).e2e_max_delta
+        steps = [(b - a) % mod for a, b in zip(ctrs, ctrs[1:])]
+        errors = [st for st in steps if not 1 <= st <= max_delta]    # what the board counts a sequence error
+        assert len(errors) <= (0 if order == "reads-first" else cyc.stalls), (hex(fid), errors, summary)
+    assert len(torn_sets(view.applied)) <= task.late_spoils, summary
+    assert view.order_errors <= task.restarts, summary
+    assert view.rejected <= task.spoiled + task.restarts, summary
+    # Back from a stall, the first offer restarts the ended cycle at once (within its own system
+    # calls), not after the stall rule's 2.5 periods of silence on the bus.
+    stamps = [t for t, _, _ in sim.sent]
+    gaps = [stamps[bisect.bisect_left(stamps, r)] - r for r in returns]
+    assert returns and max(gaps) <= sync.period_s, (sorted(gaps)[-3:], summary)
