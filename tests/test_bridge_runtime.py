@@ -219,7 +219,9 @@ def test_subscriptions_run_off_the_loop_and_slow_callbacks_do_not_delay_transmis
             start_and_enable(bridge)
             drain(observer)
             t0 = time.monotonic()
-            while time.monotonic() - t0 < 1.0:
+            # 1 s at least; on a loaded machine (fewer odometry samples a second) until the slow
+            # subscriber's queue has overflowed once, up to 6 s
+            while (dt := time.monotonic() - t0) < 1.0 or (dt < 6.0 and bridge.status().fanout_dropped == 0):
                 bridge.set_twist(0.2, 0.0, 0.0)
                 time.sleep(0.05)
             msgs = drain(observer)
