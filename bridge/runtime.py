@@ -120,8 +120,15 @@ KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
 #: causes; and the loop there is often late by periods, so the kernel sends held sets meanwhile
 #: and the next set of a moving stream steps k periods at once (the HIL suites' "never jumps"
 #: test, q4 27 mrad in one set; the branch-flip test reads the stream's speed from held sets). On
-#: the loop the core catches up set by set. A kernel timer pays off for a constant command, not
-#: for a stream the loop must recompute every period anyway: the loop sends the set by default.
+#: the loop the core catches up set by set. And the kernel's timer is a second clock: only ever
+#: late, it sends fewer sets than the core makes (7 x 1,143 us is 8.001 ms, plus its lateness), so
+#: now and then an update replaces a set the kernel has not sent yet and the wire steps two of the
+#: core's sets at once (seen in the kernel, 2026-12-17: q1 11.7 mrad where v T was 6 mrad) -- the
+#: first difference the arm board's velocity check reads. Making it sound would mean the core's
+#: limiter stepping once per set the kernel actually sends (paced by the syncs' loopback), or the
+#: ring carrying the core's next sets in order with the backlog bounded. A kernel timer pays off
+#: for a constant command, not for a stream the loop must recompute every period anyway: the loop
+#: sends the set by default.
 #: Each set as (the family of its members, its sync): the members are the spec's frames of that
 #: family in index order (one JointCommand per joint of robot.toml's arm), then the sync.
 KERNEL_CYCLIC_SETS: tuple[tuple[str, str], ...] = (("JointCommand", "ArmSync"),)
