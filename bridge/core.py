@@ -769,6 +769,40 @@ class BridgeCore:
         n = self._nodes.get("wheel")
         return self.enabled and not self.estop_latched and n is not None and n.alive
 
+    def _arm_step(self, q: Sequence[float], v: Sequence[float], dt: float) -> tuple[list[float], list[float], bool]:
+        """One command period of the arm stream from the commanded state (``q``, ``v``) toward the
+        target (none: hold at ``q_cmd``), every joint within its velocity and acceleration limits."""
+        target = self._q_target if self._q_target is not None else tuple(self._q_cmd or q)
+        jl = self.spec.joint_limits
+        q_out, v_out, limited = [], [], False
+        for j in range(len(q)):
+            q_new, v_new, lim = _limited_step(q[j], v[j], target[j], jl.velocity_max_rad_s[j],
+                                              jl.acceleration_max_rad_s2[j], dt)
+            q_out.append(q_new)
+            v_out.append(v_new)
+            limited |= lim
+        return q_out, v_out, limited
+
+    def arm_step_from(self, q: Sequence[float], v: Sequence[float]) -> tuple[list[float], list[float]] | None:
+        """The arm command one period after the commanded state (``q``, ``v``) -- what :meth:`poll`
+        would send next had it sent that state last. Changes nothing. None while the core sends no
+        arm command (disabled, e-stopped, the arm board lost, nothing known of the arm yet).
+
+        Why: a sender with a clock of its own (the kernel's broadcast manager, runtime/bcm.py)
+        decides which set goes out before the next; stepping from *that* set keeps every step on
+        the wire within the joints' limits whatever the two clocks do."""
+        if self._q_cmd is None or not self._arm_active() or self._arm_hold_why:
+            return None
+        q_new, v_new, _ = self._arm_step(q, v, self._periods["arm"])
+        return q_new, v_new
+
+    def arm_resync(self, q: Sequence[float], v: Sequence[float]) -> None:
+        """The arm was last commanded (``q``, ``v``) (the set a sender with its own clock put where
+        the core's would go, :meth:`arm_step_from`): the stream continues from there."""
+        if self._q_cmd is not None and len(q) == len(self._q_cmd) == len(v):
+            self._q_cmd[:] = [float(x) for x in q]
+            self._v_cmd[:] = [float(x) for x in v]
+
     def _arm_active(self) -> bool:
         n = self._nodes.get("arm")
         return self.enabled and not self.estop_latched and n is not None and n.alive
@@ -841,15 +875,10 @@ class BridgeCore:
                 self._event(t, "arm_hold_released", "measured joints within the command range again")
             self._q_cmd = list(q0)
             self._v_cmd = [0.0] * len(q0)
-        target = self._q_target if self._q_target is not None else tuple(self._q_cmd)
-        jl = self.spec.joint_limits
-        limited = False
-        q, v = self._q_cmd, self._v_cmd
-        for j in range(len(q)):
-            q_new, v_new, lim = _limited_step(q[j], v[j], target[j], jl.velocity_max_rad_s[j],
-                                              jl.acceleration_max_rad_s2[j], dt)
-            q[j], v[j] = q_new, v_new
-            limited |= lim
+        q_new, v_new, limited = self._arm_step(self._q_cmd, self._v_cmd, dt)
+        self._q_cmd[:], self._v_cmd[:] = q_new, v_new
+        q = self._q_cmd
+        v = self._v_cmd
         if limited:
             self._flags |= SafetyFlag.JOINT_LIMITED
         else:

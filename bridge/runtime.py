@@ -152,8 +152,10 @@ def _dead_mans_count(f: Any) -> int:
     return max(2, int(f.timeout_s / f.period_s + 1e-9) - 1)
 
 
-def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
-    """The :class:`~ammr.runtime.bcm.CyclicSet` of the arm's joint set ``names`` (members, then the sync)."""
+def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str], core: Any = None) -> Any:
+    """The :class:`~ammr.runtime.bcm.CyclicSet` of the arm's joint set ``names`` (members, then the
+    sync). With ``core`` (a BridgeCore): a planned ring, each set stepped by the core from the one
+    the kernel sends before it, braking after the live one (runtime.bcm.KernelCyclicSetTask._plan)."""
     from ammr.runtime.bcm import CyclicSet
     from ammr.protocol.messages import ArmSync, JointCommand
 
@@ -194,9 +196,35 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
         return codec.encode(ArmSync((msg.set_id + sid_modulus // 2) % sid_modulus, msg.joint_mask),
                             counter=counter(data))[1]
 
-    def ring(datas: Sequence[bytes], labels: Sequence[tuple[int, int]], live: int) -> list[bytes]:
+    ff = frames[0].signal("velocity_ff_rad_s")
+    amax = spec.joint_limits.acceleration_max_rad_s2
+
+    def state(datas: Sequence[bytes]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        key = command(datas)[:-1]
+        return tuple(q for q, _ in key), tuple(v for _, v in key)
+
+    def brake(st: tuple[Sequence[float], Sequence[float]]) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        # one period later at the acceleration limit toward rest: the first and second differences
+        # of the stream stay within the joints' limits (the board's velocity/acceleration checks)
+        q_out, v_out = [], []
+        for q, v, a in zip(st[0], st[1], amax):
+            v = math.copysign(max(0.0, abs(v) - a * period_s), v)
+            q_out.append(min(pos.maximum, max(pos.minimum, q + v * period_s)))
+            v_out.append(v)
+        return tuple(q_out), tuple(v_out)
+
+    def ring(datas: Sequence[bytes], labels: Sequence[tuple[int, int]], live: int,
+             states: Sequence[Any] | None = None) -> list[bytes]:
         key = command(datas)
         out: list[bytes] = []
+        if states is not None:     # a planned ring: each slot as planned
+            for (ctr, set_id), (qs, vs) in zip(labels, states):
+                for jn, (q, v) in enumerate(zip(qs, vs)):
+                    q = min(pos.maximum, max(pos.minimum, q))
+                    v = min(ff.maximum, max(ff.minimum, v))
+                    out.append(codec.encode(JointCommand(jn + 1, set_id, q, v), counter=ctr)[1])
+                out.append(codec.encode(ArmSync(set_id, key[-1]), counter=ctr)[1])
+            return out
         for k, (ctr, set_id) in enumerate(labels):
             # After the core's set: what the arm board does itself when the syncs stop (its goal
             # extrapolated one period along the feed-forward, then still): the target one period
@@ -213,16 +241,26 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str]) -> Any:
     from ammr.firmware_spec.spec import frame_bits_worst_case
 
     wire_s = max(frame_bits_worst_case(8) / spec.buses[b].bitrate for b in sync.bus)
-    return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s)
+    if core is None:
+        return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s)
+
+    def step(st: Any) -> Any:
+        nxt = core.arm_step_from(*st)
+        return None if nxt is None else (tuple(nxt[0]), tuple(nxt[1]))
+
+    return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s,
+                     state=state, brake=brake, step=step, resync=lambda st: core.arm_resync(*st))
 
 
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES,
-                         sets: Sequence[tuple[str, str]] = KERNEL_CYCLIC_SETS) -> dict[str, dict[int, Any]]:
+                         sets: Sequence[tuple[str, str]] = KERNEL_CYCLIC_SETS,
+                         core: Any = None) -> dict[str, dict[int, Any]]:
     """Bus name -> frame ID -> :class:`~ammr.runtime.bcm.CyclicFrame` for ``names`` (and
     :class:`~ammr.runtime.bcm.CyclicSet` for ``sets``, under the ID of its sync): the ring of
     counter_modulus frames (alive counter 0..14, CRC) is built with the spec's codec, and the
     kernel may send ``count`` frames unrenewed: the receivers' timeout in periods less one, at
-    least 2 (see :mod:`ammr.runtime.bcm`)."""
+    least 2 (see :mod:`ammr.runtime.bcm`). ``core``: the BridgeCore whose arm stream the sets
+    carry (a planned ring: :func:`_kernel_cyclic_set`); None, the core's polled set as it is."""
     from ammr.runtime.bcm import CyclicFrame
     from ammr.protocol.codec import Codec
 
@@ -232,7 +270,7 @@ def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES
         members = _set_members(spec, family, sync_name)
         if members is None:
             continue            # (a spec without an arm: no set)
-        cs = _kernel_cyclic_set(spec, codec, members)
+        cs = _kernel_cyclic_set(spec, codec, members, core)
         for bus in spec.frame(members[-1]).bus:
             out.setdefault(bus, {})[cs.frame_id] = cs
     for name in names:
@@ -724,7 +762,7 @@ class Bridge:
         # of delay for the loop; 2,048 (~9 s of wakeups) cost ~0.2 ms.
         # The arm's joint set on the kernel's timer is opt-in for now (KERNEL_CYCLIC_SETS says why).
         sets = KERNEL_CYCLIC_SETS if kernel_arm_set else ()
-        cyclic = ({b: fr for b, fr in kernel_cyclic_frames(spec, sets=sets).items() if b in sources}
+        cyclic = ({b: fr for b, fr in kernel_cyclic_frames(spec, sets=sets, core=self.core).items() if b in sources}
                   if kernel_cyclic else None)
         self.runner = RealtimeRunner([self._port], sources, switch_interval_s=switch_interval_s, spin_s=spin_s,
                                      backoff_s=backoff_s, recv_timeout_s=recv_timeout_s, name=name, filters=filters,
@@ -1146,6 +1184,7 @@ class Bridge:
             if port.closing and name in _MOTION:
                 raise InputError(f"{name}: refused, the bridge is shutting down", field="bridge", value=self.name)
             self._dirty = True
+            runner.sync_kernel_sets()    # (the arm's planned sets: the core continues from what went out)
             return fn(runner.t_s)
 
         return runner.call(job, timeout_s=self.call_timeout_s, flush=flush)

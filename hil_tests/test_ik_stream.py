@@ -145,11 +145,12 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
         before = [(t, m.position_rad) for t, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 0.2)
                   if t < t_flip]
         cmds = [m.position_rad for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip)]
-        # how fast the stream was moving this joint: the step between its last two sets before
-        # the refusal, per period (a set's step is what the stream's limiter bounds; in real time
-        # a late loop may have sent the last two more than three periods before t_flip)
-        (_, qa), (_, qb) = before[-2], before[-1]
-        v = abs(qb - qa) / period
+        # how fast the stream was moving this joint: the largest step of its last three sets
+        # before the refusal, per period (a set's step is what the stream's limiter bounds; in
+        # real time a late loop may have sent the last ones more than three periods before t_flip;
+        # with the kernel sending the set, a late loop's sets brake meanwhile and the stream picks
+        # up again from them, so the very last step may be slower than the stream it resumes)
+        v = max(abs(qb - qa) for (_, qa), (_, qb) in zip(before[-4:], before[-3:])) / period
         brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + v * period + 1e-6
         assert max(abs(q - q_before[j - 1]) for q in cmds) <= brake, f"q{j} moved after the refusal"
         assert cmds[-1] == cmds[-2], f"q{j} has not come to rest"

@@ -42,6 +42,7 @@ change together: python-can's tasks are single-ID, so it is one BCM operation of
 
 from __future__ import annotations
 
+import collections
 import math
 import threading
 import time
@@ -203,6 +204,7 @@ class KernelCyclicTx:
         self._offered: dict[int, float] = {}    # ID -> when the core last produced it
         self._lapsed: set[int] = set()          # IDs the core stopped producing: no more renewals
         self._seen: dict[int, float] = {}       # ID -> when its last frame from the kernel was seen (seen())
+        self._planned_tasks: list[KernelCyclicSetTask] = []
         self.stalls = 0
         self.lapses = 0
         self.errors = 0
@@ -281,7 +283,9 @@ class KernelCyclicTx:
             self._offered[fid] = now
             self._lapsed.discard(fid)
             if task is None:
-                self._tasks[fid] = KernelCyclicSetTask(self._socket, spec, datas, now)
+                task = self._tasks[fid] = KernelCyclicSetTask(self._socket, spec, datas, now)
+                if task._planned:
+                    self._planned_tasks.append(task)
             elif self._last.get(fid) != key:
                 task.command_changed(datas, now, check_running=lapsed)
             elif lapsed:
@@ -323,6 +327,7 @@ class KernelCyclicTx:
     def tick(self, now: float | None = None) -> None:
         """Renew every task due (a third of its count used up). Cheap when nothing is due."""
         now = time.monotonic() if now is None else now
+        self.sync()
         if now < self._next_renew:
             return
         with self._lock:
@@ -346,6 +351,11 @@ class KernelCyclicTx:
                 nxt = min(nxt, self._due(fid))
             # (the stall check needs a look every period even when no renewal is due)
             self._next_renew = min(nxt, now + min(t.period_s for t in self._tasks.values())) if self._seen else nxt
+
+    def sync(self) -> None:
+        """Loop thread: each planned set's core told which set went out last (KernelCyclicSetTask.sync_core)."""
+        for task in self._planned_tasks:
+            task.sync_core()
 
     def spoiled_sets(self) -> int:
         """Joint sets sent with a spoiled sync (:class:`KernelCyclicSetTask`): the board rejects them."""
@@ -388,6 +398,13 @@ class CyclicSet:
     id no pending target of its set can have (the board rejects that set whole). ``command(datas)``:
     the set without its E2E fields and set id (equal commands: no update). ``label(datas)``: the
     polled set's (alive counter, set id). ``frame_wire_s``: one longest frame's time on the wire.
+
+    Planned rings (``state`` and ``brake`` given): ``ring(datas, labels, live, states)`` encodes
+    slot ``k`` from ``states[k]`` (the joints' positions and velocities) instead; ``state(datas)``
+    is a polled set's, ``brake(state)`` the one a period later, braking at the joints'
+    acceleration limits; ``step(state)`` the core's next set after ``state`` (None: no arm
+    command; :meth:`ammr.bridge.core.BridgeCore.arm_step_from`), ``resync(state)`` tells the core
+    which set went out where its own would have (:class:`KernelCyclicSetTask`).
     """
 
     frame_ids: tuple[int, ...]
@@ -400,6 +417,10 @@ class CyclicSet:
     command: Callable[[Sequence[bytes]], Hashable]
     label: Callable[[Sequence[bytes]], tuple[int, int]]
     frame_wire_s: float = 0.0     # one longest frame's time on the wire at the bus's bitrate
+    state: Callable[[Sequence[bytes]], Any] | None = None
+    brake: Callable[[Any], Any] | None = None
+    step: Callable[[Any], Any] | None = None
+    resync: Callable[[Any], None] | None = None
 
     @property
     def frame_id(self) -> int:
@@ -467,7 +488,14 @@ class KernelCyclicSetTask:
         self._frames: list[bytes] = []
         self._labels: list[tuple[int, int]] = []
         self._index: dict[tuple[int, bytes], int] = {}
+        # the arrays before it since the start (a few writes' worth: their frames may be read late)
+        self._old_indexes: collections.deque[dict[tuple[int, bytes], int]] = collections.deque(maxlen=4)
         self._datas: tuple[bytes, ...] = ()
+        # A planned ring (spec.state and spec.brake): each slot's state kept, each set planned
+        # from the one the kernel sends before it (_plan).
+        self._planned = spec.state is not None and spec.brake is not None
+        self._states: list[Any] | None = None
+        self._reach_abs = -1
         self._start(datas, now, spec.label(datas))
 
     # -- the kernel's operation ----------------------------------------------------------------
@@ -488,6 +516,8 @@ class KernelCyclicSetTask:
     def _set(self, frames: list[bytes], labels: list[tuple[int, int]]) -> None:
         self._frames, self._labels = frames, labels
         ids, n = self.spec.frame_ids, self.n
+        if self._index:
+            self._old_indexes.appendleft(self._index)
         self._index = {(ids[i % n], d): i for i, d in enumerate(frames)}
 
     def _labels_from(self, slot: int, label: tuple[int, int]) -> list[tuple[int, int]]:
@@ -504,20 +534,47 @@ class KernelCyclicSetTask:
 
         self._datas = tuple(bytes(d) for d in datas)
         labels = self._labels_from(0, label)
-        self._set(list(self.spec.ring(self._datas, labels, 0)), labels)
+        self._index = {}
+        self._old_indexes.clear()     # (a restart's positions count from its first frame)
+        states = None
+        if self._planned:
+            # a restart steps from the last set seen whole (the kernel's cycle has ended: its
+            # loopback has been read), else the furthest the cycle can have sent
+            base = None
+            if self._states is not None:
+                c = self._last_complete_set()
+                base = self._states[(c if c >= 0 else self._reach_abs // self.n) % self.spec.slots]
+            states = self._plan(0, base, step=True)
+            self._set(list(self.spec.ring(self._datas, labels, 0, states)), labels)
+        else:
+            self._set(list(self.spec.ring(self._datas, labels, 0)), labels)
         self._send(constants.SETTIMER | constants.STARTTIMER | constants.TX_RESET_MULTI_IDX, self._frames)
+        if states is not None:
+            self._commit(states, 0)
         self._last_idx, self._last_t = -1, now - self.ival_s   # frame 0 goes out now
         # Frames counted from this start (absolute, not wrapped): the last one seen, and the
         # furthest the operation can have sent by now, whatever has been seen of it.
         self._last_abs, self._reach_abs = -1, self.count - 1
+        self._live_set = self._synced_set = 0   # sets counted from this start: the core's last, the last synced
         self.started_at = self.renewed_at = now
 
     def seen(self, frame_id: int, data: bytes, t: float) -> bool:
         """One of our frames seen on the bus at ``t`` (kernel stamp): the kernel's position. False
-        if it is not in the current array (an earlier one's)."""
-        i = self._index.get((frame_id, bytes(data)))
+        if it is in none of the arrays written since the cycle started (or restarted).
+
+        (Not only the current array: a frame the kernel sent from an array that a later write
+        replaced, read after that write, still tells where the kernel was -- the positions of a
+        write are the previous write's. Missing those left the position sets behind, and a
+        restart then stepped from a set long sent.)"""
+        key = (frame_id, bytes(data))
+        i = self._index.get(key)
         if i is None:
-            return False
+            for index in self._old_indexes:
+                i = index.get(key)
+                if i is not None:
+                    break
+            else:
+                return False
         if t >= self._last_t:
             self._last_abs += (i - self._last_idx) % self.size   # (seen in order: never a lap behind)
             self._last_idx, self._last_t = i, t
@@ -538,7 +595,58 @@ class KernelCyclicSetTask:
             return
         self._write(now)
 
-    def _write(self, now: float) -> None:
+    def _plan(self, live: int, base: Any, step: bool) -> list[Any]:
+        """Every slot's state for a ring whose live slot is ``live``: the core's next set after
+        ``base`` (the state of the set the kernel sends before it) -- or, with ``step`` False or
+        no stepper, the polled set -- then each slot braking from the one before. Why: the
+        kernel's timer and the loop are two clocks; a set planned from the one that really goes
+        out before it keeps every step on the wire within the joints' limits (first and second
+        differences, what the arm board checks) whether the kernel is behind the loop (the core's
+        last set not sent yet: replaced by this one) or ahead (held sets sent meanwhile: the
+        stream continues from the last of them)."""
+        spec, L = self.spec, self.spec.slots
+        st = None
+        if step and spec.step is not None and base is not None:
+            st = spec.step(base)
+        if st is None:
+            st = spec.state(self._datas) if step or self._states is None else self._states[live]  # type: ignore[misc]
+        states = list(self._states) if self._states is not None else [None] * L
+        states[live] = st
+        # The slot after the live one: the core's own next step (a loop a little late, or whose
+        # tick fell just before a set began, leaves the stream's motion as it was); after that,
+        # braking -- a loop later than that slows the arm, a hung one's last sets stop it.
+        # Only as far as this write's count can reach: the slots behind the kernel keep what it
+        # sent from them (sync_core reads them back), and are not sent again before the next write.
+        for k in range(1, min(L, spec.count + 2)):
+            prev = states[(live + k - 1) % L]
+            nxt = spec.step(prev) if k == 1 and step and spec.step is not None else None
+            states[(live + k) % L] = nxt if nxt is not None else spec.brake(prev)  # type: ignore[misc]
+        if None in states:    # (the first ring: every slot something to encode)
+            for k in range(spec.count + 2, L):
+                states[(live + k) % L] = states[(live + k - 1) % L]
+        return states
+
+    def _commit(self, states: list[Any], live: int) -> None:
+        self._states = states
+        if self.spec.resync is not None:
+            self.spec.resync(states[live])
+
+    def _last_complete_set(self) -> int:
+        """The last set seen whole (its sync), counted from the start; -1 if none."""
+        return (self._last_abs + 1) // self.n - 1
+
+    def sync_core(self) -> None:
+        """Loop thread: if the kernel has sent a planned set after the core's last (the loop was
+        late: braking sets went out), the core continues from the last one seen -- so what it
+        reports and what it stops from is what the arm was last sent."""
+        if not self._planned or self.spec.resync is None or self._states is None:
+            return
+        c = self._last_complete_set()
+        if c > self._live_set and c > self._synced_set:
+            self._synced_set = c
+            self.spec.resync(self._states[c % self.spec.slots])
+
+    def _write(self, now: float, step: bool = True) -> None:
         from can.interfaces.socketcan import constants
 
         n, L = self.n, self.spec.slots
@@ -552,8 +660,14 @@ class KernelCyclicSetTask:
         live_abs = -(-j // n)
         cur = max(last, 0) // n % L                   # the slot the kernel is in (or starts with)
         labels = self._labels_from(cur, self._labels[cur]) if self._labels else self._labels_from(0, (0, 0))
+        states = None
         for _attempt in range(3):
-            ring = list(self.spec.ring(self._datas, labels, live_abs % L))
+            live = live_abs % L
+            if self._planned:
+                states = self._plan(live, self._states[(live - 1) % L] if self._states else None, step)
+                ring = list(self.spec.ring(self._datas, labels, live, states))
+            else:
+                ring = list(self.spec.ring(self._datas, labels, live))
             # (building the ring takes a while on a busy host: still in time for that slot?)
             if time.monotonic() + self.margin_s / 4 < self._due_s(live_abs * n) or _attempt == 2:
                 break
@@ -564,7 +678,12 @@ class KernelCyclicSetTask:
             if ring[i] != old[i]:
                 ring[i] = old[i]
                 self.kept += 1
+            if states is not None and self._states is not None:
+                states[i // n] = self._states[i // n]   # (and so is what they carry)
         self._set(ring, labels)
+        if states is not None:
+            self._commit(states, live_abs % L)
+            self._live_set = (self._last_abs + live_abs * n - last) // n
         t_back = self._send(constants.SETTIMER, ring)  # the array and a fresh count, the timer's phase kept
         self.renewed_at = now
         # The kernel's next frame when the call landed is at most the first one not due by then
@@ -615,7 +734,7 @@ class KernelCyclicSetTask:
         if not left:
             self._restart(now)
             return
-        self._write(now)
+        self._write(now, step=False)   # (no new command: the planned sets stay as they were)
         self.renewals += 1
 
     def stop(self) -> None:

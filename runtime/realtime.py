@@ -534,6 +534,14 @@ class RealtimeRunner:
         if exc_type is None and self.error is not None:
             raise self.error
 
+    def sync_kernel_sets(self) -> None:
+        """Loop thread (a job): the endpoints whose sets the kernel sends told which set went out
+        last (runtime.bcm.KernelCyclicTx.sync), before the job changes what they command."""
+        for port in self._ports.values():
+            kc = port.kcyc
+            if kc is not None:
+                kc.sync()
+
     def call(self, fn: Callable[[], T], timeout_s: float | None = 2.0, *, flush: bool = False) -> T:
         """Run ``fn()`` on the loop thread (where the endpoints may be touched) and return its
         result (or raise its exception). From the loop thread itself, ``fn`` runs at once.
