@@ -18,7 +18,7 @@ imported and exported -- each against a baseline measured in the same run.
     MCAP with the derived topics) and **export** (MCAP -> .log/.asc/.blf) in frames/s on the
     same session; replay and reading of the batched log of the same session too.
 
-    python bench/logs.py [--seconds 6] [--rate 9000] [--repeats 3]
+    python bench/logs.py [--seconds 6] [--rate 9000] [--repeats 3] [--no-record]
 """
 
 from __future__ import annotations
@@ -330,11 +330,19 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--levels", default="1,9", help="other zstd levels to record at (default 1,9; '' for none)")
+    ap.add_argument("--no-record", action="store_true",
+                    help="skip (a), the writers' rows: only replay, import and export (b)")
     args = ap.parse_args(argv)
     args.levels = [int(x) for x in args.levels.split(",") if x.strip()]
     print(f"bench/logs.py — {machine()}, load average {os.getloadavg()[0]:.1f}")
     spec, frames, samples, rig = session(args.seconds, args.seed)
-    r = bench_record(args, spec, frames, samples, rig)
+    if not args.no_record:
+        print_record(args, bench_record(args, spec, frames, samples, rig))
+    print_replay(args, bench_replay(args, spec, frames))
+    return 0
+
+
+def print_record(args, r: dict) -> None:
     h = 3600.0 / r["bus_s"]
     print(f"\n(a) recording: {r['frames']} frames + {r['decoded']} decoded samples in {r['bus_s']:.2f} s of bus time "
           f"({r['frames'] / r['bus_s']:.0f} frames/s, the session {r['k']:.2f}x compressed); {r['messages']} messages "
@@ -380,7 +388,9 @@ def main(argv=None) -> int:
           f"{r['own_rate_batch_bytes'] * h / 1e9:.3f} GB/h "
           f"({'met' if r['own_rate_batch_bytes'] * h / 1e9 <= 0.5 else 'NOT met'}: <= 0.5 GB/h); the decoded topics "
           f"alone {r['own_rate_decoded_bytes'] * h / 1e9:.3f} GB/h")
-    q = bench_replay(args, spec, frames)
+
+
+def print_replay(args, q: dict) -> None:
     print(f"\n(b) the session's {q['rx']} rx frames ({q['all']} in all), CPU clock, best of {args.repeats}")
     rows = [("", "frames/s", "vs the core alone")]
     rows.append(("baseline: BridgeCore.on_frame on frames in memory", f"{q['core_hz']:,.0f}", "1.00"))
@@ -403,7 +413,6 @@ def main(argv=None) -> int:
         rows.append((f"ammr log export --to {fmt}", f"{q[f'export_{fmt}_hz']:,.0f}",
                      f"{q[f'export_{fmt}_hz'] / q['core_hz']:.2f}"))
     print_table(rows)
-    return 0
 
 
 if __name__ == "__main__":

@@ -15,7 +15,11 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from itertools import chain
+from operator import itemgetter
 from typing import Any
+
+import numpy as np
 
 from ammr.errors import InputError
 
@@ -193,44 +197,235 @@ def _reader_kwargs(suffix: str) -> dict:
     return {"relative_timestamp": False} if suffix == ".asc" else {}
 
 
-#: The digits of an ID or data field in a candump -L line (``(secs) channel ID#HEX``, optionally `` R``/`` T``).
-_CANDUMP_HEX = frozenset("0123456789abcdefABCDEF")
+#: Bytes of a candump file parsed at a time (~100,000 lines).
+CANDUMP_BLOCK_BYTES = 1 << 22
+
+@dataclass
+class _Block:
+    """One block of capture records as columns, in line order: timestamps (float s, as
+    python-can reads them), channels (an index into ``names``: python-can's channel values, int
+    for a number, else str), IDs, data (None: a frame the import skips -- error, remote, CAN FD
+    beyond 8 bytes) and the rx flags."""
+
+    ts: np.ndarray                 # float64
+    channel: np.ndarray            # int64, into names
+    names: list[Any]
+    fid: np.ndarray                # int64
+    data: list[bytes | None]
+    is_rx: np.ndarray              # bool
+
+    def records(self) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
+        return zip(self.ts.tolist(), map(self.names.__getitem__, self.channel.tolist()), self.fid.tolist(),
+                   self.data, self.is_rx.tolist(), strict=True)
 
 
-def _candump_records(path: Path) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
-    """``(timestamp_s, channel, can_id, data, is_rx)`` per frame of a candump ``-L`` file, exactly
-    as python-can's ``CanutilsLogReader`` reads it; ``data`` None for a frame the import skips
-    (error, remote, CAN FD beyond 8 bytes).
+def _hex_ok(x: np.ndarray) -> np.ndarray:
+    """Which bytes of ``x`` (uint8) are hex digits."""
+    return ((x - 48) < 10) | (((x | 32) - 97) < 6)
+
+
+def _hex_value(x: np.ndarray) -> np.ndarray:
+    """The values of hex digits (uint8): '0'-'9' -> 0-9, 'A'-'F' and 'a'-'f' -> 10-15."""
+    return (x & 15) + 9 * (x >> 6)
+
+
+def _times(t: np.ndarray) -> np.ndarray:
+    """The timestamp fields ``t`` (rows of digits with at most one dot, uint8) as python-can's
+    ``float(text)``. When the dot is in one column and the digits make an integer N < 2**53, the
+    time is N / 10**k (k digits after the dot): both exact doubles, so the one correctly rounded
+    division is the correctly rounded decimal that ``float`` gives. Any other row: ``float``."""
+    w = t.shape[1]
+    dot = int(np.argmax(t[0] == 46)) if (t[0] == 46).any() else -1
+    if dot >= 0 and w - 1 <= 18 and (t[:, dot] == 46).all():
+        digits = np.delete(t, dot, axis=1).astype(np.int64) - 48
+        n = digits @ (10 ** np.arange(w - 2, -1, -1, dtype=np.int64))
+        ts = n / 10.0 ** (w - 1 - dot)
+        big = np.flatnonzero(n >= 1 << 53)
+        if len(big):
+            ts[big] = list(map(float, np.ascontiguousarray(t[big]).view(f"S{w}").ravel().tolist()))
+        return ts
+    return np.array(list(map(float, np.ascontiguousarray(t).view(f"S{w}").ravel().tolist())), np.float64)
+
+
+def _split_candump(buf: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[bytes],
+                                        np.ndarray, list[bytes], np.ndarray]:
+    """The plain lines of ``buf`` (whole lines of a candump -L file, each ending in ``\\n``)
+    split with numpy: ``(start, end, line, ts, channel, names, fid, data, is_rx)`` -- where each
+    line starts and ends (its ``\\n``) in ``buf``, the indexes of the plain lines and their columns
+    (``channel``: an index into ``names``, the channel names' bytes; ``data``: bytes).
+
+    A plain line is ``(secs) channel ID#HEX`` with an optional `` R``/`` T``: the time digits with
+    at most one dot, a printable channel name, a standard (3 digits) or extended ID (8, no error
+    flag) and whole data bytes, at most 8; single spaces, nothing else -- so python-can's
+    ``split()`` finds exactly these fields. Lines are grouped by shape (length, where the spaces
+    and the ``#`` are, a flag or not): a group is one 2-D array (a row per line) whose columns are
+    checked and converted at once; a capture has a few shapes (its DLCs, its flags)."""
+    a = np.frombuffer(buf, np.uint8)
+    end = np.flatnonzero(a == 10)                      # each line's "\n"
+    start = np.empty_like(end)
+    start[0] = 0
+    start[1:] = end[:-1] + 1
+    spaces = np.flatnonzero(a == 32)
+    k = np.searchsorted(spaces, start)                 # the line's first space, then the next
+    sp = np.append(spaces, [len(a), len(a)])
+    s1, s2 = sp[k] - start, sp[k + 1] - start
+    hashes = np.flatnonzero(a == 35)
+    h = np.append(hashes, len(a))[np.searchsorted(hashes, start)] - start
+    length = end - start
+    flagged = (length >= 2) & (a[np.maximum(end - 2, 0)] == 32)
+    ok = (length < 256) & (s1 >= 3) & (s2 > s1 + 1) & (h > s2 + 1) & (h < length)   # (longer: not plain)
+    idx = np.flatnonzero(ok)
+    key = (((length[idx] << 8 | s1[idx]) << 8 | s2[idx]) << 8 | h[idx]) << 1 | flagged[idx]
+    shapes, inverse = np.unique(key, return_inverse=True)
+    parts: list[tuple] = []
+    for g, shape in enumerate(shapes.tolist()):
+        ln, p1, p2, ph, fl = shape >> 25, shape >> 17 & 255, shape >> 9 & 255, shape >> 1 & 255, shape & 1
+        width_id = ph - p2 - 1
+        width_data = ln - ph - 1 - (2 if fl else 0)
+        if width_id not in (3, 8) or width_data < 0 or width_data > 16 or width_data & 1:
+            continue
+        rows = idx[inverse == g]
+        m = np.lib.stride_tricks.sliding_window_view(a, ln)[start[rows]]     # a row per line
+        t = m[:, 1:p1 - 1]
+        digit, dot = (t - 48) < 10, t == 46
+        good = ((m[:, 0] == 40) & (m[:, p1 - 1] == 41) & (m[:, p2] == 32) & (m[:, ph] == 35)
+                & (digit | dot).all(1) & (dot.sum(1) <= 1) & digit.any(1)
+                & ((m[:, p1 + 1:p2] - 33) < 94).all(1)                          # "!" .. "~"
+                & _hex_ok(m[:, p2 + 1:ph]).all(1) & _hex_ok(m[:, ph + 1:ph + 1 + width_data]).all(1))
+        if width_id == 8:                                                       # no error flag
+            good &= (m[:, p2 + 1] == 48) | (m[:, p2 + 1] == 49)
+        if fl:
+            good &= np.isin(m[:, ln - 1], np.frombuffer(b"RrTt", np.uint8))
+        if not good.all():
+            rows, m = rows[good], m[good]
+        if not len(rows):
+            continue
+        names, chan = np.unique(np.ascontiguousarray(m[:, p1 + 1:p2]).view(f"S{p2 - p1 - 1}").ravel(),
+                                return_inverse=True)
+        fid = _hex_value(m[:, p2 + 1:ph]).astype(np.int64) @ (16 ** np.arange(width_id - 1, -1, -1, dtype=np.int64))
+        v = _hex_value(m[:, ph + 1:ph + 1 + width_data])
+        data = np.ascontiguousarray(v[:, 0::2] << 4 | v[:, 1::2])
+        datas = data.view(f"V{width_data // 2}").ravel().tolist() if width_data else [b""] * len(rows)
+        rx = (m[:, ln - 1] == 82) | (m[:, ln - 1] == 114) if fl else np.ones(len(rows), bool)
+        parts.append((rows, _times(t[good] if len(t) != len(rows) else t), chan.ravel(), names.tolist(), fid,
+                      datas, rx))
+    if not parts:
+        empty = np.zeros(0, np.int64)
+        return start, end, empty, np.zeros(0), empty, [], empty, [], np.zeros(0, bool)
+    # one table of channel names for the block
+    names_all: list[bytes] = sorted({n for p in parts for n in p[3]})
+    pos = {n: i for i, n in enumerate(names_all)}
+    chans = [np.array([pos[n] for n in p[3]], np.int64)[p[2]] for p in parts]
+    if len(parts) == 1:
+        rows, ts, _, _, fid, datas, rx = parts[0]
+        return start, end, rows, ts, chans[0], names_all, fid, datas, rx
+    line = np.concatenate([p[0] for p in parts])
+    order = np.argsort(line, kind="stable")
+    return (start, end, line[order], np.concatenate([p[1] for p in parts])[order], np.concatenate(chans)[order],
+            names_all, np.concatenate([p[4] for p in parts])[order],
+            _gather(list(chain.from_iterable(p[5] for p in parts)), order),
+            np.concatenate([p[6] for p in parts])[order])
+
+
+def _gather(values: list, idx: np.ndarray) -> list:
+    """``[values[i] for i in idx]`` (``operator.itemgetter``: no Python loop)."""
+    if len(idx) == 0:
+        return []
+    if len(idx) == 1:
+        return [values[int(idx[0])]]
+    return list(itemgetter(*idx.tolist())(values))
+
+
+def _candump_blocks(path: Path, block_bytes: int = CANDUMP_BLOCK_BYTES) -> Iterator[_Block]:
+    """The records of a candump ``-L`` file in blocks of columns (:class:`_Block`), in line
+    order, exactly as python-can's ``CanutilsLogReader`` reads them.
 
     Why not ``can.LogReader`` alone: it builds a ``can.Message`` and parses the data byte by byte,
-    ~12 us a line here -- more than the bridge core spends on the frame. The plain line (a classic
-    data frame, the bulk of any capture) is split here (``bytes.fromhex``); every other line (FD,
-    remote, error frames, anything unusual) goes to python-can's own reader, one line at a time,
-    so what is read is what python-can reads (tests/test_log_import_export.py compares both)."""
+    ~12 us a line here -- more than the bridge core spends on the frame. Here a block of the file
+    at a time is split with numpy (:func:`_split_candump`: the plain lines, the bulk of any
+    capture); every other line (FD, remote, error frames, odd spacing, anything unusual) goes to
+    python-can's own reader, one line at a time, in its place, so what is read is what python-can
+    reads (tests/test_log_import_export.py compares both on seeded mixes of every line shape). A
+    line python-can cannot read raises after the block's records before it have been yielded."""
     import io
 
     from can.io.canutils import CanutilsLogReader
 
-    hexdigits = _CANDUMP_HEX
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for line in f:
-            parts = line.split()
-            if not parts:
-                continue
-            if len(parts) == 3 or (len(parts) == 4 and parts[3].lower() in ("r", "t")):
-                ts, ch, frame = parts[0], parts[1], parts[2]
-                cid, sep, data = frame.partition("#")
-                if (sep and ts[:1] == "(" and ts[-1:] == ")" and len(data) <= 16 and not len(data) & 1
-                        and (len(cid) == 3 or (len(cid) == 8 and cid[0] in "01"))
-                        and hexdigits.issuperset(cid) and hexdigits.issuperset(data)):
-                    # a standard (3 digits) or extended (8, no error flag) ID with whole data bytes
-                    yield (float(ts[1:-1]), int(ch) if ch.isdigit() else ch, int(cid, 16), bytes.fromhex(data),
-                           len(parts) == 3 or parts[3].lower() == "r")
+    with open(path, "rb") as f:
+        rest = b""
+        while True:
+            raw = f.read(block_bytes)
+            buf = rest + raw
+            if raw:
+                cut = buf.rfind(b"\n") + 1        # whole lines only; the tail waits for the next read
+                buf, rest = buf[:cut], buf[cut:]
+            elif buf and not buf.endswith(b"\n"):
+                buf += b"\n"                       # the last line, without its newline
+            if not buf:
+                if raw:
                     continue
-            for msg in CanutilsLogReader(io.StringIO(line)):
-                bad = msg.is_error_frame or msg.is_remote_frame or len(msg.data) > 8
-                yield (float(msg.timestamp), msg.channel, msg.arbitration_id, None if bad else bytes(msg.data),
-                       bool(msg.is_rx))
+                return
+            start, end, line, ts, chan, raw_names, fid, datas, rx = _split_candump(buf)
+            names: list[Any] = []
+            for c in raw_names:
+                text = c.decode()
+                names.append(int(text) if text.isdigit() else text)
+            odd = np.ones(len(start), bool)
+            odd[line] = False
+            rows = np.flatnonzero(odd).tolist()
+            others = [(i, text) for i, text in zip(rows, map(buf.__getitem__, map(
+                slice, start[rows].tolist(), end[rows].tolist()))) if text.strip()]
+            if not others:
+                if len(ts):
+                    yield _Block(ts, chan, names, fid, datas, rx)
+                if not raw:
+                    return
+                continue
+            # python-can's records of the other lines, spliced in line order
+            ts_o: list[float] = []
+            ch_o: list[int] = []
+            fid_o: list[int] = []
+            data_o: list[bytes | None] = []
+            rx_o: list[bool] = []
+            at: list[int] = []
+            error: Exception | None = None
+            for i, text in others:
+                try:
+                    msgs = list(CanutilsLogReader(io.StringIO(text.decode("utf-8", errors="replace"))))
+                except Exception as exc:  # noqa: BLE001 - raised after the records before it
+                    error, error_line = exc, i
+                    break
+                for msg in msgs:
+                    bad = msg.is_error_frame or msg.is_remote_frame or len(msg.data) > 8
+                    at.append(i)
+                    ts_o.append(float(msg.timestamp))
+                    ch_o.append(len(names))
+                    names.append(msg.channel)
+                    fid_o.append(msg.arbitration_id)
+                    data_o.append(None if bad else bytes(msg.data))
+                    rx_o.append(bool(msg.is_rx))
+            where = np.concatenate([line, np.array(at, np.int64)])
+            order = np.argsort(where, kind="stable")
+            if error is not None:
+                order = order[where[order] < error_line]
+            block = _Block(np.concatenate([ts, np.array(ts_o, np.float64)])[order],
+                           np.concatenate([chan, np.array(ch_o, np.int64)])[order], names,
+                           np.concatenate([fid, np.array(fid_o, np.int64)])[order],
+                           _gather(list(datas) + data_o, order), np.concatenate([rx, np.array(rx_o, bool)])[order])
+            if len(block.ts):
+                yield block
+            if error is not None:
+                raise error
+            if not raw:
+                return
+
+
+def _candump_records(path: Path, block_bytes: int = CANDUMP_BLOCK_BYTES
+                     ) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
+    """``(timestamp_s, channel, can_id, data, is_rx)`` per frame of a candump ``-L`` file, as
+    :func:`_python_can_records` gives them for python-can's reader (:func:`_candump_blocks`)."""
+    for block in _candump_blocks(path, block_bytes):
+        yield from block.records()
 
 
 def _python_can_records(reader: Any) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
