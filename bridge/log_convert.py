@@ -15,7 +15,7 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from itertools import chain
+from itertools import chain, islice
 from operator import itemgetter
 from typing import Any
 
@@ -435,6 +435,21 @@ def _python_can_records(reader: Any) -> Iterator[tuple[float, Any, int, bytes | 
         yield float(msg.timestamp), msg.channel, msg.arbitration_id, None if bad else bytes(msg.data), bool(msg.is_rx)
 
 
+def _record_blocks(records: Iterable[tuple[float, Any, int, bytes | None, bool]], size: int = 1 << 16
+                   ) -> Iterator[_Block]:
+    """Records (:func:`_python_can_records`) in blocks of columns (:class:`_Block`) of ``size``."""
+    it = iter(records)
+    while True:
+        rows = list(islice(it, size))
+        if not rows:
+            return
+        ts, ch, fid, data, rx = zip(*rows)
+        names = list(dict.fromkeys(ch))
+        index = {c: i for i, c in enumerate(names)}
+        yield _Block(np.array(ts, np.float64), np.array(list(map(index.__getitem__, ch)), np.int64), names,
+                     np.array(fid, np.int64), list(data), np.array(rx, bool))
+
+
 def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = None, *,
                    channel_map: dict[str, str] | None = None, direction: str = "spec",
                    derive: bool = True, can_layout: str = "frames") -> ImportResult:
@@ -509,61 +524,85 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
     try:
         if suffix == ".log":
             reader: Any = contextlib.nullcontext()
-            records = _candump_records(src)
+            blocks = _candump_blocks(src)
         else:
             reader = can.LogReader(src, **_reader_kwargs(suffix))
-            records = _python_can_records(reader)
+            blocks = _record_blocks(_python_can_records(reader))
     except Exception as exc:  # noqa: BLE001 - python-can raises several kinds on a bad file
         raise InputError(f"{src}: python-can cannot read it as {suffix}: {exc}", field="FILE", value=str(src)) from None
     from ammr.protocol.frame import Frame
 
     rec = core = None
-    first = None
     t0_ns = 0
     t_last = 0.0
     bus_cache: dict[Any, str] = {}
     n_rx = n_tx = 0
+    host_tx_ids = np.array(sorted(host_tx), np.int64)
     try:
         with reader:
-            record = on_frame = None
-            for ts, ch, fid, data, is_rx in records:
-                if data is None:
-                    res.skipped += 1
+            on_frame = None
+            for block in blocks:
+                datas = block.data
+                skipped = datas.count(None)
+                if skipped:
+                    res.skipped += skipped
+                    keep = np.array([d is not None for d in datas], bool)
+                    idx = np.flatnonzero(keep)
+                    block = _Block(block.ts[keep], block.channel[keep], block.names, block.fid[keep],
+                                   _gather(datas, idx), block.is_rx[keep])
+                    datas = block.data
+                n = len(datas)
+                if not n:
                     continue
+                ts = block.ts
                 # python-can hands times as float seconds: near a UNIX time (~1.8e9 s) a double
-                # resolves ~0.24 us, so digits below the microsecond are noise -- round to 1 us.
-                ns = round(ts * 1e6) * 1000 if ts >= 1e9 else round(ts * 1e9)
-                if first is None:
-                    first = ns
-                    t0_ns = ns if ts >= 1e9 else 0
+                # resolves ~0.24 us, so digits below the microsecond are noise -- round to 1 us
+                # (as round(ts * 1e6) * 1000 per frame; relative times to the ns).
+                unix = ts >= 1e9
+                ns = np.empty(n, np.int64)
+                ns[unix] = np.rint(ts[unix] * 1e6).astype(np.int64) * 1000
+                ns[~unix] = np.rint(ts[~unix] * 1e9).astype(np.int64)
+                if rec is None:
+                    t0_ns = int(ns[0]) if ts[0] >= 1e9 else 0
                     res.t0_unix_ns = t0_ns
                     rec = McapRecorder(out, spec, t0_unix_ns=t0_ns, can_layout=can_layout, metadata={
                         "imported_from": str(src), "import_format": res.format,
                         "time": "t_s = capture time - the first frame's; log_time = t0_unix_ns + round(t_s * 1e9)"})
-                    record = rec.record_frame
                     if derive:
                         from ammr.bridge.core import BridgeCore
 
                         core = BridgeCore(spec)
                         rec.attach(core)
                         on_frame = core.on_frame
-                t_s = (ns - t0_ns) / 1e9
-                bus = bus_cache.get(ch)
-                if bus is None:
-                    bus = bus_cache[ch] = bus_of(ch)
-                if direction == "spec":
-                    d = "tx" if fid in host_tx else "rx"
+                t_s = ((ns - t0_ns) / 1e9).tolist()
+                # the buses, in order of the channels' first frames (a new name takes the next free bus)
+                _, first = np.unique(block.channel, return_index=True)
+                bus_by_channel: dict[int, str] = {}
+                for c in block.channel[np.sort(first)].tolist():
+                    ch = block.names[c]
+                    bus = bus_cache.get(ch)
+                    if bus is None:
+                        bus = bus_cache[ch] = bus_of(ch)
+                    bus_by_channel[c] = bus
+                if len(bus_by_channel) == 1:
+                    buses = [next(iter(bus_by_channel.values()))] * n
                 else:
-                    d = "rx" if is_rx else "tx"
-                frame = Frame(fid, data, t_s, bus)
-                record(t_s, frame, d)  # type: ignore[misc]
-                if d == "rx":
-                    n_rx += 1
-                    if on_frame is not None:
+                    buses = list(map(bus_by_channel.__getitem__, block.channel.tolist()))
+                is_tx = np.isin(block.fid, host_tx_ids) if direction == "spec" else ~block.is_rx
+                fids = block.fid.tolist()
+                frames = rec.frame_block(t_s, fids, datas, buses, _gather(["rx", "tx"], is_tx.view(np.uint8)))
+                rx = np.flatnonzero(~is_tx)
+                if on_frame is not None and len(rx):
+                    # the core gets every rx frame in order; the frames before it (and it) are
+                    # recorded before whatever it derives from it
+                    for due, frame in zip((rx + 1).tolist(), map(Frame._make, zip(
+                            _gather(fids, rx), _gather(datas, rx), _gather(t_s, rx), _gather(buses, rx)))):
+                        frames.due = due
                         on_frame(frame)
-                else:
-                    n_tx += 1
-                t_last = t_s
+                frames.close()
+                n_rx += len(rx)
+                n_tx += n - len(rx)
+                t_last = t_s[-1]
             res.rx, res.tx, res.frames = n_rx, n_tx, n_rx + n_tx
             if rec is not None and rec.error is not None:
                 raise rec.error

@@ -100,6 +100,7 @@ __all__ = [
     "TOPICS",
     "UR_JOINT_NAMES",
     "McapRecorder",
+    "FrameBlock",
     "can_topic",
     "can_batch_topic",
     "encode_can_batch",
@@ -413,6 +414,7 @@ class McapRecorder:
         #: [cid, last ns, row in the open chunk, frame_id bytes, times, ids, datas]
         self._batches: dict[tuple[str, str], list] = {}
         self._frames_done = 0                         # raw frames in closed chunks
+        self._block: FrameBlock | None = None        # the open frame block (frame_block)
         self._next_diag_s = -math.inf
         self._core: Any = None
         self._yaw_rad = 0.0                          # the latest odometry yaw (dose markers)
@@ -549,6 +551,8 @@ class McapRecorder:
         return ns
 
     def _write(self, topic: str, ns: int, data: bytes) -> None:
+        if self._block is not None:
+            self._block.take_due()
         with self._lock:
             if self.finished:
                 raise InputError(f"the recorder is finished: cannot add to {topic}", field="topic", value=topic)
@@ -577,30 +581,53 @@ class McapRecorder:
             ns = self.ns(t_s)                  # raises the InputError naming t_s
         if ns < 0 or type(t_s) is bool:
             ns = self.ns(t_s)
+        if self._block is not None:
+            self._block.take_due()
+        data = frame.data
+        if data.__class__ is not bytes:      # a bytearray (python-can's) is copied now, as it was
+            data = bytes(data)
         with self._lock:
             if self.finished:
                 raise InputError("the recorder is finished: cannot add a frame", field="frame", value=frame)
-            cid, size, _ = (self._can.get((frame.channel, direction))
-                            or self._can_channel(frame.channel, direction))
-            data = frame.data
-            if data.__class__ is not bytes:      # a bytearray (python-can's) is copied now, as it was
-                data = bytes(data)
-            if self._batch:
-                b = self._batches.get((frame.channel, direction))
-                if b is None or ns < b[1] or ns - b[1] > _U32_MAX:
-                    b = self._open_batch(frame.channel, direction, cid, ns)
-                b[1] = ns
-                b[4].append(ns)
-                b[5].append(frame.arbitration_id)
-                b[6].append(data)
-            else:
-                self._can_seq = seq = (self._can_seq + 1) & 0xFFFFFFFF
-                self._pending.append((cid, seq, ns, frame.arbitration_id, data))
-            self._pending_bytes += size
-            if ns >= self._deadline_ns or self._pending_bytes > self._chunk_size:
-                self._chunk_due(ns)
-            elif self._chunk_open_ns is None:
-                self._open_chunk(ns)
+            self._frame_locked(ns, frame.channel, direction, frame.arbitration_id, data)
+
+    def _frame_locked(self, ns: int, channel: str, direction: str, arbitration_id: int, data: bytes) -> None:
+        """Under the lock: one raw frame at UNIX time ``ns`` (checked), ``data`` bytes."""
+        cid, size, _ = self._can.get((channel, direction)) or self._can_channel(channel, direction)
+        if self._batch:
+            b = self._batches.get((channel, direction))
+            if b is None or ns < b[1] or ns - b[1] > _U32_MAX:
+                b = self._open_batch(channel, direction, cid, ns)
+            b[1] = ns
+            b[4].append(ns)
+            b[5].append(arbitration_id)
+            b[6].append(data)
+        else:
+            self._can_seq = seq = (self._can_seq + 1) & _U32_MAX
+            self._pending.append((cid, seq, ns, arbitration_id, data))
+        self._pending_bytes += size
+        if ns >= self._deadline_ns or self._pending_bytes > self._chunk_size:
+            self._chunk_due(ns)
+        elif self._chunk_open_ns is None:
+            self._open_chunk(ns)
+
+    def frame_block(self, t_s: Sequence[float], arbitration_ids: Sequence[int], data: Sequence[bytes],
+                    channel: str | Sequence[str], direction: str | Sequence[str] | None = None) -> FrameBlock:
+        """Raw frames in bulk: frame ``i`` is ``arbitration_ids[i]``, ``data[i]`` seen at ``t_s[i]``
+        on ``channel`` (one bus, or one per frame) in ``direction`` ("rx", "tx", one per frame,
+        or None: by the spec's sender, as :meth:`record_frame`). Returns the open
+        :class:`FrameBlock`: its frames are recorded, in order, as far as its ``due`` says
+        before any other message (an interleaved derived topic) and all of them at
+        :meth:`FrameBlock.close` (or :meth:`finish`; a new block closes the open one). The file is
+        the one :meth:`record_frame` makes frame by frame (tests/test_recorder.py). The times are
+        checked before any frame is recorded."""
+        return FrameBlock(self, t_s, arbitration_ids, data, channel, direction)
+
+    def record_frames(self, t_s: Sequence[float], arbitration_ids: Sequence[int], data: Sequence[bytes],
+                      channel: str | Sequence[str], direction: str | Sequence[str] | None = None) -> None:
+        """:meth:`frame_block` recorded whole now: the same file as ``record_frame(t_s[i],
+        Frame(arbitration_ids[i], data[i], t_s[i], channel[i]), direction[i])`` for every ``i``."""
+        self.frame_block(t_s, arbitration_ids, data, channel, direction).close()
 
     def _open_batch(self, channel: str, direction: str, cid: int, ns: int) -> list:
         """Under the lock: a new batch for (channel, direction) whose first frame came at ``ns``:
@@ -1007,6 +1034,8 @@ class McapRecorder:
     def finish(self) -> None:
         """Write the summary (indexes, statistics) and close the file if the recorder opened it.
         Idempotent; later ``record_*`` calls raise, subscribed callbacks do nothing."""
+        if self._block is not None and not self.finished:
+            self._block.close()
         with self._lock:
             if self.finished:
                 return
@@ -1031,6 +1060,139 @@ class McapRecorder:
     def __repr__(self) -> str:
         where = str(self.path) if self.path is not None else "<stream>"
         return f"McapRecorder({where!r}, {sum(self.counts.values())} messages{', finished' if self.finished else ''})"
+
+
+class FrameBlock:
+    """Raw frames handed to a :class:`McapRecorder` in bulk (:meth:`McapRecorder.frame_block`).
+
+    Why: one :meth:`~McapRecorder.record_frame` call per frame (lock, checks, a tuple) costs about
+    what the bridge core spends on the frame, and ``ammr log import`` records every frame of a
+    capture beside the core's work. Here the times are converted once for the block (numpy), and
+    with ``can_layout="frames"`` a run of frames goes into the open chunk as one ``extend`` of
+    tuples, the chunk's time and size limits found for the run, not checked per frame (the
+    batch layout and frames on a bus the recorder has not seen yet go frame by frame, under one
+    lock).
+
+    ``due``: how many of the block's frames precede any message recorded now -- set it to
+    ``i + 1`` before handing frame ``i`` to the core whose topics the recorder takes, and each
+    derived message lands after its frame, as if the frames came one by one."""
+
+    __slots__ = ("_rec", "n", "done", "due", "_ns", "_fid", "_data", "_channel", "_direction", "_cid", "_size",
+                 "_bulk")
+
+    def __init__(self, rec: McapRecorder, t_s: Sequence[float], arbitration_ids: Sequence[int],
+                 data: Sequence[bytes], channel: str | Sequence[str], direction: str | Sequence[str] | None) -> None:
+        import numpy as np
+
+        n = len(t_s)
+        if len(arbitration_ids) != n or len(data) != n:
+            raise InputError(f"frame block: {n} times, {len(arbitration_ids)} IDs and {len(data)} payloads: must be "
+                             "as many", field="frame_block", value=(n, len(arbitration_ids), len(data)))
+        t = np.asarray(t_s)
+        if n and t.dtype.kind not in "fiu":
+            raise InputError(f"frame block: times of type {t.dtype}: must be numbers of seconds", field="t_s",
+                             value=t.dtype)
+        r = np.rint(t.astype(np.float64) * 1e9)         # as round(t_s * 1e9), one frame at a time
+        bad = ~np.isfinite(r) | (r < -rec.t0_unix_ns) | (r >= 2.0**63 - rec.t0_unix_ns)
+        if bad.any():
+            rec.ns(float(t[int(np.argmax(bad))]))        # raises naming the time
+            raise InputError(f"t_s = {float(t[int(np.argmax(bad))])!r}: beyond 2**63 ns", field="t_s",
+                             value=float(t[int(np.argmax(bad))]))
+        self._ns: list[int] = (r.astype(np.int64) + rec.t0_unix_ns).tolist()
+        fid = list(arbitration_ids)
+        self._fid = fid
+        self._data = list(map(bytes, data))          # (a bytes object is itself, a bytearray copied)
+        self._channel = [channel] * n if isinstance(channel, str) else list(channel)
+        if direction is None or isinstance(direction, str):
+            if direction not in (None, "rx", "tx"):
+                raise InputError(f"direction = {direction!r}: must be 'rx' or 'tx'", field="direction",
+                                 value=direction)
+            host = rec._host_tx
+            self._direction = ([direction] * n if direction is not None
+                               else [("tx" if f in host else "rx") for f in fid])
+        else:
+            self._direction = list(direction)
+            if not {"rx", "tx"}.issuperset(self._direction):
+                wrong = next(d for d in self._direction if d not in ("rx", "tx"))
+                raise InputError(f"direction = {wrong!r}: must be 'rx' or 'tx'", field="direction", value=wrong)
+        if len(self._channel) != n or len(self._direction) != n:
+            raise InputError("frame block: one channel and one direction per frame, or one for all",
+                             field="frame_block", value=(len(self._channel), len(self._direction)))
+        keys = dict.fromkeys(zip(self._channel, self._direction))
+        # frame by frame: the batch layout, or a bus whose channel registers at its first frame
+        self._bulk = not rec._batch and all(k in rec._can for k in keys)
+        if self._bulk:
+            entry = {k: rec._can[k][:2] for k in keys}
+            pairs = list(map(entry.__getitem__, zip(self._channel, self._direction)))
+            self._cid = [c for c, _ in pairs]
+            self._size = [z for _, z in pairs]
+        self._rec = rec
+        self.n = n
+        self.done = 0
+        self.due = 0
+        if rec._block is not None:
+            rec._block.close()
+        rec._block = self
+
+    def take_due(self) -> None:
+        """Record the frames up to :attr:`due` not recorded yet."""
+        if self.due > self.done:
+            self._take(min(self.due, self.n))
+
+    def close(self) -> None:
+        """Record the rest of the block; the recorder no longer holds it."""
+        try:
+            if self.done < self.n:
+                self._take(self.n)
+        finally:
+            if self._rec._block is self:
+                self._rec._block = None
+
+    def _take(self, stop: int) -> None:
+        rec = self._rec
+        with rec._lock:
+            if rec.finished:
+                raise InputError("the recorder is finished: cannot add a frame", field="frame", value=self.done)
+            i = self.done
+            ns = self._ns
+            if not self._bulk:
+                ch, dr, fid, data = self._channel, self._direction, self._fid, self._data
+                put = rec._frame_locked
+                for j in range(i, stop):
+                    put(ns[j], ch[j], dr[j], fid[j], data[j])
+                self.done = stop
+                return
+            size = self._size
+            while i < stop:
+                if rec._chunk_open_ns is None:         # the frame opens a chunk: alone
+                    j, total = i, rec._pending_bytes + size[i]
+                else:
+                    total = rec._pending_bytes + sum(size[i:stop])
+                    if max(ns[i:stop]) < rec._deadline_ns and total <= rec._chunk_size:
+                        self._append(i, stop)             # the whole run fits the open chunk
+                        rec._pending_bytes = total
+                        break
+                    total, limit_ns, limit = rec._pending_bytes, rec._deadline_ns, rec._chunk_size
+                    for j in range(i, stop):              # the frame that closes the chunk
+                        total += size[j]
+                        if ns[j] >= limit_ns or total > limit:
+                            break
+                self._append(i, j + 1)
+                rec._pending_bytes = total
+                if ns[j] >= rec._deadline_ns or total > rec._chunk_size:
+                    rec._chunk_due(ns[j])
+                elif rec._chunk_open_ns is None:
+                    rec._open_chunk(ns[j])
+                i = j + 1
+            self.done = stop
+
+    def _append(self, i: int, j: int) -> None:
+        """Frames ``[i, j)`` into the open chunk (can_layout "frames"), one sequence number each."""
+        rec = self._rec
+        s0, k = rec._can_seq, j - i
+        seqs = range(s0 + 1, s0 + k + 1) if s0 + k <= _U32_MAX else [(s0 + m) & _U32_MAX for m in range(1, k + 1)]
+        rec._pending.extend(zip(self._cid[i:j], seqs, self._ns[i:j], self._fid[i:j], self._data[i:j]))
+        rec._can_seq = (s0 + k) & _U32_MAX
 
 
 def dose_color(rate_usv_h: float) -> tuple[float, float, float, float]:
