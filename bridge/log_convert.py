@@ -15,7 +15,7 @@ import math
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from itertools import chain, islice
+from itertools import chain, islice, repeat
 from operator import itemgetter
 from typing import Any
 
@@ -595,7 +595,8 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
                 if on_frame is not None and len(rx):
                     # the core gets every rx frame in order; the frames before it (and it) are
                     # recorded before whatever it derives from it
-                    for due, frame in zip((rx + 1).tolist(), map(Frame._make, zip(
+                    # (tuple.__new__ is Frame._make without its Python frame: a NamedTuple of 4)
+                    for due, frame in zip((rx + 1).tolist(), map(tuple.__new__, repeat(Frame), zip(
                             _gather(fids, rx), _gather(datas, rx), _gather(t_s, rx), _gather(buses, rx)))):
                         frames.due = due
                         on_frame(frame)

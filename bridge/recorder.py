@@ -1122,10 +1122,10 @@ class FrameBlock:
         # frame by frame: the batch layout, or a bus whose channel registers at its first frame
         self._bulk = not rec._batch and all(k in rec._can for k in keys)
         if self._bulk:
-            entry = {k: rec._can[k][:2] for k in keys}
-            pairs = list(map(entry.__getitem__, zip(self._channel, self._direction)))
-            self._cid = [c for c, _ in pairs]
-            self._size = [z for _, z in pairs]
+            cid_of = {k: rec._can[k][0] for k in keys}
+            size_of = {k[0]: rec._can[k][1] for k in keys}      # (a record's size depends on the bus only)
+            self._cid = list(map(cid_of.__getitem__, zip(self._channel, self._direction)))
+            self._size = list(map(size_of.__getitem__, self._channel))
         self._rec = rec
         self.n = n
         self.done = 0
