@@ -480,3 +480,108 @@ def test_the_numpy_frame_reader_reads_what_mcaps_reader_reads(tmp_path):
         fast = list(iter_can_frames(log))
         slow = list(_frames_via_mcap(log, [t for t in log.topics() if t.startswith("/can/")]))
     assert len(fast) == 3000 and fast == slow
+
+
+# -- raw frames in bulk ----------------------------------------------------------------------
+def _frame_mix(seed: int, n: int):
+    """Seeded frames: two spec buses and one the spec lacks, both directions and the spec's
+    choice, extended IDs, short and bytearray payloads, equal stamps, times that step back and
+    gaps beyond 2**32 ns (a batch ends there); odd seeds on a 1 ms grid."""
+    import random
+
+    rng = random.Random(seed)
+    t = 1.0
+    out = []
+    for _ in range(n):
+        t += rng.choices([0.0, 1e-6, 1.3e-4, 1e-3, 2e-3, -5e-4, 4.5], [10, 10, 30, 20, 20, 5, 1])[0]
+        bus = rng.choice(["can0", "can0", "can0", "can1", "vcan7"] if rng.random() < 0.2 else ["can0", "can1"])
+        fid = rng.choice([0x100, 0x7FF, 0x18FF0001, 0x080, 0x123])
+        data = bytes(rng.randrange(256) for _ in range(rng.randrange(9)))
+        if seed % 2:
+            t = round(t, 3)             # on a 1 ms grid: frames right at a chunk's deadline too
+        out.append((max(t, 0.0), fid, bytearray(data) if rng.random() < 0.1 else data, bus,
+                    rng.choice([None, "rx", "tx"])))
+    return out
+
+
+def _messages(buf: bytes) -> list:
+    """Every message in file order, decoded by mcap_ros2: (topic, log time, sequence, data, decoded)."""
+    reader = make_reader(io.BytesIO(buf), decoder_factories=[DecoderFactory()])
+    return [(i.channel.topic, i.message.log_time, i.message.sequence, i.message.data, repr(i.decoded_message))
+            for i in reader.iter_decoded_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("layout", ["frames", "batch"])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_frames_in_bulk_make_the_file_frame_by_frame_recording_makes(layout, seed):
+    # record_frames / frame_block (the import's path) against record_frame one by one: the same
+    # bytes, so the same messages for any reader -- with chunks closed on time and on size inside
+    # a block, a bus the recorder first sees inside a block, and decoded messages between frames
+    # (frame_block's due: they land after the frames before them).
+    from ammr.bridge.state import BridgeEvent
+
+    frames = _frame_mix(seed, 4000)
+    kw = {"t0_unix_ns": T0_NS, "can_layout": layout, "chunk_size": 9000, "chunk_duration_s": 0.05}
+    cuts = sorted({0, len(frames), *(i * 331 % len(frames) for i in range(1, 9))})
+    events = set(range(7, len(frames), 97))
+
+    one, bulk = io.BytesIO(), io.BytesIO()
+    rec = McapRecorder(one, **kw)
+    for i, (t, fid, data, bus, d) in enumerate(frames):
+        rec.record_frame(t, Frame(fid, data, t, bus), d)
+        if i in events:
+            rec.record_event(BridgeEvent(t, "node_lost", f"frame {i}"))
+    rec.finish()
+
+    rec = McapRecorder(bulk, **kw)
+    spec_dirs = ["tx" if f in rec._host_tx else "rx" for _, f, _, _, _ in frames]
+    for a, b in zip(cuts, cuts[1:]):
+        part = frames[a:b]
+        block = rec.frame_block([f[0] for f in part], [f[1] for f in part], [f[2] for f in part],
+                                [f[3] for f in part], [d or spec_dirs[a + k] for k, (*_, d) in enumerate(part)])
+        for i in range(a, b):
+            if i in events:
+                block.due = i - a + 1
+                rec.record_event(BridgeEvent(frames[i][0], "node_lost", f"frame {i}"))
+        block.close()
+    rec.finish()
+    assert bulk.getvalue() == one.getvalue()
+    msgs = _messages(bulk.getvalue())
+    assert len({m[0] for m in msgs if m[0].startswith("/can/vcan7/")}) == 2 and len(msgs) > 100
+    with io.BytesIO(bulk.getvalue()) as f:
+        assert make_reader(f).get_summary().statistics.chunk_count > 20
+
+
+@pytest.mark.parametrize("limit", ["time", "size"])
+def test_record_frames_is_record_frame_for_one_bus_and_direction_and_checks_its_input(tmp_path, limit):
+    from ammr.bridge.mcap_writer import can_dtype
+
+    one, bulk = io.BytesIO(), io.BytesIO()
+    frames = [(0.001 * k, 0x100 + k % 5, bytes([k % 256]) * (k % 9)) for k in range(500)]
+    # chunks of 0.1 s, or of exactly 7 frames' records (a chunk closes past its size, not at it)
+    kw = {"chunk_duration_s": 0.1} if limit == "time" else {"chunk_duration_s": None,
+                                                           "chunk_size": 7 * can_dtype(b"can1").itemsize}
+    for buf, bulk_mode in ((one, False), (bulk, True)):
+        rec = McapRecorder(buf, t0_unix_ns=T0_NS, **kw)
+        if bulk_mode:
+            rec.record_frames([t for t, _, _ in frames], [f for _, f, _ in frames], [d for _, _, d in frames],
+                              "can1", "tx")
+        else:
+            for t, fid, data in frames:
+                rec.record_frame(t, Frame(fid, data, t, "can1"), "tx")
+        rec.finish()
+    assert bulk.getvalue() == one.getvalue()
+    assert {m[0] for m in _messages(bulk.getvalue()) if m[0].startswith("/can/")} == {"/can/can1/tx"}
+    rec = McapRecorder(tmp_path / "bad.mcap", t0_unix_ns=T0_NS)
+    with pytest.raises(InputError, match="t_s = nan"):
+        rec.record_frames([0.0, math.nan], [1, 2], [b"", b""], "can0")
+    with pytest.raises(InputError, match="before 1970"):
+        rec.record_frames([0.0, -2e9], [1, 2], [b"", b""], "can0")
+    with pytest.raises(InputError, match="'up'"):
+        rec.record_frames([0.0], [1], [b""], "can0", ["up"])
+    with pytest.raises(InputError, match="as many"):
+        rec.record_frames([0.0], [1, 2], [b""], "can0")
+    assert rec.can_frames == 0                     # nothing of a bad block was recorded
+    rec.finish()
+    with pytest.raises(InputError, match="finished"):
+        rec.record_frames([0.0], [1], [b""], "can0")
