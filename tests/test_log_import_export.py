@@ -6,6 +6,7 @@ with python-can's own writers and readers, and with a capture in candump -L's te
 from __future__ import annotations
 
 import math
+import re
 
 import can
 import pytest
@@ -194,22 +195,24 @@ def test_bad_captures_and_options_are_clear_errors(session, tmp_path):
         export_can_log(session.path, "asc", tmp_path / "x.log")
 
 
-def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path):
-    # The plain lines are split by hand (speed), every other one goes to python-can's reader: a
-    # seeded mix of every line shape candump -L and python-can's writer produce must give the
-    # same frames (time, channel, ID, data or skipped, direction) either way.
+def _candump_mix(seed: int, n: int) -> str:
+    """A seeded mix of every line shape candump -L and python-can's writer produce, and of the
+    spellings python-can reads alike: times with 0-9 decimals (at and past 2**53 as digits), odd
+    spacing, CRLF, blank lines, flags, channel names of several lengths, FD, remote, error frames,
+    odd digit counts, short IDs; the last line may lack its newline."""
     import random
 
-    from ammr.bridge.log_convert import _candump_records, _python_can_records
-
-    rng = random.Random(5)
+    rng = random.Random(seed)
     lines = []
-    for i in range(3000):
-        t = f"({1797491000 + i // 100}.{rng.randrange(10**6):06d})"
-        ch = rng.choice(["vcan0", "can1", "0", "3"])
+    for i in range(n):
+        sec = rng.choice([1797491000 + i // 100, i // 50, 0])
+        digits = rng.choice([6, 6, 6, 0, 1, 3, 9])
+        frac = f"{rng.randrange(10**digits):0{digits}d}" if digits else ""
+        t = rng.choice([f"({sec}.{frac})", f"({sec}.{frac})", f"({sec}.{frac})", f"({sec})", f"({sec}.)"])
+        ch = rng.choice(["vcan0", "can1", "0", "3", "can10", "vcan0", "x"])
         kind = rng.randrange(10)
-        n = rng.randrange(9)
-        data = bytes(rng.randrange(256) for _ in range(n)).hex()
+        k = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(k)).hex()
         data = data.upper() if rng.random() < 0.3 else data
         if kind < 4:
             frame = f"{rng.randrange(0x800):03X}#{data}"
@@ -226,13 +229,41 @@ def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path):
             frame = f"{rng.randrange(0x800):03X}#{data}{rng.choice(['', 'A'])}"            # odd digits too
         else:
             frame = f"{rng.randrange(0x800):X}#{data}"                                    # short ID
-        tail = rng.choice(["", "", " R", " T", " r"])
-        lines.append(f"{t} {ch} {frame}{tail}\n" + ("\n" if rng.random() < 0.02 else ""))
+        tail = rng.choice(["", "", "", " R", " T", " r", " t"])
+        sep = rng.choice([" "] * 12 + ["  ", "\t"])
+        end = rng.choice(["\n"] * 20 + ["\r\n", " \n", "\n\n"])
+        lead = " " if rng.random() < 0.01 else ""
+        lines.append(f"{lead}{t}{sep}{ch} {frame}{tail}{end}")
+    text = "".join(lines)
+    return text.rstrip("\n") if seed % 2 else text
+
+
+@pytest.mark.parametrize("seed", [5, 6, 7, 8])
+def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path, seed):
+    # The plain lines are split in blocks with numpy (speed), every other one goes to python-can's
+    # reader in its place: a seeded mix of every line shape must give the same frames (time,
+    # channel, ID, data or skipped, direction), in order, either way -- with blocks of the file
+    # small enough that lines and shapes straddle them, and with one block.
+    from ammr.bridge.log_convert import _candump_records, _python_can_records
+
     cap = tmp_path / "mix.log"
-    cap.write_text("".join(lines))
+    cap.write_text(_candump_mix(seed, 3000))
     with can.LogReader(cap) as reader:
         want = list(_python_can_records(reader))
-    got = list(_candump_records(cap))
-    assert len(got) == len(want) == 3000
-    assert got == want
-    assert sum(1 for r in got if r[3] is None) > 300      # and the shapes the import skips were there
+    assert len(want) == 3000
+    for block_bytes in (1 << 22, 4096, 777):
+        got = list(_candump_records(cap, block_bytes))
+        assert got == want, block_bytes
+    assert sum(1 for r in want if r[3] is None) > 300      # and the shapes the import skips were there
+    assert sum(1 for r in want if not r[4]) > 300
+    # times whose digits make an integer past 2**53 (not exact as a double: float() on the text)
+    assert len(re.findall(r"\(\d{10}\.\d{9}\)", cap.read_text())) > 50
+
+
+def test_a_capture_python_can_cannot_read_fails_after_the_frames_before_the_bad_line(tmp_path):
+    # a block's records before the line python-can cannot read are imported (counted) first
+    cap = tmp_path / "late.log"
+    cap.write_text("".join(f"(1797491000.{k:06d}) can0 123#00\n" for k in range(50)) + "not candump\n"
+                   + "(1797491001.0) can0 123#00\n")
+    with pytest.raises(InputError, match="could not read it after 50 frames"):
+        import_can_log(cap)
