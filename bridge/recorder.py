@@ -956,6 +956,8 @@ class McapRecorder:
     def record_diagnostics(self, state: BridgeState) -> None:
         """``/diagnostics`` from a bridge snapshot: one status for the bridge, one per board."""
         ns = self.ns(state.t_s)
+        if self._block is not None:
+            self._block.take_due()          # the recorder's own status counts the frames before it
         statuses = [bridge_status(state)] + [node_status(h) for h in state.nodes.values()]
         statuses.append(self.diagnostic_status())
         c = _Cdr()

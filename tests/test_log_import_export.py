@@ -267,3 +267,78 @@ def test_a_capture_python_can_cannot_read_fails_after_the_frames_before_the_bad_
                    + "(1797491001.0) can0 123#00\n")
     with pytest.raises(InputError, match="could not read it after 50 frames"):
         import_can_log(cap)
+
+
+def _file_messages(path) -> list:
+    """Every message of an MCAP file in file order: (topic, log time, publish time, sequence, data)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("layout", ["frames", "batch"])
+@pytest.mark.parametrize("direction", ["spec", "file"])
+def test_the_import_records_what_a_frame_by_frame_import_records(original, tmp_path, monkeypatch, layout, direction):
+    # The import parses, converts and records in blocks; a frame-by-frame import -- python-can's
+    # reader, McapRecorder.record_frame and BridgeCore.on_frame per frame, as the import did
+    # before -- must give the same messages on every topic (raw frames, every derived topic), in
+    # the same order in the file, on a seeded capture of two channels (one mapped) with skipped lines
+    # (error, remote, FD frames) among the frames and blocks of the file small enough to split it.
+    import random
+
+    from ammr.bridge import log_convert
+    from ammr.bridge.core import BridgeCore
+    from ammr.bridge.log_convert import _python_can_records
+    from ammr.bridge.recorder import McapRecorder
+    from ammr.firmware_spec import default_spec
+    from ammr.protocol.frame import Frame
+
+    frames, _, _ = original
+    rng = random.Random(11)
+    lines = []
+    for fr in frames:
+        us = fr.log_time_ns // 1000
+        t = f"({us // 1_000_000}.{us % 1_000_000:06d})"
+        flag = " R" if fr.direction == "rx" else " T"
+        lines.append(f"{t} {'vcan1' if rng.random() < 0.1 else 'vcan0'} {fr.arbitration_id:03X}#{fr.data.hex()}{flag}\n")
+        if rng.random() < 0.03:
+            lines.append(rng.choice([f"{t} vcan0 20000080#0000000000000000\n", f"{t} vcan0 123#R\n",
+                                     f"{t} vcan1 123##1{'00' * 12}\n"]))
+    cap = tmp_path / "two.log"
+    cap.write_text("".join(lines))
+    monkeypatch.setattr(log_convert, "CANDUMP_BLOCK_BYTES", 8192)
+    out = tmp_path / "x.mcap"       # (both files at the same path: the recorder's status names it)
+    res = import_can_log(cap, out, can_layout=layout, direction=direction,
+                         channel_map={"vcan0": "can0", "vcan1": "can0"})    # (the spec has one bus)
+    assert res.channels == {"vcan0": "can0", "vcan1": "can0"} and res.skipped > 10
+    got = _file_messages(out)
+    out.unlink()
+
+    spec = default_spec()
+    host_tx = {f.frame_id for f in spec.frames.values() if f.sender == "host"}
+    rec = McapRecorder(out, spec, t0_unix_ns=res.t0_unix_ns, can_layout=layout,
+                       metadata={"imported_from": str(cap), "import_format": "log", "time": "t_s = capture time - "
+                                 "the first frame's; log_time = t0_unix_ns + round(t_s * 1e9)"})
+    core = BridgeCore(spec)
+    rec.attach(core)
+    n = skipped = 0
+    with can.LogReader(cap) as reader:
+        for ts, ch, fid, data, is_rx in _python_can_records(reader):
+            if data is None:
+                skipped += 1
+                continue
+            t_s = (round(ts * 1e6) * 1000 - res.t0_unix_ns) / 1e9
+            frame = Frame(fid, data, t_s, res.channels[ch])
+            d = ("tx" if fid in host_tx else "rx") if direction == "spec" else ("rx" if is_rx else "tx")
+            rec.record_frame(t_s, frame, d)
+            if d == "rx":
+                core.on_frame(frame)
+            n += 1
+    rec.finish()
+    assert (res.frames, res.skipped) == (n, skipped)
+    want = _file_messages(out)
+    diff = [(a, b) for a, b in zip(got, want) if a != b]
+    assert len(got) == len(want) and not diff, diff[:1]
+    assert {m[0] for m in got} >= {"/odom", "/tf", "/joint_states", "/imu", "/diagnostics"}
