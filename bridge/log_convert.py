@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from itertools import chain, islice, repeat
 from operator import itemgetter
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -211,7 +211,7 @@ class _Block:
     channel: np.ndarray            # int64, into names
     names: list[Any]
     fid: np.ndarray                # int64
-    data: list[bytes | None]
+    data: Sequence[bytes | None]
     is_rx: np.ndarray              # bool
 
     def records(self) -> Iterator[tuple[float, Any, int, bytes | None, bool]]:
@@ -327,7 +327,7 @@ def _split_candump(buf: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
             np.concatenate([p[6] for p in parts])[order])
 
 
-def _gather(values: list, idx: np.ndarray) -> list:
+def _gather(values: Sequence, idx: np.ndarray) -> list:
     """``[values[i] for i in idx]`` (``operator.itemgetter``: no Python loop)."""
     if len(idx) == 0:
         return []
@@ -368,8 +368,8 @@ def _candump_blocks(path: Path, block_bytes: int = CANDUMP_BLOCK_BYTES) -> Itera
             start, end, line, ts, chan, raw_names, fid, datas, rx = _split_candump(buf)
             names: list[Any] = []
             for c in raw_names:
-                text = c.decode()
-                names.append(int(text) if text.isdigit() else text)
+                name = c.decode()
+                names.append(int(name) if name.isdigit() else name)
             odd = np.ones(len(start), bool)
             odd[line] = False
             rows = np.flatnonzero(odd).tolist()
@@ -590,7 +590,8 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
                     buses = list(map(bus_by_channel.__getitem__, block.channel.tolist()))
                 is_tx = np.isin(block.fid, host_tx_ids) if direction == "spec" else ~block.is_rx
                 fids = block.fid.tolist()
-                frames = rec.frame_block(t_s, fids, datas, buses, _gather(["rx", "tx"], is_tx.view(np.uint8)))
+                frames = rec.frame_block(t_s, fids, cast("list[bytes]", datas), buses,
+                                         _gather(["rx", "tx"], is_tx.view(np.uint8)))
                 rx = np.flatnonzero(~is_tx)
                 if on_frame is not None and len(rx):
                     # the core gets every rx frame in order; the frames before it (and it) are
