@@ -14,13 +14,13 @@ import contextlib
 import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from itertools import chain, islice, repeat
-from operator import itemgetter
+from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
 
+from ammr.bridge.mcap_writer import gather
 from ammr.errors import InputError
 
 __all__ = ["IMPORT_SUFFIXES", "EXPORT_FORMATS", "RepairResult", "ImportResult", "repair", "import_can_log",
@@ -248,7 +248,7 @@ def _times(t: np.ndarray) -> np.ndarray:
 
 
 def _split_candump(buf: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[bytes],
-                                        np.ndarray, list[bytes], np.ndarray]:
+                                        np.ndarray, Sequence[bytes], np.ndarray]:
     """The plain lines of ``buf`` (whole lines of a candump -L file, each ending in ``\\n``)
     split with numpy: ``(start, end, line, ts, channel, names, fid, data, is_rx)`` -- where each
     line starts and ends (its ``\\n``) in ``buf``, the indexes of the plain lines and their columns
@@ -323,17 +323,8 @@ def _split_candump(buf: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     order = np.argsort(line, kind="stable")
     return (start, end, line[order], np.concatenate([p[1] for p in parts])[order], np.concatenate(chans)[order],
             names_all, np.concatenate([p[4] for p in parts])[order],
-            _gather(list(chain.from_iterable(p[5] for p in parts)), order),
+            gather(list(chain.from_iterable(p[5] for p in parts)), order),
             np.concatenate([p[6] for p in parts])[order])
-
-
-def _gather(values: Sequence, idx: np.ndarray) -> list:
-    """``[values[i] for i in idx]`` (``operator.itemgetter``: no Python loop)."""
-    if len(idx) == 0:
-        return []
-    if len(idx) == 1:
-        return [values[int(idx[0])]]
-    return list(itemgetter(*idx.tolist())(values))
 
 
 def _candump_blocks(path: Path, block_bytes: int = CANDUMP_BLOCK_BYTES) -> Iterator[_Block]:
@@ -411,7 +402,7 @@ def _candump_blocks(path: Path, block_bytes: int = CANDUMP_BLOCK_BYTES) -> Itera
             block = _Block(np.concatenate([ts, np.array(ts_o, np.float64)])[order],
                            np.concatenate([chan, np.array(ch_o, np.int64)])[order], names,
                            np.concatenate([fid, np.array(fid_o, np.int64)])[order],
-                           _gather(list(datas) + data_o, order), np.concatenate([rx, np.array(rx_o, bool)])[order])
+                           gather(list(datas) + data_o, order), np.concatenate([rx, np.array(rx_o, bool)])[order])
             if len(block.ts):
                 yield block
             if error is not None:
@@ -549,7 +540,7 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
                     keep = np.array([d is not None for d in datas], bool)
                     idx = np.flatnonzero(keep)
                     block = _Block(block.ts[keep], block.channel[keep], block.names, block.fid[keep],
-                                   _gather(datas, idx), block.is_rx[keep])
+                                   gather(datas, idx), block.is_rx[keep])
                     datas = block.data
                 n = len(datas)
                 if not n:
@@ -591,14 +582,14 @@ def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = N
                 is_tx = np.isin(block.fid, host_tx_ids) if direction == "spec" else ~block.is_rx
                 fids = block.fid.tolist()
                 frames = rec.frame_block(t_s, fids, cast("list[bytes]", datas), buses,
-                                         _gather(["rx", "tx"], is_tx.view(np.uint8)))
+                                         gather(["rx", "tx"], is_tx.view(np.uint8)))
                 rx = np.flatnonzero(~is_tx)
                 if on_frame is not None and len(rx):
                     # the core gets every rx frame in order; the frames before it (and it) are
                     # recorded before whatever it derives from it
                     # (tuple.__new__ is Frame._make without its Python frame: a NamedTuple of 4)
                     for due, frame in zip((rx + 1).tolist(), map(tuple.__new__, repeat(Frame), zip(
-                            _gather(fids, rx), _gather(datas, rx), _gather(t_s, rx), _gather(buses, rx)))):
+                            gather(fids, rx), gather(datas, rx), gather(t_s, rx), gather(buses, rx)))):
                         frames.due = due
                         on_frame(frame)
                 frames.close()

@@ -27,6 +27,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections import defaultdict
+from collections.abc import Sequence
 from operator import itemgetter
 from typing import IO, Any
 
@@ -48,7 +49,7 @@ from mcap.records import (
     SummaryOffset,
 )
 
-__all__ = ["ChunkWriter", "MAGIC", "can_dtype"]
+__all__ = ["ChunkWriter", "MAGIC", "can_dtype", "gather"]
 
 MAGIC = b"\x89MCAP0\r\n"
 _MSG_HEAD = 1 + 8 + 2 + 4 + 8 + 8          # opcode, length, channel, sequence, log time, publish time
@@ -70,7 +71,7 @@ def can_dtype(frame_id: bytes) -> np.dtype:
                      ("id", "<u4"), ("rtr", "u1"), ("ext", "u1"), ("err", "u1"), ("dlc", "u1"), ("data", "S8")])
 
 
-def _gather(values: tuple, idx: np.ndarray) -> tuple:
+def gather(values: Sequence, idx: np.ndarray) -> tuple:
     """``values[i] for i in idx`` as a tuple (``operator.itemgetter``: no Python loop)."""
     k = len(idx)
     if k == 0:
@@ -214,7 +215,7 @@ class ChunkWriter:
                 fid = fids[sel]
                 a["id"] = fid
                 a["ext"] = fid > 0x7FF
-                datas = _gather(c4, sel)
+                datas = gather(c4, sel)
                 a["dlc"] = np.fromiter(map(len, datas), np.uint8, m)
                 try:
                     a["data"] = datas
@@ -224,7 +225,7 @@ class ChunkWriter:
                 rank[sel] = np.arange(m)
                 blocks[c] = (memoryview(a.tobytes()), dt.itemsize)
         # the encoded payloads: a record head each
-        payloads = _gather(c4, other_idx)
+        payloads = gather(c4, other_idx)
         plen = np.fromiter(map(len, payloads), np.uint64, len(payloads))
         size[other_idx] = plen + _MSG_HEAD
         heads = None
