@@ -1064,6 +1064,10 @@ class McapRecorder:
         return f"McapRecorder({where!r}, {sum(self.counts.values())} messages{', finished' if self.finished else ''})"
 
 
+#: The longest run of a FrameBlock checked against the open chunk's limits at once.
+_RUN = 512
+
+
 class FrameBlock:
     """Raw frames handed to a :class:`McapRecorder` in bulk (:meth:`McapRecorder.frame_block`).
 
@@ -1169,13 +1173,15 @@ class FrameBlock:
                 if rec._chunk_open_ns is None:         # the frame opens a chunk: alone
                     j, total = i, rec._pending_bytes + size[i]
                 else:
-                    total = rec._pending_bytes + sum(size[i:stop])
-                    if max(ns[i:stop]) < rec._deadline_ns and total <= rec._chunk_size:
-                        self._append(i, stop)             # the whole run fits the open chunk
+                    w = min(stop, i + _RUN)               # (a bounded look-ahead: linear in the block)
+                    total = rec._pending_bytes + sum(size[i:w])
+                    if max(ns[i:w]) < rec._deadline_ns and total <= rec._chunk_size:
+                        self._append(i, w)                # the whole run fits the open chunk
                         rec._pending_bytes = total
-                        break
+                        i = w
+                        continue
                     total, limit_ns, limit = rec._pending_bytes, rec._deadline_ns, rec._chunk_size
-                    for j in range(i, stop):              # the frame that closes the chunk
+                    for j in range(i, w):                 # the frame that closes the chunk
                         total += size[j]
                         if ns[j] >= limit_ns or total > limit:
                             break

@@ -552,26 +552,27 @@ def test_frames_in_bulk_make_the_file_frame_by_frame_recording_makes(layout, see
         assert make_reader(f).get_summary().statistics.chunk_count > 20
 
 
-@pytest.mark.parametrize("limit", ["time", "size"])
+@pytest.mark.parametrize("limit", ["time", "size", "none"])
 def test_record_frames_is_record_frame_for_one_bus_and_direction_and_checks_its_input(tmp_path, limit):
     from ammr.bridge.mcap_writer import can_dtype
 
     one, bulk = io.BytesIO(), io.BytesIO()
-    frames = [(0.001 * k, 0x100 + k % 5, bytes([k % 256]) * (k % 9)) for k in range(500)]
-    # chunks of 0.1 s, or of exactly 7 frames' records (a chunk closes past its size, not at it)
-    kw = {"chunk_duration_s": 0.1} if limit == "time" else {"chunk_duration_s": None,
-                                                           "chunk_size": 7 * can_dtype(b"can1").itemsize}
-    for buf, bulk_mode in ((one, False), (bulk, True)):
+    frames = [(0.001 * k, 0x100 + k % 5, bytes([k % 256]) * (k % 9)) for k in range(1500)]
+    # chunks of 0.1 s, of exactly 7 frames' records (a chunk closes past its size, not at it), or
+    # one chunk for all (runs longer than the bulk path looks ahead at once)
+    kw = {"time": {"chunk_duration_s": 0.1}, "none": {"chunk_duration_s": None},
+          "size": {"chunk_duration_s": None, "chunk_size": 7 * can_dtype(b"can0").itemsize}}[limit]
+    for buf, bulk_mode in ((one, False), (bulk, True)):     # (can0: a spec bus, so the bulk path)
         rec = McapRecorder(buf, t0_unix_ns=T0_NS, **kw)
         if bulk_mode:
             rec.record_frames([t for t, _, _ in frames], [f for _, f, _ in frames], [d for _, _, d in frames],
-                              "can1", "tx")
+                              "can0", "tx")
         else:
             for t, fid, data in frames:
-                rec.record_frame(t, Frame(fid, data, t, "can1"), "tx")
+                rec.record_frame(t, Frame(fid, data, t, "can0"), "tx")
         rec.finish()
     assert bulk.getvalue() == one.getvalue()
-    assert {m[0] for m in _messages(bulk.getvalue()) if m[0].startswith("/can/")} == {"/can/can1/tx"}
+    assert {m[0] for m in _messages(bulk.getvalue()) if m[0].startswith("/can/")} == {"/can/can0/tx"}
     rec = McapRecorder(tmp_path / "bad.mcap", t0_unix_ns=T0_NS)
     with pytest.raises(InputError, match="t_s = nan"):
         rec.record_frames([0.0, math.nan], [1, 2], [b"", b""], "can0")
