@@ -428,17 +428,28 @@ def _python_can_records(reader: Any) -> Iterator[tuple[float, Any, int, bytes | 
 
 def _record_blocks(records: Iterable[tuple[float, Any, int, bytes | None, bool]], size: int = 1 << 16
                    ) -> Iterator[_Block]:
-    """Records (:func:`_python_can_records`) in blocks of columns (:class:`_Block`) of ``size``."""
-    it = iter(records)
-    while True:
-        rows = list(islice(it, size))
-        if not rows:
-            return
+    """Records (:func:`_python_can_records`) in blocks of columns (:class:`_Block`) of ``size``;
+    when the reader raises, the records before it come first (the import counts them)."""
+
+    def block(rows: list) -> _Block:
         ts, ch, fid, data, rx = zip(*rows)
         names = list(dict.fromkeys(ch))
         index = {c: i for i, c in enumerate(names)}
-        yield _Block(np.array(ts, np.float64), np.array(list(map(index.__getitem__, ch)), np.int64), names,
-                     np.array(fid, np.int64), list(data), np.array(rx, bool))
+        return _Block(np.array(ts, np.float64), np.array(list(map(index.__getitem__, ch)), np.int64), names,
+                      np.array(fid, np.int64), list(data), np.array(rx, bool))
+
+    it = iter(records)
+    while True:
+        rows: list = []
+        try:
+            rows.extend(islice(it, size))
+        except Exception:
+            if rows:
+                yield block(rows)
+            raise
+        if not rows:
+            return
+        yield block(rows)
 
 
 def import_can_log(src: str | Path, out: str | Path | None = None, spec: Any = None, *,

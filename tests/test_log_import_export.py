@@ -342,3 +342,17 @@ def test_the_import_records_what_a_frame_by_frame_import_records(original, tmp_p
     diff = [(a, b) for a, b in zip(got, want) if a != b]
     assert len(got) == len(want) and not diff, diff[:1]
     assert {m[0] for m in got} >= {"/odom", "/tf", "/joint_states", "/imu", "/diagnostics"}
+
+
+def test_a_capture_of_another_format_fails_after_the_frames_before_the_bad_line(tmp_path):
+    # python-can's other readers are read in blocks too: the frames before the line its reader
+    # cannot read are counted, as one by one
+    path = tmp_path / "late.csv"
+    with can.Logger(path) as w:
+        for k in range(30):
+            w.on_message_received(can.Message(timestamp=1797491000 + k * 0.01, arbitration_id=0x123, data=b"\x01",
+                                              is_extended_id=False))
+    path.write_text(path.read_text() + "not,a,frame\n" + path.read_text().splitlines()[-1] + "\n")
+    with pytest.raises(InputError, match="could not read it after 30 frames"):
+        import_can_log(path)
+    assert not path.with_suffix(".mcap").exists()
