@@ -200,6 +200,7 @@ def _reader_kwargs(suffix: str) -> dict:
 #: Bytes of a candump file parsed at a time (~100,000 lines).
 CANDUMP_BLOCK_BYTES = 1 << 22
 
+
 @dataclass
 class _Block:
     """One block of capture records as columns, in line order: timestamps (float s, as
