@@ -37,8 +37,9 @@ holds the arm's joints and then the four wheels (their angles from the decoded e
 construction when ``t0_unix_ns`` is not given). Whoever drives the bridge feeds it —
 :meth:`~McapRecorder.attach` subscribes to a :class:`~ammr.bridge.core.BridgeCore`'s topics (the
 callbacks run on the thread that drives the core), :meth:`~McapRecorder.record_frame` takes the
-frames a tap or sniffer sees. Writes are serialised by a lock, so a sniffer thread and the
-bridge loop may feed the same recorder.
+frames a tap or sniffer sees (:meth:`~McapRecorder.record_frames` / :class:`FrameBlock` a block of
+them at once, as ``ammr log import`` does). Writes are serialised by a lock, so a sniffer thread
+and the bridge loop may feed the same recorder.
 
 Lifecycle, as in mcap's own writer: construction starts the file and registers every schema and
 channel (so an unused topic still shows with 0 messages); ``record_*`` add messages;
