@@ -11,7 +11,6 @@ read is what python-can reads.
 from __future__ import annotations
 
 import contextlib
-import math
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from itertools import chain, islice, repeat
@@ -24,7 +23,7 @@ from ammr.bridge.mcap_writer import gather
 from ammr.errors import InputError
 
 __all__ = ["IMPORT_SUFFIXES", "EXPORT_FORMATS", "RepairResult", "ImportResult", "repair", "import_can_log",
-           "export_can_log", "iter_can_frames", "CanRecord"]
+           "export_can_log"]
 
 #: What ``ammr log import`` reads (python-can's LogReader, by suffix).
 IMPORT_SUFFIXES = (".log", ".asc", ".blf", ".trc", ".csv")
