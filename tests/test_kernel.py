@@ -190,6 +190,7 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     lines = request.config.__dict__.setdefault("_ammr_kernel_summary", [])
     failed = _failed_ids(junit)
     flaky: list[str] = []
+    first_run: list[str] = []     # what the flaky ones failed with the first time (for the log)
     if failed and counts["skipped"] == 0 and len(failed) <= 3:
         # The real-time tests share the kernel's one virtual CPU (a system call ~45 us there): a
         # timing miss on a loaded machine is retried once, in a fresh kernel, and reported as
@@ -203,7 +204,7 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
         if junit2.exists():
             c2, bad2 = _junit_counts(junit2)
             if rc2 == 0 and not bad2 and c2["tests"] == len(failed):
-                flaky, bad = failed, []
+                flaky, first_run, bad = failed, bad, []
                 rc = 0
             else:
                 bad = bad + [f"(rerun) {b}" for b in bad2]
@@ -214,6 +215,7 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
                f"{'SCHED_FIFO ' + str(rt) if rt else 'normal scheduling: SCHED_FIFO was refused'})")
     lines.append(summary)
     lines += [f"  flaky (passed on the rerun): {f}" for f in flaky]
+    lines += [f"    first run: {b}" for b in first_run]
     lines += [f"  {b}" for b in bad]
     assert rc == 0 and not bad, f"{summary}\n" + "\n".join(bad) + f"\n{text[-6000:]}"
 
