@@ -6,6 +6,7 @@ with python-can's own writers and readers, and with a capture in candump -L's te
 from __future__ import annotations
 
 import math
+import re
 
 import can
 import pytest
@@ -194,22 +195,24 @@ def test_bad_captures_and_options_are_clear_errors(session, tmp_path):
         export_can_log(session.path, "asc", tmp_path / "x.log")
 
 
-def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path):
-    # The plain lines are split by hand (speed), every other one goes to python-can's reader: a
-    # seeded mix of every line shape candump -L and python-can's writer produce must give the
-    # same frames (time, channel, ID, data or skipped, direction) either way.
+def _candump_mix(seed: int, n: int) -> str:
+    """A seeded mix of every line shape candump -L and python-can's writer produce, and of the
+    spellings python-can reads alike: times with 0-9 decimals (at and past 2**53 as digits), odd
+    spacing, CRLF, blank lines, flags, channel names of several lengths, FD, remote, error frames,
+    odd digit counts, short IDs; the last line may lack its newline."""
     import random
 
-    from ammr.bridge.log_convert import _candump_records, _python_can_records
-
-    rng = random.Random(5)
+    rng = random.Random(seed)
     lines = []
-    for i in range(3000):
-        t = f"({1797491000 + i // 100}.{rng.randrange(10**6):06d})"
-        ch = rng.choice(["vcan0", "can1", "0", "3"])
+    for i in range(n):
+        sec = rng.choice([1797491000 + i // 100, i // 50, 0])
+        digits = rng.choice([6, 6, 6, 0, 1, 3, 9])
+        frac = f"{rng.randrange(10**digits):0{digits}d}" if digits else ""
+        t = rng.choice([f"({sec}.{frac})", f"({sec}.{frac})", f"({sec}.{frac})", f"({sec})", f"({sec}.)"])
+        ch = rng.choice(["vcan0", "can1", "0", "3", "can10", "vcan0", "x"])
         kind = rng.randrange(10)
-        n = rng.randrange(9)
-        data = bytes(rng.randrange(256) for _ in range(n)).hex()
+        k = rng.randrange(9)
+        data = bytes(rng.randrange(256) for _ in range(k)).hex()
         data = data.upper() if rng.random() < 0.3 else data
         if kind < 4:
             frame = f"{rng.randrange(0x800):03X}#{data}"
@@ -226,13 +229,130 @@ def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path):
             frame = f"{rng.randrange(0x800):03X}#{data}{rng.choice(['', 'A'])}"            # odd digits too
         else:
             frame = f"{rng.randrange(0x800):X}#{data}"                                    # short ID
-        tail = rng.choice(["", "", " R", " T", " r"])
-        lines.append(f"{t} {ch} {frame}{tail}\n" + ("\n" if rng.random() < 0.02 else ""))
+        tail = rng.choice(["", "", "", " R", " T", " r", " t"])
+        sep = rng.choice([" "] * 12 + ["  ", "\t"])
+        end = rng.choice(["\n"] * 20 + ["\r\n", " \n", "\n\n"])
+        lead = " " if rng.random() < 0.01 else ""
+        lines.append(f"{lead}{t}{sep}{ch} {frame}{tail}{end}")
+    text = "".join(lines)
+    return text.rstrip("\n") if seed % 2 else text
+
+
+@pytest.mark.parametrize("seed", [5, 6, 7, 8])
+def test_the_candump_fast_path_reads_what_python_cans_reader_reads(tmp_path, seed):
+    # The plain lines are split in blocks with numpy (speed), every other one goes to python-can's
+    # reader in its place: a seeded mix of every line shape must give the same frames (time,
+    # channel, ID, data or skipped, direction), in order, either way -- with blocks of the file
+    # small enough that lines and shapes straddle them, and with one block.
+    from ammr.bridge.log_convert import _candump_records, _python_can_records
+
     cap = tmp_path / "mix.log"
-    cap.write_text("".join(lines))
+    cap.write_text(_candump_mix(seed, 3000))
     with can.LogReader(cap) as reader:
         want = list(_python_can_records(reader))
-    got = list(_candump_records(cap))
-    assert len(got) == len(want) == 3000
-    assert got == want
-    assert sum(1 for r in got if r[3] is None) > 300      # and the shapes the import skips were there
+    assert len(want) == 3000
+    for block_bytes in (1 << 22, 4096, 777):
+        got = list(_candump_records(cap, block_bytes))
+        assert got == want, block_bytes
+    assert sum(1 for r in want if r[3] is None) > 300      # and the shapes the import skips were there
+    assert sum(1 for r in want if not r[4]) > 300
+    # times whose digits make an integer past 2**53 (not exact as a double: float() on the text)
+    assert len(re.findall(r"\(\d{10}\.\d{9}\)", cap.read_text())) > 50
+
+
+def test_a_capture_python_can_cannot_read_fails_after_the_frames_before_the_bad_line(tmp_path):
+    # a block's records before the line python-can cannot read are imported (counted) first
+    cap = tmp_path / "late.log"
+    cap.write_text("".join(f"(1797491000.{k:06d}) can0 123#00\n" for k in range(50)) + "not candump\n"
+                   + "(1797491001.0) can0 123#00\n")
+    with pytest.raises(InputError, match="could not read it after 50 frames"):
+        import_can_log(cap)
+
+
+def _file_messages(path) -> list:
+    """Every message of an MCAP file in file order: (topic, log time, publish time, sequence, data)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.publish_time, m.sequence, m.data)
+                for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("layout", ["frames", "batch"])
+@pytest.mark.parametrize("direction", ["spec", "file"])
+def test_the_import_records_what_a_frame_by_frame_import_records(original, tmp_path, monkeypatch, layout, direction):
+    # The import parses, converts and records in blocks; a frame-by-frame import -- python-can's
+    # reader, McapRecorder.record_frame and BridgeCore.on_frame per frame, as the import did
+    # before -- must give the same messages on every topic (raw frames, every derived topic), in
+    # the same order in the file, on a seeded capture of two channels (one mapped) with skipped lines
+    # (error, remote, FD frames) among the frames and blocks of the file small enough to split it.
+    import random
+
+    from ammr.bridge import log_convert
+    from ammr.bridge.core import BridgeCore
+    from ammr.bridge.log_convert import _python_can_records
+    from ammr.bridge.recorder import McapRecorder
+    from ammr.firmware_spec import default_spec
+    from ammr.protocol.frame import Frame
+
+    frames, _, _ = original
+    rng = random.Random(11)
+    lines = []
+    for fr in frames:
+        us = fr.log_time_ns // 1000
+        t = f"({us // 1_000_000}.{us % 1_000_000:06d})"
+        flag = " R" if fr.direction == "rx" else " T"
+        lines.append(f"{t} {'vcan1' if rng.random() < 0.1 else 'vcan0'} {fr.arbitration_id:03X}#{fr.data.hex()}{flag}\n")
+        if rng.random() < 0.03:
+            lines.append(rng.choice([f"{t} vcan0 20000080#0000000000000000\n", f"{t} vcan0 123#R\n",
+                                     f"{t} vcan1 123##1{'00' * 12}\n"]))
+    cap = tmp_path / "two.log"
+    cap.write_text("".join(lines))
+    monkeypatch.setattr(log_convert, "CANDUMP_BLOCK_BYTES", 8192)
+    out = tmp_path / "x.mcap"       # (both files at the same path: the recorder's status names it)
+    res = import_can_log(cap, out, can_layout=layout, direction=direction,
+                         channel_map={"vcan0": "can0", "vcan1": "can0"})    # (the spec has one bus)
+    assert res.channels == {"vcan0": "can0", "vcan1": "can0"} and res.skipped > 10
+    got = _file_messages(out)
+    out.unlink()
+
+    spec = default_spec()
+    host_tx = {f.frame_id for f in spec.frames.values() if f.sender == "host"}
+    rec = McapRecorder(out, spec, t0_unix_ns=res.t0_unix_ns, can_layout=layout,
+                       metadata={"imported_from": str(cap), "import_format": "log", "time": "t_s = capture time - "
+                                 "the first frame's; log_time = t0_unix_ns + round(t_s * 1e9)"})
+    core = BridgeCore(spec)
+    rec.attach(core)
+    n = skipped = 0
+    with can.LogReader(cap) as reader:
+        for ts, ch, fid, data, is_rx in _python_can_records(reader):
+            if data is None:
+                skipped += 1
+                continue
+            t_s = (round(ts * 1e6) * 1000 - res.t0_unix_ns) / 1e9
+            frame = Frame(fid, data, t_s, res.channels[ch])
+            d = ("tx" if fid in host_tx else "rx") if direction == "spec" else ("rx" if is_rx else "tx")
+            rec.record_frame(t_s, frame, d)
+            if d == "rx":
+                core.on_frame(frame)
+            n += 1
+    rec.finish()
+    assert (res.frames, res.skipped) == (n, skipped)
+    want = _file_messages(out)
+    diff = [(a, b) for a, b in zip(got, want) if a != b]
+    assert len(got) == len(want) and not diff, diff[:1]
+    assert {m[0] for m in got} >= {"/odom", "/tf", "/joint_states", "/imu", "/diagnostics"}
+
+
+def test_a_capture_of_another_format_fails_after_the_frames_before_the_bad_line(tmp_path):
+    # python-can's other readers are read in blocks too: the frames before the line its reader
+    # cannot read are counted, as one by one
+    path = tmp_path / "late.csv"
+    with can.Logger(path) as w:
+        for k in range(30):
+            w.on_message_received(can.Message(timestamp=1797491000 + k * 0.01, arbitration_id=0x123, data=b"\x01",
+                                              is_extended_id=False))
+    path.write_text(path.read_text() + "not,a,frame\n" + path.read_text().splitlines()[-1] + "\n")
+    with pytest.raises(InputError, match="could not read it after 30 frames"):
+        import_can_log(path)
+    assert not path.with_suffix(".mcap").exists()
