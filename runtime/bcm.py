@@ -698,6 +698,19 @@ class KernelCyclicSetTask:
         if t_back >= self._due_s(first) and any(ring[k % self.size] != old[k % self.size] for k in range(first, first + n)):
             # The live set's first frames may have gone out from the old array: spoil its sync.
             sync = first + n - 1
+            if states is not None:
+                # The board will reject this set: the sets after it continue from the one before
+                # it (the last it applies), or the board would see two steps in one.
+                live = live_abs % L
+                self._states = states
+                after = self._plan((live + 1) % L, states[(live - 1) % L], step=True)
+                after[live] = states[(live - 1) % L]   # (what the board holds through it: the base after it)
+                replanned = list(self.spec.ring(self._datas, labels, (live + 1) % L, after))
+                for k in range(last + 1, first + n):     # up to the live set: as written
+                    replanned[k % self.size] = ring[k % self.size]
+                ring = replanned
+                self._commit(after, (live + 1) % L)
+                self._live_set += 1
             ring[sync % self.size] = self.spec.poisoned(ring[sync % self.size])
             self._set(ring, labels)
             self.spoiled += 1

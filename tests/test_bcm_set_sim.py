@@ -293,3 +293,113 @@ def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(se
     stamps = [t for t, _, _ in sim.sent]
     gaps = [stamps[bisect.bisect_left(stamps, r)] - r for r in returns]
     assert returns and max(gaps) <= sync.period_s, (sorted(gaps)[-3:], summary)
+
+
+class _FakeArmCore:
+    """The core's arm stream alone: a limiter toward a moving target, one step per period (as
+    BridgeCore._arm_commands), with the two calls a planned ring makes (arm_step_from, arm_resync)."""
+
+    def __init__(self, spec, codec) -> None:
+        from ammr.bridge.core import _limited_step
+
+        self.spec, self.codec, self._step = spec, codec, _limited_step
+        self.period = spec.frame("ArmSync").period_s
+        self.q = [0.1 * j for j in range(1, 7)]
+        self.v = [0.0] * 6
+        self.target = list(self.q)
+        self.i = 0
+
+    def arm_step_from(self, q, v):
+        jl = self.spec.joint_limits
+        out = [self._step(q[j], v[j], self.target[j], jl.velocity_max_rad_s[j], jl.acceleration_max_rad_s2[j],
+                          self.period) for j in range(6)]
+        return [o[0] for o in out], [o[1] for o in out]
+
+    def arm_resync(self, q, v) -> None:
+        self.q, self.v = list(q), list(v)
+
+    def poll(self, t: float) -> list[bytes]:
+        from ammr.protocol.messages import ArmSync, JointCommand
+
+        # a target that swings the joints near their speed limits
+        self.target = [0.1 * j + 0.6 * math.sin(2 * math.pi * t / 1.5 + j) for j in range(1, 7)]
+        self.q, self.v = self.arm_step_from(self.q, self.v)
+        self.i += 1
+        sid, ctr = self.i % 16, self.i % 15
+        ff = self.spec.frame("JointCommand_1").signal("velocity_ff_rad_s")
+        return [self.codec.encode(JointCommand(j + 1, sid, self.q[j], max(ff.minimum, min(ff.maximum, self.v[j]))),
+                                  counter=ctr)[1] for j in range(6)] + [self.codec.encode(ArmSync(sid, 63), counter=ctr)[1]]
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_planned_ring_keeps_every_applied_step_within_the_joint_limits(seed, spec, monkeypatch):
+    """The kernel set with the core's stepper (kernel_cyclic_frames(core=...)): whatever the two
+    clocks do -- a kernel timer late by random amounts (it sends fewer sets than the loop makes),
+    a loop late or stalled past the dead man's count -- the sets the board applies step within
+    the joints' velocity limit (first difference) and acceleration limit (second difference),
+    what the arm board's own checks read. Restarts (the cycle ended) are gaps, not steps.
+    (The ring without the stepper -- the core's set, then held sets -- fails every seed here,
+    2026-12-17: steps of 2-3x the velocity limit, changes of 47-113x the acceleration limit.)"""
+    import can.interfaces.socketcan.socketcan as sc
+
+    import ammr.runtime.bcm as bcm
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    from support_sets import IDS
+
+    rng, syscall_s, copy_s, timer_late_s, loop_late = _scenario(2000 + seed)
+    clock = Clock()
+    monkeypatch.setattr(bcm.time, "monotonic", clock)
+    sim = SimBcm(clock, rng, syscall_s, copy_s, lambda r: r.expovariate(1 / 60e-6))   # late timers: a slow kernel
+    monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
+    codec = Codec(spec)
+    core = _FakeArmCore(spec, codec)
+    sync = spec.frame("ArmSync")
+    cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec, core=core)["can0"][sync.frame_id]})
+    n_seen, due, i = 0, clock.t, 0
+    while i < 400:
+        stall = rng.random() < 1 / 50
+        wake = due + (rng.uniform(0.045, 0.12) if stall else rng.expovariate(1 / max(loop_late, 0.3e-3)))
+        sim.run_until(wake)
+        clock.t = max(clock.t, wake)
+        while n_seen < len(sim.sent) and sim.sent[n_seen][0] + 0.3e-3 <= clock.t:
+            t, fid, data = sim.sent[n_seen]
+            cyc.seen(fid, t + rng.uniform(0.05e-3, 0.3e-3), data)
+            n_seen += 1
+        if clock.t >= due:
+            i += 1
+            for fid, data in zip(IDS, core.poll(clock.t)):
+                cyc.offer(fid, data, clock.t)
+            due += sync.period_s
+            if due <= clock.t:
+                due += sync.period_s * (int((clock.t - due) / sync.period_s) + 1)
+        cyc.tick(clock.t)
+    sim.run_until(clock.t + 0.1)
+    task = cyc._tasks[sync.frame_id]
+
+    # The sets the board applies, in order, with when: a sync applies the members before it with its set id.
+    pending: dict[int, tuple[int, float]] = {}
+    applied: list[tuple[float, list[float]]] = []
+    for t, fid, data in sim.sent:
+        codec.reset_e2e(None)
+        msg = codec.decode(fid, data)
+        if fid == sync.frame_id:
+            if len(pending) == 6 and all(p[0] == msg.set_id for p in pending.values()):
+                applied.append((t, [pending[j][1] for j in range(1, 7)]))
+            pending.clear()
+        else:
+            pending[msg.joint] = (msg.set_id, msg.position_rad)
+    jl = spec.joint_limits
+    T = sync.period_s
+    worst_v = worst_a = 0.0
+    for (ta, a), (tb, b), (tc, c) in zip(applied, applied[1:], applied[2:]):
+        if tc - ta > 3.5 * T:          # a gap (the cycle ended, a restart): not a step
+            continue
+        for j in range(6):
+            worst_v = max(worst_v, abs(c[j] - b[j]) / (jl.velocity_max_rad_s[j] * T))
+            worst_a = max(worst_a, abs((c[j] - b[j]) - (b[j] - a[j])) / (jl.acceleration_max_rad_s2[j] * T * T))
+    summary = (f"seed {seed}: {len(applied)} applied, restarts {task.restarts}, spoiled {task.spoiled}, "
+               f"worst step {worst_v:.3f} of the velocity limit, worst change {worst_a:.3f} of the acceleration limit")
+    print(summary)
+    assert len(applied) >= 250, summary
+    assert worst_v <= 1.0 + 1e-3 and worst_a <= 1.0 + 0.05, summary
