@@ -114,21 +114,19 @@ _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_p
 #: that go out in order and change together, one operation of its own: bcm.py says how).
 KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
 #: The sets: opt-in (``Bridge(kernel_arm_set=True)``, the HIL suites' ``--hil-kernel-arm-set``).
-#: Measured in the user-mode kernel with the plant on the same virtual CPU (2026-12-17): 1-2 of
-#: ~97 updates of a moving arm came back too late to be sure of their slot, so the set was spoiled
-#: and rejected whole by the board (never applied torn), which the loop's one-burst sendmmsg never
-#: causes; and the loop there is often late by periods, so the kernel sends held sets meanwhile
-#: and the next set of a moving stream steps k periods at once (the HIL suites' "never jumps"
-#: test, q4 27 mrad in one set; the branch-flip test reads the stream's speed from held sets). On
-#: the loop the core catches up set by set. And the kernel's timer is a second clock: only ever
-#: late, it sends fewer sets than the core makes (7 x 1,143 us is 8.001 ms, plus its lateness), so
-#: now and then an update replaces a set the kernel has not sent yet and the wire steps two of the
-#: core's sets at once (seen in the kernel, 2026-12-17: q1 11.7 mrad where v T was 6 mrad) -- the
-#: first difference the arm board's velocity check reads. Making it sound would mean the core's
-#: limiter stepping once per set the kernel actually sends (paced by the syncs' loopback), or the
-#: ring carrying the core's next sets in order with the backlog bounded. A kernel timer pays off
-#: for a constant command, not for a stream the loop must recompute every period anyway: the loop
-#: sends the set by default.
+#: The kernel's timer is a second clock: only ever late (7 x 1,143 us is 8.001 ms, plus its
+#: lateness), it sends fewer sets than the core makes, and a late loop leaves it sending held sets.
+#: The core's set as it polled it, held sets after it, made the wire step two or three of the
+#: core's steps at once (the kernel, 2026-12-17: q1 11.7 mrad where v T was 6 mrad; the simulated
+#: manager: 2-3x the velocity limit) -- what the arm board's velocity check reads. So the ring is
+#: planned (the Bridge passes its core): each set is the core's step from the set the kernel sends
+#: before it, braking after it (runtime.bcm.KernelCyclicSetTask._plan; tests/test_bcm_set_sim.py:
+#: every applied step within the limits). Still opt-in: in the user-mode kernel 1-2 of ~97
+#: updates of a moving arm come back too late to be sure of their slot (spoiled: rejected whole,
+#: never applied torn), which the loop's one-burst sendmmsg never causes; a late loop's braking
+#: sets slow the arm; a refusal takes effect up to a set later than from the loop (the branch-flip
+#: HIL test fails some runs there). A kernel timer pays off for a constant command more than for a
+#: stream the loop recomputes every period: the loop sends the set by default.
 #: Each set as (the family of its members, its sync): the members are the spec's frames of that
 #: family in index order (one JointCommand per joint of robot.toml's arm), then the sync.
 KERNEL_CYCLIC_SETS: tuple[tuple[str, str], ...] = (("JointCommand", "ArmSync"),)

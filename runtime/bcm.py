@@ -612,15 +612,15 @@ class KernelCyclicSetTask:
             st = spec.state(self._datas) if step or self._states is None else self._states[live]  # type: ignore[misc]
         states = list(self._states) if self._states is not None else [None] * L
         states[live] = st
-        # The slot after the live one: the core's own next step (a loop a little late, or whose
-        # tick fell just before a set began, leaves the stream's motion as it was); after that,
-        # braking -- a loop later than that slows the arm, a hung one's last sets stop it.
+        # After the live slot: braking -- a late loop slows the arm (the stream picks up from the
+        # last braking set sent), a hung one's last sets stop it, and a refusal the core makes
+        # meanwhile is never overtaken by motion planned before it. (The core's own next step
+        # there instead smoothed a loop a little late, but moved a refused stream one period
+        # further than its braking distance: the branch-flip HIL test.)
         # Only as far as this write's count can reach: the slots behind the kernel keep what it
         # sent from them (sync_core reads them back), and are not sent again before the next write.
         for k in range(1, min(L, spec.count + 2)):
-            prev = states[(live + k - 1) % L]
-            nxt = spec.step(prev) if k == 1 and step and spec.step is not None else None
-            states[(live + k) % L] = nxt if nxt is not None else spec.brake(prev)  # type: ignore[misc]
+            states[(live + k) % L] = spec.brake(states[(live + k - 1) % L])  # type: ignore[misc]
         if None in states:    # (the first ring: every slot something to encode)
             for k in range(spec.count + 2, L):
                 states[(live + k) % L] = states[(live + k - 1) % L]
