@@ -51,3 +51,18 @@ def record_session(path: Path, *, drive_s: float = 1.5, seed: int = 0, **recorde
     s.state = core.state()
     s.t_end_s = rig.t_s
     return s
+
+
+def cut_demo_short(monkeypatch: Any, steps: int = 10) -> None:
+    """`ammr demo`'s program replaced by ``steps`` x 50 ms of driving an arc (the CLI, the rig and
+    the recorder as the demo wires them; the square and the arm circle left out)."""
+    from ammr.tools import demo_cmd
+
+    def short_program(rig: Any, mode: str, progress: Any) -> Any:
+        rig.start()
+        for _ in range(steps):
+            rig.command(rig.bridge.set_twist, 0.3, 0.0, 0.2)
+            rig.run_for(0.05)
+        return demo_cmd.DemoResult(mode=mode, arm_samples=1)
+
+    monkeypatch.setattr(demo_cmd, "_program", short_program)

@@ -14,7 +14,7 @@ from ammr.protocol.codec import Codec
 from ammr.protocol.frame import Frame
 from ammr.tools import log_cmd
 from ammr.tools.cli import main
-from support_recording import T0_NS, record_session
+from support_recording import T0_NS, cut_demo_short, record_session
 
 
 @pytest.fixture(scope="module")
@@ -243,16 +243,7 @@ def test_to_dict_turns_decoded_messages_into_plain_data():
 
 def test_demo_record_writes_a_log_that_replays(tmp_path, capsys, monkeypatch):
     """`ammr demo --record` wires the recorder to the rig (the demo program itself is cut short)."""
-    from ammr.tools import demo_cmd
-
-    def short_program(rig, mode, progress):
-        rig.start()
-        for _ in range(10):
-            rig.command(rig.bridge.set_twist, 0.3, 0.0, 0.2)
-            rig.run_for(0.05)
-        return demo_cmd.DemoResult(mode=mode, arm_samples=1)
-
-    monkeypatch.setattr(demo_cmd, "_program", short_program)
+    cut_demo_short(monkeypatch, 10)
     path = tmp_path / "demo.mcap"
     assert main(["demo", "--lockstep", "--quiet", "--record", str(path)]) == 0
     out = capsys.readouterr().out

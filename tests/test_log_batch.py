@@ -21,7 +21,7 @@ from ammr.errors import InputError
 from ammr.firmware_spec import default_spec
 from ammr.protocol.frame import Frame
 from ammr.tools.cli import main
-from support_recording import T0_NS
+from support_recording import T0_NS, cut_demo_short
 
 SPEC = default_spec()
 
@@ -282,16 +282,7 @@ def test_import_and_demo_take_can_layout_batch(both, tmp_path, capsys, monkeypat
     with LogFile(tmp_path / "imp.mcap") as log:
         assert all(t.endswith("/batch") for t in can_topics(log)) and sum(1 for _ in iter_can_frames(log)) == n
         assert replay(log, SPEC).frames > 0
-    from ammr.tools import demo_cmd
-
-    def short_program(rig, mode, progress):
-        rig.start()
-        for _ in range(6):
-            rig.command(rig.bridge.set_twist, 0.3, 0.0, 0.2)
-            rig.run_for(0.05)
-        return demo_cmd.DemoResult(mode=mode, arm_samples=1)
-
-    monkeypatch.setattr(demo_cmd, "_program", short_program)
+    cut_demo_short(monkeypatch, 6)
     path = tmp_path / "demo.mcap"
     assert main(["demo", "--lockstep", "--quiet", "--record", str(path), "--can-layout", "batch"]) == 0
     out = capsys.readouterr().out
