@@ -204,7 +204,6 @@ class KernelCyclicTx:
         self._offered: dict[int, float] = {}    # ID -> when the core last produced it
         self._lapsed: set[int] = set()          # IDs the core stopped producing: no more renewals
         self._seen: dict[int, float] = {}       # ID -> when its last frame from the kernel was seen (seen())
-        self._planned_tasks: list[KernelCyclicSetTask] = []
         self.stalls = 0
         self.lapses = 0
         self.errors = 0
@@ -283,9 +282,7 @@ class KernelCyclicTx:
             self._offered[fid] = now
             self._lapsed.discard(fid)
             if task is None:
-                task = self._tasks[fid] = KernelCyclicSetTask(self._socket, spec, datas, now)
-                if task._planned:
-                    self._planned_tasks.append(task)
+                self._tasks[fid] = KernelCyclicSetTask(self._socket, spec, datas, now)
             elif self._last.get(fid) != key:
                 task.command_changed(datas, now, check_running=lapsed)
             elif lapsed:
@@ -354,8 +351,9 @@ class KernelCyclicTx:
 
     def sync(self) -> None:
         """Loop thread: each planned set's core told which set went out last (KernelCyclicSetTask.sync_core)."""
-        for task in self._planned_tasks:
-            task.sync_core()
+        for task in list(self._tasks.values()):
+            if isinstance(task, KernelCyclicSetTask):
+                task.sync_core()
 
     def spoiled_sets(self) -> int:
         """Joint sets sent with a spoiled sync (:class:`KernelCyclicSetTask`): the board rejects them."""
@@ -701,8 +699,7 @@ class KernelCyclicSetTask:
             if states is not None:
                 # The board will reject this set: the sets after it continue from the one before
                 # it (the last it applies), or the board would see two steps in one.
-                live = live_abs % L
-                self._states = states
+                live = live_abs % L    # (states are committed: _plan starts from them)
                 after = self._plan((live + 1) % L, states[(live - 1) % L], step=True)
                 after[live] = states[(live - 1) % L]   # (what the board holds through it: the base after it)
                 replanned = list(self.spec.ring(self._datas, labels, (live + 1) % L, after))
@@ -723,8 +720,10 @@ class KernelCyclicSetTask:
         # our frames' loopback may still be unread when the loop comes back late (a reader
         # thread behind, a burst longer than one read), and a label seen-plus-one would then
         # repeat the counters of sets already sent, which the board rejects as a sequence error.
-        # The bound skips at most the sets between the last write and its landing (its count
-        # already bounds a stalled cycle's), within the profile's max delta (behaviour.toml).
+        # After a cycle that ran out, the bound skips at most the frames between the last write
+        # and its landing (a set, within the profile's max delta, behaviour.toml); a restart on
+        # the stall rule while the kernel was in fact sending may skip up to the count, which the
+        # board takes as one sequence error (tests/test_bcm_set_sim.py, "tick-first").
         if self._labels:
             c, sid = self._labels[self._reach_abs % self.size // self.n]
             label = ((c + 1) % self.spec.slots, (sid + 1) % self.spec.set_id_modulus)

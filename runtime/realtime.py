@@ -538,9 +538,11 @@ class RealtimeRunner:
         """Loop thread (a job): the endpoints whose sets the kernel sends told which set went out
         last (runtime.bcm.KernelCyclicTx.sync), before the job changes what they command."""
         for port in self._ports.values():
-            kc = port.kcyc
-            if kc is not None:
-                kc.sync()
+            if port.kcyc is not None:
+                with port.lock:    # (as the tick: the bus may be swapped by its reader thread)
+                    kc = port.kcyc
+                    if kc is not None:
+                        kc.sync()
 
     def call(self, fn: Callable[[], T], timeout_s: float | None = 2.0, *, flush: bool = False) -> T:
         """Run ``fn()`` on the loop thread (where the endpoints may be touched) and return its

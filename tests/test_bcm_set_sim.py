@@ -110,6 +110,17 @@ class SimBcm:
         return reply
 
 
+def _moving_set(codec, i: int) -> list[bytes]:
+    """The core's set number ``i`` of a moving arm: its feed-forward names the command, the
+    positions move with ``i``; set id and counter from ``i``."""
+    from ammr.protocol.messages import ArmSync, JointCommand
+
+    v = 0.1 + 0.001 * (i % 900)
+    out = [codec.encode(JointCommand(j, i % 16, 0.1 * j + 0.004 * (i % 900), v), counter=i % 15)[1]
+           for j in range(1, 7)]
+    return out + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]
+
+
 def _scenario(seed: int):
     rng = random.Random(seed)
     slow = rng.choice([0.0, 0.01, 0.05])        # how often a system call is descheduled for ms
@@ -128,7 +139,6 @@ def _scenario(seed: int):
 def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, spec, monkeypatch):
     import ammr.runtime.bcm as bcm
     from ammr.bridge.runtime import kernel_cyclic_frames
-    from ammr.protocol.messages import ArmSync, JointCommand
 
     from support_sets import BoardView, torn as torn_sets   # the board's rules for sets, on the frames seen
 
@@ -150,10 +160,7 @@ def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, s
     codec = Codec(spec)
 
     def core_set(i: int) -> list[bytes]:
-        v = 0.1 + 0.001 * (i % 900)
-        out = [codec.encode(JointCommand(j, i % 16, 0.1 * j + 0.004 * (i % 900), v), counter=i % 15)[1]
-               for j in range(1, 7)]
-        return out + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]
+        return _moving_set(codec, i)
 
     task = bcm.KernelCyclicSetTask(sim, cs, core_set(0), clock.t)
     n_seen = 0
@@ -221,7 +228,6 @@ def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(se
 
     import ammr.runtime.bcm as bcm
     from ammr.bridge.runtime import kernel_cyclic_frames
-    from ammr.protocol.messages import ArmSync, JointCommand
 
     from support_sets import IDS, NAMES, BoardView, torn as torn_sets
 
@@ -257,10 +263,7 @@ def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(se
             read(clock.t - rng.uniform(0.3e-3, lag_max_s))
         if clock.t >= due:
             i += 1
-            v = 0.1 + 0.001 * (i % 900)
-            frames = [codec.encode(JointCommand(j, i % 16, 0.1 * j + 0.004 * (i % 900), v), counter=i % 15)[1]
-                      for j in range(1, 7)] + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]
-            for fid, data in zip(IDS, frames):       # the core's set, every period (a moving arm)
+            for fid, data in zip(IDS, _moving_set(codec, i)):       # the core's set, every period (a moving arm)
                 cyc.offer(fid, data, clock.t)
             due += sync.period_s
             if due <= clock.t:
