@@ -73,7 +73,8 @@ def pytest_configure(config: pytest.Config) -> None:
         config.add_cleanup(lambda: cm.__exit__(None, None, None))
     for line in ("truth: needs the emulated plant's ground truth",
                  "faults: needs fault injection (emulated plant)",
-                 "lockstep_only: relies on the simulated clock"):
+                 "lockstep_only: relies on the simulated clock",
+                 "realtime: runs against the wall clock (the project's parallel runs give these one lane)"):
         config.addinivalue_line("markers", line)
 
 

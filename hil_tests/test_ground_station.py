@@ -19,6 +19,8 @@ from ammr.bridge.mavlink_io import GroundLinkEndpoint, UdpTransport, parse_link_
 from ammr.bridge.mavlink_link import GroundLink, GroundLinkConfig
 from ammr.bridge.state import SafetyFlag
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 mavutil = pytest.importorskip("pymavlink.mavutil")
 
 # The client heartbeats at 2 Hz, so a 1 s failsafe tolerates one lost heartbeat and the test

@@ -42,7 +42,8 @@ def socketcan_missing(channel: str = "vcan0") -> str | None:
 def pytest_runtest_setup(item):
     """``@pytest.mark.socketcan`` tests need AF_CAN and vcan0: on a kernel without them they skip
     (tests/test_kernel.py runs them in the project's user-mode kernel instead), where SocketCAN is
-    required they fail."""
+    required they fail. In a parallel run, a lockstep test runs niced (below)."""
+    _nice_if_lockstep(item)
     marker = item.get_closest_marker("socketcan")
     if marker is None:
         return
@@ -57,11 +58,53 @@ def pytest_runtest_setup(item):
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
-    lines = getattr(config, "_ammr_kernel_summary", None)
+    """The counts of the suites run in the kernel (tests/test_kernel.py), from their reports: CI's
+    log must show the SocketCAN tests passed, also when a pytest-xdist worker ran them."""
+    lines = [line for reports in terminalreporter.stats.values() for r in reports
+             if getattr(r, "when", None) == "call"
+             for key, value in getattr(r, "user_properties", ()) if key == "ammr_kernel_summary"
+             for line in value]
     if lines:
         terminalreporter.section("SocketCAN in the kernel (user-mode Linux)")
         for line in lines:
             terminalreporter.write_line(line)
+
+
+# -- Parallel runs (pytest-xdist; the README's test command passes -n auto) ---------------------
+# Most of the suite is lockstep (simulated time): CPU-bound, indifferent to how it is scheduled.
+# The rest runs against the wall clock -- threads, processes, sockets, pseudo-terminals, the
+# user-mode kernel -- with statistical margins taken on a machine they had to themselves; beside a
+# busy worker they miss them (slcan's plant over a pty at half its rate, an IK stream that never
+# started). So in a parallel run the wall-clock tests (``realtime`` or ``socketcan``) are one work
+# unit, first in line, run in file order by one worker at normal priority, and every lockstep test
+# runs at nice 19: it takes only the CPU the real-time lane leaves. (A worker's lockstep tests come
+# after its real-time ones, so a worker never has to lower its nice value again: that needs root.)
+# Each other file is a unit of its own, so its module fixtures are set up once, as in a serial run.
+REALTIME_GROUP = "realtime"
+LOCKSTEP_NICE = 19
+
+
+def _realtime(item) -> bool:
+    return item.get_closest_marker("realtime") is not None or item.get_closest_marker("socketcan") is not None
+
+
+def pytest_collection_modifyitems(config, items):
+    if not hasattr(config, "workerinput"):      # not a pytest-xdist worker: a serial run, as it was
+        return
+    realtime = [item for item in items if _realtime(item)]
+    lockstep = [item for item in items if not _realtime(item)]
+    for item in realtime:
+        item.add_marker(pytest.mark.xdist_group(REALTIME_GROUP))
+    for item in lockstep:
+        item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
+    items[:] = realtime + lockstep
+
+
+def _nice_if_lockstep(item) -> None:
+    if not hasattr(item.config, "workerinput") or _realtime(item) or not hasattr(os, "setpriority"):
+        return
+    if os.getpriority(os.PRIO_PROCESS, 0) < LOCKSTEP_NICE:
+        os.setpriority(os.PRIO_PROCESS, 0, LOCKSTEP_NICE)
 
 
 @pytest.fixture(scope="session")

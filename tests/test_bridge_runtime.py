@@ -30,7 +30,7 @@ from ammr.runtime.realtime import RealtimeRunner
 from ammr.protocol.codec import Codec
 from ammr.protocol.messages import ModeRequest, NodeState, RequestedMode
 
-pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+pytestmark = [pytest.mark.realtime, pytest.mark.usefixtures("no_leaks", "no_can_environment")]
 
 SPEC = default_spec()
 WHEEL_ID = SPEC.frame("WheelCommand").frame_id

@@ -30,7 +30,7 @@ from ammr.protocol.messages import NodeState
 
 from support_slcan import PtyAdapter
 
-pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals (POSIX)")
+pytestmark = [pytest.mark.realtime, pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals (POSIX)")]
 
 
 def _open_fds() -> set[str]:

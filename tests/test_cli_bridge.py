@@ -25,7 +25,7 @@ from ammr.protocol.codec import Codec
 from ammr.protocol.messages import ModeRequest, RequestedMode, WheelCommand
 from ammr.tools.cli import main
 
-pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+pytestmark = [pytest.mark.realtime, pytest.mark.usefixtures("no_leaks", "no_can_environment")]
 
 URL_RE = re.compile(r"served on (ws://127\.0\.0\.1:\d+/)")
 SPEC = default_spec()

@@ -32,7 +32,7 @@ from ammr.protocol.messages import (
 from ammr.runtime.canbus import close_bus
 from ammr.tools.cli import main
 
-pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+pytestmark = [pytest.mark.realtime, pytest.mark.usefixtures("no_leaks", "no_can_environment")]
 
 URL_RE = re.compile(r"served on (ws://127\.0\.0\.1:\d+/)")
 

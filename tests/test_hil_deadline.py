@@ -5,6 +5,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 
 def test_a_hil_test_over_its_deadline_fails_instead_of_hanging():
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "--pyargs",

@@ -22,7 +22,10 @@ import pytest
 from ammr.tools.kernel import (GUEST_MARKER, KernelError, find_kernel, host_has_socketcan, last_rt_priority,
                                run_in_kernel)
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 ROOT = Path(__file__).resolve().parent.parent
+KERNEL_SUMMARY = "ammr_kernel_summary"     # the report property tests/conftest.py prints at the end
 IN_GUEST = os.environ.get(GUEST_MARKER) == "1"
 
 
@@ -187,7 +190,7 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     assert junit.exists(), f"the suite did not run in the kernel (exit {rc}):\n{text[-4000:]}"
     counts, bad = _junit_counts(junit)
     assert counts["tests"] > 0, f"no test ran in the kernel:\n{text[-4000:]}"
-    lines = request.config.__dict__.setdefault("_ammr_kernel_summary", [])
+    lines: list[str] = []
     failed = _failed_ids(junit)
     flaky: list[str] = []
     first_run: list[str] = []     # what the flaky ones failed with the first time (for the log)
@@ -217,6 +220,8 @@ def test_socketcan_suites_in_kernel(suite, tmp_path, request):
     lines += [f"  flaky (passed on the rerun): {f}" for f in flaky]
     lines += [f"    first run: {b}" for b in first_run]
     lines += [f"  {b}" for b in bad]
+    # on the report, so that the summary prints it whichever process ran the test (pytest-xdist)
+    request.node.user_properties.append((KERNEL_SUMMARY, lines))
     assert rc == 0 and not bad, f"{summary}\n" + "\n".join(bad) + f"\n{text[-6000:]}"
 
 

@@ -23,6 +23,8 @@ from ammr.bridge.log_reader import LogFile, replay
 from ammr.bridge.recorder import McapRecorder
 from ammr.protocol.frame import Frame
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 
 def _newest_and_all(path, tmp_path) -> tuple[list[int], LogFile]:
     snap = tmp_path / f"snap-{random.randrange(1 << 30)}.mcap"

@@ -21,6 +21,8 @@ from ammr.bridge.runtime import Bridge
 from ammr.runtime.canbus import BusConfig
 from test_bridge_runtime import Gcs, Plant, start_and_enable, unique_channel, wait_for
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 
 class FullDisk(io.RawIOBase):
     """A file that accepts ``capacity`` bytes, then raises ENOSPC like a full disk."""

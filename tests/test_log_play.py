@@ -17,6 +17,8 @@ from ammr.errors import InputError
 from ammr.firmware_spec import default_spec
 from support_recording import record_session
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 SPEC = default_spec()
 
 

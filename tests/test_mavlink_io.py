@@ -28,6 +28,8 @@ from ammr.bridge.mavlink_io import (
 from ammr.bridge.mavlink_link import GroundLink, passphrase_to_key
 from ammr.errors import ConfigError, TransportError
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 
 class Peer:
     """A ground station's encoder/decoder."""

@@ -37,7 +37,7 @@ from ammr.plant_models.scripted_host import ScriptedHost
 from ammr.protocol.frame import Frame
 from ammr.protocol.messages import Heartbeat, NodeState, WheelEncoders
 
-pytestmark = pytest.mark.usefixtures("no_leaks", "no_can_environment")
+pytestmark = [pytest.mark.realtime, pytest.mark.usefixtures("no_leaks", "no_can_environment")]
 
 _counter = iter(range(1, 1_000_000))
 

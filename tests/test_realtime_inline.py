@@ -15,6 +15,8 @@ from ammr.runtime.realtime import RealtimeRunner
 from support_dgram import dgram_fast_io, dgram_pair
 from test_realtime import Ticker, check_plant_and_host, wait_for
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 
 def _reader_threads(name: str) -> list[str]:
     return [t.name for t in threading.enumerate() if t.name.startswith(f"ammr-{name}-rx-")]

@@ -26,6 +26,8 @@ from ammr.kinematics.urdf import TOOL_FRAME, arm_joint_names, spec_urdf, wheel_j
 from ammr.bridge.ros_interface import PUBLISHED, SERVICES, SUBSCRIBED, matrix_from_pose, quaternion_from_matrix
 from support_ros import RosGraph, install_hint, missing_ros
 
+pytestmark = pytest.mark.realtime     # wall-clock: one lane of a parallel run (tests/conftest.py)
+
 SPEC = default_spec()
 KIN = ArmKinematics.from_spec(SPEC.robot.arm)
 NAMES = arm_joint_names(SPEC.robot)
