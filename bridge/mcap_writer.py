@@ -27,7 +27,7 @@ from __future__ import annotations
 import struct
 import zlib
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from operator import itemgetter
 from typing import IO, Any
 
@@ -89,6 +89,7 @@ class ChunkWriter:
                  chunk_size: int = 1 << 20) -> None:
         self._stream = stream
         self.compression = compression
+        self._compress: Callable[[bytes], bytes] | None
         if compression == "zstd":
             import zstandard
 
@@ -228,7 +229,7 @@ class ChunkWriter:
         payloads = gather(c4, other_idx)
         plen = np.fromiter(map(len, payloads), np.uint64, len(payloads))
         size[other_idx] = plen + _MSG_HEAD
-        heads = None
+        heads = memoryview(b"")                       # (no encoded message in this chunk)
         if len(other_idx):
             head = np.zeros(len(other_idx), np.dtype([("op", "u1"), ("len", "<u8"), ("cid", "<u2"), ("seq", "<u4"),
                                                        ("lt", "<u8"), ("pt", "<u8")]))

@@ -87,7 +87,7 @@ from ammr.protocol.frame import Frame
 from ammr.bridge.mcap_writer import ChunkWriter
 from ammr.bridge.ros2_schemas import SCHEMAS
 from ammr.bridge.diagnostics import ERROR, OK, STALE, WARN, bridge_status, fmt_number, node_status
-from ammr.kinematics.urdf import IMU_FRAME
+from ammr.kinematics.urdf import IMU_FRAME, UrdfJoint
 from ammr.bridge.state import BridgeEvent, BridgeState, DoseSample, ImuSample, JointStates
 
 #: The zstd level of the chunks (zstandard's default, as mcap's writer; bench/logs.py measures
@@ -331,6 +331,11 @@ class McapRecorder:
     "batch" (one ammr_msgs/CanFrameBatch per bus, direction and chunk on
     ``/can/<bus>/rx|tx/batch``; see the module docstring).
     """
+
+    # set in _init_robot, read by methods written before it
+    _wheel_rad: list[float]
+    _next_joint_tf_ns: int
+
 
     def __init__(self, path_or_stream: str | os.PathLike | IO[bytes], spec: Spec | None = None, *,
                  t0_unix_ns: int | None = None, joint_names: Sequence[str] | None = None,
@@ -667,9 +672,11 @@ class McapRecorder:
         """Under the lock, after a message at ``ns`` that reached the open chunk's deadline
         (``chunk_duration_s`` after its first message: on a quiet bus a size-only chunk would
         stay in memory for many seconds -- all of it lost on a crash) or its size limit."""
-        if self._chunk_open_ns is None:          # the message opened it (and already fills it)
+        opened_ns = self._chunk_open_ns
+        if opened_ns is None:                    # the message opened it (and already fills it)
             self._open_chunk(ns)
-        if self._chunk_ns is not None and ns - self._chunk_open_ns >= self._chunk_ns:
+            opened_ns = ns
+        if self._chunk_ns is not None and ns - opened_ns >= self._chunk_ns:
             self._flush_locked()
         elif self._pending_bytes > self._chunk_size:
             self._close_chunk()
@@ -844,15 +851,15 @@ class McapRecorder:
         joints = urdf_joints(urdf)
         wheels = wheel_joint_names(spec.robot)
         self._wheel_rad = [0.0] * len(wheels)
-        self._wheel_rad_s: tuple[float, ...] = (0.0,) * len(wheels)
-        self._rad_per_count = spec.robot.encoder.rad_per_count
-        self._js_names = tuple(self.joint_names) + tuple(wheels)
+        self._wheel_rad_s = (0.0,) * len(wheels)
+        self._rad_per_count: float = spec.robot.encoder.rad_per_count
+        self._js_names: tuple[str, ...] = tuple(self.joint_names) + tuple(wheels)
         movable = [j for j in joints if j.movable]
         # the arm's URDF joints in DH order, the wheels' in wheel_order: by position, so a
         # joint_names= override of the arm's names keeps its transforms
-        self._arm_tf_joints = [j for j in movable if j.name not in wheels]
-        self._wheel_tf_joints = [next(j for j in movable if j.name == w) for w in wheels]
-        self._joint_tf_period_ns = round(1e9 / joint_tf_rate_hz)
+        self._arm_tf_joints: list[UrdfJoint] = [j for j in movable if j.name not in wheels]
+        self._wheel_tf_joints: list[UrdfJoint] = [next(j for j in movable if j.name == w) for w in wheels]
+        self._joint_tf_period_ns: int = round(1e9 / joint_tf_rate_hz)
         self._next_joint_tf_ns = 0
         self._init_joint_encoders()
         ns = self.ns(0.0)

@@ -23,12 +23,14 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests", "tools")
 
 #: What CI type-checks: the cores (DESIGN.md: pure, given time and frames), the fault injector,
-#: the clock and the loaders under everything. Other modules are read for their types
-#: (follow_imports = silent) but their own errors are not reported yet.
+#: the clock and the loaders under everything, the recorder and its chunk writer, the C code
+#: generator. Other modules are read for their types (follow_imports = silent) but their own
+#: errors are not reported yet (``-p ammr``: 91 in 19 modules on 2026-12-17).
 CHECKED = ("-p", "ammr.protocol", "-p", "ammr.kinematics", "-p", "ammr.plant_models.firmware",
            "-p", "ammr.plant_models.physics", "-p", "ammr.plant_models.faults", "-m", "ammr.plant_models.plant",
            "-m", "ammr.bridge.core", "-m", "ammr.bridge.state", "-m", "ammr.runtime.lockstep", "-m", "ammr.runtime.bus",
-           "-m", "ammr.clock", "-m", "ammr.errors", "-m", "ammr.resources")
+           "-m", "ammr.clock", "-m", "ammr.errors", "-m", "ammr.resources",
+           "-m", "ammr.bridge.recorder", "-m", "ammr.bridge.mcap_writer", "-m", "ammr.tools.c_codegen")
 
 
 def build_shim(dest: Path) -> Path:

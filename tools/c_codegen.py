@@ -356,8 +356,8 @@ def _vector_plan(frame: FrameSpec, modulus: int) -> list[tuple[str, int | None]]
         plan: list[tuple[str, int | None]] = [("min", 0), ("max", modulus - 1), ("zero", modulus // 2)]
         plan += [("rand_phys" if c % 2 == 0 else "rand_raw", c) for c in range(modulus)]
         return plan + [(kind, (3 + 5 * i) % modulus) for i, kind in enumerate(ties)]
-    return ([("min", None), ("max", None), ("zero", None)] + [("rand_phys", None), ("rand_raw", None)] * 4
-            + [(kind, None) for kind in ties])
+    plain: list[tuple[str, int | None]] = [("min", None), ("max", None), ("zero", None)]
+    return plain + [("rand_phys", None), ("rand_raw", None)] * 4 + [(kind, None) for kind in ties]
 
 
 def _frame_vectors(spec: Spec, frame: FrameSpec, enc, dec, messages: types.ModuleType) -> list[str]:
@@ -386,13 +386,14 @@ def _frame_vectors(spec: Spec, frame: FrameSpec, enc, dec, messages: types.Modul
         if out != msg and kind == "rand_raw":  # on the wire grid: the round trip is exact
             raise SpecError(f"{frame.name}: {msg!r} decoded as {out!r}")
         toks = ["V", f"0x{frame.frame_id:03X}", frame.name, kind, data.hex().upper()]
-        if frame.has_e2e:
-            crc = crc8_j1850(bytes([frame.e2e_data_id & 0xFF, frame.e2e_data_id >> 8]) + data[1:8],
+        data_id = frame.e2e_data_id
+        if data_id is not None:                # (frame.has_e2e)
+            crc = crc8_j1850(bytes([data_id & 0xFF, data_id >> 8]) + data[1:8],
                              init=spec.e2e.init, xor_out=spec.e2e.xor_out)
             if data[0] != crc or data[1] & 0x0F != counter:
                 raise SpecError(f"{frame.name}: codec wrote CRC 0x{data[0]:02X} counter {data[1] & 15}, "
                                 f"reference CRC 0x{crc:02X} counter {counter}")
-            toks += [f"0x{frame.e2e_data_id:04X}", str(counter)]
+            toks += [f"0x{data_id:04X}", str(counter)]
         else:
             toks += ["-", "-"]
         toks.append(str(len(frame.signals)))
@@ -442,7 +443,7 @@ def _frame_rejects(spec: Spec, frame: FrameSpec, enc, dec, messages: types.Modul
         for raw, kind in sorted(raws.items()):
             word = int.from_bytes(base, "little") & ~(((1 << s.length) - 1) << s.start)
             data = bytearray((word | ((raw & ((1 << s.length) - 1)) << s.start)).to_bytes(frame.dlc, "little"))
-            if frame.has_e2e:
+            if frame.e2e_data_id is not None:
                 data[0] = e2e_crc(frame.e2e_data_id, data)
                 dec.reset_e2e([frame.name])
             try:
@@ -594,7 +595,7 @@ def golden_vectors(spec: Spec) -> str:
 
 def _frame_check(frame: FrameSpec) -> str:
     n = c_name(frame.name)
-    L = [f"/* {frame.name} (0x{frame.frame_id:03X}){', E2E data ID 0x%04X' % frame.e2e_data_id if frame.has_e2e else ''} */",
+    L = [f"/* {frame.name} (0x{frame.frame_id:03X}){'' if frame.e2e_data_id is None else ', E2E data ID 0x%04X' % frame.e2e_data_id} */",
          f"static void check_{n}(const struct golden_vector *v)",
          "{",
          f"    struct ammr_{n}_t m;",
