@@ -55,7 +55,7 @@ _BRIDGE_WARN = (SafetyFlag.WHEEL_NODE_LOST | SafetyFlag.ARM_NODE_LOST | SafetyFl
 
 def bridge_status(st: BridgeState) -> tuple[int, str, str, str, list[tuple[str, str]]]:
     flags = st.flags
-    names = [f.name.lower() for f in SafetyFlag if f and f in flags]
+    names = [f.name.lower() for f in SafetyFlag if f and f in flags and f.name]
     if flags & SafetyFlag.ESTOP:
         level = _DERROR
     elif flags & _BRIDGE_WARN:

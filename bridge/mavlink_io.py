@@ -149,7 +149,7 @@ class UdpTransport:
                 self.sock.bind(sockaddr)
                 self.dest: tuple[str, int] | None = None
             else:
-                self.dest = sockaddr[:2]
+                self.dest = (str(sockaddr[0]), int(sockaddr[1]))
         except OSError as exc:
             raise TransportError(f"cannot open {address}: {exc.strerror or exc}", field="mavlink",
                                  value=str(address)) from None

@@ -209,7 +209,7 @@ class WheelAngles:
     def __init__(self, spec: Spec) -> None:
         self.rad_per_count = spec.robot.encoder.rad_per_count
         self.angle_rad = [0.0, 0.0, 0.0, 0.0]
-        self.speed_rad_s = (0.0, 0.0, 0.0, 0.0)
+        self.speed_rad_s: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
 
     def update(self, od: OdometryState) -> None:
         k = self.rad_per_count

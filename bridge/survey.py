@@ -308,7 +308,7 @@ def fit_sources(readings: list[Reading], *, max_sources: int = 3, detector_heigh
     for k in range(1, max_sources + 1):
         if NB + 4 * k >= nobs:
             break
-        fixed = [] if best is None else _sources_xyh(best[1].x, k - 1)
+        fixed: list[tuple[float, float, float]] = [] if best is None else _sources_xyh(best[1].x, k - 1)
         start = _grid_start(pts, expo_k, n, fixed, h0)
         if start is None:
             break
@@ -426,7 +426,7 @@ def write_csv(sv: Survey, out: Any, source: str = "") -> None:
         w.writerow(["kind", "t_s", "x_m", "y_m", "dose_rate_usv_h", "status", "valid", "counts", "window_s",
                     "model_usv_h", "sigma_x_m", "sigma_y_m", "r95_m", "height_m", "strength_usv_h_at_1m",
                     "sigma_strength_usv_h"])
-        model = sv.model_usv_h(np.array([[r.x_m, r.y_m] for r in sv.readings])) if sv.readings else []
+        model: Any = sv.model_usv_h(np.array([[r.x_m, r.y_m] for r in sv.readings])) if sv.readings else []
         for r, m in zip(sv.readings, model):
             w.writerow(["reading", f"{r.t_s:.6f}", f"{r.x_m:.4f}", f"{r.y_m:.4f}", repr(r.dose_usv_h),
                         STATUS_NAMES.get(r.status, str(r.status)), str(r.valid).lower(), r.counts,
@@ -525,9 +525,10 @@ def write_png(sv: Survey, out: Any, source: str = "", *, step_m: float = 0.05) -
 
 def format_survey(sv: Survey, source: str = "") -> str:
     inv = sv.invalid
-    by = {}
+    by: dict[str, int] = {}
     for r in inv:
-        by[STATUS_NAMES.get(r.status, str(r.status))] = by.get(STATUS_NAMES.get(r.status, str(r.status)), 0) + 1
+        name = STATUS_NAMES.get(r.status, str(r.status))
+        by[name] = by.get(name, 0) + 1
     lines = [f"ammr log survey — {source}",
              f"  readings: {len(sv.readings)} ({len(sv.valid)} valid"
              + (", not used: " + ", ".join(f"{k} {v}" for k, v in by.items()) if by else "") + ")"]

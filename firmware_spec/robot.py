@@ -190,7 +190,9 @@ class RobotSpec:
 
 def _pose(t: Table) -> Pose3:
     t.unknown_keys(["xyz_m", "rpy_rad"])
-    return Pose3(t.floats("xyz_m", 3, [0.0, 0.0, 0.0]), t.floats("rpy_rad", 3, [0.0, 0.0, 0.0]))
+    x, y, z = t.floats("xyz_m", 3, [0.0, 0.0, 0.0])
+    roll, pitch, yaw = t.floats("rpy_rad", 3, [0.0, 0.0, 0.0])
+    return Pose3((x, y, z), (roll, pitch, yaw))
 
 
 def parse_robot(data: dict, source: str) -> RobotSpec:
@@ -211,7 +213,7 @@ def parse_robot(data: dict, source: str) -> RobotSpec:
         l1_m=b.float("l1_m", positive=True),
         l2_m=b.float("l2_m", positive=True),
         wheel_order=order,  # type: ignore[arg-type]
-        roller_sign=tuple(signs),  # type: ignore[arg-type]
+        roller_sign=tuple(signs),
     )
     e = b.table("encoder")
     encoder = EncoderSpec(e.int("counts_per_motor_rev", min=1), e.float("gear_ratio", positive=True))

@@ -521,10 +521,10 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
         nodes[name] = NodeSpec(name, n.int("id", min=0, max=7), n.str("dbc_name"), n.str("heartbeat"),
                                n.float("boot_time_s", 0.0, min=0.0), status_frame,
                                n.bool("auto_enable", False), on)
-    for b in buses.values():
-        for n in b.nodes:
-            if n not in nodes:
-                problems.append(f"{bsource}: buses.{b.name}.nodes names unknown node {n!r}")
+    for bus in buses.values():
+        for node_name in bus.nodes:
+            if node_name not in nodes:
+                problems.append(f"{bsource}: buses.{bus.name}.nodes names unknown node {node_name!r}")
     dbc_to_node = {n.dbc_name: n.name for n in nodes.values()}
     id_to_node = {n.node_id: n.name for n in nodes.values()}
     if len(id_to_node) != len(nodes):
@@ -553,10 +553,10 @@ def _join(db, dbc_source: str, bdata: dict, bsource: str, robot: RobotSpec) -> S
                                    r.str("resume", choices=RESUMES))
     lim = top.table("limits")
     lim.unknown_keys(["wheels", "base", "joints"])
-    w = lim.table("wheels")
-    w.unknown_keys(["speed_max_rad_s", "accel_max_rad_s2", "stop_decel_rad_s2"])
-    wheel_limits = WheelLimits(w.float("speed_max_rad_s", positive=True), w.float("accel_max_rad_s2", positive=True),
-                               w.float("stop_decel_rad_s2", positive=True))
+    wl = lim.table("wheels")
+    wl.unknown_keys(["speed_max_rad_s", "accel_max_rad_s2", "stop_decel_rad_s2"])
+    wheel_limits = WheelLimits(wl.float("speed_max_rad_s", positive=True), wl.float("accel_max_rad_s2", positive=True),
+                               wl.float("stop_decel_rad_s2", positive=True))
     bl = lim.table("base")
     bl.unknown_keys(["vx_max_m_s", "vy_max_m_s", "wz_max_rad_s", "accel_max_m_s2", "alpha_max_rad_s2",
                      "twist_timeout_s"])
@@ -821,9 +821,9 @@ def check_spec(spec: Spec) -> list[str]:
         is_command = f.sender in spec.e2e.required_for_senders
         if is_command and not f.has_e2e:
             problems.append(f"{beh_where}: command frame sent by {f.sender!r} without E2E protection (e2e_data_id)")
-        if f.has_e2e:
-            names = {s.name: s for s in f.signals}
-            crc, ctr = names.get("crc"), names.get("counter")
+        if f.e2e_data_id is not None:                   # (f.has_e2e)
+            by_name = {s.name: s for s in f.signals}
+            crc, ctr = by_name.get("crc"), by_name.get("counter")
             if crc is None or (crc.start, crc.length) != (8 * spec.e2e.crc_byte, 8):
                 problems.append(f"{sig_where}: E2E frame needs signal crc at bits {8 * spec.e2e.crc_byte}..{8 * spec.e2e.crc_byte + 7}")
             if ctr is None or (ctr.start, ctr.length) != (8, 4):

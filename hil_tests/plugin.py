@@ -70,7 +70,11 @@ def pytest_configure(config: pytest.Config) -> None:
 
         cm = by_name(mutant).applied()
         cm.__enter__()
-        config.add_cleanup(lambda: cm.__exit__(None, None, None))
+
+        def undo() -> None:
+            cm.__exit__(None, None, None)
+
+        config.add_cleanup(undo)
     for line in ("truth: needs the emulated plant's ground truth",
                  "faults: needs fault injection (emulated plant)",
                  "lockstep_only: relies on the simulated clock",

@@ -23,14 +23,17 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = ("firmware_spec", "protocol", "kinematics", "runtime", "plant_models", "bridge", "hil_tests", "tools")
 
 #: What CI type-checks: the cores (DESIGN.md: pure, given time and frames), the fault injector,
-#: the clock and the loaders under everything, the recorder and its chunk writer, the C code
-#: generator. Other modules are read for their types (follow_imports = silent) but their own
-#: errors are not reported yet (``-p ammr``: 91 in 19 modules on 2026-12-17).
+#: the clock and the loaders under everything, the spec loader, the tools, and every bridge
+#: module but two. Other modules are read for their types (follow_imports = silent) but their own
+#: errors are not reported yet (``-p ammr``: 73 in 11 modules on 2026-12-17, runtime/ and the
+#: HIL rigs most of them).
+BRIDGE_CHECKED = ("core", "diagnostics", "log_convert", "log_play", "mavlink_io", "mavlink_link", "mcap_writer",
+                  "recorder", "ros1_node", "ros2_schemas", "ros_interface", "state", "survey")
 CHECKED = ("-p", "ammr.protocol", "-p", "ammr.kinematics", "-p", "ammr.plant_models.firmware",
            "-p", "ammr.plant_models.physics", "-p", "ammr.plant_models.faults", "-m", "ammr.plant_models.plant",
-           "-m", "ammr.bridge.core", "-m", "ammr.bridge.state", "-m", "ammr.runtime.lockstep", "-m", "ammr.runtime.bus",
-           "-m", "ammr.clock", "-m", "ammr.errors", "-m", "ammr.resources",
-           "-m", "ammr.bridge.recorder", "-m", "ammr.bridge.mcap_writer", "-m", "ammr.tools.c_codegen")
+           "-m", "ammr.runtime.lockstep", "-m", "ammr.runtime.bus",
+           "-m", "ammr.clock", "-m", "ammr.errors", "-m", "ammr.resources", "-p", "ammr.firmware_spec", "-p", "ammr.tools",
+           *(a for m in BRIDGE_CHECKED for a in ("-m", f"ammr.bridge.{m}")))
 
 
 def build_shim(dest: Path) -> Path:

@@ -83,8 +83,9 @@ def _progress(line: str) -> None:
 
 def run_demo(*, lockstep: bool = False, seed: int = 0, progress=None, record: str | None = None,
              can_layout: str = "frames") -> DemoResult:
-    from ammr.hil_tests.rig import LockstepRig
+    from ammr.hil_tests.rig import LockstepRig, Rig
 
+    rig: Rig
     if lockstep:
         rig = LockstepRig(seed=seed)
     else:
