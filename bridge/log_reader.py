@@ -60,7 +60,6 @@ class LogFile:
 
     def __init__(self, path: str | Path) -> None:
         from mcap.reader import make_reader
-        from mcap_ros2.decoder import DecoderFactory
 
         self.path = Path(path)
         if not self.path.exists():
@@ -74,8 +73,10 @@ class LogFile:
                 raise InputError(f"{self.path}: not an MCAP file (it does not start with the MCAP magic bytes)",
                                  field="FILE", value=str(self.path))
             self._f.seek(0)
-            self._factory = DecoderFactory
-            self.reader = make_reader(self._f, decoder_factories=[DecoderFactory()])
+            self.reader = make_reader(self._f)
+            # one mcap_ros2 decoder per channel, made on first use (decode())
+            self._decoders: dict[int, Any] = {}
+            self._decoder_factory: Any = None
             try:
                 self.header = self.reader.get_header()
             except Exception as exc:  # noqa: BLE001 - mcap raises several kinds on a bad header
@@ -113,20 +114,40 @@ class LogFile:
     def _linear(self, decode: bool, topics: list[str] | None) -> Iterator[tuple[Any, Any, Any, Any]]:
         """Records in file order, up to where an unfinished file ends."""
         from mcap.reader import NonSeekingReader
-        from mcap_ros2.decoder import DecoderFactory
 
         self._f.seek(0)
-        r = NonSeekingReader(self._f, decoder_factories=[DecoderFactory()] if decode else ())
-        it = (r.iter_decoded_messages(topics, log_time_order=False) if decode
-              else r.iter_messages(topics, log_time_order=False))
+        r = NonSeekingReader(self._f)
         try:
-            for item in it:
-                if decode:
-                    yield item.schema, item.channel, item.message, item.decoded_message
-                else:
-                    yield item[0], item[1], item[2], None
+            for schema, channel, message in r.iter_messages(topics, log_time_order=False):
+                yield schema, channel, message, self.decode(schema, channel, message) if decode else None
+        except InputError:       # a message that does not decode: not where the file ends
+            raise
         except Exception:  # noqa: BLE001 - the unfinished end of the file
             self.truncated_at = self._f.tell()
+
+    def decode(self, schema: Any, channel: Any, message: Any) -> Any:
+        """One message decoded with mcap_ros2 (one decoder per schema). A message that does not
+        decode, or a channel nothing decodes, is an :class:`InputError` naming the file, the
+        topic and the log time (mcap's own reader raises its decoders' struct or index errors)."""
+        dec = self._decoders.get(channel.id)
+        if dec is None:
+            from mcap_ros2.decoder import DecoderFactory
+
+            if self._decoder_factory is None:
+                self._decoder_factory = DecoderFactory()
+            dec = self._decoder_factory.decoder_for(channel.message_encoding, schema)
+            if dec is None:
+                raise InputError(f"{self.path}: topic {channel.topic} cannot be decoded (message encoding "
+                                 f"{channel.message_encoding!r}, schema encoding "
+                                 f"{schema.encoding if schema is not None else None!r}; ROS 2 CDR is read)",
+                                 field="FILE", value=str(self.path))
+            self._decoders[channel.id] = dec
+        try:
+            return dec(message.data)
+        except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
+            raise InputError(f"{self.path}: a {channel.topic} message at log time {message.log_time} does not "
+                             f"decode as {schema.name if schema is not None else '?'} ({exc or type(exc).__name__})",
+                             field="FILE", value=str(self.path)) from None
 
     def _read_metadata(self) -> dict[str, dict[str, str]]:
         out: dict[str, dict[str, str]] = {}
@@ -152,12 +173,8 @@ class LogFile:
         if self.summary is None:
             yield from self._linear(decode, topics)
             return
-        if decode:
-            for item in self.reader.iter_decoded_messages(topics, log_time_order=True):
-                yield item.schema, item.channel, item.message, item.decoded_message
-        else:
-            for schema, channel, message in self.reader.iter_messages(topics, log_time_order=True):
-                yield schema, channel, message, None
+        for schema, channel, message in self.reader.iter_messages(topics, log_time_order=True):
+            yield schema, channel, message, self.decode(schema, channel, message) if decode else None
 
     def topics(self) -> dict[str, TopicInfo]:
         """Every channel with its schema and message count (and first/last log time). Counted
@@ -283,6 +300,33 @@ def parse_can_frame(data: bytes) -> tuple[str, int, bool, bool, bool, int, bytes
     if n == 0 or data[end - 1] != 0:
         raise ValueError("bad frame_id string")
     return data[16:end - 1].decode(), fid, rtr, ext, err, dlc, payload[:dlc]
+
+
+def decode_can_frame(log: "LogFile", channel: Any, log_time: int, payload: bytes,
+                     fallback: list) -> tuple[str, int, bool, bool, bool, int, bytes]:
+    """:func:`parse_can_frame`, else mcap_ros2's decoder (big-endian CDR, a writer's other
+    layout), else an :class:`InputError` that names the file, the topic and the log time.
+    ``fallback``: an empty list the caller keeps, to hold the decoder factory once made."""
+    try:
+        return parse_can_frame(payload)
+    except (ValueError, struct.error, UnicodeDecodeError):
+        pass
+    if not fallback:
+        from mcap_ros2.decoder import DecoderFactory
+
+        fallback.append(DecoderFactory())
+    try:
+        decode = fallback[0].decoder_for("cdr", log.schema_of(channel))
+        if decode is None:
+            raise ValueError("its schema is not a ros2msg one")
+        d = decode(payload)
+        dlc = int(d.dlc)
+        return (d.header.frame_id, int(d.id), bool(d.is_rtr), bool(d.is_extended), bool(d.is_error), dlc,
+                bytes(d.data)[:dlc])
+    except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
+        raise InputError(f"{log.path}: a {channel.topic} message at log time {log_time} is not a "
+                         f"can_msgs/Frame ({exc or type(exc).__name__})", field="FILE",
+                         value=str(log.path)) from None
 
 
 class CanRecord(NamedTuple):
@@ -623,9 +667,13 @@ def _parse_can(log: "LogFile", b: np.ndarray, buf: bytes, e: np.ndarray, ch: Any
                 b[t + 5].astype(bool).tolist(), b[t + 6].astype(bool).tolist(), [bus] * n, [direction] * n)
     # not the simple layout: record by record
     cols: list[list] = [[] for _ in range(8)]
-    for off in o.tolist():
-        bus_, fid, rtr, ext, err, dlc, d = parse_can_frame(buf[off + 31: off + 9 + int.from_bytes(
-            buf[off + 1: off + 9], "little")])
+    fallback: list = []
+    for off, t_ns in zip(o.tolist(), lt.tolist(), strict=True):
+        if off + 31 > len(buf) or buf[off] != 5:
+            raise InputError(f"{log.path}: a message index entry of chunk {chunk_off} points at no message "
+                             f"record ({ch.topic}, log time {t_ns})", field="FILE", value=str(log.path))
+        payload = buf[off + 31: off + 9 + int.from_bytes(buf[off + 1: off + 9], "little")]
+        bus_, fid, rtr, ext, err, dlc, d = decode_can_frame(log, ch, t_ns, payload, fallback)
         for col, v in zip(cols, (fid, dlc, d.ljust(8, b"\0"), rtr, ext, err,
                                  bus_ or ch.metadata.get("bus", "can0"), direction), strict=True):
             col.append(v)
@@ -842,19 +890,10 @@ _U32 = struct.Struct("<I")
 
 def _frames_via_mcap(log: "LogFile", topics: list[str]) -> Iterator[CanRecord]:
     t0 = log.t0_ns
-    fallback = None
+    fallback: list = []
     for _, channel, message, _ in log.messages(topics, decode=False):
-        try:
-            bus, fid, rtr, ext, err, dlc, data = parse_can_frame(message.data)
-        except (ValueError, struct.error, UnicodeDecodeError):
-            if fallback is None:
-                from mcap_ros2.decoder import DecoderFactory
-
-                fallback = DecoderFactory()
-            schema = log.schema_of(channel)
-            d = fallback.decoder_for("cdr", schema)(message.data)
-            bus, fid, rtr, ext, err, dlc, data = (d.header.frame_id, d.id, d.is_rtr, d.is_extended, d.is_error,
-                                                  d.dlc, bytes(d.data)[: d.dlc])
+        bus, fid, rtr, ext, err, dlc, data = decode_can_frame(log, channel, message.log_time, message.data,
+                                                              fallback)
         yield CanRecord((message.log_time - t0) / 1e9, message.log_time, bus or channel.metadata.get("bus", "can0"),
                         _direction(channel.topic), fid, bytes(data), ext, rtr, err, dlc)
 
