@@ -704,11 +704,20 @@ def _fast_can(log: "LogFile", raw: Iterator[tuple[Any, int, bytes]], make: Any =
     t0 = log.t0_ns
     names: dict[tuple[int, bytes], tuple[str, str]] = {}
     head, tail = _CAN_HEAD.unpack_from, _CAN_TAIL.unpack_from
+    fallback: list = []
     for ch, lt, data in raw:
-        sl = head(data, 0)[3]
-        e = 16 + sl
-        fid, rtr, ext, err, dlc, payload = tail(data, e + (-(e - 4) % 4))
-        key = (ch.id, data[16: e - 1])
+        try:
+            if len(data) < 28 or data[1] != 1:        # little-endian plain CDR only, as parse_can_frame
+                raise ValueError
+            sl = head(data, 0)[3]
+            e = 16 + sl
+            fid, rtr, ext, err, dlc, payload = tail(data, e + (-(e - 4) % 4))
+            if sl == 0 or data[e - 1] != 0:
+                raise ValueError
+            key = (ch.id, data[16: e - 1])
+        except (ValueError, struct.error):            # another byte order, or no frame at all
+            bus, fid, rtr, ext, err, dlc, payload = decode_can_frame(log, ch, lt, data, fallback)
+            key = (ch.id, bus.encode())
         nd = names.get(key)
         if nd is None:
             nd = names[key] = (key[1].decode() or ch.metadata.get("bus", "can0"), _direction(ch.topic))

@@ -8,8 +8,9 @@ The readers (``iter_can_frames``: export, play, replay, import's comparisons) pa
   is an :class:`~ammr.errors.InputError` naming the file, the topic and the log time (a clear
   ``error:`` line and exit 1 from ``ammr log``), never another exception;
 
-in both of the readers' paths: indexed chunks (the fast path) and a file without chunks (mcap's
-reader, as for a crashed file).
+in each of the readers' paths: indexed chunks (numpy over the message indexes), chunks without
+message indexes (struct, chunk by chunk), a file without chunks (mcap's reader) and an unfinished
+one (read linearly).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import zlib
 from pathlib import Path
 
 import pytest
-from mcap.writer import Writer
+from mcap.writer import IndexType, Writer
 from mcap_ros2._dynamic import serialize_dynamic
 
 from ammr.bridge.log_reader import LogFile, iter_can_frames
@@ -41,9 +42,14 @@ def _cdr_be(bus: str, fid: int, rtr: bool, ext: bool, err: bool, data: bytes, se
     return b"\x00\x00\x00\x00" + body
 
 
-def _write(path: Path, payloads: list[tuple[int, bytes]], *, chunked: bool) -> None:
+LAYOUTS = {"chunks": {}, "no-chunks": {"use_chunking": False},
+           # chunks without message indexes (another writer's choice): a third reading path
+           "chunks-no-message-index": {"index_types": IndexType.ALL & ~IndexType.MESSAGE}}
+
+
+def _write(path: Path, payloads: list[tuple[int, bytes]], *, layout: str) -> None:
     with open(path, "wb") as f:
-        w = Writer(f, use_chunking=chunked)
+        w = Writer(f, **LAYOUTS[layout])
         w.start()
         sid = w.register_schema(FRAME, "ros2msg", SCHEMAS[FRAME].encode())
         cid = w.register_channel("/can/can0/rx", "cdr", sid)
@@ -64,19 +70,19 @@ def _frames(seed: int, n: int) -> list[tuple[str, int, bool, bool, bool, bytes, 
     return out
 
 
-@pytest.mark.parametrize("chunked", [True, False], ids=["chunks", "no-chunks"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_big_endian_frames_read_as_the_little_endian_ones(tmp_path, seed, chunked):
+def test_big_endian_frames_read_as_the_little_endian_ones(tmp_path, seed, layout):
     frames = _frames(seed, 200)
     le = tmp_path / "le.mcap"           # the reference: mcap_ros2's own (little-endian) encoder
     encode = serialize_dynamic(FRAME, SCHEMAS[FRAME])[FRAME]
     _write(le, [(t, encode({"header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": bus},
                             "id": fid, "is_rtr": rtr, "is_extended": ext, "is_error": err, "dlc": len(data),
                             "data": list(data.ljust(8, b"\0"))}))
-                for bus, fid, rtr, ext, err, data, t in frames], chunked=chunked)
+                for bus, fid, rtr, ext, err, data, t in frames], layout=layout)
     be = tmp_path / "be.mcap"
     _write(be, [(t, _cdr_be(bus, fid, rtr, ext, err, data, t // 10**9, t % 10**9))
-                for bus, fid, rtr, ext, err, data, t in frames], chunked=chunked)
+                for bus, fid, rtr, ext, err, data, t in frames], layout=layout)
     with LogFile(le) as a, LogFile(be) as b:
         got_le, got_be = list(iter_can_frames(a)), list(iter_can_frames(b))
     assert len(got_be) == len(frames)
@@ -97,9 +103,9 @@ def _garbage(rng: random.Random) -> bytes:
     return b"\x00\x01\x00\x00" + struct.pack("<iII", 1, 2, 0x7FFFFFF0) + b"can0\0"   # a string longer than the message
 
 
-@pytest.mark.parametrize("chunked", [True, False], ids=["chunks", "no-chunks"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("seed", range(6))
-def test_a_payload_that_is_no_frame_is_an_input_error_naming_topic_and_time(tmp_path, seed, chunked):
+def test_a_payload_that_is_no_frame_is_an_input_error_naming_topic_and_time(tmp_path, seed, layout):
     rng = random.Random(seed)
     good = [(t, _cdr_be("can0", 0x100 + k, False, False, False, b"\x05", 1, k))
             for k, t in enumerate(range(1000, 1000 + 40))]
@@ -108,7 +114,7 @@ def test_a_payload_that_is_no_frame_is_an_input_error_naming_topic_and_time(tmp_
     for i in bad_at:
         payloads[i] = (payloads[i][0], _garbage(rng))
     path = tmp_path / "mixed.mcap"
-    _write(path, payloads, chunked=chunked)
+    _write(path, payloads, layout=layout)
     with LogFile(path) as log:
         try:
             got = list(iter_can_frames(log))
@@ -123,7 +129,7 @@ def test_a_payload_that_is_no_frame_is_an_input_error_naming_topic_and_time(tmp_
 
 def test_ammr_log_says_which_message_is_not_a_frame_and_exits_1(tmp_path, capsys):
     path = tmp_path / "bad.mcap"
-    _write(path, [(1000, b"\x00\x01\x00\x00\x09\x09\x09")], chunked=True)
+    _write(path, [(1000, b"\x00\x01\x00\x00\x09\x09\x09")], layout="chunks")
     for argv in (["log", "export", str(path), "--to", "log", "-o", str(tmp_path / "out.log")],
                  ["log", "replay", str(path)]):
         assert main(argv) == 1
