@@ -53,6 +53,9 @@ class RepairResult:
     readable_bytes: int = 0       # how far the source could be read
     source_bytes: int = 0
     error: str = ""               # why reading stopped before the end ("" if it did not)
+    # chunks whose records did not read (a bad CRC, a corrupt compressed body) but whose record
+    # was whole, so the file goes on after them: (byte offset, why), each left out of the copy
+    skipped_chunks: list[tuple[int, str]] = field(default_factory=list)
 
 
 def repair(src: str | Path, out: str | Path | None = None) -> RepairResult:
@@ -62,7 +65,9 @@ def repair(src: str | Path, out: str | Path | None = None) -> RepairResult:
     Everything the streaming reader gets out of ``src`` goes into the copy in file order --
     schemas, channels (ids kept), messages, metadata, attachments -- through mcap's own writer,
     which adds the chunk and message indexes, statistics and the summary. A torn record at the
-    end (the crash cut it) is left out: its bytes cannot be trusted."""
+    end (the crash cut it) is left out: its bytes cannot be trusted. So is a chunk inside the file
+    whose records do not read (a flipped bit: its CRC, its compression) -- its ~0.25 s of
+    messages, not the rest of the session (``skipped_chunks``)."""
     from ammr.bridge.log_reader import MCAP_MAGIC
 
     src = Path(src)
@@ -144,11 +149,18 @@ def _copy(f: Any, fout: Any, res: RepairResult) -> None:
     try:
         # Chunks come whole (emit_chunks) so a torn one is dropped whole, and its compression is
         # known; their records are read by a second stream reader.
+        pos = f.tell()           # where the record being read starts (after the magic: the header)
         for rec in StreamReader(f, emit_chunks=True, validate_crcs=True).records:
             if isinstance(rec, Header):
                 header = rec
             elif isinstance(rec, Chunk):
-                inner = _chunk_records(rec)
+                try:
+                    inner = _chunk_records(rec)
+                except Exception as exc:  # noqa: BLE001 - mcap, zstandard and lz4 raise their own kinds
+                    # the record was read whole (its length held), so the next one starts after it
+                    res.skipped_chunks.append((pos, f"{type(exc).__name__}: {exc}"))
+                    pos = res.readable_bytes = f.tell()
+                    continue
                 writer(rec.compression)
                 for r in inner:
                     put(r)
@@ -157,7 +169,7 @@ def _copy(f: Any, fout: Any, res: RepairResult) -> None:
             elif isinstance(rec, (DataEnd, Footer)):
                 res.was_finished = True
                 break
-            res.readable_bytes = f.tell()
+            pos = res.readable_bytes = f.tell()
     except Exception as exc:  # noqa: BLE001 - where the crash cut the file
         res.error = f"{type(exc).__name__}: {exc}"
     if header is None:

@@ -173,8 +173,15 @@ class LogFile:
         if self.summary is None:
             yield from self._linear(decode, topics)
             return
-        for schema, channel, message in self.reader.iter_messages(topics, log_time_order=True):
-            yield schema, channel, message, self.decode(schema, channel, message) if decode else None
+        try:
+            for schema, channel, message in self.reader.iter_messages(topics, log_time_order=True):
+                yield schema, channel, message, self.decode(schema, channel, message) if decode else None
+        except InputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - mcap, zstandard and lz4 raise their own kinds
+            raise InputError(f"{self.path}: a chunk does not read ({type(exc).__name__}: {exc}; "
+                             "`ammr log repair` keeps the chunks that read)", field="FILE",
+                             value=str(self.path)) from None
 
     def topics(self) -> dict[str, TopicInfo]:
         """Every channel with its schema and message count (and first/last log time). Counted
@@ -584,21 +591,29 @@ def _lazy_zstd() -> Callable[[], Any]:
 
 
 def _chunk_records(log: "LogFile", ci: Any, zd: Any) -> bytes:
+    """The records of the chunk ``ci`` points at, decompressed and checked against its CRC. A
+    chunk that is not one, or does not decompress, is an :class:`InputError` naming its offset."""
     f = log._f
     f.seek(ci.chunk_start_offset)
     rec = f.read(ci.chunk_length)
-    _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(rec, 9)
-    comp = rec[9 + 32: 9 + 32 + clen].decode()
-    (rlen,) = struct.unpack_from("<Q", rec, 9 + 32 + clen)
-    body = rec[9 + 40 + clen: 9 + 40 + clen + rlen]
-    if comp == "zstd":
-        buf = zd().decompress(body, max_output_size=usize)
-    elif comp == "lz4":
-        import lz4.frame
+    try:
+        if len(rec) < 9 + 32 or rec[0] != 6:          # the Chunk opcode
+            raise ValueError("no chunk record there")
+        _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(rec, 9)
+        comp = rec[9 + 32: 9 + 32 + clen].decode()
+        (rlen,) = struct.unpack_from("<Q", rec, 9 + 32 + clen)
+        body = rec[9 + 40 + clen: 9 + 40 + clen + rlen]
+        if comp == "zstd":
+            buf = zd().decompress(body, max_output_size=usize)
+        elif comp == "lz4":
+            import lz4.frame
 
-        buf = lz4.frame.decompress(body)
-    else:
-        buf = body
+            buf = lz4.frame.decompress(body)
+        else:
+            buf = body
+    except Exception as exc:  # noqa: BLE001 - struct, zstandard and lz4 raise their own kinds
+        raise InputError(f"{log.path}: chunk at byte {ci.chunk_start_offset} is corrupt ({exc or type(exc).__name__}; "
+                         "`ammr log repair` keeps the chunks that read)", field="FILE", value=str(log.path)) from None
     if crc:
         import zlib
 
@@ -739,10 +754,7 @@ def _fast_raw(log: "LogFile", topics: list[str], schemas: tuple[str, ...]) -> It
 
 
 def _fast_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, int, bytes]]:
-    import zlib
-
-    f = log._f
-    zd = None
+    zd = _lazy_zstd()
     mhead, u64 = _MSG_HEAD.unpack_from, struct.Struct("<Q").unpack_from
     pending: list[tuple[int, Any, bytes]] = []
     pending_end = -1
@@ -755,39 +767,23 @@ def _fast_gen(log: "LogFile", chunks: list, want: dict) -> Iterator[tuple[Any, i
                 yield ch, lt, data
             pending = []
         pending_end = max(pending_end, ci.message_end_time)
-        f.seek(ci.chunk_start_offset)
-        rec = f.read(ci.chunk_length)
-        _, _, usize, crc, clen = _CHUNK_HEAD.unpack_from(rec, 9)
-        comp = rec[9 + 32: 9 + 32 + clen].decode()   # after start, end, size (u64), crc, length (u32)
-        (rlen,) = u64(rec, 9 + 32 + clen)
-        body = rec[9 + 40 + clen: 9 + 40 + clen + rlen]
-        if comp == "zstd":
-            if zd is None:
-                import zstandard
-
-                zd = zstandard.ZstdDecompressor()
-            buf = zd.decompress(body, max_output_size=usize)
-        elif comp == "lz4":
-            import lz4.frame
-
-            buf = lz4.frame.decompress(body)
-        else:
-            buf = body
-        if crc and zlib.crc32(buf) != crc:
-            raise InputError(f"{log.path}: chunk at byte {ci.chunk_start_offset} fails its CRC", field="FILE",
-                             value=str(log.path))
+        buf = _chunk_records(log, ci, zd)
         off, n = 0, len(buf)
-        while off < n:
-            op = buf[off]
-            (ln,) = u64(buf, off + 1)
-            b0 = off + 9
-            off = b0 + ln
-            if op != 5:                   # a Message record
-                continue
-            cid, _seq, lt, _pt = mhead(buf, b0)
-            ch = want.get(cid)
-            if ch is not None:
-                pending.append((lt, ch, buf[b0 + 22: off]))
+        try:
+            while off < n:
+                op = buf[off]
+                (ln,) = u64(buf, off + 1)
+                b0 = off + 9
+                off = b0 + ln
+                if op != 5:                   # a Message record
+                    continue
+                cid, _seq, lt, _pt = mhead(buf, b0)
+                ch = want.get(cid)
+                if ch is not None:
+                    pending.append((lt, ch, buf[b0 + 22: off]))
+        except struct.error as exc:           # (a chunk without a CRC can hold anything)
+            raise InputError(f"{log.path}: chunk at byte {ci.chunk_start_offset} is corrupt ({exc})", field="FILE",
+                             value=str(log.path)) from None
     pending.sort(key=_first)
     for lt, ch, data in pending:
         yield ch, lt, data

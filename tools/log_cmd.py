@@ -370,12 +370,14 @@ def run_repair(args: argparse.Namespace) -> int:
 
     res = repair(args.file, args.out)
     if res.was_finished:
-        how = "it was finished already: copied"
+        how = "it was finished already: copied" + (f", less {len(res.skipped_chunks)} chunk(s)" if res.skipped_chunks else "")
     else:
         how = (f"read {res.readable_bytes} of {res.source_bytes} bytes"
                + (f" (stopped at: {res.error})" if res.error and res.readable_bytes < res.source_bytes else ""))
     print(f"wrote {res.out}: {res.messages} messages on {res.channels} channels, {res.schemas} schemas, "
           f"{res.metadata} metadata, {res.attachments} attachments; {how}")
+    for at, why in res.skipped_chunks:
+        print(f"warning: left out the chunk at byte {at}, whose records do not read ({why})", file=sys.stderr)
     return 0
 
 
