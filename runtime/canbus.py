@@ -158,8 +158,23 @@ def open_bus(config: BusConfig) -> can.BusABC:
     try:
         return can.Bus(ignore_config=True, **config.kwargs())
     except Exception as exc:
-        raise TransportError(f"cannot open CAN bus {config.describe()}: {type(exc).__name__}: {exc}",
-                             field="channel", value=config.channel) from exc
+        raise TransportError(f"cannot open CAN bus {config.describe()}: {type(exc).__name__}: {exc}"
+                             f"{_socketcan_hint(config, exc)}", field="channel", value=config.channel) from exc
+
+
+def _socketcan_hint(config: BusConfig, exc: BaseException) -> str:
+    """What to do about the two SocketCAN failures a newcomer meets first."""
+    import errno
+
+    if config.interface != "socketcan" or not isinstance(exc, OSError):
+        return ""
+    if exc.errno == errno.EAFNOSUPPORT:
+        return (" -- this kernel has no AF_CAN sockets (a container, WSL, a VM without the can modules): "
+                "run it inside the project's kernel, `ammr kernel run -- ammr ...` (README: SocketCAN on any machine)")
+    if exc.errno == errno.ENODEV:
+        return (f" -- the kernel has no interface {config.channel!r}: a virtual one is "
+                f"`ip link add dev {config.channel} type vcan && ip link set up {config.channel}`")
+    return ""
 
 
 def bus_factory(config: BusConfig, opener: Callable[[BusConfig], can.BusABC] | None = None) -> Callable[[], can.BusABC]:

@@ -9,7 +9,9 @@ running (as python-can's own test suite does for virtual channels).
 
 from __future__ import annotations
 
+import errno
 import math
+import os
 import signal
 import statistics
 import threading
@@ -551,6 +553,28 @@ def test_open_bus_failure_is_a_transport_error_with_the_cause():
     assert info.value.__cause__ is not None
     bus = open_bus(BusConfig("virtual", unique_channel("open")))
     assert close_bus(bus)
+
+
+@pytest.mark.parametrize("code, hint", [
+    (errno.EAFNOSUPPORT, "this kernel has no AF_CAN sockets (a container, WSL, a VM without the can modules): "
+                         "run it inside the project's kernel, `ammr kernel run -- ammr ...`"),
+    (errno.ENODEV, "the kernel has no interface 'vcan5': a virtual one is "
+                   "`ip link add dev vcan5 type vcan && ip link set up vcan5`"),
+    (errno.EPERM, None)])
+def test_a_socketcan_bus_that_does_not_open_says_what_to_do(monkeypatch, code, hint):
+    def refuse(**kwargs):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(can, "Bus", refuse)
+    with pytest.raises(TransportError, match="cannot open CAN bus socketcan:vcan5") as info:
+        open_bus(BusConfig("socketcan", "vcan5"))
+    if hint is None:
+        assert " -- " not in str(info.value)
+    else:
+        assert str(info.value).endswith(hint + " (README: SocketCAN on any machine)") or str(info.value).endswith(hint)
+    with pytest.raises(TransportError) as other:                 # another interface: no SocketCAN advice
+        open_bus(BusConfig("slcan", "vcan5"))
+    assert " -- " not in str(other.value)
 
 
 # -- python-can-remote on loopback ---------------------------------------------------------------------
