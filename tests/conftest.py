@@ -84,6 +84,30 @@ REALTIME_GROUP = "realtime"
 LOCKSTEP_NICE = 19
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """With ``-n`` and no ``--dist`` of the caller's: xdist's ``loadgroup``, which the lanes are
+    made of (before or after xdist's own hook has made it ``load``). Not in addopts: a ``--dist``
+    there would break every pytest run where xdist is not installed (a bench's plain pytest)."""
+    asked = any(a == "--dist" or a.startswith("--dist=") for a in config.invocation_params.args)
+    if getattr(config.option, "numprocesses", None) and getattr(config.option, "dist", None) in ("no", "load") \
+            and not asked:
+        config.option.dist = "loadgroup"
+
+
+@pytest.hookimpl(optionalhook=True)     # (an xdist hook: without xdist, never called)
+def pytest_configure_node(node):
+    """(pytest-xdist, in the controller, per worker) A worker re-reads the command line, not the
+    controller's options: tell it the run is ``loadgroup``, so it reports the groups."""
+    node.workerinput["ammr_loadgroup"] = node.config.option.dist == "loadgroup"
+
+
+def pytest_configure(config):
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None and workerinput.get("ammr_loadgroup"):
+        config.option.loadgroup = True
+
+
 def _realtime(item) -> bool:
     return item.get_closest_marker("realtime") is not None or item.get_closest_marker("socketcan") is not None
 
