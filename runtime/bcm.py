@@ -33,7 +33,9 @@ and the phase restarts). A renewal that lands just after the last frame is worse
 count but the stopped timer stays stopped, and ``TX_READ`` reports a full count from then on. So
 the count is not trusted alone: the runner reports every frame of ours the kernel sent as it comes
 back on the raw socket (:meth:`KernelCyclicTx.seen`), and an ID not seen for 2.5 periods while
-it is being renewed is restarted (:meth:`KernelCyclicTx._stalled`).
+it is being renewed is restarted (:meth:`KernelCyclicTx._stalled`) -- the arm's set only once the
+kernel confirms its cycle stopped (:meth:`KernelCyclicSetTask.stopped`: a loop back from a stall reads
+its loopback a burst at a time, and restarting a set still sending cut it and jumped its sequence).
 
 The arm's joint set (JointCommand_1..6 + ArmSync) is seven IDs that must go out in order and
 change together: python-can's tasks are single-ID, so it is one BCM operation of its own
@@ -76,6 +78,25 @@ def _tx_read(sock, frame_id: int) -> int | None:
         return None
     head = BcmMsgHead.from_buffer_copy(reply[:size])
     return int(head.count) if head.opcode == _TX_STATUS else None
+
+
+def _frames_sent(sock, frame_id: int) -> int | None:
+    """How many frames the kernel has sent for the operation of ``frame_id`` on ``sock`` since it
+    was created (``/proc/net/can-bcm/<socket inode>``: the operation's ``frames_abs``, "# sent";
+    0 for an operation not there yet); None where that file cannot be read (no procfs). Exact,
+    unlike our loopback, which may be read late: what a restart continues the sequence from."""
+    import os
+    import re
+
+    try:
+        with open(f"/proc/net/can-bcm/{os.fstat(sock.fileno()).st_ino}") as fh:
+            text = fh.read()
+    except (OSError, AttributeError, ValueError):
+        return None
+    for m in re.finditer(r"^tx_op: ([0-9A-Fa-f]+) .*# sent (\d+)", text, re.M):
+        if int(m.group(1), 16) == frame_id:
+            return int(m.group(2))
+    return 0
 
 
 def bcm_available(bus: can.BusABC) -> bool:
@@ -205,6 +226,7 @@ class KernelCyclicTx:
         self._lapsed: set[int] = set()          # IDs the core stopped producing: no more renewals
         self._seen: dict[int, float] = {}       # ID -> when its last frame from the kernel was seen (seen())
         self.stalls = 0
+        self.false_stalls = 0   # the stall rule fired on a set the kernel was sending (our loopback late)
         self.lapses = 0
         self.errors = 0
         self.last_error = ""
@@ -333,6 +355,10 @@ class KernelCyclicTx:
                 if fid in self._lapsed:
                     continue
                 stalled = self._stalled(fid, task, now)
+                if stalled and isinstance(task, KernelCyclicSetTask) and not task.stopped(now):
+                    # (a restart would cut the set in flight and jump the sequence: see stopped())
+                    stalled = False
+                    self.false_stalls += 1
                 if now >= self._due(fid) or stalled:
                     if now - self._offered.get(fid, -math.inf) > task.span_s:
                         self._lapsed.add(fid)     # the core no longer sends it: let the kernel's count run out
@@ -483,6 +509,8 @@ class KernelCyclicSetTask:
         self.stamp_slack_s = float(spec.frame_wire_s)
         self._sock = bcm_socket
         self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
+        self._sent_base: int | None = None   # the kernel's frame count (_frames_sent) at the last start
+        self._stop_confirmed = False         # stopped() knew the cycle stopped (the restart it asks for: exact)
         self._frames: list[bytes] = []
         self._labels: list[tuple[int, int]] = []
         self._index: dict[tuple[int, bytes], int] = {}
@@ -546,6 +574,8 @@ class KernelCyclicSetTask:
             self._set(list(self.spec.ring(self._datas, labels, 0, states)), labels)
         else:
             self._set(list(self.spec.ring(self._datas, labels, 0)), labels)
+        # (read before the start: it sends frame 0 at once; a restart comes only once the cycle stopped)
+        self._sent_base = _frames_sent(self._sock, self.frame_id)
         self._send(constants.SETTIMER | constants.STARTTIMER | constants.TX_RESET_MULTI_IDX, self._frames)
         if states is not None:
             self._commit(states, 0)
@@ -589,7 +619,7 @@ class KernelCyclicSetTask:
         self._datas = tuple(bytes(d) for d in datas)
         self.updates += 1
         if check_running and not self.remaining():
-            self._restart(now)
+            self._restart(now, stopped=True)
             return
         self._write(now)
 
@@ -714,18 +744,55 @@ class KernelCyclicSetTask:
             if self._send(0, ring) >= self._due_s(sync):
                 self.late_spoils += 1
 
-    def _restart(self, now: float) -> None:
+    def stopped(self, now: float) -> bool:
+        """The stall rule's question (nothing of ours seen for 2.5 periods while renewed): has the
+        kernel's cycle really stopped, or is only our loopback behind (a loop back from a stall
+        reads its socket a burst at a time)? A restart of a cycle still sending cuts the set in
+        flight (TX_RESET_MULTI_IDX: its sync never sent) and continues the sequence after the
+        furthest the cycle could reach, up to ``count`` frames past what was sent -- beyond the
+        board's forward window (6 counters): it rejected every set as a stale copy until its
+        watchdog tripped (the user-mode kernel, 2026-12-17).
+
+        Where procfs says how many frames the kernel sent (:func:`_frames_sent`): stopped iff we
+        have seen them all. Else ``TX_READ``: 0, it ran out; less than the full count, it is
+        sending; the full count is what a stopped cycle whose renewal landed just after its last
+        frame reads -- and a running one just rewritten (every period, for a moving arm): taken
+        for stopped only after 5 periods without a frame seen. No answer: stopped (as before)."""
+        sent = _frames_sent(self._sock, self.frame_id)
+        if sent is not None and self._sent_base is not None:
+            self._stop_confirmed = sent - self._sent_base - 1 <= self._last_abs
+            return self._stop_confirmed
+        self._stop_confirmed = False
+        left = self.remaining()
+        if not left:
+            return True
+        if left < self.count:
+            return False
+        return now - self._last_t > 5 * self.period_s
+
+    def _restart(self, now: float, stopped: bool = False) -> None:
         # Continue the sequence after the last set the kernel can have sent (the board's E2E
         # counters and the set ids), with the core's set first. Not after the last one *seen*:
         # our frames' loopback may still be unread when the loop comes back late (a reader
         # thread behind, a burst longer than one read), and a label seen-plus-one would then
         # repeat the counters of sets already sent, which the board rejects as a sequence error.
         # After a cycle that ran out, the bound skips at most the frames between the last write
-        # and its landing (a set, within the profile's max delta, behaviour.toml); a restart on
-        # the stall rule while the kernel was in fact sending may skip up to the count, which the
-        # board takes as one sequence error (tests/test_bcm_set_sim.py, "tick-first").
+        # and its landing (a set, within the profile's max delta, behaviour.toml). A restart on
+        # the stall rule comes only once stopped() found the cycle stopped; without procfs, a
+        # renewal that landed just after the last frame (the timer left stopped) is past the
+        # furthest-reach bound by up to the count, and a stall rule fooled while the kernel was in
+        # fact sending (TX_READ's full count just after a write, 5 periods unseen) cuts a set:
+        # each a sequence error or more (tests/test_bcm_set_sim.py, "tick-first").
+        # Where the kernel says how many frames it sent (procfs) and its cycle has stopped, the
+        # sequence continues after the last one it sent, exactly: the set it was in gets the next
+        # label (its sync, if it was not sent, one step further -- within the window).
+        last = self._reach_abs
+        if stopped and self._sent_base is not None:
+            sent = _frames_sent(self._sock, self.frame_id)
+            if sent is not None and sent > self._sent_base:
+                last = max(self._last_abs, sent - self._sent_base - 1)
         if self._labels:
-            c, sid = self._labels[self._reach_abs % self.size // self.n]
+            c, sid = self._labels[last % self.size // self.n]
             label = ((c + 1) % self.spec.slots, (sid + 1) % self.spec.set_id_modulus)
         else:
             label = self.spec.label(self._datas)
@@ -744,7 +811,8 @@ class KernelCyclicSetTask:
         else:
             left = None if force_restart else self.remaining()
         if not left:
-            self._restart(now)
+            # (TX_READ's 0: the cycle ran out; a forced one: the stall rule, stopped() asked)
+            self._restart(now, stopped=self._stop_confirmed if force_restart else left == 0)
             return
         self._write(now, step=False)   # (no new command: the planned sets stay as they were)
         self.renewals += 1

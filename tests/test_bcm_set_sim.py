@@ -37,9 +37,15 @@ class SimBcm:
 
     _TX_STATUS = 8
 
-    def __init__(self, clock: Clock, rng: random.Random, syscall_s, copy_s, timer_late_s) -> None:
+    def __init__(self, clock: Clock, rng: random.Random, syscall_s, copy_s, timer_late_s,
+                 linux_tx_read: bool = False) -> None:
         self.clock, self.rng = clock, rng
         self.syscall_s, self.copy_s, self.timer_late_s = syscall_s, copy_s, timer_late_s
+        # Linux's TX_READ reports the operation's count whether its timer runs or not: after a
+        # renewal that landed just after the last frame, the full count of a stopped cycle.
+        # (False: a stopped cycle reads 0, which the kernel does not do.)
+        self.linux_tx_read = linux_tx_read
+        self.frames_abs = 0      # frames sent since the operation was created (/proc/net/can-bcm "# sent")
         self.frames: list[tuple[int, bytes]] = []
         self.cur = 0
         self.count = 0
@@ -65,6 +71,7 @@ class SimBcm:
     def _tx(self, t: float) -> None:
         fid, data = self.frames[self.cur]
         self.sent.append((t, fid, data))
+        self.frames_abs += 1
         self.cur = (self.cur + 1) % len(self.frames)
 
     def _advance(self, dt: float) -> None:
@@ -77,7 +84,8 @@ class SimBcm:
         head = BcmMsgHead.from_buffer_copy(data[:size])
         self._advance(self.syscall_s(self.rng) / 2)     # into the kernel
         if head.opcode == constants.CAN_BCM_TX_READ:
-            self._reply = bytes(BcmMsgHead(opcode=self._TX_STATUS, count=self.count if self.next_t < math.inf else 0))
+            count = self.count if self.linux_tx_read or self.next_t < math.inf else 0
+            self._reply = bytes(BcmMsgHead(opcode=self._TX_STATUS, count=count))
         elif head.opcode == constants.CAN_BCM_TX_DELETE:
             self.next_t = math.inf
         elif head.opcode == constants.CAN_BCM_TX_SETUP:
@@ -296,6 +304,98 @@ def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(se
     stamps = [t for t, _, _ in sim.sent]
     gaps = [stamps[bisect.bisect_left(stamps, r)] - r for r in returns]
     assert returns and max(gaps) <= sync.period_s, (sorted(gaps)[-3:], summary)
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_a_loopback_read_late_while_the_kernel_sends_is_no_stall_and_restarts_keep_the_window(seed, spec,
+                                                                                           monkeypatch):
+    """The stall rule (nothing of ours seen for 2.5 periods while renewed) against what fooled it
+    in the user-mode kernel (2026-12-17): (a) the kernel sending on while the loop reads its
+    loopback a burst at a time, the newest frames read up to tens of ms old -- a restart then cut
+    the set in flight and continued the sequence from the furthest the cycle could reach, up to
+    ``count`` frames ahead of what was sent; (b) a renewal landing just after the cycle's last
+    frame, which Linux's TX_READ reports as a full count (the timer stopped) -- the restart then
+    continued from the renewals' reach, which a stopped cycle never got to. Either way the
+    counters jumped past the board's forward window (6): every set rejected as a stale copy until
+    its watchdog tripped, and a sync reject after it that the task had not spoiled. What must hold
+    for every seed: no counter of any ID steps outside 1..max delta (no sequence error at all),
+    no set applied torn, every rejected set one the task spoiled."""
+    import can.interfaces.socketcan.socketcan as sc
+
+    import ammr.runtime.bcm as bcm
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    from support_sets import IDS, NAMES, BoardView, torn as torn_sets
+
+    rng, syscall_s, copy_s, timer_late_s, _ = _scenario(3000 + seed)
+    clock = Clock()
+    monkeypatch.setattr(bcm.time, "monotonic", clock)
+    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s, linux_tx_read=True)
+    monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
+    monkeypatch.setattr(bcm, "_frames_sent", lambda sock, fid: sim.frames_abs if sock is sim else None, raising=False)
+    sync = spec.frame("ArmSync")
+    cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec)["can0"][sync.frame_id]})
+    codec = Codec(spec)
+    T = sync.period_s
+    stall_p = rng.choice([1 / 60, 1 / 25])        # the loop away past the dead man's count
+    behind_p = rng.choice([1 / 30, 1 / 12])       # the reader falls behind by a burst
+    n_seen, due, i = 0, clock.t, 0
+    lag_until, lag_s = -math.inf, 0.0
+    blind = 0      # ticks with the kernel sending and nothing of the last 2.5 periods read: the case under test
+
+    def read(horizon: float) -> None:
+        nonlocal n_seen
+        while n_seen < len(sim.sent) and sim.sent[n_seen][0] + 0.3e-3 <= horizon:
+            t, fid, data = sim.sent[n_seen]
+            cyc.seen(fid, t + rng.uniform(0.05e-3, 0.3e-3), data)
+            n_seen += 1
+    while i < 500:
+        stall = rng.random() < stall_p
+        wake = due + (rng.uniform(0.036, 0.06) if stall else rng.expovariate(1 / 0.5e-3))
+        if stall and rng.random() < 0.6:
+            # back just before the cycle's last frame: the renewal may land just after it (b)
+            while sim.count > 1 and sim.next_t < math.inf:
+                sim._fire(sim.next_t)
+            if sim.next_t < math.inf:
+                clock.t = max(clock.t, sim.next_t - 0.3e-3)
+                wake = max(clock.t, sim.next_t - rng.uniform(0.0, 0.25e-3))
+        sim.run_until(wake)
+        clock.t = max(clock.t, wake)
+        if clock.t >= lag_until and rng.random() < behind_p:
+            lag_until, lag_s = clock.t + rng.uniform(0.03, 0.08), rng.uniform(0.025, 0.06)
+        horizon = clock.t - (lag_s if clock.t < lag_until else rng.uniform(0.3e-3, 2e-3))
+        read(horizon)
+        if sim.sent and sim.sent[-1][0] > horizon and sim.sent[-1][0] > clock.t - T and \
+                (n_seen == 0 or sim.sent[n_seen - 1][0] < clock.t - 2.5 * T):
+            blind += 1
+        if clock.t >= due:
+            i += 1
+            for fid, data in zip(IDS, _moving_set(codec, i)):
+                cyc.offer(fid, data, clock.t)
+            due += T
+            if due <= clock.t:
+                due += T * (int((clock.t - due) / T) + 1)
+        cyc.tick(clock.t)
+    sim.run_until(clock.t + 0.1)
+    task = cyc._tasks[sync.frame_id]
+
+    view = BoardView()
+    for _, fid, data in sim.sent:
+        view.feed(fid, data)
+    summary = (f"seed {seed}: {blind} blind ticks, {task.restarts} restarts ({cyc.stalls} on the stall rule, "
+               f"{getattr(cyc, 'false_stalls', '-')} not stalled), {len(view.sync_ids)} syncs, "
+               f"{len(view.applied)} applied, {view.rejected} rejected, spoiled {task.spoiled}")
+    print(summary)
+    assert blind >= 3 and task.restarts >= 1, summary          # the cases under test happened
+    mod = spec.e2e.counter_modulus
+    for fid, ctrs in view.counters.items():
+        max_delta = spec.frame(NAMES[IDS.index(fid)]).e2e_max_delta
+        steps = [(b - a) % mod for a, b in zip(ctrs, ctrs[1:])]
+        errors = [st for st in steps if not 1 <= st <= max_delta]    # what the board counts a sequence error
+        assert not errors, (hex(fid), errors, summary)
+    assert len(torn_sets(view.applied)) <= task.late_spoils, summary
+    assert view.rejected <= task.spoiled, summary
+    assert len(view.applied) >= 0.8 * len(view.sync_ids), summary
 
 
 class _FakeArmCore:
