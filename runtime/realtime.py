@@ -965,7 +965,7 @@ class RealtimeRunner:
             # offset between the two clocks is re-read every half second; a stamp is never later
             # than now (and the loop raises one earlier than its previous call, as for any frame).
             if t - self._rt_shift_at > 0.5:
-                self._rt_shift = (self._clock() - self._t0) - time.time()   # type: ignore[operator]
+                self._rt_shift = self._read_rt_shift()
                 self._rt_shift_at = t
             shift = self._rt_shift
             for m in msgs:
@@ -973,7 +973,18 @@ class RealtimeRunner:
                 if ts is not None:
                     ts += shift
                     if ts > t:
-                        ts = t
+                        # Arrived after the clock read ``t`` (the process preempted between it and
+                        # this read, milliseconds in a user-mode kernel): "now" is later than that.
+                        # Clamped to ``t`` such frames were stamped up to that long before they
+                        # arrived, and a board's freshness rule (behaviour.toml e2e_freshness) took
+                        # the next of an ID for a stale copy, "sooner than the sender's schedule".
+                        now = self._clock() - self._t0   # type: ignore[operator]
+                        if now > t:
+                            t = now
+                            if self._t_wait is not None and now > self._t_wait:
+                                self._t_wait = now    # (the loop's time for this iteration: not before its frames)
+                        if ts > t:
+                            ts = t
                 else:
                     ts = t
                 fr = self._accept(port, m, ts)
@@ -984,6 +995,21 @@ class RealtimeRunner:
             fr = self._accept(port, m, t)
             if fr is not None:
                 out.append(fr)
+
+    def _read_rt_shift(self) -> float:
+        """Our clock less CLOCK_REALTIME, from the tightest of three bracketed reads: one read of
+        each, preempted in between (milliseconds in a user-mode kernel), set every kernel receive
+        stamp off by that long until the next re-read."""
+        best, shift = math.inf, 0.0
+        for _ in range(3):
+            r0 = time.time()
+            m = self._clock() - self._t0   # type: ignore[operator]
+            r1 = time.time()
+            if r1 - r0 < best:
+                best, shift = r1 - r0, m - (r0 + r1) / 2
+            if best < 50e-6:
+                break
+        return shift
 
     def _to_thread(self, port: _Port, reopen: bool) -> None:
         """Leave inline reception for ``port``: a reader thread takes it (and reopens it if asked)."""
@@ -1026,6 +1052,13 @@ class RealtimeRunner:
         kcyc = port.kcyc
         unsent: list[tuple[int, bytes]] = []
         if kcyc is not None and fr.arbitration_id in kcyc.ids:
+            if self._batch and port in self._batch:
+                # The frames this poll queued before this one go out first: the kernel sends an
+                # offered frame at once, the burst only after the poll. Without this an enable
+                # (ModeRequest) queued before the arm's first set went out after its first
+                # members, which the board refused while still pre-operational: a sync reject the
+                # task had not caused (the kernel arm set in the user-mode kernel, 2026-12-17).
+                self._flush_batch_of(port)
             # Under the port's lock: a reader thread reopening the bus closes its BCM socket
             # (set_bus), and an offer on the closed socket raised EBADF out of the loop.
             with port.lock:
@@ -1052,11 +1085,21 @@ class RealtimeRunner:
             return
         self._send_msg(port, fr)
 
+    def _flush_batch_of(self, port: _Port) -> None:
+        """Send what this poll has queued so far on ``port`` (the rest of the poll queues anew)."""
+        batch = self._batch
+        items = batch.pop(port, None) if batch is not None else None
+        if items:
+            self._flush_items({port: items})
+
     def _flush_batch(self) -> None:
         """Send the frames the last poll queued per bus: one ``sendmmsg`` each where it can."""
         batch, self._batch = self._batch, None
         if not batch:
             return
+        self._flush_items(batch)
+
+    def _flush_items(self, batch: dict) -> None:
         for port, items in batch.items():
             with port.lock:
                 fast, bus = port.fast, port.bus
