@@ -19,6 +19,7 @@ import struct
 import pytest
 
 from ammr.protocol.codec import Codec
+from support_sets import IDS, NAMES
 
 from can.interfaces.socketcan import constants
 from can.interfaces.socketcan.socketcan import BcmMsgHead
@@ -129,6 +130,82 @@ def _moving_set(codec, i: int) -> list[bytes]:
     return out + [codec.encode(ArmSync(i % 16, 63), counter=i % 15)[1]]
 
 
+def _offer_when_due(cyc, codec, t: float, due: float, i: int, period_s: float) -> tuple[float, int]:
+    """The core's next set of a moving arm offered at its period (a late loop skips the missed ones)."""
+    if t >= due:
+        i += 1
+        for fid, data in zip(IDS, _moving_set(codec, i)):
+            cyc.offer(fid, data, t)
+        due += period_s
+        if due <= t:
+            due += period_s * (int((t - due) / period_s) + 1)
+    return due, i
+
+
+def _sequence_errors(view, spec) -> dict[int, list[int]]:
+    """Per ID, the counter steps the board counts as sequence errors (outside 1..max delta)."""
+    mod = spec.e2e.counter_modulus
+    out = {}
+    for fid, ctrs in view.counters.items():
+        max_delta = spec.frame(NAMES[IDS.index(fid)]).e2e_max_delta
+        steps = [(b - a) % mod for a, b in zip(ctrs, ctrs[1:])]
+        out[fid] = [st for st in steps if not 1 <= st <= max_delta]
+    return out
+
+
+class _Loopback:
+    """The loop's reads of the kernel's frames coming back: up to a horizon, stamped a little late."""
+
+    def __init__(self, sim, cyc, rng) -> None:
+        self.sim, self.cyc, self.rng, self.n_seen = sim, cyc, rng, 0
+
+    def read(self, horizon: float) -> None:
+        sent = self.sim.sent
+        while self.n_seen < len(sent) and sent[self.n_seen][0] + 0.3e-3 <= horizon:
+            t, fid, data = sent[self.n_seen]
+            self.cyc.seen(fid, t + self.rng.uniform(0.05e-3, 0.3e-3), data)
+            self.n_seen += 1
+
+
+def _arm_set_on_sim(spec, monkeypatch, seed: int, **sim_options):
+    """The Bridge's kernel arm set (``KernelCyclicTx``, ArmSync's set) over a :class:`SimBcm` on a
+    fake clock: ``(rng, clock, sim, sync, cyc, codec)``."""
+    import can.interfaces.socketcan.socketcan as sc
+
+    import ammr.runtime.bcm as bcm
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    rng, syscall_s, copy_s, timer_late_s, _ = _scenario(seed)
+    clock = Clock()
+    monkeypatch.setattr(bcm.time, "monotonic", clock)
+    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s, **sim_options)
+    monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
+    sync = spec.frame("ArmSync")
+    cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec)["can0"][sync.frame_id]})
+    return rng, clock, sim, sync, cyc, Codec(spec)
+
+
+def _board_view(sim):
+    from support_sets import BoardView
+
+    view = BoardView()
+    for _, fid, data in sim.sent:
+        view.feed(fid, data)
+    return view
+
+
+def _outcome(sim, clock, cyc, sync, head: str):
+    """The run let finish, then what the board saw: ``(task, view, summary)``, the summary printed."""
+    sim.run_until(clock.t + 0.1)
+    task = cyc._tasks[sync.frame_id]
+    view = _board_view(sim)
+    summary = (f"{head}, {task.restarts} restarts ({cyc.stalls} on the stall rule, {cyc.false_stalls} not stalled), "
+               f"{len(view.sync_ids)} syncs, {len(view.applied)} applied, {view.rejected} rejected, "
+               f"spoiled {task.spoiled}")
+    print(summary)
+    return task, view, summary
+
+
 def _scenario(seed: int):
     rng = random.Random(seed)
     slow = rng.choice([0.0, 0.01, 0.05])        # how often a system call is descheduled for ms
@@ -232,34 +309,16 @@ def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(se
     counter ever repeated or stepping back (the board rejects those as sequence errors); in the
     runner's order every step within the profile's max delta; deciding blind, at most one
     sequence error per restart on the stall rule (the board loses that set and resynchronises)."""
-    import can.interfaces.socketcan.socketcan as sc
+    from support_sets import torn as torn_sets
 
-    import ammr.runtime.bcm as bcm
-    from ammr.bridge.runtime import kernel_cyclic_frames
-
-    from support_sets import IDS, NAMES, BoardView, torn as torn_sets
-
-    rng, syscall_s, copy_s, timer_late_s, _ = _scenario(1000 + seed)
-    clock = Clock()
-    monkeypatch.setattr(bcm.time, "monotonic", clock)
-    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s)
-    monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
-    sync = spec.frame("ArmSync")
-    cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec)["can0"][sync.frame_id]})
-    codec = Codec(spec)
+    rng, clock, sim, sync, cyc, codec = _arm_set_on_sim(spec, monkeypatch, 1000 + seed)
     stall_p = rng.choice([1 / 40, 1 / 15])
     lag_max_s = rng.choice([0.3e-3, 2e-3, 6e-3])   # how old the newest loopback the loop has read may be
 
-    n_seen, due, i = 0, clock.t, 0
+    due, i = clock.t, 0
     stalls = 0
     returns: list[float] = []
-
-    def read(horizon: float) -> None:   # the loopback of what the kernel sent until ``horizon``
-        nonlocal n_seen
-        while n_seen < len(sim.sent) and sim.sent[n_seen][0] + 0.3e-3 <= horizon:
-            t, fid, data = sim.sent[n_seen]
-            cyc.seen(fid, t + rng.uniform(0.05e-3, 0.3e-3), data)
-            n_seen += 1
+    read = _Loopback(sim, cyc, rng).read   # the loopback of what the kernel sent until a horizon
     while i < 400:
         wake = due + (rng.uniform(0.045, 0.15) if rng.random() < stall_p else rng.expovariate(1 / 0.5e-3))
         stalls += wake - due > 0.04
@@ -269,32 +328,13 @@ def test_a_loop_back_from_a_stall_with_its_loopback_unread_keeps_the_sequence(se
         clock.t = max(clock.t, wake)
         if order == "reads-first":
             read(clock.t - rng.uniform(0.3e-3, lag_max_s))
-        if clock.t >= due:
-            i += 1
-            for fid, data in zip(IDS, _moving_set(codec, i)):       # the core's set, every period (a moving arm)
-                cyc.offer(fid, data, clock.t)
-            due += sync.period_s
-            if due <= clock.t:
-                due += sync.period_s * (int((clock.t - due) / sync.period_s) + 1)
+        due, i = _offer_when_due(cyc, codec, clock.t, due, i, sync.period_s)
         cyc.tick(clock.t)
         if order == "tick-first":
             read(clock.t - rng.uniform(0.3e-3, lag_max_s))
-    sim.run_until(clock.t + 0.1)
-    task = cyc._tasks[sync.frame_id]
-
-    view = BoardView()
-    for _, fid, data in sim.sent:
-        view.feed(fid, data)
-    summary = (f"seed {seed}: {stalls} loop stalls, {task.restarts} restarts ({cyc.stalls} on the stall rule), "
-               f"{len(view.sync_ids)} syncs, {len(view.applied)} applied, {view.rejected} rejected, "
-               f"spoiled {task.spoiled}")
-    print(summary)
+    task, view, summary = _outcome(sim, clock, cyc, sync, f"seed {seed}: {stalls} loop stalls")
     assert stalls >= 3 and task.restarts >= 1, summary          # the case under test happened
-    mod = spec.e2e.counter_modulus
-    for fid, ctrs in view.counters.items():
-        max_delta = spec.frame(NAMES[IDS.index(fid)]).e2e_max_delta
-        steps = [(b - a) % mod for a, b in zip(ctrs, ctrs[1:])]
-        errors = [st for st in steps if not 1 <= st <= max_delta]    # what the board counts a sequence error
+    for fid, errors in _sequence_errors(view, spec).items():
         assert len(errors) <= (0 if order == "reads-first" else cyc.stalls), (hex(fid), errors, summary)
     assert len(torn_sets(view.applied)) <= task.late_spoils, summary
     assert view.order_errors <= task.restarts, summary
@@ -320,35 +360,19 @@ def test_a_loopback_read_late_while_the_kernel_sends_is_no_stall_and_restarts_ke
     its watchdog tripped, and a sync reject after it that the task had not spoiled. What must hold
     for every seed: no counter of any ID steps outside 1..max delta (no sequence error at all),
     no set applied torn, every rejected set one the task spoiled."""
-    import can.interfaces.socketcan.socketcan as sc
-
     import ammr.runtime.bcm as bcm
-    from ammr.bridge.runtime import kernel_cyclic_frames
 
-    from support_sets import IDS, NAMES, BoardView, torn as torn_sets
+    from support_sets import torn as torn_sets
 
-    rng, syscall_s, copy_s, timer_late_s, _ = _scenario(3000 + seed)
-    clock = Clock()
-    monkeypatch.setattr(bcm.time, "monotonic", clock)
-    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s, linux_tx_read=True)
-    monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
+    rng, clock, sim, sync, cyc, codec = _arm_set_on_sim(spec, monkeypatch, 3000 + seed, linux_tx_read=True)
     monkeypatch.setattr(bcm, "_frames_sent", lambda sock, fid: sim.frames_abs if sock is sim else None, raising=False)
-    sync = spec.frame("ArmSync")
-    cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec)["can0"][sync.frame_id]})
-    codec = Codec(spec)
     T = sync.period_s
     stall_p = rng.choice([1 / 60, 1 / 25])        # the loop away past the dead man's count
     behind_p = rng.choice([1 / 30, 1 / 12])       # the reader falls behind by a burst
-    n_seen, due, i = 0, clock.t, 0
+    due, i = clock.t, 0
     lag_until, lag_s = -math.inf, 0.0
     blind = 0      # ticks with the kernel sending and nothing of the last 2.5 periods read: the case under test
-
-    def read(horizon: float) -> None:
-        nonlocal n_seen
-        while n_seen < len(sim.sent) and sim.sent[n_seen][0] + 0.3e-3 <= horizon:
-            t, fid, data = sim.sent[n_seen]
-            cyc.seen(fid, t + rng.uniform(0.05e-3, 0.3e-3), data)
-            n_seen += 1
+    loopback = _Loopback(sim, cyc, rng)
     while i < 500:
         stall = rng.random() < stall_p
         wake = due + (rng.uniform(0.036, 0.06) if stall else rng.expovariate(1 / 0.5e-3))
@@ -364,34 +388,16 @@ def test_a_loopback_read_late_while_the_kernel_sends_is_no_stall_and_restarts_ke
         if clock.t >= lag_until and rng.random() < behind_p:
             lag_until, lag_s = clock.t + rng.uniform(0.03, 0.08), rng.uniform(0.025, 0.06)
         horizon = clock.t - (lag_s if clock.t < lag_until else rng.uniform(0.3e-3, 2e-3))
-        read(horizon)
+        loopback.read(horizon)
+        n_seen = loopback.n_seen
         if sim.sent and sim.sent[-1][0] > horizon and sim.sent[-1][0] > clock.t - T and \
                 (n_seen == 0 or sim.sent[n_seen - 1][0] < clock.t - 2.5 * T):
             blind += 1
-        if clock.t >= due:
-            i += 1
-            for fid, data in zip(IDS, _moving_set(codec, i)):
-                cyc.offer(fid, data, clock.t)
-            due += T
-            if due <= clock.t:
-                due += T * (int((clock.t - due) / T) + 1)
+        due, i = _offer_when_due(cyc, codec, clock.t, due, i, T)
         cyc.tick(clock.t)
-    sim.run_until(clock.t + 0.1)
-    task = cyc._tasks[sync.frame_id]
-
-    view = BoardView()
-    for _, fid, data in sim.sent:
-        view.feed(fid, data)
-    summary = (f"seed {seed}: {blind} blind ticks, {task.restarts} restarts ({cyc.stalls} on the stall rule, "
-               f"{getattr(cyc, 'false_stalls', '-')} not stalled), {len(view.sync_ids)} syncs, "
-               f"{len(view.applied)} applied, {view.rejected} rejected, spoiled {task.spoiled}")
-    print(summary)
+    task, view, summary = _outcome(sim, clock, cyc, sync, f"seed {seed}: {blind} blind ticks")
     assert blind >= 3 and task.restarts >= 1, summary          # the cases under test happened
-    mod = spec.e2e.counter_modulus
-    for fid, ctrs in view.counters.items():
-        max_delta = spec.frame(NAMES[IDS.index(fid)]).e2e_max_delta
-        steps = [(b - a) % mod for a, b in zip(ctrs, ctrs[1:])]
-        errors = [st for st in steps if not 1 <= st <= max_delta]    # what the board counts a sequence error
+    for fid, errors in _sequence_errors(view, spec).items():
         assert not errors, (hex(fid), errors, summary)
     assert len(torn_sets(view.applied)) <= task.late_spoils, summary
     assert view.rejected <= task.spoiled, summary
