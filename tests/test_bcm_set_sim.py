@@ -38,14 +38,12 @@ class SimBcm:
 
     _TX_STATUS = 8
 
-    def __init__(self, clock: Clock, rng: random.Random, syscall_s, copy_s, timer_late_s,
-                 linux_tx_read: bool = False) -> None:
+    def __init__(self, clock: Clock, rng: random.Random, syscall_s, copy_s, timer_late_s) -> None:
         self.clock, self.rng = clock, rng
         self.syscall_s, self.copy_s, self.timer_late_s = syscall_s, copy_s, timer_late_s
-        # Linux's TX_READ reports the operation's count whether its timer runs or not: after a
-        # renewal that landed just after the last frame, the full count of a stopped cycle.
-        # (False: a stopped cycle reads 0, which the kernel does not do.)
-        self.linux_tx_read = linux_tx_read
+        # TX_READ reports the operation's count whether its timer runs or not, as Linux does: after
+        # a renewal that landed just after the last frame, the full count of a stopped cycle (every
+        # test runs against that; an earlier simulator read 0 there, which the kernel never does).
         self.frames_abs = 0      # frames sent since the operation was created (/proc/net/can-bcm "# sent")
         self.frames: list[tuple[int, bytes]] = []
         self.cur = 0
@@ -85,8 +83,7 @@ class SimBcm:
         head = BcmMsgHead.from_buffer_copy(data[:size])
         self._advance(self.syscall_s(self.rng) / 2)     # into the kernel
         if head.opcode == constants.CAN_BCM_TX_READ:
-            count = self.count if self.linux_tx_read or self.next_t < math.inf else 0
-            self._reply = bytes(BcmMsgHead(opcode=self._TX_STATUS, count=count))
+            self._reply = bytes(BcmMsgHead(opcode=self._TX_STATUS, count=self.count))
         elif head.opcode == constants.CAN_BCM_TX_DELETE:
             self.next_t = math.inf
         elif head.opcode == constants.CAN_BCM_TX_SETUP:
@@ -167,7 +164,7 @@ class _Loopback:
             self.n_seen += 1
 
 
-def _arm_set_on_sim(spec, monkeypatch, seed: int, **sim_options):
+def _arm_set_on_sim(spec, monkeypatch, seed: int):
     """The Bridge's kernel arm set (``KernelCyclicTx``, ArmSync's set) over a :class:`SimBcm` on a
     fake clock: ``(rng, clock, sim, sync, cyc, codec)``."""
     import can.interfaces.socketcan.socketcan as sc
@@ -178,7 +175,7 @@ def _arm_set_on_sim(spec, monkeypatch, seed: int, **sim_options):
     rng, syscall_s, copy_s, timer_late_s, _ = _scenario(seed)
     clock = Clock()
     monkeypatch.setattr(bcm.time, "monotonic", clock)
-    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s, **sim_options)
+    sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s)
     monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
     sync = spec.frame("ArmSync")
     cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec)["can0"][sync.frame_id]})
@@ -364,7 +361,7 @@ def test_a_loopback_read_late_while_the_kernel_sends_is_no_stall_and_restarts_ke
 
     from support_sets import torn as torn_sets
 
-    rng, clock, sim, sync, cyc, codec = _arm_set_on_sim(spec, monkeypatch, 3000 + seed, linux_tx_read=True)
+    rng, clock, sim, sync, cyc, codec = _arm_set_on_sim(spec, monkeypatch, 3000 + seed)
     monkeypatch.setattr(bcm, "_frames_sent", lambda sock, fid: sim.frames_abs if sock is sim else None, raising=False)
     T = sync.period_s
     stall_p = rng.choice([1 / 60, 1 / 25])        # the loop away past the dead man's count
