@@ -244,14 +244,17 @@ class RealtimeRig(Rig):
                 continue
             if not got:
                 continue
+            # CLOCK_REALTIME -> the rig's clock: bracketed reads, as the runner's own stamps (one
+            # unbracketed pair, preempted in between, put whole bursts ~5 ms off in the user-mode kernel)
+            shift = self.runner.realtime_shift_s()
             t_now = self.runner.t_s
-            shift = t_now - time.time()     # CLOCK_REALTIME -> the rig's clock, read now
             for m in got:
                 if m.is_extended_id or m.is_error_frame or m.is_remote_frame:
                     continue
                 t = m.timestamp + shift if m.timestamp is not None else t_now
-                if t > t_now:
-                    t = t_now
+                if t > t_now:            # arrived after that read: now is later (never a stamp from the future)
+                    t_now = self.runner.t_s
+                    t = min(t, t_now)
                 seen = SeenFrame(t, "?", Frame(m.arbitration_id, m.data, t, "can0"))
                 self.frames.append(seen)
                 for cb in self._seen_callbacks:

@@ -965,7 +965,7 @@ class RealtimeRunner:
             # offset between the two clocks is re-read every half second; a stamp is never later
             # than now (and the loop raises one earlier than its previous call, as for any frame).
             if t - self._rt_shift_at > 0.5:
-                self._rt_shift = self._read_rt_shift()
+                self._rt_shift = self.realtime_shift_s()
                 self._rt_shift_at = t
             shift = self._rt_shift
             for m in msgs:
@@ -996,10 +996,11 @@ class RealtimeRunner:
             if fr is not None:
                 out.append(fr)
 
-    def _read_rt_shift(self) -> float:
-        """Our clock less CLOCK_REALTIME, from the tightest of three bracketed reads: one read of
-        each, preempted in between (milliseconds in a user-mode kernel), set every kernel receive
-        stamp off by that long until the next re-read."""
+    def realtime_shift_s(self) -> float:
+        """The runner's clock less CLOCK_REALTIME (what turns a kernel receive stamp into runner
+        time), from the tightest of three bracketed reads: one read of each, preempted in between
+        (milliseconds in a user-mode kernel), set every kernel receive stamp off by that long until
+        the next re-read."""
         best, shift = math.inf, 0.0
         for _ in range(3):
             r0 = time.time()

@@ -74,7 +74,7 @@ def test_the_clock_offset_is_read_from_the_tightest_bracketed_pair(runner, monke
     runner._clock = lambda: next(mono)
     runner._t0 = 0.0
     monkeypatch.setattr("ammr.runtime.realtime.time.time", lambda: next(reals))
-    assert runner._read_rt_shift() == pytest.approx(10.0 - 100.0200005, abs=1e-9)
+    assert runner.realtime_shift_s() == pytest.approx(10.0 - 100.0200005, abs=1e-9)
 
 
 class _Kcyc:
