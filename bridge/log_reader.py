@@ -74,8 +74,8 @@ class LogFile:
                                  field="FILE", value=str(self.path))
             self._f.seek(0)
             self.reader = make_reader(self._f)
-            # one mcap_ros2 decoder per channel, made on first use (decode())
-            self._decoders: dict[int, Any] = {}
+            # one mcap_ros2 decoder per channel and its schema's name, made on first use (decode_payload)
+            self._decoders: dict[int, tuple[Any, str]] = {}
             self._decoder_factory: Any = None
             try:
                 self.header = self.reader.get_header()
@@ -126,13 +126,20 @@ class LogFile:
             self.truncated_at = self._f.tell()
 
     def decode(self, schema: Any, channel: Any, message: Any) -> Any:
-        """One message decoded with mcap_ros2 (one decoder per schema). A message that does not
-        decode, or a channel nothing decodes, is an :class:`InputError` naming the file, the
-        topic and the log time (mcap's own reader raises its decoders' struct or index errors)."""
-        dec = self._decoders.get(channel.id)
-        if dec is None:
+        """One message decoded with mcap_ros2 (:meth:`decode_payload`)."""
+        return self.decode_payload(channel, message.log_time, message.data, schema)
+
+    def decode_payload(self, channel: Any, log_time: int, data: bytes, schema: Any = None) -> Any:
+        """``data``, a message of ``channel`` at ``log_time``, decoded with mcap_ros2 (one decoder
+        per channel, made on first use; ``schema``: the channel's, else looked up). A message that
+        does not decode, or a channel nothing decodes, is an :class:`InputError` naming the file,
+        the topic and the log time (mcap_ros2 raises struct, index or unicode errors)."""
+        entry = self._decoders.get(channel.id)
+        if entry is None:
             from mcap_ros2.decoder import DecoderFactory
 
+            if schema is None:
+                schema = self.schema_of(channel)
             if self._decoder_factory is None:
                 self._decoder_factory = DecoderFactory()
             dec = self._decoder_factory.decoder_for(channel.message_encoding, schema)
@@ -141,13 +148,13 @@ class LogFile:
                                  f"{channel.message_encoding!r}, schema encoding "
                                  f"{schema.encoding if schema is not None else None!r}; ROS 2 CDR is read)",
                                  field="FILE", value=str(self.path))
-            self._decoders[channel.id] = dec
+            entry = self._decoders[channel.id] = (dec, schema.name)
         try:
-            return dec(message.data)
+            return entry[0](data)
         except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
-            raise InputError(f"{self.path}: a {channel.topic} message at log time {message.log_time} does not "
-                             f"decode as {schema.name if schema is not None else '?'} ({exc or type(exc).__name__})",
-                             field="FILE", value=str(self.path)) from None
+            raise InputError(f"{self.path}: a {channel.topic} message at log time {log_time} does not "
+                             f"decode as {entry[1]} ({exc or type(exc).__name__})", field="FILE",
+                             value=str(self.path)) from None
 
     def _read_metadata(self) -> dict[str, dict[str, str]]:
         out: dict[str, dict[str, str]] = {}
@@ -309,28 +316,21 @@ def parse_can_frame(data: bytes) -> tuple[str, int, bool, bool, bool, int, bytes
     return data[16:end - 1].decode(), fid, rtr, ext, err, dlc, payload[:dlc]
 
 
-def decode_can_frame(log: "LogFile", channel: Any, log_time: int, payload: bytes,
-                     fallback: list) -> tuple[str, int, bool, bool, bool, int, bytes]:
+def decode_can_frame(log: "LogFile", channel: Any, log_time: int,
+                     payload: bytes) -> tuple[str, int, bool, bool, bool, int, bytes]:
     """:func:`parse_can_frame`, else mcap_ros2's decoder (big-endian CDR, a writer's other
-    layout), else an :class:`InputError` that names the file, the topic and the log time.
-    ``fallback``: an empty list the caller keeps, to hold the decoder factory once made."""
+    layout: :meth:`LogFile.decode_payload`), else an :class:`InputError` that names the file, the
+    topic and the log time."""
     try:
         return parse_can_frame(payload)
     except (ValueError, struct.error, UnicodeDecodeError):
         pass
-    if not fallback:
-        from mcap_ros2.decoder import DecoderFactory
-
-        fallback.append(DecoderFactory())
+    d = log.decode_payload(channel, log_time, payload)
     try:
-        decode = fallback[0].decoder_for("cdr", log.schema_of(channel))
-        if decode is None:
-            raise ValueError("its schema is not a ros2msg one")
-        d = decode(payload)
         dlc = int(d.dlc)
         return (d.header.frame_id, int(d.id), bool(d.is_rtr), bool(d.is_extended), bool(d.is_error), dlc,
                 bytes(d.data)[:dlc])
-    except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
+    except Exception as exc:  # noqa: BLE001 - decoded, but not a frame's fields (another schema)
         raise InputError(f"{log.path}: a {channel.topic} message at log time {log_time} is not a "
                          f"can_msgs/Frame ({exc or type(exc).__name__})", field="FILE",
                          value=str(log.path)) from None
@@ -449,23 +449,19 @@ def parse_can_batch(data: bytes) -> tuple[int, str, np.ndarray, np.ndarray, np.n
     return stamp, name, times, fid, dlc, d.reshape(-1, 8), rtr != 0, ext != 0, err != 0
 
 
-def _batch_arrays(log: "LogFile", channel: Any, log_time: int, payload: bytes, fallback: list) -> tuple:
+def _batch_arrays(log: "LogFile", channel: Any, log_time: int, payload: bytes) -> tuple:
     """One batch message -> ``(times, id, dlc, data, rtr, ext, err, bus)``."""
     try:
         _, name, *arrays = parse_can_batch(payload)
     except (ValueError, struct.error, UnicodeDecodeError):
-        if not fallback:
-            from mcap_ros2.decoder import DecoderFactory
-
-            fallback.append(DecoderFactory())
+        d = log.decode_payload(channel, log_time, payload)
         try:
-            d = fallback[0].decoder_for("cdr", log.schema_of(channel))(payload)
             n = len(d.dt_ns)
             data = np.frombuffer(bytes(d.data), np.uint8)
             if not (len(d.id) == len(d.dlc) == len(d.is_rtr) == len(d.is_extended) == len(d.is_error) == n
                     and len(data) == 8 * n):
                 raise ValueError(f"arrays of {len(d.dt_ns)}, {len(d.id)}, {len(d.dlc)}, {len(data)} (data) elements")
-        except Exception as exc:  # noqa: BLE001 - mcap_ros2 raises several kinds
+        except Exception as exc:  # noqa: BLE001 - decoded, but not a batch's fields or lengths
             raise InputError(f"{log.path}: a {channel.topic} message at log time {log_time} is not a "
                              f"CanFrameBatch of 8 data bytes per frame ({exc})", field="FILE",
                              value=str(log.path)) from None
@@ -484,9 +480,8 @@ def _batch_groups(log: "LogFile", topics: list[str]) -> Iterator[tuple]:
     keep the batches' order)."""
     group: list[tuple] = []
     group_end = -1
-    fallback: list = []
     for channel, log_time, payload in _batch_messages(log, topics):
-        arrays = _batch_arrays(log, channel, log_time, payload, fallback)
+        arrays = _batch_arrays(log, channel, log_time, payload)
         if not len(arrays[0]):
             continue
         if group and int(arrays[0][0]) >= group_end:
@@ -532,9 +527,8 @@ def batch_frame_counts(log: "LogFile") -> dict[str, int]:
     topics = [t for t, ti in log.topics().items() if _is_batch(ti.schema)]
     out = dict.fromkeys(topics, 0)
     if topics:
-        fallback: list = []
         for channel, log_time, payload in _batch_messages(log, topics):
-            out[channel.topic] += len(_batch_arrays(log, channel, log_time, payload, fallback)[0])
+            out[channel.topic] += len(_batch_arrays(log, channel, log_time, payload)[0])
     return out
 
 
@@ -682,13 +676,12 @@ def _parse_can(log: "LogFile", b: np.ndarray, buf: bytes, e: np.ndarray, ch: Any
                 b[t + 5].astype(bool).tolist(), b[t + 6].astype(bool).tolist(), [bus] * n, [direction] * n)
     # not the simple layout: record by record
     cols: list[list] = [[] for _ in range(8)]
-    fallback: list = []
     for off, t_ns in zip(o.tolist(), lt.tolist(), strict=True):
         if off + 31 > len(buf) or buf[off] != 5:
             raise InputError(f"{log.path}: a message index entry of chunk {chunk_off} points at no message "
                              f"record ({ch.topic}, log time {t_ns})", field="FILE", value=str(log.path))
         payload = buf[off + 31: off + 9 + int.from_bytes(buf[off + 1: off + 9], "little")]
-        bus_, fid, rtr, ext, err, dlc, d = decode_can_frame(log, ch, t_ns, payload, fallback)
+        bus_, fid, rtr, ext, err, dlc, d = decode_can_frame(log, ch, t_ns, payload)
         for col, v in zip(cols, (fid, dlc, d.ljust(8, b"\0"), rtr, ext, err,
                                  bus_ or ch.metadata.get("bus", "can0"), direction), strict=True):
             col.append(v)
@@ -719,7 +712,6 @@ def _fast_can(log: "LogFile", raw: Iterator[tuple[Any, int, bytes]], make: Any =
     t0 = log.t0_ns
     names: dict[tuple[int, bytes], tuple[str, str]] = {}
     head, tail = _CAN_HEAD.unpack_from, _CAN_TAIL.unpack_from
-    fallback: list = []
     for ch, lt, data in raw:
         try:
             if len(data) < 28 or data[1] != 1:        # little-endian plain CDR only, as parse_can_frame
@@ -731,7 +723,7 @@ def _fast_can(log: "LogFile", raw: Iterator[tuple[Any, int, bytes]], make: Any =
                 raise ValueError
             key = (ch.id, data[16: e - 1])
         except (ValueError, struct.error):            # another byte order, or no frame at all
-            bus, fid, rtr, ext, err, dlc, payload = decode_can_frame(log, ch, lt, data, fallback)
+            bus, fid, rtr, ext, err, dlc, payload = decode_can_frame(log, ch, lt, data)
             key = (ch.id, bus.encode())
         nd = names.get(key)
         if nd is None:
@@ -895,10 +887,8 @@ _U32 = struct.Struct("<I")
 
 def _frames_via_mcap(log: "LogFile", topics: list[str]) -> Iterator[CanRecord]:
     t0 = log.t0_ns
-    fallback: list = []
     for _, channel, message, _ in log.messages(topics, decode=False):
-        bus, fid, rtr, ext, err, dlc, data = decode_can_frame(log, channel, message.log_time, message.data,
-                                                              fallback)
+        bus, fid, rtr, ext, err, dlc, data = decode_can_frame(log, channel, message.log_time, message.data)
         yield CanRecord((message.log_time - t0) / 1e9, message.log_time, bus or channel.metadata.get("bus", "can0"),
                         _direction(channel.topic), fid, bytes(data), ext, rtr, err, dlc)
 
@@ -959,7 +949,6 @@ def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None, *,
     decoders: dict[str, CanDecoder] = {}
     waiting: list[tuple[int, int, str, int, bytes]] = []   # batched frames not printed yet (a heap)
     k = 0
-    fallback: list = []
 
     def frame_line(ns: int, topic: str, fid: int, data: bytes) -> str:
         t = log.t_s(ns)
@@ -976,7 +965,7 @@ def iter_decoded_lines(log: LogFile, spec, topics: list[str] | None = None, *,
         t = log.t_s(message.log_time)
         topic = channel.topic
         if schema is not None and _is_batch(schema.name):
-            times, fid, dlc, data, *_ = _batch_arrays(log, channel, message.log_time, message.data, fallback)
+            times, fid, dlc, data, *_ = _batch_arrays(log, channel, message.log_time, message.data)
             for ns, i, n, d in zip(times.tolist(), fid.tolist(), dlc.tolist(), data, strict=True):
                 heapq.heappush(waiting, (ns, k, topic, i, d[:n].tobytes()))
                 k += 1

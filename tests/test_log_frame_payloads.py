@@ -134,7 +134,7 @@ def test_ammr_log_says_which_message_is_not_a_frame_and_exits_1(tmp_path, capsys
                  ["log", "replay", str(path)]):
         assert main(argv) == 1
         err = capsys.readouterr().err
-        assert "error:" in err and "/can/can0/rx message at log time 1000 is not a can_msgs/Frame" in err
+        assert "error:" in err and "/can/can0/rx message at log time 1000 does not decode as can_msgs/msg/Frame" in err
 
 
 # -- the decoded topics: the same rule for every schema the reader decodes ----------------------
