@@ -1053,13 +1053,14 @@ class RealtimeRunner:
         kcyc = port.kcyc
         unsent: list[tuple[int, bytes]] = []
         if kcyc is not None and fr.arbitration_id in kcyc.ids:
-            if self._batch and port in self._batch:
+            queued = self._batch.pop(port, None) if self._batch else None
+            if queued:
                 # The frames this poll queued before this one go out first: the kernel sends an
                 # offered frame at once, the burst only after the poll. Without this an enable
                 # (ModeRequest) queued before the arm's first set went out after its first
                 # members, which the board refused while still pre-operational: a sync reject the
                 # task had not caused (the kernel arm set in the user-mode kernel, 2026-12-17).
-                self._flush_batch_of(port)
+                self._flush_items({port: queued})
             # Under the port's lock: a reader thread reopening the bus closes its BCM socket
             # (set_bus), and an offer on the closed socket raised EBADF out of the loop.
             with port.lock:
@@ -1085,13 +1086,6 @@ class RealtimeRunner:
             batch.setdefault(port, []).append((fast.pack(fr.arbitration_id, fr.data), fr))
             return
         self._send_msg(port, fr)
-
-    def _flush_batch_of(self, port: _Port) -> None:
-        """Send what this poll has queued so far on ``port`` (the rest of the poll queues anew)."""
-        batch = self._batch
-        items = batch.pop(port, None) if batch is not None else None
-        if items:
-            self._flush_items({port: items})
 
     def _flush_batch(self) -> None:
         """Send the frames the last poll queued per bus: one ``sendmmsg`` each where it can."""

@@ -557,7 +557,7 @@ def test_open_bus_failure_is_a_transport_error_with_the_cause():
 
 @pytest.mark.parametrize("code, hint", [
     (errno.EAFNOSUPPORT, "this kernel has no AF_CAN sockets (a container, WSL, a VM without the can modules): "
-                         "run it inside the project's kernel, `ammr kernel run -- ammr ...`"),
+                         "run it inside the project's kernel, `ammr kernel run -- ammr ...` (README: SocketCAN on any machine)"),
     (errno.ENODEV, "the kernel has no interface 'vcan5': a virtual one is "
                    "`ip link add dev vcan5 type vcan && ip link set up vcan5`"),
     (errno.EPERM, None)])
@@ -571,7 +571,7 @@ def test_a_socketcan_bus_that_does_not_open_says_what_to_do(monkeypatch, code, h
     if hint is None:
         assert " -- " not in str(info.value)
     else:
-        assert str(info.value).endswith(hint + " (README: SocketCAN on any machine)") or str(info.value).endswith(hint)
+        assert str(info.value).endswith(" -- " + hint)
     with pytest.raises(TransportError) as other:                 # another interface: no SocketCAN advice
         open_bus(BusConfig("slcan", "vcan5"))
     assert " -- " not in str(other.value)
