@@ -46,6 +46,8 @@ from __future__ import annotations
 
 import collections
 import math
+import os
+import re
 import threading
 import time
 from collections.abc import Callable, Hashable, Mapping, Sequence
@@ -85,9 +87,6 @@ def _frames_sent(sock, frame_id: int) -> int | None:
     was created (``/proc/net/can-bcm/<socket inode>``: the operation's ``frames_abs``, "# sent";
     0 for an operation not there yet); None where that file cannot be read (no procfs). Exact,
     unlike our loopback, which may be read late: what a restart continues the sequence from."""
-    import os
-    import re
-
     try:
         with open(f"/proc/net/can-bcm/{os.fstat(sock.fileno()).st_ino}") as fh:
             text = fh.read()
