@@ -41,9 +41,6 @@ class SimBcm:
     def __init__(self, clock: Clock, rng: random.Random, syscall_s, copy_s, timer_late_s) -> None:
         self.clock, self.rng = clock, rng
         self.syscall_s, self.copy_s, self.timer_late_s = syscall_s, copy_s, timer_late_s
-        # TX_READ reports the operation's count whether its timer runs or not, as Linux does: after
-        # a renewal that landed just after the last frame, the full count of a stopped cycle (every
-        # test runs against that; an earlier simulator read 0 there, which the kernel never does).
         self.frames_abs = 0      # frames sent since the operation was created (/proc/net/can-bcm "# sent")
         self.frames: list[tuple[int, bytes]] = []
         self.cur = 0
@@ -83,6 +80,9 @@ class SimBcm:
         head = BcmMsgHead.from_buffer_copy(data[:size])
         self._advance(self.syscall_s(self.rng) / 2)     # into the kernel
         if head.opcode == constants.CAN_BCM_TX_READ:
+            # the operation's count whether its timer runs or not, as Linux: after a renewal that
+            # landed just after the last frame, the full count of a stopped cycle (an earlier
+            # simulator read 0 there, which the kernel never does)
             self._reply = bytes(BcmMsgHead(opcode=self._TX_STATUS, count=self.count))
         elif head.opcode == constants.CAN_BCM_TX_DELETE:
             self.next_t = math.inf
