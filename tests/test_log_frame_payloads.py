@@ -47,12 +47,13 @@ LAYOUTS = {"chunks": {}, "no-chunks": {"use_chunking": False},
            "chunks-no-message-index": {"index_types": IndexType.ALL & ~IndexType.MESSAGE}}
 
 
-def _write(path: Path, payloads: list[tuple[int, bytes]], *, layout: str) -> None:
+def _write(path: Path, payloads: list[tuple[int, bytes]], *, layout: str, schema: str = FRAME,
+           topic: str = "/can/can0/rx") -> None:
     with open(path, "wb") as f:
         w = Writer(f, **LAYOUTS[layout])
         w.start()
-        sid = w.register_schema(FRAME, "ros2msg", SCHEMAS[FRAME].encode())
-        cid = w.register_channel("/can/can0/rx", "cdr", sid)
+        sid = w.register_schema(schema, "ros2msg", SCHEMAS[schema].encode())
+        cid = w.register_channel(topic, "cdr", sid)
         for t, data in payloads:
             w.add_message(cid, log_time=t, data=data, publish_time=t)
         w.finish()
@@ -170,13 +171,7 @@ def test_a_decoded_topic_message_that_does_not_decode_is_an_input_error_not_the_
     if how == "unfinished":
         _write_unfinished(path, schema, topic, payloads)
     else:
-        with open(path, "wb") as f:
-            w = Writer(f, use_chunking=how == "chunks")
-            w.start()
-            cid = w.register_channel(topic, "cdr", w.register_schema(schema, "ros2msg", SCHEMAS[schema].encode()))
-            for t, d in payloads:
-                w.add_message(cid, log_time=t, data=d, publish_time=t)
-            w.finish()
+        _write(path, payloads, layout=how, schema=schema, topic=topic)
     seen = []
     with LogFile(path) as log:
         assert log.finished == (how != "unfinished")
