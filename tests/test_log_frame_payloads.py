@@ -48,7 +48,8 @@ LAYOUTS = {"chunks": {}, "no-chunks": {"use_chunking": False},
 
 
 def _write(path: Path, payloads: list[tuple[int, bytes]], *, layout: str, schema: str = FRAME,
-           topic: str = "/can/can0/rx") -> None:
+           topic: str = "/can/can0/rx", finished: bool = True) -> None:
+    """One channel's messages; ``finished`` False: no footer nor summary (a crashed recording)."""
     with open(path, "wb") as f:
         w = Writer(f, **LAYOUTS[layout])
         w.start()
@@ -56,7 +57,8 @@ def _write(path: Path, payloads: list[tuple[int, bytes]], *, layout: str, schema
         cid = w.register_channel(topic, "cdr", sid)
         for t, data in payloads:
             w.add_message(cid, log_time=t, data=data, publish_time=t)
-        w.finish()
+        if finished:
+            w.finish()
 
 
 def _frames(seed: int, n: int) -> list[tuple[str, int, bool, bool, bool, bytes, int]]:
@@ -142,19 +144,6 @@ def test_ammr_log_says_which_message_is_not_a_frame_and_exits_1(tmp_path, capsys
 DECODED = ["nav_msgs/msg/Odometry", "sensor_msgs/msg/JointState", "tf2_msgs/msg/TFMessage", "sensor_msgs/msg/Imu"]
 
 
-def _write_unfinished(path: Path, schema: str, topic: str, payloads: list[tuple[int, bytes]]) -> None:
-    """Messages written straight to the file (no chunks) and no summary: a crashed recording."""
-    f = open(path, "wb")  # noqa: SIM115 - left without its footer on purpose
-    w = Writer(f, use_chunking=False)
-    w.start()
-    sid = w.register_schema(schema, "ros2msg", SCHEMAS[schema].encode())
-    cid = w.register_channel(topic, "cdr", sid)
-    for t, data in payloads:
-        w.add_message(cid, log_time=t, data=data, publish_time=t)
-    f.flush()
-    f.close()
-
-
 @pytest.mark.parametrize("how", ["chunks", "no-chunks", "unfinished"])
 @pytest.mark.parametrize("schema", DECODED)
 def test_a_decoded_topic_message_that_does_not_decode_is_an_input_error_not_the_end_of_the_file(tmp_path, schema,
@@ -168,10 +157,8 @@ def test_a_decoded_topic_message_that_does_not_decode_is_an_input_error_not_the_
     good = serialize_dynamic(schema, SCHEMAS[schema])[schema]({})
     payloads = [(t, d or good) for t, d in payloads]
     path = tmp_path / "log.mcap"
-    if how == "unfinished":
-        _write_unfinished(path, schema, topic, payloads)
-    else:
-        _write(path, payloads, layout=how, schema=schema, topic=topic)
+    _write(path, payloads, layout="no-chunks" if how == "unfinished" else how, schema=schema, topic=topic,
+           finished=how != "unfinished")
     seen = []
     with LogFile(path) as log:
         assert log.finished == (how != "unfinished")
