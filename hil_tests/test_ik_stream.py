@@ -139,6 +139,12 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
     rig.run_for(0.5)
     # The arm holds: after the refusal the commands only brake to a stop from where the stream
     # was (within the joint's stopping distance v^2 / 2a), never move toward the flipped pose.
+    # "Where the stream was": the commanded state at the refusal (``st``, read after it), not the
+    # one read before the pose was sent: the stream moves on until the loop runs the call (a
+    # period or two on a busy machine, a step v T each), and a bound from before it measured that
+    # latency, not the hold. Behind it on the wire: the stream's own sets from before the
+    # refusal, the last of them sent after ``t_flip`` when the kernel sends the set (up to two).
+    q_ref = st.arm.q_commanded_rad
     jl = rig.spec.joint_limits
     period = rig.spec.frame("ArmSync").period_s
     for j in range(1, 7):
@@ -151,8 +157,20 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
         # with the kernel sending the set, a late loop's sets brake meanwhile and the stream picks
         # up again from them, so the very last step may be slower than the stream it resumes)
         v = max(abs(qb - qa) for (_, qa), (_, qb) in zip(before[-4:], before[-3:])) / period
-        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + v * period + 1e-6
-        assert max(abs(q - q_before[j - 1]) for q in cmds) <= brake, f"q{j} moved after the refusal"
+        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + 1e-6
+        # the way the stream went (its last step before the refusal): beyond q_ref only its
+        # braking; behind where it was only its own last sets, or braking that turned back
+        d = before[-1][1] - before[-2][1]
+        if abs(d) > 1e-9:
+            d = math.copysign(1.0, d)
+            ahead = max((q - q_ref[j - 1]) * d for q in cmds)
+            back = min(q_before[j - 1] * d, q_ref[j - 1] * d)
+            behind = max(back - q * d for q in cmds)
+            assert ahead <= brake and behind <= 2 * v * period + brake, \
+                (f"q{j} moved after the refusal: {ahead * 1e3:.2f} mrad past it (braking {brake * 1e3:.2f}), "
+                 f"{behind * 1e3:.2f} mrad behind")
+        else:
+            assert max(abs(q - q_ref[j - 1]) for q in cmds) <= brake, f"q{j} moved after the refusal"
         assert cmds[-1] == cmds[-2], f"q{j} has not come to rest"
     rig.command(rig.bridge.restart_pose_stream)
     rig.command(rig.bridge.stream_pose, circle(T0, 0.05, 2.0, 0.3))

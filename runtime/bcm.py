@@ -50,6 +50,7 @@ import os
 import re
 import threading
 import time
+import weakref
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -82,17 +83,39 @@ def _tx_read(sock, frame_id: int) -> int | None:
     return int(head.count) if head.opcode == _TX_STATUS else None
 
 
+#: The procfs file of each BCM socket, open (a pread is one system call -- ~30 us in the user-mode
+#: kernel, where open/read/close took ~440 us): closed with its socket object.
+_proc_files: "weakref.WeakKeyDictionary[Any, int]" = weakref.WeakKeyDictionary()
+
+
 def _frames_sent(sock, frame_id: int) -> int | None:
     """How many frames the kernel has sent for the operation of ``frame_id`` on ``sock`` since it
     was created (``/proc/net/can-bcm/<socket inode>``: the operation's ``frames_abs``, "# sent";
     0 for an operation not there yet); None where that file cannot be read (no procfs). Exact,
-    unlike our loopback, which may be read late: what a restart continues the sequence from."""
+    unlike our loopback, which may be read late: where the kernel is when the loop writes the
+    ring, and what a restart continues the sequence from."""
     try:
-        with open(f"/proc/net/can-bcm/{os.fstat(sock.fileno()).st_ino}") as fh:
-            text = fh.read()
+        fd = _proc_files.get(sock)
+    except TypeError:    # (no weak reference to it)
+        fd = None
+    try:
+        if fd is None:
+            fd = os.open(f"/proc/net/can-bcm/{os.fstat(sock.fileno()).st_ino}", os.O_RDONLY)
+            try:
+                _proc_files[sock] = fd
+                weakref.finalize(sock, os.close, fd)
+            except TypeError:   # (no weak reference to it: read once)
+                try:
+                    return _parse_sent(os.pread(fd, 1 << 16, 0), frame_id)
+                finally:
+                    os.close(fd)
+        return _parse_sent(os.pread(fd, 1 << 16, 0), frame_id)
     except (OSError, AttributeError, ValueError):
         return None
-    for m in re.finditer(r"^tx_op: ([0-9A-Fa-f]+) .*# sent (\d+)", text, re.M):
+
+
+def _parse_sent(text: bytes, frame_id: int) -> int:
+    for m in re.finditer(rb"^tx_op: ([0-9A-Fa-f]+) .*# sent (\d+)", text, re.M):
         if int(m.group(1), 16) == frame_id:
             return int(m.group(2))
     return 0
@@ -679,10 +702,16 @@ class KernelCyclicSetTask:
         n, L = self.n, self.spec.slots
         last = self._last_idx
         # The first frame the kernel cannot send before this call lands, and the slot it opens:
-        # from the clock read now (the loop's ``now`` is its iteration's, ms old on a busy host).
+        # from the clock read now (the loop's ``now`` is its iteration's, ms old on a busy host),
+        # the last frame seen and, where procfs counts them, the frames sent but not yet seen.
         t_call = max(now, time.monotonic())
+        kernel = self._kernel_last(last)
+
+        def due(j: int) -> float:
+            return self._due_s(j) if kernel is None else self._due_given(j, kernel)
+
         j = last + 1
-        while self._due_s(j) < t_call + self.margin_s:
+        while due(j) < t_call + self.margin_s:
             j += 1
         live_abs = -(-j // n)
         cur = max(last, 0) // n % L                   # the slot the kernel is in (or starts with)
@@ -695,8 +724,11 @@ class KernelCyclicSetTask:
                 ring = list(self.spec.ring(self._datas, labels, live, states))
             else:
                 ring = list(self.spec.ring(self._datas, labels, live))
-            # (building the ring takes a while on a busy host: still in time for that slot?)
-            if time.monotonic() + self.margin_s / 4 < self._due_s(live_abs * n) or _attempt == 2:
+            # (building the ring takes a while on a busy host: still in time for that slot? The
+            # kernel's count read again: a loop preempted meanwhile finds the kernel moved on.)
+            if kernel is not None:
+                kernel = self._kernel_last(last) or kernel
+            if time.monotonic() + self.margin_s / 4 < due(live_abs * n) or _attempt == 2:
                 break
             live_abs += 1
         old = self._frames
@@ -716,13 +748,22 @@ class KernelCyclicSetTask:
         # The kernel's next frame when the call landed is at most the first one not due by then
         # (it is only ever late; the margin as for the live slot, for stamps later than the wire),
         # and at most one past the old count's reach (a cycle that has ended does not move); the
-        # fresh count runs from there.
-        k = last + 1
-        while self._due_s(k) < t_back + self.margin_s:
-            k += 1
+        # fresh count runs from there. Where procfs counts, the count read after the call is exact:
+        # the kernel's last frame then was sent before or after the array landed, no later.
+        back = self._kernel_last(last) if kernel is not None else None
+        if back is not None:
+            k = back[0] + 1
+        else:
+            k = last + 1
+            while self._due_s(k) < t_back + self.margin_s:
+                k += 1
         self._reach_abs = min(self._last_abs + k - last, self._reach_abs + 1) + self.count - 1
         first = live_abs * n
-        if t_back >= self._due_s(first) and any(ring[k % self.size] != old[k % self.size] for k in range(first, first + n)):
+        # The live set may be torn if its first frame may have gone out before the array landed:
+        # exact with procfs (a frame not yet sent after the call came back is sent from the new
+        # array), else from the clock (the frame due by the time the call came back).
+        maybe_sent = back[0] >= first if back is not None else t_back >= self._due_s(first)
+        if maybe_sent and any(ring[k % self.size] != old[k % self.size] for k in range(first, first + n)):
             # The live set's first frames may have gone out from the old array: spoil its sync.
             sync = first + n - 1
             if states is not None:
@@ -740,8 +781,34 @@ class KernelCyclicSetTask:
             ring[sync % self.size] = self.spec.poisoned(ring[sync % self.size])
             self._set(ring, labels)
             self.spoiled += 1
-            if self._send(0, ring) >= self._due_s(sync):
+            t_spoil = self._send(0, ring)
+            after_spoil = self._kernel_last(last) if back is not None else None
+            if (after_spoil[0] >= sync) if after_spoil is not None else t_spoil >= self._due_s(sync):
                 self.late_spoils += 1
+
+    def _kernel_last(self, last: int) -> tuple[int, float] | None:
+        """Where procfs counts the kernel's frames (:func:`_frames_sent`): the last frame it had
+        sent, in :meth:`_write`'s numbering (``last`` the last one seen, one more per frame after
+        it), and a clock read from before the count (the next frame was not sent by then); None
+        without procfs. Why: our loopback may be read late -- a busy loop, a burst read at once --
+        and a position from it alone put updates too near the kernel, then spoiled sets whose
+        first frame had not gone out (the user-mode kernel: ~1 % of a moving arm's updates)."""
+        if self._sent_base is None:
+            return None
+        t = time.monotonic()
+        sent = _frames_sent(self._sock, self.frame_id)
+        if sent is None:
+            return None
+        return last + max(sent - self._sent_base - 1 - self._last_abs, 0), t
+
+    def _due_given(self, j: int, kernel: tuple[int, float]) -> float:
+        """The soonest frame ``j`` can go out, knowing the kernel's last frame (``_kernel_last``):
+        a frame sent already is due (-inf); the next one no sooner than the count was read, or
+        than the loopback says."""
+        k_last, t_read = kernel
+        if j <= k_last:
+            return -math.inf
+        return max(self._due_s(j), t_read + (j - k_last - 1) * self.ival_s)
 
     def stopped(self, now: float) -> bool:
         """The stall rule's question (nothing of ours seen for 2.5 periods while renewed): has the

@@ -217,8 +217,11 @@ def _scenario(seed: int):
     return rng, syscall_s, copy_s, timer_late_s, loop_late
 
 
+@pytest.mark.parametrize("procfs", [False, True], ids=["clock", "procfs"])
 @pytest.mark.parametrize("seed", range(12))
-def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, spec, monkeypatch):
+def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, procfs, spec, monkeypatch):
+    """``procfs``: the kernel counts the frames it sent (/proc/net/can-bcm, Linux): the task places
+    and checks each update from that count; else from the clock and the loopback alone."""
     import ammr.runtime.bcm as bcm
     from ammr.bridge.runtime import kernel_cyclic_frames
 
@@ -228,6 +231,8 @@ def test_no_set_is_ever_applied_torn_whatever_the_kernel_and_loop_timing(seed, s
     clock = Clock()
     monkeypatch.setattr(bcm.time, "monotonic", clock)
     sim = SimBcm(clock, rng, syscall_s, copy_s, timer_late_s)
+    if procfs:
+        monkeypatch.setattr(bcm, "_frames_sent", lambda sock, fid: sim.frames_abs if sock is sim else None)
     sync = spec.frame("ArmSync")
     cs0 = kernel_cyclic_frames(spec)["can0"][sync.frame_id]
     build_s = rng.choice([0.05e-3, 0.3e-3, 1.5e-3])     # building a ring takes this long
