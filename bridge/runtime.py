@@ -211,17 +211,33 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str], core: Any =
             v_out.append(v)
         return tuple(q_out), tuple(v_out)
 
+    # Encoded sets by what they carry: a write changes the live set and the braking ones after it,
+    # the other slots (kept, held) are the same frames again -- encoding all 105 took ~0.5 ms of
+    # the loop per write on the host, more in the user-mode kernel, and a slow write is a late one.
+    encoded: dict[tuple[Any, ...], list[bytes]] = {}
+
+    def planned_set(ctr: int, set_id: int, qs: Sequence[float], vs: Sequence[float], mask: int) -> list[bytes]:
+        key = (ctr, set_id, tuple(qs), tuple(vs), mask)
+        got = encoded.get(key)
+        if got is None:
+            if len(encoded) >= 256:
+                encoded.clear()
+            got = []
+            for jn, (q, v) in enumerate(zip(qs, vs)):
+                q = min(pos.maximum, max(pos.minimum, q))
+                v = min(ff.maximum, max(ff.minimum, v))
+                got.append(codec.encode(JointCommand(jn + 1, set_id, q, v), counter=ctr)[1])
+            got.append(codec.encode(ArmSync(set_id, mask), counter=ctr)[1])
+            encoded[key] = got
+        return got
+
     def ring(datas: Sequence[bytes], labels: Sequence[tuple[int, int]], live: int,
              states: Sequence[Any] | None = None) -> list[bytes]:
         key = command(datas)
         out: list[bytes] = []
         if states is not None:     # a planned ring: each slot as planned
             for (ctr, set_id), (qs, vs) in zip(labels, states):
-                for jn, (q, v) in enumerate(zip(qs, vs)):
-                    q = min(pos.maximum, max(pos.minimum, q))
-                    v = min(ff.maximum, max(ff.minimum, v))
-                    out.append(codec.encode(JointCommand(jn + 1, set_id, q, v), counter=ctr)[1])
-                out.append(codec.encode(ArmSync(set_id, key[-1]), counter=ctr)[1])
+                out.extend(planned_set(ctr, set_id, qs, vs, key[-1]))
             return out
         for k, (ctr, set_id) in enumerate(labels):
             # After the core's set: what the arm board does itself when the syncs stop (its goal

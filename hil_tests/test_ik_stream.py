@@ -148,21 +148,23 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
     jl = rig.spec.joint_limits
     period = rig.spec.frame("ArmSync").period_s
     for j in range(1, 7):
-        before = [(t, m.position_rad) for t, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 0.2)
-                  if t < t_flip]
-        cmds = [m.position_rad for _, m in rig.messages_of(f"JointCommand_{j}", since_s=t_flip)]
-        # how fast the stream was moving this joint: the largest step of its last three sets
-        # before the refusal, per period (a set's step is what the stream's limiter bounds; in
-        # real time a late loop may have sent the last ones more than three periods before t_flip;
-        # with the kernel sending the set, a late loop's sets brake meanwhile and the stream picks
-        # up again from them, so the very last step may be slower than the stream it resumes)
-        v = max(abs(qb - qa) for (_, qa), (_, qb) in zip(before[-4:], before[-3:])) / period
-        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + 1e-6
+        msgs = rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 0.2)
+        before = [(t, m.position_rad) for t, m in msgs if t < t_flip]
+        after = [m for t, m in msgs if t >= t_flip]
+        cmds = [m.position_rad for m in after]
         # the way the stream went (its last step before the refusal): beyond q_ref only its
         # braking; behind where it was only its own last sets, or braking that turned back
         d = before[-1][1] - before[-2][1]
-        if abs(d) > 1e-9:
-            d = math.copysign(1.0, d)
+        d = math.copysign(1.0, d) if abs(d) > 1e-9 else 0.0
+        # How fast the arm moved at the refusal, from the wire: the largest step of its last
+        # three sets before t_flip, or the velocity a set carries (its feed-forward) up to q_ref --
+        # the stream goes on moving, and maybe speeding up (back from a late loop's braking sets
+        # on the kernel's timer), until the loop runs the call; the braking sets past q_ref are
+        # left out, so a hold that sped the arm up cannot widen its own bound.
+        v = max(abs(qb - qa) for (_, qa), (_, qb) in zip(before[-4:], before[-3:])) / period
+        v = max([v] + [abs(m.velocity_ff_rad_s) for m in after if (m.position_rad - q_ref[j - 1]) * d <= 1e-9])
+        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + 1e-6
+        if d:
             ahead = max((q - q_ref[j - 1]) * d for q in cmds)
             back = min(q_before[j - 1] * d, q_ref[j - 1] * d)
             behind = max(back - q * d for q in cmds)
