@@ -113,20 +113,21 @@ _MOTION = frozenset({"set_twist", "set_joint_targets", "stream_pose", "restart_p
 #: whose every value stands alone, and the arm's joint set (JointCommand_1..6 + ArmSync: seven IDs
 #: that go out in order and change together, one operation of its own: bcm.py says how).
 KERNEL_CYCLIC_FRAMES = ("WheelCommand", "Heartbeat_Host")
-#: The sets: opt-in (``Bridge(kernel_arm_set=True)``, the HIL suites' ``--hil-kernel-arm-set``).
-#: The kernel's timer is a second clock: only ever late (7 x 1,143 us is 8.001 ms, plus its
-#: lateness), it sends fewer sets than the core makes, and a late loop leaves it sending held sets.
-#: The core's set as it polled it, held sets after it, made the wire step two or three of the
-#: core's steps at once (the kernel, 2026-12-17: q1 11.7 mrad where v T was 6 mrad; the simulated
-#: manager: 2-3x the velocity limit) -- what the arm board's velocity check reads. So the ring is
-#: planned (the Bridge passes its core): each set is the core's step from the set the kernel sends
-#: before it, braking after it (runtime.bcm.KernelCyclicSetTask._plan; tests/test_bcm_set_sim.py:
-#: every applied step within the limits). Still opt-in: in the user-mode kernel 1-2 of ~97
-#: updates of a moving arm come back too late to be sure of their slot (spoiled: rejected whole,
-#: never applied torn), which the loop's one-burst sendmmsg never causes; a late loop's braking
-#: sets slow the arm; a refusal takes effect up to a set later than from the loop (the branch-flip
-#: HIL test fails some runs there). A kernel timer pays off for a constant command more than for a
-#: stream the loop recomputes every period: the loop sends the set by default.
+#: The sets, on the kernel's timer by default (``Bridge(kernel_arm_set=False)``, the HIL suites'
+#: ``--hil-arm-set loop``: the loop sends them). The kernel's timer is a second clock: only ever
+#: late (7 x 1,143 us is 8.001 ms, plus its lateness), it sends fewer sets than the core makes,
+#: and a late loop leaves it sending held sets. The core's set as it polled it, held sets after
+#: it, made the wire step two or three of the core's steps at once (the kernel, 2026-12-17: q1
+#: 11.7 mrad where v T was 6 mrad; the simulated manager: 2-3x the velocity limit) -- what the
+#: arm board's velocity check reads. So the ring is planned (the Bridge passes its core): each set
+#: is the core's step from the set the kernel sends before it, braking after it
+#: (runtime.bcm.KernelCyclicSetTask._plan; tests/test_bcm_set_sim.py: every applied step within
+#: the limits). What it costs against the loop's one-burst send: a set's frames are paced over its
+#: period, so a set (and a refusal) reaches the board up to a period later; an update whose write
+#: is slower than a frame interval may be spoiled (rejected whole, never applied torn: ~1 % of a
+#: moving arm's updates in the user-mode kernel, where a write takes 1-9 ms); a late loop's
+#: braking sets slow the arm. What it buys: the sets on the wire at the kernel's timer whatever
+#: the loop's jitter, and a hung bridge's arm braking to the board's watchdog on its own.
 #: Each set as (the family of its members, its sync): the members are the spec's frames of that
 #: family in index order (one JointCommand per joint of robot.toml's arm), then the sync.
 KERNEL_CYCLIC_SETS: tuple[tuple[str, str], ...] = (("JointCommand", "ArmSync"),)
@@ -748,7 +749,7 @@ class Bridge:
                  recv_timeout_s: float = 0.05, state_max_age_s: float = 0.005, fanout_max: int = 10_000,
                  stop_timeout_s: float = 5.0, call_timeout_s: float = 2.0, name: str = "bridge",
                  filters: Sequence[Any] = (), gc_freeze: bool = True, kernel_cyclic: bool = True,
-                 kernel_arm_set: bool = False,
+                 kernel_arm_set: bool = True,
                  inline_rx: bool | None = None, rx_coalesce_s: float | None = None) -> None:
         if spec is None:
             from ammr.firmware_spec import default_spec
@@ -774,7 +775,7 @@ class Bridge:
         # wake_window: the lateness statistics sort this many samples on each stats() call, in C,
         # holding the GIL -- 20,000 (the runner's default) cost ~3 ms, a live status line's worth
         # of delay for the loop; 2,048 (~9 s of wakeups) cost ~0.2 ms.
-        # The arm's joint set on the kernel's timer is opt-in for now (KERNEL_CYCLIC_SETS says why).
+        # The arm's joint set on the kernel's timer (KERNEL_CYCLIC_SETS); kernel_arm_set=False: the loop sends it.
         sets = KERNEL_CYCLIC_SETS if kernel_arm_set else ()
         cyclic = ({b: fr for b, fr in kernel_cyclic_frames(spec, sets=sets, core=self.core).items() if b in sources}
                   if kernel_cyclic else None)

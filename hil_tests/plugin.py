@@ -44,10 +44,12 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="with an INTERFACE:CHANNEL target: 'none' (default: real boards on the bus) or 'process' "
                          "(start `ammr plant` on that bus for each test; ground truth and faults through its "
                          "control channel)")
-    group.addoption("--hil-kernel-arm-set", action="store_true",
-                    default=os.environ.get("AMMR_HIL_KERNEL_ARM_SET", "") not in ("", "0"),
-                    help="on a SocketCAN target: the bridge hands the arm's joint set to the kernel's broadcast "
-                         "manager too (Bridge(kernel_arm_set=True); off by default, see bridge/runtime.py)")
+    group.addoption("--hil-arm-set", choices=("kernel", "loop"), default=os.environ.get("AMMR_HIL_ARM_SET", "kernel"),
+                    help="on a SocketCAN target, who sends the arm's joint set: 'kernel' (default: the broadcast "
+                         "manager, as the bridge does on the robot) or 'loop' (the bridge's loop, "
+                         "Bridge(kernel_arm_set=False))")
+    group.addoption("--hil-kernel-arm-set", action="store_const", const="kernel", dest="hil_arm_set",
+                    help="the same as --hil-arm-set kernel (the default now)")
     group.addoption("--hil-timeout", type=float, default=float(os.environ.get("AMMR_HIL_TIMEOUT", "120")),
                     help="wall-clock deadline of each HIL test in seconds (pytest-timeout; 0 = none; default 120)")
 
@@ -102,7 +104,7 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.timeout(deadline))
 
 
-def make_rig(target: str, plant: str = "none", kernel_arm_set: bool = False, **kwargs) -> Rig:
+def make_rig(target: str, plant: str = "none", kernel_arm_set: bool = True, **kwargs) -> Rig:
     if target == "lockstep":
         return LockstepRig(**kwargs)
     from ammr.hil_tests.realtime_rig import RealtimeRig
@@ -131,7 +133,7 @@ def rig_factory(request: pytest.FixtureRequest, hil_target: str):
         if node.get_closest_marker("lockstep_only") and hil_target != "lockstep":
             pytest.skip(f"relies on the simulated clock; target is {hil_target}")
         r = make_rig(hil_target, request.config.getoption("--hil-plant"),
-                     kernel_arm_set=request.config.getoption("--hil-kernel-arm-set"), **kwargs)
+                     kernel_arm_set=request.config.getoption("--hil-arm-set") == "kernel", **kwargs)
         if node.get_closest_marker("truth") and not r.has_truth:
             r.close()
             pytest.skip(f"needs the plant's ground truth; target {hil_target} has real boards")

@@ -163,7 +163,7 @@ class RealtimeRig(Rig):
 
     @classmethod
     def on_bus(cls, interface: str, channel: str, spec: Spec | None = None, *, options: BridgeOptions | None = None,
-               plant: str | None = None, seed: int = 0, kernel_arm_set: bool = False, **_: Any) -> "RealtimeRig":
+               plant: str | None = None, seed: int = 0, kernel_arm_set: bool = True, **_: Any) -> "RealtimeRig":
         from ammr.runtime.canbus import resolve_bus_config
         from ammr.runtime.transports import open_can_bus
 

@@ -156,9 +156,9 @@ def test_a_stopped_or_killed_sender_does_not_keep_the_arm_moving(sig, tmp_path):
 def test_the_bridge_hands_the_joint_set_to_the_kernel():
     from ammr.bridge.runtime import Bridge
 
-    with Bridge.from_config("socketcan", "vcan0") as bridge:      # by default: the loop sends the set
-        st = bridge.status().buses["can0"]
-        assert not any(f"0x{i:03X}" in st.kernel_cyclic for i in IDS), st.kernel_cyclic
-    with Bridge.from_config("socketcan", "vcan0", kernel_arm_set=True) as bridge:
+    with Bridge.from_config("socketcan", "vcan0") as bridge:      # by default: the kernel sends the set
         st = bridge.status().buses["can0"]
         assert all(f"0x{i:03X}" in st.kernel_cyclic for i in IDS), st.kernel_cyclic
+    with Bridge.from_config("socketcan", "vcan0", kernel_arm_set=False) as bridge:   # the loop sends it
+        st = bridge.status().buses["can0"]
+        assert not any(f"0x{i:03X}" in st.kernel_cyclic for i in IDS), st.kernel_cyclic
