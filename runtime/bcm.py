@@ -510,7 +510,7 @@ class KernelCyclicSetTask:
     """
 
     def __init__(self, bcm_socket, spec: CyclicSet, datas: Sequence[bytes], now: float,
-                 margin_s: float | None = None) -> None:
+                 margin_s: float | None = None, phase_lock: bool = True) -> None:
         self.spec = spec
         self.frame_id = spec.frame_id
         self.n = len(spec.frame_ids)
@@ -522,8 +522,18 @@ class KernelCyclicSetTask:
         self._ival_us = math.ceil(self.period_s / self.n * 1e6 - 1e-6)
         self.ival_s = self._ival_us * 1e-6
         self.count = spec.count * self.n     # in frames
-        self.span_s = self.count * self.ival_s
         self.margin_s = self.ival_s if margin_s is None else float(margin_s)
+        # The phase lock (_lock): the kernel's interval trimmed by up to this much either way, so
+        # its sets keep the loop's rate and land ``lead_s`` after the loop's updates.
+        self.phase_lock = bool(phase_lock)
+        self.nominal_ival_us = self._ival_us
+        self.max_trim_us = 0.04 * self._ival_us if self.phase_lock else 0.0
+        self.lead_s = self.margin_s + 0.375 * self.period_s
+        self._trim_i_us = 0.0
+        # The soonest a frame follows the one before: whatever trim is in effect (the timer
+        # re-arms with the interval of the last write, and our loopback may be writes behind).
+        self.ival_s = math.floor(self._ival_us - self.max_trim_us) * 1e-6
+        self.span_s = self.count * self.ival_s
         # How much sooner than its loopback stamp a frame may have left: a real bus stamps the echo
         # once the frame is on the wire (vcan at once). One longest frame at the bus's bitrate;
         # a frame that also waited behind others for the bus is stamped later still, which this
@@ -549,16 +559,23 @@ class KernelCyclicSetTask:
     # -- the kernel's operation ----------------------------------------------------------------
     def _send(self, flags: int, frames: Sequence[bytes]) -> float:
         """TX_SETUP of the whole array; returns when the call came back (time.monotonic)."""
+        return self._send_packed(self._pack(flags, frames))
+
+    def _pack(self, flags: int, frames: Sequence[bytes]) -> bytes:
         from can.interfaces.socketcan import constants
-        from can.interfaces.socketcan.socketcan import build_bcm_header, send_bcm
+        from can.interfaces.socketcan.socketcan import build_bcm_header
 
         from ammr.runtime.canbus import pack_classic_frame
 
         ids, n = self.spec.frame_ids, self.n
         head = build_bcm_header(constants.CAN_BCM_TX_SETUP, flags, self.count if flags & constants.SETTIMER else 0,
                                 0, self._ival_us, 0, 0, self.frame_id, len(frames))
-        body = b"".join(pack_classic_frame(ids[i % n], d) for i, d in enumerate(frames))
-        send_bcm(self._sock, head + body)
+        return head + b"".join(pack_classic_frame(ids[i % n], d) for i, d in enumerate(frames))
+
+    def _send_packed(self, msg: bytes) -> float:
+        from can.interfaces.socketcan.socketcan import send_bcm
+
+        send_bcm(self._sock, msg)
         return time.monotonic()
 
     def _set(self, frames: list[bytes], labels: list[tuple[int, int]]) -> None:
@@ -714,9 +731,14 @@ class KernelCyclicSetTask:
         while due(j) < t_call + self.margin_s:
             j += 1
         live_abs = -(-j // n)
+        if step and self.phase_lock and last >= 0 and t_call - self._last_t < 2 * self.ival_s \
+                and (kernel is None or kernel[0] == last):
+            # (from the loopback only while it is current: the last frame sent is the last seen)
+            self._lock(self._last_t + (live_abs * n - last) * self._ival_us * 1e-6 - t_call)
         cur = max(last, 0) // n % L                   # the slot the kernel is in (or starts with)
         labels = self._labels_from(cur, self._labels[cur]) if self._labels else self._labels_from(0, (0, 0))
         states = None
+        old = self._frames
         for _attempt in range(3):
             live = live_abs % L
             if self._planned:
@@ -724,26 +746,30 @@ class KernelCyclicSetTask:
                 ring = list(self.spec.ring(self._datas, labels, live, states))
             else:
                 ring = list(self.spec.ring(self._datas, labels, live))
-            # (building the ring takes a while on a busy host: still in time for that slot? The
-            # kernel's count read again: a loop preempted meanwhile finds the kernel moved on.)
+            kept = 0
+            for k in range(last + 1, live_abs * n):        # maybe in flight: as they were
+                i = k % self.size
+                if ring[i] != old[i]:
+                    ring[i] = old[i]
+                    kept += 1
+                if states is not None and self._states is not None:
+                    states[i // n] = self._states[i // n]   # (and so is what they carry)
+            # the array and a fresh count, the timer's phase kept
+            msg = self._pack(constants.SETTIMER, ring)
+            # (building and packing the ring takes a while on a busy host: still in time for that
+            # slot? The kernel's count read again, as late as can be: a loop preempted meanwhile
+            # finds the kernel moved on, and what is left before the array lands is the call.)
             if kernel is not None:
                 kernel = self._kernel_last(last) or kernel
             if time.monotonic() + self.margin_s / 4 < due(live_abs * n) or _attempt == 2:
                 break
             live_abs += 1
-        old = self._frames
-        for k in range(last + 1, live_abs * n):        # maybe in flight: as they were
-            i = k % self.size
-            if ring[i] != old[i]:
-                ring[i] = old[i]
-                self.kept += 1
-            if states is not None and self._states is not None:
-                states[i // n] = self._states[i // n]   # (and so is what they carry)
+        t_back = self._send_packed(msg)
+        self.kept += kept
         self._set(ring, labels)
         if states is not None:
             self._commit(states, live_abs % L)
             self._live_set = (self._last_abs + live_abs * n - last) // n
-        t_back = self._send(constants.SETTIMER, ring)  # the array and a fresh count, the timer's phase kept
         self.renewed_at = now
         # The kernel's next frame when the call landed is at most the first one not due by then
         # (it is only ever late; the margin as for the live slot, for stamps later than the wire),
@@ -785,6 +811,24 @@ class KernelCyclicSetTask:
             after_spoil = self._kernel_last(last) if back is not None else None
             if (after_spoil[0] >= sync) if after_spoil is not None else t_spoil >= self._due_s(sync):
                 self.late_spoils += 1
+
+    def _lock(self, lead_s: float) -> None:
+        """The phase lock: the kernel's interval for the frames after this write, from how long
+        after the update (``lead_s``) the set it opens starts. Why: the kernel's timer re-arms
+        from when it fired, so it is only ever late (the user-mode kernel: ~26 us a frame, 3 % of
+        the sets) and its phase against the loop's drifts -- each time it slips by a set, one of
+        the core's sets is replaced unsent and a braking set goes out where an update was due;
+        and a set waits up to a period for its slot. Locked, the sets keep the loop's 125/s and
+        start ``lead_s`` (a margin and 3 ms of the loop's lateness) after the update. A PI
+        controller on the microsecond interval, bounded at ``max_trim_us`` (4 %, within the arm
+        board's sync jitter; its checks read positions per nominal period): the phase error
+        closes over ~8 sets, the integral takes up the timer's own lateness."""
+        err_us = (lead_s - self.lead_s) * 1e6
+        kp = 1.0 / (self.n * 8)
+        m = self.max_trim_us
+        self._trim_i_us = min(m, max(-m, self._trim_i_us + err_us * kp / 8))
+        trim_us = min(m, max(-m, err_us * kp + self._trim_i_us))
+        self._ival_us = round(self.nominal_ival_us - trim_us)
 
     def _kernel_last(self, last: int) -> tuple[int, float] | None:
         """Where procfs counts the kernel's frames (:func:`_frames_sent`): the last frame it had

@@ -514,3 +514,77 @@ def test_a_planned_ring_keeps_every_applied_step_within_the_joint_limits(seed, s
     print(summary)
     assert len(applied) >= 250, summary
     assert worst_v <= 1.0 + 1e-3 and worst_a <= 1.0 + 0.05, summary
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_phase_lock_keeps_the_kernel_sets_at_the_loops_rate_and_lead(seed, spec, monkeypatch):
+    """The kernel's timer re-arms from when it fired, so it is only ever late (here ~25 us a
+    frame, as measured in the user-mode kernel: its sets come every ~8.18 ms, 3 % fewer than the
+    loop's). Locked (the default), the task trims the interval so that the kernel sends one set
+    per loop update, each starting ~lead_s after it; unlocked (the baseline, the same seed) it
+    falls behind and a core set is replaced unsent every ~40. What must hold: locked, the board
+    applies at least 99.5 % as many sets as the loop made, and the sets start within a frame
+    interval of lead_s after their update, once locked; every applied step within the limits."""
+    import functools
+
+    import can.interfaces.socketcan.socketcan as sc
+
+    import ammr.runtime.bcm as bcm
+    from ammr.bridge.runtime import kernel_cyclic_frames
+
+    from support_sets import IDS
+
+    def run(lock: bool):
+        rng = random.Random(4000 + seed)
+        clock = Clock()
+        monkeypatch.setattr(bcm.time, "monotonic", clock)
+        sim = SimBcm(clock, rng, lambda r: r.uniform(5e-6, 60e-6), lambda r: r.uniform(0.1e-6, 1e-6),
+                     lambda r: r.expovariate(1 / 25e-6))
+        monkeypatch.setattr(sc, "create_bcm_socket", lambda channel: sim)
+        monkeypatch.setattr(bcm, "_frames_sent", lambda sock, fid: sim.frames_abs if sock is sim else None)
+        orig = bcm.KernelCyclicSetTask.__init__
+        monkeypatch.setattr(bcm.KernelCyclicSetTask, "__init__", functools.partialmethod(orig, phase_lock=lock))
+        codec = Codec(spec)
+        core = _FakeArmCore(spec, codec)
+        sync = spec.frame("ArmSync")
+        cyc = bcm.KernelCyclicTx(_Bus(), {sync.frame_id: kernel_cyclic_frames(spec, core=core)["can0"][sync.frame_id]})
+        loopback = _Loopback(sim, cyc, rng)
+        due, updates, t_start = clock.t, [], clock.t
+        while len(updates) < 750:          # 6 s of a moving arm
+            wake = due + rng.expovariate(1 / 0.4e-3)
+            sim.run_until(wake)
+            clock.t = max(clock.t, wake)
+            loopback.read(clock.t - rng.uniform(0.05e-3, 0.3e-3))
+            if clock.t >= due:
+                updates.append(clock.t)
+                for fid, data in zip(IDS, core.poll(clock.t)):
+                    cyc.offer(fid, data, clock.t)
+                due += sync.period_s
+            cyc.tick(clock.t)
+        monkeypatch.setattr(bcm.KernelCyclicSetTask, "__init__", orig)
+        task = cyc._tasks[sync.frame_id]
+        view = _board_view(sim)
+        # when each set's first frame went out, after the first second (the lock settled)
+        firsts = [t for t, fid, _ in sim.sent if fid == IDS[0] and t > t_start + 1.0]
+        leads = []
+        for t in firsts:
+            i = bisect.bisect_right(updates, t) - 1
+            if i >= 0:
+                leads.append(t - updates[i])
+        t_end = clock.t
+        applied_rate = sum(1 for t, fid, _ in sim.sent if fid == sync.frame_id and t > t_start + 1.0) / (t_end - t_start - 1.0)
+        return task, view, applied_rate, leads
+
+    locked, view, rate_locked, leads = run(True)
+    unlocked, _, rate_unlocked, _ = run(False)
+    loop_rate = 1 / spec.frame("ArmSync").period_s
+    leads.sort()
+    summary = (f"seed {seed}: syncs/s locked {rate_locked:.2f}, unlocked {rate_unlocked:.2f} (loop {loop_rate:.0f}); "
+               f"lead p5 {leads[len(leads) // 20] * 1e3:.2f} ms, p95 {leads[-len(leads) // 20] * 1e3:.2f} ms "
+               f"(target {locked.lead_s * 1e3:.2f}); interval {locked._ival_us} us (nominal {locked.nominal_ival_us}); "
+               f"spoiled {locked.spoiled}, rejected {view.rejected}")
+    print(summary)
+    assert rate_locked >= 0.995 * loop_rate, summary
+    assert rate_unlocked < 0.985 * loop_rate, summary          # the case under test happened
+    assert locked.lead_s - locked.ival_s <= leads[len(leads) // 20] and leads[-len(leads) // 20] <= locked.lead_s + locked.ival_s, summary
+    assert view.rejected <= locked.spoiled, summary
