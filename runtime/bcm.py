@@ -492,16 +492,24 @@ class KernelCyclicSetTask:
     could send the first frames of a set from the old array and the rest from the new one. So:
 
     - *Keep what may be in flight.* The runner reports our frames as the kernel sends them
-      (:meth:`seen`, kernel stamps); the kernel sends frame ``i + k`` no sooner than ``k`` frame
-      intervals after frame ``i`` (it re-arms from *now*, so it is only ever late). An update puts
-      the core's set in the first slot that cannot start before the update lands (``margin_s``
-      after the call) and keeps the old bytes of every frame before it: a set in progress is
+      (:meth:`seen`, kernel stamps), and where procfs counts them the kernel says how many it
+      sent (:func:`_frames_sent`: exact, where our loopback may be read late); the kernel sends
+      frame ``i + k`` no sooner than ``k`` frame intervals after frame ``i`` (it re-arms from
+      *now*, so it is only ever late). An update puts the core's set in the first slot that
+      cannot start before the update lands (``margin_s`` after the call; checked again just
+      before the call) and keeps the old bytes of every frame before it: a set in progress is
       finished as it was.
-    - *Check, and spoil what may be torn.* If the call returned after the live slot's first frame
-      could have gone out and that slot's frames changed, that set may be mixed: its sync (sent six intervals later) is rewritten
-      at once with a set id none of its targets has, so the board rejects the set whole (counted,
-      ``sync_torn``) instead of applying a mix. (Counted in ``spoiled``; ``late_spoils`` if even
-      that rewrite came too late to be sure.)
+    - *Check, and spoil what may be torn.* If the live slot's first frame may have gone out
+      before the array landed (with procfs: it was sent by the time the call came back; else
+      it was due by then) and that slot's frames changed, that set may be mixed: its sync (sent
+      six intervals later) is rewritten at once with a set id none of its targets has, so the
+      board rejects the set whole (counted, ``sync_torn``) instead of applying a mix. (Counted in
+      ``spoiled``; ``late_spoils`` if even that rewrite came too late to be sure.)
+
+    **Locked to the loop** (``phase_lock``, :meth:`_lock`): the kernel's interval is trimmed by
+    up to 4 % at each update so that its sets keep the loop's rate and each starts ``lead_s``
+    after the update that made it; else the timer, only ever late, sends fewer sets than the loop
+    makes and its phase drifts through the loop's.
 
     The other slots hold what the arm board does itself when the syncs stop: the target one
     period along the feed-forward, then still (no feed-forward). A loop late by a period leaves the
