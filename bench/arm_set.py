@@ -7,8 +7,9 @@ Needs a kernel with AF_CAN and vcan0; where the machine has none, run it in the 
     ammr kernel run --rt 20 -- python bench/arm_set.py
 
 Each phase boots the plant (``ammr plant`` on vcan0, its own process), builds the HIL rig's
-Bridge on vcan0 -- ``kernel``: ``Bridge(kernel_arm_set=True)``, the default; ``loop``:
-``kernel_arm_set=False`` -- settles the arm and streams a Cartesian circle (one pose per ArmSync
+Bridge on vcan0 -- ``kernel``: ``Bridge(kernel_arm_set=True)``, the default; ``unlocked``: the
+same without the phase lock (``KernelCyclicSetTask(phase_lock=False)``: the kernel's timer on
+its own clock); ``loop``: ``kernel_arm_set=False`` -- settles the arm and streams a Cartesian circle (one pose per ArmSync
 period, as a motion planner would) for ``--seconds``. From the rig's sniffer (kernel receive
 stamps) and the plant's arm board:
 
@@ -17,9 +18,10 @@ stamps) and the plant's arm board:
   clock: only ever late, so it sends fewer);
 - the sets the board rejected, and how many of them the task spoiled itself (an update that may
   have landed late: rejected whole, never applied torn);
-- the baseline in the same run: the loop phase, and the loop's own wake lateness (p99) in each.
+- the baselines in the same run: the unlocked and loop phases, and the loop's own wake lateness
+  (p99) in each.
 
-The phases alternate for ``--rounds`` rounds, so a busy spell of the machine hits both alike.
+The phases alternate for ``--rounds`` rounds, so a busy spell of the machine hits all alike.
 """
 
 from __future__ import annotations
@@ -33,13 +35,19 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _util import machine, print_table  # noqa: E402
 
 
-def _phase(kernel: bool, seconds: float) -> dict[str, float]:
+def _phase(name: str, seconds: float) -> dict[str, float]:
+    import functools
+
     import numpy as np
 
     from ammr.hil_tests.plugin import make_rig
     from ammr.hil_tests.test_ik_stream import Q_HOME, circle, settle_at, stream
+    from ammr.runtime import bcm
 
-    rig = make_rig("socketcan:vcan0", "process", kernel_arm_set=kernel)
+    init = bcm.KernelCyclicSetTask.__init__
+    if name == "unlocked":   # (the baseline: the same task with its timer on its own clock)
+        bcm.KernelCyclicSetTask.__init__ = functools.partialmethod(init, phase_lock=False)  # type: ignore[method-assign]
+    rig = make_rig("socketcan:vcan0", "process", kernel_arm_set=name != "loop")
     try:
         rig.start()
         settle_at(rig, Q_HOME)
@@ -60,6 +68,7 @@ def _phase(kernel: bool, seconds: float) -> dict[str, float]:
         }
     finally:
         rig.close()
+        bcm.KernelCyclicSetTask.__init__ = init  # type: ignore[method-assign]
 
 
 def main() -> int:
@@ -75,10 +84,11 @@ def main() -> int:
         print(f"bench/arm_set.py needs AF_CAN and vcan0 ({why}); run it as: "
               "ammr kernel run --rt 20 -- python bench/arm_set.py", file=sys.stderr)
         return 2
-    results: dict[str, list[dict[str, float]]] = {"loop": [], "kernel": []}
+    phases = ("kernel", "unlocked", "loop")
+    results: dict[str, list[dict[str, float]]] = {name: [] for name in phases}
     for r in range(args.rounds):
-        for name in ("loop", "kernel"):
-            res = _phase(name == "kernel", args.seconds)
+        for name in phases:
+            res = _phase(name, args.seconds)
             results[name].append(res)
             print(f"round {r + 1} {name}: p99 {res['p99'] * 1e3:.2f} ms, {res['rate']:.1f} sets/s, "
                   f"{res['rejected']:.0f} rejected", file=sys.stderr, flush=True)
@@ -86,7 +96,7 @@ def main() -> int:
     print(f"# {machine()}; {where}; {args.rounds} rounds x {args.seconds:.0f} s of a moving arm per phase")
     rows = [["phase", "ArmSync |dt-T| p50", "p99", "max", "sets/s (loop: 125)", "rejected (spoiled)",
              "loop wake late p99"]]
-    for name in ("kernel", "loop"):
+    for name in phases:
         for res in results[name]:
             rows.append([name, f"{res['p50'] * 1e3:.2f} ms", f"{res['p99'] * 1e3:.2f} ms", f"{res['max'] * 1e3:.2f} ms",
                          f"{res['rate']:.1f}", f"{res['rejected']:.0f} ({res['spoiled']:.0f})",

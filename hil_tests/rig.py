@@ -171,8 +171,8 @@ class Rig:
         return None
 
     def kernel_spoiled_sets(self) -> int:
-        """Joint sets the kernel's broadcast manager sent with a spoiled sync (SocketCAN with
-        ``--hil-kernel-arm-set`` only; the board rejects each whole)."""
+        """Joint sets the kernel's broadcast manager sent with a spoiled sync (SocketCAN,
+        the arm set on the kernel: the default; the board rejects each whole)."""
         return 0
 
     def close(self) -> None:

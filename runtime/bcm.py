@@ -545,7 +545,7 @@ class KernelCyclicSetTask:
         # How much sooner than its loopback stamp a frame may have left: a real bus stamps the echo
         # once the frame is on the wire (vcan at once). One longest frame at the bus's bitrate;
         # a frame that also waited behind others for the bus is stamped later still, which this
-        # does not cover -- the spoil check then catches fewer late updates (opt-in: bridge/runtime.py).
+        # does not cover -- without procfs the spoil check then catches fewer late updates.
         self.stamp_slack_s = float(spec.frame_wire_s)
         self._sock = bcm_socket
         self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
