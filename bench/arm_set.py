@@ -18,6 +18,8 @@ stamps) and the plant's arm board:
   clock: only ever late, so it sends fewer);
 - the sets the board rejected, and how many of them the task spoiled itself (an update that may
   have landed late: rejected whole, never applied torn);
+- the updates the task put a set later than it first planned (its write took longer than the
+  lead: a braking set went out first);
 - the baselines in the same run: the unlocked and loop phases, and the loop's own wake lateness
   (p99) in each.
 
@@ -60,7 +62,13 @@ def _phase(name: str, seconds: float) -> dict[str, float]:
         stamps = np.array([t for t, _ in rig.messages_of("ArmSync", since_s=t0) if t <= t1])
         err = np.abs(np.diff(stamps) - period)
         _, status = rig.expect("ArmStatus", timeout_s=0.5)
+        # the set task's own counts (a look inside the runner: no public figure yet)
+        tasks = [t for p in rig.runner._ports.values() if p.kcyc is not None
+                 for t in p.kcyc._tasks.values() if hasattr(t, "bumps")]
+        bumps = sum(t.bumps for t in tasks)
+        updates = sum(t.updates for t in tasks)
         return {
+            "later": bumps / updates if updates else float("nan"),
             "p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)), "max": float(err.max()),
             "rate": (len(stamps) - 1) / float(stamps[-1] - stamps[0]),
             "rejected": float(status.sync_rejects), "spoiled": float(rig.kernel_spoiled_sets()),
@@ -95,11 +103,12 @@ def main() -> int:
     where = "the project's user-mode kernel" if os.environ.get(GUEST_MARKER) else "this machine's kernel"
     print(f"# {machine()}; {where}; {args.rounds} rounds x {args.seconds:.0f} s of a moving arm per phase")
     rows = [["phase", "ArmSync |dt-T| p50", "p99", "max", "sets/s (loop: 125)", "rejected (spoiled)",
-             "loop wake late p99"]]
+             "updates a set later", "loop wake late p99"]]
     for name in phases:
         for res in results[name]:
             rows.append([name, f"{res['p50'] * 1e3:.2f} ms", f"{res['p99'] * 1e3:.2f} ms", f"{res['max'] * 1e3:.2f} ms",
                          f"{res['rate']:.1f}", f"{res['rejected']:.0f} ({res['spoiled']:.0f})",
+                         "-" if res["later"] != res["later"] else f"{res['later'] * 100:.1f} %",
                          f"{res['late_p99'] * 1e3:.2f} ms"])
     print_table(rows)
     k = sorted(x["p99"] for x in results["kernel"])

@@ -257,14 +257,16 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str], core: Any =
 
     wire_s = max(frame_bits_worst_case(8) / spec.buses[b].bitrate for b in sync.bus)
     if core is None:
-        return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s)
+        return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s,
+                         jitter_s=sync.jitter_s)
 
     def step(st: Any) -> Any:
         nxt = core.arm_step_from(*st)
         return None if nxt is None else (tuple(nxt[0]), tuple(nxt[1]))
 
     return CyclicSet(ids, period_s, count, modulus, sid_modulus, ring, poisoned, command, label, wire_s,
-                     state=state, brake=brake, step=step, resync=lambda st: core.arm_resync(*st))
+                     jitter_s=sync.jitter_s, state=state, brake=brake, step=step,
+                     resync=lambda st: core.arm_resync(*st))
 
 
 def kernel_cyclic_frames(spec: Spec, names: Sequence[str] = KERNEL_CYCLIC_FRAMES,

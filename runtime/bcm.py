@@ -463,6 +463,7 @@ class CyclicSet:
     command: Callable[[Sequence[bytes]], Hashable]
     label: Callable[[Sequence[bytes]], tuple[int, int]]
     frame_wire_s: float = 0.0     # one longest frame's time on the wire at the bus's bitrate
+    jitter_s: float = 0.0         # the receivers' tolerance on the set's period (0: not known)
     state: Callable[[Sequence[bytes]], Any] | None = None
     brake: Callable[[Any], Any] | None = None
     step: Callable[[Any], Any] | None = None
@@ -507,7 +508,7 @@ class KernelCyclicSetTask:
       ``spoiled``; ``late_spoils`` if even that rewrite came too late to be sure.)
 
     **Locked to the loop** (``phase_lock``, :meth:`_lock`): the kernel's interval is trimmed by
-    up to 4 % at each update so that its sets keep the loop's rate and each starts ``lead_s``
+    up to 10 % at each update so that its sets keep the loop's rate and each starts ``lead_s``
     after the update that made it; else the timer, only ever late, sends fewer sets than the loop
     makes and its phase drifts through the loop's.
 
@@ -531,12 +532,20 @@ class KernelCyclicSetTask:
         self.ival_s = self._ival_us * 1e-6
         self.count = spec.count * self.n     # in frames
         self.margin_s = self.ival_s if margin_s is None else float(margin_s)
+        self.final_margin_s = self.margin_s / 4   # what the call itself may take (checked just before it)
         # The phase lock (_lock): the kernel's interval trimmed by up to this much either way, so
-        # its sets keep the loop's rate and land ``lead_s`` after the loop's updates.
+        # its sets keep the loop's rate and start ``lead_s`` after the loop's updates: 10 % of the
+        # interval, within half the receivers' tolerance of the set's period (jitter_s, 2 ms for
+        # ArmSync: 0.8 ms a set), 4 % where that is not known. The lead: the margin and half a
+        # period for the write itself and the loop's lateness (the user-mode kernel, the plant on
+        # the same CPU: a write takes 1-9 ms there; with a third of a period, 10-17 % of the
+        # updates missed their slot and went a set later).
         self.phase_lock = bool(phase_lock)
         self.nominal_ival_us = self._ival_us
-        self.max_trim_us = 0.04 * self._ival_us if self.phase_lock else 0.0
-        self.lead_s = self.margin_s + 0.375 * self.period_s
+        bound = min(0.1 * self._ival_us, spec.jitter_s / (2 * self.n) * 1e6) if spec.jitter_s > 0 \
+            else 0.04 * self._ival_us
+        self.max_trim_us = bound if self.phase_lock else 0.0
+        self.lead_s = self.margin_s + 0.5 * self.period_s
         self._trim_i_us = 0.0
         # The soonest a frame follows the one before: whatever trim is in effect (the timer
         # re-arms with the interval of the last write, and our loopback may be writes behind).
@@ -549,6 +558,7 @@ class KernelCyclicSetTask:
         self.stamp_slack_s = float(spec.frame_wire_s)
         self._sock = bcm_socket
         self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
+        self.bumps = 0    # updates put a set later than first planned: the write was slow (_write)
         self._sent_base: int | None = None   # the kernel's frame count (_frames_sent) at the last start
         self._stop_confirmed = False         # stopped() knew the cycle stopped (the restart it asks for: exact)
         self._frames: list[bytes] = []
@@ -769,9 +779,10 @@ class KernelCyclicSetTask:
             # finds the kernel moved on, and what is left before the array lands is the call.)
             if kernel is not None:
                 kernel = self._kernel_last(last) or kernel
-            if time.monotonic() + self.margin_s / 4 < due(live_abs * n) or _attempt == 2:
+            if time.monotonic() + self.final_margin_s < due(live_abs * n) or _attempt == 2:
                 break
             live_abs += 1
+            self.bumps += 1
         t_back = self._send_packed(msg)
         self.kept += kept
         self._set(ring, labels)
@@ -827,10 +838,10 @@ class KernelCyclicSetTask:
         the sets) and its phase against the loop's drifts -- each time it slips by a set, one of
         the core's sets is replaced unsent and a braking set goes out where an update was due;
         and a set waits up to a period for its slot. Locked, the sets keep the loop's 125/s and
-        start ``lead_s`` (a margin and 3 ms of the loop's lateness) after the update. A PI
-        controller on the microsecond interval, bounded at ``max_trim_us`` (4 %, within the arm
-        board's sync jitter; its checks read positions per nominal period): the phase error
-        closes over ~8 sets, the integral takes up the timer's own lateness."""
+        start ``lead_s`` after the update. A PI controller on the microsecond interval, bounded
+        at ``max_trim_us`` (within the receivers' jitter; the arm board's checks read positions
+        per nominal period): the phase error closes over ~8 sets, the integral takes up the
+        timer's own lateness."""
         err_us = (lead_s - self.lead_s) * 1e6
         kp = 1.0 / (self.n * 8)
         m = self.max_trim_us
