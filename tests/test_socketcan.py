@@ -86,12 +86,16 @@ def test_interface_down_and_up_is_reported_and_recovered():
         finally:
             subprocess.run([ip, "link", "set", "vcan0", "up"], check=True, timeout=10)
         # (a reopen may succeed while the link is still down -- binding works -- and fail again:
-        # what counts is the last word once the link is up)
+        # what counts is the last word on the bus once the link is up; other events may follow
+        # it, such as the e-stop's reassertion to the boards back on the bus)
+        def last_bus_event() -> str:
+            kinds = [e.kind for e in events if e.kind in ("bus_up", "bus_down")]
+            return kinds[-1] if kinds else ""
+
         deadline = time.monotonic() + 15
-        while time.monotonic() < deadline and not (events and events[-1].kind == "bus_up"
-                                                   and bridge.status().buses_open):
+        while time.monotonic() < deadline and not (last_bus_event() == "bus_up" and bridge.status().buses_open):
             time.sleep(0.05)
-        assert events[-1].kind == "bus_up", [e.kind for e in events]
+        assert last_bus_event() == "bus_up", [e.kind for e in events]
         assert bridge.status().buses_open
 
 
