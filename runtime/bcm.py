@@ -834,7 +834,7 @@ class KernelCyclicSetTask:
     def _lock(self, lead_s: float) -> None:
         """The phase lock: the kernel's interval for the frames after this write, from how long
         after the update (``lead_s``) the set it opens starts. Why: the kernel's timer re-arms
-        from when it fired, so it is only ever late (the user-mode kernel: ~26 us a frame, 3 % of
+        from when it fired, so it is only ever late (the user-mode kernel: 25-50 us a frame, 3-4 % of
         the sets) and its phase against the loop's drifts -- each time it slips by a set, one of
         the core's sets is replaced unsent and a braking set goes out where an update was due;
         and a set waits up to a period for its slot. Locked, the sets keep the loop's 125/s and
