@@ -559,6 +559,7 @@ class KernelCyclicSetTask:
         self._sock = bcm_socket
         self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
         self.bumps = 0    # updates put a set later than first planned: the write was slow (_write)
+        self._packed: dict[tuple[int, bytes], bytes] = {}
         self._sent_base: int | None = None   # the kernel's frame count (_frames_sent) at the last start
         self._stop_confirmed = False         # stopped() knew the cycle stopped (the restart it asks for: exact)
         self._frames: list[bytes] = []
@@ -588,7 +589,18 @@ class KernelCyclicSetTask:
         ids, n = self.spec.frame_ids, self.n
         head = build_bcm_header(constants.CAN_BCM_TX_SETUP, flags, self.count if flags & constants.SETTIMER else 0,
                                 0, self._ival_us, 0, 0, self.frame_id, len(frames))
-        return head + b"".join(pack_classic_frame(ids[i % n], d) for i, d in enumerate(frames))
+        # (each frame packed once: a write re-sends mostly the frames of the write before)
+        packed = self._packed
+        if len(packed) > 4 * self.size:
+            packed.clear()
+        body = []
+        for i, d in enumerate(frames):
+            key = (i % n, d)
+            b = packed.get(key)
+            if b is None:
+                b = packed[key] = pack_classic_frame(ids[i % n], d)
+            body.append(b)
+        return head + b"".join(body)
 
     def _send_packed(self, msg: bytes) -> float:
         from can.interfaces.socketcan.socketcan import send_bcm
@@ -795,7 +807,7 @@ class KernelCyclicSetTask:
         # and at most one past the old count's reach (a cycle that has ended does not move); the
         # fresh count runs from there. Where procfs counts, the count read after the call is exact:
         # the kernel's last frame then was sent before or after the array landed, no later.
-        back = self._kernel_last(last) if kernel is not None else None
+        back = self._kernel_last(last, clock=False) if kernel is not None else None
         if back is not None:
             k = back[0] + 1
         else:
@@ -827,7 +839,7 @@ class KernelCyclicSetTask:
             self._set(ring, labels)
             self.spoiled += 1
             t_spoil = self._send(0, ring)
-            after_spoil = self._kernel_last(last) if back is not None else None
+            after_spoil = self._kernel_last(last, clock=False) if back is not None else None
             if (after_spoil[0] >= sync) if after_spoil is not None else t_spoil >= self._due_s(sync):
                 self.late_spoils += 1
 
@@ -849,16 +861,17 @@ class KernelCyclicSetTask:
         trim_us = min(m, max(-m, err_us * kp + self._trim_i_us))
         self._ival_us = round(self.nominal_ival_us - trim_us)
 
-    def _kernel_last(self, last: int) -> tuple[int, float] | None:
+    def _kernel_last(self, last: int, clock: bool = True) -> tuple[int, float] | None:
         """Where procfs counts the kernel's frames (:func:`_frames_sent`): the last frame it had
         sent, in :meth:`_write`'s numbering (``last`` the last one seen, one more per frame after
-        it), and a clock read from before the count (the next frame was not sent by then); None
-        without procfs. Why: our loopback may be read late -- a busy loop, a burst read at once --
-        and a position from it alone put updates too near the kernel, then spoiled sets whose
-        first frame had not gone out (the user-mode kernel: ~1 % of a moving arm's updates)."""
+        it), and a clock read from before the count (the next frame was not sent by then; NaN
+        with ``clock`` False); None without procfs. Why: our loopback may be read late -- a busy
+        loop, a burst read at once -- so a position from it alone may be frames behind the
+        kernel's; with the count, where an update goes and whether its set may be torn are
+        decided on what the kernel did (a spoil then means the kernel had reached that set)."""
         if self._sent_base is None:
             return None
-        t = time.monotonic()
+        t = time.monotonic() if clock else math.nan   # (a clock read: 44 us where there is no vDSO)
         sent = _frames_sent(self._sock, self.frame_id)
         if sent is None:
             return None
