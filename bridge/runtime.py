@@ -234,12 +234,14 @@ def _kernel_cyclic_set(spec: Spec, codec: Any, names: Sequence[str], core: Any =
 
     def ring(datas: Sequence[bytes], labels: Sequence[tuple[int, int]], live: int,
              states: Sequence[Any] | None = None) -> list[bytes]:
-        key = command(datas)
         out: list[bytes] = []
-        if states is not None:     # a planned ring: each slot as planned
+        if states is not None:     # a planned ring: each slot as planned (of the polled set, its joint mask)
+            codec.reset_e2e([sync.name])
+            mask = codec.decode(sync.frame_id, datas[-1]).joint_mask
             for (ctr, set_id), (qs, vs) in zip(labels, states):
-                out.extend(planned_set(ctr, set_id, qs, vs, key[-1]))
+                out.extend(planned_set(ctr, set_id, qs, vs, mask))
             return out
+        key = command(datas)
         for k, (ctr, set_id) in enumerate(labels):
             # After the core's set: what the arm board does itself when the syncs stop (its goal
             # extrapolated one period along the feed-forward, then still): the target one period

@@ -559,7 +559,7 @@ class KernelCyclicSetTask:
         self._sock = bcm_socket
         self.renewals = self.restarts = self.updates = self.kept = self.spoiled = self.late_spoils = 0
         self.bumps = 0    # updates put a set later than first planned: the write was slow (_write)
-        self._packed: dict[tuple[int, bytes], bytes] = {}
+        self._packed: dict[tuple[bytes, ...], bytes] = {}
         self._sent_base: int | None = None   # the kernel's frame count (_frames_sent) at the last start
         self._stop_confirmed = False         # stopped() knew the cycle stopped (the restart it asks for: exact)
         self._frames: list[bytes] = []
@@ -589,16 +589,16 @@ class KernelCyclicSetTask:
         ids, n = self.spec.frame_ids, self.n
         head = build_bcm_header(constants.CAN_BCM_TX_SETUP, flags, self.count if flags & constants.SETTIMER else 0,
                                 0, self._ival_us, 0, 0, self.frame_id, len(frames))
-        # (each frame packed once: a write re-sends mostly the frames of the write before)
+        # (each set packed once: a write re-sends mostly the sets of the write before)
         packed = self._packed
-        if len(packed) > 4 * self.size:
+        if len(packed) > 4 * self.spec.slots:
             packed.clear()
         body = []
-        for i, d in enumerate(frames):
-            key = (i % n, d)
+        for k in range(0, len(frames), n):
+            key = tuple(frames[k:k + n])
             b = packed.get(key)
             if b is None:
-                b = packed[key] = pack_classic_frame(ids[i % n], d)
+                b = packed[key] = b"".join(pack_classic_frame(ids[i], d) for i, d in enumerate(key))
             body.append(b)
         return head + b"".join(body)
 

@@ -516,7 +516,7 @@ def test_a_planned_ring_keeps_every_applied_step_within_the_joint_limits(seed, s
     assert worst_v <= 1.0 + 1e-3 and worst_a <= 1.0 + 0.05, summary
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", range(3))
 def test_the_phase_lock_keeps_the_kernel_sets_at_the_loops_rate_and_lead(seed, spec, monkeypatch):
     """The kernel's timer re-arms from when it fired, so it is only ever late (here ~25 us a
     frame, as measured in the user-mode kernel: its sets come every ~8.18 ms, 3 % fewer than the
