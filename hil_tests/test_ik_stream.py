@@ -147,6 +147,7 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
     q_ref = st.arm.q_commanded_rad
     jl = rig.spec.joint_limits
     period = rig.spec.frame("ArmSync").period_s
+    q_res = rig.spec.frame("JointCommand_1").signal("position_rad").scale   # (the wire's q, q_ref unquantised)
     for j in range(1, 7):
         msgs = rig.messages_of(f"JointCommand_{j}", since_s=t_flip - 0.2)
         before = [(t, m.position_rad) for t, m in msgs if t < t_flip]
@@ -162,8 +163,8 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
         # on the kernel's timer), until the loop runs the call; the braking sets past q_ref are
         # left out, so a hold that sped the arm up cannot widen its own bound.
         v = max(abs(qb - qa) for (_, qa), (_, qb) in zip(before[-4:], before[-3:])) / period
-        v = max([v] + [abs(m.velocity_ff_rad_s) for m in after if (m.position_rad - q_ref[j - 1]) * d <= 1e-9])
-        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + 1e-6
+        v = max([v] + [abs(m.velocity_ff_rad_s) for m in after if (m.position_rad - q_ref[j - 1]) * d <= q_res])
+        brake = v * v / (2 * jl.acceleration_max_rad_s2[j - 1]) + q_res
         if d:
             ahead = max((q - q_ref[j - 1]) * d for q in cmds)
             back = min(q_before[j - 1] * d, q_ref[j - 1] * d)
