@@ -155,8 +155,11 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
         cmds = [m.position_rad for m in after]
         # the way the stream went (its last step before the refusal): beyond q_ref only its
         # braking; behind where it was only its own last sets, or braking that turned back
-        d = before[-1][1] - before[-2][1]
-        d = math.copysign(1.0, d) if abs(d) > 1e-9 else 0.0
+        # (its last step that moved: with the kernel sending the set, the last before t_flip may
+        # be a held one, a late loop's braking set having just stopped it)
+        steps = [qb - qa for (_, qa), (_, qb) in zip(before, before[1:]) if abs(qb - qa) > q_res]
+        d = steps[-1] if steps else q_ref[j - 1] - q_before[j - 1]
+        d = math.copysign(1.0, d) if abs(d) > q_res else 0.0
         # How fast the arm moved at the refusal, from the wire: the largest step of its last
         # three sets before t_flip, or the velocity a set carries (its feed-forward) up to q_ref --
         # the stream goes on moving, and maybe speeding up (back from a late loop's braking sets
