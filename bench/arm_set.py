@@ -62,11 +62,9 @@ def _phase(name: str, seconds: float) -> dict[str, float]:
         stamps = np.array([t for t, _ in rig.messages_of("ArmSync", since_s=t0) if t <= t1])
         err = np.abs(np.diff(stamps) - period)
         _, status = rig.expect("ArmStatus", timeout_s=0.5)
-        # the set task's own counts (a look inside the runner: no public figure yet)
-        tasks = [t for p in rig.runner._ports.values() if p.kcyc is not None
-                 for t in p.kcyc._tasks.values() if hasattr(t, "bumps")]
-        bumps = sum(t.bumps for t in tasks)
-        updates = sum(t.updates for t in tasks)
+        buses = rig.runner.stats.buses.values()
+        bumps = sum(b.kernel_late_sets for b in buses)
+        updates = sum(b.kernel_set_updates for b in buses)
         return {
             "later": bumps / updates if updates else float("nan"),
             "p50": float(np.percentile(err, 50)), "p99": float(np.percentile(err, 99)), "max": float(err.max()),

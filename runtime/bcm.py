@@ -407,6 +407,12 @@ class KernelCyclicTx:
         """Joint sets sent with a spoiled sync (:class:`KernelCyclicSetTask`): the board rejects them."""
         return sum(getattr(t, "spoiled", 0) for t in list(self._tasks.values()))
 
+    def set_counts(self) -> tuple[int, int, int]:
+        """Of the sets (:class:`KernelCyclicSetTask`): (updates, updates placed a set later than
+        planned -- the write was slow, a braking set went out first --, spoiled sets)."""
+        tasks = [t for t in list(self._tasks.values()) if isinstance(t, KernelCyclicSetTask)]
+        return (sum(t.updates for t in tasks), sum(t.bumps for t in tasks), sum(t.spoiled for t in tasks))
+
     def stats(self) -> dict[int, tuple[int, int, int]]:
         """ID -> (updates, renewals, restarts)."""
         with self._lock:

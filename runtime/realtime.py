@@ -167,6 +167,8 @@ class RealtimeBusStats:
     kernel_cyclic: str = ""   # "" (the loop sends every frame) or the IDs the kernel sends
     reader: str = ""     # "loop": read by the loop thread itself (select); "thread": a reader thread
     kernel_spoiled_sets: int = 0   # joint sets the kernel sent with a spoiled sync (runtime.bcm: rejected whole)
+    kernel_set_updates: int = 0    # updates of the sets the kernel sends (the arm's joint set)
+    kernel_late_sets: int = 0      # ... placed a set later than planned: the write was slow (a braking set first)
 
 
 @dataclass(frozen=True, slots=True)
@@ -224,14 +226,14 @@ class _Port:
         self.cyclic_frames: Mapping[int, Any] = {}   # ID -> CyclicFrame: sent by the kernel where it can
         self.kcyc: Any = None                        # the KernelCyclicTx of the open bus, if any
         self.kcyc_errors = 0
-        self.spoiled_before = 0                      # spoiled sets counted by the kcyc of earlier opens
+        self.sets_before = (0, 0, 0)                 # set_counts() of the kcyc of earlier opens
         self.fast: SocketcanFastIO | Any = None     # one syscall per frame where python-can takes three
         self.inline = False     # read by the loop thread (select), not by a reader thread
 
     def set_bus(self, bus: can.BusABC | None) -> None:
         """Swap the bus (hold ``lock``); the echo policy and the kernel's cyclic frames follow it."""
         if self.kcyc is not None:
-            self.spoiled_before += self.kcyc.spoiled_sets()
+            self.sets_before = self._set_counts()
             self.kcyc.close()    # its BCM operations end with it; the next offer starts them anew
             self.kcyc = None
             self.own_ids = frozenset()
@@ -253,13 +255,19 @@ class _Port:
                         log.warning("bus %s: no broadcast manager (%s); periodic frames from the loop", self.name,
                                     _describe(exc))
 
+    def _set_counts(self) -> tuple[int, int, int]:
+        """(updates, late, spoiled) of the kernel's sets, this open's and the earlier ones'."""
+        now = self.kcyc.set_counts() if self.kcyc is not None else (0, 0, 0)
+        return (self.sets_before[0] + now[0], self.sets_before[1] + now[1], self.sets_before[2] + now[2])
+
     def snapshot(self) -> RealtimeBusStats:
+        updates, late, spoiled = self._set_counts()
         return RealtimeBusStats(self.name, self.state, self.rx_frames, self.tx_frames, self.rx_errors, self.tx_errors,
                         self.tx_dropped, self.error_frames, self.rx_ignored, self.reopens, self.open_errors,
                         self.last_error, self.info, self.own_frames,
                         ",".join(f"0x{i:03X}" for i in sorted(self.own_ids)),
                         "" if self.state == "closed" else ("loop" if self.inline else "thread"),
-                        self.spoiled_before + (self.kcyc.spoiled_sets() if self.kcyc is not None else 0))
+                        spoiled, updates, late)
 
 
 def _single_cpu() -> bool:

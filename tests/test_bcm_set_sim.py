@@ -514,6 +514,8 @@ def test_a_planned_ring_keeps_every_applied_step_within_the_joint_limits(seed, s
     print(summary)
     assert len(applied) >= 250, summary
     assert worst_v <= 1.0 + 1e-3 and worst_a <= 1.0 + 0.05, summary
+    # what the runner's bus statistics report of the set (RealtimeBusStats.kernel_*)
+    assert cyc.set_counts() == (task.updates, task.bumps, task.spoiled) and task.updates >= 300
 
 
 @pytest.mark.parametrize("seed", range(3))
