@@ -403,13 +403,10 @@ class KernelCyclicTx:
             if isinstance(task, KernelCyclicSetTask):
                 task.sync_core()
 
-    def spoiled_sets(self) -> int:
-        """Joint sets sent with a spoiled sync (:class:`KernelCyclicSetTask`): the board rejects them."""
-        return sum(getattr(t, "spoiled", 0) for t in list(self._tasks.values()))
-
     def set_counts(self) -> tuple[int, int, int]:
         """Of the sets (:class:`KernelCyclicSetTask`): (updates, updates placed a set later than
-        planned -- the write was slow, a braking set went out first --, spoiled sets)."""
+        planned -- the write was slow, a braking set went out first --, sets sent with a spoiled
+        sync: the board rejects them)."""
         tasks = [t for t in list(self._tasks.values()) if isinstance(t, KernelCyclicSetTask)]
         return (sum(t.updates for t in tasks), sum(t.bumps for t in tasks), sum(t.spoiled for t in tasks))
 

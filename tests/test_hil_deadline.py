@@ -16,4 +16,3 @@ def test_a_hil_test_over_its_deadline_fails_instead_of_hanging():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode != 0
     assert "Timeout" in r.stdout + r.stderr
-
