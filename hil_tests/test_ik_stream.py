@@ -143,7 +143,8 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
     # one read before the pose was sent: the stream moves on until the loop runs the call (a
     # period or two on a busy machine, a step v T each), and a bound from before it measured that
     # latency, not the hold. Behind it on the wire: the stream's own sets from before the
-    # refusal, the last of them sent after ``t_flip`` when the kernel sends the set (up to two).
+    # refusal, the last of them sent after ``t_flip`` when the kernel sends the set -- within a
+    # step v T of where it was (the bound the test had from ``q_before`` all along).
     q_ref = st.arm.q_commanded_rad
     jl = rig.spec.joint_limits
     period = rig.spec.frame("ArmSync").period_s
@@ -172,7 +173,7 @@ def test_a_branch_flip_stops_the_stream_and_is_never_commanded(rig):
             ahead = max((q - q_ref[j - 1]) * d for q in cmds)
             back = min(q_before[j - 1] * d, q_ref[j - 1] * d)
             behind = max(back - q * d for q in cmds)
-            assert ahead <= brake and behind <= 2 * v * period + brake, \
+            assert ahead <= brake and behind <= v * period + brake, \
                 (f"q{j} moved after the refusal: {ahead * 1e3:.2f} mrad past it (braking {brake * 1e3:.2f}), "
                  f"{behind * 1e3:.2f} mrad behind")
         else:
